@@ -1,0 +1,141 @@
+"""The nominal quadrotor model of the paper (eq. 1) and the quaternion algebra it needs.
+
+Notation (shared by every module of piwan_jax):
+
+* state ``x = [p(3), q(4), v(3)]`` in the world frame (z up); ``q = (w, x, y, z)`` is the
+  body-to-world rotation, Hamilton product;
+* input ``u = [T, wx, wy, wz]``: ``T`` the mass-normalised collective thrust along body z in
+  m/s^2, ``w`` the body rates in rad/s;
+* ``p' = v``, ``q' = 0.5 q ⊗ (0, w)``, ``v' = R(q) [0, 0, T] + g`` with ``g = [0, 0, -9.81]``.
+
+Every function takes unbatched arrays; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+GRAVITY = 9.81  # m/s^2
+STATE_DIM = 10
+INPUT_DIM = 4
+
+# Slices into the state vector, so callers never hard-code offsets.
+POS = slice(0, 3)
+QUAT = slice(3, 7)
+VEL = slice(7, 10)
+
+
+def gravity() -> jax.Array:
+    """World-frame gravity vector ``(3,)``."""
+    return jnp.array([0.0, 0.0, -GRAVITY])
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product ``a ⊗ b`` of two ``(4,)`` quaternions ``(w, x, y, z)``."""
+    aw, ax, ay, az = a[0], a[1], a[2], a[3]
+    bw, bx, by, bz = b[0], b[1], b[2], b[3]
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def quat_conj(q: jax.Array) -> jax.Array:
+    """Conjugate (the inverse of a unit quaternion)."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_normalize(q: jax.Array) -> jax.Array:
+    """Unit quaternion in the direction of ``q``."""
+    return q / jnp.linalg.norm(q)
+
+
+def quat_to_rot(q: jax.Array) -> jax.Array:
+    """Rotation matrix ``(3, 3)`` of a unit quaternion (body-to-world)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+
+
+def rot_to_quat(r: jax.Array) -> jax.Array:
+    """Unit quaternion with ``w >= 0`` of a rotation matrix ``(3, 3)``.
+
+    Uses the trace branch only: valid for rotations within 180 degrees of identity minus a
+    margin, which covers every attitude a flying quadrotor reaches (tilt < 90 degrees, yaw
+    near zero). Branch-free so that it stays smooth under ``jax.jvp``.
+    """
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    w = 0.5 * jnp.sqrt(jnp.maximum(1.0 + tr, 1e-12))
+    s = 0.25 / w
+    q = jnp.stack([w, (r[2, 1] - r[1, 2]) * s, (r[0, 2] - r[2, 0]) * s, (r[1, 0] - r[0, 1]) * s])
+    return quat_normalize(q)
+
+
+def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
+    """Rotate a body-frame vector ``(3,)`` into the world frame."""
+    return quat_to_rot(q) @ v
+
+
+def rotate_inv(q: jax.Array, v: jax.Array) -> jax.Array:
+    """Rotate a world-frame vector ``(3,)`` into the body frame."""
+    return quat_to_rot(q).T @ v
+
+
+def hover_state(position=(0.0, 0.0, 0.0)) -> jax.Array:
+    """Level, motionless state ``(10,)`` at ``position``."""
+    p = jnp.asarray(position, dtype=float)
+    return jnp.concatenate([p, jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.zeros(3)])
+
+
+def hover_input() -> jax.Array:
+    """The input ``(4,)`` that holds the nominal model in hover."""
+    return jnp.array([GRAVITY, 0.0, 0.0, 0.0])
+
+
+def accel(x: jax.Array, u: jax.Array) -> jax.Array:
+    """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
+    thrust = jnp.zeros(3, dtype=u.dtype).at[2].set(u[0])
+    return rotate(x[QUAT], thrust) + gravity().astype(u.dtype)
+
+
+def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
+    """Time derivative ``(10,)`` of the state under the nominal model (paper eq. 1)."""
+    q = x[QUAT]
+    omega = jnp.concatenate([jnp.zeros(1, dtype=u.dtype), u[1:4]])
+    qdot = 0.5 * quat_mul(q, omega)
+    return jnp.concatenate([x[VEL], qdot, accel(x, u)])
+
+
+def rk4(f: Callable[[jax.Array, jax.Array], jax.Array], dt: float):
+    """Discretise ``x' = f(x, u)`` with one classical Runge-Kutta step of length ``dt``.
+
+    Returns ``step(x, u) -> x_next``; the quaternion is renormalised after the step, as the
+    continuous model preserves its norm only exactly.
+    """
+
+    def step_fn(x: jax.Array, u: jax.Array) -> jax.Array:
+        k1 = f(x, u)
+        k2 = f(x + 0.5 * dt * k1, u)
+        k3 = f(x + 0.5 * dt * k2, u)
+        k4 = f(x + dt * k3, u)
+        x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x_next.at[QUAT].set(quat_normalize(x_next[QUAT]))
+
+    return step_fn
+
+
+def step(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
+    """One RK4 step ``(10,)`` of the nominal model (the paper's ``x_{k+1}``)."""
+    return rk4(xdot, dt)(x, u)

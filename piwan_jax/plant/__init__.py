@@ -1,0 +1,43 @@
+"""The simulated quadrotor (the truth the learned models never see inside).
+
+``make(backend)`` builds it; ``init`` / ``step`` compose inside your own ``jit``; ``rollout``
+flies an input sequence open loop. See :mod:`piwan_jax.plant.core` for the physics.
+"""
+
+from piwan_jax.plant.core import (
+    BACKENDS,
+    SCALE_RANGE,
+    Plant,
+    PlantState,
+    Rollout,
+    StepOutput,
+    check_scale,
+    check_state,
+    init,
+    make,
+    mj_model,
+    rollout,
+    state_of,
+    step,
+)
+from piwan_jax.plant.mjcf import to_xml
+from piwan_jax.plant.params import QuadParams
+
+__all__ = [
+    "BACKENDS",
+    "SCALE_RANGE",
+    "Plant",
+    "PlantState",
+    "QuadParams",
+    "Rollout",
+    "StepOutput",
+    "check_scale",
+    "check_state",
+    "init",
+    "make",
+    "mj_model",
+    "rollout",
+    "state_of",
+    "step",
+    "to_xml",
+]

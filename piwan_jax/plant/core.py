@@ -1,0 +1,271 @@
+"""The "true" quadrotor: MJX rigid body, rotors with lag and saturation, inner rate loop, drag.
+
+One control step (``params.control_dt``, 20 ms) holds the input ``u = [T, w]`` and the wind
+velocity, and runs ``params.substeps`` physics steps (2 ms). Each physics step runs the inner
+body-rate controller, computes the aerodynamic force from the airspeed and the current rotor
+thrusts, and advances the rigid body and the rotor lag.
+
+Two backends share every JAX-side computation (:mod:`piwan_jax.plant.physics`):
+
+* ``"mjx"`` (default): MuJoCo MJX integrates the MJCF of :mod:`piwan_jax.plant.mjcf`.
+* ``"jax"``: a twin that writes MuJoCo's semi-implicit Euler step for a free body out by
+  hand: same equations, same order of operations, so it tracks MJX to float precision while
+  being far cheaper to run and to differentiate.
+
+The label for learning is ``StepOutput.accel``: the mean linear acceleration over the control
+step, ``(v_{k+1} - v_k) / dt``, exactly what a discrete-time model of the vehicle must predict.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from piwan_jax import nominal
+from piwan_jax import wind as wind_lib
+from piwan_jax.plant import mjcf, physics
+from piwan_jax.plant.params import QuadParams
+
+BACKENDS = ("mjx", "jax")
+SCALE_RANGE = (0.3, 3.0)  # accepted range of mass_scale and drag_scale
+_BODY = 1  # index of the quadrotor body (0 is the world)
+
+
+@functools.cache
+def _mjx():
+    # MJX prints a notice about its optional Warp backend on import; keep the library quiet.
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
+@struct.dataclass
+class PlantState:
+    """Everything that persists between control steps."""
+
+    qpos: jax.Array  # (7,) position (m) and quaternion (w, x, y, z), world frame
+    qvel: jax.Array  # (6,) linear velocity (m/s, world) and body rates (rad/s, body)
+    rotor: jax.Array  # (4,) rotor thrusts after the motor lag, N
+    wind: wind_lib.WindState  # gust filter state
+    time: jax.Array  # () s
+
+
+@struct.dataclass
+class StepOutput:
+    """What one control step reports."""
+
+    x: jax.Array  # (10,) state [p, q, v] after the step
+    accel: jax.Array  # (3,) m/s^2, mean linear acceleration over the step (the label)
+    wind: jax.Array  # (3,) m/s, wind velocity held during the step
+    rotor: jax.Array  # (4,) N, rotor thrusts at the end of the step
+
+
+@struct.dataclass
+class Plant:
+    """A configured plant: the MJX model (a pytree, ``None`` for the twin) and static settings."""
+
+    model: Any  # mjx.Model or None
+    params: QuadParams = struct.field(pytree_node=False)
+    backend: str = struct.field(pytree_node=False, default="mjx")
+
+
+@functools.lru_cache(maxsize=8)
+def mj_model(params: QuadParams) -> mujoco.MjModel:
+    """The MuJoCo C model of ``params`` (cached)."""
+    return mujoco.MjModel.from_xml_string(mjcf.to_xml(params))
+
+
+def make(backend: str = "mjx", params: QuadParams | None = None) -> Plant:
+    """Build the plant. ``backend="mjx"`` (default) or ``"jax"`` (the twin)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
+    params = (params or QuadParams()).validate()
+    model = _mjx().put_model(mj_model(params)) if backend == "mjx" else None
+    return Plant(model=model, params=params, backend=backend)
+
+
+def state_of(ps: PlantState) -> jax.Array:
+    """The 10-state ``[p, q, v]`` of a plant state."""
+    return jnp.concatenate([ps.qpos, ps.qvel[:3]])
+
+
+def check_scale(name: str, value) -> None:
+    # Only concrete values can be checked; traced ones pass through (checked by the caller).
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, jax.errors.TracerArrayConversionError):
+        return
+    lo, hi = SCALE_RANGE
+    if not np.all(np.isfinite(v)) or np.any(v < lo) or np.any(v > hi):
+        raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {v.tolist()}")
+
+
+def check_state(x0) -> jax.Array:
+    """Validate a 10-state at the API boundary and return it as an array."""
+    try:
+        arr = np.asarray(x0, dtype=float)
+    except jax.errors.TracerArrayConversionError:
+        return x0
+    if arr.shape != (nominal.STATE_DIM,):
+        raise ValueError(f"state must have shape (10,) = [p(3), q(4), v(3)], got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("state contains NaN or inf")
+    qn = np.linalg.norm(arr[3:7])
+    if abs(qn - 1.0) > 1e-3:
+        raise ValueError(f"state quaternion must be unit norm (w, x, y, z), got norm {qn:.4f}")
+    return jnp.asarray(x0)
+
+
+def init(plant: Plant, x0: jax.Array, wind: wind_lib.Wind, omega=None) -> PlantState:
+    """Plant state at ``x0 (10,)``, rotors at hover thrust, gust filter stationary."""
+    x0 = jnp.asarray(x0)
+    dtype = x0.dtype if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.float32
+    x0 = x0.astype(dtype)
+    omega = jnp.zeros(3, dtype) if omega is None else jnp.asarray(omega, dtype)
+    return PlantState(
+        qpos=x0[:7],
+        qvel=jnp.concatenate([x0[nominal.VEL], omega]),
+        rotor=jnp.full(4, plant.params.rotor_hover, dtype),
+        wind=wind_lib.init(wind),
+        time=jnp.zeros((), dtype),
+    )
+
+
+def _quat_integrate(q: jax.Array, omega: jax.Array, dt: float) -> jax.Array:
+    """MuJoCo's quaternion update: rotate by ``|w| dt`` about ``w`` (body frame), renormalise."""
+    half = 0.5 * dt * omega
+    n2 = jnp.sum(half**2)
+    small = n2 < 1e-12
+    n = jnp.sqrt(jnp.where(small, 1.0, n2))
+    sinc = jnp.where(small, 1.0 - n2 / 6.0, jnp.sin(n) / n)
+    dq = jnp.concatenate([jnp.cos(jnp.where(small, 0.0, n))[None], sinc * half])
+    return nominal.quat_normalize(nominal.quat_mul(q, dq))
+
+
+def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale):
+    """One semi-implicit Euler step of the free body, in MuJoCo's order of operations."""
+    dt = params.physics_dt
+    dtype = qvel.dtype
+    quat, omega = qpos[3:7], qvel[3:]
+    mass = params.mass * mass_scale
+    inertia = jnp.asarray(params.inertia, dtype) * mass_scale
+    # Forces come from the lagged rotor thrusts of this step; the lag advances after.
+    wrench = jnp.asarray(physics.mixer(params), dtype) @ rotor
+    force = nominal.rotate(quat, jnp.zeros(3, dtype).at[2].set(wrench[0])) + f_ext
+    lin_acc = force / mass + nominal.gravity().astype(dtype)
+    ang_acc = (wrench[1:] - jnp.cross(omega, inertia * omega)) / inertia
+    rotor_next = rotor + (ctrl - rotor) * (1.0 - np.exp(-dt / params.motor_tau))
+    vel = qvel[:3] + dt * lin_acc
+    omega = omega + dt * ang_acc
+    pos = qpos[:3] + dt * vel
+    quat = _quat_integrate(quat, omega, dt)
+    return jnp.concatenate([pos, quat]), jnp.concatenate([vel, omega]), rotor_next
+
+
+def step(
+    plant: Plant,
+    ps: PlantState,
+    u: jax.Array,
+    wind: wind_lib.Wind,
+    mass_scale=1.0,
+    drag_scale=1.0,
+) -> tuple[PlantState, StepOutput]:
+    """Advance one control step under input ``u (4,)``. Pure; compose it inside ``jit``."""
+    params = plant.params
+    dtype = ps.qvel.dtype
+    u = jnp.asarray(u, dtype)
+    mass_scale = jnp.asarray(mass_scale, dtype)
+    drag_scale = jnp.asarray(drag_scale, dtype)
+    wind_vel = wind_lib.velocity(wind, ps.wind, ps.time).astype(dtype)
+
+    def forces(qpos, qvel, rotor):
+        ctrl = physics.rate_controller(params, u[0], u[1:], qvel[3:])
+        f_aero = physics.aero_force(params, qpos[3:7], qvel[:3], wind_vel, rotor, drag_scale)
+        return ctrl, f_aero
+
+    if plant.backend == "mjx":
+        mjx = _mjx()
+        model = plant.model.replace(
+            body_mass=jnp.asarray(plant.model.body_mass).at[_BODY].multiply(mass_scale),
+            body_inertia=jnp.asarray(plant.model.body_inertia).at[_BODY].multiply(mass_scale),
+        )
+        data = mjx.make_data(model).replace(qpos=ps.qpos, qvel=ps.qvel, act=ps.rotor)
+
+        def substep(d, _):
+            ctrl, f_aero = forces(d.qpos, d.qvel, d.act)
+            xfrc = jnp.zeros_like(d.xfrc_applied).at[_BODY, :3].set(f_aero)
+            return mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=params.substeps)
+        qpos, qvel, rotor = data.qpos, data.qvel, data.act
+    else:
+
+        def substep(carry, _):
+            qpos, qvel, rotor = carry
+            ctrl, f_aero = forces(qpos, qvel, rotor)
+            return _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale), None
+
+        (qpos, qvel, rotor), _ = jax.lax.scan(
+            substep, (ps.qpos, ps.qvel, ps.rotor), None, length=params.substeps
+        )
+
+    accel = (qvel[:3] - ps.qvel[:3]) / params.control_dt
+    new = PlantState(
+        qpos=qpos,
+        qvel=qvel,
+        rotor=rotor,
+        wind=wind_lib.advance(wind, ps.wind, params.control_dt),
+        time=ps.time + params.control_dt,
+    )
+    return new, StepOutput(x=state_of(new), accel=accel, wind=wind_vel, rotor=rotor)
+
+
+@struct.dataclass
+class Rollout:
+    """An open-loop rollout: per-step outputs stacked over time."""
+
+    states: jax.Array  # (N + 1, 10) from x0 to the last state
+    accel: jax.Array  # (N, 3) mean acceleration of each step
+    wind: jax.Array  # (N, 3) wind velocity of each step
+    final: PlantState
+
+
+def _rollout(plant, x0, controls, wind, mass_scale, drag_scale):
+    ps = init(plant, x0, wind)
+
+    def body(ps, u):
+        ps, out = step(plant, ps, u, wind, mass_scale, drag_scale)
+        return ps, out
+
+    final, outs = jax.lax.scan(body, ps, controls)
+    states = jnp.concatenate([jnp.asarray(x0, outs.x.dtype)[None], outs.x])
+    return Rollout(states=states, accel=outs.accel, wind=outs.wind, final=final)
+
+
+_rollout_jit = jax.jit(_rollout)
+
+
+def rollout(
+    plant: Plant,
+    x0: jax.Array,
+    controls: jax.Array,
+    wind: wind_lib.Wind,
+    mass_scale=1.0,
+    drag_scale=1.0,
+) -> Rollout:
+    """Fly ``controls (N, 4)`` open loop from ``x0 (10,)``; jitted, compiled once per shape."""
+    x0 = check_state(x0)
+    controls = jnp.asarray(controls)
+    if controls.ndim != 2 or controls.shape[1] != nominal.INPUT_DIM:
+        raise ValueError(f"controls must have shape (N, 4) = [T, wx, wy, wz], got {controls.shape}")
+    check_scale("mass_scale", mass_scale)
+    check_scale("drag_scale", drag_scale)
+    return _rollout_jit(plant, x0, controls.astype(x0.dtype), wind, mass_scale, drag_scale)

@@ -1,0 +1,70 @@
+"""The parts of the plant computed in JAX for both backends: inner rate loop, mixer, aerodynamics.
+
+MJX integrates the rigid body and the rotor lag; what MuJoCo cannot express (rotor drag that
+scales with rotor speed, drag relative to the moving air) is computed here and applied through
+``xfrc_applied``. The twin uses these same functions, so the two backends differ only in who
+integrates the rigid body.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piwan_jax import nominal
+from piwan_jax.plant.params import QuadParams
+
+
+def mixer(params: QuadParams) -> np.ndarray:
+    """``(4, 4)`` map from rotor thrusts (N) to ``[F, tau_x, tau_y, tau_z]`` in the body frame."""
+    rows = [[1.0] * 4, [], [], []]
+    for (x, y), spin in zip(params.rotor_positions, params.rotor_spin, strict=True):
+        rows[1].append(y)  # tau_x = y f
+        rows[2].append(-x)  # tau_y = -x f
+        rows[3].append(spin * params.yaw_coeff)
+    return np.array(rows)
+
+
+def rate_controller(
+    params: QuadParams, thrust_cmd: jax.Array, rate_cmd: jax.Array, omega: jax.Array
+) -> jax.Array:
+    """Rotor thrust set-points ``(4,)`` in N, clipped to what the rotors can give.
+
+    ``thrust_cmd`` is the mass-normalised collective thrust (m/s^2): the flight controller
+    maps it with the nominal mass, so a heavier payload shows up as a model error, as on a
+    real vehicle. A proportional body-rate loop with gyroscopic feed-forward gives the torque.
+    """
+    dtype = omega.dtype
+    inertia = jnp.asarray(params.inertia, dtype)
+    gain = jnp.asarray(params.rate_gain, dtype)
+    torque = inertia * gain * (rate_cmd - omega) + jnp.cross(omega, inertia * omega)
+    wrench = jnp.concatenate([(params.mass * thrust_cmd)[None], torque])
+    rotor = jnp.asarray(np.linalg.inv(mixer(params)), dtype) @ wrench
+    return jnp.clip(rotor, 0.0, params.rotor_max)
+
+
+def aero_force(
+    params: QuadParams,
+    quat: jax.Array,
+    vel: jax.Array,
+    wind_vel: jax.Array,
+    rotor: jax.Array,
+    drag_scale: jax.Array,
+) -> jax.Array:
+    """World-frame aerodynamic force ``(3,)`` in N from the airspeed ``vel - wind_vel``.
+
+    Rotor drag (blade flapping and induced drag) is linear in the airspeed in the rotor
+    plane and grows with rotor speed, taken as ``sqrt(thrust)``; parasitic drag is quadratic
+    in the airspeed with a per-axis area. Both are scaled by ``drag_scale``.
+    """
+    dtype = vel.dtype
+    v_air = nominal.rotate_inv(quat, vel - wind_vel)  # body frame
+    # sqrt has an infinite slope at 0; a rotor at zero thrust happens under saturation.
+    speed_ratio = jnp.mean(jnp.sqrt(jnp.maximum(rotor, 1e-9) / params.rotor_hover))
+    planar = v_air * jnp.array([1.0, 1.0, 0.0], dtype)
+    f_rotor = -params.mass * params.rotor_drag * speed_ratio * planar
+    # |v| v with a smooth norm, so gradients stay finite at zero airspeed.
+    speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
+    f_parasitic = -0.5 * params.air_density * jnp.asarray(params.cda, dtype) * speed * v_air
+    return drag_scale * nominal.rotate(quat, f_rotor + f_parasitic)

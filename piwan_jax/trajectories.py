@@ -1,0 +1,278 @@
+"""Reference trajectories: the paper's seven, user position functions, and flatness references.
+
+A trajectory is a position function of time ``p(t) -> (3,)``. Velocity, acceleration and jerk
+are its JAX derivatives; the reference state ``x_ref (10,)`` and input ``u_ref (4,)`` follow by
+differential flatness with yaw held at zero. Every trajectory starts from rest: its phase runs
+through a septic ramp whose first four derivatives vanish at ``t = 0``, so velocity,
+acceleration and jerk are zero there and the reference starts in hover.
+
+The seven named trajectories share one harmonic form (first and second harmonics of a phase
+plus a linear drift), so they are one pytree type and ``jax.vmap`` runs them side by side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from piwan_jax import nominal
+
+DURATION = 20.0  # s, every named trajectory (the paper's)
+RAMP = 3.0  # s, phase ramp from rest
+ALTITUDE = 1.5  # m, hover height of the named trajectories
+
+TRAINING = ("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral")
+UNSEEN = ("warped_ellipse", "lemniscate_e")
+
+
+def _ramped_phase(t: jax.Array, ramp: jax.Array) -> jax.Array:
+    """Time warp: ``phi(0) = 0``, ``phi'`` rises smoothly from 0 to 1 over the ramp, then 1.
+
+    ``phi'`` is the septic smoothstep, so derivatives 1 to 4 of ``phi`` vanish at ``t = 0``.
+    """
+    tau = t / ramp
+    poly = ramp * tau**5 * (7.0 - 14.0 * tau + 10.0 * tau**2 - 2.5 * tau**3)
+    linear = 0.5 * ramp + (t - ramp)
+    return jnp.where(t <= 0.0, 0.0, jnp.where(t < ramp, poly, linear))
+
+
+class _Reference:
+    """Derivatives and flatness, shared by every trajectory type (needs ``position``)."""
+
+    def position(self, t) -> jax.Array:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def velocity(self, t) -> jax.Array:
+        """``p'(t)`` ``(3,)``."""
+        t = jnp.asarray(t, dtype=float)
+        return jax.jvp(self.position, (t,), (jnp.ones_like(t),))[1]
+
+    def acceleration(self, t) -> jax.Array:
+        """``p''(t)`` ``(3,)``."""
+        t = jnp.asarray(t, dtype=float)
+        return jax.jvp(self.velocity, (t,), (jnp.ones_like(t),))[1]
+
+    def jerk(self, t) -> jax.Array:
+        """``p'''(t)`` ``(3,)``."""
+        t = jnp.asarray(t, dtype=float)
+        return jax.jvp(self.acceleration, (t,), (jnp.ones_like(t),))[1]
+
+    def attitude(self, t) -> jax.Array:
+        """Flatness attitude ``(4,)``: body z along the thrust vector, yaw zero."""
+        thrust = self.acceleration(t) - nominal.gravity()
+        z_b = thrust / jnp.linalg.norm(thrust)
+        y_b = jnp.cross(z_b, jnp.array([1.0, 0.0, 0.0]))
+        y_b = y_b / jnp.linalg.norm(y_b)
+        x_b = jnp.cross(y_b, z_b)
+        return nominal.rot_to_quat(jnp.stack([x_b, y_b, z_b], axis=1))
+
+    def reference(self, t) -> tuple[jax.Array, jax.Array]:
+        """Reference state ``x_ref (10,)`` and input ``u_ref (4,)`` at time ``t``.
+
+        Thrust is the norm of ``p'' - g``; body rates come from the exact derivative of the
+        flatness attitude, ``w = 2 vec(q* ⊗ q')``, so they are consistent with the nominal
+        model's quaternion kinematics by construction.
+        """
+        t = jnp.asarray(t, dtype=float)
+        q, qdot = jax.jvp(self.attitude, (t,), (jnp.ones_like(t),))
+        omega = 2.0 * nominal.quat_mul(nominal.quat_conj(q), qdot)[1:]
+        thrust = jnp.linalg.norm(self.acceleration(t) - nominal.gravity())
+        x_ref = jnp.concatenate([self.position(t), q, self.velocity(t)])
+        u_ref = jnp.concatenate([thrust[None], omega])
+        return x_ref, u_ref
+
+    def references(self, times) -> tuple[jax.Array, jax.Array]:
+        """References at many times: ``(N, 10)`` and ``(N, 4)``."""
+        return jax.vmap(self.reference)(jnp.asarray(times, dtype=float))
+
+
+@struct.dataclass
+class Harmonic(_Reference):
+    """``p(t) = center + sum_k (a_k cos(k θ) + b_k sin(k θ)) + drift θ``, ``θ = ω phi(t)``.
+
+    The form of all seven named trajectories. Arrays are pytree leaves, so a stack of
+    trajectories vmaps; ``name`` and ``duration`` are static.
+    """
+
+    center: jax.Array  # (3,) m
+    cos: jax.Array  # (3, 2) m, first and second harmonic
+    sin: jax.Array  # (3, 2) m
+    drift: jax.Array  # (3,) m per rad of phase
+    omega: jax.Array  # () rad/s, phase rate after the ramp
+    ramp: jax.Array  # () s
+    name: str = struct.field(pytree_node=False, default="harmonic")
+    duration: float = struct.field(pytree_node=False, default=DURATION)
+
+    def position(self, t) -> jax.Array:
+        """``p(t)`` ``(3,)`` in m."""
+        theta = self.omega * _ramped_phase(jnp.asarray(t, dtype=float), self.ramp)
+        k = jnp.array([1.0, 2.0])
+        return (
+            self.center
+            + self.cos @ jnp.cos(k * theta)
+            + self.sin @ jnp.sin(k * theta)
+            + self.drift * theta
+        )
+
+
+@struct.dataclass
+class Custom(_Reference):
+    """A user's position function ``position_fn(t) -> (3,)`` (a JAX function of scalar ``t``)."""
+
+    position_fn: Callable = struct.field(pytree_node=False)
+    name: str = struct.field(pytree_node=False, default="custom")
+    duration: float = struct.field(pytree_node=False, default=DURATION)
+
+    def position(self, t) -> jax.Array:
+        return jnp.asarray(self.position_fn(jnp.asarray(t, dtype=float)), dtype=float)
+
+
+def _harmonic(name, omega, cos=(), sin=(), drift=(0.0, 0.0, 0.0)) -> Harmonic:
+    """Build a named trajectory from sparse harmonic coefficients ``(axis, k, value)``."""
+    c = np.zeros((3, 2))
+    s = np.zeros((3, 2))
+    for axis, k, value in cos:
+        c[axis, k - 1] = value
+    for axis, k, value in sin:
+        s[axis, k - 1] = value
+    # Centre so that the start point sits at (0, 0, ALTITUDE) for every trajectory.
+    center = np.array([0.0, 0.0, ALTITUDE]) - c.sum(axis=1)
+    return Harmonic(
+        center=jnp.asarray(center),
+        cos=jnp.asarray(c),
+        sin=jnp.asarray(s),
+        drift=jnp.asarray(drift, dtype=float),
+        omega=jnp.asarray(omega, dtype=float),
+        ramp=jnp.asarray(RAMP),
+        name=name,
+    )
+
+
+X, Y, Z = 0, 1, 2
+
+# (builder, shape, size) per name; sizes and rates give peak speeds of about 1.5-4 m/s.
+_SPECS = {
+    "circle": (
+        lambda: _harmonic("circle", 1.3, cos=[(X, 1, 2.0)], sin=[(Y, 1, 2.0)]),
+        "circle in the xy-plane",
+        "radius 2 m",
+    ),
+    "ellipse": (
+        lambda: _harmonic("ellipse", 1.0, cos=[(X, 1, 3.0)], sin=[(Y, 1, 1.5)]),
+        "ellipse in the xy-plane",
+        "semi-axes 3 m x 1.5 m",
+    ),
+    "lemniscate": (
+        lambda: _harmonic("lemniscate", 1.0, sin=[(X, 1, 2.5), (Y, 2, 1.25)]),
+        "figure-eight, long axis x",
+        "5 m x 2.5 m",
+    ),
+    "lemniscate_t": (
+        lambda: _harmonic("lemniscate_t", 1.0, sin=[(Y, 1, 2.5), (X, 2, 1.25)]),
+        "figure-eight, long axis y (transposed)",
+        "2.5 m x 5 m",
+    ),
+    "spiral": (
+        lambda: _harmonic(
+            "spiral", 1.2, cos=[(X, 1, 1.5)], sin=[(Y, 1, 1.5)], drift=(0.0, 0.0, 0.05)
+        ),
+        "helix climbing 1.1 m",
+        "radius 1.5 m",
+    ),
+    "warped_ellipse": (
+        lambda: _harmonic("warped_ellipse", 0.9, cos=[(X, 1, 2.5)], sin=[(Y, 1, 1.5), (Z, 2, 0.5)]),
+        "ellipse warped in z by a second harmonic",
+        "semi-axes 2.5 m x 1.5 m, z +-0.5 m",
+    ),
+    "lemniscate_e": (
+        lambda: _harmonic("lemniscate_e", 0.55, sin=[(X, 1, 3.5), (Y, 2, 1.75)]),
+        "extended, slower figure-eight",
+        "7 m x 3.5 m",
+    ),
+}
+
+
+def names() -> tuple[str, ...]:
+    """The seven named trajectories: the five training ones, then the two unseen ones."""
+    return TRAINING + UNSEEN
+
+
+def get(name: str) -> Harmonic:
+    """The named trajectory ``name`` (one of :func:`names`)."""
+    if name not in _SPECS:
+        raise ValueError(
+            f"unknown trajectory {name!r}: choose one of {', '.join(names())}, "
+            "or pass your own position function to trajectories.custom()"
+        )
+    return _SPECS[name][0]()
+
+
+def describe(name: str) -> dict:
+    """Shape, size and peak speed of a named trajectory (for tables and ``--help``)."""
+    traj = get(name)
+    times = jnp.linspace(0.0, traj.duration, 2001)
+    speed = jnp.linalg.norm(jax.vmap(traj.velocity)(times), axis=-1)
+    _, shape, size = _SPECS[name]
+    return {"name": name, "shape": shape, "size": size, "peak_speed": float(speed.max())}
+
+
+def stack(trajectories) -> Harmonic:
+    """Stack named trajectories into one batched pytree (leading axis), for ``jax.vmap``."""
+    trajectories = list(trajectories)
+    if not trajectories or not all(isinstance(t, Harmonic) for t in trajectories):
+        raise ValueError("stack() takes a non-empty list of named (Harmonic) trajectories")
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trajectories)
+
+
+def custom(position_fn: Callable, duration: float = DURATION, name: str = "custom") -> Custom:
+    """Wrap a user's JAX position function ``position_fn(t) -> (3,)`` as a trajectory.
+
+    The function must be differentiable three times in ``t`` (jerk feeds the body rates).
+    Start it at rest if the quadrotor starts in hover, or expect a transient.
+    """
+    if not callable(position_fn):
+        raise ValueError("custom() needs a callable position_fn(t) -> (3,)")
+    duration = float(duration)
+    if not np.isfinite(duration) or duration <= 0.0:
+        raise ValueError(f"duration must be a positive number of seconds, got {duration}")
+    try:
+        p0 = jax.eval_shape(position_fn, jax.ShapeDtypeStruct((), jnp.float32))
+    except Exception as err:  # noqa: BLE001 - report any failure of the user's function
+        raise ValueError(
+            f"position_fn could not be evaluated on a scalar time: {err}. "
+            "Write it with jax.numpy so that position_fn(t) -> (3,)"
+        ) from err
+    if getattr(p0, "shape", None) != (3,):
+        raise ValueError(
+            f"position_fn(t) must return shape (3,), got {getattr(p0, 'shape', type(p0))}"
+        )
+    return Custom(position_fn=position_fn, name=name, duration=duration)
+
+
+def resolve(spec: str):
+    """A trajectory from a name (``"circle"``) or a user function (``"pkg.module:function"``).
+
+    ``function`` is either a position function ``p(t) -> (3,)`` or a zero-argument factory
+    that returns a trajectory object (anything with ``reference`` and ``duration``).
+    """
+    if ":" not in spec:
+        return get(spec)
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"trajectory {spec!r} must look like 'package.module:function'")
+    import importlib
+
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # noqa: BLE001 - any import failure is the user's to fix
+        raise ValueError(
+            f"cannot import module {module_name!r} for trajectory {spec!r}: {err}"
+        ) from err
+    fn = getattr(module, attr, None)
+    if fn is None or not callable(fn):
+        raise ValueError(f"module {module_name!r} has no function {attr!r}")
+    return custom(fn, name=attr)
