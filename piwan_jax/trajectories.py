@@ -225,7 +225,9 @@ def stack(trajectories) -> Harmonic:
     trajectories = list(trajectories)
     if not trajectories or not all(isinstance(t, Harmonic) for t in trajectories):
         raise ValueError("stack() takes a non-empty list of named (Harmonic) trajectories")
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trajectories)
+    # Names are static metadata; a batch shares one so that it is one pytree structure.
+    same = [t.replace(name="batch") for t in trajectories]
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *same)
 
 
 def custom(position_fn: Callable, duration: float = DURATION, name: str = "custom") -> Custom:

@@ -128,7 +128,7 @@ def _output_weights(wind: Wind) -> jax.Array:
     """Per-axis weights ``(3, 2)`` mapping filter states to gust velocity (std ``sigma``)."""
     tau = _tau(wind)
     first = jnp.stack([wind.sigma[0] * jnp.sqrt(2.0 * tau[0]), jnp.zeros(())])
-    second = (wind.sigma[1:] * jnp.sqrt(tau[1:]))[:, None] * jnp.array([_SQRT3, 1.0 - _SQRT3])
+    second = (wind.sigma[1:] * jnp.sqrt(tau[1:]))[:, None] * jnp.array([[_SQRT3, 1.0 - _SQRT3]])
     return jnp.concatenate([first[None], second], axis=0)
 
 

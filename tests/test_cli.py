@@ -1,0 +1,66 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from piwan_jax import cli
+
+
+def test_help_exits_zero(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    assert "fly" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["fly"])
+def test_subcommand_help_exits_zero(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main([command, "--help"])
+    assert exc.value.code == 0
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["fly", "--wind", "5"], "--wind"),
+        (["fly", "--wind", "a,b"], "--wind"),
+        (["fly", "--mass-scale", "-1"], "positive"),
+        (["fly", "--bogus"], "unrecognized"),
+        (["nosuchcommand"], "invalid choice"),
+    ],
+)
+def test_bad_argument_exits_2_with_one_line(argv, needle, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_library_value_error_exits_2(capsys):
+    assert cli.main(["fly", "--trajectory", "square", "--out", ""]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown trajectory" in err
+    assert cli.main(["fly", "--mass-scale", "5", "--out", ""]) == 2
+
+
+def test_fly_json_and_figure(tmp_path, capsys):
+    fig = tmp_path / "fly.png"
+    code = cli.main(
+        ["fly", "--backend", "jax", "--wind", "5,0", "--seconds", "4", "--json", "--out", str(fig)]
+    )
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["trajectory"] == "circle" and out["wind"] == [5.0, 0.0, 0.0]
+    assert out["rmse"] > out["rmse_still_air"] > 0.0
+    assert out["mean_offset"][0] > 0.05  # pushed downwind
+    assert fig.stat().st_size > 10_000
+
+
+def test_console_script_is_installed():
+    proc = subprocess.run(
+        [sys.executable, "-m", "piwan_jax.cli", "fly", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "--trajectory" in proc.stdout

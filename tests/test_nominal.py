@@ -1,0 +1,73 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import piwan_jax as pw
+from piwan_jax import nominal
+
+
+def test_hover_is_an_equilibrium():
+    x = nominal.hover_state((1.0, -2.0, 3.0))
+    u = nominal.hover_input()
+    np.testing.assert_allclose(nominal.xdot(x, u), np.zeros(10), atol=1e-6)
+    x_next = jax.jit(nominal.step, static_argnums=2)(x, u, 0.02)
+    np.testing.assert_allclose(x_next, x, atol=1e-6)
+
+
+def test_thrust_points_along_body_z():
+    # 90 degrees about x: body z points along world -y.
+    q = jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
+    x = jnp.concatenate([jnp.zeros(3), q, jnp.zeros(3)])
+    acc = nominal.accel(x, jnp.array([5.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(acc, [0.0, -5.0, -9.81], atol=1e-5)
+
+
+def test_quaternion_utilities_agree():
+    key = jax.random.PRNGKey(0)
+    q = nominal.quat_normalize(jax.random.normal(key, (4,)))
+    q = q * jnp.sign(q[0])
+    np.testing.assert_allclose(nominal.rot_to_quat(nominal.quat_to_rot(q)), q, atol=1e-5)
+    r = nominal.quat_to_rot(q)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-5)
+    v = jnp.array([0.3, -1.0, 2.0])
+    np.testing.assert_allclose(nominal.rotate_inv(q, nominal.rotate(q, v)), v, atol=1e-5)
+    # Hamilton product: q ⊗ q* is the identity.
+    np.testing.assert_allclose(
+        nominal.quat_mul(q, nominal.quat_conj(q)), [1.0, 0.0, 0.0, 0.0], atol=1e-6
+    )
+
+
+def test_unit_quaternion_preserved():
+    key = jax.random.PRNGKey(1)
+    us = jnp.concatenate(
+        [9.81 + jax.random.normal(key, (500, 1)), 2.0 * jax.random.normal(key, (500, 3))], axis=1
+    )
+
+    def body(x, u):
+        x = nominal.step(x, u, 0.02)
+        return x, jnp.linalg.norm(x[nominal.QUAT])
+
+    _, norms = jax.lax.scan(body, nominal.hover_state(), us)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-6)
+
+
+def test_rk4_is_fourth_order():
+    with jax.enable_x64(True):
+        q0 = nominal.quat_normalize(jnp.array([0.9, 0.2, -0.3, 0.1]))
+        x0 = jnp.concatenate([jnp.array([0.0, 1.0, 2.0]), q0, jnp.array([1.0, -0.5, 0.3])])
+        u = jnp.array([13.0, 1.2, -0.8, 2.0])  # rotating and accelerating
+
+        def solve(n):
+            dt = 1.0 / n
+            return jax.lax.fori_loop(0, n, lambda _, x: nominal.step(x, u, dt), x0)
+
+        exact = solve(4096)
+        errors = [float(jnp.abs(solve(n) - exact).max()) for n in (8, 16, 32, 64)]
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all(orders > 3.7), (errors, orders)
+    assert np.all(orders < 4.4), (errors, orders)
+
+
+def test_public_contract_names():
+    assert pw.nominal.xdot(nominal.hover_state(), nominal.hover_input()).shape == (10,)
+    assert pw.nominal.step(nominal.hover_state(), nominal.hover_input(), 0.02).shape == (10,)

@@ -1,0 +1,127 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import piwan_jax as pw
+from piwan_jax import nominal, trajectories
+
+NAMES = trajectories.names()
+
+
+def test_seven_names_five_trained_two_unseen():
+    assert NAMES == (
+        "circle",
+        "ellipse",
+        "lemniscate",
+        "lemniscate_t",
+        "spiral",
+        "warped_ellipse",
+        "lemniscate_e",
+    )
+    assert trajectories.TRAINING + trajectories.UNSEEN == NAMES
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_derivatives_match_finite_differences(name):
+    with jax.enable_x64(True):
+        traj = trajectories.get(name)
+        h = 1e-4
+        for t in (0.7, 2.5, 6.3, 13.1):
+            for f, df in (
+                (traj.position, traj.velocity),
+                (traj.velocity, traj.acceleration),
+                (traj.acceleration, traj.jerk),
+            ):
+                fd = (f(t + h) - f(t - h)) / (2 * h)
+                np.testing.assert_allclose(df(t), fd, atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_starts_at_rest_in_hover(name):
+    traj = trajectories.get(name)
+    for f in (traj.velocity, traj.acceleration, traj.jerk):
+        np.testing.assert_allclose(f(0.0), np.zeros(3), atol=1e-7)
+    x_ref, u_ref = traj.reference(0.0)
+    np.testing.assert_allclose(x_ref[nominal.QUAT], [1, 0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(u_ref, nominal.hover_input(), atol=1e-6)
+    assert traj.duration == 20.0
+
+
+def _open_loop_error(traj, t0, dt, seconds, midpoint):
+    n = int(round(seconds / dt))
+    times = t0 + dt * jnp.arange(n + 1)
+    x_refs, u_refs = traj.references(times)
+    if midpoint:
+        _, u_refs = traj.references(times + 0.5 * dt)
+
+    def body(x, u):
+        x = nominal.step(x, u, dt)
+        return x, x
+
+    _, xs = jax.lax.scan(body, x_refs[0], u_refs[:-1])
+    return float(jnp.linalg.norm(xs[:, :3] - x_refs[1:, :3], axis=-1).max())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_flatness_reference_flies_the_nominal_model(name):
+    traj = trajectories.get(name)
+    # The bar: inputs sampled at the 50 Hz nodes, open loop from the start, 1 s.
+    assert _open_loop_error(traj, 0.0, 0.02, 1.0, midpoint=False) < 0.01
+    # Mid-flight, zero-order hold of u at the nodes costs O(dt) (up to 3 cm on the fast
+    # figure-eights); inputs at the interval midpoints show the reference itself is exact.
+    assert _open_loop_error(traj, 8.0, 0.02, 1.0, midpoint=True) < 1e-3
+
+
+def test_flatness_error_is_only_discretisation():
+    with jax.enable_x64(True):
+        traj = trajectories.get("lemniscate")
+        coarse = _open_loop_error(traj, 8.0, 0.02, 1.0, midpoint=True)
+        fine = _open_loop_error(traj, 8.0, 0.01, 1.0, midpoint=True)
+    assert 3.5 < coarse / fine < 4.5  # second order: the reference satisfies the model
+
+
+def test_peak_speeds_like_the_papers():
+    speeds = {n: trajectories.describe(n)["peak_speed"] for n in NAMES}
+    assert all(1.0 <= s <= 4.0 for s in speeds.values()), speeds
+
+
+def test_named_trajectories_vmap():
+    stacked = trajectories.stack([trajectories.get(n) for n in NAMES])
+    x_refs, _ = jax.vmap(lambda tr: tr.reference(5.0))(stacked)
+    for i, n in enumerate(NAMES):
+        np.testing.assert_allclose(x_refs[i], trajectories.get(n).reference(5.0)[0], atol=1e-6)
+
+
+def test_custom_position_function():
+    traj = pw.trajectories.custom(lambda t: jnp.stack([t**3, jnp.sin(t), 2.0 + 0 * t]), 5.0)
+    np.testing.assert_allclose(traj.velocity(2.0), [12.0, np.cos(2.0), 0.0], rtol=1e-5)
+    np.testing.assert_allclose(traj.jerk(2.0), [6.0, -np.cos(2.0), 0.0], rtol=1e-5, atol=1e-6)
+    assert traj.duration == 5.0
+    x_ref, u_ref = traj.reference(1.0)
+    assert x_ref.shape == (10,) and u_ref.shape == (4,)
+
+
+def test_custom_rejects_bad_functions():
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        pw.trajectories.custom(lambda t: jnp.zeros(2))
+    with pytest.raises(ValueError, match="callable"):
+        pw.trajectories.custom("circle")
+    with pytest.raises(ValueError, match="positive"):
+        pw.trajectories.custom(lambda t: jnp.zeros(3), duration=-1.0)
+    with pytest.raises(ValueError, match="unknown trajectory"):
+        pw.trajectories.get("square")
+
+
+def test_resolve_module_function(tmp_path, monkeypatch):
+    (tmp_path / "mytraj.py").write_text(
+        "import jax.numpy as jnp\n"
+        "def line(t):\n    return jnp.stack([0.5 * t, 0.0 * t, 1.0 + 0.0 * t])\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    traj = trajectories.resolve("mytraj:line")
+    np.testing.assert_allclose(traj.velocity(1.0), [0.5, 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="cannot import"):
+        trajectories.resolve("no_such_module_xyz:line")
+    with pytest.raises(ValueError, match="no function"):
+        trajectories.resolve("mytraj:nothing")
