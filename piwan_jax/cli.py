@@ -148,6 +148,68 @@ def _cmd_fly(args) -> int:
     return 0
 
 
+def _cmd_track(args) -> int:
+    import piwan_jax as pw
+    from piwan_jax import plots
+
+    traj = pw.trajectories.resolve(args.trajectory)
+    pw.closed_loop.check_controller(args.controller)
+    wind = _make_wind(args)
+    plant = pw.plant.make(args.backend)
+    start = time.perf_counter()
+    result = pw.closed_loop.track(
+        args.controller,
+        traj,
+        wind,
+        plant=plant,
+        mass_scale=args.mass_scale,
+        drag_scale=args.drag_scale,
+        seconds=args.seconds,
+    )
+    rmse = float(result.rmse)
+    wall = time.perf_counter() - start
+    out = {
+        "controller": args.controller,
+        "trajectory": traj.name,
+        "wind": list(args.wind),
+        "gust": args.gust,
+        "seed": args.seed,
+        "mass_scale": args.mass_scale,
+        "drag_scale": args.drag_scale,
+        "backend": args.backend,
+        "rmse": rmse,
+        "max_error": float(result.max_error),
+        "cost": float(result.cost),
+        "mpc_fallbacks": int(result.fallbacks),
+        "seconds": float(result.times[-1] + plant.params.control_dt),
+        "wall_s": round(wall, 2),
+    }
+    if args.out:
+        caption = (
+            f"piwan track --controller {args.controller} --trajectory {args.trajectory} "
+            f"--wind {','.join(map(str, args.wind))} --gust {args.gust} --seed {args.seed} "
+            f"--backend {args.backend}; piwan_jax {pw.__version__}"
+        )
+        plots.flight_figure(
+            args.out,
+            result.references,
+            {f"{args.controller}-MPC": (result.positions, result.times)},
+            title=f"{traj.name}: wind {args.wind} m/s, RMSE {rmse:.3f} m",
+            caption=caption,
+        )
+        out["figure"] = str(args.out)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(
+            f"{args.controller}-MPC on {traj.name}, wind {args.wind} m/s, gust sigma "
+            f"{args.gust} m/s: RMSE {rmse:.3f} m (max {out['max_error']:.3f} m)"
+        )
+        if args.out:
+            print(f"  figure: {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
@@ -164,6 +226,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_flight_args(fly)
     fly.add_argument("--out", default="fly.png", help="figure path (PNG); '' for none")
     fly.set_defaults(func=_cmd_fly)
+    track = sub.add_parser(
+        "track",
+        help="one closed-loop run of an MPC controller on the plant",
+        description="Fly one episode of a controller (nom: Nom-MPC) on the simulated "
+        "quadrotor in wind and report the position RMSE.",
+    )
+    track.add_argument(
+        "--controller", default="nom", help="controller name (nom) or a checkpoint directory"
+    )
+    _add_flight_args(track)
+    track.add_argument("--out", default="", help="figure path (PNG); none by default")
+    track.set_defaults(func=_cmd_track)
     return parser
 
 

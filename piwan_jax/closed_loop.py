@@ -1,8 +1,13 @@
 """Closed loops: a controller, the plant and the wind in one ``lax.scan`` per episode.
 
-For now the controller is the baseline every later one is measured against: the
-trajectory's differential-flatness feed-forward plus a simple geometric position feedback
-(``fly``). The MPC-based controllers of the paper join here.
+* ``track`` flies a controller of the paper (``"nom"``: Nom-MPC, the shooting MPC of
+  ``piwan_jax.mpc`` on the nominal model) on the plant: per control step the MPC solves on the
+  reference over its horizon, the plant integrates its physics substeps in the wind, all in one
+  ``lax.scan``; ``jax.vmap`` of the jitted episode sweeps winds, trajectories and scales.
+* ``fly`` is the baseline every controller is measured against: the trajectory's
+  differential-flatness feed-forward plus a simple geometric position feedback.
+* ``track_model`` closes the MPC loop around a model instead of the plant (no mismatch), which
+  is how the MPC is compared with CasADi and acados on the same problem.
 """
 
 from __future__ import annotations
@@ -12,8 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from piwan_jax import mpc as mpc_lib
 from piwan_jax import nominal
 from piwan_jax import plant as plant_lib
+from piwan_jax import trajectories as trajectories_lib
 from piwan_jax import wind as wind_lib
 
 
@@ -40,6 +47,8 @@ class FlightResult:
     wind: jax.Array  # (N, 3) m/s
     rmse: jax.Array  # () m, position RMSE over the episode
     max_error: jax.Array  # () m, largest position error
+    cost: jax.Array  # () closed-loop MPC cost: sum of e'Qe + du'R du over the episode
+    fallbacks: jax.Array  # () int, control steps whose MPC solve was non-finite and replaced
 
 
 def flatness_control(x, x_ref, u_ref, gains: FeedbackGains, thrust_max: float) -> jax.Array:
@@ -79,17 +88,26 @@ def _fly(plant, trajectory, wind, mass_scale, drag_scale, gains, steps):
         return ps, (t, x, x_ref[nominal.POS], u, out.accel, out.wind)
 
     _, (times, states, refs, inputs, accel, winds) = jax.lax.scan(body, ps, jnp.arange(steps))
-    err = jnp.linalg.norm(states[:, nominal.POS] - refs, axis=-1)
+    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    return _result(times, states, x_ref, u_ref, inputs, accel, winds, jnp.zeros((), jnp.int32))
+
+
+def _result(times, states, x_ref, u_ref, inputs, accel, winds, fallbacks) -> FlightResult:
+    err = jnp.linalg.norm(states[:, nominal.POS] - x_ref[:, nominal.POS], axis=-1)
+    w = mpc_lib.Weights.paper()
+    cost = jnp.sum((states - x_ref) ** 2 * w.q) + jnp.sum((inputs - u_ref) ** 2 * w.r)
     return FlightResult(
         times=times,
         positions=states[:, nominal.POS],
-        references=refs,
+        references=x_ref[:, nominal.POS],
         states=states,
         inputs=inputs,
         accel=accel,
         wind=winds,
         rmse=jnp.sqrt(jnp.mean(err**2)),
         max_error=err.max(),
+        cost=cost,
+        fallbacks=fallbacks,
     )
 
 
@@ -125,4 +143,135 @@ def fly(
     for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
         plant_lib.check_scale(name, value)
     steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
+    trajectory = trajectories_lib.anonymous(trajectory)
     return _fly_jit(plant, trajectory, wind, mass_scale, drag_scale, gains, steps)
+
+
+CONTROLLERS = ("nom",)
+
+
+def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:
+    """The MPC of the closed loops: H = 20 at the control period (0.4 s ahead), one
+    Gauss-Newton iteration per control step, the paper's weights, thrust bounded by the
+    plant's thrust-to-weight and body rates by +-6 rad/s."""
+    params = (plant or plant_lib.make("jax")).params
+    options = dict(horizon=20, dt=params.control_dt, iterations=1, thrust_max=params.thrust_max)
+    options.update(overrides)
+    return mpc_lib.make(**options)
+
+
+def horizon_reference(trajectory, mpc: mpc_lib.MPC, t):
+    """Reference states ``(H + 1, 10)`` and inputs ``(H, 4)`` over the horizon from ``t``."""
+    times = t + mpc.dt * jnp.arange(mpc.horizon + 1)
+    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    return x_ref, u_ref[:-1]
+
+
+@struct.dataclass
+class _TrackCarry:
+    """What one control step hands to the next."""
+
+    plant: plant_lib.PlantState
+    mpc: mpc_lib.MPCState
+
+
+def _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, steps):
+    dt = plant.params.control_dt
+    x0, _ = trajectory.reference(0.0)
+    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
+    disturbance = jnp.zeros(3, x0.dtype)  # Nom-MPC: no correction of the nominal model
+    carry = _TrackCarry(
+        plant=plant_lib.init(plant, x0, wind),
+        mpc=mpc_lib.init(mpc, x0, u_ref0, disturbance),
+    )
+    shift = dt / mpc.dt
+
+    def body(carry: _TrackCarry, k):
+        t = k * dt
+        x = plant_lib.state_of(carry.plant)
+        x_ref, u_ref = horizon_reference(trajectory, mpc, t)
+        warm = mpc_lib.shift(carry.mpc.inputs, shift)
+        u, mpc_state = mpc_lib.update(
+            mpc, carry.mpc.replace(inputs=warm), x, x_ref, u_ref, disturbance, shifted=False
+        )
+        ps, out = plant_lib.step(plant, carry.plant, u, wind, mass_scale, drag_scale)
+        record = (t, x, x_ref[0], u_ref[0], u, out.accel, out.wind)
+        return _TrackCarry(plant=ps, mpc=mpc_state), record
+
+    carry, (times, states, x_ref, u_ref, inputs, accel, winds) = jax.lax.scan(
+        body, carry, jnp.arange(steps)
+    )
+    return _result(times, states, x_ref, u_ref, inputs, accel, winds, carry.mpc.fallbacks)
+
+
+_track_jit = jax.jit(_track, static_argnames=("steps",))
+
+
+def check_controller(controller: str) -> str:
+    if controller not in CONTROLLERS:
+        raise ValueError(
+            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)}"
+        )
+    return controller
+
+
+def track(
+    controller: str,
+    trajectory,
+    wind: wind_lib.Wind | None = None,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mpc: mpc_lib.MPC | None = None,
+    mass_scale=1.0,
+    drag_scale=1.0,
+    seconds: float | None = None,
+) -> FlightResult:
+    """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
+
+    One jitted ``lax.scan`` over the episode; a second call with other winds, trajectories of
+    the same kind or scales reuses the compiled graph.
+    """
+    check_controller(controller)
+    plant = plant or plant_lib.make()
+    mpc = default_mpc(plant) if mpc is None else mpc
+    wind = wind_lib.still() if wind is None else wind
+    for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
+        plant_lib.check_scale(name, value)
+    steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
+    trajectory = trajectories_lib.anonymous(trajectory)
+    return _track_jit(plant, mpc, trajectory, wind, mass_scale, drag_scale, steps)
+
+
+def _track_model(mpc, trajectory, x0, dt, steps):
+    """Nom-MPC with the nominal model itself as the plant (no model mismatch)."""
+    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
+    disturbance = jnp.zeros(3, x0.dtype)
+    state = mpc_lib.init(mpc, x0, u_ref0, disturbance)
+
+    def body(carry, k):
+        x, state = carry
+        t = k * dt
+        x_ref, u_ref = horizon_reference(trajectory, mpc, t)
+        warm = mpc_lib.shift(state.inputs, dt / mpc.dt)
+        u, state = mpc_lib.update(
+            mpc, state.replace(inputs=warm), x, x_ref, u_ref, disturbance, shifted=False
+        )
+        return (nominal.step(x, u, dt), state), (t, x, x_ref[0], u_ref[0], u)
+
+    (_, state), (times, states, x_ref, u_ref, inputs) = jax.lax.scan(
+        body, (x0, state), jnp.arange(steps)
+    )
+    zeros = jnp.zeros_like(states[:, :3])
+    return _result(times, states, x_ref, u_ref, inputs, zeros, zeros, state.fallbacks)
+
+
+_track_model_jit = jax.jit(_track_model, static_argnames=("dt", "steps"))
+
+
+def track_model(mpc: mpc_lib.MPC, trajectory, *, x0=None, dt: float = 0.02, seconds=None):
+    """Nom-MPC closed around the nominal model (RK4 at ``dt``) from ``x0`` (the reference's
+    start by default): the MPC benchmark's common problem with CasADi and acados."""
+    x0 = trajectory.reference(0.0)[0] if x0 is None else plant_lib.check_state(x0)
+    steps = episode_steps(trajectory.duration, dt, seconds)
+    trajectory = trajectories_lib.anonymous(trajectory)
+    return _track_model_jit(mpc, trajectory, x0, float(dt), steps)

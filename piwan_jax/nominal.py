@@ -85,12 +85,14 @@ def rot_to_quat(r: jax.Array) -> jax.Array:
 
 def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
     """Rotate a body-frame vector ``(3,)`` into the world frame."""
-    return quat_to_rot(q) @ v
+    # A broadcast sum rather than ``@``: XLA fuses it, where a 3 x 3 ``dot`` is a separate
+    # CPU kernel whose call overhead exceeds its arithmetic (it matters inside the MPC).
+    return jnp.sum(quat_to_rot(q) * v[None, :], axis=1)
 
 
 def rotate_inv(q: jax.Array, v: jax.Array) -> jax.Array:
     """Rotate a world-frame vector ``(3,)`` into the body frame."""
-    return quat_to_rot(q).T @ v
+    return jnp.sum(quat_to_rot(q) * v[:, None], axis=0)
 
 
 def hover_state(position=(0.0, 0.0, 0.0)) -> jax.Array:

@@ -230,6 +230,14 @@ def stack(trajectories) -> Harmonic:
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *same)
 
 
+def anonymous(trajectory):
+    """The trajectory without its display name, so that jitted entry points compile once for
+    all named trajectories (the name is static metadata and would key the compile cache)."""
+    if isinstance(trajectory, Harmonic):
+        return trajectory.replace(name="batch")
+    return trajectory
+
+
 def custom(position_fn: Callable, duration: float = DURATION, name: str = "custom") -> Custom:
     """Wrap a user's JAX position function ``position_fn(t) -> (3,)`` as a trajectory.
 

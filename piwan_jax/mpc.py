@@ -1,0 +1,369 @@
+"""Single-shooting model predictive control in JAX: a box-constrained Gauss-Newton iLQR.
+
+Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
+
+* ``dynamics(x, u, p) -> x'`` is the prediction model, one MPC step long; ``p`` is any pytree
+  the caller threads through ``update`` (the learned disturbance estimate for PI-WAN-MPC,
+  ``None`` for Nom-MPC). It is pluggable: any JAX function of that signature works.
+* The cost is the paper's eq. 4 with the design's reference input:
+  ``J = sum_{k<H} e_k' Q e_k + (u_k - u_ref_k)' R (u_k - u_ref_k) + e_H' Q_f e_H`` with
+  ``e_k = x_k - x_ref_k``, subject to ``lower <= u_k <= upper``.
+* One solver iteration linearises the dynamics along the current rollout (``jacfwd``, vmapped
+  over the horizon), runs a Riccati backward pass in a ``lax.scan`` whose input bounds enter as
+  an active set (inputs at a bound that the gradient pushes further out are held there), and a
+  forward pass that applies the feedback law with the inputs clamped, tried for a few static
+  step lengths at once. The best of them is kept only if it lowers the cost, so the cost never
+  rises over iterations.
+
+Warm start: ``update`` shifts the previous solution one step, so in closed loop one iteration
+per control step reaches the cost of a fully converged solver (see ``experiments/bench_mpc.py``).
+Everything is a pure function of pytrees with a static iteration count: it jits, vmaps over
+batches of problems, and ``jax.grad`` flows through the iterations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from piwan_jax import nominal
+
+Dynamics = Callable[[jax.Array, jax.Array, Any], jax.Array]
+
+# Paper: Q = diag(10, 10, 10, 5, 5, 5, 5, 1, 1, 1), R = diag(0.1, 0.2, 0.2, 0.2).
+PAPER_Q = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0, 5.0, 1.0, 1.0, 1.0)
+PAPER_R = (0.1, 0.2, 0.2, 0.2)
+
+
+@struct.dataclass
+class Weights:
+    """Diagonal cost weights (traced: new weights never recompile, and ``grad`` reaches them)."""
+
+    q: jax.Array  # (10,) stage state weight
+    r: jax.Array  # (4,) weight on u - u_ref
+    qf: jax.Array  # (10,) terminal state weight
+
+    @classmethod
+    def paper(cls) -> Weights:
+        """The paper's weights, with the terminal weight equal to the stage weight."""
+        q = jnp.asarray(PAPER_Q)
+        return cls(q=q, r=jnp.asarray(PAPER_R), qf=q)
+
+
+@struct.dataclass
+class Bounds:
+    """Box on the input ``u = [T, wx, wy, wz]``."""
+
+    lower: jax.Array  # (4,)
+    upper: jax.Array  # (4,)
+
+    @classmethod
+    def box(cls, thrust_max: float, rate_max=6.0, thrust_min: float = 0.0) -> Bounds:
+        """Thrust in ``[thrust_min, thrust_max]`` m/s^2, each body rate within ``±rate_max``."""
+        rate = jnp.broadcast_to(jnp.asarray(rate_max, dtype=float), (3,))
+        return cls(
+            lower=jnp.concatenate([jnp.array([thrust_min], dtype=float), -rate]),
+            upper=jnp.concatenate([jnp.array([thrust_max], dtype=float), rate]),
+        )
+
+
+@struct.dataclass
+class MPC:
+    """A tracking problem and its solver settings.
+
+    Static fields fix the graph (changing them recompiles); ``weights``, ``bounds`` and
+    ``regularization`` are traced.
+    """
+
+    weights: Weights
+    bounds: Bounds
+    regularization: jax.Array  # () Levenberg term added to the input Hessian
+    dynamics: Dynamics = struct.field(pytree_node=False)
+    horizon: int = struct.field(pytree_node=False, default=20)
+    dt: float = struct.field(pytree_node=False, default=0.02)
+    iterations: int = struct.field(pytree_node=False, default=1)
+    step_lengths: tuple[float, ...] = struct.field(pytree_node=False, default=(1.0, 0.5, 0.25))
+
+
+@struct.dataclass
+class MPCState:
+    """What persists between control steps: the last solution, for the warm start."""
+
+    inputs: jax.Array  # (H, 4) last solution, u_0 first
+    states: jax.Array  # (H + 1, 10) its predicted states
+    cost: jax.Array  # () its cost
+    fallbacks: jax.Array  # () int, solves whose result was non-finite and was replaced
+
+
+@dataclasses.dataclass(frozen=True)
+class NominalDynamics:
+    """The paper's RK4 nominal model over one MPC step, with ``p`` an optional additive
+    acceleration ``(3,)`` on ``v'`` held over the step (``f_nom + Λ f_w`` of eq. 11 when
+    ``p = Λ f_w``). A frozen dataclass rather than a closure: it is static metadata of the
+    MPC, and equal values must hash equal so that a rebuilt MPC reuses the compiled graph."""
+
+    dt: float
+
+    def __call__(self, x: jax.Array, u: jax.Array, p=None) -> jax.Array:
+        if p is None:
+            return nominal.step(x, u, self.dt)
+
+        def xdot(x, u):
+            return nominal.xdot(x, u).at[nominal.VEL].add(p)
+
+        return nominal.rk4(xdot, self.dt)(x, u)
+
+
+def nominal_dynamics(dt: float) -> Dynamics:
+    """``NominalDynamics(dt)``: the default prediction model."""
+    return NominalDynamics(float(dt))
+
+
+def make(
+    dynamics: Dynamics | None = None,
+    *,
+    horizon: int = 20,
+    dt: float = 0.02,
+    iterations: int = 1,
+    weights: Weights | None = None,
+    bounds: Bounds | None = None,
+    thrust_max: float = 4.5 * nominal.GRAVITY,
+    rate_max: float = 6.0,
+    regularization: float = 1e-6,
+    step_lengths: tuple[float, ...] = (1.0, 0.5, 0.25),
+) -> MPC:
+    """Build an MPC; ``dynamics`` defaults to the nominal model at step ``dt``."""
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+    if int(iterations) != iterations or iterations < 1:
+        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    if not dt > 0:
+        raise ValueError(f"dt must be a positive step in seconds, got {dt!r}")
+    if not step_lengths or not all(0 < a <= 1 for a in step_lengths):
+        raise ValueError(f"step_lengths must be values in (0, 1], got {step_lengths!r}")
+    if not thrust_max > 0 or not rate_max > 0:
+        raise ValueError(
+            f"thrust_max and rate_max must be positive, got {thrust_max!r}, {rate_max!r}"
+        )
+    if not regularization >= 0:
+        raise ValueError(f"regularization must be >= 0, got {regularization!r}")
+    return MPC(
+        weights=Weights.paper() if weights is None else weights,
+        bounds=Bounds.box(thrust_max, rate_max) if bounds is None else bounds,
+        regularization=jnp.asarray(regularization, dtype=float),
+        dynamics=nominal_dynamics(dt) if dynamics is None else dynamics,
+        horizon=int(horizon),
+        dt=float(dt),
+        iterations=int(iterations),
+        step_lengths=tuple(float(a) for a in step_lengths),
+    )
+
+
+def rollout(mpc: MPC, x0: jax.Array, inputs: jax.Array, p=None) -> jax.Array:
+    """Predicted states ``(H + 1, 10)`` of ``inputs`` ``(H, 4)`` from ``x0``."""
+
+    def body(x, u):
+        x_next = mpc.dynamics(x, u, p)
+        return x_next, x_next
+
+    _, xs = jax.lax.scan(body, x0, inputs)
+    return jnp.concatenate([x0[None], xs])
+
+
+def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
+    """The tracking cost ``()`` of a predicted trajectory (see the module notation)."""
+    w = mpc.weights
+    e = states - x_ref
+    du = inputs - u_ref
+    stage = jnp.sum(e[:-1] ** 2 * w.q) + jnp.sum(du**2 * w.r)
+    return stage + jnp.sum(e[-1] ** 2 * w.qf)
+
+
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a @ b`` for tiny matrices as a broadcast multiply and sum: XLA fuses it with its
+    neighbours, where a ``dot`` is a separate kernel whose call overhead dominates at 10 x 10
+    (measured: about 3x faster over the Riccati recursion on CPU)."""
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def _mv(a: jax.Array, v: jax.Array) -> jax.Array:
+    """``a @ v`` for a tiny matrix, fusible (see ``_mm``)."""
+    return jnp.sum(a * v[None, :], axis=1)
+
+
+def _spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve ``a x = b`` for a small symmetric positive definite ``a`` ``(m, m)`` by an
+    unrolled Cholesky factorisation; ``b`` is ``(m, r)``. Element-wise ops only, so it fuses
+    (LAPACK's custom call costs more than the arithmetic at m = 4)."""
+    m = a.shape[0]
+    low = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = jnp.sqrt(a[j, j] - sum(low[j][k] ** 2 for k in range(j)))
+        low[j][j] = d
+        for i in range(j + 1, m):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
+    y = []
+    for i in range(m):
+        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
+    return jnp.stack(x)
+
+
+@struct.dataclass
+class _Backward:
+    """Carry of the Riccati recursion: the value function's gradient and Hessian."""
+
+    vx: jax.Array  # (10,)
+    vxx: jax.Array  # (10, 10)
+
+
+def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
+    """Feed-forward ``k (H, 4)`` and feedback ``K (H, 4, 10)`` of one Gauss-Newton step."""
+    w = mpc.weights
+    lo, hi = mpc.bounds.lower, mpc.bounds.upper
+    eye = jnp.eye(inputs.shape[-1], dtype=inputs.dtype)
+    mu = mpc.regularization.astype(inputs.dtype)
+
+    def body(carry: _Backward, stage):
+        x, u, xr, ur, a, b = stage
+        qx = 2.0 * w.q * (x - xr) + _mv(a.T, carry.vx)
+        qu = 2.0 * w.r * (u - ur) + _mv(b.T, carry.vx)
+        vxx_a = _mm(carry.vxx, a)
+        qxx = jnp.diag(2.0 * w.q) + _mm(a.T, vxx_a)
+        quu = jnp.diag(2.0 * w.r) + _mm(b.T, _mm(carry.vxx, b)) + mu * eye
+        qux = _mm(b.T, vxx_a)
+        # Active set of the box: an input at a bound whose gradient points out stays there.
+        held = ((u <= lo) & (qu > 0)) | ((u >= hi) & (qu < 0))
+        free = (~held).astype(u.dtype)
+        quu_free = quu * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+        rhs = jnp.concatenate([(qu * free)[:, None], qux * free[:, None]], axis=1)
+        sol = -_spd_solve(quu_free, rhs)
+        k, gain = sol[:, 0], sol[:, 1:]
+        vx = qx + _mv(gain.T, _mv(quu, k) + qu) + _mv(qux.T, k)
+        quu_gain = _mm(quu, gain)
+        vxx = qxx + _mm(gain.T, quu_gain + qux) + _mm(qux.T, gain)
+        return _Backward(vx=vx, vxx=0.5 * (vxx + vxx.T)), (k, gain)
+
+    e_h = states[-1] - x_ref[-1]
+    terminal = _Backward(vx=2.0 * w.qf * e_h, vxx=jnp.diag(2.0 * w.qf).astype(states.dtype))
+    stages = (states[:-1], inputs, x_ref[:-1], u_ref, jac_x, jac_u)
+    _, (k, gain) = jax.lax.scan(body, terminal, stages, reverse=True)
+    return k, gain
+
+
+def _forward(mpc: MPC, x0, states, inputs, k, gain, alpha, p):
+    """Closed-loop rollout of the feedback law with step length ``alpha``, inputs clamped."""
+
+    def body(x, stage):
+        x_bar, u_bar, k_t, gain_t = stage
+        u = u_bar + alpha * k_t + _mv(gain_t, x - x_bar)
+        u = jnp.clip(u, mpc.bounds.lower, mpc.bounds.upper)
+        x_next = mpc.dynamics(x, u, p)
+        return x_next, (x_next, u)
+
+    _, (xs, us) = jax.lax.scan(body, x0, (states[:-1], inputs, k, gain))
+    return jnp.concatenate([x0[None], xs]), us
+
+
+@struct.dataclass
+class _Iterate:
+    """Carry of the solver loop: the current trajectory and its cost."""
+
+    states: jax.Array  # (H + 1, 10)
+    inputs: jax.Array  # (H, 4)
+    cost: jax.Array  # ()
+
+
+def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
+    def f(x, u):
+        return mpc.dynamics(x, u, p)
+
+    jac_x, jac_u = jax.vmap(jax.jacfwd(f, argnums=(0, 1)))(it.states[:-1], it.inputs)
+    k, gain = _riccati(mpc, it.states, it.inputs, x_ref, u_ref, jac_x, jac_u)
+    x0 = it.states[0]
+    alphas = jnp.asarray(mpc.step_lengths, dtype=it.inputs.dtype)
+
+    def trial(alpha):
+        xs, us = _forward(mpc, x0, it.states, it.inputs, k, gain, alpha, p)
+        return xs, us, cost(mpc, xs, us, x_ref, u_ref)
+
+    xs, us, costs = jax.vmap(trial)(alphas)
+    best = jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))
+    better = costs[best] < it.cost
+    return _Iterate(
+        states=jnp.where(better, xs[best], it.states),
+        inputs=jnp.where(better, us[best], it.inputs),
+        cost=jnp.where(better, costs[best], it.cost),
+    )
+
+
+def solve(mpc: MPC, x0, x_ref, u_ref, inputs, p=None) -> MPCState:
+    """Improve ``inputs`` ``(H, 4)`` for the problem from ``x0`` ``(10,)`` tracking
+    ``x_ref`` ``(H + 1, 10)`` and ``u_ref`` ``(H, 4)`` with ``mpc.iterations`` iterations."""
+    inputs = jnp.clip(inputs, mpc.bounds.lower, mpc.bounds.upper)
+    states = rollout(mpc, x0, inputs, p)
+    it = _Iterate(states=states, inputs=inputs, cost=cost(mpc, states, inputs, x_ref, u_ref))
+
+    def body(it, _):
+        return _iteration(mpc, it, x_ref, u_ref, p), None
+
+    it, _ = jax.lax.scan(body, it, None, length=mpc.iterations)
+    return MPCState(
+        inputs=it.inputs, states=it.states, cost=it.cost, fallbacks=jnp.zeros((), jnp.int32)
+    )
+
+
+def init(mpc: MPC, x0, u_ref=None, p=None) -> MPCState:
+    """A first warm start: the reference inputs ``(H, 4)`` (hover when omitted), rolled out."""
+    if u_ref is None:
+        u_ref = jnp.tile(nominal.hover_input().astype(x0.dtype), (mpc.horizon, 1))
+    inputs = jnp.clip(u_ref, mpc.bounds.lower, mpc.bounds.upper)
+    states = rollout(mpc, x0, inputs, p)
+    return MPCState(
+        inputs=inputs,
+        states=states,
+        cost=jnp.asarray(jnp.inf, dtype=x0.dtype),
+        fallbacks=jnp.zeros((), jnp.int32),
+    )
+
+
+def shift(inputs: jax.Array, steps: float = 1.0) -> jax.Array:
+    """The warm start ``(H, 4)`` for a solve ``steps`` MPC steps later: the solution read
+    ``steps`` further on (linear interpolation, so a control period shorter than the MPC
+    step works too), the last input held past the end. ``steps=1`` drops ``u_0``."""
+    if steps == 1.0:
+        return jnp.concatenate([inputs[1:], inputs[-1:]])
+    h = inputs.shape[0]
+    pos = jnp.clip(jnp.arange(h) + steps, 0.0, h - 1.0)
+    lo = jnp.floor(pos).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, h - 1)
+    frac = (pos - lo)[:, None]
+    return (1.0 - frac) * inputs[lo] + frac * inputs[hi]
+
+
+def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, shifted: bool = True):
+    """One control step: ``(u (4,), new_state)``.
+
+    ``state`` holds the previous solution; with ``shifted`` (the default, one control step
+    per MPC step) it is shifted by one step before solving. A non-finite solution is
+    replaced by the warm start itself (and counted in ``fallbacks``), so one bad step never
+    poisons the loop.
+    """
+    warm = shift(state.inputs) if shifted else state.inputs
+    new = solve(mpc, x, x_ref, u_ref, warm, p)
+    ok = jnp.all(jnp.isfinite(new.inputs)) & jnp.isfinite(new.cost)
+    safe_warm = jnp.where(jnp.all(jnp.isfinite(warm)), warm, u_ref)
+    inputs = jnp.where(ok, new.inputs, jnp.clip(safe_warm, mpc.bounds.lower, mpc.bounds.upper))
+    new = new.replace(
+        inputs=inputs,
+        states=jnp.where(ok, new.states, state.states),
+        fallbacks=state.fallbacks + (~ok).astype(jnp.int32),
+    )
+    return inputs[0], new
