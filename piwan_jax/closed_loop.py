@@ -95,7 +95,7 @@ def _fly(plant, trajectory, wind, mass_scale, drag_scale, gains, steps):
 def _result(times, states, x_ref, u_ref, inputs, accel, winds, fallbacks) -> FlightResult:
     err = jnp.linalg.norm(states[:, nominal.POS] - x_ref[:, nominal.POS], axis=-1)
     w = mpc_lib.Weights.paper()
-    cost = jnp.sum((states - x_ref) ** 2 * w.q) + jnp.sum((inputs - u_ref) ** 2 * w.r)
+    cost = jnp.sum((states - x_ref) ** 2 * w.q[None]) + jnp.sum((inputs - u_ref) ** 2 * w.r[None])
     return FlightResult(
         times=times,
         positions=states[:, nominal.POS],
@@ -175,11 +175,12 @@ class _TrackCarry:
     mpc: mpc_lib.MPCState
 
 
-def _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, steps):
+def _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, correction, steps):
     dt = plant.params.control_dt
     x0, _ = trajectory.reference(0.0)
     x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
-    disturbance = jnp.zeros(3, x0.dtype)  # Nom-MPC: no correction of the nominal model
+    # Nom-MPC predicts with the nominal model plus a constant correction (zero by default).
+    disturbance = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
     carry = _TrackCarry(
         plant=plant_lib.init(plant, x0, wind),
         mpc=mpc_lib.init(mpc, x0, u_ref0, disturbance),
@@ -225,11 +226,14 @@ def track(
     mass_scale=1.0,
     drag_scale=1.0,
     seconds: float | None = None,
+    correction=None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
     One jitted ``lax.scan`` over the episode; a second call with other winds, trajectories of
-    the same kind or scales reuses the compiled graph.
+    the same kind or scales reuses the compiled graph. ``correction`` is a constant
+    acceleration ``(3,)`` m/s^2 added to the MPC's nominal model (zero by default), e.g. to
+    study how a disturbance term changes the loop, or to differentiate through it.
     """
     check_controller(controller)
     plant = plant or plant_lib.make()
@@ -237,9 +241,78 @@ def track(
     wind = wind_lib.still() if wind is None else wind
     for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
         plant_lib.check_scale(name, value)
+    correction = _check_correction(correction)
     steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
     trajectory = trajectories_lib.anonymous(trajectory)
-    return _track_jit(plant, mpc, trajectory, wind, mass_scale, drag_scale, steps)
+    return _track_jit(plant, mpc, trajectory, wind, mass_scale, drag_scale, correction, steps)
+
+
+def _check_correction(correction):
+    if correction is None:
+        return jnp.zeros(3)
+    try:
+        arr = np.asarray(correction, dtype=float)
+    except jax.errors.TracerArrayConversionError:
+        return correction
+    if arr.shape not in ((), (3,)) or not np.all(np.isfinite(arr)):
+        raise ValueError(
+            f"correction must be a finite acceleration of shape (3,) in m/s^2, got {arr!r}"
+        )
+    return jnp.broadcast_to(jnp.asarray(correction), (3,))
+
+
+def _track_many(plant, mpc, trajectories, winds, mass_scales, drag_scales, steps):
+    def one(trajectory, wind, mass_scale, drag_scale):
+        return _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, jnp.zeros(3), steps)
+
+    return jax.vmap(one)(trajectories, winds, mass_scales, drag_scales)
+
+
+_track_many_jit = jax.jit(_track_many, static_argnames=("steps",))
+
+
+def track_many(
+    controller: str,
+    trajectories,
+    winds,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mpc: mpc_lib.MPC | None = None,
+    mass_scales=None,
+    drag_scales=None,
+    seconds: float | None = None,
+) -> FlightResult:
+    """``track`` over a batch in one vmapped graph: the ``i``-th episode flies
+    ``trajectories[i]`` in ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]``
+    (lists of equal length; scales default to 1). Every field of the result gains a leading
+    batch axis."""
+    check_controller(controller)
+    trajectories, winds = list(trajectories), list(winds)
+    n = len(trajectories)
+    if n == 0 or len(winds) != n:
+        raise ValueError(
+            f"track_many needs equally many trajectories and winds (>= 1), got {n} and {len(winds)}"
+        )
+    mass_scales = np.ones(n) if mass_scales is None else np.asarray(mass_scales, dtype=float)
+    drag_scales = np.ones(n) if drag_scales is None else np.asarray(drag_scales, dtype=float)
+    for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
+        if values.shape != (n,):
+            raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
+        for v in values:
+            plant_lib.check_scale(name, v)
+    plant = plant or plant_lib.make()
+    mpc = default_mpc(plant) if mpc is None else mpc
+    durations = {t.duration for t in trajectories}
+    steps = episode_steps(max(durations), plant.params.control_dt, seconds)
+    return _track_many_jit(
+        plant,
+        mpc,
+        trajectories_lib.stack(trajectories),
+        wind_lib.stack(winds),
+        jnp.asarray(mass_scales),
+        jnp.asarray(drag_scales),
+        steps,
+    )
 
 
 def _track_model(mpc, trajectory, x0, dt, steps):

@@ -180,7 +180,7 @@ def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
     w = mpc.weights
     e = states - x_ref
     du = inputs - u_ref
-    stage = jnp.sum(e[:-1] ** 2 * w.q) + jnp.sum(du**2 * w.r)
+    stage = jnp.sum(e[:-1] ** 2 * w.q[None]) + jnp.sum(du**2 * w.r[None])
     return stage + jnp.sum(e[-1] ** 2 * w.qf)
 
 
@@ -304,10 +304,18 @@ def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
     )
 
 
+def clamp(mpc: MPC, inputs: jax.Array) -> jax.Array:
+    """``inputs`` ``(..., 4)`` clipped into the box."""
+    shape = inputs.shape
+    return jnp.clip(
+        inputs, jnp.broadcast_to(mpc.bounds.lower, shape), jnp.broadcast_to(mpc.bounds.upper, shape)
+    )
+
+
 def solve(mpc: MPC, x0, x_ref, u_ref, inputs, p=None) -> MPCState:
     """Improve ``inputs`` ``(H, 4)`` for the problem from ``x0`` ``(10,)`` tracking
     ``x_ref`` ``(H + 1, 10)`` and ``u_ref`` ``(H, 4)`` with ``mpc.iterations`` iterations."""
-    inputs = jnp.clip(inputs, mpc.bounds.lower, mpc.bounds.upper)
+    inputs = clamp(mpc, inputs)
     states = rollout(mpc, x0, inputs, p)
     it = _Iterate(states=states, inputs=inputs, cost=cost(mpc, states, inputs, x_ref, u_ref))
 
@@ -324,7 +332,7 @@ def init(mpc: MPC, x0, u_ref=None, p=None) -> MPCState:
     """A first warm start: the reference inputs ``(H, 4)`` (hover when omitted), rolled out."""
     if u_ref is None:
         u_ref = jnp.tile(nominal.hover_input().astype(x0.dtype), (mpc.horizon, 1))
-    inputs = jnp.clip(u_ref, mpc.bounds.lower, mpc.bounds.upper)
+    inputs = clamp(mpc, u_ref)
     states = rollout(mpc, x0, inputs, p)
     return MPCState(
         inputs=inputs,
@@ -360,7 +368,7 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, shifted: bool 
     new = solve(mpc, x, x_ref, u_ref, warm, p)
     ok = jnp.all(jnp.isfinite(new.inputs)) & jnp.isfinite(new.cost)
     safe_warm = jnp.where(jnp.all(jnp.isfinite(warm)), warm, u_ref)
-    inputs = jnp.where(ok, new.inputs, jnp.clip(safe_warm, mpc.bounds.lower, mpc.bounds.upper))
+    inputs = jnp.where(ok, new.inputs, clamp(mpc, safe_warm))
     new = new.replace(
         inputs=inputs,
         states=jnp.where(ok, new.states, state.states),

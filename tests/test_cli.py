@@ -14,7 +14,7 @@ def test_help_exits_zero(capsys):
     assert "fly" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("command", ["fly"])
+@pytest.mark.parametrize("command", ["fly", "track"])
 def test_subcommand_help_exits_zero(command, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main([command, "--help"])
@@ -28,6 +28,7 @@ def test_subcommand_help_exits_zero(command, capsys):
         (["fly", "--wind", "a,b"], "--wind"),
         (["fly", "--mass-scale", "-1"], "positive"),
         (["fly", "--bogus"], "unrecognized"),
+        (["track", "--wind", "1,2,3,4"], "--wind"),
         (["nosuchcommand"], "invalid choice"),
     ],
 )
@@ -44,6 +45,10 @@ def test_library_value_error_exits_2(capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "unknown trajectory" in err
     assert cli.main(["fly", "--mass-scale", "5", "--out", ""]) == 2
+    capsys.readouterr()
+    assert cli.main(["track", "--controller", "pid"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown controller" in err
 
 
 def test_fly_json_and_figure(tmp_path, capsys):
@@ -57,6 +62,17 @@ def test_fly_json_and_figure(tmp_path, capsys):
     assert out["rmse"] > out["rmse_still_air"] > 0.0
     assert out["mean_offset"][0] > 0.05  # pushed downwind
     assert fig.stat().st_size > 10_000
+
+
+@pytest.mark.usefixtures("mjx_plant")
+def test_track_json_follows_the_contract(capsys):
+    argv = ["track", "--controller", "nom", "--trajectory", "circle", "--wind", "0,0", "--json"]
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["controller"] == "nom" and out["trajectory"] == "circle"
+    assert out["wind"] == [0.0, 0.0, 0.0] and out["backend"] == "mjx"
+    assert 0.0 < out["rmse"] < 0.15 and out["seconds"] == pytest.approx(20.0)
+    assert out["mpc_fallbacks"] == 0
 
 
 def test_console_script_is_installed():

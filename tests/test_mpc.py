@@ -1,0 +1,168 @@
+"""The shooting MPC: convergence, bounds, warm start, optimality and gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import piwan_jax as pw
+from piwan_jax import mpc as mpc_lib
+from piwan_jax import nominal
+
+HOVER = (0.0, 0.0, 1.5)
+
+
+def _hover_problem(m):
+    x_ref = jnp.tile(nominal.hover_state(HOVER), (m.horizon + 1, 1))
+    u_ref = jnp.tile(nominal.hover_input(), (m.horizon, 1))
+    return x_ref, u_ref
+
+
+def _hover_trajectory():
+    return pw.trajectories.custom(lambda t: jnp.array(HOVER) + 0.0 * t, duration=4.0)
+
+
+def test_hover_from_offset_converges_within_bounds():
+    m = mpc_lib.make()
+    x0 = nominal.hover_state((0.5, 0.0, 1.0))
+    result = pw.closed_loop.track_model(m, _hover_trajectory(), x0=x0)
+    final = np.asarray(result.states[-1])
+    assert np.linalg.norm(final[:3] - np.array(HOVER)) < 0.01
+    assert np.linalg.norm(final[7:]) < 0.02
+    assert np.all(np.asarray(result.inputs) >= np.asarray(m.bounds.lower))
+    assert np.all(np.asarray(result.inputs) <= np.asarray(m.bounds.upper))
+    err = np.linalg.norm(np.asarray(result.positions - result.references), axis=1)
+    assert err[0] == pytest.approx(np.hypot(0.5, 0.5), rel=1e-5)
+    assert err[50] < 0.5 * err[0]  # well on its way after 1 s
+    assert int(result.fallbacks) == 0
+
+
+def test_tight_bounds_are_respected_when_active():
+    m = mpc_lib.make(thrust_max=11.0, rate_max=0.5)
+    x0 = nominal.hover_state((1.0, -1.0, 0.5))
+    result = pw.closed_loop.track_model(m, _hover_trajectory(), x0=x0, seconds=2.0)
+    u = np.asarray(result.inputs)
+    assert np.all(u >= np.asarray(m.bounds.lower)) and np.all(u <= np.asarray(m.bounds.upper))
+    # The bounds bite (otherwise this test would not test them): thrust and rates saturate.
+    assert np.isclose(u[:, 0].max(), 11.0)
+    assert np.isclose(np.abs(u[:, 1:]).max(), 0.5)
+
+
+def test_iterations_never_raise_the_cost_and_reach_a_kkt_point():
+    """Many iterations from hover inputs converge to a point satisfying the box-constrained
+    first-order conditions of the single-shooting problem (checked with ``jax.grad``)."""
+    with jax.enable_x64(True):
+        _check_kkt()
+
+
+def _check_kkt():
+    m = mpc_lib.make(thrust_max=12.0, rate_max=1.0)
+    x0 = nominal.hover_state((0.6, 0.3, 1.1))
+    x_ref, u_ref = _hover_problem(m)
+    start = mpc_lib.rollout(m, x0, u_ref)
+    costs = [float(mpc_lib.cost(m, start, u_ref, x_ref, u_ref))]
+    for iters in (1, 2, 4, 8, 30):
+        sol = mpc_lib.solve(m.replace(iterations=iters), x0, x_ref, u_ref, u_ref)
+        costs.append(float(sol.cost))
+    assert all(b <= a + 1e-6 for a, b in zip(costs, costs[1:], strict=False))
+    assert costs[-1] < costs[0] - 1.0
+    assert costs[-2] - costs[-1] < 1e-3 * costs[-1]  # converged
+
+    def objective(inputs):
+        states = mpc_lib.rollout(m, x0, inputs)
+        return mpc_lib.cost(m, states, inputs, x_ref, u_ref)
+
+    u = sol.inputs
+    g = np.asarray(jax.grad(objective)(u))
+    lo, hi = np.asarray(m.bounds.lower), np.asarray(m.bounds.upper)
+    at_lo = np.isclose(np.asarray(u), lo)
+    at_hi = np.isclose(np.asarray(u), hi)
+    free = ~(at_lo | at_hi)
+    assert at_lo.any() or at_hi.any()  # the problem is constrained
+    scale = np.abs(g).max()
+    assert np.abs(g[free]).max() < 1e-4 * scale
+    assert np.all(g[at_lo] > -1e-4 * scale)  # pushing further down would not help
+    assert np.all(g[at_hi] < 1e-4 * scale)
+    assert objective(u) == pytest.approx(float(sol.cost), rel=1e-10)
+
+
+def test_warm_start_beats_cold_start_at_equal_iterations():
+    m = mpc_lib.make()
+    traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
+    hover = jnp.tile(nominal.hover_input(), (m.horizon, 1))
+
+    @jax.jit
+    def compare(k, x, state):
+        """One closed-loop step at step k: the warm and the cold solve of the same problem."""
+        x_ref, u_ref = pw.closed_loop.horizon_reference(traj, m, k * m.dt)
+        warm = mpc_lib.solve(m, x, x_ref, u_ref, mpc_lib.shift(state.inputs))
+        cold = mpc_lib.solve(m, x, x_ref, u_ref, hover)
+        return nominal.step(x, warm.inputs[0], m.dt), warm, warm.cost, cold.cost
+
+    x = traj.reference(0.0)[0]
+    x_ref, u_ref = pw.closed_loop.horizon_reference(traj, m, 0.0)
+    state = mpc_lib.solve(m, x, x_ref, u_ref, u_ref)
+    x = nominal.step(x, state.inputs[0], m.dt)
+    warm_costs, cold_costs = [], []
+    for k in range(1, 150):
+        x, state, warm, cold = compare(k, x, state)
+        warm_costs.append(float(warm))
+        cold_costs.append(float(cold))
+    warm_costs, cold_costs = np.array(warm_costs), np.array(cold_costs)
+    assert np.all(warm_costs <= cold_costs + 1e-4)
+    assert np.mean(warm_costs) < 0.9 * np.mean(cold_costs)
+
+
+def test_shift_interpolates_and_drops_the_first_input():
+    u = jnp.arange(20.0)[:, None] * jnp.ones((1, 4))
+    np.testing.assert_allclose(mpc_lib.shift(u)[:, 0], np.r_[np.arange(1.0, 20.0), 19.0])
+    np.testing.assert_allclose(mpc_lib.shift(u, 0.4)[:3, 0], [0.4, 1.4, 2.4], rtol=1e-6)
+    np.testing.assert_allclose(mpc_lib.shift(u, 0.4)[-1, 0], 19.0)
+
+
+def test_non_finite_solution_falls_back_to_the_warm_start():
+    m = mpc_lib.make()
+    x_ref, u_ref = _hover_problem(m)
+    x = nominal.hover_state(HOVER).at[7].set(jnp.nan)  # a diverged state estimate
+    state = mpc_lib.init(m, nominal.hover_state(HOVER), u_ref)
+    u, new = mpc_lib.update(m, state, x, x_ref, u_ref)
+    assert np.all(np.isfinite(np.asarray(u)))
+    assert int(new.fallbacks) == 1
+    np.testing.assert_allclose(np.asarray(u), np.asarray(u_ref[0]))
+
+
+def test_pluggable_dynamics_and_disturbance_term():
+    """A constant disturbance acceleration given to the model is compensated: the solved
+    thrust direction leans against it, as a user's own model function would."""
+    m = mpc_lib.make(iterations=10)
+    x0 = nominal.hover_state(HOVER)
+    x_ref, u_ref = _hover_problem(m)
+    push = jnp.array([2.0, 0.0, 0.0])
+    sol = mpc_lib.solve(m, x0, x_ref, u_ref, u_ref, push)
+    # Leaning against +x means a negative pitch-axis... the thrust vector must tilt to -x:
+    # the first rates rotate about body y with a negative sign.
+    assert float(sol.inputs[0, 2]) < -0.05
+    # A user's model: the nominal one written out by hand gives the same solution.
+    mine = mpc_lib.make(
+        lambda x, u, p: nominal.rk4(lambda x, u: nominal.xdot(x, u).at[nominal.VEL].add(p), m.dt)(
+            x, u
+        ),
+        iterations=10,
+    )
+    sol_mine = mpc_lib.solve(mine, x0, x_ref, u_ref, u_ref, push)
+    np.testing.assert_allclose(sol_mine.inputs, sol.inputs, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(horizon=0),
+        dict(iterations=0),
+        dict(dt=-0.1),
+        dict(step_lengths=(2.0,)),
+        dict(rate_max=0),
+    ],
+)
+def test_bad_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        mpc_lib.make(**kwargs)
