@@ -114,7 +114,8 @@ class NominalDynamics:
             return nominal.step(x, u, self.dt)
 
         def xdot(x, u):
-            return nominal.xdot(x, u).at[nominal.VEL].add(p)
+            dx = nominal.xdot(x, u)
+            return jnp.concatenate([dx[: nominal.VEL.start], dx[nominal.VEL] + p])
 
         return nominal.rk4(xdot, self.dt)(x, u)
 

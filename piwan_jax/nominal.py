@@ -108,8 +108,13 @@ def hover_input() -> jax.Array:
 
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
-    thrust = jnp.zeros(3, dtype=u.dtype).at[2].set(u[0])
-    return rotate(x[QUAT], thrust) + gravity().astype(u.dtype)
+    # The body z axis in the world frame (third column of R(q)), written out: no scatter and
+    # no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap on CPU.
+    w, qx, qy, qz = x[3], x[4], x[5], x[6]
+    body_z = jnp.stack(
+        [2.0 * (qx * qz + w * qy), 2.0 * (qy * qz - w * qx), 1.0 - 2.0 * (qx * qx + qy * qy)]
+    )
+    return u[0] * body_z + gravity().astype(u.dtype)
 
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
@@ -133,7 +138,7 @@ def rk4(f: Callable[[jax.Array, jax.Array], jax.Array], dt: float):
         k3 = f(x + 0.5 * dt * k2, u)
         k4 = f(x + dt * k3, u)
         x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x_next.at[QUAT].set(quat_normalize(x_next[QUAT]))
+        return jnp.concatenate([x_next[POS], quat_normalize(x_next[QUAT]), x_next[VEL]])
 
     return step_fn
 

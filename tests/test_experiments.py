@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from experiments import bench_plant
+from experiments import bench_mpc, bench_plant
 
 
 @pytest.mark.usefixtures("mjx_plant")  # MJX inside: default rank promotion
@@ -18,3 +18,18 @@ def test_bench_plant_prints_its_keys(capsys):
     for key in ("mjx_steps_per_s", "twin_steps_per_s", "mujoco_c_steps_per_s"):
         assert result[key]["2"] > 0, key
     assert result["compile_s"]["mjx"]["2"] > 0
+
+
+def test_bench_mpc_prints_its_keys(capsys):
+    argv = ["--json", "--batches", "2", "--seconds", "0.1", "--steps", "4", "--repeats", "1"]
+    assert bench_mpc.main([*argv, "--backends", "jax"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["jax_solve_ms"] > 0
+    assert result["closed_loop_steps_per_s"]["2"] > 0
+    for key in ("casadi_sqp_ms", "casadi_ipopt_ms", "acados_rti_ms", "cost_gap_vs_ipopt"):
+        assert key in result
+    if result["casadi_ipopt_ms"] is None:  # a missing peer is said, not silently dropped
+        assert "casadi" in result["peers_missing"]
+    else:
+        assert abs(result["cost_gap_vs_ipopt"]) < 0.05
+    assert "acados" in result["peers_missing"] or result["acados_rti_ms"] > 0

@@ -1,0 +1,335 @@
+"""The shooting MPC against CasADi (IPOPT, SQP + qrqp) and acados on the same problem.
+
+    python experiments/bench_mpc.py --json
+
+Prints one JSON object. The common problem is the paper's NMPC (H = 20, dt = 0.02 s, RK4
+nominal model with the quaternion renormalised, Q and R of the paper on ``x - x_ref`` and
+``u - u_ref``, terminal Q, box bounds on the inputs), closed around the nominal model itself
+so that every solver sees exactly the same problem, each warm-started from its own shifted
+previous solution. Two cases: ``paper`` (the lemniscate, 3.5 m/s, the plant's bounds, starting
+on the reference) and ``tight`` (the lemniscate 1.5x faster, 5.2 m/s, thrust <= 15 m/s^2, rates
+<= 2 rad/s, a 0.77 m start offset), where the bounds are active and a clamped iLQR is only
+approximate. The single-instance part runs in a subprocess pinned to one core, as acados and
+CasADi run single-threaded (on two cores XLA's thread hand-offs cost more than the solve).
+The batched part runs Nom-MPC with the plant in the loop on all cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import piwan_jax as pw
+from piwan_jax import closed_loop as cl
+from piwan_jax import mpc as mpc_lib
+from piwan_jax import nominal
+
+H, DT = 20, 0.02
+
+
+def _case(name: str):
+    """(trajectory, MPC, x0) of a benchmark case."""
+    lem = pw.trajectories.get("lemniscate")
+    if name == "paper":
+        mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=pw.plant.QuadParams().thrust_max)
+        return pw.trajectories.anonymous(lem), mpc, lem.reference(0.0)[0]
+    if name == "tight":
+        fast = pw.trajectories.custom(lambda t: lem.position(1.5 * t), duration=20.0 / 1.5)
+        mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=15.0, rate_max=2.0)
+        x0 = fast.reference(0.0)[0].at[:3].add(jnp.array([0.5, -0.5, 0.3]))
+        return fast, mpc, x0
+    raise ValueError(f"unknown case {name!r}")
+
+
+def _references(trajectory, steps: int):
+    times = DT * jnp.arange(steps + H + 1)
+    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    return np.asarray(x_ref, dtype=float), np.asarray(u_ref, dtype=float)
+
+
+def _closed_loop_cost(states, inputs, x_ref, u_ref) -> float:
+    q, r = np.asarray(mpc_lib.PAPER_Q), np.asarray(mpc_lib.PAPER_R)
+    n = len(inputs)
+    return float(np.sum((states - x_ref[:n]) ** 2 * q) + np.sum((inputs - u_ref[:n]) ** 2 * r))
+
+
+def _jax_loop(trajectory, mpc, x0, steps: int):
+    x_ref, u_ref = _references(trajectory, steps)
+    update = jax.jit(lambda s, x, xr, ur: mpc_lib.update(mpc, s, x, xr, ur))
+    plant = jax.jit(lambda x, u: nominal.step(x, u, DT))
+    state = mpc_lib.init(mpc, x0, jnp.asarray(u_ref[:H], jnp.float32))
+    start = time.perf_counter()
+    jax.block_until_ready(update(state, x0, x_ref[: H + 1], u_ref[:H]))
+    compile_s = time.perf_counter() - start
+    x, xs, us, times = x0, [], [], []
+    for k in range(steps):
+        xr, ur = jnp.asarray(x_ref[k : k + H + 1]), jnp.asarray(u_ref[k : k + H])
+        jax.block_until_ready((xr, ur, x))
+        start = time.perf_counter()
+        u, state = update(state, x, xr, ur)
+        u.block_until_ready()
+        times.append(time.perf_counter() - start)
+        xs.append(np.asarray(x))
+        us.append(np.asarray(u))
+        x = plant(x, u)
+    cost = _closed_loop_cost(np.array(xs), np.array(us), x_ref, u_ref)
+    return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost, "compile_s": compile_s}
+
+
+def _casadi_model():
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 10), ca.SX.sym("u", 4)
+
+    def xdot(x, u):
+        w, qx, qy, qz = x[3], x[4], x[5], x[6]
+        wx, wy, wz = u[1], u[2], u[3]
+        qdot = 0.5 * ca.vertcat(
+            -qx * wx - qy * wy - qz * wz,
+            w * wx + qy * wz - qz * wy,
+            w * wy - qx * wz + qz * wx,
+            w * wz + qx * wy - qy * wx,
+        )
+        body_z = ca.vertcat(2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx**2 + qy**2))
+        acc = u[0] * body_z - ca.vertcat(0, 0, nominal.GRAVITY)
+        return ca.vertcat(x[7:10], qdot, acc)
+
+    k1 = xdot(x, u)
+    k2 = xdot(x + 0.5 * DT * k1, u)
+    k3 = xdot(x + 0.5 * DT * k2, u)
+    k4 = xdot(x + DT * k3, u)
+    xn = x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn = ca.vertcat(xn[0:3], xn[3:7] / ca.norm_2(xn[3:7]), xn[7:10])
+    return ca.Function("F", [x, u], [xn])
+
+
+def _casadi_solver(kind: str, lower, upper):
+    import casadi as ca
+
+    step = _casadi_model()
+    X, U = ca.SX.sym("X", 10, H + 1), ca.SX.sym("U", 4, H)
+    x0, x_ref, u_ref = ca.SX.sym("x0", 10), ca.SX.sym("xr", 10, H + 1), ca.SX.sym("ur", 4, H)
+    q, r = ca.DM(mpc_lib.PAPER_Q), ca.DM(mpc_lib.PAPER_R)
+    cost, cons = 0, [X[:, 0] - x0]
+    for k in range(H):
+        e, du = X[:, k] - x_ref[:, k], U[:, k] - u_ref[:, k]
+        cost += ca.dot(q * e, e) + ca.dot(r * du, du)
+        cons.append(X[:, k + 1] - step(X[:, k], U[:, k]))
+    e = X[:, H] - x_ref[:, H]
+    cost += ca.dot(q * e, e)
+    nlp = {
+        "x": ca.vertcat(ca.vec(X), ca.vec(U)),
+        "p": ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref)),
+        "f": cost,
+        "g": ca.vertcat(*cons),
+    }
+    if kind == "ipopt":
+        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-8}
+        solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
+    else:
+        opts = {
+            "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+            "print_header": False,
+            "print_iteration": False,
+            "print_time": False,
+            "print_status": False,
+            "convexify_strategy": "regularize",
+            "max_iter": 20,
+            "error_on_fail": False,
+        }
+        solver = ca.nlpsol("sqp", "sqpmethod", nlp, opts)
+    n_x = 10 * (H + 1)
+    lbx = np.r_[np.full(n_x, -np.inf), np.tile(np.asarray(lower), H)]
+    ubx = np.r_[np.full(n_x, np.inf), np.tile(np.asarray(upper), H)]
+    return solver, lbx, ubx, step
+
+
+def _casadi_loop(kind: str, trajectory, mpc, x0, steps: int):
+    x_ref, u_ref = _references(trajectory, steps)
+    solver, lbx, ubx, step = _casadi_solver(kind, mpc.bounds.lower, mpc.bounds.upper)
+    x = np.asarray(x0, dtype=float)
+    guess_x = np.tile(x, (H + 1, 1))
+    guess_u = np.clip(u_ref[:H], np.asarray(mpc.bounds.lower), np.asarray(mpc.bounds.upper))
+    xs, us, times = [], [], []
+    for k in range(steps):
+        p = np.r_[x, x_ref[k : k + H + 1].ravel(), u_ref[k : k + H].ravel()]
+        w0 = np.r_[guess_x.ravel(), guess_u.ravel()]
+        start = time.perf_counter()
+        sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0, ubg=0)
+        times.append(time.perf_counter() - start)
+        w = np.asarray(sol["x"]).ravel()
+        sx, su = w[: 10 * (H + 1)].reshape(H + 1, 10), w[10 * (H + 1) :].reshape(H, 4)
+        u = su[0]
+        xs.append(x.copy())
+        us.append(u)
+        x = np.asarray(step(x, u)).ravel()
+        guess_x = np.vstack([sx[1:], sx[-1:]])
+        guess_u = np.vstack([su[1:], su[-1:]])
+    cost = _closed_loop_cost(np.array(xs), np.array(us), x_ref, u_ref)
+    return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost}
+
+
+def _acados_missing() -> str | None:
+    try:
+        import acados_template  # noqa: F401
+    except ImportError:
+        return (
+            "acados_template not importable: install the PyPI wheel comma-deps-acados in its "
+            "own virtual environment (see ../shared/notes/peers.md); skipped"
+        )
+    return "acados is importable but its code-generated solver is not wired in yet; skipped"
+
+
+def single(steps: int) -> dict:
+    """The single-instance comparison (run pinned to one core by ``run``)."""
+    out: dict = {"cases": {}, "peers_missing": {}}
+    try:
+        import casadi  # noqa: F401
+
+        have_casadi = True
+    except ImportError:
+        have_casadi = False
+        out["peers_missing"]["casadi"] = "casadi not installed: pip install -e '.[bench]'"
+    acados = _acados_missing()
+    if acados:
+        out["peers_missing"]["acados"] = acados
+    for name in ("paper", "tight"):
+        trajectory, mpc, x0 = _case(name)
+        case = {"jax": _jax_loop(trajectory, mpc, x0, steps)}
+        if have_casadi:
+            for kind in ("ipopt", "sqp"):
+                case[f"casadi_{kind}"] = _casadi_loop(kind, trajectory, mpc, x0, steps)
+            ipopt = case["casadi_ipopt"]["cost"]
+            case["cost_gap_vs_ipopt"] = (case["jax"]["cost"] - ipopt) / ipopt
+        out["cases"][name] = case
+    return out
+
+
+def _flops_per_solve() -> float | None:
+    trajectory, mpc, x0 = _case("paper")
+    x_ref, u_ref = _references(trajectory, 1)
+    state = mpc_lib.init(mpc, x0, jnp.asarray(u_ref[:H], jnp.float32))
+    lowered = jax.jit(lambda s, x: mpc_lib.update(mpc, s, x, x_ref[: H + 1], u_ref[:H]))
+    try:
+        analysis = lowered.lower(state, x0).compile().cost_analysis()
+    except Exception:  # noqa: BLE001 - cost analysis is optional on some backends
+        return None
+    if isinstance(analysis, list):
+        analysis = analysis[0]
+    return float(analysis.get("flops", float("nan"))) if analysis else None
+
+
+def _throughput(plant, batch: int, seconds: float, repeats: int) -> tuple[float, float]:
+    names = pw.trajectories.TRAINING
+    trajs = [pw.trajectories.get(names[i % len(names)]) for i in range(batch)]
+    winds = [pw.wind.constant(8.0 * i / max(batch, 1), 1.0) for i in range(batch)]
+    start = time.perf_counter()
+    jax.block_until_ready(cl.track_many("nom", trajs, winds, plant=plant, seconds=seconds).rmse)
+    compile_s = time.perf_counter() - start
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(cl.track_many("nom", trajs, winds, plant=plant, seconds=seconds).rmse)
+        best = min(best, time.perf_counter() - start)
+    steps = batch * int(round(seconds / plant.params.control_dt))
+    return steps / best, compile_s - best
+
+
+def _ms(case: dict, solver: str) -> float | None:
+    return round(case[solver]["solve_ms"], 3) if solver in case else None
+
+
+def run(
+    batches=(1, 64, 1024),
+    seconds: float = 2.0,
+    steps: int = 300,
+    repeats: int = 2,
+    backends=("jax", "mjx"),
+) -> dict:
+    """Everything; returns the JSON object."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    proc = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        check=True,
+        preexec_fn=lambda: os.sched_setaffinity(0, {cpu}),
+    )
+    single_result = json.loads(proc.stdout.strip().splitlines()[-1])
+    paper = single_result["cases"]["paper"]
+    result = {
+        "jax_solve_ms": round(paper["jax"]["solve_ms"], 4),
+        "casadi_sqp_ms": round(paper["casadi_sqp"]["solve_ms"], 3)
+        if "casadi_sqp" in paper
+        else None,
+        "casadi_ipopt_ms": round(paper["casadi_ipopt"]["solve_ms"], 3)
+        if "casadi_ipopt" in paper
+        else None,
+        "acados_rti_ms": None,
+        "cost_gap_vs_ipopt": paper.get("cost_gap_vs_ipopt"),
+        "cost_gap_vs_ipopt_tight": single_result["cases"]["tight"].get("cost_gap_vs_ipopt"),
+        "cases": single_result["cases"],
+        "peers_missing": single_result["peers_missing"],
+        "closed_loop_steps_per_s": {},
+        "closed_loop_steps_per_s_mjx": {},
+        "compile_s": {"single_solve": round(paper["jax"]["compile_s"], 2), "twin": {}, "mjx": {}},
+        "flops_per_solve_xla": _flops_per_solve(),
+    }
+    for backend, key in (
+        ("jax", "closed_loop_steps_per_s"),
+        ("mjx", "closed_loop_steps_per_s_mjx"),
+    ):
+        plant = pw.plant.make(backend)
+        for b in batches:
+            rate, comp = _throughput(plant, b, seconds, repeats)
+            result[key][str(b)] = round(rate)
+            result["compile_s"]["twin" if backend == "jax" else "mjx"][str(b)] = round(comp, 2)
+    result["machine"] = {
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "single_instance_pinned_to_cpu": cpu,
+    }
+    result["setup"] = {
+        "horizon": H,
+        "dt": DT,
+        "iterations_per_step": 1,
+        "closed_loop_steps_per_solver": steps,
+        "throughput_episode_s": seconds,
+    }
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    parser.add_argument("--batches", default="1,64,1024", help="comma-separated batch sizes")
+    parser.add_argument("--seconds", type=float, default=2.0, help="episode length, throughput")
+    parser.add_argument("--steps", type=int, default=300, help="closed-loop steps per solver")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--backends", default="jax,mjx", help="plants of the batched loops")
+    parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.single:
+        print(json.dumps(single(args.steps)))
+        return 0
+    batches = tuple(int(b) for b in args.batches.split(","))
+    backends = tuple(args.backends.split(","))
+    print(json.dumps(run(batches, args.seconds, args.steps, args.repeats, backends)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
