@@ -210,6 +210,132 @@ def _cmd_track(args) -> int:
     return 0
 
 
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(abs(v) < float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    return values
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    return values
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _cmd_collect(args) -> int:
+    from piwan_jax import data
+
+    cfg = data.CollectConfig(
+        wind_x=args.wind_x,
+        wind_y=args.wind_y,
+        trajectories=args.trajectories,
+        gust=args.gust,
+        seconds=args.seconds,
+        backend=args.backend,
+        seed=args.seed,
+    )
+    start = time.perf_counter()
+    dataset = data.collect(cfg, progress=not args.json)
+    path = data.save(dataset, args.out)
+    out = {
+        "dataset": str(path),
+        "episodes": dataset.num_episodes,
+        "steps": dataset.steps,
+        "wall_s": round(time.perf_counter() - start, 1),
+        "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
+    }
+    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    import shlex
+
+    import piwan_jax as pw
+    from piwan_jax import data, train
+
+    overrides = {}
+    for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "channels", "window"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    cfg = train.TrainConfig(variant=args.variant, **overrides)
+    dataset = data.load(args.data)
+    workdir = args.workdir or f"{args.out}.work"
+    start = time.perf_counter()
+    state, history, norm = train.fit(
+        cfg, dataset, seeds=args.seeds, workdir=workdir, progress=not args.json
+    )
+    meta = {
+        "seeds": len(args.seeds),
+        "seed_values": list(args.seeds),
+        "dataset": str(args.data),
+        "dataset_sha256": data.digest(dataset),
+        "version": pw.__version__,
+        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "best_val_rmse": [float(v) for v in state.best_val],
+        "history": history,
+        "train_wall_s": round(time.perf_counter() - start, 1),
+    }
+    path = train.save_model(args.out, cfg, state.best_params, norm, meta)
+    out = {
+        "variant": cfg.variant,
+        "model": str(path),
+        "seeds": len(args.seeds),
+        "best_val_rmse": meta["best_val_rmse"],
+        "wall_s": meta["train_wall_s"],
+    }
+    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from pathlib import Path
+
+    from piwan_jax import data, evaluate, train
+
+    if not args.prediction:
+        raise ValueError("choose what to evaluate: --prediction (Table I)")
+    trained = {}
+    for variant in train.VARIANTS:
+        directory = Path(args.models) / variant
+        if directory.is_dir():
+            trained[variant] = train.load_model(directory)
+    if not trained:
+        raise ValueError(f"no trained variants under {args.models}: run `piwan train` first")
+    test_path = Path(args.test_data)
+    if test_path.is_file():
+        test = data.load(test_path)
+    else:
+        test = evaluate.collect_test(seconds=args.seconds, progress=not args.json)
+        data.save(test, test_path)
+    window = max(m.spec.window for m in trained.values())
+    table = evaluate.prediction_table(test, trained, window)
+    if args.json:
+        print(json.dumps(table))
+    else:
+        print(
+            f"Table I: prediction RMSE of v' [m/s^2], wind {table['wind']} m/s, "
+            f"mean ± std over {table['seeds']} seeds"
+        )
+        print(evaluate.markdown(table))
+        print("\nAveraged over winds", table["winds_averaged"])
+        print(evaluate.markdown(table, "rows_wind_average"))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
@@ -238,6 +364,61 @@ def build_parser() -> argparse.ArgumentParser:
     _add_flight_args(track)
     track.add_argument("--out", default="", help="figure path (PNG); none by default")
     track.set_defaults(func=_cmd_track)
+
+    collect = sub.add_parser(
+        "collect",
+        help="fly Nom-MPC over a wind grid and save the training dataset",
+        description="Nom-MPC flies the training trajectories on the plant over a wind grid in "
+        "one vmapped sweep; writes NAME.npz and its NAME.json sidecar atomically.",
+    )
+    collect.add_argument("--out", default="data/train.npz")
+    collect.add_argument("--wind-x", type=_floats, default=(0.0, 2.0, 4.0, 6.0), metavar="LIST")
+    collect.add_argument("--wind-y", type=_floats, default=(-3.0, 0.0, 3.0), metavar="LIST")
+    collect.add_argument(
+        "--trajectories",
+        type=_names,
+        default=("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral"),
+        metavar="LIST",
+    )
+    collect.add_argument("--gust", type=_non_negative, default=0.0, metavar="SIGMA")
+    collect.add_argument("--seconds", type=_positive, default=20.0)
+    collect.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--json", action="store_true")
+    collect.set_defaults(func=_cmd_collect)
+
+    train = sub.add_parser(
+        "train",
+        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan) on a dataset",
+        description="Train a variant for several seeds at once; checkpoints every epoch in "
+        "--workdir (a rerun resumes) and writes the best-validation model to --out.",
+    )
+    train.add_argument("--variant", required=True, choices=("tcn", "pi-mlp", "pi-tcn", "pi-wan"))
+    train.add_argument("--data", default="data/train.npz")
+    train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
+    train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
+    train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
+    train.add_argument("--epochs", type=int, default=None)
+    train.add_argument("--steps-per-epoch", type=int, default=None)
+    train.add_argument("--batch-size", type=int, default=None)
+    train.add_argument("--lam", type=float, default=None, help="λ, the weight of L_PI")
+    train.add_argument("--channels", type=int, default=None)
+    train.add_argument("--window", type=int, default=None)
+    train.add_argument("--json", action="store_true")
+    train.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="Table I: prediction RMSE of Nom and the trained variants",
+        description="Prediction RMSE of v' for Nom and every variant found under --models on "
+        "all seven trajectories, at 5 m/s x-wind and averaged over unseen winds.",
+    )
+    ev.add_argument("--prediction", action="store_true", help="Table I")
+    ev.add_argument("--models", default="checkpoints", help="directory of VARIANT/ models")
+    ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
+    ev.add_argument("--seconds", type=_positive, default=20.0)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
     return parser
 
 
@@ -247,6 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if args.command == "train" and args.out is None:
+        args.out = f"checkpoints/{args.variant}"
     try:
         return args.func(args)
     except ValueError as err:

@@ -23,6 +23,32 @@ FEATURES = 11  # [q(4), v(3), u(4)]
 OUTPUTS = 3  # v'
 
 
+class CausalConv(nn.Module):
+    """A dilated causal 1-D convolution, ``y[t] = sum_j W_j x[t - j d]`` (zero before t = 0).
+
+    Written as shifted copies of the input concatenated along features and one ``Dense``: on
+    CPU that is one large matrix product per layer, several times faster than XLA's
+    dilated convolution at these sizes (measured in training samples/s)."""
+
+    features: int
+    kernel: int
+    dilation: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # (T, C) -> (T, features)
+        t = x.shape[0]
+        taps = []
+        for j in range(self.kernel):
+            shift = j * self.dilation
+            if shift >= t:
+                taps.append(jnp.zeros_like(x))
+            else:
+                taps.append(
+                    jnp.concatenate([jnp.zeros((shift, x.shape[1]), x.dtype), x[: t - shift]])
+                )
+        return nn.Dense(self.features)(jnp.concatenate(taps, axis=-1))
+
+
 class CausalBlock(nn.Module):
     """Two dilated causal convolutions with a residual connection (WaveNet / Bai et al.)."""
 
@@ -32,10 +58,8 @@ class CausalBlock(nn.Module):
 
     @nn.compact
     def __call__(self, h: jax.Array) -> jax.Array:  # (T, C) -> (T, channels)
-        pad = [((self.kernel - 1) * self.dilation, 0)]  # left padding only: causal
-        y = nn.Conv(self.channels, (self.kernel,), kernel_dilation=self.dilation, padding=pad)(h)
-        y = nn.gelu(y)
-        y = nn.Conv(self.channels, (self.kernel,), kernel_dilation=self.dilation, padding=pad)(y)
+        y = nn.gelu(CausalConv(self.channels, self.kernel, self.dilation)(h))
+        y = CausalConv(self.channels, self.kernel, self.dilation)(y)
         skip = h if h.shape[-1] == self.channels else nn.Dense(self.channels)(h)
         return nn.gelu(y + skip)
 

@@ -1,0 +1,131 @@
+"""Evaluation: the paper's Table I (prediction RMSE of ``v'``) in markdown and JSON.
+
+Test data is flown exactly like the training data (Nom-MPC on the plant) but on all seven
+trajectories, at the paper's 5 m/s x-wind and over a set of winds that includes speeds the
+training grid never saw. The prediction RMSE of a model on an episode is
+``sqrt(mean_k |a_pred,k - a_true,k|^2)`` over all its windows, in m/s^2; a variant's entry is
+the mean and standard deviation over its training seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from piwan_jax import data as data_lib
+from piwan_jax import trajectories
+
+PAPER_WIND = (5.0, 0.0)
+# Unseen speeds (1, 3, 5, 7 m/s) and directions, none on the training grid.
+TEST_WINDS = ((1.0, 0.0), (3.0, -2.0), (5.0, 0.0), (7.0, 2.0))
+
+
+def test_config(winds=TEST_WINDS, seconds: float = 20.0, backend: str = "mjx", seed: int = 1):
+    """One episode per trajectory and wind. ``CollectConfig`` takes a grid, so collect a
+    grid per wind and concatenate (see ``collect_test``)."""
+    return [
+        data_lib.CollectConfig(
+            wind_x=(vx,),
+            wind_y=(vy,),
+            trajectories=trajectories.names(),
+            seconds=seconds,
+            backend=backend,
+            seed=seed,
+            chunk=len(trajectories.names()),
+        )
+        for vx, vy in winds
+    ]
+
+
+def collect_test(winds=TEST_WINDS, *, seconds=20.0, backend="mjx", plant=None, progress=True):
+    """The test dataset: every trajectory at every wind of ``winds``."""
+    parts = [
+        data_lib.collect(c, plant=plant, progress=progress)
+        for c in test_config(winds, seconds, backend)
+    ]
+    first = parts[0]
+    cat = {k: np.concatenate([np.asarray(getattr(p, k)) for p in parts]) for k in data_lib._ARRAYS}
+    names = tuple(n for p in parts for n in p.names)
+    return data_lib.Dataset(**cat, names=names, meta=first.meta)
+
+
+def _episode_rmse(pred, true) -> float:
+    return float(np.sqrt(np.mean(np.sum((np.asarray(pred) - np.asarray(true)) ** 2, axis=-1))))
+
+
+def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int):
+    """``{model: {episode index: [rmse per seed]}}`` with ``"nom"`` the nominal model."""
+    wins, labels, nominal, episode = data_lib.all_windows(test, window)
+    episode = np.asarray(episode)
+    out = {"nom": {}}
+    for e in range(test.num_episodes):
+        sel = episode == e
+        out["nom"][e] = [_episode_rmse(np.asarray(nominal)[sel], np.asarray(labels)[sel])]
+    for name, model in trained.items():
+        if model.spec.window > window:
+            raise ValueError(f"model {name} needs windows of {model.spec.window} > {window}")
+        w = wins[:, -model.spec.window :]
+        preds = [np.asarray(model.predict(w, seed=s)) for s in range(model.seeds)]
+        out[name] = {}
+        for e in range(test.num_episodes):
+            sel = episode == e
+            out[name][e] = [_episode_rmse(p[sel], np.asarray(labels)[sel]) for p in preds]
+    return out
+
+
+def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) -> dict:
+    """Table I as one JSON-ready object (the contract's layout), plus the wind average."""
+    per = prediction_rmse(test, trained, window)
+    winds = [tuple(float(v) for v in w[:2]) for w in np.asarray(test.episode_wind)]
+    seeds = max((m.seeds for m in trained.values()), default=1)
+
+    def rows(select):
+        table = {}
+        for model, episodes in per.items():
+            table[model] = {}
+            for name in trajectories.names():
+                idx = [e for e in episodes if test.names[e] == name and select(winds[e])]
+                if not idx:
+                    continue
+                # Per seed: the mean over the selected episodes; then mean and std over seeds.
+                by_seed = np.mean([episodes[e] for e in idx], axis=0)
+                table[model][name] = {
+                    "mean": float(np.mean(by_seed)),
+                    "std": float(np.std(by_seed)),
+                }
+        return table
+
+    return {
+        "table": "prediction_rmse",
+        "unit": "m/s^2",
+        "wind": [*PAPER_WIND, 0.0],
+        "seeds": seeds,
+        "rows": rows(lambda w: np.allclose(w, PAPER_WIND)),
+        "rows_wind_average": rows(lambda w: True),
+        "winds_averaged": sorted({w for w in winds}),
+        "split": {
+            n: ("trained" if n in trajectories.TRAINING else "unseen") for n in trajectories.names()
+        },
+    }
+
+
+def markdown(table: dict, rows_key: str = "rows") -> str:
+    """The table in the paper's layout: a row per model, a column per trajectory."""
+    names = [n for n in trajectories.names() if any(n in r for r in table[rows_key].values())]
+    head = (
+        "| model | "
+        + " | ".join(f"{n}{'' if table['split'][n] == 'trained' else ' (unseen)'}" for n in names)
+        + " |"
+    )
+    lines = [head, "|" + " --- |" * (len(names) + 1)]
+    for model, row in table[rows_key].items():
+        cells = []
+        for n in names:
+            if n in row:
+                c = row[n]
+                cells.append(
+                    f"{c['mean']:.3f} ± {c['std']:.3f}" if model != "nom" else f"{c['mean']:.3f}"
+                )
+            else:
+                cells.append("–")
+        lines.append(f"| {model} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
