@@ -62,9 +62,10 @@ class TrainConfig:
     pi_batch: int = 128  # PI samples per step
     pi_pool: int = 2048  # PI samples in the pool
     pi_every: int = 50  # K: steps between pool redraws (pi-wan, pi-mlp)
-    pi_speed: float = 8.0  # m/s, largest speed of a PI sample's start state
-    pi_tilt: float = 0.6  # rad, largest tilt of a PI sample's start attitude
-    pi_rate: float = 3.0  # rad/s, largest body rate of a PI sample's inputs
+    pi_speed: float = 6.0  # m/s, largest speed of a PI sample's start state
+    pi_tilt: float = 0.5  # rad, largest tilt of a PI sample's start attitude
+    pi_rate: float = 1.5  # rad/s, largest body rate of a PI sample's inputs
+    pi_thrust: tuple[float, float] = (0.6, 1.6)  # thrust range of PI inputs, in g
     val_fraction: float = 0.2
     val_windows: int = 4096  # validation windows (a fixed subsample) per epoch
     max_skipped: int = 100  # stop when more steps than this had a non-finite loss
@@ -140,7 +141,7 @@ class Metrics:
 
 def draw_pi_samples(key, n: int, cfg: TrainConfig, dt: float = 0.02) -> PIPool:
     """``n`` PI samples: a random start state (tilt up to ``pi_tilt``, speed up to
-    ``pi_speed``, any yaw), random inputs each step (thrust between 0.3 g and 2.5 g, rates
+    ``pi_speed``, any yaw), random inputs each step (thrust within ``pi_thrust`` g, rates
     within ``±pi_rate``), rolled out ``T`` steps through the nominal RK4 model."""
     t = cfg.window
     k_axis, k_tilt, k_yaw, k_vel, k_thrust, k_rate = jax.random.split(key, 6)
@@ -163,7 +164,9 @@ def draw_pi_samples(key, n: int, cfg: TrainConfig, dt: float = 0.02) -> PIPool:
     speed = cfg.pi_speed * jax.random.uniform(jax.random.fold_in(k_vel, 1), (n, 1))
     x0 = jnp.concatenate([jnp.zeros((n, 3)), q, direction * speed], axis=-1)
     g = nominal.GRAVITY
-    thrust = jax.random.uniform(k_thrust, (n, t, 1), minval=0.3 * g, maxval=2.5 * g)
+    thrust = jax.random.uniform(
+        k_thrust, (n, t, 1), minval=cfg.pi_thrust[0] * g, maxval=cfg.pi_thrust[1] * g
+    )
     rates = jax.random.uniform(k_rate, (n, t, 3), minval=-cfg.pi_rate, maxval=cfg.pi_rate)
     u = jnp.concatenate([thrust, rates], axis=-1)
 
@@ -257,8 +260,11 @@ def make_train(cfg: TrainConfig):
         if not cfg.uses_pi:
             return loss_sl, (loss_sl, jnp.zeros(()))
         pred_pi = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(pi.windows)
+        # In units of the PI targets' own spread: PI samples reach accelerations far outside
+        # the flight data, and measured in the data's units they would swamp L_SL.
+        scale = jax.lax.stop_gradient(jnp.maximum(pi.targets.std(0), 1e-3)) / norm.y_std
         target_pi = (pi.targets - norm.y_mean[None]) / norm.y_std[None]
-        loss_pi = jnp.mean((pred_pi - target_pi) ** 2)
+        loss_pi = jnp.mean(((pred_pi - target_pi) / scale[None]) ** 2)
         return loss_sl + cfg.lam * loss_pi, (loss_sl, loss_pi)
 
     def train_step(state: TrainState, data: TrainData):
