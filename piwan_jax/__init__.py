@@ -1,11 +1,34 @@
 """piwan_jax: PI-WAN (physics-informed wind-adaptive network) for quadrotors, in JAX.
 
 Import as ``import piwan_jax as pw``; the stages are submodules: ``pw.nominal``,
-``pw.trajectories``, ``pw.wind``, ``pw.plant``, ``pw.closed_loop``.
+``pw.trajectories``, ``pw.wind``, ``pw.plant``, ``pw.mpc``, ``pw.models``, ``pw.estimator``,
+``pw.closed_loop``, ``pw.checkpoint``; ``piwan_jax.data``, ``.train`` and ``.evaluate`` are
+imported on demand (they pull in orbax and optax).
 """
 
-from piwan_jax import closed_loop, nominal, plant, trajectories, wind
+from piwan_jax import (
+    checkpoint,
+    closed_loop,
+    estimator,
+    models,
+    mpc,
+    nominal,
+    plant,
+    trajectories,
+    wind,
+)
 
 __version__ = "0.1.0"
 
-__all__ = ["closed_loop", "nominal", "plant", "trajectories", "wind", "__version__"]
+__all__ = [
+    "checkpoint",
+    "closed_loop",
+    "estimator",
+    "models",
+    "mpc",
+    "nominal",
+    "plant",
+    "trajectories",
+    "wind",
+    "__version__",
+]

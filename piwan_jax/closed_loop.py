@@ -12,13 +12,17 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from piwan_jax import checkpoint, nominal
+from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
-from piwan_jax import nominal
 from piwan_jax import plant as plant_lib
 from piwan_jax import trajectories as trajectories_lib
 from piwan_jax import wind as wind_lib
@@ -49,6 +53,7 @@ class FlightResult:
     max_error: jax.Array  # () m, largest position error
     cost: jax.Array  # () closed-loop MPC cost: sum of e'Qe + du'R du over the episode
     fallbacks: jax.Array  # () int, control steps whose MPC solve was non-finite and replaced
+    disturbance: jax.Array  # (N, 3) m/s^2, the correction Λ f_w the MPC used (0 for nom)
 
 
 def flatness_control(x, x_ref, u_ref, gains: FeedbackGains, thrust_max: float) -> jax.Array:
@@ -108,6 +113,7 @@ def _result(times, states, x_ref, u_ref, inputs, accel, winds, fallbacks) -> Fli
         max_error=err.max(),
         cost=cost,
         fallbacks=fallbacks,
+        disturbance=jnp.zeros_like(accel),
     )
 
 
@@ -147,7 +153,41 @@ def fly(
     return _fly_jit(plant, trajectory, wind, mass_scale, drag_scale, gains, steps)
 
 
-CONTROLLERS = ("nom",)
+CONTROLLERS = ("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob")
+LEARNED = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")
+# Estimator defaults (N_T, Λ, refresh period), chosen on the training trajectories only.
+DEFAULT_N_T = 10
+DEFAULT_GAIN = 1.0
+DEFAULT_EVERY = 1
+
+
+def checkpoint_root() -> Path:
+    """Where named controllers are loaded from: ``$PIWAN_CHECKPOINTS``, else the repository's
+    ``checkpoints/`` (the shipped models), else ``./checkpoints``."""
+    env = os.environ.get("PIWAN_CHECKPOINTS")
+    if env:
+        return Path(env)
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
+    return shipped if shipped.is_dir() else Path.cwd() / "checkpoints"
+
+
+def make_estimator(
+    controller: str, *, gain=DEFAULT_GAIN, n_t: int = DEFAULT_N_T, every: int = DEFAULT_EVERY
+) -> estimator_lib.Estimator:
+    """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
+    model from ``checkpoint_root()``, or any model directory."""
+    if controller == "nom":
+        return estimator_lib.make("none", n_t=n_t, every=every)
+    if controller == "dob":
+        return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
+    directory = checkpoint_root() / controller if controller in LEARNED else Path(controller)
+    if controller not in LEARNED and not directory.is_dir():
+        raise ValueError(
+            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)} or "
+            "give a model directory written by `piwan train`"
+        )
+    model = checkpoint.load_model(directory)
+    return estimator_lib.make("model", model=model, gain=gain, n_t=n_t, every=every)
 
 
 def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:
@@ -173,17 +213,20 @@ class _TrackCarry:
 
     plant: plant_lib.PlantState
     mpc: mpc_lib.MPCState
+    estimator: estimator_lib.EstimatorState
 
 
-def _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, correction, steps):
+def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps):
+    """One episode: MPC on ``f_nom + correction + Λ f_w``, the plant, the estimator."""
     dt = plant.params.control_dt
     x0, _ = trajectory.reference(0.0)
     x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
-    # Nom-MPC predicts with the nominal model plus a constant correction (zero by default).
-    disturbance = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
+    correction = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
+    est_state = estimator_lib.init(est, x0, u_ref0[0])
     carry = _TrackCarry(
         plant=plant_lib.init(plant, x0, wind),
-        mpc=mpc_lib.init(mpc, x0, u_ref0, disturbance),
+        mpc=mpc_lib.init(mpc, x0, u_ref0, correction),
+        estimator=est_state,
     )
     shift = dt / mpc.dt
 
@@ -192,26 +235,30 @@ def _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, correction, ste
         x = plant_lib.state_of(carry.plant)
         x_ref, u_ref = horizon_reference(trajectory, mpc, t)
         warm = mpc_lib.shift(carry.mpc.inputs, shift)
+        p = correction + estimator_lib.disturbance(est, carry.estimator)
         u, mpc_state = mpc_lib.update(
-            mpc, carry.mpc.replace(inputs=warm), x, x_ref, u_ref, disturbance, shifted=False
+            mpc, carry.mpc.replace(inputs=warm), x, x_ref, u_ref, p, shifted=False
         )
         ps, out = plant_lib.step(plant, carry.plant, u, wind, mass_scale, drag_scale)
-        record = (t, x, x_ref[0], u_ref[0], u, out.accel, out.wind)
-        return _TrackCarry(plant=ps, mpc=mpc_state), record
+        est_state = estimator_lib.observe(est, carry.estimator, x, u, out.accel)
+        record = (t, x, x_ref[0], u_ref[0], u, out.accel, out.wind, p)
+        return _TrackCarry(plant=ps, mpc=mpc_state, estimator=est_state), record
 
-    carry, (times, states, x_ref, u_ref, inputs, accel, winds) = jax.lax.scan(
+    carry, (times, states, x_ref, u_ref, inputs, accel, winds, p) = jax.lax.scan(
         body, carry, jnp.arange(steps)
     )
-    return _result(times, states, x_ref, u_ref, inputs, accel, winds, carry.mpc.fallbacks)
+    result = _result(times, states, x_ref, u_ref, inputs, accel, winds, carry.mpc.fallbacks)
+    return result.replace(disturbance=p)
 
 
 _track_jit = jax.jit(_track, static_argnames=("steps",))
 
 
 def check_controller(controller: str) -> str:
-    if controller not in CONTROLLERS:
+    if controller not in CONTROLLERS and not Path(controller).is_dir():
         raise ValueError(
-            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)}"
+            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)} or "
+            "give a model directory written by `piwan train`"
         )
     return controller
 
@@ -227,6 +274,7 @@ def track(
     drag_scale=1.0,
     seconds: float | None = None,
     correction=None,
+    estimator: estimator_lib.Estimator | None = None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -234,8 +282,10 @@ def track(
     the same kind or scales reuses the compiled graph. ``correction`` is a constant
     acceleration ``(3,)`` m/s^2 added to the MPC's nominal model (zero by default), e.g. to
     study how a disturbance term changes the loop, or to differentiate through it.
+    ``estimator`` overrides the controller's default estimator (``make_estimator``), e.g. to
+    change ``N_T`` or ``Λ``.
     """
-    check_controller(controller)
+    est = make_estimator(controller) if estimator is None else estimator
     plant = plant or plant_lib.make()
     mpc = default_mpc(plant) if mpc is None else mpc
     wind = wind_lib.still() if wind is None else wind
@@ -244,7 +294,7 @@ def track(
     correction = _check_correction(correction)
     steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
     trajectory = trajectories_lib.anonymous(trajectory)
-    return _track_jit(plant, mpc, trajectory, wind, mass_scale, drag_scale, correction, steps)
+    return _track_jit(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps)
 
 
 def _check_correction(correction):
@@ -261,9 +311,10 @@ def _check_correction(correction):
     return jnp.broadcast_to(jnp.asarray(correction), (3,))
 
 
-def _track_many(plant, mpc, trajectories, winds, mass_scales, drag_scales, steps):
+def _track_many(plant, mpc, est, trajectories, winds, mass_scales, drag_scales, steps):
     def one(trajectory, wind, mass_scale, drag_scale):
-        return _track(plant, mpc, trajectory, wind, mass_scale, drag_scale, jnp.zeros(3), steps)
+        zero = jnp.zeros(3)
+        return _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, zero, steps)
 
     return jax.vmap(one)(trajectories, winds, mass_scales, drag_scales)
 
@@ -281,12 +332,13 @@ def track_many(
     mass_scales=None,
     drag_scales=None,
     seconds: float | None = None,
+    estimator: estimator_lib.Estimator | None = None,
 ) -> FlightResult:
     """``track`` over a batch in one vmapped graph: the ``i``-th episode flies
     ``trajectories[i]`` in ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]``
     (lists of equal length; scales default to 1). Every field of the result gains a leading
     batch axis."""
-    check_controller(controller)
+    est = make_estimator(controller) if estimator is None else estimator
     trajectories, winds = list(trajectories), list(winds)
     n = len(trajectories)
     if n == 0 or len(winds) != n:
@@ -307,6 +359,7 @@ def track_many(
     return _track_many_jit(
         plant,
         mpc,
+        est,
         trajectories_lib.stack(trajectories),
         wind_lib.stack(winds),
         jnp.asarray(mass_scales),

@@ -71,7 +71,8 @@ def test_closed_loop_gradient_matches_finite_differences():
             shifted = pw.trajectories.custom(
                 lambda t: traj.position(t) - (x0[:3] - start[:3]), duration=traj.duration
             )
-            result = cl._track(plant, m, shifted, wind, 1.0, 1.0, theta[2:], 15)
+            est = pw.estimator.make("none")
+            result = cl._track(plant, m, est, shifted, wind, 1.0, 1.0, theta[2:], 15)
             return jnp.sum(result.positions[-5:] ** 2) + 1e-3 * result.cost
 
         theta = jnp.array([1.0, 1.0, 0.3, -0.2, 0.1])

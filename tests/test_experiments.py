@@ -33,3 +33,14 @@ def test_bench_mpc_prints_its_keys(capsys):
     else:
         assert abs(result["cost_gap_vs_ipopt"]) < 0.05
     assert "acados" in result["peers_missing"] or result["acados_rti_ms"] > 0
+
+
+def test_bench_train_prints_its_keys(capsys):
+    from experiments import bench_train
+
+    argv = ["--json", "--epochs", "1", "--steps-per-epoch", "3", "--torch-steps", "2"]
+    assert bench_train.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["jax_samples_per_s"] > 0
+    assert result["torch_samples_per_s"] is None or result["torch_samples_per_s"] > 0
+    assert result["torch_samples_per_s"] is not None or "torch_missing" in result

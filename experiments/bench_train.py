@@ -1,0 +1,222 @@
+"""Training throughput of the default PI-WAN step in JAX, and of PyTorch on the same job.
+
+    python experiments/bench_train.py --json
+
+Prints one JSON object: ``jax_samples_per_s`` (training windows per second of the jitted
+PI-WAN step: data windows gathered on device, the PI pool redrawn every K steps on device,
+Adam), and ``torch_samples_per_s`` for a PyTorch implementation of the same network (dilated
+causal TCN, same widths), the same loss ``L_SL + λ L_PI`` and the same redraw of the PI pool
+(nominal RK4 rollouts in torch), at the thread setting that ran fastest (reported). The
+dataset is synthetic (throughput does not depend on its values). PyTorch is optional: the
+script says so when it is missing (``pip install torch==2.13.0`` takes the CPU build).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piwan_jax import data, nominal, train
+
+
+def _synthetic(episodes: int = 40, steps: int = 1000) -> data.Dataset:
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(episodes, steps, 4)) * 0.1 + np.array([1.0, 0, 0, 0])
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    states = np.concatenate(
+        [rng.normal(size=(episodes, steps, 3)), q, rng.normal(size=(episodes, steps, 3))], -1
+    )
+    inputs = rng.normal(size=(episodes, steps, 4)) + np.array([9.81, 0, 0, 0])
+    accel = rng.normal(size=(episodes, steps, 3))
+    f = jnp.float32
+    return data.Dataset(
+        states=jnp.asarray(states, f),
+        inputs=jnp.asarray(inputs, f),
+        accel=jnp.asarray(accel, f),
+        nominal=jnp.asarray(accel, f),
+        wind=jnp.zeros((episodes, steps, 3), f),
+        episode_wind=jnp.zeros((episodes, 3), f),
+        names=("circle",) * episodes,
+    )
+
+
+def jax_rate(cfg: train.TrainConfig, dataset, epochs: int) -> tuple[float, float]:
+    d = train.prepare(cfg, dataset)
+    init, epoch, _ = train.make_train(cfg)
+    state = jax.jit(init)(jax.random.PRNGKey(0), d)
+    run = jax.jit(epoch)
+    start = time.perf_counter()
+    state, m = run(state, d)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(epochs):
+        state, m = run(state, d)
+    jax.block_until_ready(m)
+    wall = time.perf_counter() - start
+    return epochs * cfg.steps_per_epoch * cfg.batch_size / wall, compile_s
+
+
+def torch_rate(cfg: train.TrainConfig, dataset, steps: int, threads: int) -> float:
+    import torch
+    from torch import nn
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    c, k, t = cfg.channels, 3, cfg.window
+
+    class Block(nn.Module):
+        def __init__(self, cin, d):
+            super().__init__()
+            self.pad = (k - 1) * d
+            self.c1 = nn.Conv1d(cin, c, k, dilation=d)
+            self.c2 = nn.Conv1d(c, c, k, dilation=d)
+            self.skip = nn.Identity() if cin == c else nn.Conv1d(cin, c, 1)
+
+        def forward(self, x):  # (B, C, T)
+            y = nn.functional.gelu(self.c1(nn.functional.pad(x, (self.pad, 0))))
+            y = self.c2(nn.functional.pad(y, (self.pad, 0)))
+            return nn.functional.gelu(y + self.skip(x))
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.blocks = nn.Sequential(
+                *[Block(11 if i == 0 else c, d) for i, d in enumerate((1, 2, 4, 8))]
+            )
+            self.head = nn.Sequential(nn.Linear(c, 64), nn.GELU(), nn.Linear(64, 3))
+
+        def forward(self, w):  # (B, T, 11)
+            return self.head(self.blocks(w.transpose(1, 2))[:, :, -1])
+
+    net = Net()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    feats = torch.tensor(np.asarray(dataset.features()))
+    accel = torch.tensor(np.asarray(dataset.accel))
+    e, n = feats.shape[0], feats.shape[1]
+    g = nominal.GRAVITY
+
+    def xdot(x, u):
+        w, qx, qy, qz = x[:, 3], x[:, 4], x[:, 5], x[:, 6]
+        wx, wy, wz = u[:, 1], u[:, 2], u[:, 3]
+        qd = 0.5 * torch.stack(
+            [
+                -qx * wx - qy * wy - qz * wz,
+                w * wx + qy * wz - qz * wy,
+                w * wy - qx * wz + qz * wx,
+                w * wz + qx * wy - qy * wx,
+            ],
+            1,
+        )
+        bz = torch.stack(
+            [2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx**2 + qy**2)], 1
+        )
+        acc = u[:, :1] * bz - torch.tensor([0.0, 0.0, g])
+        return torch.cat([x[:, 7:], qd, acc], 1)
+
+    def draw(p):
+        x = torch.zeros(p, 10)
+        x[:, 3] = 1.0
+        x[:, 7:] = torch.randn(p, 3) * cfg.pi_speed / 2
+        us = torch.cat(
+            [torch.rand(p, t, 1) * g + 0.6 * g, (torch.rand(p, t, 3) * 2 - 1) * cfg.pi_rate], -1
+        )
+        rows = []
+        for i in range(t):
+            u = us[:, i]
+            rows.append(torch.cat([x[:, 3:], u], 1))
+            if i < t - 1:
+                h = 0.02
+                k1 = xdot(x, u)
+                k2 = xdot(x + h / 2 * k1, u)
+                k3 = xdot(x + h / 2 * k2, u)
+                k4 = xdot(x + h * k3, u)
+                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                x = torch.cat(
+                    [x[:, :3], x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True), x[:, 7:]], 1
+                )
+        return torch.stack(rows, 1), xdot(x, us[:, -1])[:, 7:]
+
+    pool_w, pool_y = draw(cfg.pi_pool)
+    offsets = torch.arange(t)
+
+    def step(i):
+        nonlocal pool_w, pool_y
+        if i > 0 and i % cfg.pi_every == 0:
+            with torch.no_grad():
+                pool_w, pool_y = draw(cfg.pi_pool)
+        ep = torch.randint(0, e, (cfg.batch_size,))
+        st = torch.randint(t - 1, n, (cfg.batch_size,))
+        windows = feats[ep[:, None], st[:, None] - (t - 1) + offsets[None]]
+        pick = torch.randint(0, cfg.pi_pool, (cfg.pi_batch,))
+        loss = ((net(windows) - accel[ep, st]) ** 2).mean()
+        loss = loss + cfg.lam * ((net(pool_w[pick]) - pool_y[pick]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for i in range(10):
+        step(i)
+    start = time.perf_counter()
+    for i in range(steps):
+        step(i)
+    return steps * cfg.batch_size / (time.perf_counter() - start)
+
+
+def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> dict:
+    cfg = train.TrainConfig(variant="pi-wan", steps_per_epoch=steps_per_epoch)
+    dataset = _synthetic()
+    rate, compile_s = jax_rate(cfg, dataset, epochs)
+    result = {
+        "jax_samples_per_s": round(rate),
+        "compile_s": round(compile_s, 2),
+        "torch_samples_per_s": None,
+        "torch_threads": None,
+        "torch_by_threads": {},
+        "config": {
+            k: cfg.to_dict()[k]
+            for k in ("batch_size", "pi_batch", "pi_pool", "pi_every", "window", "channels", "lam")
+        },
+    }
+    try:
+        import torch
+
+        result["torch"] = torch.__version__
+        for threads in sorted({1, os.cpu_count() or 1}):
+            result["torch_by_threads"][str(threads)] = round(
+                torch_rate(cfg, dataset, torch_steps, threads)
+            )
+        best = max(result["torch_by_threads"], key=result["torch_by_threads"].get)
+        result["torch_threads"] = int(best)
+        result["torch_samples_per_s"] = result["torch_by_threads"][best]
+        result["jax_over_torch"] = round(rate / result["torch_samples_per_s"], 2)
+    except ImportError:
+        result["torch_missing"] = "PyTorch not installed: pip install torch==2.13.0 (CPU build)"
+    result["machine"] = {
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+    }
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--steps-per-epoch", type=int, default=200)
+    parser.add_argument("--torch-steps", type=int, default=300)
+    args = parser.parse_args(argv)
+    print(json.dumps(run(args.epochs, args.steps_per_epoch, args.torch_steps)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,115 @@
+"""Trained models on disk: orbax arrays plus a ``model.json`` sidecar.
+
+A model directory holds the best-validation parameters of every training seed (leading
+axis), the input/output normaliser, and a sidecar with the model spec, the training config,
+the dataset's hash, the package version and the command that produced it. Writes are atomic
+(a temporary directory renamed into place); reads restore into an abstract target built
+from the sidecar, so a mismatched or truncated checkpoint fails with a clear ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+from flax import struct
+
+from piwan_jax import io as io_lib
+from piwan_jax import models
+
+MODEL_FORMAT = 1
+
+
+@struct.dataclass
+class TrainedModel:
+    """A trained variant: parameters of every seed (leading axis), normaliser and metadata."""
+
+    params: dict  # leaves with a leading (S,) seed axis
+    norm: models.Normalizer
+    spec: models.ModelSpec = struct.field(pytree_node=False)
+    meta: str = struct.field(pytree_node=False, default="{}")  # the JSON sidecar
+
+    @property
+    def seeds(self) -> int:
+        return int(jax.tree.leaves(self.params)[0].shape[0])
+
+    def seed_params(self, i: int):
+        return jax.tree.map(lambda a: a[i], self.params)
+
+    def predict(self, windows: jax.Array, seed: int = 0) -> jax.Array:
+        """Predicted ``v'`` ``(M, 3)`` for windows ``(M, T, 11)`` with one seed's model."""
+        params = self.seed_params(seed)
+        return jax.vmap(lambda w: models.predict(self.spec, params, self.norm, w))(windows)
+
+
+def save_model(directory, spec: models.ModelSpec, params, norm, meta: dict) -> Path:
+    """Write ``directory`` (orbax arrays + ``model.json``; ``meta`` must say ``seeds``,
+    the size of the parameters' leading axis) atomically: a temporary
+    directory beside it, renamed over it when complete."""
+    import shutil
+    import tempfile
+
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).resolve()
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            ckpt.save(tmp / "arrays", {"params": params, "norm": norm})
+        sidecar = dict(meta)
+        sidecar.update(format=MODEL_FORMAT, spec=spec.to_dict())
+        io_lib.write_text(tmp / "model.json", json.dumps(sidecar, indent=1, sort_keys=True))
+        if directory.exists():
+            old = directory.with_name(f".{directory.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            directory.rename(old)
+            tmp.rename(directory)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(directory)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return directory
+
+
+def load_model(directory) -> TrainedModel:
+    """Read a model written by ``save_model`` / ``piwan train`` (restored into an abstract
+    target built from its own sidecar, so shapes and dtypes are checked)."""
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory)
+    sidecar = directory / "model.json"
+    if not directory.is_dir():
+        raise ValueError(f"no model directory at {directory}: train one with `piwan train`")
+    if not sidecar.is_file() or not (directory / "arrays").is_dir():
+        raise ValueError(f"{directory} is not a piwan_jax model (model.json or arrays/ missing)")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{sidecar} is corrupt ({err})") from err
+    if meta.get("format") != MODEL_FORMAT:
+        raise ValueError(
+            f"{directory} has model format {meta.get('format')}; this piwan_jax reads "
+            f"{MODEL_FORMAT}: retrain it with `piwan train`"
+        )
+    spec = models.ModelSpec.from_dict(meta["spec"])
+    seeds = int(meta["seeds"])
+    one = models.init(spec, jax.random.PRNGKey(0))
+    abstract = {
+        "params": jax.tree.map(lambda a: jax.ShapeDtypeStruct((seeds, *a.shape), a.dtype), one),
+        "norm": jax.tree.map(ocp.utils.to_shape_dtype_struct, models.Normalizer.identity()),
+    }
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            restored = ckpt.restore((directory / "arrays").resolve(), abstract)
+    except Exception as err:  # noqa: BLE001 - any orbax failure means a bad checkpoint
+        raise ValueError(
+            f"{directory} could not be restored ({type(err).__name__}: {err})"
+        ) from err
+    return TrainedModel(
+        params=restored["params"], norm=restored["norm"], spec=spec, meta=json.dumps(meta)
+    )
