@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 
 class _Parser(argparse.ArgumentParser):
@@ -302,12 +303,32 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from pathlib import Path
 
     from piwan_jax import data, evaluate, train
 
-    if not args.prediction:
-        raise ValueError("choose what to evaluate: --prediction (Table I)")
+    if not args.prediction and not args.tracking:
+        raise ValueError("choose what to evaluate: --prediction (Table I) or --tracking (II)")
+    if args.tracking:
+        import os
+
+        import piwan_jax as pw
+
+        os.environ.setdefault("PIWAN_CHECKPOINTS", str(Path(args.models).resolve()))
+        table = evaluate.tracking_table(
+            plant=pw.plant.make(args.backend),
+            seconds=args.track_seconds,
+            progress=not args.json,
+        )
+        if args.json:
+            print(json.dumps(table))
+        else:
+            print(
+                f"Table II: tracking RMSE [m], wind {table['wind']} m/s, "
+                f"mean ± std over {table['seeds']} seeds, Δ against Nom-MPC"
+            )
+            print(evaluate.markdown(table))
+        if not args.prediction:
+            return 0
     trained = {}
     for variant in train.VARIANTS:
         directory = Path(args.models) / variant
@@ -336,12 +357,80 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_demo(args) -> int:
+    import piwan_jax as pw
+    from piwan_jax import plots
+
+    traj = pw.trajectories.get(args.trajectory)
+    wind = pw.wind.constant(5.0, 0.0)
+    plant = pw.plant.make(args.backend)
+    start = time.perf_counter()
+    results = {
+        c: pw.closed_loop.track(c, traj, wind, plant=plant, seconds=args.seconds)
+        for c in ("nom", "pi-wan")
+    }
+    rmse = {c: float(r.rmse) for c, r in results.items()}
+    out = {
+        "trajectory": traj.name,
+        "wind": [5.0, 0.0, 0.0],
+        "rmse": rmse,
+        "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
+        "wall_s": round(time.perf_counter() - start, 1),
+        "checkpoints": str(pw.closed_loop.checkpoint_root()),
+    }
+    if args.out:
+        caption = (
+            f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
+            f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
+            f"5 m/s x-wind; piwan_jax {pw.__version__}"
+        )
+        plots.flight_figure(
+            args.out,
+            results["nom"].references,
+            {
+                f"Nom-MPC ({rmse['nom']:.3f} m)": (results["nom"].positions, results["nom"].times),
+                f"PI-WAN-MPC ({rmse['pi-wan']:.3f} m)": (
+                    results["pi-wan"].positions,
+                    results["pi-wan"].times,
+                ),
+            },
+            title=f"{traj.name} (unseen), wind 5 m/s along x",
+            caption=caption,
+        )
+        out["figure"] = str(args.out)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant:")
+        print(f"  Nom-MPC     RMSE {rmse['nom']:.3f} m")
+        print(
+            f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)"
+        )
+        if args.out:
+            print(f"  figure: {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
         description="PI-WAN in JAX: learned quadrotor dynamics under wind.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    demo = sub.add_parser(
+        "demo",
+        help="Nom-MPC against PI-WAN-MPC on an unseen trajectory in 5 m/s wind (shipped models)",
+        description="Fly Nom-MPC and PI-WAN-MPC (from the shipped checkpoints) on an unseen "
+        "trajectory in 5 m/s x-wind; print both RMSEs and write a figure.",
+    )
+    demo.add_argument(
+        "--trajectory", default="lemniscate_e", choices=("warped_ellipse", "lemniscate_e")
+    )
+    demo.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    demo.add_argument("--seconds", type=_positive, default=None)
+    demo.add_argument("--out", default="demo.png", help="figure path (PNG); '' for none")
+    demo.add_argument("--json", action="store_true")
+    demo.set_defaults(func=_cmd_demo)
     fly = sub.add_parser(
         "fly",
         help="fly the plant on a trajectory with flatness feed-forward and PD feedback",
@@ -409,11 +498,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser(
         "evaluate",
-        help="Table I: prediction RMSE of Nom and the trained variants",
-        description="Prediction RMSE of v' for Nom and every variant found under --models on "
-        "all seven trajectories, at 5 m/s x-wind and averaged over unseen winds.",
+        help="Table I (prediction RMSE) and Table II (tracking RMSE)",
+        description="Table I: prediction RMSE of v' for Nom and every variant found under "
+        "--models on all seven trajectories, at 5 m/s x-wind and averaged over unseen winds. "
+        "Table II: tracking RMSE of the six controllers at 5 m/s x-wind.",
     )
     ev.add_argument("--prediction", action="store_true", help="Table I")
+    ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
+    ev.add_argument("--backend", choices=("mjx", "jax"), default="mjx", help="plant, Table II")
+    ev.add_argument("--track-seconds", type=_positive, default=None, help="episode, Table II")
     ev.add_argument("--models", default="checkpoints", help="directory of VARIANT/ models")
     ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
     ev.add_argument("--seconds", type=_positive, default=20.0)

@@ -172,7 +172,12 @@ def checkpoint_root() -> Path:
 
 
 def make_estimator(
-    controller: str, *, gain=DEFAULT_GAIN, n_t: int = DEFAULT_N_T, every: int = DEFAULT_EVERY
+    controller: str,
+    *,
+    seed: int = 0,
+    gain=DEFAULT_GAIN,
+    n_t: int = DEFAULT_N_T,
+    every: int = DEFAULT_EVERY,
 ) -> estimator_lib.Estimator:
     """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
     model from ``checkpoint_root()``, or any model directory."""
@@ -187,7 +192,7 @@ def make_estimator(
             "give a model directory written by `piwan train`"
         )
     model = checkpoint.load_model(directory)
-    return estimator_lib.make("model", model=model, gain=gain, n_t=n_t, every=every)
+    return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
 
 
 def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:

@@ -59,8 +59,11 @@ class EstimatorState:
     step: jax.Array  # () int
 
 
-def make(kind: str = "none", *, model=None, gain=1.0, n_t: int = 10, every: int = 1) -> Estimator:
-    """An estimator; ``model`` is a ``train.TrainedModel`` (its seed 0) for kind ``"model"``."""
+def make(
+    kind: str = "none", *, model=None, seed: int = 0, gain=1.0, n_t: int = 10, every: int = 1
+) -> Estimator:
+    """An estimator; ``model`` is a ``checkpoint.TrainedModel`` (its training seed ``seed``)
+    for kind ``"model"``."""
     if kind not in KINDS:
         raise ValueError(f"unknown estimator kind {kind!r}: choose one of {', '.join(KINDS)}")
     if int(n_t) != n_t or n_t < 1 or int(every) != every or every < 1:
@@ -68,10 +71,12 @@ def make(kind: str = "none", *, model=None, gain=1.0, n_t: int = 10, every: int 
     gain = jnp.broadcast_to(jnp.asarray(gain, dtype=jnp.float32), (3,))
     if kind == "model":
         if model is None:
-            raise ValueError("kind 'model' needs a trained model (piwan_jax.train.load_model)")
+            raise ValueError("kind 'model' needs a trained model (piwan_jax.checkpoint)")
+        if not 0 <= seed < model.seeds:
+            raise ValueError(f"seed must be in [0, {model.seeds}), got {seed}")
         return Estimator(
             gain=gain,
-            params=model.seed_params(0),
+            params=model.seed_params(seed),
             norm=model.norm,
             kind=kind,
             spec=model.spec,

@@ -129,3 +129,64 @@ def markdown(table: dict, rows_key: str = "rows") -> str:
                 cells.append("–")
         lines.append(f"| {model} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def tracking_table(
+    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    *,
+    wind=PAPER_WIND,
+    plant=None,
+    seconds=None,
+    progress: bool = True,
+) -> dict:
+    """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
+    learned controllers: mean and std over their training seeds (each seed's model flies);
+    ``change_vs_nom`` is the relative change of the mean against Nom-MPC, in percent."""
+    from piwan_jax import checkpoint, closed_loop
+    from piwan_jax import plant as plant_lib
+    from piwan_jax import wind as wind_lib
+
+    plant = plant or plant_lib.make()
+    names = trajectories.names()
+    trajs = [trajectories.get(n) for n in names]
+    winds = [wind_lib.constant(float(wind[0]), float(wind[1]))] * len(names)
+    rows, seeds_used = {}, 1
+    bar = data_lib._progress(len(controllers), "track", progress)
+    for controller in controllers:
+        if controller not in ("nom", "dob"):
+            root = closed_loop.checkpoint_root()
+            directory = root / controller if controller in closed_loop.LEARNED else controller
+            n_seeds = checkpoint.load_model(directory).seeds
+        else:
+            n_seeds = 1
+        seeds_used = max(seeds_used, n_seeds)
+        per_seed = []
+        for s in range(n_seeds):
+            est = closed_loop.make_estimator(controller, seed=s)
+            result = closed_loop.track_many(
+                controller, trajs, winds, plant=plant, seconds=seconds, estimator=est
+            )
+            per_seed.append(np.asarray(result.rmse))
+        per_seed = np.array(per_seed)  # (S, 7)
+        rows[controller] = {
+            n: {"mean": float(per_seed[:, i].mean()), "std": float(per_seed[:, i].std())}
+            for i, n in enumerate(names)
+        }
+        bar.update(1)
+    bar.close()
+    change = {}
+    if "nom" in rows:
+        for controller, row in rows.items():
+            change[controller] = {
+                n: 100.0 * (row[n]["mean"] - rows["nom"][n]["mean"]) / rows["nom"][n]["mean"]
+                for n in trajectories.UNSEEN
+            }
+    return {
+        "table": "tracking_rmse",
+        "unit": "m",
+        "wind": [float(wind[0]), float(wind[1]), 0.0],
+        "seeds": seeds_used,
+        "rows": rows,
+        "change_vs_nom_percent": change,
+        "split": {n: ("trained" if n in trajectories.TRAINING else "unseen") for n in names},
+    }

@@ -1,0 +1,77 @@
+"""The disturbance estimator and the learned / DOB controllers in the closed loop."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import piwan_jax as pw
+from piwan_jax import closed_loop as cl
+from piwan_jax import estimator, nominal
+
+
+def test_window_average_and_refresh_period():
+    est = estimator.make("dob", n_t=4, every=3, gain=[1.0, 0.5, 0.0])
+    x, u = nominal.hover_state((0, 0, 1)), nominal.hover_input()
+    state = estimator.init(est, x, u)
+    f_nom = nominal.accel(x, u)
+    estimates = []
+    for k in range(1, 10):
+        state = estimator.observe(est, state, x, u, f_nom + jnp.array([k, 2.0 * k, 1.0]))
+        estimates.append(np.asarray(state.estimate))
+    # Refreshed at steps 3, 6, 9 with the mean of the last (up to) 4 residuals; held between.
+    np.testing.assert_allclose(estimates[2], [2.0, 4.0, 1.0], rtol=1e-6)  # mean of 1, 2, 3
+    np.testing.assert_allclose(estimates[3], estimates[2])
+    np.testing.assert_allclose(estimates[5], [4.5, 9.0, 1.0], rtol=1e-6)  # mean of 3..6
+    np.testing.assert_allclose(estimates[8], [7.5, 15.0, 1.0], rtol=1e-6)  # mean of 6..9
+    np.testing.assert_allclose(estimator.disturbance(est, state), [7.5, 7.5, 0.0], rtol=1e-6)
+
+
+def test_bad_estimator_settings_are_refused():
+    with pytest.raises(ValueError, match="kind"):
+        estimator.make("kalman")
+    with pytest.raises(ValueError, match="positive"):
+        estimator.make("dob", n_t=0)
+    with pytest.raises(ValueError, match="trained model"):
+        estimator.make("model")
+    with pytest.raises(ValueError, match="unknown controller"):
+        cl.make_estimator("no-such-controller")
+
+
+def test_dob_cancels_a_steady_wind(twin_plant):
+    traj = pw.trajectories.get("lemniscate_e")
+    wind = pw.wind.constant(5.0, 0.0)
+    nom = cl.track("nom", traj, wind, plant=twin_plant, seconds=8.0)
+    dob = cl.track("dob", traj, wind, plant=twin_plant, seconds=8.0)
+    assert float(dob.rmse) < 0.5 * float(nom.rmse)
+    assert float(jnp.abs(nom.disturbance).max()) == 0.0
+    # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2 (issue 2).
+    late = np.asarray(dob.disturbance[-100:]).mean(axis=0)
+    assert 0.5 < late[0] < 4.0
+
+
+def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
+    from piwan_jax import data, train
+
+    cfg = data.CollectConfig(
+        wind_x=(0.0, 4.0),
+        wind_y=(0.0,),
+        trajectories=("circle",),
+        seconds=2.0,
+        backend="jax",
+        chunk=2,
+    )
+    dataset = data.collect(cfg, plant=twin_plant, progress=False)
+    tc = train.TrainConfig(
+        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8
+    )
+    state, _, norm = train.fit(tc, dataset, seeds=(0,), progress=False)
+    path = train.save_model(tmp_path / "mine", tc, state.best_params, norm, {"seeds": 1})
+    result = cl.track(
+        str(path),
+        pw.trajectories.get("circle"),
+        pw.wind.constant(3.0, 0.0),
+        plant=twin_plant,
+        seconds=1.0,
+    )
+    assert np.isfinite(float(result.rmse))
+    assert float(jnp.abs(result.disturbance).max()) > 0.0  # the model's residual is used
