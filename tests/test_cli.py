@@ -80,3 +80,13 @@ def test_console_script_is_installed():
         [sys.executable, "-m", "piwan_jax.cli", "fly", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0 and "--trajectory" in proc.stdout
+
+
+def test_demo_runs_from_the_shipped_checkpoints(tmp_path, capsys):
+    fig = tmp_path / "demo.png"
+    argv = ["demo", "--backend", "jax", "--seconds", "3", "--json", "--out", str(fig)]
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["rmse"]) == {"nom", "pi-wan"} and out["trajectory"] == "lemniscate_e"
+    assert out["rmse"]["pi-wan"] < out["rmse"]["nom"]
+    assert fig.stat().st_size > 10_000
