@@ -109,24 +109,25 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) ->
 
 
 def markdown(table: dict, rows_key: str = "rows") -> str:
-    """The table in the paper's layout: a row per model, a column per trajectory."""
+    """The table in the paper's layout: a row per model, a column per trajectory, and for
+    Table II the change against Nom-MPC on the unseen trajectories."""
     names = [n for n in trajectories.names() if any(n in r for r in table[rows_key].values())]
-    head = (
-        "| model | "
-        + " | ".join(f"{n}{'' if table['split'][n] == 'trained' else ' (unseen)'}" for n in names)
-        + " |"
-    )
-    lines = [head, "|" + " --- |" * (len(names) + 1)]
+    split = table["split"]
+    change = table.get("change_vs_nom_percent", {})
+    unseen = [n for n in names if split[n] == "unseen"] if change else []
+    cols = [f"{n}{'' if split[n] == 'trained' else ' (unseen)'}" for n in names]
+    cols += [f"Δ {n} vs nom" for n in unseen]
+    lines = ["| model | " + " | ".join(cols) + " |", "|" + " --- |" * (len(cols) + 1)]
     for model, row in table[rows_key].items():
+        single = model in ("nom", "dob")  # no training seeds: no spread to show
         cells = []
         for n in names:
-            if n in row:
-                c = row[n]
-                cells.append(
-                    f"{c['mean']:.3f} ± {c['std']:.3f}" if model != "nom" else f"{c['mean']:.3f}"
-                )
-            else:
+            c = row.get(n)
+            if c is None:
                 cells.append("–")
+            else:
+                cells.append(f"{c['mean']:.3f}" if single else f"{c['mean']:.3f} ± {c['std']:.3f}")
+        cells += [f"{change[model][n]:+.1f} %" for n in unseen]
         lines.append(f"| {model} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
