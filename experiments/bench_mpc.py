@@ -257,15 +257,9 @@ def run(
     backends=("jax", "mjx"),
 ) -> dict:
     """Everything; returns the JSON object."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
     cpu = sorted(os.sched_getaffinity(0))[0]
-    proc = subprocess.run(
-        cmd,
-        capture_output=True,
-        text=True,
-        check=True,
-        preexec_fn=lambda: os.sched_setaffinity(0, {cpu}),
-    )
+    cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
+    proc = subprocess.run([*cmd, "--pin", str(cpu)], capture_output=True, text=True, check=True)
     single_result = json.loads(proc.stdout.strip().splitlines()[-1])
     paper = single_result["cases"]["paper"]
     result = {
@@ -286,10 +280,8 @@ def run(
         "compile_s": {"single_solve": round(paper["jax"]["compile_s"], 2), "twin": {}, "mjx": {}},
         "flops_per_solve_xla": _flops_per_solve(),
     }
-    for backend, key in (
-        ("jax", "closed_loop_steps_per_s"),
-        ("mjx", "closed_loop_steps_per_s_mjx"),
-    ):
+    loops = (("jax", "closed_loop_steps_per_s"), ("mjx", "closed_loop_steps_per_s_mjx"))
+    for backend, key in (loop for loop in loops if loop[0] in backends):
         plant = pw.plant.make(backend)
         for b in batches:
             rate, comp = _throughput(plant, b, seconds, repeats)
@@ -321,7 +313,11 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--backends", default="jax,mjx", help="plants of the batched loops")
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--pin", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.pin is not None:
+        # Before the first JAX computation creates XLA's threads, so all of them inherit it.
+        os.sched_setaffinity(0, {args.pin})
     if args.single:
         print(json.dumps(single(args.steps)))
         return 0

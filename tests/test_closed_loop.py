@@ -14,7 +14,8 @@ def test_nom_mpc_tracks_all_seven_in_still_air_and_wind_pushes_it_off(mjx_plant)
     names = pw.trajectories.names()
     trajs = [pw.trajectories.get(n) for n in names]
     winds = [pw.wind.still()] * len(names) + [pw.wind.constant(5.0, 0.0)] * len(names)
-    result = cl.track_many("nom", trajs + trajs, winds, plant=mjx_plant)
+    # 10 s of each (half the episode, every shape already flown through): CI budget.
+    result = cl.track_many("nom", trajs + trajs, winds, plant=mjx_plant, seconds=10.0)
     rmse = np.asarray(result.rmse)
     still, windy = rmse[: len(names)], rmse[len(names) :]
     # Still air: what is left is the rotor and parasitic drag the nominal model omits.

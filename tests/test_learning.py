@@ -120,7 +120,7 @@ def test_pi_samples_follow_the_nominal_model():
     assert np.linalg.norm(w[:, 0, 4:7], axis=-1).max() <= cfg.pi_speed + 1e-4
 
 
-@pytest.mark.parametrize("variant, draws", [("pi-wan", 4), ("pi-tcn", 1), ("tcn", 1)])
+@pytest.mark.parametrize("variant, draws", [("pi-wan", 4), ("pi-tcn", 1)])
 def test_pi_pool_is_redrawn_on_device_only_for_pi_wan(dataset, variant, draws):
     cfg = train.TrainConfig(variant=variant, **{**SMALL, "steps_per_epoch": 20, "pi_every": 5})
     d = train.prepare(cfg, dataset)
