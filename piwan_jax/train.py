@@ -183,6 +183,16 @@ def draw_pi_samples(key, n: int, cfg: TrainConfig, dt: float = 0.02) -> PIPool:
     return PIPool(windows=windows, targets=targets)
 
 
+def pi_loss(pred_normalized: jax.Array, targets: jax.Array, norm: models.Normalizer):
+    """``L_PI`` ``()``: squared error of the model's normalised outputs ``(P, 3)`` against the
+    nominal ``v'`` targets ``(P, 3)``, in units of the targets' own spread. PI samples reach
+    accelerations far outside the flight data; measured in the data's units they would swamp
+    ``L_SL`` whatever λ is. Zero exactly when the model outputs the nominal ``v'``."""
+    scale = jax.lax.stop_gradient(jnp.maximum(targets.std(0), 1e-3)) / norm.y_std
+    target = (targets - norm.y_mean[None]) / norm.y_std[None]
+    return jnp.mean(((pred_normalized - target) / scale[None]) ** 2)
+
+
 def _schedule(cfg: TrainConfig):
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
@@ -260,11 +270,7 @@ def make_train(cfg: TrainConfig):
         if not cfg.uses_pi:
             return loss_sl, (loss_sl, jnp.zeros(()))
         pred_pi = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(pi.windows)
-        # In units of the PI targets' own spread: PI samples reach accelerations far outside
-        # the flight data, and measured in the data's units they would swamp L_SL.
-        scale = jax.lax.stop_gradient(jnp.maximum(pi.targets.std(0), 1e-3)) / norm.y_std
-        target_pi = (pi.targets - norm.y_mean[None]) / norm.y_std[None]
-        loss_pi = jnp.mean(((pred_pi - target_pi) / scale[None]) ** 2)
+        loss_pi = pi_loss(pred_pi, pi.targets, norm)
         return loss_sl + cfg.lam * loss_pi, (loss_sl, loss_pi)
 
     def train_step(state: TrainState, data: TrainData):

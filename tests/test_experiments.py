@@ -44,3 +44,14 @@ def test_bench_train_prints_its_keys(capsys):
     assert result["jax_samples_per_s"] > 0
     assert result["torch_samples_per_s"] is None or result["torch_samples_per_s"] > 0
     assert result["torch_samples_per_s"] is not None or "torch_missing" in result
+
+
+def test_tune_estimator_prints_its_keys(capsys):
+    from experiments import tune_estimator
+
+    argv = ["--json", "--windows", "2", "--gains", "1.0", "--seconds", "0.3"]
+    assert tune_estimator.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    for controller in ("pi-wan", "dob"):
+        assert result[controller]["best"] == "n_t=2,gain=1.0"
+        assert result[controller]["best_rmse_m"] > 0

@@ -120,6 +120,21 @@ def test_pi_samples_follow_the_nominal_model():
     assert np.linalg.norm(w[:, 0, 4:7], axis=-1).max() <= cfg.pi_speed + 1e-4
 
 
+def test_pi_loss_vanishes_for_the_nominal_model_and_the_field_covers_the_window():
+    cfg = train.TrainConfig(**SMALL)
+    pool = train.draw_pi_samples(jax.random.PRNGKey(4), 64, cfg)
+    norm = models.Normalizer(
+        x_mean=jnp.zeros(11),
+        x_std=jnp.ones(11),
+        y_mean=jnp.array([0.1, -0.2, 9.0]),
+        y_std=jnp.array([1.5, 2.0, 0.5]),
+    )
+    nominal_out = (pool.targets - norm.y_mean[None]) / norm.y_std[None]
+    assert float(train.pi_loss(nominal_out, pool.targets, norm)) < 1e-10
+    assert float(train.pi_loss(nominal_out + 0.1, pool.targets, norm)) > 1e-3
+    assert train.TrainConfig().spec.receptive_field >= train.TrainConfig().window
+
+
 @pytest.mark.parametrize("variant, draws", [("pi-wan", 4), ("pi-tcn", 1)])
 def test_pi_pool_is_redrawn_on_device_only_for_pi_wan(dataset, variant, draws):
     cfg = train.TrainConfig(variant=variant, **{**SMALL, "steps_per_epoch": 20, "pi_every": 5})
