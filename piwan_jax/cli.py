@@ -411,6 +411,55 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    import numpy as np
+
+    import piwan_jax as pw
+    from piwan_jax import evaluate, io, plots
+
+    for name in args.trajectories:
+        pw.trajectories.get(name)
+    for controller in args.controllers:
+        pw.closed_loop.check_controller(controller)
+    start = time.perf_counter()
+    sweep = evaluate.wind_sweep(
+        args.controllers,
+        trajectories_=args.trajectories,
+        wind_x=args.wind_x,
+        wind_y=args.wind_y,
+        plant=pw.plant.make(args.backend),
+        seconds=args.seconds,
+        progress=not args.json,
+    )
+    sweep["wall_s"] = round(time.perf_counter() - start, 1)
+    sweep["backend"] = args.backend
+    out_dir = Path(args.out)
+    io.write_text(out_dir / "sweep.json", json.dumps(sweep))
+    caption = (
+        f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
+        f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
+        f"controllers from their seed-0 checkpoint; piwan_jax {pw.__version__}"
+    )
+    rmse = np.array([sweep["rmse"][c] for c in args.controllers])
+    plots.heatmap_figure(
+        out_dir / "heatmap.png",
+        rmse,
+        args.controllers,
+        args.trajectories,
+        args.wind_x,
+        args.wind_y,
+        caption,
+    )
+    summary = {
+        "out": str(out_dir),
+        "mean_rmse": {c: float(np.mean(sweep["rmse"][c])) for c in args.controllers},
+        "episodes": int(rmse.size),
+        "wall_s": sweep["wall_s"],
+    }
+    print(json.dumps(summary) if args.json else f"wrote {out_dir}/heatmap.png: {summary}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
@@ -495,6 +544,26 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--window", type=int, default=None)
     train.add_argument("--json", action="store_true")
     train.set_defaults(func=_cmd_train)
+
+    sweep = sub.add_parser(
+        "sweep",
+        help="tracking RMSE over a wind grid for several controllers (heat maps)",
+        description="One vmapped closed-loop sweep per controller over trajectories x wind "
+        "grid; writes OUT/sweep.json and OUT/heatmap.png.",
+    )
+    sweep.add_argument(
+        "--controllers", type=_names, default=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob")
+    )
+    sweep.add_argument(
+        "--trajectories", type=_names, default=("spiral", "warped_ellipse", "lemniscate_e")
+    )
+    sweep.add_argument("--wind-x", type=_floats, default=(0.0, 2.0, 4.0, 6.0, 8.0))
+    sweep.add_argument("--wind-y", type=_floats, default=(-4.0, -2.0, 0.0, 2.0, 4.0))
+    sweep.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    sweep.add_argument("--seconds", type=_positive, default=None)
+    sweep.add_argument("--out", default="runs/sweep")
+    sweep.add_argument("--json", action="store_true")
+    sweep.set_defaults(func=_cmd_sweep)
 
     ev = sub.add_parser(
         "evaluate",

@@ -191,3 +191,47 @@ def tracking_table(
         "change_vs_nom_percent": change,
         "split": {n: ("trained" if n in trajectories.TRAINING else "unseen") for n in names},
     }
+
+
+HEATMAP_TRAJECTORIES = ("spiral", "warped_ellipse", "lemniscate_e")
+HEATMAP_WIND_X = (0.0, 2.0, 4.0, 6.0, 8.0)
+HEATMAP_WIND_Y = (-4.0, -2.0, 0.0, 2.0, 4.0)
+
+
+def wind_sweep(
+    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    *,
+    trajectories_=HEATMAP_TRAJECTORIES,
+    wind_x=HEATMAP_WIND_X,
+    wind_y=HEATMAP_WIND_Y,
+    plant=None,
+    seconds=None,
+    progress: bool = True,
+) -> dict:
+    """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones): one
+    vmapped ``track_many`` per controller over trajectories x winds. Returns a JSON-ready
+    object with ``rmse[controller]`` of shape (trajectories, len(wind_y), len(wind_x))."""
+    from piwan_jax import closed_loop
+    from piwan_jax import plant as plant_lib
+    from piwan_jax import wind as wind_lib
+
+    plant = plant or plant_lib.make()
+    cells = [(n, vx, vy) for n in trajectories_ for vy in wind_y for vx in wind_x]
+    trajs = [trajectories.get(n) for n, _, _ in cells]
+    winds = [wind_lib.constant(vx, vy) for _, vx, vy in cells]
+    shape = (len(trajectories_), len(wind_y), len(wind_x))
+    out = {
+        "table": "wind_sweep_rmse",
+        "unit": "m",
+        "trajectories": list(trajectories_),
+        "wind_x": list(wind_x),
+        "wind_y": list(wind_y),
+        "rmse": {},
+    }
+    bar = data_lib._progress(len(controllers), "sweep", progress)
+    for controller in controllers:
+        result = closed_loop.track_many(controller, trajs, winds, plant=plant, seconds=seconds)
+        out["rmse"][controller] = np.asarray(result.rmse).reshape(shape).tolist()
+        bar.update(1)
+    bar.close()
+    return out

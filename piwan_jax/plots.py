@@ -36,3 +36,44 @@ def flight_figure(path: str | os.PathLike, reference, runs: dict, title: str, ca
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format=Path(path).suffix.lstrip(".") or "png")
     return Path(path)
+
+
+def heatmap_figure(
+    path: str | os.PathLike, rmse, controllers, trajectories, wind_x, wind_y, caption: str
+) -> Path:
+    """Tracking RMSE over the wind grid: a row per trajectory, a column per controller.
+
+    ``rmse (C, R, len(wind_y), len(wind_x))`` in m; one colour scale per row, so controllers
+    compare at a glance on each trajectory.
+    """
+    from matplotlib.figure import Figure
+
+    rmse = np.asarray(rmse)
+    n_c, n_r = len(controllers), len(trajectories)
+    fig = Figure(figsize=(2.3 * n_c + 1.0, 2.2 * n_r + 0.6), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(n_r, n_c, squeeze=False))
+    extent = (wind_x[0], wind_x[-1], wind_y[0], wind_y[-1])
+    for r, name in enumerate(trajectories):
+        vmax = float(rmse[:, r].max())
+        for c, controller in enumerate(controllers):
+            ax = axes[r, c]
+            im = ax.imshow(
+                rmse[c, r],
+                origin="lower",
+                extent=extent,
+                aspect="auto",
+                vmin=0.0,
+                vmax=vmax,
+                cmap="viridis",
+            )
+            ax.set_title(f"{controller}: {rmse[c, r].mean():.3f} m", fontsize=8)
+            if c == 0:
+                ax.set_ylabel(f"{name}\nwind y [m/s]", fontsize=8)
+            if r == n_r - 1:
+                ax.set_xlabel("wind x [m/s]", fontsize=8)
+            ax.tick_params(labelsize=7)
+        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="RMSE [m]")
+    fig.supxlabel(caption, fontsize=7, color="0.3")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
+    return Path(path)

@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from piwan_jax import cli
@@ -90,3 +91,33 @@ def test_demo_runs_from_the_shipped_checkpoints(tmp_path, capsys):
     assert set(out["rmse"]) == {"nom", "pi-wan"} and out["trajectory"] == "lemniscate_e"
     assert out["rmse"]["pi-wan"] < out["rmse"]["nom"]
     assert fig.stat().st_size > 10_000
+
+
+def test_sweep_writes_heat_maps_and_json(tmp_path, capsys):
+    argv = [
+        "sweep",
+        "--backend",
+        "jax",
+        "--controllers",
+        "nom,dob",
+        "--trajectories",
+        "spiral",
+        "--wind-x",
+        "0,6",
+        "--wind-y",
+        "0",
+        "--seconds",
+        "2",
+        "--out",
+        str(tmp_path),
+        "--json",
+    ]
+    assert cli.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 4
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    nom = np.array(sweep["rmse"]["nom"])
+    assert nom.shape == (1, 1, 2)
+    assert nom[0, 0, 1] > nom[0, 0, 0]  # more wind, more error for Nom-MPC
+    assert (tmp_path / "heatmap.png").stat().st_size > 10_000
+    assert cli.main(["sweep", "--controllers", "nope", "--out", str(tmp_path)]) == 2
