@@ -460,6 +460,14 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from piwan_jax import reproduce
+
+    report = reproduce.run(args.profile, args.out, backend=args.backend)
+    print(f"report: {report}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
@@ -544,6 +552,18 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--window", type=int, default=None)
     train.add_argument("--json", action="store_true")
     train.set_defaults(func=_cmd_train)
+
+    rep = sub.add_parser(
+        "reproduce",
+        help="collect, train all variants, Tables I and II, heat maps -> DIR/report.md",
+        description="The paper's pipeline end to end. quick (default): 2 seeds, short "
+        "training, about 10 minutes on 2 CPU cores; paper: the shipped checkpoints' protocol. "
+        "Stages whose outputs exist in DIR are reused, so a rerun resumes.",
+    )
+    rep.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    rep.add_argument("--out", default="runs/reproduce")
+    rep.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    rep.set_defaults(func=_cmd_reproduce)
 
     sweep = sub.add_parser(
         "sweep",
