@@ -124,7 +124,7 @@ def collect(
             winds.append(wind_lib.constant(*mean))
     parts = []
     chunks = range(0, len(plan), config.chunk)
-    bar = _progress(len(plan), "collect", progress)
+    bar = progress_bar(len(plan), "collect", progress)
     for start in chunks:
         names = [n for n, _ in plan[start : start + config.chunk]]
         ws = winds[start : start + config.chunk]
@@ -158,12 +158,12 @@ def collect(
     )
 
 
-def _progress(total: int, desc: str, enabled: bool):
+def progress_bar(total: int, desc: str, enabled: bool, unit: str = "episode"):
     if enabled:
         try:
             from tqdm.auto import tqdm
 
-            return tqdm(total=total, desc=desc, unit="episode", leave=False)
+            return tqdm(total=total, desc=desc, unit=unit, leave=False)
         except ImportError:  # pragma: no cover - tqdm is a dependency
             pass
 

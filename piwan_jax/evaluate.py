@@ -152,7 +152,7 @@ def tracking_table(
     trajs = [trajectories.get(n) for n in names]
     winds = [wind_lib.constant(float(wind[0]), float(wind[1]))] * len(names)
     rows, seeds_used = {}, 1
-    bar = data_lib._progress(len(controllers), "track", progress)
+    bar = data_lib.progress_bar(len(controllers), "track", progress, unit="controller")
     for controller in controllers:
         if controller not in ("nom", "dob"):
             root = closed_loop.checkpoint_root()
@@ -228,7 +228,7 @@ def wind_sweep(
         "wind_y": list(wind_y),
         "rmse": {},
     }
-    bar = data_lib._progress(len(controllers), "sweep", progress)
+    bar = data_lib.progress_bar(len(controllers), "sweep", progress, unit="controller")
     for controller in controllers:
         result = closed_loop.track_many(controller, trajs, winds, plant=plant, seconds=seconds)
         out["rmse"][controller] = np.asarray(result.rmse).reshape(shape).tolist()

@@ -404,7 +404,7 @@ def fit(
             if log_path.is_file():
                 history = json.loads(log_path.read_text())[:latest]
             start_epoch = latest
-    bar = data_lib._progress(cfg.epochs, f"train {cfg.variant}", progress)
+    bar = data_lib.progress_bar(cfg.epochs, f"train {cfg.variant}", progress, unit="epoch")
     bar.update(start_epoch)
     for e in range(start_epoch, cfg.epochs):
         state, metrics = epoch_v(state, data)
