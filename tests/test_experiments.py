@@ -55,3 +55,13 @@ def test_tune_estimator_prints_its_keys(capsys):
     for controller in ("pi-wan", "dob"):
         assert result[controller]["best"] == "n_t=2,gain=1.0"
         assert result[controller]["best_rmse_m"] > 0
+
+
+def test_bench_sweep_prints_its_keys(capsys):
+    from experiments import bench_sweep
+
+    argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "nom"]
+    assert bench_sweep.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 7 + 75
+    assert result["first_pass"]["episodes_per_s"] > 0 and result["first_pass"]["wall_s"] > 0
