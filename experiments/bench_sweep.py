@@ -20,15 +20,15 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, closed_loop, evaluate
+from piwan_jax import closed_loop, evaluate
 
 
 def _episodes(controllers, seconds: float) -> tuple[int, int]:
     table2 = 0
     for c in controllers:
         seeds = 1
-        if c in closed_loop.LEARNED:
-            seeds = checkpoint.load_model(closed_loop.checkpoint_root() / c).seeds
+        if c not in ("nom", "dob"):
+            seeds = closed_loop.load_controller_model(c).seeds
         table2 += seeds * len(pw.trajectories.names())
     grid = len(evaluate.HEATMAP_TRAJECTORIES) * len(evaluate.HEATMAP_WIND_X)
     sweep = len(controllers) * grid * len(evaluate.HEATMAP_WIND_Y)

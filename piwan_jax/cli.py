@@ -309,16 +309,14 @@ def _cmd_evaluate(args) -> int:
     if not args.prediction and not args.tracking:
         raise ValueError("choose what to evaluate: --prediction (Table I) or --tracking (II)")
     if args.tracking:
-        import os
-
         import piwan_jax as pw
 
-        os.environ.setdefault("PIWAN_CHECKPOINTS", str(Path(args.models).resolve()))
-        table = evaluate.tracking_table(
-            plant=pw.plant.make(args.backend),
-            seconds=args.track_seconds,
-            progress=not args.json,
-        )
+        with pw.closed_loop.checkpoints_at(Path(args.models).resolve()):
+            table = evaluate.tracking_table(
+                plant=pw.plant.make(args.backend),
+                seconds=args.track_seconds,
+                progress=not args.json,
+            )
         if args.json:
             print(json.dumps(table))
         else:

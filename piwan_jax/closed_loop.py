@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -90,10 +91,11 @@ def _fly(plant, trajectory, wind, mass_scale, drag_scale, gains, steps):
         x_ref, u_ref = trajectory.reference(t)
         u = flatness_control(x, x_ref, u_ref, gains, plant.params.thrust_max)
         ps, out = plant_lib.step(plant, ps, u, wind, mass_scale, drag_scale)
-        return ps, (t, x, x_ref[nominal.POS], u, out.accel, out.wind)
+        return ps, (t, x, x_ref, u_ref, u, out.accel, out.wind)
 
-    _, (times, states, refs, inputs, accel, winds) = jax.lax.scan(body, ps, jnp.arange(steps))
-    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    _, (times, states, x_ref, u_ref, inputs, accel, winds) = jax.lax.scan(
+        body, ps, jnp.arange(steps)
+    )
     return _result(times, states, x_ref, u_ref, inputs, accel, winds, jnp.zeros((), jnp.int32))
 
 
@@ -171,6 +173,20 @@ def checkpoint_root() -> Path:
     return shipped if shipped.is_dir() else Path.cwd() / "checkpoints"
 
 
+@contextlib.contextmanager
+def checkpoints_at(path):
+    """Resolve named controllers to the models under ``path`` while the block runs."""
+    old = os.environ.get("PIWAN_CHECKPOINTS")
+    os.environ["PIWAN_CHECKPOINTS"] = str(path)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("PIWAN_CHECKPOINTS", None)
+        else:
+            os.environ["PIWAN_CHECKPOINTS"] = old
+
+
 def make_estimator(
     controller: str,
     *,
@@ -178,21 +194,24 @@ def make_estimator(
     gain=DEFAULT_GAIN,
     n_t: int = DEFAULT_N_T,
     every: int = DEFAULT_EVERY,
+    model: checkpoint.TrainedModel | None = None,
 ) -> estimator_lib.Estimator:
     """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
-    model from ``checkpoint_root()``, or any model directory."""
+    model from ``checkpoint_root()``, or any model directory (``model`` reuses one already
+    loaded with ``load_controller_model``)."""
     if controller == "nom":
         return estimator_lib.make("none", n_t=n_t, every=every)
     if controller == "dob":
         return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
-    directory = checkpoint_root() / controller if controller in LEARNED else Path(controller)
-    if controller not in LEARNED and not directory.is_dir():
-        raise ValueError(
-            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)} or "
-            "give a model directory written by `piwan train`"
-        )
-    model = checkpoint.load_model(directory)
+    model = load_controller_model(controller) if model is None else model
     return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
+
+
+def load_controller_model(controller: str) -> checkpoint.TrainedModel:
+    """The trained model behind a learned controller name or a model directory."""
+    check_controller(controller)
+    directory = checkpoint_root() / controller if controller in LEARNED else Path(controller)
+    return checkpoint.load_model(directory)
 
 
 def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:
@@ -233,17 +252,14 @@ def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction
         mpc=mpc_lib.init(mpc, x0, u_ref0, correction),
         estimator=est_state,
     )
-    shift = dt / mpc.dt
+    mpc_steps = dt / mpc.dt  # MPC steps per control step, for the warm start's shift
 
     def body(carry: _TrackCarry, k):
         t = k * dt
         x = plant_lib.state_of(carry.plant)
         x_ref, u_ref = horizon_reference(trajectory, mpc, t)
-        warm = mpc_lib.shift(carry.mpc.inputs, shift)
         p = correction + estimator_lib.disturbance(est, carry.estimator)
-        u, mpc_state = mpc_lib.update(
-            mpc, carry.mpc.replace(inputs=warm), x, x_ref, u_ref, p, shifted=False
-        )
+        u, mpc_state = mpc_lib.update(mpc, carry.mpc, x, x_ref, u_ref, p, steps=mpc_steps)
         ps, out = plant_lib.step(plant, carry.plant, u, wind, mass_scale, drag_scale)
         est_state = estimator_lib.observe(est, carry.estimator, x, u, out.accel)
         record = (t, x, x_ref[0], u_ref[0], u, out.accel, out.wind, p)
@@ -383,10 +399,7 @@ def _track_model(mpc, trajectory, x0, dt, steps):
         x, state = carry
         t = k * dt
         x_ref, u_ref = horizon_reference(trajectory, mpc, t)
-        warm = mpc_lib.shift(state.inputs, dt / mpc.dt)
-        u, state = mpc_lib.update(
-            mpc, state.replace(inputs=warm), x, x_ref, u_ref, disturbance, shifted=False
-        )
+        u, state = mpc_lib.update(mpc, state, x, x_ref, u_ref, disturbance, steps=dt / mpc.dt)
         return (nominal.step(x, u, dt), state), (t, x, x_ref[0], u_ref[0], u)
 
     (_, state), (times, states, x_ref, u_ref, inputs) = jax.lax.scan(

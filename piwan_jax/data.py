@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import closed_loop, nominal, trajectories
+from piwan_jax import closed_loop, models, nominal, trajectories
 from piwan_jax import io as io_lib
 from piwan_jax import plant as plant_lib
 from piwan_jax import wind as wind_lib
@@ -94,7 +94,7 @@ class Dataset:
 
     def features(self) -> jax.Array:
         """``[q, v, u]`` ``(E, N, 11)``."""
-        return jnp.concatenate([self.states[..., 3:10], self.inputs], axis=-1)
+        return models.features(self.states, self.inputs)
 
     def select(self, episodes) -> Dataset:
         """The episodes at ``episodes`` (indices)."""

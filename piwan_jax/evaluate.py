@@ -143,7 +143,7 @@ def tracking_table(
     """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
     learned controllers: mean and std over their training seeds (each seed's model flies);
     ``change_vs_nom`` is the relative change of the mean against Nom-MPC, in percent."""
-    from piwan_jax import checkpoint, closed_loop
+    from piwan_jax import closed_loop
     from piwan_jax import plant as plant_lib
     from piwan_jax import wind as wind_lib
 
@@ -154,16 +154,14 @@ def tracking_table(
     rows, seeds_used = {}, 1
     bar = data_lib.progress_bar(len(controllers), "track", progress, unit="controller")
     for controller in controllers:
+        model = None
         if controller not in ("nom", "dob"):
-            root = closed_loop.checkpoint_root()
-            directory = root / controller if controller in closed_loop.LEARNED else controller
-            n_seeds = checkpoint.load_model(directory).seeds
-        else:
-            n_seeds = 1
+            model = closed_loop.load_controller_model(controller)  # once, for every seed
+        n_seeds = 1 if model is None else model.seeds
         seeds_used = max(seeds_used, n_seeds)
         per_seed = []
         for s in range(n_seeds):
-            est = closed_loop.make_estimator(controller, seed=s)
+            est = closed_loop.make_estimator(controller, seed=s, model=model)
             result = closed_loop.track_many(
                 controller, trajs, winds, plant=plant, seconds=seconds, estimator=est
             )

@@ -357,15 +357,16 @@ def shift(inputs: jax.Array, steps: float = 1.0) -> jax.Array:
     return (1.0 - frac) * inputs[lo] + frac * inputs[hi]
 
 
-def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, shifted: bool = True):
+def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float = 1.0):
     """One control step: ``(u (4,), new_state)``.
 
-    ``state`` holds the previous solution; with ``shifted`` (the default, one control step
-    per MPC step) it is shifted by one step before solving. A non-finite solution is
+    ``state`` holds the previous solution; it is shifted by ``steps`` MPC steps (the time
+    since that solve over ``mpc.dt``: 1 when the MPC runs at its own step, 0 to reuse it as
+    it is) to warm-start this one. A non-finite solution is
     replaced by the warm start itself (and counted in ``fallbacks``), so one bad step never
     poisons the loop.
     """
-    warm = shift(state.inputs) if shifted else state.inputs
+    warm = shift(state.inputs, steps)
     new = solve(mpc, x, x_ref, u_ref, warm, p)
     ok = jnp.all(jnp.isfinite(new.inputs)) & jnp.isfinite(new.cost)
     safe_warm = jnp.where(jnp.all(jnp.isfinite(warm)), warm, u_ref)

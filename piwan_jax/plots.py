@@ -11,6 +11,13 @@ import numpy as np
 from piwan_jax.io import atomic_path
 
 
+def _save(fig, path, dpi: int) -> Path:
+    """Write ``fig`` atomically, in the format its suffix names (PNG by default)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")
+    return Path(path)
+
+
 def flight_figure(path: str | os.PathLike, reference, runs: dict, title: str, caption: str) -> Path:
     """Top view and position error over time of several runs against one reference.
 
@@ -33,9 +40,7 @@ def flight_figure(path: str | os.PathLike, reference, runs: dict, title: str, ca
     err.legend(fontsize=8)
     fig.suptitle(title)
     fig.supxlabel(caption, fontsize=7, color="0.3")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format=Path(path).suffix.lstrip(".") or "png")
-    return Path(path)
+    return _save(fig, path, dpi=120)
 
 
 def heatmap_figure(
@@ -74,6 +79,4 @@ def heatmap_figure(
             ax.tick_params(labelsize=7)
         fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="RMSE [m]")
     fig.supxlabel(caption, fontsize=7, color="0.3")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
-    return Path(path)
+    return _save(fig, path, dpi=110)

@@ -9,7 +9,6 @@ picks up where it stopped (training itself resumes from its last epoch).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import platform
@@ -25,20 +24,6 @@ PROFILES = {
     # The shipped checkpoints' protocol.
     "paper": dict(seeds=(0, 1, 2), epochs=20, steps_per_epoch=150, sweep_seconds=None),
 }
-
-
-@contextlib.contextmanager
-def _checkpoints_at(path: Path):
-    """Named controllers resolve to this run's models while the block runs."""
-    old = os.environ.get("PIWAN_CHECKPOINTS")
-    os.environ["PIWAN_CHECKPOINTS"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("PIWAN_CHECKPOINTS", None)
-        else:
-            os.environ["PIWAN_CHECKPOINTS"] = old
 
 
 def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", log=print):
@@ -116,7 +101,7 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
         return table
 
     t1 = stage("table I", table1, {"winds": evaluate.TEST_WINDS, "paper_wind": evaluate.PAPER_WIND})
-    with _checkpoints_at(ckpt.resolve()):
+    with pw.closed_loop.checkpoints_at(ckpt.resolve()):
         t2 = stage(
             "table II",
             lambda: evaluate.tracking_table(plant=plant),
