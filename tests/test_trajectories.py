@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,7 +50,8 @@ def test_starts_at_rest_in_hover(name):
     assert traj.duration == 20.0
 
 
-def _open_loop_error(traj, t0, dt, seconds, midpoint):
+@functools.partial(jax.jit, static_argnames=("dt", "seconds", "midpoint"))
+def _open_loop_errors(traj, t0, dt, seconds, midpoint):
     n = int(round(seconds / dt))
     times = t0 + dt * jnp.arange(n + 1)
     x_refs, u_refs = traj.references(times)
@@ -60,7 +63,13 @@ def _open_loop_error(traj, t0, dt, seconds, midpoint):
         return x, x
 
     _, xs = jax.lax.scan(body, x_refs[0], u_refs[:-1])
-    return float(jnp.linalg.norm(xs[:, :3] - x_refs[1:, :3], axis=-1).max())
+    return jnp.linalg.norm(xs[:, :3] - x_refs[1:, :3], axis=-1).max()
+
+
+def _open_loop_error(traj, t0, dt, seconds, midpoint):
+    # Jitted with the name stripped: eager dispatch of the reference's ops dominated the time.
+    traj = trajectories.anonymous(traj)
+    return float(_open_loop_errors(traj, t0, dt=dt, seconds=seconds, midpoint=midpoint))
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -88,7 +97,7 @@ def test_peak_speeds_like_the_papers():
 
 def test_named_trajectories_vmap():
     stacked = trajectories.stack([trajectories.get(n) for n in NAMES])
-    x_refs, _ = jax.vmap(lambda tr: tr.reference(5.0))(stacked)
+    x_refs, _ = jax.jit(jax.vmap(lambda tr: tr.reference(5.0)))(stacked)
     for i, n in enumerate(NAMES):
         np.testing.assert_allclose(x_refs[i], trajectories.get(n).reference(5.0)[0], atol=1e-6)
 
