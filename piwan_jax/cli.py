@@ -261,6 +261,29 @@ def _cmd_collect(args) -> int:
     return 0
 
 
+def _cmd_import_csv(args) -> int:
+    from piwan_jax import data, flight_log
+
+    dataset = flight_log.read_csv(
+        args.file,
+        dt=args.dt,
+        segment_seconds=args.segment_seconds,
+        smooth_window=args.smooth_window,
+    )
+    path = data.save(dataset, args.out)
+    meta = json.loads(dataset.meta)
+    out = {
+        "dataset": str(path),
+        "episodes": dataset.num_episodes,
+        "steps": dataset.steps,
+        "flights": meta["flights"],
+        "labels": meta["config"]["labels"],
+        "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
+    }
+    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
+    return 0
+
+
 def _cmd_train(args) -> int:
     import shlex
 
@@ -530,6 +553,33 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--json", action="store_true")
     collect.set_defaults(func=_cmd_collect)
+
+    imp = sub.add_parser(
+        "import-csv",
+        help="turn a flight-log CSV into a training dataset (same format as collect)",
+        description="Read a flight log with columns t, px, py, pz, qw, qx, qy, qz, vx, vy, vz, "
+        "thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az (measured "
+        "acceleration), wind_x, wind_y, wind_z and episode; resample to the control period, "
+        "derive acceleration labels by Savitzky-Golay differentiation when absent, cut into "
+        "equal episodes and write DATASET.npz + .json like `piwan collect`.",
+    )
+    imp.add_argument("file", help="the CSV flight log")
+    imp.add_argument("--out", required=True, help="dataset path (.npz)")
+    imp.add_argument("--dt", type=_positive, default=0.02, help="control period to resample to")
+    imp.add_argument(
+        "--segment-seconds",
+        type=_positive,
+        default=5.0,
+        help="length of the equal episodes flights are cut into",
+    )
+    imp.add_argument(
+        "--smooth-window",
+        type=int,
+        default=9,
+        help="samples of the Savitzky-Golay fit for derived labels (1: none)",
+    )
+    imp.add_argument("--json", action="store_true")
+    imp.set_defaults(func=_cmd_import_csv)
 
     train = sub.add_parser(
         "train",

@@ -1,0 +1,263 @@
+"""Users' own flight logs: a CSV of logged flight turned into a training dataset.
+
+The CSV has one row per logged sample and a header naming its columns (any order; extra
+columns are ignored):
+
+==================  ========  ===========================================================
+column              unit      meaning
+==================  ========  ===========================================================
+``t``               s         time stamp, strictly increasing within an episode
+``px, py, pz``      m         position, world frame (z up)
+``qw, qx, qy, qz``  -         attitude quaternion, body to world (normalised on import)
+``vx, vy, vz``      m/s       velocity, world frame
+``thrust``          m/s^2     commanded mass-normalised collective thrust
+``wx, wy, wz``      rad/s     commanded body rates
+``ax, ay, az``      m/s^2     optional: measured linear acceleration ``v'`` (gravity in)
+``wind_x, ...``     m/s       optional: wind velocity (kept for evaluation only)
+``episode``         -         optional: integer flight id (default: one flight)
+==================  ========  ===========================================================
+
+``read_csv`` resamples every flight to the control period (linear interpolation;
+quaternions re-normalised after interpolation) and cuts it into segments of equal length,
+since a dataset holds episodes of one length. Without measured acceleration the label is
+the smoothed derivative of velocity: a Savitzky-Golay fit (local quadratic over
+``smooth_window`` samples) of the velocity, then its change over each step, which is the
+mean acceleration over the step, the same label ``collect`` records.
+
+``write_csv`` writes the same columns from arrays (e.g. a plant run), so a round trip
+``write_csv`` -> ``read_csv`` is a test of the importer and an example of the format.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piwan_jax import data as data_lib
+from piwan_jax import io as io_lib
+from piwan_jax import nominal
+
+POSITION = ("px", "py", "pz")
+QUATERNION = ("qw", "qx", "qy", "qz")
+VELOCITY = ("vx", "vy", "vz")
+INPUT = ("thrust", "wx", "wy", "wz")
+REQUIRED = ("t", *POSITION, *QUATERNION, *VELOCITY, *INPUT)
+ACCEL = ("ax", "ay", "az")
+WIND = ("wind_x", "wind_y", "wind_z")
+EPISODE = "episode"
+# A logged quaternion whose norm is this far from 1 is a units or column-order mistake, not
+# rounding: refuse it rather than silently normalising.
+QUAT_TOLERANCE = 0.05
+
+
+def write_csv(path, times, states, inputs, *, accel=None, wind=None, episode=None) -> Path:
+    """Write a log with the documented columns atomically: ``times (M,)`` s, ``states (M, 10)``,
+    ``inputs (M, 4)``, optional ``accel (M, 3)``, ``wind (M, 3)`` and ``episode (M,)``."""
+    times = np.asarray(times, dtype=float)
+    m = times.shape[0]
+    header = ["t", *POSITION, *QUATERNION, *VELOCITY, *INPUT]
+    blocks = [times.reshape(m, 1)]
+    named = [("states", states, 10), ("inputs", inputs, 4), ("accel", accel, 3), ("wind", wind, 3)]
+    for label, values, width in named:
+        if values is None:
+            continue
+        values = np.asarray(values, dtype=float)
+        if values.shape != (m, width):
+            raise ValueError(
+                f"{label} must have shape ({m}, {width}) to match times, got {values.shape}"
+            )
+        blocks.append(values)
+        header += {"accel": list(ACCEL), "wind": list(WIND)}.get(label, [])
+    if episode is not None:
+        header.append(EPISODE)
+        blocks.append(np.asarray(episode, dtype=float).reshape(m, 1))
+    table = np.concatenate(blocks, axis=1)
+    with io_lib.atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        for row in table:
+            writer.writerow(
+                [
+                    f"{v:.9g}" if h != EPISODE else str(int(v))
+                    for h, v in zip(header, row, strict=True)
+                ]
+            )
+    return Path(path)
+
+
+def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
+    if not path.is_file():
+        raise ValueError(f"no flight log at {path}: give the path of a CSV file")
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(
+                f"{path} is empty: a header row naming the columns is needed"
+            ) from None
+        missing = [c for c in REQUIRED if c not in header]
+        if missing:
+            raise ValueError(
+                f"{path} lacks the columns {', '.join(missing)}; the log needs "
+                f"{', '.join(REQUIRED)} (see `piwan import-csv --help`)"
+            )
+        wanted = [h for h in header if h in (*REQUIRED, *ACCEL, *WIND, EPISODE)]
+        index = [header.index(h) for h in wanted]
+        rows = []
+        for line, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            try:
+                rows.append([float(row[i]) for i in index])
+            except (ValueError, IndexError):
+                raise ValueError(
+                    f"{path}, line {line}: every value of {', '.join(wanted)} must be a number"
+                ) from None
+    if not rows:
+        raise ValueError(f"{path} has a header but no data rows")
+    table = np.asarray(rows, dtype=float)
+    if not np.all(np.isfinite(table)):
+        bad = int(np.argwhere(~np.isfinite(table))[0, 0]) + 2
+        raise ValueError(f"{path}, line {bad}: NaN or infinite value; drop or fill that sample")
+    return wanted, table
+
+
+def _savgol_smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Local quadratic least-squares fit at every sample (Savitzky-Golay, order 2): one fixed
+    kernel inside, windows shrunk to the data at the ends so no sample is invented."""
+    half = window // 2
+    n = values.shape[0]
+    if half == 0 or n < 3:
+        return values
+
+    def fit_weights(offsets: np.ndarray) -> np.ndarray:
+        order = min(2, len(offsets) - 1)
+        return np.linalg.pinv(np.vander(offsets, order + 1, increasing=True))[0]
+
+    out = np.empty_like(values)
+    kernel = fit_weights(np.arange(-half, half + 1))
+    for j in range(values.shape[1]):
+        # np.convolve flips its kernel; the fit's weights are symmetric, so it is the fit.
+        out[half : n - half, j] = np.convolve(values[:, j], kernel, mode="valid")
+    for i in (*range(min(half, n)), *range(max(half, n - half), n)):
+        lo, hi = max(0, i - half), min(n, i + half + 1)
+        out[i] = fit_weights(np.arange(lo, hi) - i) @ values[lo:hi]
+    return out
+
+
+def _resample(times: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(grid, times, values[:, j]) for j in range(values.shape[1])], 1)
+
+
+def read_csv(
+    path,
+    *,
+    dt: float = 0.02,
+    segment_seconds: float = 5.0,
+    smooth_window: int = 9,
+    name: str | None = None,
+):
+    """Read a flight log (see the module docstring) into a ``data.Dataset``.
+
+    ``dt``: the control period to resample to (the models' step); ``segment_seconds``: the
+    length of the equal episodes the flights are cut into (the remainder of a flight is
+    dropped); ``smooth_window``: samples of the Savitzky-Golay fit used when the log has no
+    measured acceleration (odd, >= 3; 1 turns smoothing off).
+    """
+    path = Path(path)
+    if not (np.isfinite(dt) and 0 < dt <= 1.0):
+        raise ValueError(f"dt must be a control period in (0, 1] s, got {dt}")
+    if not (np.isfinite(segment_seconds) and segment_seconds >= 2 * dt):
+        raise ValueError(
+            f"segment_seconds must be at least two control periods, got {segment_seconds}"
+        )
+    if int(smooth_window) != smooth_window or smooth_window < 1:
+        raise ValueError(f"smooth_window must be a positive integer, got {smooth_window}")
+    header, table = _read_table(path)
+    col = {h: i for i, h in enumerate(header)}
+    has_accel = all(c in col for c in ACCEL)
+    has_wind = all(c in col for c in WIND)
+    episode_ids = table[:, col[EPISODE]] if EPISODE in col else np.zeros(len(table))
+    seg = int(round(segment_seconds / dt))
+    # One extra sample per segment: the label of step k needs the velocity at k + 1.
+    states, inputs, accels, winds, names = [], [], [], [], []
+    stem = name or path.stem
+    for eid in np.unique(episode_ids):
+        rows = table[episode_ids == eid]
+        t = rows[:, col["t"]]
+        if np.any(np.diff(t) <= 0):
+            raise ValueError(
+                f"{path}: time stamps of episode {int(eid)} are not strictly increasing; "
+                "sort the log by t and remove duplicate samples"
+            )
+        q = rows[:, [col[c] for c in QUATERNION]]
+        norm = np.linalg.norm(q, axis=1)
+        if np.any(np.abs(norm - 1.0) > QUAT_TOLERANCE):
+            worst = float(norm[np.argmax(np.abs(norm - 1.0))])
+            raise ValueError(
+                f"{path}: a quaternion of episode {int(eid)} has norm {worst:.3f}; columns "
+                "qw, qx, qy, qz must hold a unit quaternion (w first, body to world)"
+            )
+        # Interpolating q and -q would pass through zero: keep consecutive signs consistent.
+        flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+        q = q * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
+        grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
+        p = _resample(t, rows[:, [col[c] for c in POSITION]], grid)
+        q = _resample(t, q, grid)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        v = _resample(t, rows[:, [col[c] for c in VELOCITY]], grid)
+        u = _resample(t, rows[:, [col[c] for c in INPUT]], grid)
+        if has_accel:
+            a = _resample(t, rows[:, [col[c] for c in ACCEL]], grid)
+            # Mean over each step of the logged acceleration (trapezoid): the collect label.
+            a = 0.5 * (a[:-1] + a[1:])
+        else:
+            a = np.diff(_savgol_smooth(v, int(smooth_window)), axis=0) / dt
+        w = _resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
+        x = np.concatenate([p, q, v], axis=1)
+        for s in range(0, len(a) - seg + 1, seg):
+            states.append(x[s : s + seg])
+            inputs.append(u[s : s + seg])
+            accels.append(a[s : s + seg])
+            winds.append(w[s : s + seg])
+            names.append(f"{stem}:{int(eid)}")
+    if not states:
+        raise ValueError(
+            f"{path}: no flight is longer than segment_seconds={segment_seconds} s; "
+            "lower --segment-seconds"
+        )
+    states = np.stack(states).astype(np.float32)
+    inputs = np.stack(inputs).astype(np.float32)
+    nom = jax.jit(jax.vmap(jax.vmap(nominal.accel)))(jnp.asarray(states), jnp.asarray(inputs))
+    winds = np.stack(winds).astype(np.float32)
+    meta = {
+        "format": data_lib.FORMAT,
+        "kind": "import-csv",
+        "source": str(path),
+        "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "config": {
+            "dt": dt,
+            "segment_seconds": segment_seconds,
+            "smooth_window": int(smooth_window),
+            "labels": "measured" if has_accel else "savitzky-golay",
+        },
+        "flights": int(len(np.unique(episode_ids))),
+        "version": data_lib._version(),
+    }
+    return data_lib.Dataset(
+        states=jnp.asarray(states),
+        inputs=jnp.asarray(inputs),
+        accel=jnp.asarray(np.stack(accels).astype(np.float32)),
+        nominal=nom,
+        wind=jnp.asarray(winds),
+        episode_wind=jnp.asarray(winds.mean(axis=1)),
+        names=tuple(names),
+        meta=json.dumps(meta, sort_keys=True),
+    )
