@@ -2,8 +2,8 @@
 
 Import as ``import piwan_jax as pw``; the stages are submodules: ``pw.nominal``,
 ``pw.trajectories``, ``pw.wind``, ``pw.plant``, ``pw.mpc``, ``pw.models``, ``pw.estimator``,
-``pw.closed_loop``, ``pw.checkpoint``; ``piwan_jax.data``, ``.train`` and ``.evaluate`` are
-imported on demand (they pull in orbax and optax).
+``pw.closed_loop``, ``pw.checkpoint``; ``piwan_jax.data``, ``.flight_log``, ``.train`` and
+``.evaluate`` are imported on demand (they pull in orbax and optax).
 """
 
 from piwan_jax import (
