@@ -652,7 +652,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_compilation_cache() -> None:
+    """Persist compiled XLA programs between runs (``$PIWAN_JAX_CACHE``, default
+    ``~/.cache/piwan_jax/xla``; ``PIWAN_JAX_CACHE=`` turns it off): a second ``piwan demo``
+    skips most of its compile time. Set here, not on import: the library has no side effects."""
+    import os
+
+    import jax
+
+    default = Path.home() / ".cache" / "piwan_jax" / "xla"
+    directory = os.environ.get("PIWAN_JAX_CACHE", str(default))
+    if not directory:
+        return
+    try:
+        Path(directory).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # a read-only home only costs compile time
+    jax.config.update("jax_compilation_cache_dir", directory)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _interrupt(signum, frame):
+    # SIGTERM (a scheduler's kill, `timeout`) unwinds like Ctrl-C, so checkpoints already
+    # written stay valid and the message below says how to resume.
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -660,12 +688,27 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train" and args.out is None:
         args.out = f"checkpoints/{args.variant}"
+    _enable_compilation_cache()
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return args.func(args)
     except ValueError as err:
         # The library's boundary checks raise ValueError with the fix in the message.
-        print(f"piwan {args.command}: error: {err}", file=sys.stderr)
+        message = " ".join(str(err).split())  # one line, whatever the cause's formatting
+        print(f"piwan {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except FloatingPointError as err:
+        print(f"piwan {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        hint = {
+            "train": "rerun the same command to resume from the last finished epoch",
+            "reproduce": "rerun the same command: finished stages are reused",
+        }.get(args.command, "nothing was written")
+        print(f"piwan {args.command}: interrupted; {hint}", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -122,6 +122,33 @@ def _result(times, states, x_ref, u_ref, inputs, accel, winds, fallbacks) -> Fli
 _fly_jit = jax.jit(_fly, static_argnames=("steps",))
 
 
+def as_trajectory(trajectory):
+    """A trajectory object from itself, a name or ``"module:function"`` (``ValueError``
+    naming the choices otherwise)."""
+    if isinstance(trajectory, str):
+        return trajectories_lib.resolve(trajectory)
+    if not (hasattr(trajectory, "reference") and hasattr(trajectory, "duration")):
+        raise ValueError(
+            f"trajectory must come from pw.trajectories.get(name) or .custom(fn), or be a "
+            f"name, got {type(trajectory).__name__}"
+        )
+    return trajectory
+
+
+def as_wind(wind) -> wind_lib.Wind:
+    """A wind from itself, ``None`` (still air) or a constant ``(vx, vy[, vz])`` in m/s."""
+    if wind is None:
+        return wind_lib.still()
+    if isinstance(wind, wind_lib.Wind):
+        return wind
+    if isinstance(wind, (tuple, list, np.ndarray)) and len(wind) in (2, 3):
+        return wind_lib.constant(*wind)
+    raise ValueError(
+        "wind must come from pw.wind.constant / sinusoid / dryden or be (vx, vy[, vz]) in m/s, "
+        f"got {wind!r}"
+    )
+
+
 def episode_steps(duration: float, control_dt: float, seconds: float | None = None) -> int:
     """Number of control steps of an episode (``seconds`` overrides the trajectory length)."""
     length = duration if seconds is None else seconds
@@ -147,7 +174,7 @@ def fly(
     """
     plant = plant or plant_lib.make()
     gains = FeedbackGains() if gains is None else gains
-    wind = wind_lib.still() if wind is None else wind
+    trajectory, wind = as_trajectory(trajectory), as_wind(wind)
     for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
         plant_lib.check_scale(name, value)
     steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
@@ -240,11 +267,13 @@ class _TrackCarry:
     estimator: estimator_lib.EstimatorState
 
 
-def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps):
-    """One episode: MPC on ``f_nom + correction + Λ f_w``, the plant, the estimator."""
+def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps, t0=0.0):
+    """One episode: MPC on ``f_nom + correction + Λ f_w``, the plant, the estimator; it
+    starts on the reference at time ``t0`` (traced; mid-trajectory windows are how
+    ``piwan_jax.tuning`` truncates its gradients)."""
     dt = plant.params.control_dt
-    x0, _ = trajectory.reference(0.0)
-    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
+    x0, _ = trajectory.reference(t0)
+    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, t0)
     correction = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
     est_state = estimator_lib.init(est, x0, u_ref0[0])
     carry = _TrackCarry(
@@ -255,7 +284,7 @@ def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction
     mpc_steps = dt / mpc.dt  # MPC steps per control step, for the warm start's shift
 
     def body(carry: _TrackCarry, k):
-        t = k * dt
+        t = t0 + k * dt
         x = plant_lib.state_of(carry.plant)
         x_ref, u_ref = horizon_reference(trajectory, mpc, t)
         p = correction + estimator_lib.disturbance(est, carry.estimator)
@@ -309,7 +338,7 @@ def track(
     est = make_estimator(controller) if estimator is None else estimator
     plant = plant or plant_lib.make()
     mpc = default_mpc(plant) if mpc is None else mpc
-    wind = wind_lib.still() if wind is None else wind
+    trajectory, wind = as_trajectory(trajectory), as_wind(wind)
     for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
         plant_lib.check_scale(name, value)
     correction = _check_correction(correction)
@@ -360,7 +389,8 @@ def track_many(
     (lists of equal length; scales default to 1). Every field of the result gains a leading
     batch axis."""
     est = make_estimator(controller) if estimator is None else estimator
-    trajectories, winds = list(trajectories), list(winds)
+    trajectories = [as_trajectory(t) for t in trajectories]
+    winds = [as_wind(w) for w in winds]
     n = len(trajectories)
     if n == 0 or len(winds) != n:
         raise ValueError(

@@ -24,6 +24,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from piwan_jax import models, nominal
@@ -38,6 +39,9 @@ class Estimator:
     gain: jax.Array  # (3,) Λ
     params: Any = None  # the model's parameters (kind "model")
     norm: models.Normalizer | None = None
+    # (N_T,) log-weights of the window average, newest last; None: the paper's plain mean.
+    # Traced, so piwan_jax.tuning can learn them through the closed loop.
+    log_weights: jax.Array | None = None
     kind: str = struct.field(pytree_node=False, default="none")
     spec: models.ModelSpec | None = struct.field(pytree_node=False, default=None)
     n_t: int = struct.field(pytree_node=False, default=10)  # N_T, steps averaged
@@ -68,6 +72,10 @@ def make(
         raise ValueError(f"unknown estimator kind {kind!r}: choose one of {', '.join(KINDS)}")
     if int(n_t) != n_t or n_t < 1 or int(every) != every or every < 1:
         raise ValueError(f"n_t and every must be positive integers, got {n_t!r}, {every!r}")
+    if not isinstance(gain, jax.core.Tracer):  # a traced gain is being learned: no check
+        arr = np.asarray(gain, dtype=float)
+        if arr.shape not in ((), (3,)) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"gain Λ must be a finite number or 3 numbers (x, y, z), got {gain!r}")
     gain = jnp.broadcast_to(jnp.asarray(gain, dtype=jnp.float32), (3,))
     if kind == "model":
         if model is None:
@@ -118,7 +126,8 @@ def observe(est: Estimator, state: EstimatorState, x, u, accel_meas) -> Estimato
     residuals = jnp.concatenate([state.residuals[1:], residual[None]])
     filled = jnp.minimum(state.filled + 1, est.n_t)
     valid = (jnp.arange(est.n_t) >= est.n_t - filled).astype(x.dtype)
-    mean = jnp.sum(residuals * valid[:, None], axis=0) / jnp.maximum(filled, 1)
+    weights = valid if est.log_weights is None else valid * jnp.exp(est.log_weights)
+    mean = jnp.sum(residuals * weights[:, None], axis=0) / jnp.maximum(weights.sum(), 1e-12)
     step = state.step + 1
     refresh = (step % est.every) == 0
     return EstimatorState(

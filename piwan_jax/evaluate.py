@@ -233,3 +233,89 @@ def wind_sweep(
         bar.update(1)
     bar.close()
     return out
+
+
+STRESS_SPEEDS = (0.0, 4.0, 8.0, 12.0)  # m/s mean wind, heading drawn per episode
+STRESS_GUST = 1.5  # m/s Dryden sigma
+STRESS_SCALES = (0.7, 1.0, 1.3)  # mass and drag scales, each
+DIVERGED_ERROR = 2.0  # m: an episode whose position error exceeds this has diverged
+
+
+def stress_sweep(
+    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    *,
+    trajectories_=HEATMAP_TRAJECTORIES,
+    speeds=STRESS_SPEEDS,
+    gust: float = STRESS_GUST,
+    mass_scales=STRESS_SCALES,
+    drag_scales=STRESS_SCALES,
+    plant=None,
+    seconds=None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
+    Dryden gusts, the wind heading and gust seed drawn per episode from ``seed`` (the same
+    draws for every controller). An episode *diverged* when its position error exceeded
+    ``DIVERGED_ERROR`` or its state went non-finite; the sweep itself never raises on a
+    diverging episode. Returns the diverged fraction per controller, overall and per speed,
+    with the MPC fallback counts and the median RMSE of the episodes that held."""
+    from piwan_jax import closed_loop
+    from piwan_jax import plant as plant_lib
+    from piwan_jax import wind as wind_lib
+
+    plant = plant or plant_lib.make()
+    cells = [
+        (n, v, m, d)
+        for n in trajectories_
+        for v in speeds
+        for m in mass_scales
+        for d in drag_scales
+    ]
+    rng = np.random.default_rng(seed)
+    headings = rng.uniform(0.0, 2.0 * np.pi, len(cells))
+    winds = [
+        wind_lib.dryden((v * np.cos(h), v * np.sin(h), 0.0), gust, seed=seed * 100_003 + i)
+        for i, ((_, v, _, _), h) in enumerate(zip(cells, headings, strict=True))
+    ]
+    trajs = [trajectories.get(n) for n, _, _, _ in cells]
+    speed_of = np.array([v for _, v, _, _ in cells])
+    out = {
+        "table": "stress_diverged_fraction",
+        "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
+        "trajectories": list(trajectories_),
+        "speeds": list(speeds),
+        "gust_sigma": gust,
+        "mass_scales": list(mass_scales),
+        "drag_scales": list(drag_scales),
+        "episodes_per_controller": len(cells),
+        "seed": seed,
+        "controllers": {},
+    }
+    bar = data_lib.progress_bar(len(controllers), "stress", progress, unit="controller")
+    for controller in controllers:
+        result = closed_loop.track_many(
+            controller,
+            trajs,
+            winds,
+            plant=plant,
+            seconds=seconds,
+            mass_scales=[m for _, _, m, _ in cells],
+            drag_scales=[d for _, _, _, d in cells],
+        )
+        finite = np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2))
+        max_error = np.asarray(result.max_error)
+        diverged = ~finite | ~(max_error <= DIVERGED_ERROR)
+        rmse = np.asarray(result.rmse)
+        out["controllers"][controller] = {
+            "diverged_fraction": float(diverged.mean()),
+            "diverged_fraction_by_speed": {
+                f"{v:g}": float(diverged[speed_of == v].mean()) for v in speeds
+            },
+            "non_finite_episodes": int((~finite).sum()),
+            "mpc_fallback_steps": int(np.asarray(result.fallbacks).sum()),
+            "median_rmse_held": float(np.median(rmse[~diverged])) if (~diverged).any() else None,
+        }
+        bar.update(1)
+    bar.close()
+    return out

@@ -106,8 +106,19 @@ def hover_input() -> jax.Array:
     return jnp.array([GRAVITY, 0.0, 0.0, 0.0])
 
 
+def _check_shapes(x, u) -> None:
+    # Shapes are static, so this costs nothing under jit; a wrong layout would otherwise
+    # index silently into the wrong components.
+    if jnp.shape(x) != (STATE_DIM,) or jnp.shape(u) != (INPUT_DIM,):
+        raise ValueError(
+            f"x must have shape (10,) = [p, q, v] and u shape (4,) = [T, wx, wy, wz], got "
+            f"{jnp.shape(x)} and {jnp.shape(u)}; batch with jax.vmap"
+        )
+
+
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
+    _check_shapes(x, u)
     # The body z axis in the world frame (third column of R(q)), written out: no scatter and
     # no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap on CPU.
     w, qx, qy, qz = x[3], x[4], x[5], x[6]
@@ -119,6 +130,7 @@ def accel(x: jax.Array, u: jax.Array) -> jax.Array:
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
     """Time derivative ``(10,)`` of the state under the nominal model (paper eq. 1)."""
+    _check_shapes(x, u)
     q = x[QUAT]
     omega = jnp.concatenate([jnp.zeros(1, dtype=u.dtype), u[1:4]])
     qdot = 0.5 * quat_mul(q, omega)

@@ -246,7 +246,10 @@ def custom(position_fn: Callable, duration: float = DURATION, name: str = "custo
     """
     if not callable(position_fn):
         raise ValueError("custom() needs a callable position_fn(t) -> (3,)")
-    duration = float(duration)
+    try:
+        duration = float(duration)
+    except (TypeError, ValueError):
+        duration = float("nan")
     if not np.isfinite(duration) or duration <= 0.0:
         raise ValueError(f"duration must be a positive number of seconds, got {duration}")
     try:
@@ -260,6 +263,13 @@ def custom(position_fn: Callable, duration: float = DURATION, name: str = "custo
         raise ValueError(
             f"position_fn(t) must return shape (3,), got {getattr(p0, 'shape', type(p0))}"
         )
+    for t in (0.0, 0.5 * duration, duration):
+        try:
+            p = np.asarray(position_fn(jnp.float32(t)))
+        except jax.errors.TracerArrayConversionError:
+            break  # built inside a trace (e.g. differentiated through): values unknown
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"position_fn({t:g}) is not finite ({p.tolist()}): fix the function")
     return Custom(position_fn=position_fn, name=name, duration=duration)
 
 

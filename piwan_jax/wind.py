@@ -50,7 +50,10 @@ class WindState:
 
 
 def _vec3(value, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or 3 numbers (x, y, z), got {value!r}") from None
     if arr.ndim == 0:
         arr = np.full(3, float(arr))
     if arr.shape != (3,):
@@ -71,12 +74,15 @@ def _make(mean, amplitude=0.0, frequency=0.0, phase=0.0, sigma=0.0, length=DEFAU
         raise ValueError(f"gust sigma must be in [0, {MAX_SPEED / 2}] m/s, got {sigma}")
     if np.any(length <= 0):
         raise ValueError(f"Dryden length scales must be positive metres, got {length}")
+    frequency = _vec3(frequency, "frequency")
+    if np.any(frequency < 0):
+        raise ValueError(f"frequency must be >= 0 Hz (use phase for a sign), got {frequency}")
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed}")
     return Wind(
         mean=jnp.asarray(mean),
         amplitude=jnp.asarray(amplitude),
-        frequency=jnp.asarray(_vec3(frequency, "frequency")),
+        frequency=jnp.asarray(frequency),
         phase=jnp.asarray(_vec3(phase, "phase")),
         sigma=jnp.asarray(sigma),
         length=jnp.asarray(length),

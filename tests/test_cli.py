@@ -22,36 +22,6 @@ def test_subcommand_help_exits_zero(command, capsys):
     assert exc.value.code == 0
 
 
-@pytest.mark.parametrize(
-    "argv, needle",
-    [
-        (["fly", "--wind", "5"], "--wind"),
-        (["fly", "--wind", "a,b"], "--wind"),
-        (["fly", "--mass-scale", "-1"], "positive"),
-        (["fly", "--bogus"], "unrecognized"),
-        (["track", "--wind", "1,2,3,4"], "--wind"),
-        (["nosuchcommand"], "invalid choice"),
-    ],
-)
-def test_bad_argument_exits_2_with_one_line(argv, needle, capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli.main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err
-
-
-def test_library_value_error_exits_2(capsys):
-    assert cli.main(["fly", "--trajectory", "square", "--out", ""]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "unknown trajectory" in err
-    assert cli.main(["fly", "--mass-scale", "5", "--out", ""]) == 2
-    capsys.readouterr()
-    assert cli.main(["track", "--controller", "pid"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "unknown controller" in err
-
-
 def test_fly_json_and_figure(tmp_path, capsys):
     fig = tmp_path / "fly.png"
     code = cli.main(

@@ -65,3 +65,16 @@ def test_bench_sweep_prints_its_keys(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 7 + 75
     assert result["first_pass"]["episodes_per_s"] > 0 and result["first_pass"]["wall_s"] > 0
+
+
+def test_stress_sweep_prints_its_keys(capsys):
+    from experiments import stress_sweep
+
+    argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "nom"]
+    argv += ["--trajectories", "spiral", "--speeds", "0,12", "--scales", "1"]
+    assert stress_sweep.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    row = result["controllers"]["nom"]
+    assert result["episodes_per_controller"] == 2
+    assert set(row["diverged_fraction_by_speed"]) == {"0", "12"}
+    assert 0.0 <= row["diverged_fraction"] <= 1.0 and result["wall_s"] > 0

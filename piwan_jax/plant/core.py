@@ -114,6 +114,10 @@ def check_state(x0) -> jax.Array:
         arr = np.asarray(x0, dtype=float)
     except jax.errors.TracerArrayConversionError:
         return x0
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"state must be 10 numbers [p(3), q(4), v(3)], got {type(x0).__name__}"
+        ) from None
     if arr.shape != (nominal.STATE_DIM,):
         raise ValueError(f"state must have shape (10,) = [p(3), q(4), v(3)], got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -266,6 +270,8 @@ def rollout(
     controls = jnp.asarray(controls)
     if controls.ndim != 2 or controls.shape[1] != nominal.INPUT_DIM:
         raise ValueError(f"controls must have shape (N, 4) = [T, wx, wy, wz], got {controls.shape}")
+    if not isinstance(controls, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(controls))):
+        raise ValueError("controls contain NaN or inf: every input [T, wx, wy, wz] must be finite")
     check_scale("mass_scale", mass_scale)
     check_scale("drag_scale", drag_scale)
     return _rollout_jit(plant, x0, controls.astype(x0.dtype), wind, mass_scale, drag_scale)

@@ -1,0 +1,67 @@
+"""Stress sweep: every controller up to 12 m/s mean wind in Dryden gusts with +-30 % mass
+and drag; the fraction of episodes that diverged (position error > 2 m or non-finite).
+
+    python experiments/stress_sweep.py --json
+
+Prints one JSON object (``evaluate.stress_sweep``) plus the wall time and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+import piwan_jax as pw
+from piwan_jax import closed_loop, evaluate
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--controllers", default=",".join(closed_loop.CONTROLLERS))
+    parser.add_argument("--trajectories", default=",".join(evaluate.HEATMAP_TRAJECTORIES))
+    parser.add_argument("--speeds", default=",".join(f"{v:g}" for v in evaluate.STRESS_SPEEDS))
+    parser.add_argument("--scales", default=",".join(f"{v:g}" for v in evaluate.STRESS_SCALES))
+    parser.add_argument("--gust", type=float, default=evaluate.STRESS_GUST)
+    parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    parser.add_argument("--seconds", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    scales = tuple(float(v) for v in args.scales.split(","))
+    start = time.perf_counter()
+    out = evaluate.stress_sweep(
+        tuple(args.controllers.split(",")),
+        trajectories_=tuple(args.trajectories.split(",")),
+        speeds=tuple(float(v) for v in args.speeds.split(",")),
+        gust=args.gust,
+        mass_scales=scales,
+        drag_scales=scales,
+        plant=pw.plant.make(args.backend),
+        seconds=args.seconds,
+        seed=args.seed,
+        progress=not args.json,
+    )
+    out.update(
+        backend=args.backend,
+        seconds=args.seconds or 20.0,
+        wall_s=round(time.perf_counter() - start, 1),
+        machine=f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",
+    )
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for c, row in out["controllers"].items():
+            print(
+                f"{c:8s} diverged {100 * row['diverged_fraction']:5.1f} %  by speed "
+                f"{row['diverged_fraction_by_speed']}"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,264 @@
+"""Learning through the closed loop: tune Λ, the MPC weights and the estimator's window
+weights by gradient descent on the closed-loop tracking error.
+
+The loss differentiates through everything that happens in an episode: the plant's physics
+substeps (the pure-JAX twin, or MJX), the history buffer and the learned model, the
+estimator's window average, the MPC's Gauss-Newton iteration and its warm start, all in one
+``lax.scan``. What made the gradients usable:
+
+* **truncated horizons**: each loss episode is a short window (``window_seconds``) started on
+  the reference at a random time of a training trajectory, so gradients never run through
+  more than a few hundred control steps, where they stay informative instead of exploding
+  with the loop's sensitivity to its own past;
+* **a burn-in** (``burn_in_seconds``) that is flown but not scored, so the estimator's
+  steady start-up history does not dominate;
+* **log-parametrised weights** relative to the paper's (scales stay positive, steps are
+  relative) and clipping of the update (``clip``) by its global norm;
+* a small pull towards the defaults (``decay``) so unscored directions do not drift.
+
+``LoopParams`` is a pytree; ``apply`` turns it into the MPC and estimator the closed loop
+flies, so a tuned controller is flown with ``closed_loop.track(..., mpc=, estimator=)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from piwan_jax import closed_loop, trajectories
+from piwan_jax import estimator as estimator_lib
+from piwan_jax import mpc as mpc_lib
+from piwan_jax import plant as plant_lib
+from piwan_jax import wind as wind_lib
+
+# Winds of the training grid (as collected) and a held-out set none of which is on it.
+TUNE_WINDS = tuple((vx, vy) for vx in (0.0, 2.0, 4.0, 6.0) for vy in (-3.0, 0.0, 3.0))
+HELDOUT_WINDS = ((1.0, 0.0), (3.0, -2.0), (5.0, 0.0), (7.0, 2.0))
+LOG_SCALE_LIMIT = 3.0  # weights stay within e^-3 .. e^3 of the paper's
+
+
+@struct.dataclass
+class LoopParams:
+    """What is learned (all traced)."""
+
+    log_q: jax.Array  # (10,) log scale on the paper's Q (stage and terminal)
+    log_r: jax.Array  # (4,) log scale on the paper's R
+    gain: jax.Array  # (3,) Λ
+    log_window: jax.Array  # (N_T,) log-weights of the estimator's window average
+
+
+def defaults(est: estimator_lib.Estimator) -> LoopParams:
+    """The hand-set controller: paper weights, the estimator's Λ, a plain window mean."""
+    return LoopParams(
+        log_q=jnp.zeros(10),
+        log_r=jnp.zeros(4),
+        gain=jnp.asarray(est.gain, jnp.float32),
+        log_window=jnp.zeros(est.n_t),
+    )
+
+
+def apply(params: LoopParams, mpc: mpc_lib.MPC, est: estimator_lib.Estimator):
+    """The ``(mpc, estimator)`` that ``params`` describe."""
+    paper = mpc_lib.Weights.paper()
+    log_q = jnp.clip(params.log_q, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
+    log_r = jnp.clip(params.log_r, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
+    q = paper.q * jnp.exp(log_q)
+    weights = mpc_lib.Weights(q=q, r=paper.r * jnp.exp(log_r), qf=q)
+    est = est.replace(gain=params.gain, log_window=params.log_window)
+    return mpc.replace(weights=weights), est
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """Static settings of ``tune``."""
+
+    steps: int = 40  # gradient steps
+    batch: int = 8  # episodes per step
+    window_seconds: float = 3.0  # truncated horizon of each loss episode
+    burn_in_seconds: float = 0.5  # flown, not scored
+    learning_rate: float = 0.05
+    clip: float = 1.0  # global norm of each gradient
+    decay: float = 1e-3  # pull towards the defaults, per squared log-scale
+    learn_weights: bool = True
+    learn_gain: bool = True
+    learn_window: bool = False
+    trajectories: tuple[str, ...] = trajectories.TRAINING
+    winds: tuple[tuple[float, float], ...] = TUNE_WINDS
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.steps < 0 or self.batch < 1:
+            raise ValueError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
+        if not 0 <= self.burn_in_seconds < self.window_seconds:
+            raise ValueError("burn_in_seconds must be in [0, window_seconds)")
+        if not self.learning_rate > 0 or not self.clip > 0 or not self.decay >= 0:
+            raise ValueError("learning_rate and clip must be > 0, decay >= 0")
+        if not (self.learn_weights or self.learn_gain or self.learn_window):
+            raise ValueError("nothing to learn: set learn_weights, learn_gain or learn_window")
+        for name in self.trajectories:
+            trajectories.get(name)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@struct.dataclass
+class Batch:
+    """Loss episodes: stacked trajectories and winds with their start times."""
+
+    trajectory: object  # stacked trajectory pytree, leading axis (B,)
+    wind: wind_lib.Wind  # (B,)
+    t0: jax.Array  # (B,) s
+
+
+def _mask(params: LoopParams, cfg: TuneConfig) -> LoopParams:
+    """1 where a field is learned, 0 where it is held at its default."""
+    on = lambda flag, a: jnp.full_like(a, 1.0 if flag else 0.0)  # noqa: E731
+    return LoopParams(
+        log_q=on(cfg.learn_weights, params.log_q),
+        log_r=on(cfg.learn_weights, params.log_r),
+        gain=on(cfg.learn_gain, params.gain),
+        log_window=on(cfg.learn_window, params.log_window),
+    )
+
+
+def episode_loss(params, plant, mpc, est, trajectory, wind, t0, *, steps: int, burn_in: int):
+    """Mean squared position error (m^2) of one closed-loop window started at ``t0``."""
+    m, e = apply(params, mpc, est)
+    zero = jnp.zeros(3)
+    result = closed_loop._track(plant, m, e, trajectory, wind, 1.0, 1.0, zero, steps, t0)
+    err = result.positions[burn_in:] - result.references[burn_in:]
+    return jnp.mean(jnp.sum(err**2, axis=-1))
+
+
+def batch_loss(params, plant, mpc, est, batch: Batch, *, steps: int, burn_in: int):
+    """Mean of ``episode_loss`` over the batch (vmapped)."""
+    losses = jax.vmap(
+        lambda tr, w, t0: episode_loss(
+            params, plant, mpc, est, tr, w, t0, steps=steps, burn_in=burn_in
+        )
+    )(batch.trajectory, batch.wind, batch.t0)
+    return jnp.mean(losses)
+
+
+def _regularised(params, defaults_, cfg: TuneConfig, *args, **kw):
+    loss = batch_loss(params, *args, **kw)
+    drift = jax.tree.map(lambda a, b: jnp.sum((a - b) ** 2), params, defaults_)
+    return loss + cfg.decay * sum(jax.tree.leaves(drift)), loss
+
+
+def _draw_batch(rng: np.random.Generator, cfg: TuneConfig, duration: float) -> Batch:
+    names = rng.choice(len(cfg.trajectories), cfg.batch)
+    winds = rng.choice(len(cfg.winds), cfg.batch)
+    t0 = rng.uniform(0.0, duration - cfg.window_seconds, cfg.batch)
+    return Batch(
+        trajectory=trajectories.stack(
+            [trajectories.anonymous(trajectories.get(cfg.trajectories[i])) for i in names]
+        ),
+        wind=wind_lib.stack([wind_lib.constant(*cfg.winds[i]) for i in winds]),
+        t0=jnp.asarray(t0, jnp.float32),
+    )
+
+
+def tune(
+    controller: str = "pi-wan",
+    cfg: TuneConfig | None = None,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mpc: mpc_lib.MPC | None = None,
+    estimator: estimator_lib.Estimator | None = None,
+    progress: bool = True,
+    log=None,
+):
+    """Gradient descent (Adam, clipped) on the closed-loop tracking error of ``controller``
+    over windows of the training trajectories in the training winds.
+
+    Returns ``(params, history)``: the learned ``LoopParams`` and one dict per step with the
+    batch loss (m^2) and the gradient norm. The batches are drawn on the host from ``seed``
+    (a fixed sequence, so the same seed gives the same result)."""
+    from piwan_jax import data as data_lib
+
+    cfg = TuneConfig() if cfg is None else cfg
+    plant = plant or plant_lib.make("jax")
+    mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
+    est = closed_loop.make_estimator(controller) if estimator is None else estimator
+    dt = plant.params.control_dt
+    steps = int(round(cfg.window_seconds / dt))
+    burn_in = int(round(cfg.burn_in_seconds / dt))
+    start = defaults(est)
+    mask = _mask(start, cfg)
+    optimizer = optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.learning_rate))
+
+    @jax.jit
+    def update(params, opt_state, batch):
+        (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
+            params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in
+        )
+        grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, optax.global_norm(grads)
+
+    rng = np.random.default_rng(cfg.seed)
+    duration = min(trajectories.get(n).duration for n in cfg.trajectories)
+    params, opt_state = start, optimizer.init(start)
+    history = []
+    bar = data_lib.progress_bar(cfg.steps, "tune", progress, unit="step")
+    for k in range(cfg.steps):
+        params, opt_state, loss, gnorm = update(params, opt_state, _draw_batch(rng, cfg, duration))
+        row = {"step": k + 1, "loss_m2": float(loss), "grad_norm": float(gnorm)}
+        history.append(row)
+        if log is not None:
+            log(row)
+        bar.update(1)
+    bar.close()
+    return params, history
+
+
+def flown_rmse(
+    controller: str,
+    params: LoopParams | None,
+    names,
+    winds,
+    *,
+    plant=None,
+    mpc=None,
+    estimator=None,
+    seconds=None,
+) -> np.ndarray:
+    """Tracking RMSE (m) of full episodes, ``names x winds`` (trajectory-major), flown with
+    ``params`` (``None``: the hand-set defaults)."""
+    plant = plant or plant_lib.make("jax")
+    mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
+    est = closed_loop.make_estimator(controller) if estimator is None else estimator
+    if params is not None:
+        mpc, est = apply(params, mpc, est)
+    cells = [(n, w) for n in names for w in winds]
+    result = closed_loop.track_many(
+        controller,
+        [n for n, _ in cells],
+        [wind_lib.constant(*w) for _, w in cells],
+        plant=plant,
+        mpc=mpc,
+        seconds=seconds,
+        estimator=est,
+    )
+    return np.asarray(result.rmse)
+
+
+def describe(params: LoopParams) -> dict:
+    """JSON-ready values of the learned parameters (scales, not logs)."""
+    return {
+        "q_scale": np.exp(np.clip(np.asarray(params.log_q), -3, 3)).round(4).tolist(),
+        "r_scale": np.exp(np.clip(np.asarray(params.log_r), -3, 3)).round(4).tolist(),
+        "gain": np.asarray(params.gain).round(4).tolist(),
+        "window_weights": (
+            np.exp(np.asarray(params.log_window)) / np.exp(np.asarray(params.log_window)).sum()
+        )
+        .round(4)
+        .tolist(),
+    }
