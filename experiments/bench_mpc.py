@@ -190,17 +190,19 @@ def _acados_missing() -> str | None:
     return "acados is importable but its code-generated solver is not wired in yet; skipped"
 
 
-def single(steps: int) -> dict:
+def single(steps: int, peers=("casadi", "acados")) -> dict:
     """The single-instance comparison (run pinned to one core by ``run``)."""
     out: dict = {"cases": {}, "peers_missing": {}}
-    try:
-        import casadi  # noqa: F401
-
-        have_casadi = True
-    except ImportError:
-        have_casadi = False
-        out["peers_missing"]["casadi"] = "casadi not installed: pip install -e '.[bench]'"
-    acados = _acados_missing()
+    have_casadi = "casadi" in peers
+    if not have_casadi:
+        out["peers_missing"]["casadi"] = "skipped (--peers)"
+    else:
+        try:
+            import casadi  # noqa: F401
+        except ImportError:
+            have_casadi = False
+            out["peers_missing"]["casadi"] = "casadi not installed: pip install -e '.[bench]'"
+    acados = _acados_missing() if "acados" in peers else "skipped (--peers)"
     if acados:
         out["peers_missing"]["acados"] = acados
     for name in ("paper", "tight"):
@@ -255,10 +257,12 @@ def run(
     steps: int = 300,
     repeats: int = 2,
     backends=("jax", "mjx"),
+    peers=("casadi", "acados"),
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
     cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
+    cmd += ["--peers", ",".join(peers) or "none"]
     proc = subprocess.run([*cmd, "--pin", str(cpu)], capture_output=True, text=True, check=True)
     single_result = json.loads(proc.stdout.strip().splitlines()[-1])
     paper = single_result["cases"]["paper"]
@@ -312,18 +316,20 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="closed-loop steps per solver")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--backends", default="jax,mjx", help="plants of the batched loops")
+    parser.add_argument("--peers", default="casadi,acados", help="peers to compare, or none")
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--pin", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.pin is not None:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
         os.sched_setaffinity(0, {args.pin})
+    peers = tuple(p for p in args.peers.split(",") if p and p != "none")
     if args.single:
-        print(json.dumps(single(args.steps)))
+        print(json.dumps(single(args.steps, peers)))
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
     backends = tuple(args.backends.split(","))
-    print(json.dumps(run(batches, args.seconds, args.steps, args.repeats, backends)))
+    print(json.dumps(run(batches, args.seconds, args.steps, args.repeats, backends, peers)))
     return 0
 
 

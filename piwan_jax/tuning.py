@@ -23,6 +23,7 @@ flies, so a tuned controller is flown with ``closed_loop.track(..., mpc=, estima
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +70,7 @@ def apply(params: LoopParams, mpc: mpc_lib.MPC, est: estimator_lib.Estimator):
     log_r = jnp.clip(params.log_r, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
     q = paper.q * jnp.exp(log_q)
     weights = mpc_lib.Weights(q=q, r=paper.r * jnp.exp(log_r), qf=q)
-    est = est.replace(gain=params.gain, log_window=params.log_window)
+    est = est.replace(gain=params.gain, log_weights=params.log_window)
     return mpc.replace(weights=weights), est
 
 
@@ -116,7 +117,31 @@ class Batch:
     t0: jax.Array  # (B,) s
 
 
-def _mask(params: LoopParams, cfg: TuneConfig) -> LoopParams:
+@dataclasses.dataclass(frozen=True)
+class _Step:
+    """The part of ``TuneConfig`` the compiled update depends on (so that changing the
+    number of steps, the seed or the trajectory list reuses the graph)."""
+
+    learning_rate: float
+    clip: float
+    decay: float
+    learn_weights: bool
+    learn_gain: bool
+    learn_window: bool
+
+    @classmethod
+    def of(cls, cfg: TuneConfig) -> _Step:
+        return cls(
+            cfg.learning_rate,
+            cfg.clip,
+            cfg.decay,
+            cfg.learn_weights,
+            cfg.learn_gain,
+            cfg.learn_window,
+        )
+
+
+def _mask(params: LoopParams, cfg) -> LoopParams:
     """1 where a field is learned, 0 where it is held at its default."""
     on = lambda flag, a: jnp.full_like(a, 1.0 if flag else 0.0)  # noqa: E731
     return LoopParams(
@@ -146,10 +171,27 @@ def batch_loss(params, plant, mpc, est, batch: Batch, *, steps: int, burn_in: in
     return jnp.mean(losses)
 
 
-def _regularised(params, defaults_, cfg: TuneConfig, *args, **kw):
+def _regularised(params, defaults_, cfg, *args, **kw):
     loss = batch_loss(params, *args, **kw)
     drift = jax.tree.map(lambda a, b: jnp.sum((a - b) ** 2), params, defaults_)
     return loss + cfg.decay * sum(jax.tree.leaves(drift)), loss
+
+
+def _optimizer(cfg):
+    return optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.learning_rate))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps", "burn_in"))
+def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, burn_in):
+    """One clipped Adam step (``cfg`` a ``_Step``); fields not learned keep zero gradient,
+    non-finite entries of a gradient are dropped rather than poisoning the optimiser."""
+    (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
+        params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in
+    )
+    mask = _mask(start, cfg)
+    grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
+    updates, opt_state = _optimizer(cfg).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss, optax.tree.norm(grads)
 
 
 def _draw_batch(rng: np.random.Generator, cfg: TuneConfig, duration: float) -> Batch:
@@ -191,25 +233,25 @@ def tune(
     steps = int(round(cfg.window_seconds / dt))
     burn_in = int(round(cfg.burn_in_seconds / dt))
     start = defaults(est)
-    mask = _mask(start, cfg)
-    optimizer = optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.learning_rate))
-
-    @jax.jit
-    def update(params, opt_state, batch):
-        (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
-            params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in
-        )
-        grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, optax.global_norm(grads)
-
     rng = np.random.default_rng(cfg.seed)
     duration = min(trajectories.get(n).duration for n in cfg.trajectories)
-    params, opt_state = start, optimizer.init(start)
+    params, opt_state = start, _optimizer(_Step.of(cfg)).init(start)
     history = []
     bar = data_lib.progress_bar(cfg.steps, "tune", progress, unit="step")
     for k in range(cfg.steps):
-        params, opt_state, loss, gnorm = update(params, opt_state, _draw_batch(rng, cfg, duration))
+        batch = _draw_batch(rng, cfg, duration)
+        params, opt_state, loss, gnorm = _update(
+            params,
+            opt_state,
+            start,
+            plant,
+            mpc,
+            est,
+            batch,
+            cfg=_Step.of(cfg),
+            steps=steps,
+            burn_in=burn_in,
+        )
         row = {"step": k + 1, "loss_m2": float(loss), "grad_norm": float(gnorm)}
         history.append(row)
         if log is not None:

@@ -1,7 +1,5 @@
 """Closed loops: Nom-MPC on the plant, batching, recompilation and gradients."""
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -55,39 +53,8 @@ def test_second_call_with_new_data_does_not_recompile(twin_plant):
     assert cl._track_jit._cache_size() == size
 
 
-def test_closed_loop_gradient_matches_finite_differences():
-    """d(closed-loop cost)/d(MPC weights, model correction) through the solver iterations,
-    the plant and the scan, against central differences in float64."""
-    with jax.enable_x64(True):
-        plant = pw.plant.make("jax")
-        mpc = cl.default_mpc(plant)
-        traj = pw.trajectories.get("lemniscate")
-        wind = pw.wind.constant(3.0, 1.0)
-        x0 = traj.reference(0.0)[0]
-        start = x0.at[:3].add(jnp.array([0.05, -0.03, 0.02]))  # a non-trivial start
-
-        def loss(theta):
-            w = mpc.weights
-            m = mpc.replace(weights=w.replace(q=w.q * theta[0], r=w.r * theta[1]))
-            shifted = pw.trajectories.custom(
-                lambda t: traj.position(t) - (x0[:3] - start[:3]), duration=traj.duration
-            )
-            est = pw.estimator.make("none")
-            result = cl._track(plant, m, est, shifted, wind, 1.0, 1.0, theta[2:], 15)
-            return jnp.sum(result.positions[-5:] ** 2) + 1e-3 * result.cost
-
-        theta = jnp.array([1.0, 1.0, 0.3, -0.2, 0.1])
-        grad = np.asarray(jax.jit(jax.grad(loss))(theta))
-        eps = 1e-6
-        loss_jit = jax.jit(loss)
-        fd = np.array(
-            [
-                (loss_jit(theta.at[i].add(eps)) - loss_jit(theta.at[i].add(-eps))) / (2 * eps)
-                for i in range(theta.size)
-            ]
-        )
-        assert np.all(np.abs(grad) > 0)
-        np.testing.assert_allclose(grad, fd, rtol=1e-3, atol=1e-3 * np.abs(fd).max())
+# The closed-loop gradient against finite differences (MPC weights, Λ, window weights)
+# lives in test_tuning.py.
 
 
 def test_track_rejects_bad_arguments(twin_plant):

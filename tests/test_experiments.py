@@ -22,7 +22,8 @@ def test_bench_plant_prints_its_keys(capsys):
 
 def test_bench_mpc_prints_its_keys(capsys):
     argv = ["--json", "--batches", "2", "--seconds", "0.1", "--steps", "4", "--repeats", "1"]
-    assert bench_mpc.main([*argv, "--backends", "jax"]) == 0
+    # CasADi is measured by the benchmark itself; here only that a skipped peer is said.
+    assert bench_mpc.main([*argv, "--backends", "jax", "--peers", "none"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["jax_solve_ms"] > 0
     assert result["closed_loop_steps_per_s"]["2"] > 0
