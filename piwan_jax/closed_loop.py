@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import checkpoint, nominal
+from piwan_jax import checkpoint, nominal, sharding
 from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
@@ -383,11 +383,16 @@ def track_many(
     drag_scales=None,
     seconds: float | None = None,
     estimator: estimator_lib.Estimator | None = None,
+    devices=None,
 ) -> FlightResult:
     """``track`` over a batch in one vmapped graph: the ``i``-th episode flies
     ``trajectories[i]`` in ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]``
     (lists of equal length; scales default to 1). Every field of the result gains a leading
-    batch axis."""
+    batch axis.
+
+    On several devices (``devices``, default all) the episodes are split across them along
+    a ``"batch"`` mesh (padded to a multiple of the device count by repeating the last
+    episode; the padding is dropped from the result)."""
     est = make_estimator(controller) if estimator is None else estimator
     trajectories = [as_trajectory(t) for t in trajectories]
     winds = [as_wind(w) for w in winds]
@@ -407,16 +412,19 @@ def track_many(
     mpc = default_mpc(plant) if mpc is None else mpc
     durations = {t.duration for t in trajectories}
     steps = episode_steps(max(durations), plant.params.control_dt, seconds)
-    return _track_many_jit(
-        plant,
-        mpc,
-        est,
-        trajectories_lib.stack(trajectories),
-        wind_lib.stack(winds),
-        jnp.asarray(mass_scales),
-        jnp.asarray(drag_scales),
-        steps,
+    mesh = sharding.batch_mesh(devices)
+    pad = sharding.padded(n, mesh) - n
+    batch = sharding.shard_leading(
+        (
+            trajectories_lib.stack(trajectories + trajectories[-1:] * pad),
+            wind_lib.stack(winds + winds[-1:] * pad),
+            jnp.asarray(np.concatenate([mass_scales, np.repeat(mass_scales[-1:], pad)])),
+            jnp.asarray(np.concatenate([drag_scales, np.repeat(drag_scales[-1:], pad)])),
+        ),
+        mesh,
     )
+    result = _track_many_jit(plant, mpc, est, *batch, steps)
+    return jax.tree.map(lambda a: a[:n], result) if pad else result
 
 
 def _track_model(mpc, trajectory, x0, dt, steps):

@@ -38,7 +38,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import checkpoint, models, nominal
+from piwan_jax import checkpoint, models, nominal, sharding
 from piwan_jax import data as data_lib
 from piwan_jax import io as io_lib
 
@@ -240,10 +240,14 @@ def prepare(cfg: TrainConfig, dataset: data_lib.Dataset) -> TrainData:
     )
 
 
-def make_train(cfg: TrainConfig):
+def make_train(cfg: TrainConfig, mesh=None):
     """``(init, epoch, train)``: ``init(key, data) -> TrainState``, ``epoch(state, data) ->
     (state, Metrics)`` (one ``lax.scan`` over ``steps_per_epoch`` steps, then validation),
-    and ``train(key, data) -> (state, Metrics of every epoch)``, pure end to end."""
+    and ``train(key, data) -> (state, Metrics of every epoch)``, pure end to end.
+
+    With a ``mesh`` (``piwan_jax.sharding.batch_mesh``) each step's batch of windows and PI
+    samples is split across its devices: data-parallel training, the gradient of the mean
+    loss averaged across devices by XLA."""
     spec = cfg.spec
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(_schedule(cfg)))
 
@@ -290,9 +294,13 @@ def make_train(cfg: TrainConfig):
         ep = jax.random.randint(k_ep, (cfg.batch_size,), 0, e)
         st = jax.random.randint(k_st, (cfg.batch_size,), cfg.window - 1, n)
         windows = jax.vmap(lambda a, b: data_lib.window_at(data.feats, a, b, cfg.window))(ep, st)
-        labels = data.accel[ep, st]
+        windows = sharding.constrain_leading(windows, mesh)
+        labels = sharding.constrain_leading(data.accel[ep, st], mesh)
         pick = jax.random.randint(k_pi, (cfg.pi_batch,), 0, cfg.pi_pool)
-        pi = PIPool(windows=pool.windows[pick], targets=pool.targets[pick])
+        pi = PIPool(
+            windows=sharding.constrain_leading(pool.windows[pick], mesh),
+            targets=sharding.constrain_leading(pool.targets[pick], mesh),
+        )
         (loss, (loss_sl, loss_pi)), grads = jax.value_and_grad(losses, has_aux=True)(
             state.params, windows, labels, pi, data.norm
         )
@@ -370,8 +378,12 @@ def fit(
     workdir=None,
     progress: bool = True,
     log=None,
+    devices=None,
 ):
     """Train ``cfg`` on ``dataset`` for every seed at once (``vmap`` over keys).
+
+    On several devices (``devices``, default all) each step's batch is split across them
+    (``make_train``'s mesh); on one device the graph is the single-device one.
 
     With ``workdir`` the state is checkpointed (orbax) after every epoch and a rerun resumes
     from the latest epoch, ending bit-identical to an uninterrupted run. Returns
@@ -382,7 +394,8 @@ def fit(
     if not seeds:
         raise ValueError("seeds must name at least one seed")
     data = prepare(cfg, dataset)
-    init, epoch, _ = make_train(cfg)
+    mesh = sharding.batch_mesh(devices)
+    init, epoch, _ = make_train(cfg, mesh if mesh.size > 1 else None)
     # Raw uint32 keys (not typed keys): the state stays a pytree of plain arrays for orbax.
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     init_v = jax.jit(jax.vmap(init, in_axes=(0, None)))

@@ -1,0 +1,55 @@
+"""Run by test_sharding.py in a subprocess with 4 forced host devices: a sweep and a few
+training steps on all devices and on one, printed as JSON for the parent to compare."""
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import piwan_jax as pw
+from piwan_jax import data, sharding, train
+
+
+def main():
+    # The suite's persistent compilation cache (see conftest.py), shared with this process.
+    default = Path.home() / ".cache" / "piwan_jax" / "xla"
+    jax.config.update("jax_compilation_cache_dir", os.environ.get("PIWAN_JAX_CACHE", str(default)))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    devices = jax.devices()
+    names = ["circle", "lemniscate", "spiral", "ellipse", "lemniscate_t", "circle"]
+    winds = [pw.wind.constant(float(i), 1.0 - i / 3) for i in range(len(names))]
+    plant = pw.plant.make("jax")
+    sweeps = {}
+    for label, devs in (("all", devices), ("one", devices[:1])):
+        result = pw.closed_loop.track_many(
+            "nom", names, winds, plant=plant, seconds=0.6, devices=devs
+        )
+        sweeps[label] = np.asarray(result.positions).tolist()
+    cfg = data.CollectConfig(
+        wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
+        seconds=1.0, backend="jax", chunk=4,
+    )  # fmt: skip
+    dataset = data.collect(cfg, progress=False)
+    tcfg = train.TrainConfig(
+        variant="pi-wan", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
+        pi_pool=64, pi_batch=16, pi_every=2, val_windows=64,
+    )  # fmt: skip
+    params = {}
+    for label, devs in (("all", devices), ("one", devices[:1])):
+        state, _, _ = train.fit(tcfg, dataset, seeds=(0,), progress=False, devices=devs)
+        params[label] = [np.asarray(a).tolist() for a in jax.tree.leaves(state.params)]
+    mesh = sharding.batch_mesh(devices)
+    out = {
+        "devices": len(devices),
+        "padded_6": sharding.padded(6, mesh),
+        "sweep_shape": list(np.asarray(sweeps["all"]).shape),
+        "sweeps": sweeps,
+        "params": params,
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
