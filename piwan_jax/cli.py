@@ -605,10 +605,11 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce",
         help="collect, train all variants, Tables I and II, heat maps -> DIR/report.md",
         description="The paper's pipeline end to end. quick (default): 2 seeds, short "
-        "training, about 10 minutes on 2 CPU cores; paper: the shipped checkpoints' protocol. "
+        "training, about 10 minutes on 2 CPU cores; paper: the shipped checkpoints' protocol; "
+        "tiny: every stage in about a minute, a smoke check whose numbers mean nothing. "
         "Stages whose outputs exist in DIR are reused, so a rerun resumes.",
     )
-    rep.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    rep.add_argument("--profile", choices=("quick", "paper", "tiny"), default="quick")
     rep.add_argument("--out", default="runs/reproduce")
     rep.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
     rep.set_defaults(func=_cmd_reproduce)

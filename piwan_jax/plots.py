@@ -80,3 +80,88 @@ def heatmap_figure(
         fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="RMSE [m]")
     fig.supxlabel(caption, fontsize=7, color="0.3")
     return _save(fig, path, dpi=110)
+
+
+def tracks_figure(path: str | os.PathLike, tracks: dict, title: str, caption: str) -> Path:
+    """3-D track and two projections per trajectory: a row per trajectory.
+
+    ``tracks`` maps a trajectory name to ``(reference (N, 3), {label: positions (N, 3)})``.
+    """
+    from matplotlib.figure import Figure
+
+    n = len(tracks)
+    fig = Figure(figsize=(12, 3.6 * n), layout="constrained")
+    for r, (name, (reference, runs)) in enumerate(tracks.items()):
+        reference = np.asarray(reference)
+        ax3 = fig.add_subplot(n, 3, 3 * r + 1, projection="3d")
+        top = fig.add_subplot(n, 3, 3 * r + 2)
+        side = fig.add_subplot(n, 3, 3 * r + 3)
+        ax3.plot(*reference.T, "k--", lw=1.0, label="reference")
+        top.plot(reference[:, 0], reference[:, 1], "k--", lw=1.0)
+        side.plot(reference[:, 0], reference[:, 2], "k--", lw=1.0)
+        for label, pos in runs.items():
+            pos = np.asarray(pos)
+            rmse = float(np.sqrt(np.mean(np.sum((pos - reference) ** 2, axis=-1))))
+            ax3.plot(*pos.T, lw=0.9, label=f"{label} ({rmse:.3f} m)")
+            top.plot(pos[:, 0], pos[:, 1], lw=0.9)
+            side.plot(pos[:, 0], pos[:, 2], lw=0.9)
+        ax3.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=name)
+        ax3.legend(fontsize=7, loc="upper left")
+        top.set(xlabel="x [m]", ylabel="y [m]", title=f"{name}: top (x-y)", aspect="equal")
+        side.set(xlabel="x [m]", ylabel="z [m]", title=f"{name}: side (x-z)")
+    fig.suptitle(title)
+    fig.supxlabel(caption, fontsize=7, color="0.3")
+    return _save(fig, path, dpi=110)
+
+
+def prediction_figure(
+    path: str | os.PathLike, times, true, predictions: dict, title: str, caption: str
+) -> Path:
+    """Predicted against true ``v'`` over time, one panel per axis.
+
+    ``true (N, 3)`` m/s^2; ``predictions`` maps a label to ``(N, 3)``.
+    """
+    from matplotlib.figure import Figure
+
+    times, true = np.asarray(times), np.asarray(true)
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(times, true[:, i], "k", lw=1.4, label="true (plant)")
+        for label, pred in predictions.items():
+            pred = np.asarray(pred)
+            rmse = float(np.sqrt(np.mean(np.sum((pred - true) ** 2, axis=-1))))
+            ax.plot(times, pred[:, i], lw=0.9, label=f"{label} ({rmse:.2f} m/s^2)")
+        ax.set_ylabel(f"v'_{'xyz'[i]} [m/s^2]")
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.supxlabel(caption, fontsize=7, color="0.3")
+    return _save(fig, path, dpi=110)
+
+
+def rmse_bars_figure(path: str | os.PathLike, table: dict, caption: str) -> Path:
+    """Table I as grouped bars: prediction RMSE per trajectory, a bar per model (mean with
+    the seed spread as error bar), unseen trajectories shaded."""
+    from matplotlib.figure import Figure
+
+    rows = table["rows"]
+    models = list(rows)
+    names = list(next(iter(rows.values())))
+    width = 0.8 / len(models)
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(names))
+    for j, name in enumerate(names):
+        if table.get("split", {}).get(name) == "unseen":
+            ax.axvspan(j - 0.45, j + 0.45, color="0.92", zorder=0)
+    for i, model in enumerate(models):
+        mean = [rows[model][n]["mean"] for n in names]
+        std = [rows[model][n]["std"] for n in names]
+        ax.bar(x + (i - (len(models) - 1) / 2) * width, mean, width, yerr=std, label=model)
+    ax.set_xticks(x, names, fontsize=8)
+    ax.set(ylabel=f"prediction RMSE [{table.get('unit', 'm/s^2')}]", yscale="log")
+    ax.set_title(f"Table I: prediction RMSE of v', wind {table['wind']} m/s (unseen shaded)")
+    ax.legend(fontsize=8, ncol=len(models))
+    fig.supxlabel(caption, fontsize=7, color="0.3")
+    return _save(fig, path, dpi=110)

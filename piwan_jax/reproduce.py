@@ -23,7 +23,99 @@ PROFILES = {
     "quick": dict(seeds=(0, 1), epochs=8, steps_per_epoch=100, sweep_seconds=10.0),
     # The shipped checkpoints' protocol.
     "paper": dict(seeds=(0, 1, 2), epochs=20, steps_per_epoch=150, sweep_seconds=None),
+    # A smoke check of every stage in about a minute (the test suite runs it): tiny data,
+    # tiny models, sub-second episodes. Its numbers mean nothing.
+    "tiny": dict(
+        seeds=(0,),
+        epochs=1,
+        steps_per_epoch=5,
+        sweep_seconds=0.4,
+        track_seconds=0.4,
+        test_seconds=1.0,
+        collect=dict(
+            wind_x=(0.0, 4.0),
+            wind_y=(0.0,),
+            trajectories=("circle", "lemniscate"),
+            seconds=1.0,
+            chunk=4,
+        ),
+        train=dict(
+            window=8,
+            channels=8,
+            batch_size=32,
+            pi_pool=64,
+            pi_batch=16,
+            pi_every=2,
+            val_windows=64,
+        ),
+        sweep_grid=dict(wind_x=(0.0, 8.0), wind_y=(0.0,)),
+    ),  # fmt: skip
 }
+
+
+FIGURE_TRAJECTORIES = ("spiral", "warped_ellipse", "lemniscate_e")
+
+
+def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "") -> dict:
+    """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
+    Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
+    ``prediction.png`` (predicted against true v' on warped_ellipse at 5 m/s, every
+    variant's seed-0 model) and ``prediction_rmse.png`` (Table I as bars, from
+    ``out/table1.json``). Named controllers resolve to the models under
+    ``closed_loop.checkpoint_root()``; ``how`` is prepended to every caption."""
+    import piwan_jax as pw
+    from piwan_jax import data, evaluate, plots
+
+    out = Path(out)
+    wind = pw.wind.constant(*evaluate.PAPER_WIND)
+    runs = {
+        c: pw.closed_loop.track_many(
+            c, list(FIGURE_TRAJECTORIES), [wind] * 3, plant=plant, seconds=seconds
+        )
+        for c in ("nom", "pi-wan")
+    }
+    labels = {"nom": "Nom-MPC", "pi-wan": "PI-WAN-MPC"}
+    tracks = {
+        name: (
+            np.asarray(runs["nom"].references[i]),
+            {labels[c]: np.asarray(r.positions[i]) for c, r in runs.items()},
+        )
+        for i, name in enumerate(FIGURE_TRAJECTORIES)
+    }
+    paths = {}
+    paths["tracks"] = plots.tracks_figure(
+        out / "tracks.png",
+        tracks,
+        f"Nom-MPC against PI-WAN-MPC, wind {list(evaluate.PAPER_WIND)} m/s",
+        f"{how}; {plant.backend.upper()} plant, PI-WAN seed 0; piwan_jax {pw.__version__}",
+    )
+    names = np.asarray(test.names)
+    wind_x = np.asarray(test.episode_wind)[:, 0]
+    picks = np.flatnonzero((names == "warped_ellipse") & np.isclose(wind_x, evaluate.PAPER_WIND[0]))
+    if picks.size:
+        episode = test.select([int(picks[0])])
+        window = max(m.spec.window for m in trained.values())
+        wins, labels_true, nom, _ = data.all_windows(episode, window)
+        preds = {"nominal": np.asarray(nom)}
+        for variant, model in trained.items():
+            preds[variant] = np.asarray(model.predict(wins[:, -model.spec.window :], seed=0))
+        times = 0.02 * np.arange(window - 1, episode.steps)
+        paths["prediction"] = plots.prediction_figure(
+            out / "prediction.png",
+            times,
+            np.asarray(labels_true),
+            preds,
+            "warped_ellipse (unseen), wind 5 m/s: predicted against true v'",
+            f"{how}; test episode flown by Nom-MPC, seed-0 models; piwan_jax {pw.__version__}",
+        )
+    table_path = out / "table1.json"
+    if table_path.is_file():
+        paths["prediction_rmse"] = plots.rmse_bars_figure(
+            out / "prediction_rmse.png",
+            json.loads(table_path.read_text()),
+            f"{how}; mean ± std over the training seeds; piwan_jax {pw.__version__}",
+        )
+    return paths
 
 
 def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", log=print):
@@ -48,7 +140,7 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
         log(f"[{name}] done in {wall:.0f} s")
         return result
 
-    collect_cfg = data.CollectConfig(backend=backend)
+    collect_cfg = data.CollectConfig(backend=backend, **prof.get("collect", {}))
     train_path = out / "data" / "train.npz"
 
     def collect():
@@ -62,7 +154,10 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
     ckpt = out / "checkpoints"
     for variant in train.VARIANTS:
         cfg = train.TrainConfig(
-            variant=variant, epochs=prof["epochs"], steps_per_epoch=prof["steps_per_epoch"]
+            variant=variant,
+            epochs=prof["epochs"],
+            steps_per_epoch=prof["steps_per_epoch"],
+            **prof.get("train", {}),
         )
 
         def fit(cfg=cfg):
@@ -91,7 +186,9 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
     def table1():
         test = data.load(test_path) if test_path.is_file() else None
         if test is None:
-            test = evaluate.collect_test(plant=plant, backend=backend)
+            test = evaluate.collect_test(
+                plant=plant, backend=backend, seconds=prof.get("test_seconds", 20.0)
+            )
             data.save(test, test_path)
         trained = {v: train.load_model(ckpt / v) for v in train.VARIANTS}
         table = evaluate.prediction_table(
@@ -101,22 +198,39 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
         return table
 
     t1 = stage("table I", table1, {"winds": evaluate.TEST_WINDS, "paper_wind": evaluate.PAPER_WIND})
+    track_seconds = prof.get("track_seconds")
+    grid = prof.get(
+        "sweep_grid", dict(wind_x=evaluate.HEATMAP_WIND_X, wind_y=evaluate.HEATMAP_WIND_Y)
+    )
     with pw.closed_loop.checkpoints_at(ckpt.resolve()):
         t2 = stage(
             "table II",
-            lambda: evaluate.tracking_table(plant=plant),
-            {"wind": evaluate.PAPER_WIND, "backend": backend},
+            lambda: evaluate.tracking_table(plant=plant, seconds=track_seconds),
+            {"wind": evaluate.PAPER_WIND, "backend": backend, "seconds": track_seconds or 20.0},
         )
         io.write_text(out / "table2.json", json.dumps(t2))
         sweep = stage(
             "heat maps",
-            lambda: evaluate.wind_sweep(plant=plant, seconds=prof["sweep_seconds"]),
+            lambda: evaluate.wind_sweep(plant=plant, seconds=prof["sweep_seconds"], **grid),
             {
                 "trajectories": evaluate.HEATMAP_TRAJECTORIES,
-                "wind_x": evaluate.HEATMAP_WIND_X,
-                "wind_y": evaluate.HEATMAP_WIND_Y,
+                **grid,
                 "seconds": prof["sweep_seconds"] or 20.0,
             },
+        )
+        trained = {v: train.load_model(ckpt / v) for v in train.VARIANTS}
+        test = data.load(test_path)
+        stage(
+            "figures",
+            lambda: figures(
+                out,
+                plant=plant,
+                test=test,
+                trained=trained,
+                seconds=track_seconds,
+                how=f"piwan reproduce --profile {profile} --out {out} --backend {backend}",
+            ),
+            {"trajectories": FIGURE_TRAJECTORIES, "seconds": track_seconds or 20.0},
         )
     io.write_text(out / "sweep.json", json.dumps(sweep))
     controllers = list(sweep["rmse"])
@@ -154,6 +268,14 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
         "## Heat maps",
         "",
         "![heat maps](heatmap.png)",
+        "",
+        "## Figures",
+        "",
+        "![tracks](tracks.png)",
+        "",
+        "![predicted against true v'](prediction.png)",
+        "",
+        "![prediction RMSE](prediction_rmse.png)",
         "",
         "## Stages",
         "",

@@ -91,3 +91,17 @@ def test_sweep_writes_heat_maps_and_json(tmp_path, capsys):
     assert nom[0, 0, 1] > nom[0, 0, 0]  # more wind, more error for Nom-MPC
     assert (tmp_path / "heatmap.png").stat().st_size > 10_000
     assert cli.main(["sweep", "--controllers", "nope", "--out", str(tmp_path)]) == 2
+
+
+def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert cli.main(["reproduce", "--profile", "tiny", "--out", str(out), "--backend", "jax"]) == 0
+    report = (out / "report.md").read_text()
+    for needle in ("Table I", "Table II", "heatmap.png", "tracks.png", "prediction.png"):
+        assert needle in report, needle
+    for stage in ("collect", "train pi-wan", "table II", "heat maps", "figures"):
+        assert f"| {stage} |" in report, stage
+    for name in ("tracks.png", "prediction.png", "prediction_rmse.png", "heatmap.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    table2 = json.loads((out / "table2.json").read_text())
+    assert table2["table"] == "tracking_rmse" and set(table2["rows"]) >= {"nom", "pi-wan", "dob"}

@@ -79,3 +79,26 @@ def test_stress_sweep_prints_its_keys(capsys):
     assert result["episodes_per_controller"] == 2
     assert set(row["diverged_fraction_by_speed"]) == {"0", "12"}
     assert 0.0 <= row["diverged_fraction"] <= 1.0 and result["wall_s"] > 0
+
+
+def test_learn_through_loop_prints_its_keys(capsys):
+    from experiments import learn_through_loop
+
+    argv = ["--json", "--controller", "dob", "--steps", "0", "--eval-seconds", "0.2"]
+    assert learn_through_loop.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("rmse_unseen_before", "rmse_unseen_after", "rmse_heldout_wind_before"):
+        assert result[key] > 0, key
+    # No step taken: the learned controller is the hand-set one.
+    assert result["rmse_heldout_wind_after"] == result["rmse_heldout_wind_before"]
+    assert result["steps"] == 0 and result["learned"]["gain"] == [1.0, 1.0, 1.0]
+
+
+def test_bench_scaling_prints_its_keys(capsys):
+    from experiments import bench_scaling
+
+    argv = ["--json", "--devices", "2", "--batches", "3", "--seconds", "0.1", "--repeats", "1"]
+    assert bench_scaling.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    two = result["by_device_count"]["2"]
+    assert two["devices"] == 2 and two["batches"]["3"]["steps_per_s"] > 0
