@@ -19,6 +19,7 @@ import platform
 import time
 
 import jax
+import numpy as np
 
 import piwan_jax as pw
 from piwan_jax import trajectories, tuning
@@ -51,23 +52,36 @@ def main(argv=None) -> int:
         seed=args.seed,
     )
     plant = pw.plant.make(args.backend)
+    mpc = pw.closed_loop.default_mpc(plant)
+    est = pw.closed_loop.make_estimator(args.controller)
     start = time.perf_counter()
-    params, history = tuning.tune(args.controller, cfg, plant=plant, progress=not args.json)
+    params, history = tuning.tune(
+        args.controller, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json
+    )
     tune_s = time.perf_counter() - start
 
-    def rmse(p, names, winds):
-        return tuning.flown_rmse(
-            args.controller, p, names, winds, plant=plant, seconds=args.eval_seconds
-        )
+    # Both evaluation sets in one batch per controller: one compiled graph for all four.
+    unseen = [(n, (5.0, 0.0)) for n in trajectories.UNSEEN]
+    heldout = [(n, w) for n in trajectories.TRAINING for w in tuning.HELDOUT_WINDS]
+    cells = unseen + heldout
 
-    unseen = [(5.0, 0.0)]
-    before_u, after_u = (
-        rmse(None, trajectories.UNSEEN, unseen),
-        rmse(params, trajectories.UNSEEN, unseen),
-    )
+    def rmse(p):
+        tuned_mpc, tuned_est = tuning.apply(p, mpc, est)  # same structure before and after
+        flown = pw.closed_loop.track_many(
+            args.controller,
+            [n for n, _ in cells],
+            [pw.wind.constant(*w) for _, w in cells],
+            plant=plant,
+            mpc=tuned_mpc,
+            estimator=tuned_est,
+            seconds=args.eval_seconds,
+        )
+        values = np.asarray(flown.rmse)
+        return values[: len(unseen)], values[len(unseen) :]
+
+    before_u, before_h = rmse(tuning.defaults(est))
+    after_u, after_h = rmse(params)
     heldout = tuning.HELDOUT_WINDS
-    before_h = rmse(None, trajectories.TRAINING, heldout)
-    after_h = rmse(params, trajectories.TRAINING, heldout)
     out = {
         "controller": args.controller,
         "backend": args.backend,
