@@ -25,19 +25,21 @@ PROFILES = {
     "paper": dict(seeds=(0, 1, 2), epochs=20, steps_per_epoch=150, sweep_seconds=None),
     # A smoke check of every stage in about a minute (the test suite runs it): tiny data,
     # tiny models, sub-second episodes. Its numbers mean nothing.
+    # Every closed loop here is 7 or 3 episodes of 1 s, so the few graphs compile once.
     "tiny": dict(
         seeds=(0,),
         epochs=1,
         steps_per_epoch=5,
-        sweep_seconds=0.4,
-        track_seconds=0.4,
+        variants=("pi-wan",),
+        sweep_seconds=1.0,
+        track_seconds=1.0,
         test_seconds=1.0,
         collect=dict(
             wind_x=(0.0, 4.0),
             wind_y=(0.0,),
             trajectories=("circle", "lemniscate"),
             seconds=1.0,
-            chunk=4,
+            chunk=7,
         ),
         train=dict(
             window=8,
@@ -48,7 +50,7 @@ PROFILES = {
             pi_every=2,
             val_windows=64,
         ),
-        sweep_grid=dict(wind_x=(0.0, 8.0), wind_y=(0.0,)),
+        sweep_grid=dict(wind_x=(6.0,), wind_y=(0.0,)),
     ),  # fmt: skip
 }
 
@@ -152,7 +154,9 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
 
     dataset = stage("collect", collect, collect_cfg.to_dict())
     ckpt = out / "checkpoints"
-    for variant in train.VARIANTS:
+    variants = tuple(prof.get("variants", train.VARIANTS))
+    controllers = ("nom", *variants, "dob")
+    for variant in variants:
         cfg = train.TrainConfig(
             variant=variant,
             epochs=prof["epochs"],
@@ -190,7 +194,7 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
                 plant=plant, backend=backend, seconds=prof.get("test_seconds", 20.0)
             )
             data.save(test, test_path)
-        trained = {v: train.load_model(ckpt / v) for v in train.VARIANTS}
+        trained = {v: train.load_model(ckpt / v) for v in variants}
         table = evaluate.prediction_table(
             test, trained, max(m.spec.window for m in trained.values())
         )
@@ -205,20 +209,22 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
     with pw.closed_loop.checkpoints_at(ckpt.resolve()):
         t2 = stage(
             "table II",
-            lambda: evaluate.tracking_table(plant=plant, seconds=track_seconds),
+            lambda: evaluate.tracking_table(controllers, plant=plant, seconds=track_seconds),
             {"wind": evaluate.PAPER_WIND, "backend": backend, "seconds": track_seconds or 20.0},
         )
         io.write_text(out / "table2.json", json.dumps(t2))
         sweep = stage(
             "heat maps",
-            lambda: evaluate.wind_sweep(plant=plant, seconds=prof["sweep_seconds"], **grid),
+            lambda: evaluate.wind_sweep(
+                controllers, plant=plant, seconds=prof["sweep_seconds"], **grid
+            ),
             {
                 "trajectories": evaluate.HEATMAP_TRAJECTORIES,
                 **grid,
                 "seconds": prof["sweep_seconds"] or 20.0,
             },
         )
-        trained = {v: train.load_model(ckpt / v) for v in train.VARIANTS}
+        trained = {v: train.load_model(ckpt / v) for v in variants}
         test = data.load(test_path)
         stage(
             "figures",
@@ -233,11 +239,10 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
             {"trajectories": FIGURE_TRAJECTORIES, "seconds": track_seconds or 20.0},
         )
     io.write_text(out / "sweep.json", json.dumps(sweep))
-    controllers = list(sweep["rmse"])
     plots.heatmap_figure(
         out / "heatmap.png",
         np.array([sweep["rmse"][c] for c in controllers]),
-        controllers,
+        list(controllers),
         sweep["trajectories"],
         sweep["wind_x"],
         sweep["wind_y"],

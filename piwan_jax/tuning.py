@@ -277,8 +277,8 @@ def flown_rmse(
     plant = plant or plant_lib.make("jax")
     mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
     est = closed_loop.make_estimator(controller) if estimator is None else estimator
-    if params is not None:
-        mpc, est = apply(params, mpc, est)
+    # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.
+    mpc, est = apply(defaults(est) if params is None else params, mpc, est)
     cells = [(n, w) for n in names for w in winds]
     result = closed_loop.track_many(
         controller,

@@ -33,8 +33,8 @@ def main():
     )  # fmt: skip
     dataset = data.collect(cfg, progress=False)
     tcfg = train.TrainConfig(
-        variant="pi-wan", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
-        pi_pool=64, pi_batch=16, pi_every=2, val_windows=64,
+        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
+        val_windows=64,
     )  # fmt: skip
     params = {}
     for label, devs in (("all", devices), ("one", devices[:1])):

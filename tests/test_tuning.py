@@ -40,14 +40,17 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
         def loss(v, wind, t0):
             return tuning.episode_loss(unravel(v), plant, mpc, est, traj, wind, t0, **kw)
 
-        grad_one = jax.jit(jax.grad(loss))
-        grads = [np.asarray(grad_one(flat, w, t0)) for w, t0 in zip(winds, starts, strict=True)]
-        loss_jit, eps = jax.jit(loss), 1e-6
+        # One compiled graph for the gradients and the finite differences' values.
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        grads = [
+            np.asarray(value_and_grad(flat, w, t0)[1]) for w, t0 in zip(winds, starts, strict=True)
+        ]
+        eps = 1e-6
         # Position weights, a velocity weight, thrust and rate weights, each Λ, a window weight.
         for i in (0, 1, 7, 10, 11, 14, 15, 16, 18):
             e = jnp.zeros_like(flat).at[i].set(eps)
-            fd = float(loss_jit(flat + e, winds[0], 3.0) - loss_jit(flat - e, winds[0], 3.0))
-            fd /= 2 * eps
+            up, down = (float(value_and_grad(v, winds[0], 3.0)[0]) for v in (flat + e, flat - e))
+            fd = (up - down) / (2 * eps)
             assert abs(grads[0][i]) > 1e-9, i
             np.testing.assert_allclose(
                 grads[0][i], fd, rtol=1e-3, atol=1e-3 * np.abs(grads[0]).max()
