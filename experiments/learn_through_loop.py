@@ -19,7 +19,6 @@ import platform
 import time
 
 import jax
-import numpy as np
 
 import piwan_jax as pw
 from piwan_jax import trajectories, tuning
@@ -66,22 +65,14 @@ def main(argv=None) -> int:
     cells = unseen + heldout
 
     def rmse(p):
-        tuned_mpc, tuned_est = tuning.apply(p, mpc, est)  # same structure before and after
-        flown = pw.closed_loop.track_many(
-            args.controller,
-            [n for n, _ in cells],
-            [pw.wind.constant(*w) for _, w in cells],
-            plant=plant,
-            mpc=tuned_mpc,
-            estimator=tuned_est,
+        values = tuning.flown_rmse(
+            args.controller, p, cells, plant=plant, mpc=mpc, estimator=est,
             seconds=args.eval_seconds,
-        )
-        values = np.asarray(flown.rmse)
+        )  # fmt: skip
         return values[: len(unseen)], values[len(unseen) :]
 
-    before_u, before_h = rmse(tuning.defaults(est))
+    before_u, before_h = rmse(None)
     after_u, after_h = rmse(params)
-    heldout = tuning.HELDOUT_WINDS
     out = {
         "controller": args.controller,
         "backend": args.backend,
@@ -95,7 +86,7 @@ def main(argv=None) -> int:
         },
         "rmse_heldout_wind_before": float(before_h.mean()),
         "rmse_heldout_wind_after": float(after_h.mean()),
-        "heldout_winds": [list(w) for w in heldout],
+        "heldout_winds": [list(w) for w in tuning.HELDOUT_WINDS],
         "learned": tuning.describe(params),
         "loss_first_last_m2": [history[0]["loss_m2"], history[-1]["loss_m2"]] if history else [],
         "history": history,

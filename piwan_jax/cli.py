@@ -653,26 +653,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _enable_compilation_cache() -> None:
-    """Persist compiled XLA programs between runs (``$PIWAN_JAX_CACHE``, default
-    ``~/.cache/piwan_jax/xla``; ``PIWAN_JAX_CACHE=`` turns it off): a second ``piwan demo``
-    skips most of its compile time. Set here, not on import: the library has no side effects."""
-    import os
-
-    import jax
-
-    default = Path.home() / ".cache" / "piwan_jax" / "xla"
-    directory = os.environ.get("PIWAN_JAX_CACHE", str(default))
-    if not directory:
-        return
-    try:
-        Path(directory).mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # a read-only home only costs compile time
-    jax.config.update("jax_compilation_cache_dir", directory)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def _interrupt(signum, frame):
     # SIGTERM (a scheduler's kill, `timeout`) unwinds like Ctrl-C, so checkpoints already
     # written stay valid and the message below says how to resume.
@@ -689,7 +669,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train" and args.out is None:
         args.out = f"checkpoints/{args.variant}"
-    _enable_compilation_cache()
+    from piwan_jax import io
+
+    io.enable_compilation_cache()  # here, not on import: the library has no side effects
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return args.func(args)

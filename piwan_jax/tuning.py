@@ -264,22 +264,20 @@ def tune(
 def flown_rmse(
     controller: str,
     params: LoopParams | None,
-    names,
-    winds,
+    cells,
     *,
     plant=None,
     mpc=None,
     estimator=None,
     seconds=None,
 ) -> np.ndarray:
-    """Tracking RMSE (m) of full episodes, ``names x winds`` (trajectory-major), flown with
-    ``params`` (``None``: the hand-set defaults)."""
+    """Tracking RMSE (m) of full episodes, one per ``(trajectory name, (vx, vy))`` of
+    ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
     plant = plant or plant_lib.make("jax")
     mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
     est = closed_loop.make_estimator(controller) if estimator is None else estimator
     # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.
     mpc, est = apply(defaults(est) if params is None else params, mpc, est)
-    cells = [(n, w) for n in names for w in winds]
     result = closed_loop.track_many(
         controller,
         [n for n, _ in cells],
@@ -294,13 +292,11 @@ def flown_rmse(
 
 def describe(params: LoopParams) -> dict:
     """JSON-ready values of the learned parameters (scales, not logs)."""
+    limit = LOG_SCALE_LIMIT
+    window = np.exp(np.asarray(params.log_window))
     return {
-        "q_scale": np.exp(np.clip(np.asarray(params.log_q), -3, 3)).round(4).tolist(),
-        "r_scale": np.exp(np.clip(np.asarray(params.log_r), -3, 3)).round(4).tolist(),
+        "q_scale": np.exp(np.clip(np.asarray(params.log_q), -limit, limit)).round(4).tolist(),
+        "r_scale": np.exp(np.clip(np.asarray(params.log_r), -limit, limit)).round(4).tolist(),
         "gain": np.asarray(params.gain).round(4).tolist(),
-        "window_weights": (
-            np.exp(np.asarray(params.log_window)) / np.exp(np.asarray(params.log_window)).sum()
-        )
-        .round(4)
-        .tolist(),
+        "window_weights": (window / window.sum()).round(4).tolist(),
     }

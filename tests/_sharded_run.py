@@ -2,21 +2,16 @@
 training steps on all devices and on one, printed as JSON for the parent to compare."""
 
 import json
-import os
-from pathlib import Path
 
 import jax
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import data, sharding, train
+from piwan_jax import data, io, sharding, train
 
 
 def main():
-    # The suite's persistent compilation cache (see conftest.py), shared with this process.
-    default = Path.home() / ".cache" / "piwan_jax" / "xla"
-    jax.config.update("jax_compilation_cache_dir", os.environ.get("PIWAN_JAX_CACHE", str(default)))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    io.enable_compilation_cache()  # the suite's cache, shared with this process
     devices = jax.devices()
     names = ["circle", "lemniscate", "spiral", "ellipse", "lemniscate_t", "circle"]
     winds = [pw.wind.constant(float(i), 1.0 - i / 3) for i in range(len(names))]

@@ -4,16 +4,12 @@ MJX graphs take seconds to compile on a 2-core CPU; the cache (outside the repos
 fresh clone on the same machine reuses it) keeps reruns of the suite fast.
 """
 
-import os
-from pathlib import Path
-
 import jax
 import pytest
 
-_CACHE = Path(os.environ.get("PIWAN_JAX_CACHE", Path.home() / ".cache" / "piwan_jax" / "xla"))
-_CACHE.mkdir(parents=True, exist_ok=True)
-jax.config.update("jax_compilation_cache_dir", str(_CACHE))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+from piwan_jax import io
+
+io.enable_compilation_cache()
 
 
 @pytest.fixture(autouse=True)

@@ -89,7 +89,7 @@ def test_tuning_learns_the_gain_a_weak_observer_needs():
     np.testing.assert_array_equal(params.log_q, np.zeros(10))  # not learned: untouched
     before, after = (
         tuning.flown_rmse(
-            "dob", p, ["circle"], [(6.0, 0.0)], plant=plant, mpc=mpc, estimator=est, seconds=3.0
+            "dob", p, [("circle", (6.0, 0.0))], plant=plant, mpc=mpc, estimator=est, seconds=3.0
         )
         for p in (None, params)
     )
