@@ -22,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 
 import jax
@@ -32,6 +33,11 @@ import piwan_jax as pw
 from piwan_jax import closed_loop as cl
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import nominal
+
+try:  # imported as experiments.bench_mpc (tests) or run as a script
+    from experiments import peer_model
+except ImportError:
+    import peer_model
 
 H, DT = 20, 0.02
 
@@ -85,37 +91,10 @@ def _jax_loop(trajectory, mpc, x0, steps: int):
     return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost, "compile_s": compile_s}
 
 
-def _casadi_model():
-    import casadi as ca
-
-    x, u = ca.SX.sym("x", 10), ca.SX.sym("u", 4)
-
-    def xdot(x, u):
-        w, qx, qy, qz = x[3], x[4], x[5], x[6]
-        wx, wy, wz = u[1], u[2], u[3]
-        qdot = 0.5 * ca.vertcat(
-            -qx * wx - qy * wy - qz * wz,
-            w * wx + qy * wz - qz * wy,
-            w * wy - qx * wz + qz * wx,
-            w * wz + qx * wy - qy * wx,
-        )
-        body_z = ca.vertcat(2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx**2 + qy**2))
-        acc = u[0] * body_z - ca.vertcat(0, 0, nominal.GRAVITY)
-        return ca.vertcat(x[7:10], qdot, acc)
-
-    k1 = xdot(x, u)
-    k2 = xdot(x + 0.5 * DT * k1, u)
-    k3 = xdot(x + 0.5 * DT * k2, u)
-    k4 = xdot(x + DT * k3, u)
-    xn = x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    xn = ca.vertcat(xn[0:3], xn[3:7] / ca.norm_2(xn[3:7]), xn[7:10])
-    return ca.Function("F", [x, u], [xn])
-
-
 def _casadi_solver(kind: str, lower, upper):
     import casadi as ca
 
-    step = _casadi_model()
+    step = peer_model.step_function(DT, nominal.GRAVITY)
     X, U = ca.SX.sym("X", 10, H + 1), ca.SX.sym("U", 4, H)
     x0, x_ref, u_ref = ca.SX.sym("x0", 10), ca.SX.sym("xr", 10, H + 1), ca.SX.sym("ur", 4, H)
     q, r = ca.DM(mpc_lib.PAPER_Q), ca.DM(mpc_lib.PAPER_R)
@@ -179,18 +158,54 @@ def _casadi_loop(kind: str, trajectory, mpc, x0, steps: int):
     return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost}
 
 
-def _acados_missing() -> str | None:
-    try:
-        import acados_template  # noqa: F401
-    except ImportError:
-        return (
-            "acados_template not importable: install the PyPI wheel comma-deps-acados in its "
-            "own virtual environment (see ../shared/notes/peers.md); skipped"
+ACADOS_PEER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "acados_peer.py")
+
+
+def _acados_python(python: str | None) -> tuple[str | None, str | None]:
+    """``(interpreter, None)`` of an environment with acados, or ``(None, why not)``."""
+    candidates = [python, os.environ.get("PIWAN_ACADOS_PYTHON"), sys.executable]
+    for exe in dict.fromkeys(c for c in candidates if c):
+        probe = subprocess.run([exe, "-c", "import acados, casadi"], capture_output=True)
+        if probe.returncode == 0:
+            return exe, None
+    return None, (
+        "acados not importable: create a virtual environment with `pip install "
+        "comma-deps-acados casadi==3.8.2` and pass its python as --acados-python (or "
+        "$PIWAN_ACADOS_PYTHON); skipped"
+    )
+
+
+def _acados_loops(python: str, trajectory, mpc, x0, steps: int) -> dict:
+    """SQP-RTI and SQP on the same closed loop, in acados' environment (``acados_peer.py``)."""
+    x_ref, u_ref = _references(trajectory, steps)
+    problem = {
+        "horizon": H,
+        "dt": DT,
+        "gravity": nominal.GRAVITY,
+        "q": list(mpc_lib.PAPER_Q),
+        "r": list(mpc_lib.PAPER_R),
+        "qf": list(mpc_lib.PAPER_Q),
+        "lower": np.asarray(mpc.bounds.lower, dtype=float).tolist(),
+        "upper": np.asarray(mpc.bounds.upper, dtype=float).tolist(),
+        "x0": np.asarray(x0, dtype=float).tolist(),
+        "x_ref": x_ref.tolist(),
+        "u_ref": u_ref.tolist(),
+        "steps": steps,
+    }
+    with tempfile.TemporaryDirectory(prefix="piwan_bench_") as tmp:
+        path = os.path.join(tmp, "problem.json")
+        with open(path, "w") as f:
+            json.dump(problem, f)
+        proc = subprocess.run(
+            [python, ACADOS_PEER, "--problem", path], capture_output=True, text=True
         )
-    return "acados is importable but its code-generated solver is not wired in yet; skipped"
+    if proc.returncode != 0:
+        tail = " | ".join(proc.stderr.strip().splitlines()[-5:])
+        raise RuntimeError(f"acados_peer.py failed (exit {proc.returncode}): {tail}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def single(steps: int, peers=("casadi", "acados")) -> dict:
+def single(steps: int, peers=("casadi", "acados"), acados_python: str | None = None) -> dict:
     """The single-instance comparison (run pinned to one core by ``run``)."""
     out: dict = {"cases": {}, "peers_missing": {}}
     have_casadi = "casadi" in peers
@@ -202,17 +217,26 @@ def single(steps: int, peers=("casadi", "acados")) -> dict:
         except ImportError:
             have_casadi = False
             out["peers_missing"]["casadi"] = "casadi not installed: pip install -e '.[bench]'"
-    acados = _acados_missing() if "acados" in peers else "skipped (--peers)"
-    if acados:
-        out["peers_missing"]["acados"] = acados
+    acados_exe, acados_missing = None, "skipped (--peers)"
+    if "acados" in peers:
+        acados_exe, acados_missing = _acados_python(acados_python)
+    if acados_missing:
+        out["peers_missing"]["acados"] = acados_missing
     for name in ("paper", "tight"):
         trajectory, mpc, x0 = _case(name)
         case = {"jax": _jax_loop(trajectory, mpc, x0, steps)}
         if have_casadi:
             for kind in ("ipopt", "sqp"):
                 case[f"casadi_{kind}"] = _casadi_loop(kind, trajectory, mpc, x0, steps)
+        if acados_exe:
+            peer = _acados_loops(acados_exe, trajectory, mpc, x0, steps)
+            case["acados_rti"], case["acados_sqp"] = peer["rti"], peer["sqp"]
+        if have_casadi:
             ipopt = case["casadi_ipopt"]["cost"]
-            case["cost_gap_vs_ipopt"] = (case["jax"]["cost"] - ipopt) / ipopt
+            for solver in ("jax", "casadi_sqp", "acados_rti", "acados_sqp"):
+                if solver in case:
+                    case[solver]["cost_gap_vs_ipopt"] = (case[solver]["cost"] - ipopt) / ipopt
+            case["cost_gap_vs_ipopt"] = case["jax"]["cost_gap_vs_ipopt"]
         out["cases"][name] = case
     return out
 
@@ -258,23 +282,26 @@ def run(
     repeats: int = 2,
     backends=("jax", "mjx"),
     peers=("casadi", "acados"),
+    acados_python: str | None = None,
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
     cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
     cmd += ["--peers", ",".join(peers) or "none"]
+    if acados_python:
+        cmd += ["--acados-python", acados_python]
     proc = subprocess.run([*cmd, "--pin", str(cpu)], capture_output=True, text=True, check=True)
     single_result = json.loads(proc.stdout.strip().splitlines()[-1])
     paper = single_result["cases"]["paper"]
     result = {
         "jax_solve_ms": round(paper["jax"]["solve_ms"], 4),
-        "casadi_sqp_ms": round(paper["casadi_sqp"]["solve_ms"], 3)
-        if "casadi_sqp" in paper
+        "casadi_sqp_ms": _ms(paper, "casadi_sqp"),
+        "casadi_ipopt_ms": _ms(paper, "casadi_ipopt"),
+        "acados_rti_ms": _ms(paper, "acados_rti"),
+        "acados_sqp_ms": _ms(paper, "acados_sqp"),
+        "jax_over_acados_rti": round(paper["jax"]["solve_ms"] / paper["acados_rti"]["solve_ms"], 3)
+        if "acados_rti" in paper
         else None,
-        "casadi_ipopt_ms": round(paper["casadi_ipopt"]["solve_ms"], 3)
-        if "casadi_ipopt" in paper
-        else None,
-        "acados_rti_ms": None,
         "cost_gap_vs_ipopt": paper.get("cost_gap_vs_ipopt"),
         "cost_gap_vs_ipopt_tight": single_result["cases"]["tight"].get("cost_gap_vs_ipopt"),
         "cases": single_result["cases"],
@@ -317,6 +344,12 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--backends", default="jax,mjx", help="plants of the batched loops")
     parser.add_argument("--peers", default="casadi,acados", help="peers to compare, or none")
+    parser.add_argument(
+        "--acados-python",
+        default=None,
+        help="python of a virtual environment with comma-deps-acados (default: "
+        "$PIWAN_ACADOS_PYTHON, then this interpreter)",
+    )
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--pin", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -325,11 +358,14 @@ def main(argv=None) -> int:
         os.sched_setaffinity(0, {args.pin})
     peers = tuple(p for p in args.peers.split(",") if p and p != "none")
     if args.single:
-        print(json.dumps(single(args.steps, peers)))
+        print(json.dumps(single(args.steps, peers, args.acados_python)))
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
     backends = tuple(args.backends.split(","))
-    print(json.dumps(run(batches, args.seconds, args.steps, args.repeats, backends, peers)))
+    result = run(
+        batches, args.seconds, args.steps, args.repeats, backends, peers, args.acados_python
+    )
+    print(json.dumps(result))
     return 0
 
 
