@@ -4,12 +4,15 @@ Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
 
 * ``dynamics(x, u, p) -> x'`` is the prediction model, one MPC step long; ``p`` is any pytree
   the caller threads through ``update`` (the learned disturbance estimate for PI-WAN-MPC,
-  ``None`` for Nom-MPC). It is pluggable: any JAX function of that signature works.
+  ``None`` for Nom-MPC). It is pluggable: any JAX function of that signature works; one that
+  also has a method ``jacobians(x, u, p) -> (d x'/d x (10, 10), d x'/d u (10, 4))`` is
+  linearised by it, any other by ``jax.jacfwd``.
 * The cost is the paper's eq. 4 with the design's reference input:
   ``J = sum_{k<H} e_k' Q e_k + (u_k - u_ref_k)' R (u_k - u_ref_k) + e_H' Q_f e_H`` with
   ``e_k = x_k - x_ref_k``, subject to ``lower <= u_k <= upper``.
-* One solver iteration linearises the dynamics along the current rollout (``jacfwd``, vmapped
-  over the horizon), runs a Riccati backward pass in a ``lax.scan`` whose input bounds enter as
+* One solver iteration linearises the dynamics along the current rollout (the nominal model's
+  exact Jacobians written out, ``nominal.step_jacobians``, or ``jacfwd``; vmapped over the
+  horizon), runs a Riccati backward pass in a ``lax.scan`` whose input bounds enter as
   an active set (inputs at a bound that the gradient pushes further out are held there), and a
   forward pass that applies the feedback law with the inputs clamped, tried for a few static
   step lengths at once. The best of them is kept only if it lowers the cost, so the cost never
@@ -118,6 +121,11 @@ class NominalDynamics:
             return jnp.concatenate([dx[: nominal.VEL.start], dx[nominal.VEL] + p])
 
         return nominal.rk4(xdot, self.dt)(x, u)
+
+    def jacobians(self, x: jax.Array, u: jax.Array, p=None) -> tuple[jax.Array, jax.Array]:
+        """Exact ``(d x'/d x, d x'/d u)``; ``p`` shifts ``v`` and ``p`` additively and so
+        changes neither (see ``nominal.step_jacobians``)."""
+        return nominal.step_jacobians(x, u, self.dt)
 
 
 def nominal_dynamics(dt: float) -> Dynamics:
@@ -273,6 +281,19 @@ def _forward(mpc: MPC, x0, states, inputs, k, gain, alpha, p):
     return jnp.concatenate([x0[None], xs]), us
 
 
+def linearize(mpc: MPC, states: jax.Array, inputs: jax.Array, p=None):
+    """Jacobians ``(H, 10, 10)`` and ``(H, 10, 4)`` of the model along ``states[k]``,
+    ``inputs[k]``: the model's own ``jacobians`` where it has one, else ``jax.jacfwd``."""
+    own = getattr(mpc.dynamics, "jacobians", None)
+    if own is not None:
+        return jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
+
+    def f(x, u):
+        return mpc.dynamics(x, u, p)
+
+    return jax.vmap(jax.jacfwd(f, argnums=(0, 1)))(states, inputs)
+
+
 @struct.dataclass
 class _Iterate:
     """Carry of the solver loop: the current trajectory and its cost."""
@@ -283,10 +304,7 @@ class _Iterate:
 
 
 def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
-    def f(x, u):
-        return mpc.dynamics(x, u, p)
-
-    jac_x, jac_u = jax.vmap(jax.jacfwd(f, argnums=(0, 1)))(it.states[:-1], it.inputs)
+    jac_x, jac_u = linearize(mpc, it.states[:-1], it.inputs, p)
     k, gain = _riccati(mpc, it.states, it.inputs, x_ref, u_ref, jac_x, jac_u)
     x0 = it.states[0]
     alphas = jnp.asarray(mpc.step_lengths, dtype=it.inputs.dtype)

@@ -116,16 +116,19 @@ def _check_shapes(x, u) -> None:
         )
 
 
+def _body_z(q: jax.Array) -> jax.Array:
+    """The body z axis ``(3,)`` in the world frame (third column of ``R(q)``), written out: no
+    scatter and no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap."""
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [2.0 * (qx * qz + w * qy), 2.0 * (qy * qz - w * qx), 1.0 - 2.0 * (qx * qx + qy * qy)]
+    )
+
+
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
     _check_shapes(x, u)
-    # The body z axis in the world frame (third column of R(q)), written out: no scatter and
-    # no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap on CPU.
-    w, qx, qy, qz = x[3], x[4], x[5], x[6]
-    body_z = jnp.stack(
-        [2.0 * (qx * qz + w * qy), 2.0 * (qy * qz - w * qx), 1.0 - 2.0 * (qx * qx + qy * qy)]
-    )
-    return u[0] * body_z + gravity().astype(u.dtype)
+    return u[0] * _body_z(x[QUAT]) + gravity().astype(u.dtype)
 
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
@@ -158,3 +161,108 @@ def rk4(f: Callable[[jax.Array, jax.Array], jax.Array], dt: float):
 def step(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
     """One RK4 step ``(10,)`` of the nominal model (the paper's ``x_{k+1}``)."""
     return rk4(xdot, dt)(x, u)
+
+
+def _body_z_jacobian(q: jax.Array) -> jax.Array:
+    """``d body_z / d q`` ``(3, 4)`` of the body z axis in the world frame (see ``accel``)."""
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    zero = jnp.zeros_like(w)
+    return 2.0 * jnp.stack(
+        [
+            jnp.stack([qy, qz, w, qx]),
+            jnp.stack([-qx, -w, qz, qy]),
+            jnp.stack([zero, -2.0 * qx, -2.0 * qy, zero]),
+        ]
+    )
+
+
+def _rate_jacobian(q: jax.Array) -> jax.Array:
+    """``d (0.5 q ⊗ (0, w)) / d w`` ``(4, 3)``: it is linear in ``w``, so this is exact."""
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    return 0.5 * jnp.stack(
+        [
+            jnp.stack([-qx, -qy, -qz]),
+            jnp.stack([w, -qz, qy]),
+            jnp.stack([qz, w, -qx]),
+            jnp.stack([-qy, qx, w]),
+        ]
+    )
+
+
+def _small_mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    # A broadcast multiply-sum, not ``@``: fusible on XLA:CPU (see ``rotate``).
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
+    """Exact Jacobians ``(d x' / d x (10, 10), d x' / d u (10, 4))`` of ``step(x, u, dt)``.
+
+    Written out from the model's structure instead of pushing 14 dense tangents through RK4
+    (``jax.jacfwd``): the quaternion obeys a linear ODE ``q' = M(w) q`` with ``M`` fixed over
+    the step, the acceleration depends only on the stage quaternion and the thrust, and
+    position and velocity enter linearly, so only the four stage quaternions need derivatives
+    (4 x 7 each). An additive acceleration held over the step (PI-WAN's ``Λ f_w``) shifts
+    ``v`` and ``p`` but leaves both Jacobians unchanged. About 4x cheaper than ``jacfwd``
+    when vmapped over an MPC horizon and a batch of problems.
+    """
+    _check_shapes(x, u)
+    dtype = x.dtype
+    q, thrust, rates = x[QUAT], u[0], u[1:4]
+    omega = jnp.concatenate([jnp.zeros(1, dtype=dtype), rates])
+    eye7 = jnp.eye(4, 7, dtype=dtype)  # d q / d [q, w]
+
+    def slope(qi, jac):
+        """Stage slope ``M qi`` and its Jacobian ``(4, 7)`` w.r.t. ``[q, w]``."""
+        k = 0.5 * quat_mul(qi, omega)
+        # d (M qi) / d qi = M, applied to jac; M qi is bilinear, hence the rate term.
+        m_jac = 0.5 * jnp.stack([quat_mul(jac[:, j], omega) for j in range(7)], axis=1)
+        k_jac = m_jac + jnp.concatenate([jnp.zeros((4, 4), dtype), _rate_jacobian(qi)], axis=1)
+        return k, k_jac
+
+    stages, jacs = [q], [eye7]
+    k, k_jac = slope(q, eye7)
+    slopes, slope_jacs = [k], [k_jac]
+    for h in (0.5 * dt, 0.5 * dt, dt):
+        qi, ji = q + h * k, eye7 + h * k_jac
+        stages.append(qi)
+        jacs.append(ji)
+        k, k_jac = slope(qi, ji)
+        slopes.append(k)
+        slope_jacs.append(k_jac)
+    weights = (1.0, 2.0, 2.0, 1.0)
+    raw = q + (dt / 6.0) * sum(c * k for c, k in zip(weights, slopes, strict=True))
+    raw_jac = eye7 + (dt / 6.0) * sum(c * j for c, j in zip(weights, slope_jacs, strict=True))
+    norm = jnp.linalg.norm(raw)
+    unit = raw / norm
+    normalize = (jnp.eye(4, dtype=dtype) - unit[:, None] * unit[None, :]) / norm
+    quat_jac = _small_mm(normalize, raw_jac)  # (4, 7)
+
+    # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. [q, w] and T.
+    acc_jac = [
+        thrust * _small_mm(_body_z_jacobian(qi), ji) for qi, ji in zip(stages, jacs, strict=True)
+    ]
+    acc_thrust = [_body_z(qi) for qi in stages]
+    # v' = v + dt/6 sum c_i a_i ;  p' = p + dt v + dt^2/6 (a_1 + a_2 + a_3).
+    vel_jac = (dt / 6.0) * sum(c * j for c, j in zip(weights, acc_jac, strict=True))
+    vel_thrust = (dt / 6.0) * sum(c * a for c, a in zip(weights, acc_thrust, strict=True))
+    pos_jac = (dt * dt / 6.0) * sum(acc_jac[:3])
+    pos_thrust = (dt * dt / 6.0) * sum(acc_thrust[:3])
+
+    eye3, zero3 = jnp.eye(3, dtype=dtype), jnp.zeros((3, 3), dtype)
+    jac_x = jnp.concatenate(
+        [
+            jnp.concatenate([eye3, pos_jac[:, :4], dt * eye3], axis=1),
+            jnp.concatenate(
+                [jnp.zeros((4, 3), dtype), quat_jac[:, :4], jnp.zeros((4, 3), dtype)], axis=1
+            ),
+            jnp.concatenate([zero3, vel_jac[:, :4], eye3], axis=1),
+        ]
+    )
+    jac_u = jnp.concatenate(
+        [
+            jnp.concatenate([pos_thrust[:, None], pos_jac[:, 4:]], axis=1),
+            jnp.concatenate([jnp.zeros((4, 1), dtype), quat_jac[:, 4:]], axis=1),
+            jnp.concatenate([vel_thrust[:, None], vel_jac[:, 4:]], axis=1),
+        ]
+    )
+    return jac_x, jac_u

@@ -142,7 +142,8 @@ def test_pluggable_dynamics_and_disturbance_term():
     # Leaning against +x means a negative pitch-axis... the thrust vector must tilt to -x:
     # the first rates rotate about body y with a negative sign.
     assert float(sol.inputs[0, 2]) < -0.05
-    # A user's model: the nominal one written out by hand gives the same solution.
+    # A user's model (linearised by jacfwd, where the nominal one uses its written-out
+    # Jacobians): the nominal model written out by hand gives the same solution.
     mine = mpc_lib.make(
         lambda x, u, p: nominal.rk4(lambda x, u: nominal.xdot(x, u).at[nominal.VEL].add(p), m.dt)(
             x, u

@@ -71,3 +71,28 @@ def test_rk4_is_fourth_order():
 def test_public_contract_names():
     assert pw.nominal.xdot(nominal.hover_state(), nominal.hover_input()).shape == (10,)
     assert pw.nominal.step(nominal.hover_state(), nominal.hover_input(), 0.02).shape == (10,)
+
+
+def test_analytic_step_jacobians_equal_autodiff():
+    """``step_jacobians`` (written out, what the MPC linearises with) equals ``jax.jacfwd`` of
+    ``step`` to float64 round-off, at tilted, spinning, fast states and several step lengths,
+    and the MPC's disturbance-shifted model has the same Jacobians."""
+    from piwan_jax import mpc as mpc_lib
+
+    with jax.enable_x64(True):
+        keys = jax.random.split(jax.random.PRNGKey(3), 8)
+        for i, key in enumerate(keys):
+            kx, ku, kp = jax.random.split(key, 3)
+            x = 2.0 * jax.random.normal(kx, (10,), jnp.float64)
+            x = x.at[3:7].set(nominal.quat_normalize(x[3:7]))
+            u = jnp.array([9.81, 0.0, 0.0, 0.0]) + 3.0 * jax.random.normal(ku, (4,), jnp.float64)
+            dt = (0.02, 0.05, 0.1, 0.01)[i % 4]
+            auto = jax.jacfwd(lambda x, u, dt=dt: nominal.step(x, u, dt), argnums=(0, 1))(x, u)
+            mine = jax.jit(nominal.step_jacobians, static_argnums=2)(x, u, dt)
+            for a, b in zip(auto, mine, strict=True):
+                np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
+            model = mpc_lib.nominal_dynamics(dt)
+            p = jax.random.normal(kp, (3,), jnp.float64)
+            shifted = jax.jacfwd(lambda x, u, p=p, m=model: m(x, u, p), argnums=(0, 1))(x, u)
+            for a, b in zip(shifted, model.jacobians(x, u, p), strict=True):
+                np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
