@@ -258,6 +258,31 @@ def horizon_reference(trajectory, mpc: mpc_lib.MPC, t):
     return x_ref, u_ref[:-1]
 
 
+def reference_schedule(trajectory, mpc: mpc_lib.MPC, t0, dt: float, steps: int):
+    """``at(k) -> (x_ref (H + 1, 10), u_ref (H, 4))``, the horizon reference of control step
+    ``k`` (time ``t0 + k dt``).
+
+    When the MPC step is a whole number of control periods (the default: equal), the
+    reference is evaluated once on the episode's grid before the scan and each step slices
+    it: flatness needs the trajectory's third derivative, and evaluating ``H + 1`` points at
+    every step cost about a tenth of a batched Nom-MPC step. Otherwise each step evaluates
+    its own horizon (``horizon_reference``)."""
+    ratio = mpc.dt / dt
+    stride = int(round(ratio))
+    if stride < 1 or abs(ratio - stride) > 1e-9:
+        return lambda k: horizon_reference(trajectory, mpc, t0 + k * dt)
+    span = stride * mpc.horizon + 1
+    times = t0 + dt * jnp.arange(steps - 1 + span)
+    table_x, table_u = jax.vmap(trajectory.reference)(times)  # (steps - 1 + span, 10), (.., 4)
+
+    def at(k):
+        x_ref = jax.lax.dynamic_slice_in_dim(table_x, k, span)[::stride]
+        u_ref = jax.lax.dynamic_slice_in_dim(table_u, k, span)[::stride]
+        return x_ref, u_ref[:-1]
+
+    return at
+
+
 @struct.dataclass
 class _TrackCarry:
     """What one control step hands to the next."""
@@ -273,7 +298,8 @@ def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction
     ``piwan_jax.tuning`` truncates its gradients)."""
     dt = plant.params.control_dt
     x0, _ = trajectory.reference(t0)
-    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, t0)
+    reference = reference_schedule(trajectory, mpc, t0, dt, steps)
+    x_ref0, u_ref0 = reference(0)
     correction = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
     est_state = estimator_lib.init(est, x0, u_ref0[0])
     carry = _TrackCarry(
@@ -286,7 +312,7 @@ def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction
     def body(carry: _TrackCarry, k):
         t = t0 + k * dt
         x = plant_lib.state_of(carry.plant)
-        x_ref, u_ref = horizon_reference(trajectory, mpc, t)
+        x_ref, u_ref = reference(k)
         p = correction + estimator_lib.disturbance(est, carry.estimator)
         u, mpc_state = mpc_lib.update(mpc, carry.mpc, x, x_ref, u_ref, p, steps=mpc_steps)
         ps, out = plant_lib.step(plant, carry.plant, u, wind, mass_scale, drag_scale)
@@ -429,14 +455,15 @@ def track_many(
 
 def _track_model(mpc, trajectory, x0, dt, steps):
     """Nom-MPC with the nominal model itself as the plant (no model mismatch)."""
-    x_ref0, u_ref0 = horizon_reference(trajectory, mpc, 0.0)
+    reference = reference_schedule(trajectory, mpc, 0.0, dt, steps)
+    x_ref0, u_ref0 = reference(0)
     disturbance = jnp.zeros(3, x0.dtype)
     state = mpc_lib.init(mpc, x0, u_ref0, disturbance)
 
     def body(carry, k):
         x, state = carry
         t = k * dt
-        x_ref, u_ref = horizon_reference(trajectory, mpc, t)
+        x_ref, u_ref = reference(k)
         u, state = mpc_lib.update(mpc, state, x, x_ref, u_ref, disturbance, steps=dt / mpc.dt)
         return (nominal.step(x, u, dt), state), (t, x, x_ref[0], u_ref[0], u)
 
