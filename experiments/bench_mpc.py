@@ -271,6 +271,27 @@ def _throughput(plant, batch: int, seconds: float, repeats: int) -> tuple[float,
     return steps / best, compile_s - best
 
 
+def _throughput_all_cores(batches, seconds: float, repeats: int) -> dict:
+    """Twin-plant throughput with one forced host device per core (a child process): XLA:CPU
+    runs one vmapped scan on about one core, so splitting the batch over a ``batch`` mesh is
+    how a CPU user gets all of them (``track_many`` shards over every device by default)."""
+    cores = os.cpu_count() or 1
+    env = dict(os.environ)
+    flag = f"--xla_force_host_platform_device_count={cores}"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flag}".strip()
+    cmd = [sys.executable, os.path.abspath(__file__), "--throughput-child"]
+    cmd += ["--batches", ",".join(str(b) for b in batches), "--seconds", str(seconds)]
+    cmd += ["--repeats", str(repeats)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _throughput_child(batches, seconds: float, repeats: int) -> dict:
+    plant = pw.plant.make("jax")
+    rates = {str(b): round(_throughput(plant, b, seconds, repeats)[0]) for b in batches}
+    return {"devices": jax.device_count(), "steps_per_s": rates}
+
+
 def _ms(case: dict, solver: str) -> float | None:
     return round(case[solver]["solve_ms"], 3) if solver in case else None
 
@@ -283,6 +304,7 @@ def run(
     backends=("jax", "mjx"),
     peers=("casadi", "acados"),
     acados_python: str | None = None,
+    all_cores: bool = True,
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
@@ -318,6 +340,10 @@ def run(
             rate, comp = _throughput(plant, b, seconds, repeats)
             result[key][str(b)] = round(rate)
             result["compile_s"]["twin" if backend == "jax" else "mjx"][str(b)] = round(comp, 2)
+    if all_cores and "jax" in backends and (os.cpu_count() or 1) > 1:
+        result["closed_loop_steps_per_s_all_cores"] = _throughput_all_cores(
+            batches, seconds, repeats
+        )
     result["machine"] = {
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
@@ -352,6 +378,13 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--pin", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--all-cores",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also measure the twin loop with one forced host device per core",
+    )
+    parser.add_argument("--throughput-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.pin is not None:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
@@ -361,9 +394,19 @@ def main(argv=None) -> int:
         print(json.dumps(single(args.steps, peers, args.acados_python)))
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
+    if args.throughput_child:
+        print(json.dumps(_throughput_child(batches, args.seconds, args.repeats)))
+        return 0
     backends = tuple(args.backends.split(","))
     result = run(
-        batches, args.seconds, args.steps, args.repeats, backends, peers, args.acados_python
+        batches,
+        args.seconds,
+        args.steps,
+        args.repeats,
+        backends,
+        peers,
+        args.acados_python,
+        args.all_cores,
     )
     print(json.dumps(result))
     return 0

@@ -2,6 +2,7 @@
 one JSON object with the keys its issue names."""
 
 import json
+import os
 
 import pytest
 
@@ -23,7 +24,7 @@ def test_bench_plant_prints_its_keys(capsys):
 def test_bench_mpc_prints_its_keys(capsys):
     argv = ["--json", "--batches", "2", "--seconds", "0.1", "--steps", "4", "--repeats", "1"]
     # CasADi is measured by the benchmark itself; here only that a skipped peer is said.
-    assert bench_mpc.main([*argv, "--backends", "jax", "--peers", "none"]) == 0
+    assert bench_mpc.main([*argv, "--backends", "jax", "--peers", "none", "--no-all-cores"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["jax_solve_ms"] > 0
     assert result["closed_loop_steps_per_s"]["2"] > 0
@@ -34,6 +35,21 @@ def test_bench_mpc_prints_its_keys(capsys):
     else:
         assert abs(result["cost_gap_vs_ipopt"]) < 0.05
     assert "acados" in result["peers_missing"] or result["acados_rti_ms"] > 0
+
+
+@pytest.mark.skipif(
+    not os.environ.get("PIWAN_ACADOS_PYTHON"),
+    reason="acados lives in its own venv: set PIWAN_ACADOS_PYTHON to its python",
+)
+def test_acados_peer_solves_the_same_problem():
+    """acados (SQP-RTI and SQP, code-generated in its own environment) closes the same loop
+    as the JAX iLQR to the same cost, inside the bounds."""
+    trajectory, mpc, x0 = bench_mpc._case("paper")
+    peer = bench_mpc._acados_loops(os.environ["PIWAN_ACADOS_PYTHON"], trajectory, mpc, x0, 40)
+    ours = bench_mpc._jax_loop(trajectory, mpc, x0, 40)
+    for kind in ("rti", "sqp"):
+        assert peer[kind]["failed_solves"] == 0 and peer[kind]["inputs_in_bounds"]
+        assert abs(peer[kind]["cost"] - ours["cost"]) <= 1e-3 * ours["cost"], (kind, peer)
 
 
 def test_bench_train_prints_its_keys(capsys):
