@@ -117,7 +117,7 @@ def _solver(problem: dict, kind: str, workdir: str):
 
 def _loop(problem: dict, kind: str, workdir: str) -> dict:
     import numpy as np
-    from peer_model import step_function
+    from peer_model import closed_loop_cost, step_function
 
     start = time.perf_counter()
     solver = _solver(problem, kind, workdir)
@@ -154,7 +154,7 @@ def _loop(problem: dict, kind: str, workdir: str) -> dict:
         guess_x = np.vstack([sx[1:], sx[-1:]])
         guess_u = np.vstack([su[1:], su[-1:]])
     xs, us = np.array(xs), np.array(us)
-    cost = float(np.sum((xs - x_ref[:steps]) ** 2 * q) + np.sum((us - u_ref[:steps]) ** 2 * r))
+    cost = closed_loop_cost(xs, us, x_ref, u_ref, q, r)
     return {
         "solve_ms": 1e3 * float(np.median(times)),
         "cost": cost,

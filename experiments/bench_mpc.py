@@ -63,9 +63,8 @@ def _references(trajectory, steps: int):
 
 
 def _closed_loop_cost(states, inputs, x_ref, u_ref) -> float:
-    q, r = np.asarray(mpc_lib.PAPER_Q), np.asarray(mpc_lib.PAPER_R)
-    n = len(inputs)
-    return float(np.sum((states - x_ref[:n]) ** 2 * q) + np.sum((inputs - u_ref[:n]) ** 2 * r))
+    q, r = mpc_lib.PAPER_Q, mpc_lib.PAPER_R
+    return peer_model.closed_loop_cost(states, inputs, x_ref, u_ref, q, r)
 
 
 def _jax_loop(trajectory, mpc, x0, steps: int):

@@ -38,6 +38,17 @@ def step_expression(x, u, dt: float, gravity: float):
     return ca.vertcat(xn[0:3], xn[3:7] / ca.norm_2(xn[3:7]), xn[7:10])
 
 
+def closed_loop_cost(states, inputs, x_ref, u_ref, q, r) -> float:
+    """The benchmark's score of a flown loop: ``sum_k e_k' Q e_k + du_k' R du_k`` over the
+    ``len(inputs)`` steps flown (numpy only, so both environments score alike)."""
+    import numpy as np
+
+    n = len(inputs)
+    e = np.asarray(states) - np.asarray(x_ref)[:n]
+    du = np.asarray(inputs) - np.asarray(u_ref)[:n]
+    return float(np.sum(e**2 * np.asarray(q)) + np.sum(du**2 * np.asarray(r)))
+
+
 def step_function(dt: float, gravity: float):
     """``F(x, u) -> x_next`` as a CasADi Function."""
     import casadi as ca

@@ -193,15 +193,11 @@ def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
     return stage + jnp.sum(e[-1] ** 2 * w.qf)
 
 
-def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a @ b`` for tiny matrices as a broadcast multiply and sum: XLA fuses it with its
-    neighbours, where a ``dot`` is a separate kernel whose call overhead dominates at 10 x 10
-    (measured: about 3x faster over the Riccati recursion on CPU)."""
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+_mm = nominal.small_matmul
 
 
 def _mv(a: jax.Array, v: jax.Array) -> jax.Array:
-    """``a @ v`` for a tiny matrix, fusible (see ``_mm``)."""
+    """``a @ v`` for a tiny matrix, fusible (see ``nominal.small_matmul``)."""
     return jnp.sum(a * v[None, :], axis=1)
 
 
