@@ -2,9 +2,15 @@
 
 A model directory holds the best-validation parameters of every training seed (leading
 axis), the input/output normaliser, and a sidecar with the model spec, the training config,
-the dataset's hash, the package version and the command that produced it. Writes are atomic
-(a temporary directory renamed into place); reads restore into an abstract target built
-from the sidecar, so a mismatched or truncated checkpoint fails with a clear ``ValueError``.
+the dataset's hash, the package version and the command that produced it. Reads restore into
+an abstract target built from the sidecar, so a mismatched or truncated checkpoint fails with
+a clear ``ValueError``.
+
+Writes swap a complete new directory in with renames that never leave the model without a
+readable version: the new model is written to a temporary name beside the target, the old
+one is renamed aside (``.NAME.old``), the new one renamed in, the old one removed. A reader
+that finds no ``NAME`` but the aside copy (the instant between two renames) reads the aside
+copy, so it always sees the old model or the new one, never nothing.
 """
 
 from __future__ import annotations
@@ -43,10 +49,14 @@ class TrainedModel:
         return jax.vmap(lambda w: models.predict(self.spec, params, self.norm, w))(windows)
 
 
+def _aside(directory: Path) -> Path:
+    return directory.with_name(f".{directory.name}.old")
+
+
 def save_model(directory, spec: models.ModelSpec, params, norm, meta: dict) -> Path:
     """Write ``directory`` (orbax arrays + ``model.json``; ``meta`` must say ``seeds``,
-    the size of the parameters' leading axis) atomically: a temporary
-    directory beside it, renamed over it when complete."""
+    the size of the parameters' leading axis), swapped in as the module notes describe;
+    files and folders get the usual permissions (the umask's)."""
     import shutil
     import tempfile
 
@@ -55,16 +65,21 @@ def save_model(directory, spec: models.ModelSpec, params, norm, meta: dict) -> P
     directory = Path(directory).resolve()
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    old = _aside(directory)
     try:
         with ocp.StandardCheckpointer() as ckpt:
             ckpt.save(tmp / "arrays", {"params": params, "norm": norm})
         sidecar = dict(meta)
         sidecar.update(format=MODEL_FORMAT, spec=spec.to_dict())
         io_lib.write_text(tmp / "model.json", json.dumps(sidecar, indent=1, sort_keys=True))
+        for path in (tmp, *tmp.rglob("*")):
+            path.chmod(io_lib.usual_mode(directory=path.is_dir()))
+        if old.exists():
+            if directory.exists():
+                shutil.rmtree(old)  # a leftover of an interrupted swap; the name is intact
+            else:
+                old.rename(directory)  # an interrupted swap left only the aside copy
         if directory.exists():
-            old = directory.with_name(f".{directory.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
             directory.rename(old)
             tmp.rename(directory)
             shutil.rmtree(old)
@@ -78,10 +93,25 @@ def save_model(directory, spec: models.ModelSpec, params, norm, meta: dict) -> P
 
 def load_model(directory) -> TrainedModel:
     """Read a model written by ``save_model`` / ``piwan train`` (restored into an abstract
-    target built from its own sidecar, so shapes and dtypes are checked)."""
+    target built from its own sidecar, so shapes and dtypes are checked); see the module
+    notes for a swap in progress."""
+    directory = Path(directory)
+    for _ in range(3):  # a swap in progress moves the model between two names
+        if directory.is_dir():
+            break
+        if _aside(directory).is_dir():
+            try:
+                return _load(_aside(directory))
+            except ValueError:
+                continue  # the aside copy went away under us: look again
+    else:
+        raise ValueError(f"no model directory at {directory}: train one with `piwan train`")
+    return _load(directory)
+
+
+def _load(directory: Path) -> TrainedModel:
     import orbax.checkpoint as ocp
 
-    directory = Path(directory)
     sidecar = directory / "model.json"
     if not directory.is_dir():
         raise ValueError(f"no model directory at {directory}: train one with `piwan train`")

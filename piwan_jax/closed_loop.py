@@ -1,32 +1,169 @@
-"""Closed loops: a controller, the plant and the wind in one ``lax.scan`` per episode.
+"""Closed loops: any controller on any plant, one batched step scanned over an episode.
 
-* ``track`` flies a controller of the paper (``"nom"``: Nom-MPC, the shooting MPC of
-  ``piwan_jax.mpc`` on the nominal model) on the plant: per control step the MPC solves on the
-  reference over its horizon, the plant integrates its physics substeps in the wind, all in one
-  ``lax.scan``; ``jax.vmap`` of the jitted episode sweeps winds, trajectories and scales.
-* ``fly`` is the baseline every controller is measured against: the trajectory's
-  differential-flatness feed-forward plus a simple geometric position feedback.
-* ``track_model`` closes the MPC loop around a model instead of the plant (no mismatch), which
-  is how the MPC is compared with CasADi and acados on the same problem.
+Notation (``B`` episodes in a batch, ``P`` reference points a controller previews):
+
+* A **controller** is a pytree with ``init(x0, reference) -> state`` and
+  ``step(state, observation, reference) -> (u, state, ControlInfo)``, like an optax
+  ``(init, update)`` pair. Two kinds here: ``Flatness`` (the trajectory's differential-flatness
+  feed-forward plus a geometric position feedback, the baseline under everything) and
+  ``MPCController`` (the shooting MPC of ``piwan_jax.mpc`` on ``f_nom + correction + Λ f_w``,
+  ``f_w`` from a disturbance estimator: Nom-, TCN-, PI-MLP-, PI-TCN-, PI-WAN- and DOB-MPC).
+* A **scenario** (``Scenario``) is everything that describes one episode: trajectory, wind,
+  mass and drag scales, start time, initial-state offset and a PRNG key.
+* ``episode(plant, controller, scenarios, steps=N)`` is one ``lax.scan`` over control steps
+  of a *batched* step: the plant, the observation, the controller and the actuation are each
+  mapped over the batch inside the step (a single episode is a batch of one). The step has
+  three hooks (``Hooks``): how the controller's ``Observation`` is formed from the plant,
+  how commands travel to the plant, and what the plant samples at each physics substep.
+  The default hooks are the paper's setting: the true state, the true mean acceleration of
+  the step just flown, commands applied at once, nothing sampled.
+
+``fly`` (flatness baseline), ``track`` (one MPC episode) and ``track_many`` (a sharded batch)
+are the jitted entry points; ``piwan_jax.tuning`` differentiates through ``episode`` itself.
+The MPC benchmark closes the same loop around the nominal model: ``plant.make("nominal")``.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-from pathlib import Path
+import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import checkpoint, nominal, sharding
+from piwan_jax import controllers, defaults, nominal, sharding
 from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
 from piwan_jax import trajectories as trajectories_lib
 from piwan_jax import wind as wind_lib
+
+# Re-exported: the controller registry lives in ``piwan_jax.controllers``.
+CONTROLLERS = controllers.NAMES
+LEARNED = controllers.LEARNED
+checkpoint_root = controllers.checkpoint_root
+check_controller = controllers.check
+make_estimator = controllers.make_estimator
+load_controller_model = controllers.load_model
+
+
+# --- what one episode is ------------------------------------------------------------------
+
+
+@struct.dataclass
+class Scenario:
+    """One episode's description (every field traced, so ``vmap`` sweeps any of them)."""
+
+    trajectory: Any  # a trajectory pytree (``trajectories.get`` / ``custom``)
+    wind: wind_lib.Wind
+    mass_scale: jax.Array  # () plant mass and inertia over the nominal
+    drag_scale: jax.Array  # () plant drag over the nominal
+    t0: jax.Array  # () s, start time on the trajectory (the vehicle starts on its reference)
+    x0_offset: jax.Array  # (10,) added to the reference state at t0 (quaternion renormalised)
+    key: jax.Array  # (2,) uint32 PRNG key for whatever the step draws (sensor noise)
+
+
+def scenario(
+    trajectory,
+    wind=None,
+    *,
+    mass_scale=1.0,
+    drag_scale=1.0,
+    t0=0.0,
+    x0_offset=None,
+    seed: int = 0,
+) -> Scenario:
+    """A validated ``Scenario``: ``trajectory`` a trajectory, a name or ``"module:function"``;
+    ``wind`` a ``Wind``, ``None`` (still air) or ``(vx, vy[, vz])`` m/s; ``x0_offset`` a
+    ``(10,)`` offset of the start state from the reference (position and velocity in m and
+    m/s; a quaternion offset is renormalised); ``seed`` the scenario's PRNG seed."""
+    trajectory, wind = as_trajectory(trajectory), as_wind(wind)
+    for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
+        plant_lib.check_scale(name, value)
+    offset = np.zeros(nominal.STATE_DIM) if x0_offset is None else _check_offset(x0_offset)
+    t0 = _check_t0(t0, trajectory)
+    return Scenario(
+        trajectory=trajectories_lib.anonymous(trajectory),
+        wind=wind,
+        mass_scale=jnp.asarray(mass_scale, dtype=float),
+        drag_scale=jnp.asarray(drag_scale, dtype=float),
+        t0=jnp.asarray(t0, dtype=float),
+        x0_offset=jnp.asarray(offset, dtype=float),
+        key=jax.random.PRNGKey(int(seed)),
+    )
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """A batch ``(B, ...)`` of scenarios of one trajectory type."""
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("stack_scenarios needs at least one scenario")
+    return Scenario(
+        trajectory=trajectories_lib.stack([s.trajectory for s in scenarios]),
+        wind=wind_lib.stack([s.wind for s in scenarios]),
+        **{
+            f: jnp.stack([getattr(s, f) for s in scenarios])
+            for f in ("mass_scale", "drag_scale", "t0", "x0_offset", "key")
+        },
+    )
+
+
+def start_state(sc: Scenario) -> jax.Array:
+    """The episode's first state ``(10,)``: the reference at ``t0`` plus the offset."""
+    x_ref, _ = sc.trajectory.reference(sc.t0)
+    x0 = x_ref + sc.x0_offset.astype(x_ref.dtype)
+    return x0.at[nominal.QUAT].set(nominal.quat_normalize(x0[nominal.QUAT]))
+
+
+def _check_offset(x0_offset):
+    try:
+        arr = np.asarray(x0_offset, dtype=float)
+    except jax.errors.TracerArrayConversionError:
+        return x0_offset
+    if arr.shape != (nominal.STATE_DIM,) or not np.all(np.isfinite(arr)):
+        raise ValueError(
+            f"x0_offset must be 10 finite numbers [dp(3), dq(4), dv(3)], got shape {arr.shape}"
+        )
+    return arr
+
+
+def _check_t0(t0, trajectory):
+    try:
+        value = float(t0)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return t0
+    if not np.isfinite(value) or value < 0 or value >= trajectory.duration:
+        raise ValueError(f"t0 must be a start time in [0, {trajectory.duration}) s, got {t0!r}")
+    return value
+
+
+# --- what a controller sees and returns -----------------------------------------------------
+
+
+@struct.dataclass
+class Reference:
+    """The reference a controller previews at one control step (point 0 is now)."""
+
+    states: jax.Array  # (P, 10) flatness reference states, spaced by the controller's preview_dt
+    inputs: jax.Array  # (P, 4) flatness reference inputs
+
+
+@struct.dataclass
+class Observation:
+    """What the controller is told at the start of a control step."""
+
+    x: jax.Array  # (10,) state [p, q, v]
+    accel: jax.Array  # (3,) m/s^2, measured mean acceleration of the step just flown (0 first)
+
+
+@struct.dataclass
+class ControlInfo:
+    """What a controller reports per step, for the record."""
+
+    disturbance: jax.Array  # (3,) m/s^2 acceleration the MPC added to f_nom (0 for others)
+    fallback: jax.Array  # () int, 1 when this step's solve was non-finite and replaced
 
 
 @struct.dataclass
@@ -37,24 +174,6 @@ class FeedbackGains:
     pos: float = 4.0  # 1/s^2
     vel: float = 3.0  # 1/s
     att: float = 8.0  # 1/s, attitude error to body-rate command
-
-
-@struct.dataclass
-class FlightResult:
-    """One episode: what flew, what was asked, and how far apart they were."""
-
-    times: jax.Array  # (N,) s, at the start of each control step
-    positions: jax.Array  # (N, 3) m, state at the start of each step
-    references: jax.Array  # (N, 3) m
-    states: jax.Array  # (N, 10)
-    inputs: jax.Array  # (N, 4) applied u = [T, w]
-    accel: jax.Array  # (N, 3) m/s^2, true mean acceleration of each step (the label)
-    wind: jax.Array  # (N, 3) m/s
-    rmse: jax.Array  # () m, position RMSE over the episode
-    max_error: jax.Array  # () m, largest position error
-    cost: jax.Array  # () closed-loop MPC cost: sum of e'Qe + du'R du over the episode
-    fallbacks: jax.Array  # () int, control steps whose MPC solve was non-finite and replaced
-    disturbance: jax.Array  # (N, 3) m/s^2, the correction Λ f_w the MPC used (0 for nom)
 
 
 def flatness_control(x, x_ref, u_ref, gains: FeedbackGains, thrust_max: float) -> jax.Array:
@@ -80,46 +199,417 @@ def flatness_control(x, x_ref, u_ref, gains: FeedbackGains, thrust_max: float) -
     return jnp.concatenate([thrust[None], omega])
 
 
-def _fly(plant, trajectory, wind, mass_scale, drag_scale, gains, steps):
-    dt = plant.params.control_dt
-    x0, _ = trajectory.reference(0.0)
-    ps = plant_lib.init(plant, x0, wind)
+@struct.dataclass
+class Flatness:
+    """Flatness feed-forward plus position, velocity and attitude feedback (no state)."""
 
-    def body(ps, k):
-        t = k * dt
-        x = plant_lib.state_of(ps)
-        x_ref, u_ref = trajectory.reference(t)
-        u = flatness_control(x, x_ref, u_ref, gains, plant.params.thrust_max)
-        ps, out = plant_lib.step(plant, ps, u, wind, mass_scale, drag_scale)
-        return ps, (t, x, x_ref, u_ref, u, out.accel, out.wind)
+    gains: FeedbackGains
+    thrust_max: float = struct.field(pytree_node=False, default=44.1)
+    preview_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)
+    horizon: int = struct.field(pytree_node=False, default=0)  # previews only the present
 
-    _, (times, states, x_ref, u_ref, inputs, accel, winds) = jax.lax.scan(
-        body, ps, jnp.arange(steps)
+    def init(self, x0, reference: Reference):
+        return jnp.zeros((), x0.dtype)
+
+    def step(self, state, obs: Observation, reference: Reference):
+        u = flatness_control(
+            obs.x, reference.states[0], reference.inputs[0], self.gains, self.thrust_max
+        )
+        info = ControlInfo(disturbance=jnp.zeros(3, u.dtype), fallback=jnp.zeros((), jnp.int32))
+        return u, state, info
+
+    def cost_weights(self) -> mpc_lib.Weights:
+        return mpc_lib.Weights.paper()
+
+
+@struct.dataclass
+class MPCControllerState:
+    """What the MPC controller carries between control steps."""
+
+    mpc: mpc_lib.MPCState
+    estimator: estimator_lib.EstimatorState
+    last_x: jax.Array  # (10,) observed state at the start of the previous step
+    last_u: jax.Array  # (4,) input commanded for the previous step
+    started: jax.Array  # () bool, False before the first step
+
+
+@struct.dataclass
+class MPCController:
+    """The MPC on ``f_nom + correction + Λ f_w``, ``f_w`` from ``estimator``.
+
+    Each step first shows the estimator the step just flown (the previous observation, the
+    input commanded for it, and the acceleration measured over it), then solves."""
+
+    mpc: mpc_lib.MPC
+    estimator: estimator_lib.Estimator
+    correction: jax.Array  # (3,) m/s^2 constant acceleration added to the prediction model
+    control_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)
+
+    @property
+    def horizon(self) -> int:
+        return self.mpc.horizon
+
+    @property
+    def preview_dt(self) -> float:
+        return self.mpc.dt
+
+    def init(self, x0, reference: Reference) -> MPCControllerState:
+        correction = self.correction.astype(x0.dtype)
+        return MPCControllerState(
+            mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], correction),
+            estimator=estimator_lib.init(self.estimator, x0, reference.inputs[0]),
+            last_x=x0,
+            last_u=reference.inputs[0],
+            started=jnp.zeros((), bool),
+        )
+
+    def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
+        observed = estimator_lib.observe(
+            self.estimator, state.estimator, state.last_x, state.last_u, obs.accel
+        )
+        est_state = jax.tree.map(
+            lambda new, old: jnp.where(state.started, new, old), observed, state.estimator
+        )
+        p = self.correction.astype(obs.x.dtype) + estimator_lib.disturbance(
+            self.estimator, est_state
+        )
+        u, mpc_state = mpc_lib.update(
+            self.mpc,
+            state.mpc,
+            obs.x,
+            reference.states,
+            reference.inputs[:-1],
+            p,
+            steps=self.control_dt / self.mpc.dt,
+        )
+        new = MPCControllerState(
+            mpc=mpc_state,
+            estimator=est_state,
+            last_x=obs.x,
+            last_u=u,
+            started=jnp.ones((), bool),
+        )
+        info = ControlInfo(disturbance=p, fallback=mpc_state.fallbacks - state.mpc.fallbacks)
+        return u, new, info
+
+    def cost_weights(self) -> mpc_lib.Weights:
+        return self.mpc.weights
+
+
+# --- the step's hooks -------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TrueObservation:
+    """The paper's setting: the controller reads the plant's true state, and the observer
+    the true mean acceleration of the step just flown."""
+
+    def init(self, x0: jax.Array, key: jax.Array):
+        return ()
+
+    def __call__(self, carry, ps: plant_lib.PlantState, last: plant_lib.StepOutput, key):
+        return Observation(x=plant_lib.state_of(ps), accel=last.accel), carry
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectActuation:
+    """Commands reach the plant in the step they are computed."""
+
+    def init(self, u0: jax.Array):
+        return ()
+
+    def __call__(self, carry, u: jax.Array):
+        return u, carry
+
+
+@dataclasses.dataclass(frozen=True)
+class Hooks:
+    """The three extension points of the step (static: they are part of the graph).
+
+    * ``observation.init(x0, key) -> carry`` and ``observation(carry, plant_state,
+      last_output, key) -> (Observation, carry)``: where the controller's view is formed
+      (sensors, a state estimator, measurement latency);
+    * ``actuation.init(u0) -> carry`` and ``actuation(carry, u) -> (u_plant, carry)``: where
+      commands travel to the plant (an actuation delay);
+    * ``sample(plant.Substep) -> pytree`` or ``None``: what the plant reports per physics
+      substep (what an IMU samples), handed to the next observation in
+      ``last_output.samples``.
+    """
+
+    observation: Any = TrueObservation()
+    actuation: Any = DirectActuation()
+    sample: Any = None
+
+
+# --- one episode ------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class FlightResult:
+    """Episodes: what flew, what was asked, and how far apart they were (a batch adds a
+    leading axis to every field)."""
+
+    times: jax.Array  # (N,) s since t0, at the start of each control step
+    positions: jax.Array  # (N, 3) m, true position at the start of each step
+    references: jax.Array  # (N, 3) m
+    states: jax.Array  # (N, 10) true state at the start of each step
+    inputs: jax.Array  # (N, 4) u = [T, w] as the plant received it
+    accel: jax.Array  # (N, 3) m/s^2, true mean acceleration of each step (the label)
+    wind: jax.Array  # (N, 3) m/s
+    rmse: jax.Array  # () m, position RMSE over the episode
+    max_error: jax.Array  # () m, largest position error
+    cost: jax.Array  # () sum of e'Qe + du'R du over the episode, the flying MPC's Q and R
+    fallbacks: jax.Array  # () int, control steps whose MPC solve was non-finite and replaced
+    # (N, 3) m/s^2: the acceleration the MPC added to f_nom, correction + Λ f_w (0 for nom)
+    disturbance: jax.Array
+
+
+@struct.dataclass
+class _Record:
+    """One step of one episode, as recorded."""
+
+    x: jax.Array  # (10,)
+    x_ref: jax.Array  # (10,)
+    u_ref: jax.Array  # (4,)
+    u: jax.Array  # (4,) as applied
+    accel: jax.Array  # (3,)
+    wind: jax.Array  # (3,)
+    disturbance: jax.Array  # (3,)
+    fallback: jax.Array  # ()
+
+
+@struct.dataclass
+class LoopState:
+    """The carry of the episode scan; every leaf has a leading batch axis ``(B, ...)``."""
+
+    plant: plant_lib.PlantState
+    last: plant_lib.StepOutput  # the step just flown (zeros before the first)
+    controller: Any
+    observation: Any
+    actuation: Any
+
+
+def _preview_plan(controller, dt: float) -> int | None:
+    """Control periods between preview points when it is a whole number, else ``None``."""
+    ratio = controller.preview_dt / dt
+    stride = int(round(ratio))
+    return stride if stride >= 1 and abs(ratio - stride) <= 1e-9 else None
+
+
+def reference_table(trajectory, t0, *, horizon: int, stride: int, dt: float, steps: int):
+    """The flatness reference on the episode's grid ``(steps + stride H, 10)``, ``(.., 4)``,
+    evaluated once before the scan: flatness needs the trajectory's third derivative, and
+    evaluating ``H + 1`` points at every step cost about a tenth of a batched Nom-MPC step."""
+    times = t0 + dt * jnp.arange(steps + stride * horizon)
+    return jax.vmap(trajectory.reference)(times)
+
+
+def reference_at(trajectory, t0, table, k, *, horizon: int, stride, dt, preview_dt):
+    """The ``Reference`` of control step ``k``: a slice of ``table`` when the preview step is
+    a whole number of control periods (``stride``), else evaluated at its own times."""
+    if stride is None:
+        times = t0 + k * dt + preview_dt * jnp.arange(horizon + 1)
+        xs, us = jax.vmap(trajectory.reference)(times)
+        return Reference(states=xs, inputs=us)
+    span = stride * horizon + 1
+    xs = jax.lax.dynamic_slice_in_dim(table[0], k, span)[::stride]
+    us = jax.lax.dynamic_slice_in_dim(table[1], k, span)[::stride]
+    return Reference(states=xs, inputs=us)
+
+
+def reference_schedule(trajectory, mpc: mpc_lib.MPC, t0, dt: float, steps: int):
+    """``at(k) -> (x_ref (H + 1, 10), u_ref (H, 4))``: the MPC's horizon reference at control
+    step ``k`` of one episode, as the loop computes it (a table slice when ``mpc.dt`` is a
+    whole number of control periods ``dt``, else evaluated per step)."""
+    ratio = mpc.dt / dt
+    stride = int(round(ratio))
+    stride = stride if stride >= 1 and abs(ratio - stride) <= 1e-9 else None
+    kw = dict(horizon=mpc.horizon, stride=stride, dt=dt)
+    table = None
+    if stride is not None:
+        table = reference_table(trajectory, t0, steps=steps, **kw)
+
+    def at(k):
+        ref = reference_at(trajectory, t0, table, k, preview_dt=mpc.dt, **kw)
+        return ref.states, ref.inputs[:-1]
+
+    return at
+
+
+def horizon_reference(trajectory, mpc: mpc_lib.MPC, t):
+    """Reference states ``(H + 1, 10)`` and inputs ``(H, 4)`` over the horizon from ``t``."""
+    times = t + mpc.dt * jnp.arange(mpc.horizon + 1)
+    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    return x_ref, u_ref[:-1]
+
+
+def _zero_output(plant, ps, wind, hooks: Hooks, dtype) -> plant_lib.StepOutput:
+    """A ``StepOutput`` of zeros shaped like the plant's (the 'last step' before the first)."""
+    u = jnp.zeros(nominal.INPUT_DIM, dtype)
+    shape = jax.eval_shape(
+        lambda ps: plant_lib.step(plant, ps, u, wind, sample=hooks.sample)[1], ps
     )
-    return _result(times, states, x_ref, u_ref, inputs, accel, winds, jnp.zeros((), jnp.int32))
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+    return zeros.replace(x=plant_lib.state_of(ps), rotor=ps.rotor)
 
 
-def _result(times, states, x_ref, u_ref, inputs, accel, winds, fallbacks) -> FlightResult:
-    err = jnp.linalg.norm(states[:, nominal.POS] - x_ref[:, nominal.POS], axis=-1)
-    w = mpc_lib.Weights.paper()
-    cost = jnp.sum((states - x_ref) ** 2 * w.q[None]) + jnp.sum((inputs - u_ref) ** 2 * w.r[None])
+def episode(
+    plant: plant_lib.Plant, controller, scenarios: Scenario, *, steps: int, hooks: Hooks = Hooks()
+) -> FlightResult:
+    """Fly a batch of ``scenarios`` (leading axis ``B``) for ``steps`` control steps with
+    ``controller``: one ``lax.scan`` over time of a step mapped over the batch. Pure (jit,
+    grad and shard it from outside); the result has a leading batch axis."""
+    dt = plant.params.control_dt
+    horizon = controller.horizon
+    stride = _preview_plan(controller, dt)
+    ref_kw = dict(horizon=horizon, stride=stride, dt=dt)
+    batch = jax.tree.leaves(scenarios.t0)[0].shape[0]
+
+    def table_of(sc: Scenario):
+        if stride is None:
+            return None
+        return reference_table(sc.trajectory, sc.t0, steps=steps, **ref_kw)
+
+    def reference(sc, table, k):
+        return reference_at(
+            sc.trajectory, sc.t0, table, k, preview_dt=controller.preview_dt, **ref_kw
+        )
+
+    def init_one(sc: Scenario, table) -> LoopState:
+        x0 = start_state(sc)
+        ps = plant_lib.init(plant, x0, sc.wind)
+        ref0 = reference(sc, table, 0)
+        k_obs, _ = jax.random.split(sc.key)
+        return LoopState(
+            plant=ps,
+            last=_zero_output(plant, ps, sc.wind, hooks, x0.dtype),
+            controller=controller.init(x0, ref0),
+            observation=hooks.observation.init(x0, k_obs),
+            actuation=hooks.actuation.init(ref0.inputs[0]),
+        )
+
+    def step_one(ls: LoopState, sc: Scenario, table, k):
+        key = jax.random.fold_in(sc.key, k)
+        obs, obs_carry = hooks.observation(ls.observation, ls.plant, ls.last, key)
+        ref = reference(sc, table, k)
+        u, ctrl, info = controller.step(ls.controller, obs, ref)
+        u_plant, act = hooks.actuation(ls.actuation, u)
+        ps, out = plant_lib.step(
+            plant, ls.plant, u_plant, sc.wind, sc.mass_scale, sc.drag_scale, sample=hooks.sample
+        )
+        record = _Record(
+            x=plant_lib.state_of(ls.plant),
+            x_ref=ref.states[0],
+            u_ref=ref.inputs[0],
+            u=u_plant,
+            accel=out.accel,
+            wind=out.wind,
+            disturbance=info.disturbance,
+            fallback=info.fallback,
+        )
+        new = LoopState(plant=ps, last=out, controller=ctrl, observation=obs_carry, actuation=act)
+        return new, record
+
+    tables = jax.vmap(table_of)(scenarios)
+    carry = jax.vmap(init_one)(scenarios, tables)
+
+    def body(carry: LoopState, k):
+        return jax.vmap(step_one, in_axes=(0, 0, 0, None))(carry, scenarios, tables, k)
+
+    _, records = jax.lax.scan(body, carry, jnp.arange(steps))
+    records = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), records)  # (B, N, ...)
+    weights = controller.cost_weights()
+    times = jnp.broadcast_to(dt * jnp.arange(steps), (batch, steps))
+    return jax.vmap(lambda r, t: _result(r, t, weights))(records, times)
+
+
+def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:
+    err = jnp.linalg.norm(r.x[:, nominal.POS] - r.x_ref[:, nominal.POS], axis=-1)
+    cost = jnp.sum((r.x - r.x_ref) ** 2 * weights.q[None]) + jnp.sum(
+        (r.u - r.u_ref) ** 2 * weights.r[None]
+    )
     return FlightResult(
         times=times,
-        positions=states[:, nominal.POS],
-        references=x_ref[:, nominal.POS],
-        states=states,
-        inputs=inputs,
-        accel=accel,
-        wind=winds,
+        positions=r.x[:, nominal.POS],
+        references=r.x_ref[:, nominal.POS],
+        states=r.x,
+        inputs=r.u,
+        accel=r.accel,
+        wind=r.wind,
         rmse=jnp.sqrt(jnp.mean(err**2)),
         max_error=err.max(),
         cost=cost,
-        fallbacks=fallbacks,
-        disturbance=jnp.zeros_like(accel),
+        fallbacks=jnp.sum(r.fallback),
+        disturbance=r.disturbance,
     )
 
 
-_fly_jit = jax.jit(_fly, static_argnames=("steps",))
+_episode_jit = jax.jit(episode, static_argnames=("steps", "hooks"))
+
+
+# --- building controllers ---------------------------------------------------------------------
+
+
+def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:
+    """The MPC of the closed loops: H = 20 at the control period (0.4 s ahead), one
+    Gauss-Newton iteration per control step, the paper's weights, thrust bounded by the
+    plant's thrust-to-weight and body rates by +-6 rad/s."""
+    params = (plant or plant_lib.make("jax")).params
+    options = dict(horizon=20, dt=params.control_dt, iterations=1, thrust_max=params.thrust_max)
+    options.update(overrides)
+    return mpc_lib.make(**options)
+
+
+def flatness_controller(plant: plant_lib.Plant, gains: FeedbackGains | None = None) -> Flatness:
+    """The flatness + PD baseline for ``plant`` (its thrust bound and control period)."""
+    return Flatness(
+        gains=FeedbackGains() if gains is None else gains,
+        thrust_max=float(plant.params.thrust_max),
+        preview_dt=plant.params.control_dt,
+    )
+
+
+def mpc_controller(
+    controller: str = "nom",
+    plant: plant_lib.Plant | None = None,
+    *,
+    mpc: mpc_lib.MPC | None = None,
+    estimator: estimator_lib.Estimator | None = None,
+    correction=None,
+    models_dir=None,
+) -> MPCController:
+    """The MPC controller named ``controller`` (or a model directory) on ``plant``:
+    ``estimator`` overrides its default estimator (``controllers.make_estimator``),
+    ``correction`` is a constant acceleration ``(3,)`` m/s^2 added to the prediction model."""
+    plant = plant or plant_lib.make("jax")
+    est = (
+        controllers.make_estimator(controller, models_dir=models_dir)
+        if estimator is None
+        else estimator
+    )
+    return MPCController(
+        mpc=default_mpc(plant) if mpc is None else mpc,
+        estimator=est,
+        correction=_check_correction(correction),
+        control_dt=plant.params.control_dt,
+    )
+
+
+def _check_correction(correction):
+    if correction is None:
+        return jnp.zeros(3, jnp.float32)
+    try:
+        arr = np.asarray(correction, dtype=float)
+    except jax.errors.TracerArrayConversionError:
+        return jnp.broadcast_to(correction, (3,))
+    if arr.shape not in ((), (3,)) or not np.all(np.isfinite(arr)):
+        raise ValueError(
+            f"correction must be a finite acceleration of shape (3,) in m/s^2, got {arr!r}"
+        )
+    return jnp.broadcast_to(jnp.asarray(correction, jnp.float32), (3,))
+
+
+# --- entry points -----------------------------------------------------------------------------
 
 
 def as_trajectory(trajectory):
@@ -157,6 +647,28 @@ def episode_steps(duration: float, control_dt: float, seconds: float | None = No
     return max(1, int(round(length / control_dt)))
 
 
+def _first(result: FlightResult) -> FlightResult:
+    return jax.tree.map(lambda a: a[0], result)
+
+
+def run(plant, controller, scenarios, *, seconds=None, hooks: Hooks = Hooks(), devices=None):
+    """Fly ``scenarios`` (a list of ``Scenario``) with ``controller`` in one jitted, batched
+    episode, split over ``devices`` (default all) along a ``"batch"`` mesh (padded to a
+    multiple of the device count by repeating the last scenario; the padding is dropped).
+    The episode lasts the longest trajectory's duration, or ``seconds``."""
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("run needs at least one scenario")
+    duration = max(float(s.trajectory.duration) for s in scenarios)
+    steps = episode_steps(duration, plant.params.control_dt, seconds)
+    n = len(scenarios)
+    mesh = sharding.batch_mesh(devices)
+    pad = sharding.padded(n, mesh) - n
+    batch = sharding.shard_leading(stack_scenarios(scenarios + scenarios[-1:] * pad), mesh)
+    result = _episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
+    return jax.tree.map(lambda a: a[:n], result) if pad else result
+
+
 def fly(
     trajectory,
     wind: wind_lib.Wind | None = None,
@@ -173,170 +685,9 @@ def fly(
     vehicle off when nothing corrects it.
     """
     plant = plant or plant_lib.make()
-    gains = FeedbackGains() if gains is None else gains
-    trajectory, wind = as_trajectory(trajectory), as_wind(wind)
-    for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
-        plant_lib.check_scale(name, value)
-    steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
-    trajectory = trajectories_lib.anonymous(trajectory)
-    return _fly_jit(plant, trajectory, wind, mass_scale, drag_scale, gains, steps)
-
-
-CONTROLLERS = ("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob")
-LEARNED = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")
-# Estimator defaults (N_T, Λ, refresh period), chosen on the training trajectories only.
-DEFAULT_N_T = 10
-DEFAULT_GAIN = 1.0
-DEFAULT_EVERY = 1
-
-
-def checkpoint_root() -> Path:
-    """Where named controllers are loaded from: ``$PIWAN_CHECKPOINTS``, else the repository's
-    ``checkpoints/`` (the shipped models), else ``./checkpoints``."""
-    env = os.environ.get("PIWAN_CHECKPOINTS")
-    if env:
-        return Path(env)
-    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
-    return shipped if shipped.is_dir() else Path.cwd() / "checkpoints"
-
-
-@contextlib.contextmanager
-def checkpoints_at(path):
-    """Resolve named controllers to the models under ``path`` while the block runs."""
-    old = os.environ.get("PIWAN_CHECKPOINTS")
-    os.environ["PIWAN_CHECKPOINTS"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("PIWAN_CHECKPOINTS", None)
-        else:
-            os.environ["PIWAN_CHECKPOINTS"] = old
-
-
-def make_estimator(
-    controller: str,
-    *,
-    seed: int = 0,
-    gain=DEFAULT_GAIN,
-    n_t: int = DEFAULT_N_T,
-    every: int = DEFAULT_EVERY,
-    model: checkpoint.TrainedModel | None = None,
-) -> estimator_lib.Estimator:
-    """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
-    model from ``checkpoint_root()``, or any model directory (``model`` reuses one already
-    loaded with ``load_controller_model``)."""
-    if controller == "nom":
-        return estimator_lib.make("none", n_t=n_t, every=every)
-    if controller == "dob":
-        return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
-    model = load_controller_model(controller) if model is None else model
-    return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
-
-
-def load_controller_model(controller: str) -> checkpoint.TrainedModel:
-    """The trained model behind a learned controller name or a model directory."""
-    check_controller(controller)
-    directory = checkpoint_root() / controller if controller in LEARNED else Path(controller)
-    return checkpoint.load_model(directory)
-
-
-def default_mpc(plant: plant_lib.Plant | None = None, **overrides) -> mpc_lib.MPC:
-    """The MPC of the closed loops: H = 20 at the control period (0.4 s ahead), one
-    Gauss-Newton iteration per control step, the paper's weights, thrust bounded by the
-    plant's thrust-to-weight and body rates by +-6 rad/s."""
-    params = (plant or plant_lib.make("jax")).params
-    options = dict(horizon=20, dt=params.control_dt, iterations=1, thrust_max=params.thrust_max)
-    options.update(overrides)
-    return mpc_lib.make(**options)
-
-
-def horizon_reference(trajectory, mpc: mpc_lib.MPC, t):
-    """Reference states ``(H + 1, 10)`` and inputs ``(H, 4)`` over the horizon from ``t``."""
-    times = t + mpc.dt * jnp.arange(mpc.horizon + 1)
-    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
-    return x_ref, u_ref[:-1]
-
-
-def reference_schedule(trajectory, mpc: mpc_lib.MPC, t0, dt: float, steps: int):
-    """``at(k) -> (x_ref (H + 1, 10), u_ref (H, 4))``, the horizon reference of control step
-    ``k`` (time ``t0 + k dt``).
-
-    When the MPC step is a whole number of control periods (the default: equal), the
-    reference is evaluated once on the episode's grid before the scan and each step slices
-    it: flatness needs the trajectory's third derivative, and evaluating ``H + 1`` points at
-    every step cost about a tenth of a batched Nom-MPC step. Otherwise each step evaluates
-    its own horizon (``horizon_reference``)."""
-    ratio = mpc.dt / dt
-    stride = int(round(ratio))
-    if stride < 1 or abs(ratio - stride) > 1e-9:
-        return lambda k: horizon_reference(trajectory, mpc, t0 + k * dt)
-    span = stride * mpc.horizon + 1
-    times = t0 + dt * jnp.arange(steps - 1 + span)
-    table_x, table_u = jax.vmap(trajectory.reference)(times)  # (steps - 1 + span, 10), (.., 4)
-
-    def at(k):
-        x_ref = jax.lax.dynamic_slice_in_dim(table_x, k, span)[::stride]
-        u_ref = jax.lax.dynamic_slice_in_dim(table_u, k, span)[::stride]
-        return x_ref, u_ref[:-1]
-
-    return at
-
-
-@struct.dataclass
-class _TrackCarry:
-    """What one control step hands to the next."""
-
-    plant: plant_lib.PlantState
-    mpc: mpc_lib.MPCState
-    estimator: estimator_lib.EstimatorState
-
-
-def _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps, t0=0.0):
-    """One episode: MPC on ``f_nom + correction + Λ f_w``, the plant, the estimator; it
-    starts on the reference at time ``t0`` (traced; mid-trajectory windows are how
-    ``piwan_jax.tuning`` truncates its gradients)."""
-    dt = plant.params.control_dt
-    x0, _ = trajectory.reference(t0)
-    reference = reference_schedule(trajectory, mpc, t0, dt, steps)
-    x_ref0, u_ref0 = reference(0)
-    correction = jnp.broadcast_to(jnp.asarray(correction, x0.dtype), (3,))
-    est_state = estimator_lib.init(est, x0, u_ref0[0])
-    carry = _TrackCarry(
-        plant=plant_lib.init(plant, x0, wind),
-        mpc=mpc_lib.init(mpc, x0, u_ref0, correction),
-        estimator=est_state,
-    )
-    mpc_steps = dt / mpc.dt  # MPC steps per control step, for the warm start's shift
-
-    def body(carry: _TrackCarry, k):
-        t = t0 + k * dt
-        x = plant_lib.state_of(carry.plant)
-        x_ref, u_ref = reference(k)
-        p = correction + estimator_lib.disturbance(est, carry.estimator)
-        u, mpc_state = mpc_lib.update(mpc, carry.mpc, x, x_ref, u_ref, p, steps=mpc_steps)
-        ps, out = plant_lib.step(plant, carry.plant, u, wind, mass_scale, drag_scale)
-        est_state = estimator_lib.observe(est, carry.estimator, x, u, out.accel)
-        record = (t, x, x_ref[0], u_ref[0], u, out.accel, out.wind, p)
-        return _TrackCarry(plant=ps, mpc=mpc_state, estimator=est_state), record
-
-    carry, (times, states, x_ref, u_ref, inputs, accel, winds, p) = jax.lax.scan(
-        body, carry, jnp.arange(steps)
-    )
-    result = _result(times, states, x_ref, u_ref, inputs, accel, winds, carry.mpc.fallbacks)
-    return result.replace(disturbance=p)
-
-
-_track_jit = jax.jit(_track, static_argnames=("steps",))
-
-
-def check_controller(controller: str) -> str:
-    if controller not in CONTROLLERS and not Path(controller).is_dir():
-        raise ValueError(
-            f"unknown controller {controller!r}: choose one of {', '.join(CONTROLLERS)} or "
-            "give a model directory written by `piwan train`"
-        )
-    return controller
+    sc = scenario(trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale)
+    ctrl = flatness_controller(plant, gains)
+    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.devices()[:1]))
 
 
 def track(
@@ -351,6 +702,9 @@ def track(
     seconds: float | None = None,
     correction=None,
     estimator: estimator_lib.Estimator | None = None,
+    models_dir=None,
+    t0=0.0,
+    x0_offset=None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -359,43 +713,20 @@ def track(
     acceleration ``(3,)`` m/s^2 added to the MPC's nominal model (zero by default), e.g. to
     study how a disturbance term changes the loop, or to differentiate through it.
     ``estimator`` overrides the controller's default estimator (``make_estimator``), e.g. to
-    change ``N_T`` or ``Λ``.
+    change ``N_T`` or ``Λ``; ``models_dir`` where named variants are loaded from
+    (``controllers.checkpoint_root``). ``t0`` and ``x0_offset`` start the episode later on
+    the trajectory and off its reference (see ``Scenario``).
     """
-    est = make_estimator(controller) if estimator is None else estimator
+    controllers.check(controller)
     plant = plant or plant_lib.make()
-    mpc = default_mpc(plant) if mpc is None else mpc
-    trajectory, wind = as_trajectory(trajectory), as_wind(wind)
-    for name, value in (("mass_scale", mass_scale), ("drag_scale", drag_scale)):
-        plant_lib.check_scale(name, value)
-    correction = _check_correction(correction)
-    steps = episode_steps(trajectory.duration, plant.params.control_dt, seconds)
-    trajectory = trajectories_lib.anonymous(trajectory)
-    return _track_jit(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, correction, steps)
-
-
-def _check_correction(correction):
-    if correction is None:
-        return jnp.zeros(3)
-    try:
-        arr = np.asarray(correction, dtype=float)
-    except jax.errors.TracerArrayConversionError:
-        return correction
-    if arr.shape not in ((), (3,)) or not np.all(np.isfinite(arr)):
-        raise ValueError(
-            f"correction must be a finite acceleration of shape (3,) in m/s^2, got {arr!r}"
-        )
-    return jnp.broadcast_to(jnp.asarray(correction), (3,))
-
-
-def _track_many(plant, mpc, est, trajectories, winds, mass_scales, drag_scales, steps):
-    def one(trajectory, wind, mass_scale, drag_scale):
-        zero = jnp.zeros(3)
-        return _track(plant, mpc, est, trajectory, wind, mass_scale, drag_scale, zero, steps)
-
-    return jax.vmap(one)(trajectories, winds, mass_scales, drag_scales)
-
-
-_track_many_jit = jax.jit(_track_many, static_argnames=("steps",))
+    ctrl = mpc_controller(
+        controller, plant, mpc=mpc, estimator=estimator, correction=correction,
+        models_dir=models_dir,
+    )  # fmt: skip
+    sc = scenario(
+        trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0, x0_offset=x0_offset
+    )
+    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.devices()[:1]))
 
 
 def track_many(
@@ -410,18 +741,14 @@ def track_many(
     seconds: float | None = None,
     estimator: estimator_lib.Estimator | None = None,
     devices=None,
+    models_dir=None,
 ) -> FlightResult:
-    """``track`` over a batch in one vmapped graph: the ``i``-th episode flies
-    ``trajectories[i]`` in ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]``
-    (lists of equal length; scales default to 1). Every field of the result gains a leading
-    batch axis.
-
-    On several devices (``devices``, default all) the episodes are split across them along
-    a ``"batch"`` mesh (padded to a multiple of the device count by repeating the last
-    episode; the padding is dropped from the result)."""
-    est = make_estimator(controller) if estimator is None else estimator
-    trajectories = [as_trajectory(t) for t in trajectories]
-    winds = [as_wind(w) for w in winds]
+    """``track`` over a batch in one graph: the ``i``-th episode flies ``trajectories[i]`` in
+    ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]`` (lists of equal length;
+    scales default to 1). Every field of the result gains a leading batch axis; the batch is
+    split over ``devices`` (default all, see ``run``)."""
+    controllers.check(controller)
+    trajectories, winds = list(trajectories), list(winds)
     n = len(trajectories)
     if n == 0 or len(winds) != n:
         raise ValueError(
@@ -432,55 +759,10 @@ def track_many(
     for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
         if values.shape != (n,):
             raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
-        for v in values:
-            plant_lib.check_scale(name, v)
+    scenarios = [
+        scenario(t, w, mass_scale=m, drag_scale=d)
+        for t, w, m, d in zip(trajectories, winds, mass_scales, drag_scales, strict=True)
+    ]
     plant = plant or plant_lib.make()
-    mpc = default_mpc(plant) if mpc is None else mpc
-    durations = {t.duration for t in trajectories}
-    steps = episode_steps(max(durations), plant.params.control_dt, seconds)
-    mesh = sharding.batch_mesh(devices)
-    pad = sharding.padded(n, mesh) - n
-    batch = sharding.shard_leading(
-        (
-            trajectories_lib.stack(trajectories + trajectories[-1:] * pad),
-            wind_lib.stack(winds + winds[-1:] * pad),
-            jnp.asarray(np.concatenate([mass_scales, np.repeat(mass_scales[-1:], pad)])),
-            jnp.asarray(np.concatenate([drag_scales, np.repeat(drag_scales[-1:], pad)])),
-        ),
-        mesh,
-    )
-    result = _track_many_jit(plant, mpc, est, *batch, steps)
-    return jax.tree.map(lambda a: a[:n], result) if pad else result
-
-
-def _track_model(mpc, trajectory, x0, dt, steps):
-    """Nom-MPC with the nominal model itself as the plant (no model mismatch)."""
-    reference = reference_schedule(trajectory, mpc, 0.0, dt, steps)
-    x_ref0, u_ref0 = reference(0)
-    disturbance = jnp.zeros(3, x0.dtype)
-    state = mpc_lib.init(mpc, x0, u_ref0, disturbance)
-
-    def body(carry, k):
-        x, state = carry
-        t = k * dt
-        x_ref, u_ref = reference(k)
-        u, state = mpc_lib.update(mpc, state, x, x_ref, u_ref, disturbance, steps=dt / mpc.dt)
-        return (nominal.step(x, u, dt), state), (t, x, x_ref[0], u_ref[0], u)
-
-    (_, state), (times, states, x_ref, u_ref, inputs) = jax.lax.scan(
-        body, (x0, state), jnp.arange(steps)
-    )
-    zeros = jnp.zeros_like(states[:, :3])
-    return _result(times, states, x_ref, u_ref, inputs, zeros, zeros, state.fallbacks)
-
-
-_track_model_jit = jax.jit(_track_model, static_argnames=("dt", "steps"))
-
-
-def track_model(mpc: mpc_lib.MPC, trajectory, *, x0=None, dt: float = 0.02, seconds=None):
-    """Nom-MPC closed around the nominal model (RK4 at ``dt``) from ``x0`` (the reference's
-    start by default): the MPC benchmark's common problem with CasADi and acados."""
-    x0 = trajectory.reference(0.0)[0] if x0 is None else plant_lib.check_state(x0)
-    steps = episode_steps(trajectory.duration, dt, seconds)
-    trajectory = trajectories_lib.anonymous(trajectory)
-    return _track_model_jit(mpc, trajectory, x0, float(dt), steps)
+    ctrl = mpc_controller(controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir)
+    return run(plant, ctrl, scenarios, seconds=seconds, devices=devices)

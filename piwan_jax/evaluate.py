@@ -1,51 +1,40 @@
-"""Evaluation: the paper's Table I (prediction RMSE of ``v'``) in markdown and JSON.
+"""Evaluation: the paper's Table I (prediction RMSE of ``v'``), Table II (tracking RMSE), the
+wind-sweep heat maps and the stress sweep, as JSON-ready objects and markdown.
 
-Test data is flown exactly like the training data (Nom-MPC on the plant) but on all seven
-trajectories, at the paper's 5 m/s x-wind and over a set of winds that includes speeds the
-training grid never saw. The prediction RMSE of a model on an episode is
+Test data is flown exactly like the training data (Nom-MPC on the plant, ``collect``) but
+on all seven trajectories, at the paper's 5 m/s x-wind and over a set of winds none of which
+is on the training grid. The prediction RMSE of a model on an episode is
 ``sqrt(mean_k |a_pred,k - a_true,k|^2)`` over all its windows, in m/s^2; a variant's entry is
-the mean and standard deviation over its training seeds.
+the mean and standard deviation over its training seeds. Any dataset can be scored, a
+user's imported flight logs too: per flight (episodes of one name) and overall.
+
+The three closed-loop sweeps are one helper, ``fly_cells``: a list of controllers, each
+flying a list of cells (trajectory, wind, mass and drag scale) in one batched episode.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from piwan_jax import data as data_lib
-from piwan_jax import trajectories
+from piwan_jax import controllers, defaults, trajectories
+from piwan_jax import dataset as data_lib
+from piwan_jax import io as io_lib
 
-PAPER_WIND = (5.0, 0.0)
-# Unseen speeds (1, 3, 5, 7 m/s) and directions, none on the training grid.
-TEST_WINDS = ((1.0, 0.0), (3.0, -2.0), (5.0, 0.0), (7.0, 2.0))
-
-
-def test_config(winds=TEST_WINDS, seconds: float = 20.0, backend: str = "mjx", seed: int = 1):
-    """One episode per trajectory and wind. ``CollectConfig`` takes a grid, so collect a
-    grid per wind and concatenate (see ``collect_test``)."""
-    return [
-        data_lib.CollectConfig(
-            wind_x=(vx,),
-            wind_y=(vy,),
-            trajectories=trajectories.names(),
-            seconds=seconds,
-            backend=backend,
-            seed=seed,
-            chunk=len(trajectories.names()),
-        )
-        for vx, vy in winds
-    ]
+PAPER_WIND = defaults.PAPER_WIND
+TEST_WINDS = defaults.TEST_WINDS
+HEATMAP_TRAJECTORIES = defaults.HEATMAP_TRAJECTORIES
+HEATMAP_WIND_X = defaults.HEATMAP_WIND_X
+HEATMAP_WIND_Y = defaults.HEATMAP_WIND_Y
 
 
-def collect_test(winds=TEST_WINDS, *, seconds=20.0, backend="mjx", plant=None, progress=True):
-    """The test dataset: every trajectory at every wind of ``winds``."""
-    parts = [
-        data_lib.collect(c, plant=plant, progress=progress)
-        for c in test_config(winds, seconds, backend)
-    ]
-    first = parts[0]
-    cat = {k: np.concatenate([np.asarray(getattr(p, k)) for p in parts]) for k in data_lib._ARRAYS}
-    names = tuple(n for p in parts for n in p.names)
-    return data_lib.Dataset(**cat, names=names, meta=first.meta)
+def collect_test(*args, **kwargs):
+    """The test dataset (see ``piwan_jax.collect.collect_test``)."""
+    from piwan_jax import collect
+
+    return collect.collect_test(*args, **kwargs)
+
+
+# --- Table I ----------------------------------------------------------------------------------
 
 
 def _episode_rmse(pred, true) -> float:
@@ -54,12 +43,14 @@ def _episode_rmse(pred, true) -> float:
 
 def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int):
     """``{model: {episode index: [rmse per seed]}}`` with ``"nom"`` the nominal model."""
+    if test.num_episodes == 0:
+        raise ValueError("the test dataset has no episodes: nothing to score")
     wins, labels, nominal, episode = data_lib.all_windows(test, window)
-    episode = np.asarray(episode)
+    episode, labels, nominal = np.asarray(episode), np.asarray(labels), np.asarray(nominal)
     out = {"nom": {}}
     for e in range(test.num_episodes):
         sel = episode == e
-        out["nom"][e] = [_episode_rmse(np.asarray(nominal)[sel], np.asarray(labels)[sel])]
+        out["nom"][e] = [_episode_rmse(nominal[sel], labels[sel])]
     for name, model in trained.items():
         if model.spec.window > window:
             raise ValueError(f"model {name} needs windows of {model.spec.window} > {window}")
@@ -68,15 +59,25 @@ def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int):
         out[name] = {}
         for e in range(test.num_episodes):
             sel = episode == e
-            out[name][e] = [_episode_rmse(p[sel], np.asarray(labels)[sel]) for p in preds]
+            out[name][e] = [_episode_rmse(p[sel], labels[sel]) for p in preds]
     return out
 
 
+def _seed_stats(per_episode: dict, idx) -> dict:
+    # Per seed: the mean over the selected episodes; then mean and std over seeds.
+    by_seed = np.mean([per_episode[e] for e in idx], axis=0)
+    return {"mean": float(np.mean(by_seed)), "std": float(np.std(by_seed))}
+
+
 def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) -> dict:
-    """Table I as one JSON-ready object (the contract's layout), plus the wind average."""
+    """Table I as one JSON-ready object: ``rows`` (the paper's layout: the seven
+    trajectories at 5 m/s x-wind), ``rows_wind_average`` (over every wind of the data),
+    ``rows_by_flight`` (grouped by the episodes' own names, e.g. an imported log's flights)
+    and ``overall`` (every episode). Rows the data has no episode for are left out."""
     per = prediction_rmse(test, trained, window)
     winds = [tuple(float(v) for v in w[:2]) for w in np.asarray(test.episode_wind)]
     seeds = max((m.seeds for m in trained.values()), default=1)
+    flights = list(dict.fromkeys(test.names))  # in order of appearance
 
     def rows(select):
         table = {}
@@ -84,14 +85,8 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) ->
             table[model] = {}
             for name in trajectories.names():
                 idx = [e for e in episodes if test.names[e] == name and select(winds[e])]
-                if not idx:
-                    continue
-                # Per seed: the mean over the selected episodes; then mean and std over seeds.
-                by_seed = np.mean([episodes[e] for e in idx], axis=0)
-                table[model][name] = {
-                    "mean": float(np.mean(by_seed)),
-                    "std": float(np.std(by_seed)),
-                }
+                if idx:
+                    table[model][name] = _seed_stats(episodes, idx)
         return table
 
     return {
@@ -101,11 +96,25 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) ->
         "seeds": seeds,
         "rows": rows(lambda w: np.allclose(w, PAPER_WIND)),
         "rows_wind_average": rows(lambda w: True),
-        "winds_averaged": sorted({w for w in winds}),
+        "winds_averaged": sorted(set(winds)),
+        "rows_by_flight": {
+            model: {
+                f: _seed_stats(episodes, [e for e in episodes if test.names[e] == f])
+                for f in flights
+            }
+            for model, episodes in per.items()
+        },
+        "overall": {model: _seed_stats(eps, list(eps)) for model, eps in per.items()},
+        "episodes": test.num_episodes,
         "split": {
             n: ("trained" if n in trajectories.TRAINING else "unseen") for n in trajectories.names()
         },
     }
+
+
+def has_paper_rows(table: dict) -> bool:
+    """True when the table has any of the seven trajectories at the paper's wind."""
+    return any(table["rows"].values())
 
 
 def markdown(table: dict, rows_key: str = "rows") -> str:
@@ -119,7 +128,7 @@ def markdown(table: dict, rows_key: str = "rows") -> str:
     cols += [f"Δ {n} vs nom" for n in unseen]
     lines = ["| model | " + " | ".join(cols) + " |", "|" + " --- |" * (len(cols) + 1)]
     for model, row in table[rows_key].items():
-        single = model in ("nom", "dob")  # no training seeds: no spread to show
+        single = model in defaults.UNLEARNED_CONTROLLERS  # no training seeds: no spread
         cells = []
         for n in names:
             c = row.get(n)
@@ -132,107 +141,150 @@ def markdown(table: dict, rows_key: str = "rows") -> str:
     return "\n".join(lines)
 
 
+def markdown_by_flight(table: dict) -> str:
+    """Table I of any dataset: a row per model, a column per flight, and the overall RMSE."""
+    by_flight = table["rows_by_flight"]
+    flights = list(next(iter(by_flight.values())))
+    lines = [
+        "| model | " + " | ".join(flights) + " | overall |",
+        "|" + " --- |" * (len(flights) + 2),
+    ]
+    for model, row in by_flight.items():
+        cells = [row[f] for f in flights] + [table["overall"][model]]
+        text = [
+            f"{c['mean']:.3f}" if model == "nom" else f"{c['mean']:.3f} ± {c['std']:.3f}"
+            for c in cells
+        ]
+        lines.append(f"| {model} | " + " | ".join(text) + " |")
+    return "\n".join(lines)
+
+
+# --- the closed-loop sweeps -------------------------------------------------------------------
+
+
+def fly_cells(
+    controller_names,
+    cells,
+    *,
+    plant=None,
+    seconds=None,
+    all_seeds: bool = True,
+    models_dir=None,
+    progress: bool = True,
+    desc: str = "track",
+) -> dict:
+    """Fly every controller on every cell: ``cells`` is a list of ``(trajectory, wind,
+    mass_scale, drag_scale)`` (``wind`` a ``Wind`` or ``(vx, vy[, vz])``). A learned
+    controller flies once per training seed (``all_seeds``) or with seed 0 only. Returns
+    ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
+    ``(seeds, cells)``; all cells of a controller and seed are one batched episode."""
+    from piwan_jax import closed_loop
+    from piwan_jax import plant as plant_lib
+
+    plant = plant or plant_lib.make()
+    for name in controller_names:
+        controllers.check(name)
+    scenarios = [closed_loop.scenario(t, w, mass_scale=m, drag_scale=d) for t, w, m, d in cells]
+    out = {}
+    bar = io_lib.progress_bar(len(controller_names), desc, progress, unit="controller")
+    for name in controller_names:
+        model = None
+        if controllers.is_learned(name):
+            model = controllers.load_model(name, models_dir)  # once, for every seed
+        seeds = 1 if model is None or not all_seeds else model.seeds
+        rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
+        for s in range(seeds):
+            est = controllers.make_estimator(name, seed=s, model=model, models_dir=models_dir)
+            ctrl = closed_loop.mpc_controller(name, plant, estimator=est)
+            result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds)
+            rows["rmse"].append(np.asarray(result.rmse))
+            rows["max_error"].append(np.asarray(result.max_error))
+            rows["finite"].append(np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2)))
+            rows["fallbacks"].append(np.asarray(result.fallbacks))
+        out[name] = {k: np.stack(v) for k, v in rows.items()}
+        bar.update(1)
+    bar.close()
+    return out
+
+
+def _split():
+    return {
+        n: ("trained" if n in trajectories.TRAINING else "unseen") for n in trajectories.names()
+    }
+
+
 def tracking_table(
-    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    controller_names=defaults.CONTROLLERS,
     *,
     wind=PAPER_WIND,
     plant=None,
     seconds=None,
+    models_dir=None,
     progress: bool = True,
 ) -> dict:
     """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
     learned controllers: mean and std over their training seeds (each seed's model flies);
     ``change_vs_nom`` is the relative change of the mean against Nom-MPC, in percent."""
-    from piwan_jax import closed_loop
-    from piwan_jax import plant as plant_lib
-    from piwan_jax import wind as wind_lib
-
-    plant = plant or plant_lib.make()
     names = trajectories.names()
-    trajs = [trajectories.get(n) for n in names]
-    winds = [wind_lib.constant(float(wind[0]), float(wind[1]))] * len(names)
-    rows, seeds_used = {}, 1
-    bar = data_lib.progress_bar(len(controllers), "track", progress, unit="controller")
-    for controller in controllers:
-        model = None
-        if controller not in ("nom", "dob"):
-            model = closed_loop.load_controller_model(controller)  # once, for every seed
-        n_seeds = 1 if model is None else model.seeds
-        seeds_used = max(seeds_used, n_seeds)
-        per_seed = []
-        for s in range(n_seeds):
-            est = closed_loop.make_estimator(controller, seed=s, model=model)
-            result = closed_loop.track_many(
-                controller, trajs, winds, plant=plant, seconds=seconds, estimator=est
-            )
-            per_seed.append(np.asarray(result.rmse))
-        per_seed = np.array(per_seed)  # (S, 7)
-        rows[controller] = {
+    vx, vy = float(wind[0]), float(wind[1])
+    cells = [(n, (vx, vy), 1.0, 1.0) for n in names]
+    flown = fly_cells(
+        controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
+        progress=progress,
+    )  # fmt: skip
+    rows = {}
+    for name, res in flown.items():
+        per_seed = res["rmse"]  # (S, 7)
+        rows[name] = {
             n: {"mean": float(per_seed[:, i].mean()), "std": float(per_seed[:, i].std())}
             for i, n in enumerate(names)
         }
-        bar.update(1)
-    bar.close()
     change = {}
     if "nom" in rows:
-        for controller, row in rows.items():
-            change[controller] = {
+        for name, row in rows.items():
+            change[name] = {
                 n: 100.0 * (row[n]["mean"] - rows["nom"][n]["mean"]) / rows["nom"][n]["mean"]
                 for n in trajectories.UNSEEN
             }
     return {
         "table": "tracking_rmse",
         "unit": "m",
-        "wind": [float(wind[0]), float(wind[1]), 0.0],
-        "seeds": seeds_used,
+        "wind": [vx, vy, 0.0],
+        "seeds": max(res["rmse"].shape[0] for res in flown.values()),
         "rows": rows,
         "change_vs_nom_percent": change,
-        "split": {n: ("trained" if n in trajectories.TRAINING else "unseen") for n in names},
+        "split": _split(),
     }
 
 
-HEATMAP_TRAJECTORIES = ("spiral", "warped_ellipse", "lemniscate_e")
-HEATMAP_WIND_X = (0.0, 2.0, 4.0, 6.0, 8.0)
-HEATMAP_WIND_Y = (-4.0, -2.0, 0.0, 2.0, 4.0)
-
-
 def wind_sweep(
-    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    controller_names=defaults.CONTROLLERS,
     *,
     trajectories_=HEATMAP_TRAJECTORIES,
     wind_x=HEATMAP_WIND_X,
     wind_y=HEATMAP_WIND_Y,
     plant=None,
     seconds=None,
+    models_dir=None,
     progress: bool = True,
 ) -> dict:
-    """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones): one
-    vmapped ``track_many`` per controller over trajectories x winds. Returns a JSON-ready
-    object with ``rmse[controller]`` of shape (trajectories, len(wind_y), len(wind_x))."""
-    from piwan_jax import closed_loop
-    from piwan_jax import plant as plant_lib
-    from piwan_jax import wind as wind_lib
-
-    plant = plant or plant_lib.make()
-    cells = [(n, vx, vy) for n in trajectories_ for vy in wind_y for vx in wind_x]
-    trajs = [trajectories.get(n) for n, _, _ in cells]
-    winds = [wind_lib.constant(vx, vy) for _, vx, vy in cells]
+    """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones) over
+    trajectories x winds. Returns a JSON-ready object with ``rmse[controller]`` of shape
+    (trajectories, len(wind_y), len(wind_x))."""
+    cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectories_ for vy in wind_y for vx in wind_x]
+    flown = fly_cells(
+        controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
+        models_dir=models_dir, progress=progress, desc="sweep",
+    )  # fmt: skip
     shape = (len(trajectories_), len(wind_y), len(wind_x))
-    out = {
+    return {
         "table": "wind_sweep_rmse",
         "unit": "m",
         "trajectories": list(trajectories_),
         "wind_x": list(wind_x),
         "wind_y": list(wind_y),
-        "rmse": {},
+        "rmse": {c: res["rmse"][0].reshape(shape).tolist() for c, res in flown.items()},
     }
-    bar = data_lib.progress_bar(len(controllers), "sweep", progress, unit="controller")
-    for controller in controllers:
-        result = closed_loop.track_many(controller, trajs, winds, plant=plant, seconds=seconds)
-        out["rmse"][controller] = np.asarray(result.rmse).reshape(shape).tolist()
-        bar.update(1)
-    bar.close()
-    return out
 
 
 STRESS_SPEEDS = (0.0, 4.0, 8.0, 12.0)  # m/s mean wind, heading drawn per episode
@@ -242,7 +294,7 @@ DIVERGED_ERROR = 2.0  # m: an episode whose position error exceeds this has dive
 
 
 def stress_sweep(
-    controllers=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob"),
+    controller_names=defaults.CONTROLLERS,
     *,
     trajectories_=HEATMAP_TRAJECTORIES,
     speeds=STRESS_SPEEDS,
@@ -252,6 +304,7 @@ def stress_sweep(
     plant=None,
     seconds=None,
     seed: int = 0,
+    models_dir=None,
     progress: bool = True,
 ) -> dict:
     """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
@@ -260,12 +313,9 @@ def stress_sweep(
     ``DIVERGED_ERROR`` or its state went non-finite; the sweep itself never raises on a
     diverging episode. Returns the diverged fraction per controller, overall and per speed,
     with the MPC fallback counts and the median RMSE of the episodes that held."""
-    from piwan_jax import closed_loop
-    from piwan_jax import plant as plant_lib
     from piwan_jax import wind as wind_lib
 
-    plant = plant or plant_lib.make()
-    cells = [
+    grid = [
         (n, v, m, d)
         for n in trajectories_
         for v in speeds
@@ -273,13 +323,16 @@ def stress_sweep(
         for d in drag_scales
     ]
     rng = np.random.default_rng(seed)
-    headings = rng.uniform(0.0, 2.0 * np.pi, len(cells))
-    winds = [
-        wind_lib.dryden((v * np.cos(h), v * np.sin(h), 0.0), gust, seed=seed * 100_003 + i)
-        for i, ((_, v, _, _), h) in enumerate(zip(cells, headings, strict=True))
-    ]
-    trajs = [trajectories.get(n) for n, _, _, _ in cells]
-    speed_of = np.array([v for _, v, _, _ in cells])
+    headings = rng.uniform(0.0, 2.0 * np.pi, len(grid))
+    cells = [
+        (n, wind_lib.dryden((v * np.cos(h), v * np.sin(h), 0.0), gust, seed=seed * 100_003 + i), m, d)
+        for i, ((n, v, m, d), h) in enumerate(zip(grid, headings, strict=True))
+    ]  # fmt: skip
+    flown = fly_cells(
+        controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
+        models_dir=models_dir, progress=progress, desc="stress",
+    )  # fmt: skip
+    speed_of = np.array([v for _, v, _, _ in grid])
     out = {
         "table": "stress_diverged_fraction",
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
@@ -292,30 +345,16 @@ def stress_sweep(
         "seed": seed,
         "controllers": {},
     }
-    bar = data_lib.progress_bar(len(controllers), "stress", progress, unit="controller")
-    for controller in controllers:
-        result = closed_loop.track_many(
-            controller,
-            trajs,
-            winds,
-            plant=plant,
-            seconds=seconds,
-            mass_scales=[m for _, _, m, _ in cells],
-            drag_scales=[d for _, _, _, d in cells],
-        )
-        finite = np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2))
-        max_error = np.asarray(result.max_error)
+    for name, res in flown.items():
+        finite, max_error, rmse = res["finite"][0], res["max_error"][0], res["rmse"][0]
         diverged = ~finite | ~(max_error <= DIVERGED_ERROR)
-        rmse = np.asarray(result.rmse)
-        out["controllers"][controller] = {
+        out["controllers"][name] = {
             "diverged_fraction": float(diverged.mean()),
             "diverged_fraction_by_speed": {
                 f"{v:g}": float(diverged[speed_of == v].mean()) for v in speeds
             },
             "non_finite_episodes": int((~finite).sum()),
-            "mpc_fallback_steps": int(np.asarray(result.fallbacks).sum()),
+            "mpc_fallback_steps": int(res["fallbacks"][0].sum()),
             "median_rmse_held": float(np.median(rmse[~diverged])) if (~diverged).any() else None,
         }
-        bar.update(1)
-    bar.close()
     return out

@@ -39,9 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piwan_jax import data as data_lib
+from piwan_jax import dataset as dataset_lib
+from piwan_jax import defaults, nominal
 from piwan_jax import io as io_lib
-from piwan_jax import nominal
 
 POSITION = ("px", "py", "pz")
 QUATERNION = ("qw", "qx", "qy", "qz")
@@ -156,20 +156,72 @@ def _resample(times: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.nda
     return np.stack([np.interp(grid, times, values[:, j]) for j in range(values.shape[1])], 1)
 
 
+def _check_flight(path, eid, t, q) -> None:
+    if np.any(np.diff(t) <= 0):
+        raise ValueError(
+            f"{path}: time stamps of episode {int(eid)} are not strictly increasing; "
+            "sort the log by t and remove duplicate samples"
+        )
+    norm = np.linalg.norm(q, axis=1)
+    if np.any(np.abs(norm - 1.0) > QUAT_TOLERANCE):
+        worst = float(norm[np.argmax(np.abs(norm - 1.0))])
+        raise ValueError(
+            f"{path}: a quaternion of episode {int(eid)} has norm {worst:.3f}; columns "
+            "qw, qx, qy, qz must hold a unit quaternion (w first, body to world)"
+        )
+
+
+def resample_flight(rows: np.ndarray, col: dict, dt: float, smooth_window: int):
+    """One flight's rows on the control grid of period ``dt``: states ``(K, 10)``, inputs
+    ``(K, 4)``, labels ``(K - 1, 3)`` (the mean acceleration of each step: the logged one
+    averaged over the step, else the Savitzky-Golay derivative of velocity) and wind
+    ``(K, 3)`` (zeros when not logged)."""
+    t = rows[:, col["t"]]
+    q = rows[:, [col[c] for c in QUATERNION]]
+    # Interpolating q and -q would pass through zero: keep consecutive signs consistent.
+    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+    q = q * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
+    grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
+    p = _resample(t, rows[:, [col[c] for c in POSITION]], grid)
+    q = _resample(t, q, grid)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    v = _resample(t, rows[:, [col[c] for c in VELOCITY]], grid)
+    u = _resample(t, rows[:, [col[c] for c in INPUT]], grid)
+    if all(c in col for c in ACCEL):
+        a = _resample(t, rows[:, [col[c] for c in ACCEL]], grid)
+        # Mean over each step of the logged acceleration (trapezoid): the collect label.
+        a = 0.5 * (a[:-1] + a[1:])
+    else:
+        a = np.diff(_savgol_smooth(v, int(smooth_window)), axis=0) / dt
+    has_wind = all(c in col for c in WIND)
+    w = _resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
+    return np.concatenate([p, q, v], axis=1), u, a, w
+
+
+def segments(x, u, a, w, length: int):
+    """Cut one resampled flight into whole episodes of ``length`` steps (the remainder is
+    dropped): a list of ``(states, inputs, labels, wind)``, each ``(length, ...)``."""
+    return [
+        (x[s : s + length], u[s : s + length], a[s : s + length], w[s : s + length])
+        for s in range(0, len(a) - length + 1, length)
+    ]
+
+
 def read_csv(
     path,
     *,
-    dt: float = 0.02,
+    dt: float = defaults.CONTROL_DT,
     segment_seconds: float = 5.0,
     smooth_window: int = 9,
     name: str | None = None,
 ):
-    """Read a flight log (see the module docstring) into a ``data.Dataset``.
+    """Read a flight log (see the module docstring) into a ``dataset.Dataset``.
 
-    ``dt``: the control period to resample to (the models' step); ``segment_seconds``: the
-    length of the equal episodes the flights are cut into (the remainder of a flight is
-    dropped); ``smooth_window``: samples of the Savitzky-Golay fit used when the log has no
-    measured acceleration (odd, >= 3; 1 turns smoothing off).
+    ``dt``: the control period to resample to (the models' step, recorded as the dataset's
+    ``control_dt``); ``segment_seconds``: the length of the equal episodes the flights are
+    cut into (the remainder of a flight is dropped); ``smooth_window``: samples of the
+    Savitzky-Golay fit used when the log has no measured acceleration (odd, >= 3; 1 turns
+    smoothing off).
     """
     path = Path(path)
     if not (np.isfinite(dt) and 0 < dt <= 1.0):
@@ -183,62 +235,27 @@ def read_csv(
     header, table = _read_table(path)
     col = {h: i for i, h in enumerate(header)}
     has_accel = all(c in col for c in ACCEL)
-    has_wind = all(c in col for c in WIND)
     episode_ids = table[:, col[EPISODE]] if EPISODE in col else np.zeros(len(table))
-    seg = int(round(segment_seconds / dt))
-    # One extra sample per segment: the label of step k needs the velocity at k + 1.
-    states, inputs, accels, winds, names = [], [], [], [], []
+    length = int(round(segment_seconds / dt))
+    pieces, names = [], []
     stem = name or path.stem
     for eid in np.unique(episode_ids):
         rows = table[episode_ids == eid]
-        t = rows[:, col["t"]]
-        if np.any(np.diff(t) <= 0):
-            raise ValueError(
-                f"{path}: time stamps of episode {int(eid)} are not strictly increasing; "
-                "sort the log by t and remove duplicate samples"
-            )
-        q = rows[:, [col[c] for c in QUATERNION]]
-        norm = np.linalg.norm(q, axis=1)
-        if np.any(np.abs(norm - 1.0) > QUAT_TOLERANCE):
-            worst = float(norm[np.argmax(np.abs(norm - 1.0))])
-            raise ValueError(
-                f"{path}: a quaternion of episode {int(eid)} has norm {worst:.3f}; columns "
-                "qw, qx, qy, qz must hold a unit quaternion (w first, body to world)"
-            )
-        # Interpolating q and -q would pass through zero: keep consecutive signs consistent.
-        flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
-        q = q * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
-        grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
-        p = _resample(t, rows[:, [col[c] for c in POSITION]], grid)
-        q = _resample(t, q, grid)
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-        v = _resample(t, rows[:, [col[c] for c in VELOCITY]], grid)
-        u = _resample(t, rows[:, [col[c] for c in INPUT]], grid)
-        if has_accel:
-            a = _resample(t, rows[:, [col[c] for c in ACCEL]], grid)
-            # Mean over each step of the logged acceleration (trapezoid): the collect label.
-            a = 0.5 * (a[:-1] + a[1:])
-        else:
-            a = np.diff(_savgol_smooth(v, int(smooth_window)), axis=0) / dt
-        w = _resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
-        x = np.concatenate([p, q, v], axis=1)
-        for s in range(0, len(a) - seg + 1, seg):
-            states.append(x[s : s + seg])
-            inputs.append(u[s : s + seg])
-            accels.append(a[s : s + seg])
-            winds.append(w[s : s + seg])
-            names.append(f"{stem}:{int(eid)}")
-    if not states:
+        _check_flight(path, eid, rows[:, col["t"]], rows[:, [col[c] for c in QUATERNION]])
+        cut = segments(*resample_flight(rows, col, dt, smooth_window), length)
+        pieces += cut
+        names += [f"{stem}:{int(eid)}"] * len(cut)
+    if not pieces:
         raise ValueError(
             f"{path}: no flight is longer than segment_seconds={segment_seconds} s; "
             "lower --segment-seconds"
         )
-    states = np.stack(states).astype(np.float32)
-    inputs = np.stack(inputs).astype(np.float32)
+    states, inputs, accels, winds = (
+        np.stack(part).astype(np.float32) for part in zip(*pieces, strict=True)
+    )
     nom = jax.jit(jax.vmap(jax.vmap(nominal.accel)))(jnp.asarray(states), jnp.asarray(inputs))
-    winds = np.stack(winds).astype(np.float32)
     meta = {
-        "format": data_lib.FORMAT,
+        "format": dataset_lib.FORMAT,
         "kind": "import-csv",
         "source": str(path),
         "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
@@ -249,15 +266,16 @@ def read_csv(
             "labels": "measured" if has_accel else "savitzky-golay",
         },
         "flights": int(len(np.unique(episode_ids))),
-        "version": data_lib._version(),
+        "version": dataset_lib.version(),
     }
-    return data_lib.Dataset(
+    return dataset_lib.Dataset(
         states=jnp.asarray(states),
         inputs=jnp.asarray(inputs),
-        accel=jnp.asarray(np.stack(accels).astype(np.float32)),
+        accel=jnp.asarray(accels),
         nominal=nom,
         wind=jnp.asarray(winds),
         episode_wind=jnp.asarray(winds.mean(axis=1)),
         names=tuple(names),
         meta=json.dumps(meta, sort_keys=True),
+        control_dt=float(dt),
     )

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from piwan_jax import nominal
+from piwan_jax import linalg, nominal
 
 Dynamics = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -193,32 +193,9 @@ def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
     return stage + jnp.sum(e[-1] ** 2 * w.qf)
 
 
-_mm = nominal.small_matmul
-
-
-def _mv(a: jax.Array, v: jax.Array) -> jax.Array:
-    """``a @ v`` for a tiny matrix, fusible (see ``nominal.small_matmul``)."""
-    return jnp.sum(a * v[None, :], axis=1)
-
-
-def _spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Solve ``a x = b`` for a small symmetric positive definite ``a`` ``(m, m)`` by an
-    unrolled Cholesky factorisation; ``b`` is ``(m, r)``. Element-wise ops only, so it fuses
-    (LAPACK's custom call costs more than the arithmetic at m = 4)."""
-    m = a.shape[0]
-    low = [[None] * m for _ in range(m)]
-    for j in range(m):
-        d = jnp.sqrt(a[j, j] - sum(low[j][k] ** 2 for k in range(j)))
-        low[j][j] = d
-        for i in range(j + 1, m):
-            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
-    y = []
-    for i in range(m):
-        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
-    x = [None] * m
-    for i in reversed(range(m)):
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
-    return jnp.stack(x)
+_mm = linalg.small_matmul
+_mv = linalg.small_matvec
+_spd_solve = linalg.spd_solve
 
 
 @struct.dataclass

@@ -18,6 +18,8 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from piwan_jax.linalg import small_matmul
+
 GRAVITY = 9.81  # m/s^2
 STATE_DIM = 10
 INPUT_DIM = 4
@@ -187,13 +189,6 @@ def _rate_jacobian(q: jax.Array) -> jax.Array:
             jnp.stack([-qy, qx, w]),
         ]
     )
-
-
-def small_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a @ b`` for tiny matrices as a broadcast multiply and sum: XLA fuses it with its
-    neighbours, where a ``dot`` is a separate kernel whose call overhead dominates at 10 x 10
-    (measured: about 3x faster over the MPC's Riccati recursion on CPU)."""
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
 def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:

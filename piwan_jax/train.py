@@ -1,4 +1,4 @@
-"""Training: ``make_train(cfg, dataset) -> train(key)``, with the physics-informed loss.
+"""Training: ``make_train(cfg) -> (init, epoch, train)``, with the physics-informed loss.
 
 ``L = L_SL + λ L_PI`` (paper eqs. 6-8). ``L_SL`` is the mean squared error of the predicted
 ``v'`` against the plant's true acceleration on history windows of the dataset; ``L_PI`` the
@@ -20,8 +20,11 @@ variant    model  λ     PI samples
 
 Everything runs on device: data windows are gathered from the episode arrays by index, PI
 samples are drawn with ``jax.random`` inside the step, an epoch is one ``lax.scan`` of steps
-followed by a validation pass that keeps the best parameters. ``train(key)`` is pure, so
-``jax.jit(jax.vmap(train))(keys)`` trains several seeds at once; ``fit`` is the host driver
+followed by a validation pass that keeps the best parameters. ``train(key, data)`` is pure,
+so ``jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)`` trains several seeds at once
+(``data = prepare(cfg, dataset)``). PI samples are rolled out at the dataset's own control
+period (``Dataset.control_dt``), so a model trained on 100 Hz logs learns a 100 Hz
+``v'``-history relation in both terms of the loss. ``fit`` is the host driver
 with checkpoints (orbax), resume and a progress bar. A step whose loss or gradient is not
 finite is skipped and counted (``TrainState.skipped``).
 """
@@ -38,11 +41,11 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import checkpoint, models, nominal, sharding
-from piwan_jax import data as data_lib
+from piwan_jax import checkpoint, defaults, models, nominal, sharding
+from piwan_jax import dataset as data_lib
 from piwan_jax import io as io_lib
 
-VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")
+VARIANTS = defaults.VARIANTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,10 +142,10 @@ class Metrics:
     skipped: jax.Array  # ()
 
 
-def draw_pi_samples(key, n: int, cfg: TrainConfig, dt: float = 0.02) -> PIPool:
+def draw_pi_samples(key, n: int, cfg: TrainConfig, dt: float = defaults.CONTROL_DT) -> PIPool:
     """``n`` PI samples: a random start state (tilt up to ``pi_tilt``, speed up to
     ``pi_speed``, any yaw), random inputs each step (thrust within ``pi_thrust`` g, rates
-    within ``±pi_rate``), rolled out ``T`` steps through the nominal RK4 model."""
+    within ``±pi_rate``), rolled out ``T`` steps of ``dt`` through the nominal RK4 model."""
     t = cfg.window
     k_axis, k_tilt, k_yaw, k_vel, k_thrust, k_rate = jax.random.split(key, 6)
     axis_angle = jax.random.uniform(k_axis, (n,), maxval=2 * jnp.pi)
@@ -240,10 +243,11 @@ def prepare(cfg: TrainConfig, dataset: data_lib.Dataset) -> TrainData:
     )
 
 
-def make_train(cfg: TrainConfig, mesh=None):
+def make_train(cfg: TrainConfig, mesh=None, *, dt: float = defaults.CONTROL_DT):
     """``(init, epoch, train)``: ``init(key, data) -> TrainState``, ``epoch(state, data) ->
     (state, Metrics)`` (one ``lax.scan`` over ``steps_per_epoch`` steps, then validation),
-    and ``train(key, data) -> (state, Metrics of every epoch)``, pure end to end.
+    and ``train(key, data) -> (state, Metrics of every epoch)``, pure end to end. ``dt`` is
+    the period of the data's rows, at which the PI samples are rolled out.
 
     With a ``mesh`` (``piwan_jax.sharding.batch_mesh``) each step's batch of windows and PI
     samples is split across its devices: data-parallel training, the gradient of the mean
@@ -254,7 +258,7 @@ def make_train(cfg: TrainConfig, mesh=None):
     def init(key, data: TrainData) -> TrainState:
         k_params, k_pool, k_run = jax.random.split(key, 3)
         params = models.init(spec, k_params)
-        pool = draw_pi_samples(k_pool, cfg.pi_pool, cfg)
+        pool = draw_pi_samples(k_pool, cfg.pi_pool, cfg, dt)
         return TrainState(
             params=params,
             opt_state=optimizer.init(params),
@@ -284,7 +288,7 @@ def make_train(cfg: TrainConfig, mesh=None):
             redraw = (state.step % cfg.pi_every == 0) & (state.step > 0)
             pool = jax.lax.cond(
                 redraw,
-                lambda: draw_pi_samples(k_draw, cfg.pi_pool, cfg),
+                lambda: draw_pi_samples(k_draw, cfg.pi_pool, cfg, dt),
                 lambda: state.pool,
             )
             draws = state.pool_draws + redraw.astype(jnp.int32)
@@ -387,15 +391,16 @@ def fit(
 
     With ``workdir`` the state is checkpointed (orbax) after every epoch and a rerun resumes
     from the latest epoch, ending bit-identical to an uninterrupted run. Returns
-    ``(state, history)``: the final ``TrainState`` with a leading seed axis and the per-epoch
-    metrics as a list of dicts (each value a list over seeds).
+    ``(state, history, norm)``: the final ``TrainState`` with a leading seed axis, the
+    per-epoch metrics as a list of dicts (each value a list over seeds), and the normaliser
+    fitted on the training windows.
     """
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
         raise ValueError("seeds must name at least one seed")
     data = prepare(cfg, dataset)
     mesh = sharding.batch_mesh(devices)
-    init, epoch, _ = make_train(cfg, mesh if mesh.size > 1 else None)
+    init, epoch, _ = make_train(cfg, mesh if mesh.size > 1 else None, dt=float(dataset.control_dt))
     # Raw uint32 keys (not typed keys): the state stays a pytree of plain arrays for orbax.
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     init_v = jax.jit(jax.vmap(init, in_axes=(0, None)))
@@ -417,7 +422,7 @@ def fit(
             if log_path.is_file():
                 history = json.loads(log_path.read_text())[:latest]
             start_epoch = latest
-    bar = data_lib.progress_bar(cfg.epochs, f"train {cfg.variant}", progress, unit="epoch")
+    bar = io_lib.progress_bar(cfg.epochs, f"train {cfg.variant}", progress, unit="epoch")
     bar.update(start_epoch)
     for e in range(start_epoch, cfg.epochs):
         state, metrics = epoch_v(state, data)

@@ -19,14 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import nominal
+from piwan_jax import defaults, nominal
 
-DURATION = 20.0  # s, every named trajectory (the paper's)
+DURATION = defaults.EPISODE_SECONDS  # s, every named trajectory (the paper's)
 RAMP = 3.0  # s, phase ramp from rest
 ALTITUDE = 1.5  # m, hover height of the named trajectories
 
-TRAINING = ("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral")
-UNSEEN = ("warped_ellipse", "lemniscate_e")
+TRAINING = defaults.TRAINING_TRAJECTORIES
+UNSEEN = defaults.UNSEEN_TRAJECTORIES
 
 
 def _ramped_phase(t: jax.Array, ramp: jax.Array) -> jax.Array:
@@ -295,4 +295,28 @@ def resolve(spec: str):
     fn = getattr(module, attr, None)
     if fn is None or not callable(fn):
         raise ValueError(f"module {module_name!r} has no function {attr!r}")
+    if _is_factory(fn):
+        made = fn()
+        if not (hasattr(made, "reference") and hasattr(made, "duration")):
+            raise ValueError(
+                f"{spec!r} takes no argument, so it must return a trajectory (from "
+                f"pw.trajectories.custom or .get), got {type(made).__name__}"
+            )
+        return made
     return custom(fn, name=attr)
+
+
+def _is_factory(fn) -> bool:
+    """True when ``fn`` can be called with no argument (a factory), False when it needs the
+    time (a position function)."""
+    import inspect
+
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):
+        return False
+    try:
+        sig.bind()
+    except TypeError:
+        return False
+    return True

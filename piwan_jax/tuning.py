@@ -31,15 +31,15 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import closed_loop, trajectories
+from piwan_jax import closed_loop, controllers, io, trajectories
+from piwan_jax import defaults as defaults_lib
 from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
-from piwan_jax import wind as wind_lib
 
 # Winds of the training grid (as collected) and a held-out set none of which is on it.
-TUNE_WINDS = tuple((vx, vy) for vx in (0.0, 2.0, 4.0, 6.0) for vy in (-3.0, 0.0, 3.0))
-HELDOUT_WINDS = ((1.0, 0.0), (3.0, -2.0), (5.0, 0.0), (7.0, 2.0))
+TUNE_WINDS = defaults_lib.TRAIN_WINDS
+HELDOUT_WINDS = defaults_lib.TEST_WINDS
 LOG_SCALE_LIMIT = 3.0  # weights stay within e^-3 .. e^3 of the paper's
 
 
@@ -108,15 +108,6 @@ class TuneConfig:
         return dataclasses.asdict(self)
 
 
-@struct.dataclass
-class Batch:
-    """Loss episodes: stacked trajectories and winds with their start times."""
-
-    trajectory: object  # stacked trajectory pytree, leading axis (B,)
-    wind: wind_lib.Wind  # (B,)
-    t0: jax.Array  # (B,) s
-
-
 @dataclasses.dataclass(frozen=True)
 class _Step:
     """The part of ``TuneConfig`` the compiled update depends on (so that changing the
@@ -152,23 +143,27 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
     )
 
 
-def episode_loss(params, plant, mpc, est, trajectory, wind, t0, *, steps: int, burn_in: int):
-    """Mean squared position error (m^2) of one closed-loop window started at ``t0``."""
+def controller(params, plant, mpc, est) -> closed_loop.MPCController:
+    """The MPC controller that ``params`` describe, for ``closed_loop.episode``."""
     m, e = apply(params, mpc, est)
-    zero = jnp.zeros(3)
-    result = closed_loop._track(plant, m, e, trajectory, wind, 1.0, 1.0, zero, steps, t0)
-    err = result.positions[burn_in:] - result.references[burn_in:]
+    return closed_loop.MPCController(
+        mpc=m, estimator=e, correction=jnp.zeros(3), control_dt=plant.params.control_dt
+    )
+
+
+def batch_loss(params, plant, mpc, est, scenarios: closed_loop.Scenario, *, steps, burn_in):
+    """Mean squared position error (m^2) over a batch of closed-loop windows (``scenarios``
+    with a leading batch axis), the first ``burn_in`` steps of each flown but not scored."""
+    result = closed_loop.episode(plant, controller(params, plant, mpc, est), scenarios, steps=steps)
+    err = result.positions[:, burn_in:] - result.references[:, burn_in:]
     return jnp.mean(jnp.sum(err**2, axis=-1))
 
 
-def batch_loss(params, plant, mpc, est, batch: Batch, *, steps: int, burn_in: int):
-    """Mean of ``episode_loss`` over the batch (vmapped)."""
-    losses = jax.vmap(
-        lambda tr, w, t0: episode_loss(
-            params, plant, mpc, est, tr, w, t0, steps=steps, burn_in=burn_in
-        )
-    )(batch.trajectory, batch.wind, batch.t0)
-    return jnp.mean(losses)
+def episode_loss(params, plant, mpc, est, trajectory, wind, t0, *, steps: int, burn_in: int):
+    """``batch_loss`` of one window of ``trajectory`` in ``wind`` started at ``t0``."""
+    sc = closed_loop.scenario(trajectory, wind, t0=t0)
+    batch = jax.tree.map(lambda a: a[None], sc)
+    return batch_loss(params, plant, mpc, est, batch, steps=steps, burn_in=burn_in)
 
 
 def _regularised(params, defaults_, cfg, *args, **kw):
@@ -194,16 +189,14 @@ def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, bur
     return optax.apply_updates(params, updates), opt_state, loss, optax.tree.norm(grads)
 
 
-def _draw_batch(rng: np.random.Generator, cfg: TuneConfig, duration: float) -> Batch:
+def _draw_batch(rng: np.random.Generator, cfg: TuneConfig, duration: float):
+    """A batch of loss windows: training trajectories and winds, random start times."""
     names = rng.choice(len(cfg.trajectories), cfg.batch)
     winds = rng.choice(len(cfg.winds), cfg.batch)
     t0 = rng.uniform(0.0, duration - cfg.window_seconds, cfg.batch)
-    return Batch(
-        trajectory=trajectories.stack(
-            [trajectories.anonymous(trajectories.get(cfg.trajectories[i])) for i in names]
-        ),
-        wind=wind_lib.stack([wind_lib.constant(*cfg.winds[i]) for i in winds]),
-        t0=jnp.asarray(t0, jnp.float32),
+    return closed_loop.stack_scenarios(
+        closed_loop.scenario(cfg.trajectories[i], cfg.winds[j], t0=float(t))
+        for i, j, t in zip(names, winds, t0, strict=True)
     )
 
 
@@ -223,12 +216,10 @@ def tune(
     Returns ``(params, history)``: the learned ``LoopParams`` and one dict per step with the
     batch loss (m^2) and the gradient norm. The batches are drawn on the host from ``seed``
     (a fixed sequence, so the same seed gives the same result)."""
-    from piwan_jax import data as data_lib
-
     cfg = TuneConfig() if cfg is None else cfg
     plant = plant or plant_lib.make("jax")
     mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
-    est = closed_loop.make_estimator(controller) if estimator is None else estimator
+    est = controllers.make_estimator(controller) if estimator is None else estimator
     dt = plant.params.control_dt
     steps = int(round(cfg.window_seconds / dt))
     burn_in = int(round(cfg.burn_in_seconds / dt))
@@ -237,7 +228,7 @@ def tune(
     duration = min(trajectories.get(n).duration for n in cfg.trajectories)
     params, opt_state = start, _optimizer(_Step.of(cfg)).init(start)
     history = []
-    bar = data_lib.progress_bar(cfg.steps, "tune", progress, unit="step")
+    bar = io.progress_bar(cfg.steps, "tune", progress, unit="step")
     for k in range(cfg.steps):
         batch = _draw_batch(rng, cfg, duration)
         params, opt_state, loss, gnorm = _update(
@@ -275,13 +266,13 @@ def flown_rmse(
     ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
     plant = plant or plant_lib.make("jax")
     mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
-    est = closed_loop.make_estimator(controller) if estimator is None else estimator
+    est = controllers.make_estimator(controller) if estimator is None else estimator
     # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.
     mpc, est = apply(defaults(est) if params is None else params, mpc, est)
     result = closed_loop.track_many(
         controller,
         [n for n, _ in cells],
-        [wind_lib.constant(*w) for _, w in cells],
+        [w for _, w in cells],
         plant=plant,
         mpc=mpc,
         seconds=seconds,

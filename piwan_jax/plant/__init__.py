@@ -1,6 +1,6 @@
 """The simulated quadrotor (the truth the learned models never see inside).
 
-``make(backend)`` builds it; ``init`` / ``step`` compose inside your own ``jit``; ``rollout``
+``make(backend)`` builds it (``"mjx"``, ``"jax"`` or ``"nominal"``); ``init`` / ``step`` compose inside your own ``jit``; ``rollout``
 flies an input sequence open loop. See :mod:`piwan_jax.plant.core` for the physics.
 """
 
@@ -11,6 +11,7 @@ from piwan_jax.plant.core import (
     PlantState,
     Rollout,
     StepOutput,
+    Substep,
     check_scale,
     check_state,
     init,
@@ -31,6 +32,7 @@ __all__ = [
     "QuadParams",
     "Rollout",
     "StepOutput",
+    "Substep",
     "check_scale",
     "check_state",
     "init",

@@ -5,12 +5,21 @@ velocity, and runs ``params.substeps`` physics steps (2 ms). Each physics step r
 body-rate controller, computes the aerodynamic force from the airspeed and the current rotor
 thrusts, and advances the rigid body and the rotor lag.
 
-Two backends share every JAX-side computation (:mod:`piwan_jax.plant.physics`):
+Three backends:
 
 * ``"mjx"`` (default): MuJoCo MJX integrates the MJCF of :mod:`piwan_jax.plant.mjcf`.
 * ``"jax"``: a twin that writes MuJoCo's semi-implicit Euler step for a free body out by
   hand: same equations, same order of operations, so it tracks MJX to float precision while
-  being far cheaper to run and to differentiate.
+  being far cheaper to run and to differentiate. The two share every JAX-side computation
+  (:mod:`piwan_jax.plant.physics`).
+* ``"nominal"``: the paper's nominal model itself (RK4 over the whole control period, the
+  input applied exactly, no wind, drag, motors or mass error): a plant with no model
+  mismatch, on which an MPC that predicts with the same model faces only its own solver.
+  That is the common problem of the MPC benchmark against CasADi and acados.
+
+``step(..., sample=fn)`` calls ``fn(Substep)`` at every physics substep and stacks what it
+returns in ``StepOutput.samples``: the hook where an IMU samples the vehicle at the physics
+rate (the nominal backend has one substep, the whole control period).
 
 The label for learning is ``StepOutput.accel``: the mean linear acceleration over the control
 step, ``(v_{k+1} - v_k) / dt``, exactly what a discrete-time model of the vehicle must predict.
@@ -29,12 +38,12 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from piwan_jax import nominal
+from piwan_jax import defaults, nominal
 from piwan_jax import wind as wind_lib
 from piwan_jax.plant import mjcf, physics
 from piwan_jax.plant.params import QuadParams
 
-BACKENDS = ("mjx", "jax")
+BACKENDS = defaults.PLANT_BACKENDS
 SCALE_RANGE = (0.3, 3.0)  # accepted range of mass_scale and drag_scale
 _BODY = 1  # index of the quadrotor body (0 is the world)
 
@@ -66,6 +75,17 @@ class StepOutput:
     accel: jax.Array  # (3,) m/s^2, mean linear acceleration over the step (the label)
     wind: jax.Array  # (3,) m/s, wind velocity held during the step
     rotor: jax.Array  # (4,) N, rotor thrusts at the end of the step
+    samples: Any = None  # what ``sample`` returned per substep, leading axis (substeps,)
+
+
+@struct.dataclass
+class Substep:
+    """The vehicle at the end of one physics substep (what a sensor there would see)."""
+
+    qpos: jax.Array  # (7,) position (m), quaternion (w, x, y, z)
+    qvel: jax.Array  # (6,) linear velocity (m/s, world), body rates (rad/s, body)
+    accel: jax.Array  # (3,) m/s^2, mean linear acceleration over the substep, world frame
+    dt: jax.Array  # () s, the substep's length
 
 
 @struct.dataclass
@@ -84,7 +104,8 @@ def mj_model(params: QuadParams) -> mujoco.MjModel:
 
 
 def make(backend: str = "mjx", params: QuadParams | None = None) -> Plant:
-    """Build the plant. ``backend="mjx"`` (default) or ``"jax"`` (the twin)."""
+    """Build the plant. ``backend="mjx"`` (default), ``"jax"`` (the twin) or ``"nominal"``
+    (the nominal model, no mismatch)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
     params = (params or QuadParams()).validate()
@@ -94,7 +115,7 @@ def make(backend: str = "mjx", params: QuadParams | None = None) -> Plant:
 
 def state_of(ps: PlantState) -> jax.Array:
     """The 10-state ``[p, q, v]`` of a plant state."""
-    return jnp.concatenate([ps.qpos, ps.qvel[:3]])
+    return jnp.concatenate([ps.qpos, ps.qvel[:3]])  # qvel[:3] is v, qvel[3:] the rates
 
 
 def check_scale(name: str, value) -> None:
@@ -122,7 +143,7 @@ def check_state(x0) -> jax.Array:
         raise ValueError(f"state must have shape (10,) = [p(3), q(4), v(3)], got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError("state contains NaN or inf")
-    qn = np.linalg.norm(arr[3:7])
+    qn = np.linalg.norm(arr[nominal.QUAT])
     if abs(qn - 1.0) > 1e-3:
         raise ValueError(f"state quaternion must be unit norm (w, x, y, z), got norm {qn:.4f}")
     return jnp.asarray(x0)
@@ -158,7 +179,7 @@ def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale
     """One semi-implicit Euler step of the free body, in MuJoCo's order of operations."""
     dt = params.physics_dt
     dtype = qvel.dtype
-    quat, omega = qpos[3:7], qvel[3:]
+    quat, omega = qpos[nominal.QUAT], qvel[3:]
     mass = params.mass * mass_scale
     inertia = jnp.asarray(params.inertia, dtype) * mass_scale
     # Forces come from the lagged rotor thrusts of this step; the lag advances after.
@@ -181,8 +202,10 @@ def step(
     wind: wind_lib.Wind,
     mass_scale=1.0,
     drag_scale=1.0,
+    sample=None,
 ) -> tuple[PlantState, StepOutput]:
-    """Advance one control step under input ``u (4,)``. Pure; compose it inside ``jit``."""
+    """Advance one control step under input ``u (4,)``. Pure; compose it inside ``jit``.
+    ``sample(Substep) -> pytree`` runs at every physics substep (see the module notes)."""
     params = plant.params
     dtype = ps.qvel.dtype
     u = jnp.asarray(u, dtype)
@@ -192,10 +215,24 @@ def step(
 
     def forces(qpos, qvel, rotor):
         ctrl = physics.rate_controller(params, u[0], u[1:], qvel[3:])
-        f_aero = physics.aero_force(params, qpos[3:7], qvel[:3], wind_vel, rotor, drag_scale)
+        f_aero = physics.aero_force(
+            params, qpos[nominal.QUAT], qvel[:3], wind_vel, rotor, drag_scale
+        )
         return ctrl, f_aero
 
-    if plant.backend == "mjx":
+    def record(qpos, qvel, qvel_before, dt):
+        if sample is None:
+            return None
+        accel = (qvel[:3] - qvel_before[:3]) / dt
+        return sample(Substep(qpos=qpos, qvel=qvel, accel=accel, dt=jnp.asarray(dt, dtype)))
+
+    if plant.backend == "nominal":
+        x_next = nominal.step(state_of(ps), u, params.control_dt)
+        qpos, rotor = x_next[:7], ps.rotor
+        qvel = jnp.concatenate([x_next[nominal.VEL], u[1:]])
+        samples = record(qpos, qvel, ps.qvel, params.control_dt)
+        samples = None if samples is None else jax.tree.map(lambda a: a[None], samples)
+    elif plant.backend == "mjx":
         mjx = _mjx()
         model = plant.model.replace(
             body_mass=jnp.asarray(plant.model.body_mass).at[_BODY].multiply(mass_scale),
@@ -206,18 +243,20 @@ def step(
         def substep(d, _):
             ctrl, f_aero = forces(d.qpos, d.qvel, d.act)
             xfrc = jnp.zeros_like(d.xfrc_applied).at[_BODY, :3].set(f_aero)
-            return mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
+            new = mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
+            return new, record(new.qpos, new.qvel, d.qvel, params.physics_dt)
 
-        data, _ = jax.lax.scan(substep, data, None, length=params.substeps)
+        data, samples = jax.lax.scan(substep, data, None, length=params.substeps)
         qpos, qvel, rotor = data.qpos, data.qvel, data.act
     else:
 
         def substep(carry, _):
             qpos, qvel, rotor = carry
             ctrl, f_aero = forces(qpos, qvel, rotor)
-            return _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale), None
+            new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale)
+            return new, record(new[0], new[1], qvel, params.physics_dt)
 
-        (qpos, qvel, rotor), _ = jax.lax.scan(
+        (qpos, qvel, rotor), samples = jax.lax.scan(
             substep, (ps.qpos, ps.qvel, ps.rotor), None, length=params.substeps
         )
 
@@ -229,7 +268,8 @@ def step(
         wind=wind_lib.advance(wind, ps.wind, params.control_dt),
         time=ps.time + params.control_dt,
     )
-    return new, StepOutput(x=state_of(new), accel=accel, wind=wind_vel, rotor=rotor)
+    out = StepOutput(x=state_of(new), accel=accel, wind=wind_vel, rotor=rotor, samples=samples)
+    return new, out
 
 
 @struct.dataclass

@@ -9,6 +9,7 @@ air, and MJX then skips the constraint solver entirely.
 
 from __future__ import annotations
 
+from piwan_jax.nominal import GRAVITY
 from piwan_jax.plant.params import QuadParams
 
 ROOT_BODY = "quad"
@@ -32,7 +33,7 @@ def to_xml(params: QuadParams) -> str:
     sites_xml = "\n".join(sites)
     motors_xml = "\n".join(motors)
     return f"""<mujoco model="piwan_quadrotor">
-  <option timestep="{p.physics_dt}" integrator="Euler" gravity="0 0 -9.81">
+  <option timestep="{p.physics_dt}" integrator="Euler" gravity="0 0 {-GRAVITY}">
     <flag contact="disable" constraint="disable" eulerdamp="disable"/>
   </option>
   <worldbody>

@@ -15,7 +15,7 @@ class QuadParams:
     Inertia, arm length, motor lag and drag are those of a typical 250-330 mm research frame.
     The drag coefficients are sized so that at 5 m/s airspeed in hover the nominal model's
     error in ``v'`` is about 1.8 m/s^2 (measured by ``tests/test_plant.py`` and reported in
-    the README), inside the 1-3 m/s^2 band the design asks for.
+    the README): large enough to matter, small enough that Nom-MPC still flies.
     """
 
     mass: float = 0.98  # kg

@@ -1,0 +1,153 @@
+"""Data collection: Nom-MPC flying the plant over a grid of trajectories and winds.
+
+``collect(config)`` flies every (trajectory, wind) of the grid in vmapped batches of the one
+closed loop (``closed_loop.track_many``) and returns a ``dataset.Dataset``; ``collect_test``
+flies the test set of Tables I and II (all seven trajectories at winds off the grid).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piwan_jax import closed_loop, defaults, nominal, trajectories
+from piwan_jax import dataset as dataset_lib
+from piwan_jax import io as io_lib
+from piwan_jax import plant as plant_lib
+from piwan_jax import wind as wind_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """What ``collect`` flies (static, JSON-serialisable)."""
+
+    wind_x: tuple[float, ...] = defaults.TRAIN_WIND_X  # m/s; 5 m/s stays an unseen speed
+    wind_y: tuple[float, ...] = defaults.TRAIN_WIND_Y  # m/s
+    trajectories: tuple[str, ...] = defaults.TRAINING_TRAJECTORIES
+    gust: float = 0.0  # Dryden sigma in m/s (0: steady wind)
+    seconds: float = defaults.EPISODE_SECONDS
+    backend: str = defaults.DEFAULT_BACKEND
+    seed: int = 0
+    chunk: int = 12  # episodes per compiled batch (one progress-bar tick each)
+
+    def __post_init__(self):
+        for name in ("wind_x", "wind_y", "trajectories"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if not self.wind_x or not self.wind_y or not self.trajectories:
+            raise ValueError("the wind grid and the trajectory list must not be empty")
+        for v in self.wind_x + self.wind_y:
+            if not np.isfinite(v) or abs(v) > 15.0:
+                raise ValueError(f"wind components must be finite and within 15 m/s, got {v}")
+        for name in self.trajectories:
+            trajectories.get(name)  # raises a ValueError naming the choices
+        if self.backend not in defaults.PLANT_BACKENDS:
+            raise ValueError(
+                f"backend must be one of {', '.join(defaults.PLANT_BACKENDS)}, got {self.backend!r}"
+            )
+        if not self.gust >= 0 or not self.seconds > 0 or self.chunk < 1:
+            raise ValueError("gust must be >= 0, seconds > 0 and chunk >= 1")
+
+    def episodes(self) -> list[tuple[str, tuple[float, float, float]]]:
+        """(trajectory name, wind mean) of every episode, trajectory-major."""
+        return [
+            (name, (float(vx), float(vy), 0.0))
+            for name in self.trajectories
+            for vx in self.wind_x
+            for vy in self.wind_y
+        ]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _episode_arrays(result: closed_loop.FlightResult):
+    nom = jax.vmap(jax.vmap(nominal.accel))(result.states, result.inputs)
+    return result.states, result.inputs, result.accel, nom, result.wind
+
+
+def collect(
+    config: CollectConfig | None = None, *, plant=None, mpc=None, progress: bool = True
+) -> dataset_lib.Dataset:
+    """Fly Nom-MPC over the grid of ``config`` on the plant; one vmapped sweep per chunk."""
+    config = CollectConfig() if config is None else config
+    plant = plant or plant_lib.make(config.backend)
+    mpc = mpc or closed_loop.default_mpc(plant)
+    plan = config.episodes()
+    winds = []
+    for i, (_, mean) in enumerate(plan):
+        if config.gust > 0:
+            winds.append(wind_lib.dryden(mean, config.gust, seed=config.seed * 100_003 + i))
+        else:
+            winds.append(wind_lib.constant(*mean))
+    parts = []
+    bar = io_lib.progress_bar(len(plan), "collect", progress)
+    for start in range(0, len(plan), config.chunk):
+        names = [n for n, _ in plan[start : start + config.chunk]]
+        ws = winds[start : start + config.chunk]
+        pad = config.chunk - len(names)  # equal batch sizes share one compiled graph
+        trajs = [trajectories.get(n) for n in names] + [trajectories.get(names[-1])] * pad
+        result = closed_loop.track_many(
+            "nom", trajs, ws + [ws[-1]] * pad, plant=plant, mpc=mpc, seconds=config.seconds
+        )
+        parts.append([np.asarray(a)[: len(names)] for a in _episode_arrays(result)])
+        bar.update(len(names))
+    bar.close()
+    states, inputs, accel, nom, wind = (np.concatenate(p) for p in zip(*parts, strict=True))
+    meta = {
+        "format": dataset_lib.FORMAT,
+        "kind": "collect",
+        "config": config.to_dict(),
+        "plant": dataclasses.asdict(plant.params),
+        "mpc": {"horizon": mpc.horizon, "dt": mpc.dt, "iterations": mpc.iterations},
+        "version": dataset_lib.version(),
+    }
+    return dataset_lib.Dataset(
+        states=jnp.asarray(states),
+        inputs=jnp.asarray(inputs),
+        accel=jnp.asarray(accel),
+        nominal=jnp.asarray(nom),
+        wind=jnp.asarray(wind),
+        episode_wind=jnp.asarray([m for _, m in plan], dtype=jnp.float32),
+        names=tuple(n for n, _ in plan),
+        meta=json.dumps(meta, sort_keys=True),
+        control_dt=plant.params.control_dt,
+    )
+
+
+def test_configs(
+    winds=defaults.TEST_WINDS,
+    seconds: float = defaults.EPISODE_SECONDS,
+    backend: str = defaults.DEFAULT_BACKEND,
+    seed: int = 1,
+) -> list[CollectConfig]:
+    """One ``CollectConfig`` per test wind, each flying all seven trajectories."""
+    return [
+        CollectConfig(
+            wind_x=(vx,),
+            wind_y=(vy,),
+            trajectories=trajectories.names(),
+            seconds=seconds,
+            backend=backend,
+            seed=seed,
+            chunk=len(trajectories.names()),
+        )
+        for vx, vy in winds
+    ]
+
+
+def collect_test(
+    winds=defaults.TEST_WINDS,
+    *,
+    seconds=defaults.EPISODE_SECONDS,
+    backend=defaults.DEFAULT_BACKEND,
+    plant=None,
+    progress=True,
+) -> dataset_lib.Dataset:
+    """The test dataset: every trajectory at every wind of ``winds``."""
+    return dataset_lib.concatenate(
+        collect(c, plant=plant, progress=progress) for c in test_configs(winds, seconds, backend)
+    )

@@ -1,0 +1,94 @@
+"""Controller names and model directories, turned into disturbance estimators.
+
+A named controller (``nom``, ``dob`` or a trained variant) or a model directory written by
+``piwan train`` becomes the ``estimator.Estimator`` that the MPC of the closed loop reads.
+Named variants are looked up by one rule, the same for every command and API call:
+
+1. ``models_dir`` (``--models DIR`` on the command line) when given;
+2. else ``$PIWAN_CHECKPOINTS`` when set;
+3. else the shipped models (the repository's ``checkpoints/``; ``./checkpoints`` when the
+   package was installed without them).
+
+The library reads ``$PIWAN_CHECKPOINTS`` but never writes it: a directory is passed, not set.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from piwan_jax import checkpoint, defaults
+from piwan_jax import estimator as estimator_lib
+
+NAMES = defaults.CONTROLLERS
+LEARNED = defaults.VARIANTS
+
+
+def shipped_root() -> Path:
+    """The shipped models: the repository's ``checkpoints/``, else ``./checkpoints``."""
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
+    return shipped if shipped.is_dir() else Path.cwd() / "checkpoints"
+
+
+def checkpoint_root(models_dir=None) -> Path:
+    """Where named variants are loaded from (see the module's rule)."""
+    if models_dir is not None and str(models_dir) != "":
+        return Path(models_dir)
+    env = os.environ.get(defaults.CHECKPOINTS_ENV)
+    if env:
+        return Path(env)
+    return shipped_root()
+
+
+def check(controller: str) -> str:
+    """``controller`` if it names a controller or an existing directory, else ``ValueError``."""
+    if not isinstance(controller, str) or (
+        controller not in NAMES and not Path(controller).is_dir()
+    ):
+        raise ValueError(
+            f"unknown controller {controller!r}: choose one of {', '.join(NAMES)} or "
+            "give a model directory written by `piwan train`"
+        )
+    return controller
+
+
+def is_learned(controller: str) -> bool:
+    """True for a trained variant's name or a model directory."""
+    return controller not in defaults.UNLEARNED_CONTROLLERS
+
+
+def model_directory(controller: str, models_dir=None) -> Path:
+    """The directory of a learned controller's model."""
+    check(controller)
+    if controller in LEARNED:
+        return checkpoint_root(models_dir) / controller
+    return Path(controller)
+
+
+def load_model(controller: str, models_dir=None) -> checkpoint.TrainedModel:
+    """The trained model behind a learned controller name or a model directory."""
+    if not is_learned(check(controller)):
+        raise ValueError(f"controller {controller!r} has no trained model")
+    return checkpoint.load_model(model_directory(controller, models_dir))
+
+
+def make_estimator(
+    controller: str,
+    *,
+    seed: int = 0,
+    gain=defaults.ESTIMATOR_GAIN,
+    n_t: int = defaults.ESTIMATOR_N_T,
+    every: int = defaults.ESTIMATOR_EVERY,
+    model: checkpoint.TrainedModel | None = None,
+    models_dir=None,
+) -> estimator_lib.Estimator:
+    """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
+    model (training seed ``seed``) from ``checkpoint_root(models_dir)``, or any model
+    directory; ``model`` reuses one already loaded with ``load_model``."""
+    check(controller)
+    if controller == "nom":
+        return estimator_lib.make("none", n_t=n_t, every=every)
+    if controller == "dob":
+        return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
+    model = load_model(controller, models_dir) if model is None else model
+    return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)

@@ -1,0 +1,44 @@
+"""Constants used in more than one place, jax-free so that the CLI can read them for its
+``choices`` and defaults without importing the numerical stack.
+
+Names live here; what a name loads or builds is owned by the module of that stage
+(``controllers`` for controllers, ``train`` for variants, ``plant`` for backends).
+"""
+
+from __future__ import annotations
+
+VERSION = "0.1.0"
+
+CONTROL_DT = 0.02  # s, the control period (50 Hz); the plant's physics_dt * substeps
+EPISODE_SECONDS = 20.0  # s, the length of every shipped trajectory
+
+TRAINING_TRAJECTORIES = ("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral")
+UNSEEN_TRAJECTORIES = ("warped_ellipse", "lemniscate_e")
+TRAJECTORIES = TRAINING_TRAJECTORIES + UNSEEN_TRAJECTORIES
+
+# The training grid: 5 m/s stays an unseen speed.
+TRAIN_WIND_X = (0.0, 2.0, 4.0, 6.0)  # m/s
+TRAIN_WIND_Y = (-3.0, 0.0, 3.0)  # m/s
+TRAIN_WINDS = tuple((vx, vy) for vx in TRAIN_WIND_X for vy in TRAIN_WIND_Y)
+# The paper's evaluation wind, and held-out winds none of which is on the training grid.
+PAPER_WIND = (5.0, 0.0)  # m/s
+TEST_WINDS = ((1.0, 0.0), (3.0, -2.0), (5.0, 0.0), (7.0, 2.0))  # m/s
+
+HEATMAP_TRAJECTORIES = ("spiral", "warped_ellipse", "lemniscate_e")
+HEATMAP_WIND_X = (0.0, 2.0, 4.0, 6.0, 8.0)  # m/s
+HEATMAP_WIND_Y = (-4.0, -2.0, 0.0, 2.0, 4.0)  # m/s
+
+VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")  # trained models
+CONTROLLERS = ("nom", *VARIANTS, "dob")  # named controllers of the closed loop
+UNLEARNED_CONTROLLERS = ("nom", "dob")  # no training seeds
+
+PLANT_BACKENDS = ("mjx", "jax", "nominal")
+DEFAULT_BACKEND = "mjx"
+
+# Estimator defaults (N_T, Λ, refresh period in control steps), chosen on the training
+# trajectories only (experiments/tune_estimator.py).
+ESTIMATOR_N_T = 10
+ESTIMATOR_GAIN = 1.0
+ESTIMATOR_EVERY = 1
+
+CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
