@@ -8,12 +8,20 @@ import sys
 import time
 from pathlib import Path
 
+from piwan_jax import defaults
+
 
 class _Parser(argparse.ArgumentParser):
     """Bad arguments exit 2 with one line that says what to fix (argparse prints usage too)."""
 
     def error(self, message: str):  # noqa: D401 - argparse's hook
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _emit(args, out: dict, text: str) -> int:
+    """Print ``out`` as one JSON object with ``--json``, else the human-readable ``text``."""
+    print(json.dumps(out) if getattr(args, "json", False) else text)
+    return 0
 
 
 def _parse_wind(text: str) -> tuple[float, float, float]:
@@ -48,12 +56,22 @@ def _non_negative(text: str) -> float:
     return value
 
 
+_MODELS_HELP = (
+    f"directory of VARIANT/ models (default ${defaults.CHECKPOINTS_ENV}, else the shipped "
+    "checkpoints)"
+)
+
+
+def _add_models_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--models", default=None, metavar="DIR", help=_MODELS_HELP)
+
+
 def _add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trajectory",
         default="circle",
-        help="a named trajectory (circle, ellipse, lemniscate, lemniscate_t, spiral, "
-        "warped_ellipse, lemniscate_e) or package.module:function returning p(t) -> (3,)",
+        help=f"a named trajectory ({', '.join(defaults.TRAJECTORIES)}) or "
+        "package.module:function returning p(t) -> (3,) or a trajectory",
     )
     p.add_argument("--wind", type=_parse_wind, default=(0.0, 0.0, 0.0), metavar="VX,VY[,VZ]")
     p.add_argument(
@@ -75,9 +93,9 @@ def _add_flight_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--backend",
-        choices=("mjx", "jax"),
-        default="mjx",
-        help="plant backend: MuJoCo MJX (default) or the pure-JAX twin",
+        choices=defaults.PLANT_BACKENDS,
+        default=defaults.DEFAULT_BACKEND,
+        help="plant backend: MuJoCo MJX (default), the pure-JAX twin, or the nominal model",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -89,6 +107,117 @@ def _make_wind(args):
     if args.gust > 0:
         return wind.dryden((vx, vy, vz), sigma=args.gust, seed=args.seed)
     return wind.constant(vx, vy, vz)
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(abs(v) < float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    return values
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    return values
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+# --- the commands, each beside its parser ---------------------------------------------------
+
+
+def _setup_demo(sub) -> None:
+    demo = sub.add_parser(
+        "demo",
+        help="Nom-MPC against PI-WAN-MPC on an unseen trajectory in 5 m/s wind (shipped models)",
+        description="Fly Nom-MPC and PI-WAN-MPC (from the shipped checkpoints) on an unseen "
+        "trajectory in 5 m/s x-wind; print both RMSEs and write a figure.",
+    )
+    demo.add_argument("--trajectory", default="lemniscate_e", choices=defaults.UNSEEN_TRAJECTORIES)
+    demo.add_argument(
+        "--backend", choices=defaults.PLANT_BACKENDS, default=defaults.DEFAULT_BACKEND
+    )
+    demo.add_argument("--seconds", type=_positive, default=None)
+    demo.add_argument("--out", default="demo.png", help="figure path (PNG); '' for none")
+    demo.add_argument("--json", action="store_true")
+    _add_models_arg(demo)
+    demo.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args) -> int:
+    import piwan_jax as pw
+    from piwan_jax import plots
+
+    traj = pw.trajectories.get(args.trajectory)
+    wind = pw.wind.constant(5.0, 0.0)
+    plant = pw.plant.make(args.backend)
+    start = time.perf_counter()
+    results = {
+        c: pw.closed_loop.track(
+            c, traj, wind, plant=plant, seconds=args.seconds, models_dir=args.models
+        )
+        for c in ("nom", "pi-wan")
+    }
+    rmse = {c: float(r.rmse) for c, r in results.items()}
+    out = {
+        "trajectory": traj.name,
+        "wind": [5.0, 0.0, 0.0],
+        "rmse": rmse,
+        "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
+        "wall_s": round(time.perf_counter() - start, 1),
+        "checkpoints": str(pw.controllers.checkpoint_root(args.models)),
+    }
+    if args.out:
+        caption = (
+            f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
+            f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
+            f"5 m/s x-wind; piwan_jax {pw.__version__}"
+        )
+        plots.flight_figure(
+            args.out,
+            results["nom"].references,
+            {
+                f"Nom-MPC ({rmse['nom']:.3f} m)": (results["nom"].positions, results["nom"].times),
+                f"PI-WAN-MPC ({rmse['pi-wan']:.3f} m)": (
+                    results["pi-wan"].positions,
+                    results["pi-wan"].times,
+                ),
+            },
+            title=f"{traj.name} (unseen), wind 5 m/s along x",
+            caption=caption,
+        )
+        out["figure"] = str(args.out)
+    lines = [
+        f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant:",
+        f"  Nom-MPC     RMSE {rmse['nom']:.3f} m",
+        f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)",
+    ]
+    if args.out:
+        lines.append(f"  figure: {args.out}")
+    return _emit(args, out, "\n".join(lines))
+
+
+def _setup_fly(sub) -> None:
+    fly = sub.add_parser(
+        "fly",
+        help="fly the plant on a trajectory with flatness feed-forward and PD feedback",
+        description="Fly the simulated quadrotor on a trajectory's differential-flatness "
+        "feed-forward with a simple position feedback, in still air and in the given wind, "
+        "and report how far the wind pushes it off.",
+    )
+    _add_flight_args(fly)
+    fly.add_argument("--out", default="fly.png", help="figure path (PNG); '' for none")
+    fly.set_defaults(func=_cmd_fly)
 
 
 def _cmd_fly(args) -> int:
@@ -136,17 +265,32 @@ def _cmd_fly(args) -> int:
             caption=caption,
         )
         out["figure"] = str(args.out)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"trajectory {traj.name}, wind {args.wind} m/s, gust sigma {args.gust} m/s")
-        print(f"  feedback RMSE in still air   {out['rmse_still_air']:.3f} m")
-        print(f"  feedback RMSE in wind        {out['rmse']:.3f} m (max {out['max_error']:.3f} m)")
-        off = ", ".join(f"{v:+.3f}" for v in out["mean_offset"])
-        print(f"  mean offset in wind          ({off}) m: how far the wind pushes it off")
-        if args.out:
-            print(f"  figure: {args.out}")
-    return 0
+    off = ", ".join(f"{v:+.3f}" for v in out["mean_offset"])
+    lines = [
+        f"trajectory {traj.name}, wind {args.wind} m/s, gust sigma {args.gust} m/s",
+        f"  feedback RMSE in still air   {out['rmse_still_air']:.3f} m",
+        f"  feedback RMSE in wind        {out['rmse']:.3f} m (max {out['max_error']:.3f} m)",
+        f"  mean offset in wind          ({off}) m: how far the wind pushes it off",
+    ]
+    if args.out:
+        lines.append(f"  figure: {args.out}")
+    return _emit(args, out, "\n".join(lines))
+
+
+def _setup_track(sub) -> None:
+    track = sub.add_parser(
+        "track",
+        help="one closed-loop run of an MPC controller on the plant",
+        description="Fly one episode of a controller (nom: Nom-MPC) on the simulated "
+        "quadrotor in wind and report the position RMSE.",
+    )
+    track.add_argument(
+        "--controller", default="nom", help="controller name (nom) or a checkpoint directory"
+    )
+    _add_flight_args(track)
+    track.add_argument("--out", default="", help="figure path (PNG); none by default")
+    _add_models_arg(track)
+    track.set_defaults(func=_cmd_track)
 
 
 def _cmd_track(args) -> int:
@@ -154,7 +298,7 @@ def _cmd_track(args) -> int:
     from piwan_jax import plots
 
     traj = pw.trajectories.resolve(args.trajectory)
-    pw.closed_loop.check_controller(args.controller)
+    pw.controllers.check(args.controller)
     wind = _make_wind(args)
     plant = pw.plant.make(args.backend)
     start = time.perf_counter()
@@ -166,6 +310,7 @@ def _cmd_track(args) -> int:
         mass_scale=args.mass_scale,
         drag_scale=args.drag_scale,
         seconds=args.seconds,
+        models_dir=args.models,
     )
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
@@ -199,46 +344,45 @@ def _cmd_track(args) -> int:
             caption=caption,
         )
         out["figure"] = str(args.out)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(
-            f"{args.controller}-MPC on {traj.name}, wind {args.wind} m/s, gust sigma "
-            f"{args.gust} m/s: RMSE {rmse:.3f} m (max {out['max_error']:.3f} m)"
-        )
-        if args.out:
-            print(f"  figure: {args.out}")
-    return 0
+    text = (
+        f"{args.controller}-MPC on {traj.name}, wind {args.wind} m/s, gust sigma "
+        f"{args.gust} m/s: RMSE {rmse:.3f} m (max {out['max_error']:.3f} m)"
+    )
+    if args.out:
+        text += f"\n  figure: {args.out}"
+    return _emit(args, out, text)
 
 
-def _floats(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if not values or not all(abs(v) < float("inf") for v in values):
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
-    return values
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
-    return values
-
-
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(n.strip() for n in text.split(",") if n.strip())
+def _setup_collect(sub) -> None:
+    collect = sub.add_parser(
+        "collect",
+        help="fly Nom-MPC over a wind grid and save the training dataset",
+        description="Nom-MPC flies the training trajectories on the plant over a wind grid in "
+        "one vmapped sweep; writes NAME.npz and its NAME.json sidecar atomically.",
+    )
+    collect.add_argument("--out", default="data/train.npz")
+    collect.add_argument("--wind-x", type=_floats, default=defaults.TRAIN_WIND_X, metavar="LIST")
+    collect.add_argument("--wind-y", type=_floats, default=defaults.TRAIN_WIND_Y, metavar="LIST")
+    collect.add_argument(
+        "--trajectories",
+        type=_names,
+        default=defaults.TRAINING_TRAJECTORIES,
+        metavar="LIST",
+    )
+    collect.add_argument("--gust", type=_non_negative, default=0.0, metavar="SIGMA")
+    collect.add_argument("--seconds", type=_positive, default=defaults.EPISODE_SECONDS)
+    collect.add_argument(
+        "--backend", choices=defaults.PLANT_BACKENDS, default=defaults.DEFAULT_BACKEND
+    )
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--json", action="store_true")
+    collect.set_defaults(func=_cmd_collect)
 
 
 def _cmd_collect(args) -> int:
-    from piwan_jax import data
+    from piwan_jax import collect, dataset
 
-    cfg = data.CollectConfig(
+    cfg = collect.CollectConfig(
         wind_x=args.wind_x,
         wind_y=args.wind_y,
         trajectories=args.trajectories,
@@ -248,21 +392,52 @@ def _cmd_collect(args) -> int:
         seed=args.seed,
     )
     start = time.perf_counter()
-    dataset = data.collect(cfg, progress=not args.json)
-    path = data.save(dataset, args.out)
+    data = collect.collect(cfg, progress=not args.json)
+    path = dataset.save(data, args.out)
     out = {
         "dataset": str(path),
-        "episodes": dataset.num_episodes,
-        "steps": dataset.steps,
+        "episodes": data.num_episodes,
+        "steps": data.steps,
         "wall_s": round(time.perf_counter() - start, 1),
-        "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
+        "nominal_rmse": float(((data.accel - data.nominal) ** 2).sum(-1).mean() ** 0.5),
     }
-    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
-    return 0
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
+def _setup_import_csv(sub) -> None:
+    imp = sub.add_parser(
+        "import-csv",
+        help="turn a flight-log CSV into a training dataset (same format as collect)",
+        description="Read a flight log with columns t, px, py, pz, qw, qx, qy, qz, vx, vy, vz, "
+        "thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az (measured "
+        "acceleration), wind_x, wind_y, wind_z and episode; resample to the control period, "
+        "derive acceleration labels by Savitzky-Golay differentiation when absent, cut into "
+        "equal episodes and write DATASET.npz + .json like `piwan collect`.",
+    )
+    imp.add_argument("file", help="the CSV flight log")
+    imp.add_argument("--out", required=True, help="dataset path (.npz)")
+    imp.add_argument(
+        "--dt", type=_positive, default=defaults.CONTROL_DT, help="control period to resample to"
+    )
+    imp.add_argument(
+        "--segment-seconds",
+        type=_positive,
+        default=5.0,
+        help="length of the equal episodes flights are cut into",
+    )
+    imp.add_argument(
+        "--smooth-window",
+        type=int,
+        default=9,
+        help="samples of the Savitzky-Golay fit for derived labels (1: none)",
+    )
+    imp.add_argument("--json", action="store_true")
+    imp.set_defaults(func=_cmd_import_csv)
 
 
 def _cmd_import_csv(args) -> int:
-    from piwan_jax import data, flight_log
+    from piwan_jax import dataset as dataset_lib
+    from piwan_jax import flight_log
 
     dataset = flight_log.read_csv(
         args.file,
@@ -270,7 +445,7 @@ def _cmd_import_csv(args) -> int:
         segment_seconds=args.segment_seconds,
         smooth_window=args.smooth_window,
     )
-    path = data.save(dataset, args.out)
+    path = dataset_lib.save(dataset, args.out)
     meta = json.loads(dataset.meta)
     out = {
         "dataset": str(path),
@@ -280,15 +455,37 @@ def _cmd_import_csv(args) -> int:
         "labels": meta["config"]["labels"],
         "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
     }
-    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
-    return 0
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
+def _setup_train(sub) -> None:
+    train = sub.add_parser(
+        "train",
+        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan) on a dataset",
+        description="Train a variant for several seeds at once; checkpoints every epoch in "
+        "--workdir (a rerun resumes) and writes the best-validation model to --out.",
+    )
+    train.add_argument("--variant", required=True, choices=defaults.VARIANTS)
+    train.add_argument("--data", default="data/train.npz")
+    train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
+    train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
+    train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
+    train.add_argument("--epochs", type=int, default=None)
+    train.add_argument("--steps-per-epoch", type=int, default=None)
+    train.add_argument("--batch-size", type=int, default=None)
+    train.add_argument("--lam", type=float, default=None, help="λ, the weight of L_PI")
+    train.add_argument("--channels", type=int, default=None)
+    train.add_argument("--window", type=int, default=None)
+    train.add_argument("--json", action="store_true")
+    train.set_defaults(func=_cmd_train)
 
 
 def _cmd_train(args) -> int:
     import shlex
 
     import piwan_jax as pw
-    from piwan_jax import data, train
+    from piwan_jax import dataset as data
+    from piwan_jax import train
 
     overrides = {}
     for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "channels", "window"):
@@ -321,115 +518,51 @@ def _cmd_train(args) -> int:
         "best_val_rmse": meta["best_val_rmse"],
         "wall_s": meta["train_wall_s"],
     }
-    print(json.dumps(out) if args.json else f"wrote {path}: {out}")
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
+def _setup_reproduce(sub) -> None:
+    rep = sub.add_parser(
+        "reproduce",
+        help="collect, train all variants, Tables I and II, heat maps -> DIR/report.md",
+        description="The paper's pipeline end to end. quick (default): 2 seeds, short "
+        "training, about 10 minutes on 2 CPU cores; paper: the shipped checkpoints' protocol; "
+        "tiny: every stage in about a minute, a smoke check whose numbers mean nothing. "
+        "Stages whose outputs exist in DIR are reused, so a rerun resumes.",
+    )
+    rep.add_argument("--profile", choices=("quick", "paper", "tiny"), default="quick")
+    rep.add_argument("--out", default="runs/reproduce")
+    rep.add_argument("--backend", choices=defaults.PLANT_BACKENDS, default=defaults.DEFAULT_BACKEND)
+    rep.set_defaults(func=_cmd_reproduce)
+
+
+def _cmd_reproduce(args) -> int:
+    from piwan_jax import reproduce
+
+    report = reproduce.run(args.profile, args.out, backend=args.backend)
+    print(f"report: {report}")
     return 0
 
 
-def _cmd_evaluate(args) -> int:
-
-    from piwan_jax import data, evaluate, train
-
-    if not args.prediction and not args.tracking:
-        raise ValueError("choose what to evaluate: --prediction (Table I) or --tracking (II)")
-    if args.tracking:
-        import piwan_jax as pw
-
-        with pw.closed_loop.checkpoints_at(Path(args.models).resolve()):
-            table = evaluate.tracking_table(
-                plant=pw.plant.make(args.backend),
-                seconds=args.track_seconds,
-                progress=not args.json,
-            )
-        if args.json:
-            print(json.dumps(table))
-        else:
-            print(
-                f"Table II: tracking RMSE [m], wind {table['wind']} m/s, "
-                f"mean ± std over {table['seeds']} seeds, Δ against Nom-MPC"
-            )
-            print(evaluate.markdown(table))
-        if not args.prediction:
-            return 0
-    trained = {}
-    for variant in train.VARIANTS:
-        directory = Path(args.models) / variant
-        if directory.is_dir():
-            trained[variant] = train.load_model(directory)
-    if not trained:
-        raise ValueError(f"no trained variants under {args.models}: run `piwan train` first")
-    test_path = Path(args.test_data)
-    if test_path.is_file():
-        test = data.load(test_path)
-    else:
-        test = evaluate.collect_test(seconds=args.seconds, progress=not args.json)
-        data.save(test, test_path)
-    window = max(m.spec.window for m in trained.values())
-    table = evaluate.prediction_table(test, trained, window)
-    if args.json:
-        print(json.dumps(table))
-    else:
-        print(
-            f"Table I: prediction RMSE of v' [m/s^2], wind {table['wind']} m/s, "
-            f"mean ± std over {table['seeds']} seeds"
-        )
-        print(evaluate.markdown(table))
-        print("\nAveraged over winds", table["winds_averaged"])
-        print(evaluate.markdown(table, "rows_wind_average"))
-    return 0
-
-
-def _cmd_demo(args) -> int:
-    import piwan_jax as pw
-    from piwan_jax import plots
-
-    traj = pw.trajectories.get(args.trajectory)
-    wind = pw.wind.constant(5.0, 0.0)
-    plant = pw.plant.make(args.backend)
-    start = time.perf_counter()
-    results = {
-        c: pw.closed_loop.track(c, traj, wind, plant=plant, seconds=args.seconds)
-        for c in ("nom", "pi-wan")
-    }
-    rmse = {c: float(r.rmse) for c, r in results.items()}
-    out = {
-        "trajectory": traj.name,
-        "wind": [5.0, 0.0, 0.0],
-        "rmse": rmse,
-        "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
-        "wall_s": round(time.perf_counter() - start, 1),
-        "checkpoints": str(pw.closed_loop.checkpoint_root()),
-    }
-    if args.out:
-        caption = (
-            f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
-            f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
-            f"5 m/s x-wind; piwan_jax {pw.__version__}"
-        )
-        plots.flight_figure(
-            args.out,
-            results["nom"].references,
-            {
-                f"Nom-MPC ({rmse['nom']:.3f} m)": (results["nom"].positions, results["nom"].times),
-                f"PI-WAN-MPC ({rmse['pi-wan']:.3f} m)": (
-                    results["pi-wan"].positions,
-                    results["pi-wan"].times,
-                ),
-            },
-            title=f"{traj.name} (unseen), wind 5 m/s along x",
-            caption=caption,
-        )
-        out["figure"] = str(args.out)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant:")
-        print(f"  Nom-MPC     RMSE {rmse['nom']:.3f} m")
-        print(
-            f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)"
-        )
-        if args.out:
-            print(f"  figure: {args.out}")
-    return 0
+def _setup_sweep(sub) -> None:
+    sweep = sub.add_parser(
+        "sweep",
+        help="tracking RMSE over a wind grid for several controllers (heat maps)",
+        description="One vmapped closed-loop sweep per controller over trajectories x wind "
+        "grid; writes OUT/sweep.json and OUT/heatmap.png.",
+    )
+    sweep.add_argument("--controllers", type=_names, default=defaults.CONTROLLERS)
+    sweep.add_argument("--trajectories", type=_names, default=defaults.HEATMAP_TRAJECTORIES)
+    sweep.add_argument("--wind-x", type=_floats, default=defaults.HEATMAP_WIND_X)
+    sweep.add_argument("--wind-y", type=_floats, default=defaults.HEATMAP_WIND_Y)
+    sweep.add_argument(
+        "--backend", choices=defaults.PLANT_BACKENDS, default=defaults.DEFAULT_BACKEND
+    )
+    sweep.add_argument("--seconds", type=_positive, default=None)
+    sweep.add_argument("--out", default="runs/sweep")
+    sweep.add_argument("--json", action="store_true")
+    _add_models_arg(sweep)
+    sweep.set_defaults(func=_cmd_sweep)
 
 
 def _cmd_sweep(args) -> int:
@@ -441,7 +574,7 @@ def _cmd_sweep(args) -> int:
     for name in args.trajectories:
         pw.trajectories.get(name)
     for controller in args.controllers:
-        pw.closed_loop.check_controller(controller)
+        pw.controllers.check(controller)
     start = time.perf_counter()
     sweep = evaluate.wind_sweep(
         args.controllers,
@@ -450,6 +583,7 @@ def _cmd_sweep(args) -> int:
         wind_y=args.wind_y,
         plant=pw.plant.make(args.backend),
         seconds=args.seconds,
+        models_dir=args.models,
         progress=not args.json,
     )
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
@@ -477,163 +611,10 @@ def _cmd_sweep(args) -> int:
         "episodes": int(rmse.size),
         "wall_s": sweep["wall_s"],
     }
-    print(json.dumps(summary) if args.json else f"wrote {out_dir}/heatmap.png: {summary}")
-    return 0
+    return _emit(args, summary, f"wrote {out_dir}/heatmap.png: {summary}")
 
 
-def _cmd_reproduce(args) -> int:
-    from piwan_jax import reproduce
-
-    report = reproduce.run(args.profile, args.out, backend=args.backend)
-    print(f"report: {report}")
-    return 0
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="piwan",
-        description="PI-WAN in JAX: learned quadrotor dynamics under wind.",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    demo = sub.add_parser(
-        "demo",
-        help="Nom-MPC against PI-WAN-MPC on an unseen trajectory in 5 m/s wind (shipped models)",
-        description="Fly Nom-MPC and PI-WAN-MPC (from the shipped checkpoints) on an unseen "
-        "trajectory in 5 m/s x-wind; print both RMSEs and write a figure.",
-    )
-    demo.add_argument(
-        "--trajectory", default="lemniscate_e", choices=("warped_ellipse", "lemniscate_e")
-    )
-    demo.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
-    demo.add_argument("--seconds", type=_positive, default=None)
-    demo.add_argument("--out", default="demo.png", help="figure path (PNG); '' for none")
-    demo.add_argument("--json", action="store_true")
-    demo.set_defaults(func=_cmd_demo)
-    fly = sub.add_parser(
-        "fly",
-        help="fly the plant on a trajectory with flatness feed-forward and PD feedback",
-        description="Fly the simulated quadrotor on a trajectory's differential-flatness "
-        "feed-forward with a simple position feedback, in still air and in the given wind, "
-        "and report how far the wind pushes it off.",
-    )
-    _add_flight_args(fly)
-    fly.add_argument("--out", default="fly.png", help="figure path (PNG); '' for none")
-    fly.set_defaults(func=_cmd_fly)
-    track = sub.add_parser(
-        "track",
-        help="one closed-loop run of an MPC controller on the plant",
-        description="Fly one episode of a controller (nom: Nom-MPC) on the simulated "
-        "quadrotor in wind and report the position RMSE.",
-    )
-    track.add_argument(
-        "--controller", default="nom", help="controller name (nom) or a checkpoint directory"
-    )
-    _add_flight_args(track)
-    track.add_argument("--out", default="", help="figure path (PNG); none by default")
-    track.set_defaults(func=_cmd_track)
-
-    collect = sub.add_parser(
-        "collect",
-        help="fly Nom-MPC over a wind grid and save the training dataset",
-        description="Nom-MPC flies the training trajectories on the plant over a wind grid in "
-        "one vmapped sweep; writes NAME.npz and its NAME.json sidecar atomically.",
-    )
-    collect.add_argument("--out", default="data/train.npz")
-    collect.add_argument("--wind-x", type=_floats, default=(0.0, 2.0, 4.0, 6.0), metavar="LIST")
-    collect.add_argument("--wind-y", type=_floats, default=(-3.0, 0.0, 3.0), metavar="LIST")
-    collect.add_argument(
-        "--trajectories",
-        type=_names,
-        default=("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral"),
-        metavar="LIST",
-    )
-    collect.add_argument("--gust", type=_non_negative, default=0.0, metavar="SIGMA")
-    collect.add_argument("--seconds", type=_positive, default=20.0)
-    collect.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
-    collect.add_argument("--seed", type=int, default=0)
-    collect.add_argument("--json", action="store_true")
-    collect.set_defaults(func=_cmd_collect)
-
-    imp = sub.add_parser(
-        "import-csv",
-        help="turn a flight-log CSV into a training dataset (same format as collect)",
-        description="Read a flight log with columns t, px, py, pz, qw, qx, qy, qz, vx, vy, vz, "
-        "thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az (measured "
-        "acceleration), wind_x, wind_y, wind_z and episode; resample to the control period, "
-        "derive acceleration labels by Savitzky-Golay differentiation when absent, cut into "
-        "equal episodes and write DATASET.npz + .json like `piwan collect`.",
-    )
-    imp.add_argument("file", help="the CSV flight log")
-    imp.add_argument("--out", required=True, help="dataset path (.npz)")
-    imp.add_argument("--dt", type=_positive, default=0.02, help="control period to resample to")
-    imp.add_argument(
-        "--segment-seconds",
-        type=_positive,
-        default=5.0,
-        help="length of the equal episodes flights are cut into",
-    )
-    imp.add_argument(
-        "--smooth-window",
-        type=int,
-        default=9,
-        help="samples of the Savitzky-Golay fit for derived labels (1: none)",
-    )
-    imp.add_argument("--json", action="store_true")
-    imp.set_defaults(func=_cmd_import_csv)
-
-    train = sub.add_parser(
-        "train",
-        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan) on a dataset",
-        description="Train a variant for several seeds at once; checkpoints every epoch in "
-        "--workdir (a rerun resumes) and writes the best-validation model to --out.",
-    )
-    train.add_argument("--variant", required=True, choices=("tcn", "pi-mlp", "pi-tcn", "pi-wan"))
-    train.add_argument("--data", default="data/train.npz")
-    train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
-    train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
-    train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
-    train.add_argument("--epochs", type=int, default=None)
-    train.add_argument("--steps-per-epoch", type=int, default=None)
-    train.add_argument("--batch-size", type=int, default=None)
-    train.add_argument("--lam", type=float, default=None, help="λ, the weight of L_PI")
-    train.add_argument("--channels", type=int, default=None)
-    train.add_argument("--window", type=int, default=None)
-    train.add_argument("--json", action="store_true")
-    train.set_defaults(func=_cmd_train)
-
-    rep = sub.add_parser(
-        "reproduce",
-        help="collect, train all variants, Tables I and II, heat maps -> DIR/report.md",
-        description="The paper's pipeline end to end. quick (default): 2 seeds, short "
-        "training, about 10 minutes on 2 CPU cores; paper: the shipped checkpoints' protocol; "
-        "tiny: every stage in about a minute, a smoke check whose numbers mean nothing. "
-        "Stages whose outputs exist in DIR are reused, so a rerun resumes.",
-    )
-    rep.add_argument("--profile", choices=("quick", "paper", "tiny"), default="quick")
-    rep.add_argument("--out", default="runs/reproduce")
-    rep.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
-    rep.set_defaults(func=_cmd_reproduce)
-
-    sweep = sub.add_parser(
-        "sweep",
-        help="tracking RMSE over a wind grid for several controllers (heat maps)",
-        description="One vmapped closed-loop sweep per controller over trajectories x wind "
-        "grid; writes OUT/sweep.json and OUT/heatmap.png.",
-    )
-    sweep.add_argument(
-        "--controllers", type=_names, default=("nom", "tcn", "pi-mlp", "pi-tcn", "pi-wan", "dob")
-    )
-    sweep.add_argument(
-        "--trajectories", type=_names, default=("spiral", "warped_ellipse", "lemniscate_e")
-    )
-    sweep.add_argument("--wind-x", type=_floats, default=(0.0, 2.0, 4.0, 6.0, 8.0))
-    sweep.add_argument("--wind-y", type=_floats, default=(-4.0, -2.0, 0.0, 2.0, 4.0))
-    sweep.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
-    sweep.add_argument("--seconds", type=_positive, default=None)
-    sweep.add_argument("--out", default="runs/sweep")
-    sweep.add_argument("--json", action="store_true")
-    sweep.set_defaults(func=_cmd_sweep)
-
+def _setup_evaluate(sub) -> None:
     ev = sub.add_parser(
         "evaluate",
         help="Table I (prediction RMSE) and Table II (tracking RMSE)",
@@ -643,13 +624,109 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--prediction", action="store_true", help="Table I")
     ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
-    ev.add_argument("--backend", choices=("mjx", "jax"), default="mjx", help="plant, Table II")
+    ev.add_argument(
+        "--backend",
+        choices=defaults.PLANT_BACKENDS,
+        default=defaults.DEFAULT_BACKEND,
+        help="plant, Table II",
+    )
     ev.add_argument("--track-seconds", type=_positive, default=None, help="episode, Table II")
-    ev.add_argument("--models", default="checkpoints", help="directory of VARIANT/ models")
+    ev.add_argument("--models", default=None, help=_MODELS_HELP)
     ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
-    ev.add_argument("--seconds", type=_positive, default=20.0)
+    ev.add_argument("--seconds", type=_positive, default=defaults.EPISODE_SECONDS)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args) -> int:
+    from piwan_jax import controllers
+
+    if not args.prediction and not args.tracking:
+        raise ValueError("choose what to evaluate: --prediction (Table I) or --tracking (II)")
+    root = controllers.checkpoint_root(args.models)
+    if args.tracking:
+        _evaluate_tracking(args, root)
+    if args.prediction:
+        _evaluate_prediction(args, root)
+    return 0
+
+
+def _evaluate_tracking(args, root: Path) -> None:
+    from piwan_jax import evaluate
+    from piwan_jax import plant as plant_lib
+
+    table = evaluate.tracking_table(
+        plant=plant_lib.make(args.backend),
+        seconds=args.track_seconds,
+        models_dir=root,
+        progress=not args.json,
+    )
+    text = (
+        f"Table II: tracking RMSE [m], wind {table['wind']} m/s, mean ± std over "
+        f"{table['seeds']} seeds, Δ against Nom-MPC (models: {root})\n" + evaluate.markdown(table)
+    )
+    _emit(args, table, text)
+
+
+def _evaluate_prediction(args, root: Path) -> None:
+    from piwan_jax import dataset, evaluate, train
+
+    trained = {
+        variant: train.load_model(root / variant)
+        for variant in defaults.VARIANTS
+        if (root / variant).is_dir()
+    }
+    if not trained:
+        raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
+    test_path = Path(args.test_data)
+    if test_path.is_file():
+        test = dataset.load(test_path)
+    else:
+        test = evaluate.collect_test(seconds=args.seconds, progress=not args.json)
+        dataset.save(test, test_path)
+    window = max(m.spec.window for m in trained.values())
+    if test.steps < window:
+        raise ValueError(
+            f"{test_path} has episodes of {test.steps} steps, shorter than the models' window "
+            f"of {window}: nothing to score (import with a longer --segment-seconds)"
+        )
+    table = evaluate.prediction_table(test, trained, window)
+    head = f"Table I: prediction RMSE of v' [m/s^2], mean ± std over {table['seeds']} seeds"
+    if evaluate.has_paper_rows(table):
+        text = "\n".join(
+            [
+                f"{head}, wind {table['wind']} m/s",
+                evaluate.markdown(table),
+                f"\nAveraged over winds {table['winds_averaged']}",
+                evaluate.markdown(table, "rows_wind_average"),
+            ]
+        )
+    else:  # a user's dataset: score its own flights
+        text = (
+            f"{head}, per flight of {test_path} ({table['episodes']} episodes)\n"
+            + evaluate.markdown_by_flight(table)
+        )
+    _emit(args, table, text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="piwan",
+        description="PI-WAN in JAX: learned quadrotor dynamics under wind.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for setup in (
+        _setup_demo,
+        _setup_fly,
+        _setup_track,
+        _setup_collect,
+        _setup_import_csv,
+        _setup_train,
+        _setup_reproduce,
+        _setup_sweep,
+        _setup_evaluate,
+    ):
+        setup(sub)
     return parser
 
 

@@ -324,10 +324,11 @@ def stress_sweep(
     ]
     rng = np.random.default_rng(seed)
     headings = rng.uniform(0.0, 2.0 * np.pi, len(grid))
-    cells = [
-        (n, wind_lib.dryden((v * np.cos(h), v * np.sin(h), 0.0), gust, seed=seed * 100_003 + i), m, d)
-        for i, ((n, v, m, d), h) in enumerate(zip(grid, headings, strict=True))
-    ]  # fmt: skip
+    winds = [
+        wind_lib.dryden((v * np.cos(h), v * np.sin(h), 0.0), gust, seed=seed * 100_003 + i)
+        for i, ((_, v, _, _), h) in enumerate(zip(grid, headings, strict=True))
+    ]
+    cells = [(n, w, m, d) for (n, _, m, d), w in zip(grid, winds, strict=True)]
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
         models_dir=models_dir, progress=progress, desc="stress",

@@ -9,6 +9,7 @@ picks up where it stopped (training itself resumes from its last epoch).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -17,6 +18,14 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from piwan_jax import closed_loop, collect, defaults, evaluate, plots, train
+from piwan_jax import dataset as data_lib
+from piwan_jax import io as io_lib
+from piwan_jax import plant as plant_lib
+from piwan_jax import wind as wind_lib
+
+VERSION = defaults.VERSION
 
 PROFILES = {
     # About 10 minutes on a 2-core CPU from a fresh clone (compilation included).
@@ -55,25 +64,27 @@ PROFILES = {
 }
 
 
-FIGURE_TRAJECTORIES = ("spiral", "warped_ellipse", "lemniscate_e")
+FIGURE_TRAJECTORIES = defaults.HEATMAP_TRAJECTORIES
 
 
-def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "") -> dict:
+def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "", models_dir=None):
     """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
     Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
     ``prediction.png`` (predicted against true v' on warped_ellipse at 5 m/s, every
     variant's seed-0 model) and ``prediction_rmse.png`` (Table I as bars, from
-    ``out/table1.json``). Named controllers resolve to the models under
-    ``closed_loop.checkpoint_root()``; ``how`` is prepended to every caption."""
-    import piwan_jax as pw
-    from piwan_jax import data, evaluate, plots
-
+    ``out/table1.json``). Named controllers resolve to the models under ``models_dir``
+    (``controllers.checkpoint_root``); ``how`` is prepended to every caption."""
     out = Path(out)
-    wind = pw.wind.constant(*evaluate.PAPER_WIND)
+    wind = wind_lib.constant(*defaults.PAPER_WIND)
     runs = {
-        c: pw.closed_loop.track_many(
-            c, list(FIGURE_TRAJECTORIES), [wind] * 3, plant=plant, seconds=seconds
-        )
+        c: closed_loop.track_many(
+            c,
+            list(FIGURE_TRAJECTORIES),
+            [wind] * 3,
+            plant=plant,
+            seconds=seconds,
+            models_dir=models_dir,
+        )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
     labels = {"nom": "Nom-MPC", "pi-wan": "PI-WAN-MPC"}
@@ -88,174 +99,212 @@ def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "") -> 
     paths["tracks"] = plots.tracks_figure(
         out / "tracks.png",
         tracks,
-        f"Nom-MPC against PI-WAN-MPC, wind {list(evaluate.PAPER_WIND)} m/s",
-        f"{how}; {plant.backend.upper()} plant, PI-WAN seed 0; piwan_jax {pw.__version__}",
+        f"Nom-MPC against PI-WAN-MPC, wind {list(defaults.PAPER_WIND)} m/s",
+        f"{how}; {plant.backend.upper()} plant, PI-WAN seed 0; piwan_jax {VERSION}",
     )
     names = np.asarray(test.names)
     wind_x = np.asarray(test.episode_wind)[:, 0]
-    picks = np.flatnonzero((names == "warped_ellipse") & np.isclose(wind_x, evaluate.PAPER_WIND[0]))
+    picks = np.flatnonzero((names == "warped_ellipse") & np.isclose(wind_x, defaults.PAPER_WIND[0]))
     if picks.size:
         episode = test.select([int(picks[0])])
         window = max(m.spec.window for m in trained.values())
-        wins, labels_true, nom, _ = data.all_windows(episode, window)
+        wins, labels_true, nom, _ = data_lib.all_windows(episode, window)
         preds = {"nominal": np.asarray(nom)}
         for variant, model in trained.items():
             preds[variant] = np.asarray(model.predict(wins[:, -model.spec.window :], seed=0))
-        times = 0.02 * np.arange(window - 1, episode.steps)
+        times = episode.control_dt * np.arange(window - 1, episode.steps)
         paths["prediction"] = plots.prediction_figure(
             out / "prediction.png",
             times,
             np.asarray(labels_true),
             preds,
             "warped_ellipse (unseen), wind 5 m/s: predicted against true v'",
-            f"{how}; test episode flown by Nom-MPC, seed-0 models; piwan_jax {pw.__version__}",
+            f"{how}; test episode flown by Nom-MPC, seed-0 models; piwan_jax {VERSION}",
         )
     table_path = out / "table1.json"
     if table_path.is_file():
         paths["prediction_rmse"] = plots.rmse_bars_figure(
             out / "prediction_rmse.png",
             json.loads(table_path.read_text()),
-            f"{how}; mean ± std over the training seeds; piwan_jax {pw.__version__}",
+            f"{how}; mean ± std over the training seeds; piwan_jax {VERSION}",
         )
     return paths
 
 
-def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", log=print):
-    """Run every stage of ``profile``; returns the path of ``report.md``."""
-    import piwan_jax as pw
-    from piwan_jax import data, evaluate, io, plots, train
+@dataclasses.dataclass
+class _Run:
+    """One ``reproduce`` run: where it writes, what it flies, and the stages done so far."""
 
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
-    prof = PROFILES[profile]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    plant = pw.plant.make(backend)
-    stages = []
+    profile: str
+    prof: dict
+    out: Path
+    backend: str
+    plant: plant_lib.Plant
+    log: object
+    stages: list = dataclasses.field(default_factory=list)
 
-    def stage(name, fn, config):
-        log(f"[{name}] {json.dumps(config, default=str)}")
+    @property
+    def ckpt(self) -> Path:
+        return self.out / "checkpoints"
+
+    @property
+    def variants(self) -> tuple[str, ...]:
+        return tuple(self.prof.get("variants", train.VARIANTS))
+
+    @property
+    def controllers(self) -> tuple[str, ...]:
+        return ("nom", *self.variants, "dob")
+
+    @property
+    def how(self) -> str:
+        return f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
+
+    def stage(self, name, fn, config):
+        """Run one stage, logging its configuration and wall time into the report."""
+        self.log(f"[{name}] {json.dumps(config, default=str)}")
         start = time.perf_counter()
         result = fn()
         wall = time.perf_counter() - start
-        stages.append({"stage": name, "wall_s": round(wall, 1), "config": config})
-        log(f"[{name}] done in {wall:.0f} s")
+        self.stages.append({"stage": name, "wall_s": round(wall, 1), "config": config})
+        self.log(f"[{name}] done in {wall:.0f} s")
         return result
 
-    collect_cfg = data.CollectConfig(backend=backend, **prof.get("collect", {}))
-    train_path = out / "data" / "train.npz"
 
-    def collect():
-        if train_path.is_file():
-            return data.load(train_path)
-        dataset = data.collect(collect_cfg, plant=plant)
-        data.save(dataset, train_path)
+def _collect_stage(run: _Run) -> data_lib.Dataset:
+    cfg = collect.CollectConfig(backend=run.backend, **run.prof.get("collect", {}))
+    path = run.out / "data" / "train.npz"
+
+    def fn():
+        if path.is_file():
+            return data_lib.load(path)
+        dataset = collect.collect(cfg, plant=run.plant)
+        data_lib.save(dataset, path)
         return dataset
 
-    dataset = stage("collect", collect, collect_cfg.to_dict())
-    ckpt = out / "checkpoints"
-    variants = tuple(prof.get("variants", train.VARIANTS))
-    controllers = ("nom", *variants, "dob")
-    for variant in variants:
-        cfg = train.TrainConfig(
-            variant=variant,
-            epochs=prof["epochs"],
-            steps_per_epoch=prof["steps_per_epoch"],
-            **prof.get("train", {}),
+    return run.stage("collect", fn, cfg.to_dict())
+
+
+def _train_stage(run: _Run, dataset: data_lib.Dataset, variant: str) -> None:
+    prof = run.prof
+    cfg = train.TrainConfig(
+        variant=variant,
+        epochs=prof["epochs"],
+        steps_per_epoch=prof["steps_per_epoch"],
+        **prof.get("train", {}),
+    )
+
+    def fn():
+        target = run.ckpt / cfg.variant
+        if (target / "model.json").is_file():
+            return
+        state, history, norm = train.fit(
+            cfg, dataset, seeds=prof["seeds"], workdir=run.out / "work" / cfg.variant
         )
+        meta = {
+            "seeds": len(prof["seeds"]),
+            "seed_values": list(prof["seeds"]),
+            "dataset": str(run.out / "data" / "train.npz"),
+            "dataset_sha256": data_lib.digest(dataset),
+            "version": VERSION,
+            "command": f"piwan reproduce --profile {run.profile} --out {run.out}",
+            "best_val_rmse": [float(v) for v in state.best_val],
+            "history": history,
+        }
+        train.save_model(target, cfg, state.best_params, norm, meta)
 
-        def fit(cfg=cfg):
-            target = ckpt / cfg.variant
-            if (target / "model.json").is_file():
-                return
-            state, history, norm = train.fit(
-                cfg, dataset, seeds=prof["seeds"], workdir=out / "work" / cfg.variant
-            )
-            meta = {
-                "seeds": len(prof["seeds"]),
-                "seed_values": list(prof["seeds"]),
-                "dataset": str(train_path),
-                "dataset_sha256": data.digest(dataset),
-                "version": pw.__version__,
-                "command": f"piwan reproduce --profile {profile} --out {out}",
-                "best_val_rmse": [float(v) for v in state.best_val],
-                "history": history,
-            }
-            train.save_model(target, cfg, state.best_params, norm, meta)
+    run.stage(f"train {variant}", fn, {**cfg.to_dict(), "seeds": list(prof["seeds"])})
 
-        stage(f"train {variant}", fit, {**cfg.to_dict(), "seeds": list(prof["seeds"])})
 
-    test_path = out / "data" / "test.npz"
+def _test_data(run: _Run) -> data_lib.Dataset:
+    path = run.out / "data" / "test.npz"
+    if path.is_file():
+        return data_lib.load(path)
+    test = collect.collect_test(
+        plant=run.plant, backend=run.backend, seconds=run.prof.get("test_seconds", 20.0)
+    )
+    data_lib.save(test, path)
+    return test
 
-    def table1():
-        test = data.load(test_path) if test_path.is_file() else None
-        if test is None:
-            test = evaluate.collect_test(
-                plant=plant, backend=backend, seconds=prof.get("test_seconds", 20.0)
-            )
-            data.save(test, test_path)
-        trained = {v: train.load_model(ckpt / v) for v in variants}
-        table = evaluate.prediction_table(
-            test, trained, max(m.spec.window for m in trained.values())
-        )
-        io.write_text(out / "table1.json", json.dumps(table))
+
+def _trained(run: _Run) -> dict:
+    return {v: train.load_model(run.ckpt / v) for v in run.variants}
+
+
+def _table1_stage(run: _Run) -> dict:
+    def fn():
+        test, trained = _test_data(run), _trained(run)
+        window = max(m.spec.window for m in trained.values())
+        table = evaluate.prediction_table(test, trained, window)
+        io_lib.write_text(run.out / "table1.json", json.dumps(table))
         return table
 
-    t1 = stage("table I", table1, {"winds": evaluate.TEST_WINDS, "paper_wind": evaluate.PAPER_WIND})
-    track_seconds = prof.get("track_seconds")
+    config = {"winds": defaults.TEST_WINDS, "paper_wind": defaults.PAPER_WIND}
+    return run.stage("table I", fn, config)
+
+
+def _table2_stage(run: _Run) -> dict:
+    seconds = run.prof.get("track_seconds")
+
+    def fn():
+        table = evaluate.tracking_table(
+            run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve()
+        )
+        io_lib.write_text(run.out / "table2.json", json.dumps(table))
+        return table
+
+    config = {"wind": defaults.PAPER_WIND, "backend": run.backend, "seconds": seconds or 20.0}
+    return run.stage("table II", fn, config)
+
+
+def _heatmap_stage(run: _Run) -> dict:
+    prof = run.prof
     grid = prof.get(
-        "sweep_grid", dict(wind_x=evaluate.HEATMAP_WIND_X, wind_y=evaluate.HEATMAP_WIND_Y)
+        "sweep_grid", dict(wind_x=defaults.HEATMAP_WIND_X, wind_y=defaults.HEATMAP_WIND_Y)
     )
-    with pw.closed_loop.checkpoints_at(ckpt.resolve()):
-        t2 = stage(
-            "table II",
-            lambda: evaluate.tracking_table(controllers, plant=plant, seconds=track_seconds),
-            {"wind": evaluate.PAPER_WIND, "backend": backend, "seconds": track_seconds or 20.0},
+    seconds = prof["sweep_seconds"]
+
+    def fn():
+        sweep = evaluate.wind_sweep(
+            run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
+            **grid,
+        )  # fmt: skip
+        io_lib.write_text(run.out / "sweep.json", json.dumps(sweep))
+        plots.heatmap_figure(
+            run.out / "heatmap.png",
+            np.array([sweep["rmse"][c] for c in run.controllers]),
+            list(run.controllers),
+            sweep["trajectories"],
+            sweep["wind_x"],
+            sweep["wind_y"],
+            f"piwan reproduce --profile {run.profile}: one {seconds or 20.0:g} s episode "
+            f"per cell, seed-0 models, {run.backend.upper()} plant; piwan_jax {VERSION}",
         )
-        io.write_text(out / "table2.json", json.dumps(t2))
-        sweep = stage(
-            "heat maps",
-            lambda: evaluate.wind_sweep(
-                controllers, plant=plant, seconds=prof["sweep_seconds"], **grid
-            ),
-            {
-                "trajectories": evaluate.HEATMAP_TRAJECTORIES,
-                **grid,
-                "seconds": prof["sweep_seconds"] or 20.0,
-            },
-        )
-        trained = {v: train.load_model(ckpt / v) for v in variants}
-        test = data.load(test_path)
-        stage(
-            "figures",
-            lambda: figures(
-                out,
-                plant=plant,
-                test=test,
-                trained=trained,
-                seconds=track_seconds,
-                how=f"piwan reproduce --profile {profile} --out {out} --backend {backend}",
-            ),
-            {"trajectories": FIGURE_TRAJECTORIES, "seconds": track_seconds or 20.0},
-        )
-    io.write_text(out / "sweep.json", json.dumps(sweep))
-    plots.heatmap_figure(
-        out / "heatmap.png",
-        np.array([sweep["rmse"][c] for c in controllers]),
-        list(controllers),
-        sweep["trajectories"],
-        sweep["wind_x"],
-        sweep["wind_y"],
-        f"piwan reproduce --profile {profile}: one {prof['sweep_seconds'] or 20.0:g} s episode "
-        f"per cell, seed-0 models, {backend.upper()} plant; piwan_jax {pw.__version__}",
-    )
-    total = sum(s["wall_s"] for s in stages)
+        return sweep
+
+    config = {"trajectories": defaults.HEATMAP_TRAJECTORIES, **grid, "seconds": seconds or 20.0}
+    return run.stage("heat maps", fn, config)
+
+
+def _figures_stage(run: _Run) -> None:
+    seconds = run.prof.get("track_seconds")
+
+    def fn():
+        return figures(
+            run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
+            seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
+        )  # fmt: skip
+
+    run.stage("figures", fn, {"trajectories": FIGURE_TRAJECTORIES, "seconds": seconds or 20.0})
+
+
+def _report(run: _Run, t1: dict, t2: dict) -> Path:
+    total = sum(s["wall_s"] for s in run.stages)
     lines = [
-        f"# piwan reproduce --profile {profile}",
+        f"# piwan reproduce --profile {run.profile}",
         "",
-        f"piwan_jax {pw.__version__}, jax {jax.__version__}, {os.cpu_count()} CPU cores "
-        f"({platform.processor() or platform.machine()}), plant {backend}; "
-        f"total {total:.0f} s. Profile: `{json.dumps(prof)}`.",
+        f"piwan_jax {VERSION}, jax {jax.__version__}, {os.cpu_count()} CPU cores "
+        f"({platform.processor() or platform.machine()}), plant {run.backend}; "
+        f"total {total:.0f} s. Profile: `{json.dumps(run.prof)}`.",
         "",
         f"## Table I: prediction RMSE of v' [m/s^2], wind {t1['wind']} m/s, "
         f"mean ± std over {t1['seeds']} seeds",
@@ -287,12 +336,29 @@ def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", l
         "| stage | wall [s] | configuration |",
         "| --- | --- | --- |",
     ]
-    for s in stages:
+    for s in run.stages:
         lines.append(f"| {s['stage']} | {s['wall_s']} | `{json.dumps(s['config'], default=str)}` |")
-    report = out / "report.md"
-    io.write_text(report, "\n".join(lines) + "\n")
-    log(f"wrote {report}")
+    report = run.out / "report.md"
+    io_lib.write_text(report, "\n".join(lines) + "\n")
+    run.log(f"wrote {report}")
     return report
 
 
-__all__ = ["PROFILES", "run"]
+def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", log=print):
+    """Run every stage of ``profile``; returns the path of ``report.md``."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    job = _Run(profile, PROFILES[profile], out, backend, plant_lib.make(backend), log)
+    dataset = _collect_stage(job)
+    for variant in job.variants:
+        _train_stage(job, dataset, variant)
+    t1 = _table1_stage(job)
+    t2 = _table2_stage(job)
+    _heatmap_stage(job)
+    _figures_stage(job)
+    return _report(job, t1, t2)
+
+
+__all__ = ["PROFILES", "figures", "run"]
