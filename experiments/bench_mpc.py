@@ -90,6 +90,18 @@ def _jax_loop(trajectory, mpc, x0, steps: int):
     return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost, "compile_s": compile_s}
 
 
+def _episode_cost(trajectory, mpc, x0, steps: int) -> float:
+    """The same loop flown by the library's one closed loop: Nom-MPC on the nominal plant
+    backend, started ``x0 - x_ref(0)`` off the reference. Equal to ``_jax_loop``'s cost up
+    to float32 rounding (the check that the benchmark measures the loop users fly)."""
+    plant = pw.plant.make("nominal")
+    offset = np.asarray(x0) - np.asarray(trajectory.reference(0.0)[0])
+    result = cl.track(
+        "nom", trajectory, plant=plant, mpc=mpc, x0_offset=offset, seconds=steps * DT
+    )
+    return float(result.cost)
+
+
 def _casadi_solver(kind: str, lower, upper):
     import casadi as ca
 
@@ -224,6 +236,7 @@ def single(steps: int, peers=("casadi", "acados"), acados_python: str | None = N
     for name in ("paper", "tight"):
         trajectory, mpc, x0 = _case(name)
         case = {"jax": _jax_loop(trajectory, mpc, x0, steps)}
+        case["jax"]["episode_cost"] = _episode_cost(trajectory, mpc, x0, steps)
         if have_casadi:
             for kind in ("ipopt", "sqp"):
                 case[f"casadi_{kind}"] = _casadi_loop(kind, trajectory, mpc, x0, steps)

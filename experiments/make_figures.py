@@ -25,12 +25,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="docs")
     parser.add_argument("--models", default=None, help="directory of VARIANT/ (shipped)")
     parser.add_argument("--test-data", default="data/test.npz")
-    parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    parser.add_argument("--backend", choices=pw.defaults.PLANT_BACKENDS, default=pw.defaults.DEFAULT_BACKEND)
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    models = Path(args.models) if args.models else closed_loop.checkpoint_root()
+    models = pw.controllers.checkpoint_root(args.models)
     plant = pw.plant.make(args.backend)
     test_path = Path(args.test_data)
     if test_path.is_file():
@@ -46,10 +46,15 @@ def main(argv=None) -> int:
         f"python experiments/make_figures.py --out {args.out} --backend {args.backend} "
         f"--seconds {args.seconds:g} (models {models.name}/)"
     )
-    with closed_loop.checkpoints_at(models.resolve()):
-        paths = reproduce.figures(
-            out, plant=plant, test=test, trained=trained, seconds=args.seconds, how=how
-        )
+    paths = reproduce.figures(
+        out,
+        plant=plant,
+        test=test,
+        trained=trained,
+        seconds=args.seconds,
+        how=how,
+        models_dir=models.resolve(),
+    )
     result = {k: str(v) for k, v in paths.items()}
     result["wall_s"] = round(time.perf_counter() - start, 1)
     print(json.dumps(result) if args.json else f"wrote {result}")

@@ -2,7 +2,8 @@
 
 Both map a history window of ``[q, v, u]`` (11 features, oldest first, shape ``(T, 11)``) to
 the linear acceleration ``v'`` ``(3,)`` in the world frame; the MLP reads only the last row
-(the current ``[q, v, u]``), the TCN the whole window. Position never enters (the design).
+(the current ``[q, v, u]``), the TCN the whole window. Position never enters: the
+dynamics do not depend on where the vehicle is.
 
 Input and output normalisation is part of the model: ``Normalizer`` is fitted on the training
 set and stored with the parameters, so ``predict(spec, params, norm, window)`` takes and returns

@@ -7,7 +7,7 @@ Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
   ``None`` for Nom-MPC). It is pluggable: any JAX function of that signature works; one that
   also has a method ``jacobians(x, u, p) -> (d x'/d x (10, 10), d x'/d u (10, 4))`` is
   linearised by it, any other by ``jax.jacfwd``.
-* The cost is the paper's eq. 4 with the design's reference input:
+* The cost is the paper's eq. 4, ``R`` on the deviation from the flatness reference input:
   ``J = sum_{k<H} e_k' Q e_k + (u_k - u_ref_k)' R (u_k - u_ref_k) + e_H' Q_f e_H`` with
   ``e_k = x_k - x_ref_k``, subject to ``lower <= u_k <= upper``.
 * One solver iteration linearises the dynamics along the current rollout (the nominal model's
@@ -335,16 +335,17 @@ def init(mpc: MPC, x0, u_ref=None, p=None) -> MPCState:
 
 
 def shift(inputs: jax.Array, steps: float = 1.0) -> jax.Array:
-    """The warm start ``(H, 4)`` for a solve ``steps`` MPC steps later: the solution read
+    """The warm start ``(H, m)`` for a solve ``steps`` MPC steps later: the solution read
     ``steps`` further on (linear interpolation, so a control period shorter than the MPC
-    step works too), the last input held past the end. ``steps=1`` drops ``u_0``."""
+    step works too), the last row held past the end. ``steps=1`` drops ``u_0``. Works on
+    any ``(K, ...)`` sequence, the predicted states ``(H + 1, 10)`` too."""
     if steps == 1.0:
         return jnp.concatenate([inputs[1:], inputs[-1:]])
     h = inputs.shape[0]
     pos = jnp.clip(jnp.arange(h) + steps, 0.0, h - 1.0)
     lo = jnp.floor(pos).astype(jnp.int32)
     hi = jnp.minimum(lo + 1, h - 1)
-    frac = (pos - lo)[:, None]
+    frac = (pos - lo).reshape((h,) + (1,) * (inputs.ndim - 1))
     return (1.0 - frac) * inputs[lo] + frac * inputs[hi]
 
 
@@ -353,9 +354,10 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float =
 
     ``state`` holds the previous solution; it is shifted by ``steps`` MPC steps (the time
     since that solve over ``mpc.dt``: 1 when the MPC runs at its own step, 0 to reuse it as
-    it is) to warm-start this one. A non-finite solution is
-    replaced by the warm start itself (and counted in ``fallbacks``), so one bad step never
-    poisons the loop.
+    it is) to warm-start this one. A non-finite solution is replaced by the warm start itself
+    (and counted in ``fallbacks``), so one bad step never poisons the loop; the state then
+    holds the shifted inputs and the shifted predicted states of the last good solution, and
+    a cost of ``inf`` (unknown: the next solve recomputes it from its own rollout).
     """
     warm = shift(state.inputs, steps)
     new = solve(mpc, x, x_ref, u_ref, warm, p)
@@ -364,7 +366,8 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float =
     inputs = jnp.where(ok, new.inputs, clamp(mpc, safe_warm))
     new = new.replace(
         inputs=inputs,
-        states=jnp.where(ok, new.states, state.states),
+        states=jnp.where(ok, new.states, shift(state.states, steps)),
+        cost=jnp.where(ok, new.cost, jnp.asarray(jnp.inf, new.cost.dtype)),
         fallbacks=state.fallbacks + (~ok).astype(jnp.int32),
     )
     return inputs[0], new

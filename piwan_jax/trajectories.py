@@ -220,11 +220,23 @@ def describe(name: str) -> dict:
     return {"name": name, "shape": shape, "size": size, "peak_speed": float(speed.max())}
 
 
-def stack(trajectories) -> Harmonic:
-    """Stack named trajectories into one batched pytree (leading axis), for ``jax.vmap``."""
+def stack(trajectories):
+    """Stack trajectories into one batched pytree (leading axis), for ``jax.vmap``: named
+    (harmonic) ones of any shape, or copies of one custom trajectory (its function is static,
+    so it has no array to batch)."""
     trajectories = list(trajectories)
+    if trajectories and all(isinstance(t, Custom) for t in trajectories):
+        if len(set(trajectories)) != 1:
+            raise ValueError(
+                "different custom trajectories cannot share a batch (each function is its "
+                "own graph): fly them in separate calls"
+            )
+        return trajectories[0]
     if not trajectories or not all(isinstance(t, Harmonic) for t in trajectories):
-        raise ValueError("stack() takes a non-empty list of named (Harmonic) trajectories")
+        raise ValueError(
+            "stack() takes a non-empty list of named (Harmonic) trajectories, or copies of "
+            "one custom trajectory"
+        )
     # Names are static metadata; a batch shares one so that it is one pytree structure.
     same = [t.replace(name="batch") for t in trajectories]
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *same)

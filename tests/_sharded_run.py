@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import data, io, sharding, train
+from piwan_jax import collect, io, sharding, train
 
 
 def main():
@@ -22,11 +22,11 @@ def main():
             "nom", names, winds, plant=plant, seconds=0.6, devices=devs
         )
         sweeps[label] = np.asarray(result.positions).tolist()
-    cfg = data.CollectConfig(
+    cfg = collect.CollectConfig(
         wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
         seconds=1.0, backend="jax", chunk=4,
     )  # fmt: skip
-    dataset = data.collect(cfg, progress=False)
+    dataset = collect.collect(cfg, progress=False)
     tcfg = train.TrainConfig(
         variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
         val_windows=64,

@@ -26,9 +26,9 @@ def test_nom_mpc_tracks_all_seven_in_still_air_and_wind_pushes_it_off(mjx_plant)
 
 
 def test_nom_mpc_meets_five_cm_in_still_air_without_the_unmodelled_drag():
-    """Issue 3's still-air bar (<= 5 cm on all seven), met once the plant's drag is removed:
+    """Nom-MPC tracks all seven within 5 cm in still air once the plant's drag is removed:
     motor lag, the inner rate loop and the MPC's own approximation leave 0.4-1.7 cm (MJX,
-    20 s), so the 10-14 cm with the design's drag are the drag the nominal model omits. The
+    20 s), so the 10-14 cm with the plant's drag are the drag the nominal model omits. The
     twin stands in for MJX here (they agree to 2e-7 m; see test_plant)."""
     import dataclasses
 
@@ -58,7 +58,7 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
 def test_second_call_with_new_data_does_not_recompile(twin_plant):
     kw = dict(plant=twin_plant, seconds=0.5)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
-    size = cl._track_jit._cache_size()
+    size = cl._episode_jit._cache_size()
     cl.track(
         "nom",
         pw.trajectories.get("spiral"),
@@ -68,7 +68,7 @@ def test_second_call_with_new_data_does_not_recompile(twin_plant):
         mpc=cl.default_mpc(twin_plant),
         **kw,
     )
-    assert cl._track_jit._cache_size() == size
+    assert cl._episode_jit._cache_size() == size
 
 
 # The closed-loop gradient against finite differences (MPC weights, Λ, window weights)
@@ -102,3 +102,119 @@ def test_reference_schedule_equals_the_horizon_reference(mpc_dt):
         assert x_ref.shape == (9, 10) and u_ref.shape == (8, 4)
         np.testing.assert_allclose(x_ref, want_x, atol=2e-5)
         np.testing.assert_allclose(u_ref, want_u, atol=2e-4)
+
+
+def test_a_scenario_starts_late_and_off_its_reference(twin_plant):
+    """``t0`` starts the episode on the reference at that time; ``x0_offset`` starts it off
+    the reference by exactly the offset (position), and the MPC pulls it back."""
+    traj = pw.trajectories.get("lemniscate")
+    offset = np.zeros(10)
+    offset[:3] = (0.3, -0.2, 0.1)
+    result = cl.track("nom", traj, plant=twin_plant, t0=4.0, x0_offset=offset, seconds=1.0)
+    x_ref0 = np.asarray(traj.reference(4.0)[0])
+    np.testing.assert_allclose(result.references[0], x_ref0[:3], atol=1e-6)
+    np.testing.assert_allclose(result.positions[0] - x_ref0[:3], offset[:3], atol=1e-6)
+    on_ref = cl.track("nom", traj, plant=twin_plant, t0=4.0, seconds=1.0)
+    gap = np.linalg.norm(np.asarray(result.positions - on_ref.positions), axis=1)
+    assert gap[0] == pytest.approx(np.linalg.norm(offset[:3]), rel=1e-5)
+    assert gap[-1] < 0.5 * gap[0]  # the MPC flies the offset out
+    with pytest.raises(ValueError, match="t0 must be"):
+        cl.track("nom", traj, plant=twin_plant, t0=25.0)
+    with pytest.raises(ValueError, match="x0_offset"):
+        cl.track("nom", traj, plant=twin_plant, x0_offset=[0.1, 0.2])
+
+
+def test_cost_uses_the_weights_of_the_mpc_that_flew(twin_plant):
+    """``FlightResult.cost`` sums e'Qe + du'R du with the flying MPC's own Q and R."""
+    import jax
+
+    traj = pw.trajectories.get("circle")
+    paper = pw.mpc.Weights.paper()
+    heavy = pw.mpc.Weights(q=3.0 * paper.q, r=0.5 * paper.r, qf=3.0 * paper.q)
+    m = cl.default_mpc(twin_plant, weights=heavy)
+    result = cl.track("nom", traj, (3.0, 0.0), plant=twin_plant, mpc=m, seconds=1.0)
+    x_ref, u_ref = jax.vmap(traj.reference)(result.times)
+    e = np.asarray(result.states) - np.asarray(x_ref)
+    du = np.asarray(result.inputs) - np.asarray(u_ref)
+    want = np.sum(e**2 * np.asarray(heavy.q)) + np.sum(du**2 * np.asarray(heavy.r))
+    assert float(result.cost) == pytest.approx(want, rel=1e-4)
+    with_paper = np.sum(e**2 * np.asarray(paper.q)) + np.sum(du**2 * np.asarray(paper.r))
+    assert abs(float(result.cost) - with_paper) > 0.1 * with_paper
+
+
+def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_plant):
+    """The step's three hooks: a per-substep sample (its mean acceleration over the control
+    step equals the step's label), an actuation path (a one-step delay shifts the applied
+    inputs by one step) and an observation (a biased position estimate moves the vehicle
+    by the bias)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    traj = pw.trajectories.get("spiral")
+    ctrl = cl.mpc_controller("nom", twin_plant)
+    sc = [cl.scenario(traj, (4.0, 1.0))]
+    ideal = cl.run(twin_plant, ctrl, sc, seconds=1.5)
+
+    @dataclasses.dataclass(frozen=True)
+    class OneStepDelay:
+        def init(self, u0):
+            return u0
+
+        def __call__(self, carry, u):
+            return carry, u
+
+    delayed = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=cl.Hooks(actuation=OneStepDelay()))
+    assert not np.allclose(delayed.inputs, ideal.inputs)
+    # The plant received the command of the step before (the first: the reference input).
+    flatness = jnp.asarray(traj.reference(0.0)[1])
+    np.testing.assert_allclose(delayed.inputs[0, 0], flatness, atol=1e-6)
+
+    @dataclasses.dataclass(frozen=True)
+    class Biased:
+        bias: tuple = (0.0, 0.2, 0.0)
+
+        def init(self, x0, key):
+            return ()
+
+        def __call__(self, carry, ps, last, key):
+            x = pw.plant.state_of(ps).at[:3].add(jnp.asarray(self.bias))
+            return cl.Observation(x=x, accel=last.accel), carry
+
+    biased = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=cl.Hooks(observation=Biased()))
+    shift = np.asarray(biased.positions[0, -10:] - ideal.positions[0, -10:])
+    assert -0.25 < np.mean(shift[:, 1]) < -0.12  # on its way to -0.2 after 1.5 s
+    np.testing.assert_allclose(np.mean(shift[:, [0, 2]], axis=0), 0.0, atol=0.02)
+
+    @dataclasses.dataclass(frozen=True)
+    class FromSamples:
+        """The observer's acceleration as the mean of the substep samples."""
+
+        def init(self, x0, key):
+            return ()
+
+        def __call__(self, carry, ps, last, key):
+            return cl.Observation(x=pw.plant.state_of(ps), accel=last.samples.mean(0)), carry
+
+    dob = cl.mpc_controller("dob", twin_plant)
+    hooks = cl.Hooks(observation=FromSamples(), sample=lambda sub: sub.accel)
+    from_samples = cl.run(twin_plant, dob, sc, seconds=1.5, hooks=hooks)
+    plain = cl.run(twin_plant, dob, sc, seconds=1.5)
+    np.testing.assert_allclose(from_samples.disturbance, plain.disturbance, atol=2e-3)
+    np.testing.assert_allclose(from_samples.positions, plain.positions, atol=1e-4)
+    assert float(np.abs(plain.disturbance).max()) > 0.5  # the observer did estimate the drag
+
+
+def test_the_nominal_backend_is_the_nominal_model(twin_plant):
+    """``plant.make("nominal")`` steps exactly by ``nominal.step`` at the control period and
+    labels the step with its mean acceleration ``Δv / dt``."""
+    import jax.numpy as jnp
+
+    plant = pw.plant.make("nominal")
+    x0 = pw.nominal.hover_state((0.0, 0.0, 1.0))
+    u = jnp.array([11.0, 0.3, -0.2, 0.1])
+    ps = pw.plant.init(plant, x0, pw.wind.constant(5.0, 0.0))
+    ps, out = pw.plant.step(plant, ps, u, pw.wind.constant(5.0, 0.0))
+    want = pw.nominal.step(x0, u, plant.params.control_dt)
+    np.testing.assert_allclose(out.x, want, atol=1e-6)
+    np.testing.assert_allclose(out.accel, (want[7:] - x0[7:]) / plant.params.control_dt, atol=1e-4)

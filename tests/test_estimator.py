@@ -50,9 +50,9 @@ def test_dob_cancels_a_steady_wind(twin_plant):
 
 
 def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
-    from piwan_jax import data, train
+    from piwan_jax import collect, train
 
-    cfg = data.CollectConfig(
+    cfg = collect.CollectConfig(
         wind_x=(0.0, 4.0),
         wind_y=(0.0,),
         trajectories=("circle",),
@@ -60,7 +60,7 @@ def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
         backend="jax",
         chunk=2,
     )
-    dataset = data.collect(cfg, plant=twin_plant, progress=False)
+    dataset = collect.collect(cfg, plant=twin_plant, progress=False)
     tc = train.TrainConfig(
         variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8
     )

@@ -28,6 +28,14 @@ def test_bench_mpc_prints_its_keys(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["jax_solve_ms"] > 0
     assert result["closed_loop_steps_per_s"]["2"] > 0
+    # The JAX loop's closed-loop cost over 4 steps of each case, against the value this
+    # benchmark measured when written (float32; the tight case starts 0.77 m off with active
+    # bounds), and the library's own closed loop on the nominal plant flies the same loop.
+    golden = {"paper": 4.9508e-06, "tight": 26.2298}
+    for case, value in golden.items():
+        jax_side = result["cases"][case]["jax"]
+        assert jax_side["cost"] == pytest.approx(value, rel=1e-3), case
+        assert jax_side["episode_cost"] == pytest.approx(jax_side["cost"], rel=1e-4), case
     for key in ("casadi_sqp_ms", "casadi_ipopt_ms", "acados_rti_ms", "cost_gap_vs_ipopt"):
         assert key in result
     if result["casadi_ipopt_ms"] is None:  # a missing peer is said, not silently dropped

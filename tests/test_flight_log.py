@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from piwan_jax import checkpoint, cli, data, flight_log, nominal, train
+from piwan_jax import checkpoint, cli, collect, flight_log, nominal, train
+from piwan_jax import dataset as data_lib
 
 
 def _synthetic_log(rate=200.0, seconds=3.0, flights=2):
@@ -105,7 +106,7 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     """The issue's end-to-end check: plant flights written as a CSV with sensor noise,
     imported by the CLI, trained with `piwan train`, evaluated on held-out episodes against
     the plant's true acceleration."""
-    cfg = data.CollectConfig(
+    cfg = collect.CollectConfig(
         wind_x=(0.0, 3.0, 5.0),
         wind_y=(-2.0, 2.0),
         trajectories=("circle", "lemniscate"),
@@ -113,7 +114,7 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
         backend="jax",
         chunk=12,
     )
-    truth = data.collect(cfg, progress=False)
+    truth = collect.collect(cfg, progress=False)
     e, n = truth.num_episodes, truth.steps
     rng = np.random.default_rng(0)
     states = np.asarray(truth.states).copy()
@@ -129,9 +130,9 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     out = tmp_path / "log.npz"
     argv = ["import-csv", str(log), "--out", str(out), "--segment-seconds", "3", "--json"]
     assert cli.main(argv) == 0
-    imported = data.load(out)
+    imported = data_lib.load(out)
     assert imported.num_episodes == e  # one whole 3 s segment per 6 s flight
-    train_set, held_out = data.split(imported, val_fraction=0.25, seed=0)
+    train_set, held_out = data_lib.split(imported, val_fraction=0.25, seed=0)
     tcfg = train.TrainConfig(
         variant="tcn", epochs=2, steps_per_epoch=50, batch_size=64, window=12, channels=16,
         val_windows=512,
@@ -140,7 +141,7 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     model = checkpoint.load_model(
         train.save_model(tmp_path / "m", tcfg, state.best_params, norm, {"seeds": 1})
     )
-    windows, _, nom, _ = data.all_windows(held_out, 12)
+    windows, _, nom, _ = data_lib.all_windows(held_out, 12)
     flights = [int(name.split(":")[1]) for name in held_out.names]
     true = np.asarray(truth.accel)[flights, 11 : held_out.steps].reshape(-1, 3)
 

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piwan_jax import data, evaluate, models, nominal, train
+from piwan_jax import collect, evaluate, models, nominal, train
+from piwan_jax import dataset as data_lib
 
 SMALL = dict(
     epochs=3,
@@ -24,7 +25,7 @@ SMALL = dict(
 
 @pytest.fixture(scope="module")
 def dataset():
-    cfg = data.CollectConfig(
+    cfg = collect.CollectConfig(
         wind_x=(0.0, 4.0),
         wind_y=(-2.0, 2.0),
         trajectories=("circle", "lemniscate"),
@@ -32,7 +33,7 @@ def dataset():
         backend="jax",
         chunk=8,
     )
-    return data.collect(cfg, progress=False)
+    return collect.collect(cfg, progress=False)
 
 
 def test_collected_labels_are_the_plant_and_nominal_is_eq1(dataset):
@@ -50,23 +51,23 @@ def test_collected_labels_are_the_plant_and_nominal_is_eq1(dataset):
 
 
 def test_dataset_files_roundtrip_atomically_and_detect_corruption(dataset, tmp_path):
-    path = data.save(dataset, tmp_path / "d.npz")
+    path = data_lib.save(dataset, tmp_path / "d.npz")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.json", "d.npz"]  # no temp files
-    back = data.load(path)
-    assert data.digest(back) == data.digest(dataset) and back.names == dataset.names
+    back = data_lib.load(path)
+    assert data_lib.digest(back) == data_lib.digest(dataset) and back.names == dataset.names
     meta = json.loads((tmp_path / "d.json").read_text())
     assert meta["config"]["wind_x"] == [0.0, 4.0] and meta["plant"]["mass"] == 0.98
     blob = bytearray(path.read_bytes())
     blob[len(blob) // 2] ^= 0xFF
     path.write_bytes(bytes(blob))
     with pytest.raises(ValueError, match="corrupt"):
-        data.load(path)
+        data_lib.load(path)
     with pytest.raises(ValueError, match="no dataset"):
-        data.load(tmp_path / "missing.npz")
+        data_lib.load(tmp_path / "missing.npz")
 
 
 def test_split_is_by_episode(dataset):
-    tr, va = data.split(dataset, 0.25, seed=0)
+    tr, va = data_lib.split(dataset, 0.25, seed=0)
     assert tr.num_episodes == 6 and va.num_episodes == 2
 
     def keys(d):
@@ -152,8 +153,8 @@ def test_pi_pool_is_redrawn_on_device_only_for_pi_wan(dataset, variant, draws):
 def test_training_beats_the_nominal_model_on_validation_episodes(dataset):
     cfg = train.TrainConfig(variant="pi-wan", **{**SMALL, "epochs": 4, "steps_per_epoch": 60})
     state, history, norm = train.fit(cfg, dataset, seeds=(0,), progress=False)
-    _, val = data.split(dataset, cfg.val_fraction, cfg.split_seed)
-    wins, labels, nom, _ = data.all_windows(val, cfg.window)
+    _, val = data_lib.split(dataset, cfg.val_fraction, cfg.split_seed)
+    wins, labels, nom, _ = data_lib.all_windows(val, cfg.window)
     params = jax.tree.map(lambda a: a[0], state.best_params)
     pred = jax.vmap(lambda w: models.predict(cfg.spec, params, norm, w))(wins)
     rmse = float(jnp.sqrt(jnp.mean(jnp.sum((pred - labels) ** 2, -1))))
@@ -204,7 +205,7 @@ def test_model_checkpoint_roundtrip_and_bad_directories(dataset, tmp_path):
     path = train.save_model(tmp_path / "tcn", cfg, state.best_params, norm, {"seeds": 2})
     model = train.load_model(path)
     assert model.seeds == 2 and model.spec == cfg.spec
-    wins, _, _, _ = data.all_windows(dataset.select([0]), cfg.window)
+    wins, _, _, _ = data_lib.all_windows(dataset.select([0]), cfg.window)
     params = jax.tree.map(lambda a: a[1], state.best_params)
     expect = jax.vmap(lambda w: models.predict(cfg.spec, params, norm, w))(wins[:5])
     np.testing.assert_allclose(model.predict(wins[:5], seed=1), expect, rtol=1e-6)

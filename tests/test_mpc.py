@@ -22,10 +22,19 @@ def _hover_trajectory():
     return pw.trajectories.custom(lambda t: jnp.array(HOVER) + 0.0 * t, duration=4.0)
 
 
+def _around_the_model(m, x0, seconds=None):
+    """The MPC closed around its own model: the nominal plant backend, started at ``x0``."""
+    traj = _hover_trajectory()
+    offset = np.asarray(x0) - np.asarray(traj.reference(0.0)[0])
+    return pw.closed_loop.track(
+        "nom", traj, plant=pw.plant.make("nominal"), mpc=m, x0_offset=offset, seconds=seconds
+    )
+
+
 def test_hover_from_offset_converges_within_bounds():
     m = mpc_lib.make()
     x0 = nominal.hover_state((0.5, 0.0, 1.0))
-    result = pw.closed_loop.track_model(m, _hover_trajectory(), x0=x0)
+    result = _around_the_model(m, x0)
     final = np.asarray(result.states[-1])
     assert np.linalg.norm(final[:3] - np.array(HOVER)) < 0.01
     assert np.linalg.norm(final[7:]) < 0.02
@@ -40,7 +49,7 @@ def test_hover_from_offset_converges_within_bounds():
 def test_tight_bounds_are_respected_when_active():
     m = mpc_lib.make(thrust_max=11.0, rate_max=0.5)
     x0 = nominal.hover_state((1.0, -1.0, 0.5))
-    result = pw.closed_loop.track_model(m, _hover_trajectory(), x0=x0, seconds=2.0)
+    result = _around_the_model(m, x0, seconds=2.0)
     u = np.asarray(result.inputs)
     assert np.all(u >= np.asarray(m.bounds.lower)) and np.all(u <= np.asarray(m.bounds.upper))
     # The bounds bite (otherwise this test would not test them): thrust and rates saturate.

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, data, evaluate, train
+from piwan_jax import checkpoint, collect, evaluate, train
+from piwan_jax import dataset as data_lib
 
 TINY_COLLECT = dict(
     wind_x=(0.0, 4.0),
@@ -30,7 +31,9 @@ TINY_TRAIN = dict(
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "tiny.npz"
-    return data.save(data.collect(data.CollectConfig(**TINY_COLLECT), progress=False), path)
+    return data_lib.save(
+        collect.collect(collect.CollectConfig(**TINY_COLLECT), progress=False), path
+    )
 
 
 def _train_command(dataset, out, workdir):
@@ -72,7 +75,7 @@ def test_training_killed_by_sigterm_resumes_bit_identically(tiny_dataset, tmp_pa
     """A scheduler's kill mid-run (SIGTERM; Ctrl-C takes the same path as KeyboardInterrupt,
     tested in-process in test_learning), then the same command again."""
     cfg = train.TrainConfig(**TINY_TRAIN)
-    reference, _, _ = train.fit(cfg, data.load(tiny_dataset), seeds=(0,), progress=False)
+    reference, _, _ = train.fit(cfg, data_lib.load(tiny_dataset), seeds=(0,), progress=False)
     out, workdir = tmp_path / "model", tmp_path / "work"
     cmd = _train_command(tiny_dataset, out, workdir)
     code, err = _run_until(cmd, workdir, 2, signal.SIGTERM)
@@ -97,8 +100,8 @@ def test_same_seed_gives_bit_identical_data_parameters_and_tables(tiny_dataset):
     samples redrawn on device) for two seeds, Table I."""
 
     def pipeline():
-        cfg = data.CollectConfig(**{**TINY_COLLECT, "gust": 1.0, "seed": 3})
-        dataset = data.collect(cfg, progress=False)
+        cfg = collect.CollectConfig(**{**TINY_COLLECT, "gust": 1.0, "seed": 3})
+        dataset = collect.collect(cfg, progress=False)
         tcfg = train.TrainConfig(
             **{**TINY_TRAIN, "variant": "pi-wan", "epochs": 2, "steps_per_epoch": 30}
         )
@@ -107,7 +110,7 @@ def test_same_seed_gives_bit_identical_data_parameters_and_tables(tiny_dataset):
             params=state.best_params, norm=norm, spec=tcfg.spec, meta="{}"
         )
         table = evaluate.prediction_table(dataset, {"pi-wan": model}, window=tcfg.window)
-        return data.digest(dataset), state.best_params, table
+        return data_lib.digest(dataset), state.best_params, table
 
     first, second = pipeline(), pipeline()
     assert first[0] == second[0]

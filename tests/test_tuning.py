@@ -56,10 +56,8 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
                 grads[0][i], fd, rtol=1e-3, atol=1e-3 * np.abs(grads[0]).max()
             )
 
-        batch = tuning.Batch(
-            trajectory=pw.trajectories.stack([traj, traj]),
-            wind=pw.wind.stack(winds),
-            t0=jnp.asarray(starts),
+        batch = closed_loop.stack_scenarios(
+            closed_loop.scenario(traj, w, t0=t0) for w, t0 in zip(winds, starts, strict=True)
         )
         batched = jax.jit(
             jax.grad(lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw))

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, cli, closed_loop, data, estimator, mpc, nominal, train
+from piwan_jax import checkpoint, cli, closed_loop, collect, estimator, mpc, nominal, train
+from piwan_jax import dataset as data_lib
 
 HOVER = np.asarray(nominal.hover_state())
 SHIPPED = closed_loop.checkpoint_root() / "pi-wan"
@@ -66,7 +67,7 @@ API_CASES = {
     ),
     "mpc-horizon": (lambda: mpc.make(horizon=0), "horizon"),
     "train-epochs": (lambda: train.TrainConfig(epochs=0), "epochs"),
-    "collect-wind": (lambda: data.CollectConfig(wind_x=(20.0,)), "within 15"),
+    "collect-wind": (lambda: collect.CollectConfig(wind_x=(20.0,)), "within 15"),
     "fit-seeds": (lambda: train.fit(train.TrainConfig(), None, seeds=()), "seed"),
 }
 
@@ -121,7 +122,7 @@ def test_bad_checkpoint_directory_is_refused(case, model_copy):
 
 
 def test_dataset_from_a_newer_version_is_refused(tmp_path):
-    ds = data.Dataset(
+    ds = data_lib.Dataset(
         states=jnp.zeros((1, 4, 10)),
         inputs=jnp.zeros((1, 4, 4)),
         accel=jnp.zeros((1, 4, 3)),
@@ -131,9 +132,9 @@ def test_dataset_from_a_newer_version_is_refused(tmp_path):
         names=("x",),
         meta=json.dumps({"format": 99}),
     )
-    path = data.save(ds, tmp_path / "d.npz")
+    path = data_lib.save(ds, tmp_path / "d.npz")
     with pytest.raises(ValueError, match="format 99"):
-        data.load(path)
+        data_lib.load(path)
 
 
 @pytest.fixture

@@ -1,7 +1,8 @@
 """The simulated quadrotor (the truth the learned models never see inside).
 
 ``make(backend)`` builds it (``"mjx"``, ``"jax"`` or ``"nominal"``); ``init`` / ``step``
-compose inside your own ``jit``; ``rollout`` flies an input sequence open loop. See :mod:`piwan_jax.plant.core` for the physics.
+compose inside your own ``jit``; ``rollout`` flies an input sequence open loop. See
+:mod:`piwan_jax.plant.core` for the physics.
 """
 
 from piwan_jax.plant.core import (
