@@ -16,12 +16,13 @@ def main():
     names = ["circle", "lemniscate", "spiral", "ellipse", "lemniscate_t", "circle"]
     winds = [pw.wind.constant(float(i), 1.0 - i / 3) for i in range(len(names))]
     plant = pw.plant.make("jax")
-    sweeps = {}
+    sweeps, placed = {}, {}
     for label, devs in (("all", devices), ("one", devices[:1])):
         result = pw.closed_loop.track_many(
             "nom", names, winds, plant=plant, seconds=0.6, devices=devs
         )
         sweeps[label] = np.asarray(result.positions).tolist()
+        placed[f"sweep_{label}"] = len(result.positions.sharding.device_set)
     cfg = collect.CollectConfig(
         wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
         seconds=1.0, backend="jax", chunk=4,
@@ -35,6 +36,7 @@ def main():
     for label, devs in (("all", devices), ("one", devices[:1])):
         state, _, _ = train.fit(tcfg, dataset, seeds=(0,), progress=False, devices=devs)
         params[label] = [np.asarray(a).tolist() for a in jax.tree.leaves(state.params)]
+        placed[f"train_{label}"] = len(jax.tree.leaves(state.params)[0].sharding.device_set)
     mesh = sharding.batch_mesh(devices)
     out = {
         "devices": len(devices),
@@ -42,6 +44,7 @@ def main():
         "sweep_shape": list(np.asarray(sweeps["all"]).shape),
         "sweeps": sweeps,
         "params": params,
+        "placed_on_devices": placed,
     }
     print(json.dumps(out))
 

@@ -24,6 +24,10 @@ def test_four_forced_host_devices_match_one_device():
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == 4 and out["padded_6"] == 8  # padded, then cut back to 6
     assert out["sweep_shape"] == [6, 30, 3]
+    # The work really ran split over the 4 devices (and on one when asked).
+    placed = out["placed_on_devices"]
+    assert placed["sweep_all"] == 4 and placed["sweep_one"] == 1, placed
+    assert placed["train_all"] == 4 and placed["train_one"] == 1, placed
     np.testing.assert_allclose(out["sweeps"]["all"], out["sweeps"]["one"], rtol=1e-5, atol=1e-5)
     for a, b in zip(out["params"]["all"], out["params"]["one"], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

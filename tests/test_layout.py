@@ -1,0 +1,215 @@
+"""The package's layout rules and the file-handling contracts: one default per constant,
+imports running one way, permissions, atomic file pairs, model swaps, the cache filter."""
+
+import ast
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from piwan_jax import checkpoint, cli, controllers, defaults, io, models
+from piwan_jax import dataset as data_lib
+
+PACKAGE = Path(__file__).resolve().parents[1] / "piwan_jax"
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("piwan_jax"):
+            found |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.startswith("piwan_jax")}
+    return found
+
+
+def test_no_library_module_imports_the_package_root_or_the_cli():
+    for path in PACKAGE.rglob("*.py"):
+        if path.name in ("__init__.py", "cli.py"):
+            continue
+        names = _imports(path)
+        assert "piwan_jax" not in names, path  # `import piwan_jax` reads the root
+        for name in names:  # `from piwan_jax import x`: x must be a module, not the root's
+            parts = name.split(".")[1:]
+            where = PACKAGE.joinpath(*parts)
+            assert where.with_suffix(".py").is_file() or where.is_dir() or len(parts) > 1, name
+        assert "piwan_jax.cli" not in names, path
+
+
+def test_the_closed_loop_does_not_load_checkpoints_itself():
+    names = _imports(PACKAGE / "closed_loop.py")
+    assert "piwan_jax.checkpoint" not in names
+    assert not any(n.endswith(".checkpoint") for n in names)
+    text = (PACKAGE / "closed_loop.py").read_text()
+    assert "os.environ" not in text
+    for path in PACKAGE.rglob("*.py"):  # the library reads the variable, never writes it
+        assert "os.environ[" not in path.read_text().replace('os.environ["PIWAN', ""), path
+
+
+def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
+    src = (PACKAGE / "defaults.py").read_text()
+    assert "import jax" not in src and "import numpy" not in src
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices
+
+    def default(command, dest):
+        return next(a for a in sub[command]._actions if a.dest == dest)
+
+    assert default("collect", "wind_x").default == defaults.TRAIN_WIND_X
+    assert default("collect", "wind_y").default == defaults.TRAIN_WIND_Y
+    assert default("collect", "trajectories").default == defaults.TRAINING_TRAJECTORIES
+    assert default("sweep", "wind_x").default == defaults.HEATMAP_WIND_X
+    assert default("sweep", "wind_y").default == defaults.HEATMAP_WIND_Y
+    assert default("sweep", "controllers").default == defaults.CONTROLLERS
+    assert default("sweep", "trajectories").default == defaults.HEATMAP_TRAJECTORIES
+    assert tuple(default("train", "variant").choices) == defaults.VARIANTS
+    assert default("import-csv", "dt").default == defaults.CONTROL_DT
+    for command in ("fly", "track", "collect", "sweep", "evaluate", "demo", "reproduce"):
+        assert tuple(default(command, "backend").choices) == defaults.PLANT_BACKENDS, command
+    for command in ("track", "demo", "sweep", "evaluate"):
+        assert default(command, "models").default is None, command
+    # ... and the library agrees with it.
+    import piwan_jax as pw
+    from piwan_jax import collect, evaluate, train, tuning
+
+    assert pw.plant.QuadParams().control_dt == pytest.approx(defaults.CONTROL_DT)
+    assert collect.CollectConfig().wind_x == defaults.TRAIN_WIND_X
+    assert tuning.TUNE_WINDS == defaults.TRAIN_WINDS and evaluate.TEST_WINDS == defaults.TEST_WINDS
+    assert train.VARIANTS == defaults.VARIANTS and controllers.NAMES == defaults.CONTROLLERS
+    assert pw.trajectories.names() == defaults.TRAJECTORIES
+    assert pw.plant.BACKENDS == defaults.PLANT_BACKENDS
+
+
+def test_one_rule_finds_the_models(tmp_path, monkeypatch):
+    monkeypatch.delenv(defaults.CHECKPOINTS_ENV, raising=False)
+    shipped = controllers.shipped_root()
+    assert (shipped / "pi-wan" / "model.json").is_file()
+    assert controllers.checkpoint_root() == shipped
+    monkeypatch.setenv(defaults.CHECKPOINTS_ENV, str(tmp_path / "env"))
+    assert controllers.checkpoint_root() == tmp_path / "env"
+    assert controllers.checkpoint_root(tmp_path / "given") == tmp_path / "given"
+    assert controllers.model_directory("tcn", tmp_path) == tmp_path / "tcn"
+    with pytest.raises(ValueError, match="no model directory"):
+        controllers.load_model("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = io.write_text(tmp_path / "a.txt", "x")
+        assert path.stat().st_mode & 0o777 == 0o644
+        os.umask(0o002)
+        path = io.write_bytes(tmp_path / "b.bin", b"x")
+        assert path.stat().st_mode & 0o777 == 0o664
+        spec = models.ModelSpec(kind="mlp", window=4, channels=4)
+        params = _seeded_params(spec)
+        target = checkpoint.save_model(
+            tmp_path / "m", spec, params, models.Normalizer.identity(), {"seeds": 1}
+        )
+        assert target.stat().st_mode & 0o777 == 0o775
+        for sub in target.rglob("*"):
+            want = 0o775 if sub.is_dir() else 0o664
+            assert sub.stat().st_mode & 0o777 == want, sub
+    finally:
+        os.umask(old)
+
+
+def _seeded_params(spec):
+    import jax
+
+    one = models.init(spec, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda a: a[None], one)
+
+
+def _tiny_dataset(value: float, control_dt: float = 0.02) -> data_lib.Dataset:
+    e, n = 2, 6
+    states = np.zeros((e, n, 10), np.float32)
+    states[..., 3] = 1.0
+    z3 = np.full((e, n, 3), value, np.float32)
+    return data_lib.Dataset(
+        states=jnp.asarray(states),
+        inputs=jnp.zeros((e, n, 4)),
+        accel=jnp.asarray(z3),
+        nominal=jnp.zeros((e, n, 3)),
+        wind=jnp.zeros((e, n, 3)),
+        episode_wind=jnp.zeros((e, 3)),
+        names=("a", "b"),
+        meta=json.dumps({"kind": "test", "value": value}),
+        control_dt=control_dt,
+    )
+
+
+def test_a_reader_never_sees_a_mismatched_npz_and_sidecar(tmp_path):
+    """The npz carries its own metadata; between the two renames of a save (new npz, old
+    sidecar) a reader gets the new version whole, and the control period travels along."""
+    old = data_lib.save(_tiny_dataset(1.0), tmp_path / "d.npz")
+    new = data_lib.save(_tiny_dataset(2.0, control_dt=0.01), tmp_path / "new" / "d.npz")
+    shutil.copy(new, old)  # the npz renamed in, the sidecar not yet
+    got = data_lib.load(old)
+    assert json.loads(got.meta)["value"] == 2.0 and float(got.accel[0, 0, 0]) == 2.0
+    assert got.control_dt == 0.01
+    shutil.copy(new.with_suffix(".json"), old.with_suffix(".json"))  # now both are new
+    assert json.loads(data_lib.load(old).meta)["value"] == 2.0
+    old.with_suffix(".json").unlink()  # the sidecar is a copy: the npz alone is enough
+    assert data_lib.load(old).control_dt == 0.01
+    side = json.loads(new.with_suffix(".json").read_text())
+    assert side["control_dt"] == 0.01 and len(side["sha256"]) == 64
+
+
+def test_a_model_swap_in_progress_leaves_a_readable_model(tmp_path):
+    spec = models.ModelSpec(kind="mlp", window=4, channels=4)
+    norm = models.Normalizer.identity()
+    target = checkpoint.save_model(tmp_path / "m", spec, _seeded_params(spec), norm, {"seeds": 1})
+    first = checkpoint.load_model(target)
+    # The instant between 'old aside' and 'new in': only the aside copy exists.
+    target.rename(tmp_path / ".m.old")
+    assert checkpoint.load_model(target).spec == first.spec
+    # A save after an interrupted swap recovers the name and replaces the model.
+    checkpoint.save_model(target, spec, _seeded_params(spec), norm, {"seeds": 1, "v": 2})
+    assert json.loads(checkpoint.load_model(target).meta)["v"] == 2
+    assert not (tmp_path / ".m.old").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+
+
+def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
+    """With a warm cache, XLA logs its +prefer-no-gather/-scatter feature mismatch on every
+    load (see io.py); the filter drops exactly those lines, the cache still hits, and other
+    stderr lines (and a failing exit's message) pass through."""
+    script = textwrap.dedent(
+        """
+        import os, sys
+        from piwan_jax import io
+        io.enable_compilation_cache()
+        import jax, jax.numpy as jnp
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        print(float(jax.jit(lambda x: jnp.sin(x) @ x.T + 1)(jnp.ones((4, 4))).sum()))
+        os.write(2, b"a genuine message\\n")
+        raise SystemExit("the exit message")
+        """
+    )
+    env = dict(os.environ, PIWAN_JAX_CACHE=str(tmp_path / "cache"))
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+        )
+        for _ in range(2)
+    ]
+    for run in runs:
+        assert run.returncode == 1 and float(run.stdout) == pytest.approx(69.85414)
+        assert "cpu_aot_loader" not in run.stderr, run.stderr[:300]
+        assert run.stderr.splitlines() == ["a genuine message", "the exit message"]
+    # Without the filter the same warm run logs them: the cache did hit, and the filter
+    # is what keeps stderr clean.
+    loud = script.replace("enable_compilation_cache()", "enable_compilation_cache(quiet=False)")
+    run = subprocess.run(
+        [sys.executable, "-c", loud], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert "+prefer-no-gather is not" in run.stderr and "a genuine message" in run.stderr
