@@ -102,7 +102,7 @@ def test_a_quaternion_far_from_unit_norm_is_refused(tmp_path):
         flight_log.read_csv(good, segment_seconds=30.0)
 
 
-def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_path):
+def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_path, capsys):
     """The issue's end-to-end check: plant flights written as a CSV with sensor noise,
     imported by the CLI, trained with `piwan train`, evaluated on held-out episodes against
     the plant's true acceleration."""
@@ -139,7 +139,7 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     )  # fmt: skip
     state, _, norm = train.fit(tcfg, train_set, seeds=(0,), progress=False)
     model = checkpoint.load_model(
-        train.save_model(tmp_path / "m", tcfg, state.best_params, norm, {"seeds": 1})
+        train.save_model(tmp_path / "models" / "tcn", tcfg, state.best_params, norm, {"seeds": 1})
     )
     windows, _, nom, _ = data_lib.all_windows(held_out, 12)
     flights = [int(name.split(":")[1]) for name in held_out.names]
@@ -149,3 +149,26 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
         return float(np.sqrt(np.mean(np.sum((np.asarray(pred) - true) ** 2, axis=-1))))
 
     assert rmse(model.predict(windows, seed=0)) < 0.6 * rmse(nom)
+
+    # `piwan evaluate --prediction` scores a user's dataset per flight and overall (the
+    # paper's layout has nothing to show for it), from outside any checkout of the repo.
+    capsys.readouterr()
+    test_path = data_lib.save(held_out, tmp_path / "held_out.npz")
+    argv = ["evaluate", "--prediction", "--test-data", str(test_path)]
+    argv += ["--models", str(tmp_path / "models"), "--json"]
+    assert cli.main(argv) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert set(table["rows_by_flight"]["tcn"]) == set(held_out.names)
+    assert table["overall"]["tcn"]["mean"] < 0.8 * table["overall"]["nom"]["mean"]
+    assert not any(table["rows"].values())
+    assert cli.main(argv[:-1]) == 0
+    text = capsys.readouterr().out
+    assert "per flight" in text and "| tcn |" in text and held_out.names[0] in text
+    short = data_lib.save(held_out.select([0]).replace(
+        states=held_out.states[:1, :5], inputs=held_out.inputs[:1, :5],
+        accel=held_out.accel[:1, :5], nominal=held_out.nominal[:1, :5],
+        wind=held_out.wind[:1, :5],
+    ), tmp_path / "short.npz")  # fmt: skip
+    argv_short = ["evaluate", "--prediction", "--test-data", str(short)]
+    assert cli.main([*argv_short, "--models", str(tmp_path / "models")]) == 2
+    assert "nothing to score" in capsys.readouterr().err

@@ -235,3 +235,39 @@ def test_table_one_layout(dataset, tmp_path):
     assert "| nom |" in evaluate.markdown(table)
     with pytest.raises(ValueError, match="variant"):
         train.TrainConfig(variant="lstm")
+
+
+def test_pi_samples_are_spaced_at_the_datasets_control_period():
+    """A 100 Hz dataset (``control_dt = 0.01``) trains with PI samples rolled out at 0.01 s:
+    inside each sample, consecutive velocities differ by 0.01 s times the acceleration."""
+    import jax.numpy as jnp
+
+    e, n = 3, 40
+    rng = np.random.default_rng(0)
+    states = np.zeros((e, n, 10), np.float32)
+    states[..., 3] = 1.0
+    states[..., 7:] = rng.normal(0, 1, (e, n, 3))
+    inputs = np.tile(np.array([9.81, 0.0, 0.0, 0.0], np.float32), (e, n, 1))
+    accel = rng.normal(0, 0.5, (e, n, 3)).astype(np.float32)
+    ds = data_lib.Dataset(
+        states=jnp.asarray(states),
+        inputs=jnp.asarray(inputs),
+        accel=jnp.asarray(accel),
+        nominal=jnp.zeros((e, n, 3)),
+        wind=jnp.zeros((e, n, 3)),
+        episode_wind=jnp.zeros((e, 3)),
+        names=("a", "b", "c"),
+        control_dt=0.01,
+    )
+    cfg = train.TrainConfig(
+        variant="pi-wan", epochs=1, steps_per_epoch=2, batch_size=16, window=4, channels=4,
+        pi_pool=32, pi_batch=8, val_windows=16,
+    )  # fmt: skip
+    state, _, _ = train.fit(cfg, ds, seeds=(0,), progress=False)
+    wins = np.asarray(state.pool.windows[0])  # (P, T, 11): [q, v, u]
+    dv = np.linalg.norm(np.diff(wins[:, :, 4:7], axis=1), axis=-1)  # (P, T - 1)
+    q, v_u = jnp.asarray(wins[:, :-1, :4]), jnp.asarray(wins[:, :-1, 7:])
+    x = jnp.concatenate([jnp.zeros(q.shape[:-1] + (3,)), q, jnp.asarray(wins[:, :-1, 4:7])], -1)
+    acc = np.linalg.norm(np.asarray(jax.vmap(jax.vmap(nominal.accel))(x, v_u)), axis=-1)
+    ratio = np.median(dv / acc)
+    assert ratio == pytest.approx(0.01, rel=0.15), ratio

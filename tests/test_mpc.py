@@ -140,6 +140,22 @@ def test_non_finite_solution_falls_back_to_the_warm_start():
     np.testing.assert_allclose(np.asarray(u), np.asarray(u_ref[0]))
 
 
+def test_after_a_fallback_inputs_and_states_are_shifted_together():
+    """A fallback keeps the last good solution, shifted: inputs *and* predicted states move
+    on by the same step, and the cost says unknown (inf) instead of a stale number."""
+    m = mpc_lib.make()
+    x_ref, u_ref = _hover_problem(m)
+    x0 = nominal.hover_state((0.3, -0.2, 1.2))
+    _, good = mpc_lib.update(m, mpc_lib.init(m, x0, u_ref), x0, x_ref, u_ref)
+    bad_x = x0.at[7].set(jnp.nan)
+    for steps in (1.0, 0.5):
+        _, after = mpc_lib.update(m, good, bad_x, x_ref, u_ref, steps=steps)
+        assert int(after.fallbacks) == int(good.fallbacks) + 1
+        np.testing.assert_allclose(after.inputs, mpc_lib.shift(good.inputs, steps), atol=1e-6)
+        np.testing.assert_allclose(after.states, mpc_lib.shift(good.states, steps), atol=1e-6)
+        assert np.isinf(float(after.cost)) and np.isfinite(float(good.cost))
+
+
 def test_pluggable_dynamics_and_disturbance_term():
     """A constant disturbance acceleration given to the model is compensated: the solved
     thrust direction leans against it, as a user's own model function would."""

@@ -134,3 +134,24 @@ def test_resolve_module_function(tmp_path, monkeypatch):
         trajectories.resolve("no_such_module_xyz:line")
     with pytest.raises(ValueError, match="no function"):
         trajectories.resolve("mytraj:nothing")
+
+
+def test_resolve_calls_a_zero_argument_factory(tmp_path, monkeypatch):
+    """``module:function`` may name a factory that returns a trajectory (a named one, or a
+    custom one with its own duration); one that returns something else is refused."""
+    (tmp_path / "myfactories.py").write_text(
+        "import jax.numpy as jnp\n"
+        "import piwan_jax as pw\n"
+        "def slow_line():\n"
+        "    return pw.trajectories.custom(\n"
+        "        lambda t: jnp.stack([0.2 * t, 0.0 * t, 1.0 + 0.0 * t]), duration=7.0)\n"
+        "def named():\n    return pw.trajectories.get('spiral')\n"
+        "def wrong():\n    return 42\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    traj = trajectories.resolve("myfactories:slow_line")
+    assert traj.duration == 7.0
+    np.testing.assert_allclose(traj.velocity(1.0), [0.2, 0.0, 0.0], atol=1e-6)
+    assert trajectories.resolve("myfactories:named").name == "spiral"
+    with pytest.raises(ValueError, match="must return a trajectory"):
+        trajectories.resolve("myfactories:wrong")
