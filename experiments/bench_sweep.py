@@ -20,15 +20,16 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import closed_loop, evaluate
+from piwan_jax import controllers as controllers_lib
+from piwan_jax import defaults, evaluate
 
 
 def _episodes(controllers, seconds: float) -> tuple[int, int]:
     table2 = 0
     for c in controllers:
         seeds = 1
-        if c not in ("nom", "dob"):
-            seeds = closed_loop.load_controller_model(c).seeds
+        if controllers_lib.is_learned(c):
+            seeds = controllers_lib.load_model(c).seeds
         table2 += seeds * len(pw.trajectories.names())
     grid = len(evaluate.HEATMAP_TRAJECTORIES) * len(evaluate.HEATMAP_WIND_X)
     sweep = len(controllers) * grid * len(evaluate.HEATMAP_WIND_Y)
@@ -36,7 +37,7 @@ def _episodes(controllers, seconds: float) -> tuple[int, int]:
 
 
 def run(backend: str = "mjx", seconds: float = 20.0, repeats: int = 1, controllers=None):
-    controllers = tuple(controllers or closed_loop.CONTROLLERS)
+    controllers = tuple(controllers or defaults.CONTROLLERS)
     plant = pw.plant.make(backend)
     n_table2, n_sweep = _episodes(controllers, seconds)
     steps_per_episode = int(round(seconds / plant.params.control_dt))
@@ -81,7 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--backend", default="mjx", choices=("mjx", "jax"))
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length")
     parser.add_argument("--repeats", type=int, default=1)
-    parser.add_argument("--controllers", default=",".join(closed_loop.CONTROLLERS))
+    parser.add_argument("--controllers", default=",".join(defaults.CONTROLLERS))
     args = parser.parse_args(argv)
     controllers = tuple(c for c in args.controllers.split(",") if c)
     print(json.dumps(run(args.backend, args.seconds, args.repeats, controllers)))

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import piwan_jax as pw
-from piwan_jax import closed_loop, data, evaluate, io, reproduce, train
+from piwan_jax import data, evaluate, io, reproduce, train
 
 
 def main(argv=None) -> int:
@@ -25,7 +25,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="docs")
     parser.add_argument("--models", default=None, help="directory of VARIANT/ (shipped)")
     parser.add_argument("--test-data", default="data/test.npz")
-    parser.add_argument("--backend", choices=pw.defaults.PLANT_BACKENDS, default=pw.defaults.DEFAULT_BACKEND)
+    parser.add_argument(
+        "--backend", choices=pw.defaults.PLANT_BACKENDS, default=pw.defaults.DEFAULT_BACKEND
+    )
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)

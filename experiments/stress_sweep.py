@@ -17,12 +17,12 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import closed_loop, evaluate
+from piwan_jax import defaults, evaluate
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--controllers", default=",".join(closed_loop.CONTROLLERS))
+    parser.add_argument("--controllers", default=",".join(defaults.CONTROLLERS))
     parser.add_argument("--trajectories", default=",".join(evaluate.HEATMAP_TRAJECTORIES))
     parser.add_argument("--speeds", default=",".join(f"{v:g}" for v in evaluate.STRESS_SPEEDS))
     parser.add_argument("--scales", default=",".join(f"{v:g}" for v in evaluate.STRESS_SCALES))

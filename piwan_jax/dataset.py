@@ -19,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import io as _io
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -123,8 +125,9 @@ def load(path) -> Dataset:
             arrays = {k: jnp.asarray(z[k]) for k in ARRAYS}
             names = tuple(str(n) for n in z["names"])
             embedded = json.loads(str(z["meta"])) if "meta" in z.files else None
-    except (OSError, KeyError, ValueError) as err:
-        raise ValueError(f"{path} is not a piwan_jax dataset ({err})") from err
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+        # The npz's zip members carry CRCs: a flipped byte fails here, whatever the sidecar.
+        raise ValueError(f"{path} is corrupt or not a piwan_jax dataset ({err})") from err
     sidecar_path = path.with_suffix(".json")
     sidecar = None
     if sidecar_path.is_file():

@@ -35,3 +35,17 @@ def twin_plant():
     import piwan_jax as pw
 
     return pw.plant.make("jax")
+
+
+def fresh_model(cfg, seeds: int = 1, windows=None, labels=None):
+    """Freshly initialised parameters of ``cfg.spec`` for ``seeds`` seeds (leading axis) and
+    a normaliser (fitted on ``windows``/``labels`` when given): what layout and file-handling
+    tests need of a model, without training one."""
+    from piwan_jax import models
+
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    params = jax.vmap(lambda k: models.init(cfg.spec, k))(keys)
+    norm = (
+        models.Normalizer.identity() if windows is None else models.Normalizer.fit(windows, labels)
+    )
+    return params, norm

@@ -44,28 +44,19 @@ def test_dob_cancels_a_steady_wind(twin_plant):
     dob = cl.track("dob", traj, wind, plant=twin_plant, seconds=8.0)
     assert float(dob.rmse) < 0.5 * float(nom.rmse)
     assert float(jnp.abs(nom.disturbance).max()) == 0.0
-    # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2 (issue 2).
+    # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2 (the plant's sizing).
     late = np.asarray(dob.disturbance[-100:]).mean(axis=0)
     assert 0.5 < late[0] < 4.0
 
 
 def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
-    from piwan_jax import collect, train
+    from conftest import fresh_model
 
-    cfg = collect.CollectConfig(
-        wind_x=(0.0, 4.0),
-        wind_y=(0.0,),
-        trajectories=("circle",),
-        seconds=2.0,
-        backend="jax",
-        chunk=2,
-    )
-    dataset = collect.collect(cfg, plant=twin_plant, progress=False)
-    tc = train.TrainConfig(
-        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8
-    )
-    state, _, norm = train.fit(tc, dataset, seeds=(0,), progress=False)
-    path = train.save_model(tmp_path / "mine", tc, state.best_params, norm, {"seeds": 1})
+    from piwan_jax import train
+
+    tc = train.TrainConfig(variant="tcn", window=8, channels=8)
+    params, norm = fresh_model(tc)
+    path = train.save_model(tmp_path / "mine", tc, params, norm, {"seeds": 1})
     result = cl.track(
         str(path),
         pw.trajectories.get("circle"),

@@ -4,6 +4,7 @@ one JSON object with the keys its issue names."""
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import bench_mpc, bench_plant
@@ -89,7 +90,10 @@ def test_bench_sweep_prints_its_keys(capsys):
     assert bench_sweep.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 7 + 75
-    assert result["first_pass"]["episodes_per_s"] > 0 and result["first_pass"]["wall_s"] > 0
+    first = result["first_pass"]
+    assert first["episodes_per_s"] == pytest.approx(82 / first["wall_s"], rel=0.02)
+    assert first["steps_per_s"] == pytest.approx(82 * 10 / first["wall_s"], rel=0.02)
+    assert first["table2_s"] + first["heatmaps_s"] == pytest.approx(first["wall_s"], abs=0.02)
 
 
 def test_stress_sweep_prints_its_keys(capsys):
@@ -102,7 +106,10 @@ def test_stress_sweep_prints_its_keys(capsys):
     row = result["controllers"]["nom"]
     assert result["episodes_per_controller"] == 2
     assert set(row["diverged_fraction_by_speed"]) == {"0", "12"}
-    assert 0.0 <= row["diverged_fraction"] <= 1.0 and result["wall_s"] > 0
+    # Still air holds; the mean of the per-speed fractions is the overall one.
+    assert row["diverged_fraction_by_speed"]["0"] == 0.0 and row["non_finite_episodes"] == 0
+    by_speed = np.mean(list(row["diverged_fraction_by_speed"].values()))
+    assert row["diverged_fraction"] == pytest.approx(by_speed) and result["wall_s"] > 0
 
 
 def test_learn_through_loop_prints_its_keys(capsys):
@@ -125,4 +132,6 @@ def test_bench_scaling_prints_its_keys(capsys):
     assert bench_scaling.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     two = result["by_device_count"]["2"]
-    assert two["devices"] == 2 and two["batches"]["3"]["steps_per_s"] > 0
+    batch = two["batches"]["3"]
+    assert two["devices"] == 2 and batch["steps_per_s"] > 0
+    assert batch["steps_per_s"] == pytest.approx(5 * batch["episodes_per_s"], rel=0.02)

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import fresh_model
 
 from piwan_jax import collect, evaluate, models, nominal, train
 from piwan_jax import dataset as data_lib
@@ -44,7 +45,7 @@ def test_collected_labels_are_the_plant_and_nominal_is_eq1(dataset):
     # The label is the plant's mean acceleration over the step: it matches the velocities.
     dv = (dataset.states[:, 1:, 7:] - dataset.states[:, :-1, 7:]) / 0.02
     np.testing.assert_allclose(dataset.accel[:, :-1], dv, atol=2e-3)
-    # In wind the nominal model is wrong by about the drag (issue 2's 1-3 m/s^2 at 5 m/s).
+    # In wind the nominal model is wrong by about the drag (1-3 m/s^2 at 5 m/s, by the plant's design).
     err = np.linalg.norm(np.asarray(dataset.accel - dataset.nominal), axis=-1)
     windy = np.asarray(dataset.episode_wind)[:, 0] > 3
     assert err[windy].mean() > 1.5 * err[~windy].mean()
@@ -201,12 +202,12 @@ def test_interrupted_training_resumes_bit_identically(dataset, tmp_path):
 
 def test_model_checkpoint_roundtrip_and_bad_directories(dataset, tmp_path):
     cfg = train.TrainConfig(variant="tcn", **{**SMALL, "epochs": 1, "steps_per_epoch": 5})
-    state, _, norm = train.fit(cfg, dataset, seeds=(0, 1), progress=False)
-    path = train.save_model(tmp_path / "tcn", cfg, state.best_params, norm, {"seeds": 2})
+    wins, labels, _, _ = data_lib.all_windows(dataset.select([0]), cfg.window)
+    best, norm = fresh_model(cfg, seeds=2, windows=wins, labels=labels)
+    path = train.save_model(tmp_path / "tcn", cfg, best, norm, {"seeds": 2})
     model = train.load_model(path)
     assert model.seeds == 2 and model.spec == cfg.spec
-    wins, _, _, _ = data_lib.all_windows(dataset.select([0]), cfg.window)
-    params = jax.tree.map(lambda a: a[1], state.best_params)
+    params = jax.tree.map(lambda a: a[1], best)
     expect = jax.vmap(lambda w: models.predict(cfg.spec, params, norm, w))(wins[:5])
     np.testing.assert_allclose(model.predict(wins[:5], seed=1), expect, rtol=1e-6)
     assert not list(tmp_path.glob(".tcn.*"))  # the atomic write left nothing behind
@@ -222,8 +223,9 @@ def test_model_checkpoint_roundtrip_and_bad_directories(dataset, tmp_path):
 
 def test_table_one_layout(dataset, tmp_path):
     cfg = train.TrainConfig(variant="tcn", **{**SMALL, "epochs": 1, "steps_per_epoch": 5})
-    state, _, norm = train.fit(cfg, dataset, seeds=(0, 1), progress=False)
-    train.save_model(tmp_path / "tcn", cfg, state.best_params, norm, {"seeds": 2})
+    wins, labels, _, _ = data_lib.all_windows(dataset, cfg.window)
+    params, norm = fresh_model(cfg, seeds=2, windows=wins, labels=labels)
+    train.save_model(tmp_path / "tcn", cfg, params, norm, {"seeds": 2})
     test = dataset.replace(episode_wind=dataset.episode_wind.at[:].set(jnp.array([5.0, 0.0, 0.0])))
     table = evaluate.prediction_table(test, {"tcn": train.load_model(tmp_path / "tcn")}, 12)
     assert table["table"] == "prediction_rmse" and table["unit"] == "m/s^2"

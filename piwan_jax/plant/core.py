@@ -156,7 +156,7 @@ def init(plant: Plant, x0: jax.Array, wind: wind_lib.Wind, omega=None) -> PlantS
     x0 = x0.astype(dtype)
     omega = jnp.zeros(3, dtype) if omega is None else jnp.asarray(omega, dtype)
     return PlantState(
-        qpos=x0[:7],
+        qpos=x0[: nominal.QUAT.stop],  # [p, q]: MuJoCo's free-joint qpos
         qvel=jnp.concatenate([x0[nominal.VEL], omega]),
         rotor=jnp.full(4, plant.params.rotor_hover, dtype),
         wind=wind_lib.init(wind),
@@ -228,7 +228,7 @@ def step(
 
     if plant.backend == "nominal":
         x_next = nominal.step(state_of(ps), u, params.control_dt)
-        qpos, rotor = x_next[:7], ps.rotor
+        qpos, rotor = x_next[: nominal.QUAT.stop], ps.rotor
         qvel = jnp.concatenate([x_next[nominal.VEL], u[1:]])
         samples = record(qpos, qvel, ps.qvel, params.control_dt)
         samples = None if samples is None else jax.tree.map(lambda a: a[None], samples)
