@@ -44,7 +44,7 @@ def test_dob_cancels_a_steady_wind(twin_plant):
     dob = cl.track("dob", traj, wind, plant=twin_plant, seconds=8.0)
     assert float(dob.rmse) < 0.5 * float(nom.rmse)
     assert float(jnp.abs(nom.disturbance).max()) == 0.0
-    # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2 (the plant's sizing).
+    # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2.
     late = np.asarray(dob.disturbance[-100:]).mean(axis=0)
     assert 0.5 < late[0] < 4.0
 

@@ -45,7 +45,7 @@ def test_collected_labels_are_the_plant_and_nominal_is_eq1(dataset):
     # The label is the plant's mean acceleration over the step: it matches the velocities.
     dv = (dataset.states[:, 1:, 7:] - dataset.states[:, :-1, 7:]) / 0.02
     np.testing.assert_allclose(dataset.accel[:, :-1], dv, atol=2e-3)
-    # In wind the nominal model is wrong by about the drag (1-3 m/s^2 at 5 m/s, by the plant's design).
+    # In wind the nominal model is wrong by about the drag (1-3 m/s^2 at 5 m/s).
     err = np.linalg.norm(np.asarray(dataset.accel - dataset.nominal), axis=-1)
     windy = np.asarray(dataset.episode_wind)[:, 0] > 3
     assert err[windy].mean() > 1.5 * err[~windy].mean()

@@ -31,7 +31,7 @@ def test_wind_pushes_downwind(mjx_plant):
 
 
 def test_nominal_error_in_5ms_wind_is_in_band(twin_plant):
-    # Hover input in 5 m/s wind: what the nominal model misses of v' (1-3 m/s^2 by the plant's sizing).
+    # Hover input in 5 m/s wind: what the nominal model misses of v' (1-3 m/s^2).
     out = pw.plant.rollout(twin_plant, X0, _hover_controls(5), pw.wind.constant(5.0, 0.0))
     a_nom = jax.vmap(nominal.accel)(out.states[:-1], _hover_controls(5))
     err = float(jnp.linalg.norm(out.accel[0] - a_nom[0]))
