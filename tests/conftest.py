@@ -4,8 +4,17 @@ MJX graphs take seconds to compile on a 2-core CPU; the cache (outside the repos
 fresh clone on the same machine reuses it) keeps reruns of the suite fast.
 """
 
-import jax
-import pytest
+import os
+
+# Most of the suite's time is XLA compiling short closed loops; LLVM's optimisation level 0
+# compiles them about a fifth faster and runs them slower, a good trade for short episodes.
+# Set before JAX creates its CPU backend (it reads XLA_FLAGS then); tests only.
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 from piwan_jax import io
 

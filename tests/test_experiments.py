@@ -25,10 +25,10 @@ def test_bench_plant_prints_its_keys(capsys):
 def test_bench_mpc_prints_its_keys(capsys):
     argv = ["--json", "--batches", "2", "--seconds", "0.1", "--steps", "4", "--repeats", "1"]
     # CasADi is measured by the benchmark itself; here only that a skipped peer is said.
-    assert bench_mpc.main([*argv, "--backends", "jax", "--peers", "none", "--no-all-cores"]) == 0
+    # The batched loops are bench_scaling's (smoke-tested below): only the solver part here.
+    assert bench_mpc.main([*argv, "--backends", "none", "--peers", "none", "--no-all-cores"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["jax_solve_ms"] > 0
-    assert result["closed_loop_steps_per_s"]["2"] > 0
+    assert result["jax_solve_ms"] > 0 and result["closed_loop_steps_per_s"] == {}
     # The JAX loop's closed-loop cost over 4 steps of each case, against the value this
     # benchmark measured when written (float32; the tight case starts 0.77 m off with active
     # bounds), and the library's own closed loop on the nominal plant flies the same loop.
