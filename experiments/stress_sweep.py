@@ -27,6 +27,9 @@ def main(argv=None) -> int:
     parser.add_argument("--speeds", default=",".join(f"{v:g}" for v in evaluate.STRESS_SPEEDS))
     parser.add_argument("--scales", default=",".join(f"{v:g}" for v in evaluate.STRESS_SCALES))
     parser.add_argument("--gust", type=float, default=evaluate.STRESS_GUST)
+    parser.add_argument(
+        "--reference", choices=defaults.REFERENCES, default=defaults.DEFAULT_REFERENCE
+    )
     parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
@@ -45,6 +48,7 @@ def main(argv=None) -> int:
         seconds=args.seconds,
         seed=args.seed,
         progress=not args.json,
+        reference=args.reference,
     )
     out.update(
         backend=args.backend,

@@ -23,12 +23,19 @@ from piwan_jax import closed_loop as cl
 WINDS = ((4.0, 0.0), (2.0, -3.0), (6.0, 3.0))  # on the training grid
 
 
-def run(windows=(1, 5, 10, 20, 40), gains=(0.5, 0.75, 1.0), seconds=10.0, backend="jax"):
+def run(
+    windows=(1, 5, 10, 20, 40),
+    gains=(0.5, 0.75, 1.0),
+    seconds=10.0,
+    backend="jax",
+    reference=pw.defaults.DEFAULT_REFERENCE,
+):
     plant = pw.plant.make(backend)
     names = pw.trajectories.TRAINING
     trajs = [pw.trajectories.get(n) for n in names for _ in WINDS]
     winds = [pw.wind.constant(*w) for _ in names for w in WINDS]
     out = {"winds": [list(w) for w in WINDS], "trajectories": list(names), "seconds": seconds}
+    out["reference"] = reference
     start = time.perf_counter()
     for controller in ("pi-wan", "dob"):
         grid = {}
@@ -36,8 +43,9 @@ def run(windows=(1, 5, 10, 20, 40), gains=(0.5, 0.75, 1.0), seconds=10.0, backen
             for gain in gains:
                 est = cl.make_estimator(controller, n_t=n_t, gain=gain)
                 r = cl.track_many(
-                    controller, trajs, winds, plant=plant, seconds=seconds, estimator=est
-                )
+                    controller, trajs, winds, plant=plant, seconds=seconds, estimator=est,
+                    reference=reference,
+                )  # fmt: skip
                 grid[f"n_t={n_t},gain={gain}"] = float(np.mean(np.asarray(r.rmse)))
         best = min(grid, key=grid.get)
         out[controller] = {"rmse_m": grid, "best": best, "best_rmse_m": grid[best]}
@@ -52,10 +60,13 @@ def main(argv=None) -> int:
     parser.add_argument("--gains", default="0.5,0.75,1.0")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--backend", default="jax", choices=("jax", "mjx"))
+    parser.add_argument(
+        "--reference", choices=pw.defaults.REFERENCES, default=pw.defaults.DEFAULT_REFERENCE
+    )
     args = parser.parse_args(argv)
     windows = tuple(int(v) for v in args.windows.split(","))
     gains = tuple(float(v) for v in args.gains.split(","))
-    print(json.dumps(run(windows, gains, args.seconds, args.backend)))
+    print(json.dumps(run(windows, gains, args.seconds, args.backend, args.reference)))
     return 0
 
 

@@ -66,6 +66,16 @@ def _add_models_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", default=None, metavar="DIR", help=_MODELS_HELP)
 
 
+def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFERENCE) -> None:
+    p.add_argument(
+        "--reference",
+        choices=defaults.REFERENCES,
+        default=default,
+        help="the MPC's reference: aware (flies the trajectory in the disturbance the MPC is "
+        "given; default) or paper (the wind-free flatness reference)",
+    )
+
+
 def _add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trajectory",
@@ -151,6 +161,7 @@ def _setup_demo(sub) -> None:
     demo.add_argument("--out", default="demo.png", help="figure path (PNG); '' for none")
     demo.add_argument("--json", action="store_true")
     _add_models_arg(demo)
+    _add_reference_arg(demo)
     demo.set_defaults(func=_cmd_demo)
 
 
@@ -164,8 +175,14 @@ def _cmd_demo(args) -> int:
     start = time.perf_counter()
     results = {
         c: pw.closed_loop.track(
-            c, traj, wind, plant=plant, seconds=args.seconds, models_dir=args.models
-        )
+            c,
+            traj,
+            wind,
+            plant=plant,
+            seconds=args.seconds,
+            models_dir=args.models,
+            reference=args.reference,
+        )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
     rmse = {c: float(r.rmse) for c, r in results.items()}
@@ -174,6 +191,7 @@ def _cmd_demo(args) -> int:
         "wind": [5.0, 0.0, 0.0],
         "rmse": rmse,
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
+        "reference": args.reference,
         "wall_s": round(time.perf_counter() - start, 1),
         "checkpoints": str(pw.controllers.checkpoint_root(args.models)),
     }
@@ -181,7 +199,7 @@ def _cmd_demo(args) -> int:
         caption = (
             f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
             f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
-            f"5 m/s x-wind; piwan_jax {pw.__version__}"
+            f"5 m/s x-wind, {args.reference} references; piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
             args.out,
@@ -198,7 +216,8 @@ def _cmd_demo(args) -> int:
         )
         out["figure"] = str(args.out)
     lines = [
-        f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant:",
+        f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant, "
+        f"{args.reference} references:",
         f"  Nom-MPC     RMSE {rmse['nom']:.3f} m",
         f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)",
     ]
@@ -290,6 +309,7 @@ def _setup_track(sub) -> None:
     _add_flight_args(track)
     track.add_argument("--out", default="", help="figure path (PNG); none by default")
     _add_models_arg(track)
+    _add_reference_arg(track)
     track.set_defaults(func=_cmd_track)
 
 
@@ -311,6 +331,7 @@ def _cmd_track(args) -> int:
         drag_scale=args.drag_scale,
         seconds=args.seconds,
         models_dir=args.models,
+        reference=args.reference,
     )
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
@@ -323,6 +344,7 @@ def _cmd_track(args) -> int:
         "mass_scale": args.mass_scale,
         "drag_scale": args.drag_scale,
         "backend": args.backend,
+        "reference": args.reference,
         "rmse": rmse,
         "max_error": float(result.max_error),
         "cost": float(result.cost),
@@ -533,13 +555,19 @@ def _setup_reproduce(sub) -> None:
     rep.add_argument("--profile", choices=("quick", "paper", "tiny"), default="quick")
     rep.add_argument("--out", default="runs/reproduce")
     rep.add_argument("--backend", choices=defaults.PLANT_BACKENDS, default=defaults.DEFAULT_BACKEND)
+    rep.add_argument(
+        "--reference",
+        choices=defaults.REFERENCES,
+        default=None,
+        help="the MPC's reference (default: the profile's; paper for --profile paper, else aware)",
+    )
     rep.set_defaults(func=_cmd_reproduce)
 
 
 def _cmd_reproduce(args) -> int:
     from piwan_jax import reproduce
 
-    report = reproduce.run(args.profile, args.out, backend=args.backend)
+    report = reproduce.run(args.profile, args.out, backend=args.backend, reference=args.reference)
     print(f"report: {report}")
     return 0
 
@@ -562,6 +590,7 @@ def _setup_sweep(sub) -> None:
     sweep.add_argument("--out", default="runs/sweep")
     sweep.add_argument("--json", action="store_true")
     _add_models_arg(sweep)
+    _add_reference_arg(sweep)
     sweep.set_defaults(func=_cmd_sweep)
 
 
@@ -585,6 +614,7 @@ def _cmd_sweep(args) -> int:
         seconds=args.seconds,
         models_dir=args.models,
         progress=not args.json,
+        reference=args.reference,
     )
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
     sweep["backend"] = args.backend
@@ -593,7 +623,8 @@ def _cmd_sweep(args) -> int:
     caption = (
         f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
         f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
-        f"controllers from their seed-0 checkpoint; piwan_jax {pw.__version__}"
+        f"controllers from their seed-0 checkpoint, {args.reference} references; "
+        f"piwan_jax {pw.__version__}"
     )
     rmse = np.array([sweep["rmse"][c] for c in args.controllers])
     plots.heatmap_figure(
@@ -635,6 +666,7 @@ def _setup_evaluate(sub) -> None:
     ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
     ev.add_argument("--seconds", type=_positive, default=defaults.EPISODE_SECONDS)
     ev.add_argument("--json", action="store_true")
+    _add_reference_arg(ev)
     ev.set_defaults(func=_cmd_evaluate)
 
 
@@ -660,10 +692,12 @@ def _evaluate_tracking(args, root: Path) -> None:
         seconds=args.track_seconds,
         models_dir=root,
         progress=not args.json,
+        reference=args.reference,
     )
     text = (
         f"Table II: tracking RMSE [m], wind {table['wind']} m/s, mean ± std over "
-        f"{table['seeds']} seeds, Δ against Nom-MPC (models: {root})\n" + evaluate.markdown(table)
+        f"{table['seeds']} seeds, Δ against Nom-MPC, {table['reference']} references "
+        f"(models: {root})\n" + evaluate.markdown(table)
     )
     _emit(args, table, text)
 

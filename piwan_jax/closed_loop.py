@@ -148,6 +148,30 @@ class Reference:
 
     states: jax.Array  # (P, 10) flatness reference states, spaced by the controller's preview_dt
     inputs: jax.Array  # (P, 4) flatness reference inputs
+    accel: jax.Array  # (P, 3) m/s^2, the trajectory's acceleration (for aware references)
+    jerk: jax.Array  # (P, 3) m/s^3, its jerk
+
+
+def reference_points(trajectory, times) -> Reference:
+    """The flatness reference and the trajectory's acceleration and jerk at ``times (P,)``."""
+
+    def one(t):
+        x, u = trajectory.reference(t)
+        return Reference(
+            states=x, inputs=u, accel=trajectory.acceleration(t), jerk=trajectory.jerk(t)
+        )
+
+    return jax.vmap(one)(times)
+
+
+def disturbance_aware(reference: Reference, d: jax.Array) -> Reference:
+    """The reference that flies the same trajectory in a disturbance ``d`` ``(3,)`` m/s^2
+    held over the horizon: at each point the attitude, thrust and body rates of flatness of
+    ``a_ref - d`` (so ``nominal.accel(x, u) + d = a_ref``); positions and velocities are the
+    trajectory's. ``d = 0`` gives the wind-free (paper) reference back."""
+    thrust = reference.accel - nominal.gravity().astype(reference.accel.dtype) - d[None]
+    q, u = jax.vmap(trajectories_lib.flat_attitude_and_input)(thrust, reference.jerk)
+    return reference.replace(states=reference.states.at[:, nominal.QUAT].set(q), inputs=u)
 
 
 @struct.dataclass
@@ -238,12 +262,18 @@ class MPCController:
     """The MPC on ``f_nom + correction + Λ f_w``, ``f_w`` from ``estimator``.
 
     Each step first shows the estimator the step just flown (the previous observation, the
-    input commanded for it, and the acceleration measured over it), then solves."""
+    input commanded for it, and the acceleration measured over it), then solves. With
+    ``reference="aware"`` the attitude, thrust and body rates it tracks are those that fly
+    the trajectory in the acceleration it was given, so its cost no longer pulls against its
+    own estimate; with ``"paper"`` they are the wind-free flatness reference."""
 
     mpc: mpc_lib.MPC
     estimator: estimator_lib.Estimator
     correction: jax.Array  # (3,) m/s^2 constant acceleration added to the prediction model
     control_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)
+    # "aware": track the reference that flies the trajectory in the disturbance the MPC is
+    # given (``disturbance_aware``); "paper": the wind-free flatness reference.
+    reference: str = struct.field(pytree_node=False, default=defaults.DEFAULT_REFERENCE)
 
     @property
     def horizon(self) -> int:
@@ -273,6 +303,8 @@ class MPCController:
         p = self.correction.astype(obs.x.dtype) + estimator_lib.disturbance(
             self.estimator, est_state
         )
+        if self.reference == "aware":
+            reference = disturbance_aware(reference, p)
         u, mpc_state = mpc_lib.update(
             self.mpc,
             state.mpc,
@@ -397,24 +429,19 @@ def _preview_plan(controller, dt: float) -> int | None:
 
 
 def reference_table(trajectory, t0, *, horizon: int, stride: int, dt: float, steps: int):
-    """The flatness reference on the episode's grid ``(steps + stride H, 10)``, ``(.., 4)``,
-    evaluated once before the scan: flatness needs the trajectory's third derivative, and
-    evaluating ``H + 1`` points at every step cost about a tenth of a batched Nom-MPC step."""
-    times = t0 + dt * jnp.arange(steps + stride * horizon)
-    return jax.vmap(trajectory.reference)(times)
+    """The ``Reference`` on the episode's grid (``steps + stride H`` points), evaluated once
+    before the scan: flatness needs the trajectory's third derivative, and evaluating
+    ``H + 1`` points at every step cost about a tenth of a batched Nom-MPC step."""
+    return reference_points(trajectory, t0 + dt * jnp.arange(steps + stride * horizon))
 
 
 def reference_at(trajectory, t0, table, k, *, horizon: int, stride, dt, preview_dt):
     """The ``Reference`` of control step ``k``: a slice of ``table`` when the preview step is
     a whole number of control periods (``stride``), else evaluated at its own times."""
     if stride is None:
-        times = t0 + k * dt + preview_dt * jnp.arange(horizon + 1)
-        xs, us = jax.vmap(trajectory.reference)(times)
-        return Reference(states=xs, inputs=us)
+        return reference_points(trajectory, t0 + k * dt + preview_dt * jnp.arange(horizon + 1))
     span = stride * horizon + 1
-    xs = jax.lax.dynamic_slice_in_dim(table[0], k, span)[::stride]
-    us = jax.lax.dynamic_slice_in_dim(table[1], k, span)[::stride]
-    return Reference(states=xs, inputs=us)
+    return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, k, span)[::stride], table)
 
 
 def reference_schedule(trajectory, mpc: mpc_lib.MPC, t0, dt: float, steps: int):
@@ -577,10 +604,13 @@ def mpc_controller(
     estimator: estimator_lib.Estimator | None = None,
     correction=None,
     models_dir=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> MPCController:
     """The MPC controller named ``controller`` (or a model directory) on ``plant``:
     ``estimator`` overrides its default estimator (``controllers.make_estimator``),
-    ``correction`` is a constant acceleration ``(3,)`` m/s^2 added to the prediction model."""
+    ``correction`` is a constant acceleration ``(3,)`` m/s^2 added to the prediction model,
+    ``reference`` is ``"aware"`` or ``"paper"`` (see ``MPCController``)."""
+    check_reference(reference)
     plant = plant or plant_lib.make("jax")
     est = (
         controllers.make_estimator(controller, models_dir=models_dir)
@@ -592,7 +622,17 @@ def mpc_controller(
         estimator=est,
         correction=_check_correction(correction),
         control_dt=plant.params.control_dt,
+        reference=reference,
     )
+
+
+def check_reference(reference: str) -> str:
+    """``reference`` if it names a reference mode, else a ``ValueError`` naming them."""
+    if reference not in defaults.REFERENCES:
+        raise ValueError(
+            f"unknown reference {reference!r}: choose one of {', '.join(defaults.REFERENCES)}"
+        )
+    return reference
 
 
 def _check_correction(correction):
@@ -705,6 +745,7 @@ def track(
     models_dir=None,
     t0=0.0,
     x0_offset=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -715,13 +756,14 @@ def track(
     ``estimator`` overrides the controller's default estimator (``make_estimator``), e.g. to
     change ``N_T`` or ``Λ``; ``models_dir`` where named variants are loaded from
     (``controllers.checkpoint_root``). ``t0`` and ``x0_offset`` start the episode later on
-    the trajectory and off its reference (see ``Scenario``).
+    the trajectory and off its reference (see ``Scenario``). ``reference``: ``"aware"``
+    (default) or ``"paper"`` (see ``MPCController``).
     """
     controllers.check(controller)
     plant = plant or plant_lib.make()
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
-        models_dir=models_dir,
+        models_dir=models_dir, reference=reference,
     )  # fmt: skip
     sc = scenario(
         trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0, x0_offset=x0_offset
@@ -742,6 +784,7 @@ def track_many(
     estimator: estimator_lib.Estimator | None = None,
     devices=None,
     models_dir=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> FlightResult:
     """``track`` over a batch in one graph: the ``i``-th episode flies ``trajectories[i]`` in
     ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]`` (lists of equal length;
@@ -764,5 +807,8 @@ def track_many(
         for t, w, m, d in zip(trajectories, winds, mass_scales, drag_scales, strict=True)
     ]
     plant = plant or plant_lib.make()
-    ctrl = mpc_controller(controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir)
+    ctrl = mpc_controller(
+        controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
+        reference=reference,
+    )  # fmt: skip
     return run(plant, ctrl, scenarios, seconds=seconds, devices=devices)

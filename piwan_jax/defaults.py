@@ -32,6 +32,11 @@ VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")  # trained models
 CONTROLLERS = ("nom", *VARIANTS, "dob")  # named controllers of the closed loop
 UNLEARNED_CONTROLLERS = ("nom", "dob")  # no training seeds
 
+# The MPC's reference: "aware" flies the trajectory in the disturbance the MPC is given
+# (flatness of a_ref - d); "paper" is the wind-free flatness reference of the paper.
+REFERENCES = ("aware", "paper")
+DEFAULT_REFERENCE = "aware"
+
 PLANT_BACKENDS = ("mjx", "jax", "nominal")
 DEFAULT_BACKEND = "mjx"
 

@@ -172,12 +172,14 @@ def fly_cells(
     models_dir=None,
     progress: bool = True,
     desc: str = "track",
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> dict:
     """Fly every controller on every cell: ``cells`` is a list of ``(trajectory, wind,
     mass_scale, drag_scale)`` (``wind`` a ``Wind`` or ``(vx, vy[, vz])``). A learned
     controller flies once per training seed (``all_seeds``) or with seed 0 only. Returns
     ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
-    ``(seeds, cells)``; all cells of a controller and seed are one batched episode."""
+    ``(seeds, cells)``; all cells of a controller and seed are one batched episode.
+    ``reference`` is the MPC's reference mode (``closed_loop.MPCController``)."""
     from piwan_jax import closed_loop
     from piwan_jax import plant as plant_lib
 
@@ -195,7 +197,7 @@ def fly_cells(
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
             est = controllers.make_estimator(name, seed=s, model=model, models_dir=models_dir)
-            ctrl = closed_loop.mpc_controller(name, plant, estimator=est)
+            ctrl = closed_loop.mpc_controller(name, plant, estimator=est, reference=reference)
             result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds)
             rows["rmse"].append(np.asarray(result.rmse))
             rows["max_error"].append(np.asarray(result.max_error))
@@ -221,6 +223,7 @@ def tracking_table(
     seconds=None,
     models_dir=None,
     progress: bool = True,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> dict:
     """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
     learned controllers: mean and std over their training seeds (each seed's model flies);
@@ -230,7 +233,7 @@ def tracking_table(
     cells = [(n, (vx, vy), 1.0, 1.0) for n in names]
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
-        progress=progress,
+        progress=progress, reference=reference,
     )  # fmt: skip
     rows = {}
     for name, res in flown.items():
@@ -249,6 +252,7 @@ def tracking_table(
     return {
         "table": "tracking_rmse",
         "unit": "m",
+        "reference": reference,
         "wind": [vx, vy, 0.0],
         "seeds": max(res["rmse"].shape[0] for res in flown.values()),
         "rows": rows,
@@ -267,6 +271,7 @@ def wind_sweep(
     seconds=None,
     models_dir=None,
     progress: bool = True,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> dict:
     """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones) over
     trajectories x winds. Returns a JSON-ready object with ``rmse[controller]`` of shape
@@ -274,12 +279,13 @@ def wind_sweep(
     cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectories_ for vy in wind_y for vx in wind_x]
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
-        models_dir=models_dir, progress=progress, desc="sweep",
+        models_dir=models_dir, progress=progress, desc="sweep", reference=reference,
     )  # fmt: skip
     shape = (len(trajectories_), len(wind_y), len(wind_x))
     return {
         "table": "wind_sweep_rmse",
         "unit": "m",
+        "reference": reference,
         "trajectories": list(trajectories_),
         "wind_x": list(wind_x),
         "wind_y": list(wind_y),
@@ -306,6 +312,7 @@ def stress_sweep(
     seed: int = 0,
     models_dir=None,
     progress: bool = True,
+    reference: str = defaults.DEFAULT_REFERENCE,
 ) -> dict:
     """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
     Dryden gusts, the wind heading and gust seed drawn per episode from ``seed`` (the same
@@ -331,11 +338,12 @@ def stress_sweep(
     cells = [(n, w, m, d) for (n, _, m, d), w in zip(grid, winds, strict=True)]
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
-        models_dir=models_dir, progress=progress, desc="stress",
+        models_dir=models_dir, progress=progress, desc="stress", reference=reference,
     )  # fmt: skip
     speed_of = np.array([v for _, v, _, _ in grid])
     out = {
         "table": "stress_diverged_fraction",
+        "reference": reference,
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
         "trajectories": list(trajectories_),
         "speeds": list(speeds),

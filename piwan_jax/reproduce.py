@@ -30,8 +30,11 @@ VERSION = defaults.VERSION
 PROFILES = {
     # About 10 minutes on a 2-core CPU from a fresh clone (compilation included).
     "quick": dict(seeds=(0, 1), epochs=8, steps_per_epoch=100, sweep_seconds=10.0),
+    # The shipped checkpoints' protocol, with the paper's wind-free MPC reference.
     # The shipped checkpoints' protocol.
-    "paper": dict(seeds=(0, 1, 2), epochs=20, steps_per_epoch=150, sweep_seconds=None),
+    "paper": dict(
+        seeds=(0, 1, 2), epochs=20, steps_per_epoch=150, sweep_seconds=None, reference="paper"
+    ),
     # A smoke check of every stage in about a minute (the test suite runs it): tiny data,
     # tiny models, sub-second episodes. Its numbers mean nothing.
     # Every closed loop here is 7 or 3 episodes of 1 s, so the few graphs compile once.
@@ -67,13 +70,24 @@ PROFILES = {
 FIGURE_TRAJECTORIES = defaults.HEATMAP_TRAJECTORIES
 
 
-def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "", models_dir=None):
+def figures(
+    out,
+    *,
+    plant,
+    test,
+    trained: dict,
+    seconds=None,
+    how: str = "",
+    models_dir=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
+):
     """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
     Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
     ``prediction.png`` (predicted against true v' on warped_ellipse at 5 m/s, every
     variant's seed-0 model) and ``prediction_rmse.png`` (Table I as bars, from
     ``out/table1.json``). Named controllers resolve to the models under ``models_dir``
-    (``controllers.checkpoint_root``); ``how`` is prepended to every caption."""
+    (``controllers.checkpoint_root``), flying ``reference`` MPC references; ``how`` is
+    prepended to every caption."""
     out = Path(out)
     wind = wind_lib.constant(*defaults.PAPER_WIND)
     runs = {
@@ -84,6 +98,7 @@ def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "", mod
             plant=plant,
             seconds=seconds,
             models_dir=models_dir,
+            reference=reference,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -100,7 +115,8 @@ def figures(out, *, plant, test, trained: dict, seconds=None, how: str = "", mod
         out / "tracks.png",
         tracks,
         f"Nom-MPC against PI-WAN-MPC, wind {list(defaults.PAPER_WIND)} m/s",
-        f"{how}; {plant.backend.upper()} plant, PI-WAN seed 0; piwan_jax {VERSION}",
+        f"{how}; {plant.backend.upper()} plant, PI-WAN seed 0, {reference} references; "
+        f"piwan_jax {VERSION}",
     )
     names = np.asarray(test.names)
     wind_x = np.asarray(test.episode_wind)[:, 0]
@@ -141,6 +157,7 @@ class _Run:
     backend: str
     plant: plant_lib.Plant
     log: object
+    reference: str = defaults.DEFAULT_REFERENCE
     stages: list = dataclasses.field(default_factory=list)
 
     @property
@@ -157,7 +174,10 @@ class _Run:
 
     @property
     def how(self) -> str:
-        return f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
+        return (
+            f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
+            f" --reference {self.reference}"
+        )
 
     def stage(self, name, fn, config):
         """Run one stage, logging its configuration and wall time into the report."""
@@ -247,12 +267,16 @@ def _table2_stage(run: _Run) -> dict:
 
     def fn():
         table = evaluate.tracking_table(
-            run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve()
-        )
+            run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
+            reference=run.reference,
+        )  # fmt: skip
         io_lib.write_text(run.out / "table2.json", json.dumps(table))
         return table
 
-    config = {"wind": defaults.PAPER_WIND, "backend": run.backend, "seconds": seconds or 20.0}
+    config = {
+        "wind": defaults.PAPER_WIND, "backend": run.backend, "seconds": seconds or 20.0,
+        "reference": run.reference,
+    }  # fmt: skip
     return run.stage("table II", fn, config)
 
 
@@ -266,7 +290,7 @@ def _heatmap_stage(run: _Run) -> dict:
     def fn():
         sweep = evaluate.wind_sweep(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            **grid,
+            reference=run.reference, **grid,
         )  # fmt: skip
         io_lib.write_text(run.out / "sweep.json", json.dumps(sweep))
         plots.heatmap_figure(
@@ -277,11 +301,15 @@ def _heatmap_stage(run: _Run) -> dict:
             sweep["wind_x"],
             sweep["wind_y"],
             f"piwan reproduce --profile {run.profile}: one {seconds or 20.0:g} s episode "
-            f"per cell, seed-0 models, {run.backend.upper()} plant; piwan_jax {VERSION}",
+            f"per cell, seed-0 models, {run.backend.upper()} plant, {run.reference} "
+            f"references; piwan_jax {VERSION}",
         )
         return sweep
 
-    config = {"trajectories": defaults.HEATMAP_TRAJECTORIES, **grid, "seconds": seconds or 20.0}
+    config = {
+        "trajectories": defaults.HEATMAP_TRAJECTORIES, **grid, "seconds": seconds or 20.0,
+        "reference": run.reference,
+    }  # fmt: skip
     return run.stage("heat maps", fn, config)
 
 
@@ -292,6 +320,7 @@ def _figures_stage(run: _Run) -> None:
         return figures(
             run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
             seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
+            reference=run.reference,
         )  # fmt: skip
 
     run.stage("figures", fn, {"trajectories": FIGURE_TRAJECTORIES, "seconds": seconds or 20.0})
@@ -315,7 +344,8 @@ def _report(run: _Run, t1: dict, t2: dict) -> Path:
         "",
         evaluate.markdown(t1, "rows_wind_average"),
         "",
-        f"## Table II: tracking RMSE [m], wind {t2['wind']} m/s, over {t2['seeds']} seeds",
+        f"## Table II: tracking RMSE [m], wind {t2['wind']} m/s, over {t2['seeds']} seeds, "
+        f"{t2['reference']} references",
         "",
         evaluate.markdown(t2),
         "",
@@ -344,13 +374,25 @@ def _report(run: _Run, t1: dict, t2: dict) -> Path:
     return report
 
 
-def run(profile: str = "quick", out="runs/reproduce", *, backend: str = "mjx", log=print):
-    """Run every stage of ``profile``; returns the path of ``report.md``."""
+def run(
+    profile: str = "quick",
+    out="runs/reproduce",
+    *,
+    backend: str = "mjx",
+    log=print,
+    reference: str | None = None,
+):
+    """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
+    MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper
+    profile, else ``aware``)."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    job = _Run(profile, PROFILES[profile], out, backend, plant_lib.make(backend), log)
+    prof = PROFILES[profile]
+    reference = reference or prof.get("reference", defaults.DEFAULT_REFERENCE)
+    closed_loop.check_reference(reference)
+    job = _Run(profile, prof, out, backend, plant_lib.make(backend), log, reference)
     dataset = _collect_stage(job)
     for variant in job.variants:
         _train_stage(job, dataset, variant)

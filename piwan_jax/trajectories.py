@@ -63,12 +63,7 @@ class _Reference:
 
     def attitude(self, t) -> jax.Array:
         """Flatness attitude ``(4,)``: body z along the thrust vector, yaw zero."""
-        thrust = self.acceleration(t) - nominal.gravity()
-        z_b = thrust / jnp.linalg.norm(thrust)
-        y_b = jnp.cross(z_b, jnp.array([1.0, 0.0, 0.0]))
-        y_b = y_b / jnp.linalg.norm(y_b)
-        x_b = jnp.cross(y_b, z_b)
-        return nominal.rot_to_quat(jnp.stack([x_b, y_b, z_b], axis=1))
+        return thrust_attitude(self.acceleration(t) - nominal.gravity())
 
     def reference(self, t) -> tuple[jax.Array, jax.Array]:
         """Reference state ``x_ref (10,)`` and input ``u_ref (4,)`` at time ``t``.
@@ -88,6 +83,28 @@ class _Reference:
     def references(self, times) -> tuple[jax.Array, jax.Array]:
         """References at many times: ``(N, 10)`` and ``(N, 4)``."""
         return jax.vmap(self.reference)(jnp.asarray(times, dtype=float))
+
+
+def thrust_attitude(thrust: jax.Array) -> jax.Array:
+    """The attitude ``(4,)`` whose body z points along ``thrust`` ``(3,)`` (the mass-normalised
+    thrust vector), yaw held at zero."""
+    z_b = thrust / jnp.linalg.norm(thrust)
+    y_b = jnp.cross(z_b, jnp.array([1.0, 0.0, 0.0], thrust.dtype))
+    y_b = y_b / jnp.linalg.norm(y_b)
+    x_b = jnp.cross(y_b, z_b)
+    return nominal.rot_to_quat(jnp.stack([x_b, y_b, z_b], axis=1))
+
+
+def flat_attitude_and_input(thrust: jax.Array, thrust_rate: jax.Array):
+    """Flatness from the thrust vector: the attitude ``q (4,)`` and the input
+    ``u = [|thrust|, w] (4,)`` that produce the mass-normalised thrust vector ``thrust (3,)``
+    while it changes at ``thrust_rate (3,)``; ``w = 2 vec(q* ⊗ q')`` is the exact derivative
+    of that attitude. With ``thrust = a - g`` and ``thrust_rate = jerk`` this is the
+    reference of ``_Reference.reference``; with ``thrust = a - g - d`` it is the reference that
+    flies ``a`` in a disturbance ``d`` held constant (``closed_loop``'s aware reference)."""
+    q, qdot = jax.jvp(thrust_attitude, (thrust,), (thrust_rate,))
+    omega = 2.0 * nominal.quat_mul(nominal.quat_conj(q), qdot)[1:]
+    return q, jnp.concatenate([jnp.linalg.norm(thrust)[None], omega])
 
 
 @struct.dataclass

@@ -91,6 +91,7 @@ class TuneConfig:
     trajectories: tuple[str, ...] = trajectories.TRAINING
     winds: tuple[tuple[float, float], ...] = TUNE_WINDS
     seed: int = 0
+    reference: str = defaults_lib.DEFAULT_REFERENCE  # the MPC's reference ("aware", "paper")
 
     def __post_init__(self):
         if self.steps < 0 or self.batch < 1:
@@ -103,6 +104,7 @@ class TuneConfig:
             raise ValueError("nothing to learn: set learn_weights, learn_gain or learn_window")
         for name in self.trajectories:
             trajectories.get(name)
+        closed_loop.check_reference(self.reference)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -119,6 +121,7 @@ class _Step:
     learn_weights: bool
     learn_gain: bool
     learn_window: bool
+    reference: str
 
     @classmethod
     def of(cls, cfg: TuneConfig) -> _Step:
@@ -129,6 +132,7 @@ class _Step:
             cfg.learn_weights,
             cfg.learn_gain,
             cfg.learn_window,
+            cfg.reference,
         )
 
 
@@ -143,27 +147,58 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
     )
 
 
-def controller(params, plant, mpc, est) -> closed_loop.MPCController:
+def controller(
+    params, plant, mpc, est, reference: str = defaults_lib.DEFAULT_REFERENCE
+) -> closed_loop.MPCController:
     """The MPC controller that ``params`` describe, for ``closed_loop.episode``."""
     m, e = apply(params, mpc, est)
     return closed_loop.MPCController(
-        mpc=m, estimator=e, correction=jnp.zeros(3), control_dt=plant.params.control_dt
+        mpc=m,
+        estimator=e,
+        correction=jnp.zeros(3),
+        control_dt=plant.params.control_dt,
+        reference=reference,
     )
 
 
-def batch_loss(params, plant, mpc, est, scenarios: closed_loop.Scenario, *, steps, burn_in):
+def batch_loss(
+    params,
+    plant,
+    mpc,
+    est,
+    scenarios: closed_loop.Scenario,
+    *,
+    steps,
+    burn_in,
+    reference: str = defaults_lib.DEFAULT_REFERENCE,
+):
     """Mean squared position error (m^2) over a batch of closed-loop windows (``scenarios``
     with a leading batch axis), the first ``burn_in`` steps of each flown but not scored."""
-    result = closed_loop.episode(plant, controller(params, plant, mpc, est), scenarios, steps=steps)
+    ctrl = controller(params, plant, mpc, est, reference)
+    result = closed_loop.episode(plant, ctrl, scenarios, steps=steps)
     err = result.positions[:, burn_in:] - result.references[:, burn_in:]
     return jnp.mean(jnp.sum(err**2, axis=-1))
 
 
-def episode_loss(params, plant, mpc, est, trajectory, wind, t0, *, steps: int, burn_in: int):
+def episode_loss(
+    params,
+    plant,
+    mpc,
+    est,
+    trajectory,
+    wind,
+    t0,
+    *,
+    steps: int,
+    burn_in: int,
+    reference: str = defaults_lib.DEFAULT_REFERENCE,
+):
     """``batch_loss`` of one window of ``trajectory`` in ``wind`` started at ``t0``."""
     sc = closed_loop.scenario(trajectory, wind, t0=t0)
     batch = jax.tree.map(lambda a: a[None], sc)
-    return batch_loss(params, plant, mpc, est, batch, steps=steps, burn_in=burn_in)
+    return batch_loss(
+        params, plant, mpc, est, batch, steps=steps, burn_in=burn_in, reference=reference
+    )
 
 
 def _regularised(params, defaults_, cfg, *args, **kw):
@@ -181,8 +216,9 @@ def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, bur
     """One clipped Adam step (``cfg`` a ``_Step``); fields not learned keep zero gradient,
     non-finite entries of a gradient are dropped rather than poisoning the optimiser."""
     (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
-        params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in
-    )
+        params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in,
+        reference=cfg.reference,
+    )  # fmt: skip
     mask = _mask(start, cfg)
     grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
     updates, opt_state = _optimizer(cfg).update(grads, opt_state, params)
@@ -261,6 +297,7 @@ def flown_rmse(
     mpc=None,
     estimator=None,
     seconds=None,
+    reference: str = defaults_lib.DEFAULT_REFERENCE,
 ) -> np.ndarray:
     """Tracking RMSE (m) of full episodes, one per ``(trajectory name, (vx, vy))`` of
     ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
@@ -277,6 +314,7 @@ def flown_rmse(
         mpc=mpc,
         seconds=seconds,
         estimator=est,
+        reference=reference,
     )
     return np.asarray(result.rmse)
 
