@@ -169,7 +169,7 @@ def disturbance_aware(reference: Reference, d: jax.Array) -> Reference:
     held over the horizon: at each point the attitude, thrust and body rates of flatness of
     ``a_ref - d`` (so ``nominal.accel(x, u) + d = a_ref``); positions and velocities are the
     trajectory's. ``d = 0`` gives the wind-free (paper) reference back."""
-    thrust = reference.accel - nominal.gravity().astype(reference.accel.dtype) - d[None]
+    thrust = reference.accel - (nominal.gravity().astype(reference.accel.dtype) + d)[None]
     q, u = jax.vmap(trajectories_lib.flat_attitude_and_input)(thrust, reference.jerk)
     return reference.replace(states=reference.states.at[:, nominal.QUAT].set(q), inputs=u)
 
