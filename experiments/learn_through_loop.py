@@ -32,9 +32,12 @@ def main(argv=None) -> int:
     parser.add_argument("--window-seconds", type=float, default=3.0)
     parser.add_argument("--learning-rate", type=float, default=0.05)
     parser.add_argument("--learn", default="weights,gain", help="of weights, gain, window")
-    parser.add_argument("--backend", choices=("jax", "mjx"), default="jax")
+    parser.add_argument("--backend", choices=pw.defaults.PLANT_BACKENDS, default="jax")
     parser.add_argument("--eval-seconds", type=float, default=None, help="default: 20 s")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--reference", choices=pw.defaults.REFERENCES, default=pw.defaults.DEFAULT_REFERENCE
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     learn = set(args.learn.split(","))
@@ -49,10 +52,11 @@ def main(argv=None) -> int:
         learn_gain="gain" in learn,
         learn_window="window" in learn,
         seed=args.seed,
+        reference=args.reference,
     )
     plant = pw.plant.make(args.backend)
     mpc = pw.closed_loop.default_mpc(plant)
-    est = pw.closed_loop.make_estimator(args.controller)
+    est = pw.controllers.make_estimator(args.controller)
     start = time.perf_counter()
     params, history = tuning.tune(
         args.controller, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json
@@ -67,7 +71,7 @@ def main(argv=None) -> int:
     def rmse(p):
         values = tuning.flown_rmse(
             args.controller, p, cells, plant=plant, mpc=mpc, estimator=est,
-            seconds=args.eval_seconds,
+            seconds=args.eval_seconds, reference=args.reference,
         )  # fmt: skip
         return values[: len(unseen)], values[len(unseen) :]
 

@@ -43,7 +43,7 @@ def test_track_json_follows_the_contract(capsys):
     assert out["controller"] == "nom" and out["trajectory"] == "circle"
     assert out["wind"] == [0.0, 0.0, 0.0] and out["backend"] == "mjx"
     assert 0.0 < out["rmse"] < 0.15 and out["seconds"] == pytest.approx(20.0)
-    assert out["mpc_fallbacks"] == 0
+    assert out["mpc_fallbacks"] == 0 and out["reference"] == "aware"
 
 
 def test_console_script_is_installed():
@@ -89,6 +89,7 @@ def test_sweep_writes_heat_maps_and_json(tmp_path, capsys):
     nom = np.array(sweep["rmse"]["nom"])
     assert nom.shape == (1, 1, 2)
     assert nom[0, 0, 1] > nom[0, 0, 0]  # more wind, more error for Nom-MPC
+    assert sweep["reference"] == "aware" and np.all(np.array(sweep["rmse"]["dob"]) < nom)
     assert (tmp_path / "heatmap.png").stat().st_size > 10_000
     assert cli.main(["sweep", "--controllers", "nope", "--out", str(tmp_path)]) == 2
 
@@ -105,3 +106,35 @@ def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
         assert (out / name).stat().st_size > 10_000, name
     table2 = json.loads((out / "table2.json").read_text())
     assert table2["table"] == "tracking_rmse" and set(table2["rows"]) >= {"nom", "pi-wan", "dob"}
+    assert table2["reference"] == "aware" and "aware references" in report
+
+
+def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monkeypatch, capsys):
+    """One default for every command: run from any directory, `piwan evaluate` reads the
+    shipped models as `track` and `demo` do (it used to look for ./checkpoints)."""
+    import jax.numpy as jnp
+
+    from piwan_jax import dataset, defaults
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv(defaults.CHECKPOINTS_ENV, raising=False)
+    rng = np.random.default_rng(0)
+    states = np.zeros((2, 30, 10), np.float32)
+    states[..., 3] = 1.0
+    states[..., 7:] = rng.normal(0, 1, (2, 30, 3))
+    ds = dataset.Dataset(
+        states=jnp.asarray(states),
+        inputs=jnp.tile(jnp.array([9.81, 0.0, 0.0, 0.0]), (2, 30, 1)),
+        accel=jnp.asarray(rng.normal(0, 1, (2, 30, 3)), jnp.float32),
+        nominal=jnp.zeros((2, 30, 3)),
+        wind=jnp.zeros((2, 30, 3)),
+        episode_wind=jnp.tile(jnp.array([5.0, 0.0, 0.0]), (2, 1)),
+        names=("circle", "lemniscate_e"),
+    )
+    dataset.save(ds, tmp_path / "test.npz")
+    argv = ["evaluate", "--prediction", "--test-data", "test.npz", "--json"]
+    assert cli.main(argv) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert set(table["rows"]) == {"nom", *defaults.VARIANTS}
+    assert set(table["rows"]["pi-wan"]) == {"circle", "lemniscate_e"}
+    assert not (tmp_path / "checkpoints").exists()

@@ -61,6 +61,9 @@ API_CASES = {
     "drag-scale": (lambda: closed_loop.track("nom", "circle", drag_scale=-1.0), "drag_scale"),
     "seconds": (lambda: closed_loop.track("nom", "circle", seconds=-1.0), "seconds"),
     "correction": (lambda: closed_loop.track("nom", "circle", correction=[1, 2]), "correction"),
+    "reference": (lambda: closed_loop.track("nom", "circle", reference="x"), "unknown reference"),
+    "t0": (lambda: closed_loop.track("nom", "circle", t0=-1.0), "t0 must be"),
+    "x0-offset": (lambda: closed_loop.scenario("circle", x0_offset=[0.0] * 9), "x0_offset"),
     "batch-lengths": (
         lambda: closed_loop.track_many("nom", ["circle"], [pw.wind.still()] * 2),
         "equally many",
@@ -157,6 +160,9 @@ ARGPARSE_CASES = {
     "unknown-command": (["nosuchcommand"], "invalid choice"),
     "variant-choice": (["train", "--variant", "rnn"], "invalid choice"),
     "seeds-not-integers": (["train", "--variant", "tcn", "--seeds", "a"], "integers"),
+    "reference-choice": (["track", "--reference", "wind-free"], "invalid choice"),
+    "reference-choice-sweep": (["sweep", "--reference", "x"], "invalid choice"),
+    "backend-choice": (["evaluate", "--tracking", "--backend", "pybullet"], "invalid choice"),
 }
 
 
