@@ -36,7 +36,13 @@ def _episodes(controllers, seconds: float) -> tuple[int, int]:
     return table2, sweep
 
 
-def run(backend: str = "mjx", seconds: float = 20.0, repeats: int = 1, controllers=None):
+def run(
+    backend: str = "mjx",
+    seconds: float = 20.0,
+    repeats: int = 1,
+    controllers=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
+):
     controllers = tuple(controllers or defaults.CONTROLLERS)
     plant = pw.plant.make(backend)
     n_table2, n_sweep = _episodes(controllers, seconds)
@@ -44,9 +50,10 @@ def run(backend: str = "mjx", seconds: float = 20.0, repeats: int = 1, controlle
     passes = []
     for _ in range(repeats):
         start = time.perf_counter()
-        evaluate.tracking_table(controllers, plant=plant, seconds=seconds, progress=False)
+        kw = dict(plant=plant, seconds=seconds, progress=False, reference=reference)
+        evaluate.tracking_table(controllers, **kw)
         mid = time.perf_counter()
-        evaluate.wind_sweep(controllers, plant=plant, seconds=seconds, progress=False)
+        evaluate.wind_sweep(controllers, **kw)
         end = time.perf_counter()
         episodes = n_table2 + n_sweep
         passes.append(
@@ -60,6 +67,7 @@ def run(backend: str = "mjx", seconds: float = 20.0, repeats: int = 1, controlle
         )
     return {
         "backend": backend,
+        "reference": reference,
         "episodes": n_table2 + n_sweep,
         "episodes_table2": n_table2,
         "episodes_heatmaps": n_sweep,
@@ -83,9 +91,13 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--controllers", default=",".join(defaults.CONTROLLERS))
+    parser.add_argument(
+        "--reference", choices=defaults.REFERENCES, default=defaults.DEFAULT_REFERENCE
+    )
     args = parser.parse_args(argv)
     controllers = tuple(c for c in args.controllers.split(",") if c)
-    print(json.dumps(run(args.backend, args.seconds, args.repeats, controllers)))
+    result = run(args.backend, args.seconds, args.repeats, controllers, args.reference)
+    print(json.dumps(result))
     return 0
 
 

@@ -640,6 +640,7 @@ def _cmd_sweep(args) -> int:
         "out": str(out_dir),
         "mean_rmse": {c: float(np.mean(sweep["rmse"][c])) for c in args.controllers},
         "episodes": int(rmse.size),
+        "reference": args.reference,
         "wall_s": sweep["wall_s"],
     }
     return _emit(args, summary, f"wrote {out_dir}/heatmap.png: {summary}")
