@@ -399,6 +399,11 @@ def main(argv=None) -> int:
     if args.pin is not None:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
         os.sched_setaffinity(0, {args.pin})
+    # The persistent cache, as the `piwan` command uses it: compile time is not what this
+    # benchmark measures (it reports compile_s from the first call separately).
+    from piwan_jax import io
+
+    io.enable_compilation_cache()
     peers = tuple(p for p in args.peers.split(",") if p and p != "none")
     if args.single:
         print(json.dumps(single(args.steps, peers, args.acados_python)))

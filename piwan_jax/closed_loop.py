@@ -11,8 +11,10 @@ Notation (``B`` episodes in a batch, ``P`` reference points a controller preview
 * A **scenario** (``Scenario``) is everything that describes one episode: trajectory, wind,
   mass and drag scales, start time, initial-state offset and a PRNG key.
 * ``episode(plant, controller, scenarios, steps=N)`` is one ``lax.scan`` over control steps
-  of a *batched* step: the plant, the observation, the controller and the actuation are each
-  mapped over the batch inside the step (a single episode is a batch of one). The step has
+  of a *batched* step: the observation, the controller, the actuation and the plant are each
+  mapped over the batch inside the step (a single episode is a batch of one); a controller
+  with a ``step_batch(states, observations, references)`` method is called on the whole
+  batch instead, which is where a batch-minor solver plugs in. The step has
   three hooks (``Hooks``): how the controller's ``Observation`` is formed from the plant,
   how commands travel to the plant, and what the plant samples at each physics substep.
   The default hooks are the paper's setting: the true state, the true mean acceleration of
@@ -515,11 +517,12 @@ def episode(
             actuation=hooks.actuation.init(ref0.inputs[0]),
         )
 
-    def step_one(ls: LoopState, sc: Scenario, table, k):
+    def sense(ls: LoopState, sc: Scenario, table, k):
         key = jax.random.fold_in(sc.key, k)
         obs, obs_carry = hooks.observation(ls.observation, ls.plant, ls.last, key)
-        ref = reference(sc, table, k)
-        u, ctrl, info = controller.step(ls.controller, obs, ref)
+        return obs, obs_carry, reference(sc, table, k)
+
+    def actuate(ls: LoopState, sc: Scenario, ref: Reference, u, ctrl, info, obs_carry):
         u_plant, act = hooks.actuation(ls.actuation, u)
         ps, out = plant_lib.step(
             plant, ls.plant, u_plant, sc.wind, sc.mass_scale, sc.drag_scale, sample=hooks.sample
@@ -537,11 +540,17 @@ def episode(
         new = LoopState(plant=ps, last=out, controller=ctrl, observation=obs_carry, actuation=act)
         return new, record
 
+    # A controller may bring its own batched step (e.g. a solver laid out batch-minor);
+    # otherwise its single-episode step is mapped over the batch.
+    control = getattr(controller, "step_batch", None) or jax.vmap(controller.step)
+
     tables = jax.vmap(table_of)(scenarios)
     carry = jax.vmap(init_one)(scenarios, tables)
 
     def body(carry: LoopState, k):
-        return jax.vmap(step_one, in_axes=(0, 0, 0, None))(carry, scenarios, tables, k)
+        obs, obs_carry, ref = jax.vmap(sense, in_axes=(0, 0, 0, None))(carry, scenarios, tables, k)
+        u, ctrl, info = control(carry.controller, obs, ref)
+        return jax.vmap(actuate)(carry, scenarios, ref, u, ctrl, info, obs_carry)
 
     _, records = jax.lax.scan(body, carry, jnp.arange(steps))
     records = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), records)  # (B, N, ...)
