@@ -218,3 +218,26 @@ def test_the_nominal_backend_is_the_nominal_model(twin_plant):
     want = pw.nominal.step(x0, u, plant.params.control_dt)
     np.testing.assert_allclose(out.x, want, atol=1e-6)
     np.testing.assert_allclose(out.accel, (want[7:] - x0[7:]) / plant.params.control_dt, atol=1e-4)
+
+
+def test_a_controller_can_bring_its_own_batched_step(twin_plant):
+    """``episode`` calls ``step_batch`` on the whole batch when a controller has one (the
+    place for a batch-minor solver); one that maps its own step equals the default."""
+    import jax
+    from flax import struct
+
+    called = []
+
+    @struct.dataclass
+    class Batched(cl.MPCController):
+        def step_batch(self, states, observations, references):
+            called.append(jax.tree.leaves(observations)[0].shape[0])
+            return jax.vmap(self.step)(states, observations, references)
+
+    base = cl.mpc_controller("dob", twin_plant)
+    mine = Batched(**{f: getattr(base, f) for f in base.__dataclass_fields__})
+    scenarios = [cl.scenario("circle", (4.0, 0.0)), cl.scenario("spiral", (0.0, 3.0))]
+    plain = cl.run(twin_plant, base, scenarios, seconds=0.5)
+    batched = cl.run(twin_plant, mine, scenarios, seconds=0.5)
+    assert called == [2]  # traced once, on the whole batch
+    np.testing.assert_allclose(batched.positions, plain.positions, atol=1e-6)
