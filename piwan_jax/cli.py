@@ -18,9 +18,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _emit(args, out: dict, text: str) -> int:
-    """Print ``out`` as one JSON object with ``--json``, else the human-readable ``text``."""
-    print(json.dumps(out) if getattr(args, "json", False) else text)
+def _emit(args, out: dict, text) -> int:
+    """Print ``out`` as one JSON object with ``--json``, else the human-readable ``text`` (a
+    string or a list of lines), followed by the figure written, if any."""
+    lines = [text] if isinstance(text, str) else list(text)
+    if "figure" in out:
+        lines.append(f"  figure: {out['figure']}")
+    print(json.dumps(out) if getattr(args, "json", False) else "\n".join(lines))
     return 0
 
 
@@ -221,9 +225,7 @@ def _cmd_demo(args) -> int:
         f"  Nom-MPC     RMSE {rmse['nom']:.3f} m",
         f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)",
     ]
-    if args.out:
-        lines.append(f"  figure: {args.out}")
-    return _emit(args, out, "\n".join(lines))
+    return _emit(args, out, lines)
 
 
 def _setup_fly(sub) -> None:
@@ -291,9 +293,7 @@ def _cmd_fly(args) -> int:
         f"  feedback RMSE in wind        {out['rmse']:.3f} m (max {out['max_error']:.3f} m)",
         f"  mean offset in wind          ({off}) m: how far the wind pushes it off",
     ]
-    if args.out:
-        lines.append(f"  figure: {args.out}")
-    return _emit(args, out, "\n".join(lines))
+    return _emit(args, out, lines)
 
 
 def _setup_track(sub) -> None:
@@ -370,8 +370,6 @@ def _cmd_track(args) -> int:
         f"{args.controller}-MPC on {traj.name}, wind {args.wind} m/s, gust sigma "
         f"{args.gust} m/s: RMSE {rmse:.3f} m (max {out['max_error']:.3f} m)"
     )
-    if args.out:
-        text += f"\n  figure: {args.out}"
     return _emit(args, out, text)
 
 
