@@ -230,7 +230,7 @@ class Flatness:
     """Flatness feed-forward plus position, velocity and attitude feedback (no state)."""
 
     gains: FeedbackGains
-    thrust_max: float = struct.field(pytree_node=False, default=44.1)
+    thrust_max: float = struct.field(pytree_node=False, default=4.5 * nominal.GRAVITY)
     preview_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)
     horizon: int = struct.field(pytree_node=False, default=0)  # previews only the present
 
