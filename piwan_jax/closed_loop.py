@@ -423,9 +423,9 @@ class LoopState:
     actuation: Any
 
 
-def _preview_plan(controller, dt: float) -> int | None:
+def _stride(preview_dt: float, dt: float) -> int | None:
     """Control periods between preview points when it is a whole number, else ``None``."""
-    ratio = controller.preview_dt / dt
+    ratio = preview_dt / dt
     stride = int(round(ratio))
     return stride if stride >= 1 and abs(ratio - stride) <= 1e-9 else None
 
@@ -450,9 +450,7 @@ def reference_schedule(trajectory, mpc: mpc_lib.MPC, t0, dt: float, steps: int):
     """``at(k) -> (x_ref (H + 1, 10), u_ref (H, 4))``: the MPC's horizon reference at control
     step ``k`` of one episode, as the loop computes it (a table slice when ``mpc.dt`` is a
     whole number of control periods ``dt``, else evaluated per step)."""
-    ratio = mpc.dt / dt
-    stride = int(round(ratio))
-    stride = stride if stride >= 1 and abs(ratio - stride) <= 1e-9 else None
+    stride = _stride(mpc.dt, dt)
     kw = dict(horizon=mpc.horizon, stride=stride, dt=dt)
     table = None
     if stride is not None:
@@ -490,7 +488,7 @@ def episode(
     grad and shard it from outside); the result has a leading batch axis."""
     dt = plant.params.control_dt
     horizon = controller.horizon
-    stride = _preview_plan(controller, dt)
+    stride = _stride(controller.preview_dt, dt)
     ref_kw = dict(horizon=horizon, stride=stride, dt=dt)
     batch = jax.tree.leaves(scenarios.t0)[0].shape[0]
 

@@ -106,9 +106,7 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) ->
         },
         "overall": {model: _seed_stats(eps, list(eps)) for model, eps in per.items()},
         "episodes": test.num_episodes,
-        "split": {
-            n: ("trained" if n in trajectories.TRAINING else "unseen") for n in trajectories.names()
-        },
+        "split": _split(),
     }
 
 
