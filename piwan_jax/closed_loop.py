@@ -177,11 +177,21 @@ def disturbance_aware(reference: Reference, d: jax.Array) -> Reference:
 
 
 @struct.dataclass
+class Truth:
+    """What only the ``oracle`` is told: the plant's own disturbance parameters now."""
+
+    wind: jax.Array  # (3,) m/s, the wind the plant holds over the coming step
+    mass_scale: jax.Array  # ()
+    drag_scale: jax.Array  # ()
+
+
+@struct.dataclass
 class Observation:
     """What the controller is told at the start of a control step."""
 
-    x: jax.Array  # (10,) state [p, q, v]
+    x: jax.Array  # (10,) state [p, q, v] (estimated under a sensing profile)
     accel: jax.Array  # (3,) m/s^2, measured mean acceleration of the step just flown (0 first)
+    truth: Truth | None = None  # filled only for a controller that asks (``privileged``)
 
 
 @struct.dataclass
@@ -257,6 +267,50 @@ class MPCControllerState:
     last_x: jax.Array  # (10,) observed state at the start of the previous step
     last_u: jax.Array  # (4,) input commanded for the previous step
     started: jax.Array  # () bool, False before the first step
+    pipe: jax.Array  # (m + 2, 4) the last commands, newest last (actuation delay m S + r)
+    age: jax.Array  # () int, control steps since the last solve (onboard rates)
+
+
+@struct.dataclass
+class OracleInput:
+    """The oracle's model input: the plant's own disturbance parameters, held."""
+
+    wind: jax.Array  # (3,) m/s
+    mass_scale: jax.Array  # ()
+    drag_scale: jax.Array  # ()
+    correction: jax.Array  # (3,) m/s^2, the controller's constant correction
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleDynamics:
+    """The MPC's model for the ``oracle``: the nominal model with the plant's own thrust
+    scaling (a payload divides the thrust) and aerodynamic law (``plant.physics``) at the
+    wind it is given, held over the horizon; RK4 over one step of ``dt``. Rotor thrusts
+    are taken at the commanded collective thrust (the rate loop and the 30 ms motor lag are
+    faster than the horizon)."""
+
+    dt: float
+    params: Any  # plant_lib.QuadParams (hashable)
+
+    def residual(self, x, u, p: OracleInput) -> jax.Array:
+        """The acceleration ``(3,)`` the plant adds to the nominal model at ``(x, u)``."""
+        from piwan_jax.plant import physics
+
+        prm = self.params
+        q, v = x[nominal.QUAT], x[nominal.VEL]
+        thrust = jnp.clip(u[0], 0.0, prm.thrust_max)
+        rotor = jnp.full(4, prm.mass * thrust / 4.0, x.dtype)
+        f_aero = physics.aero_force(prm, q, v, p.wind.astype(x.dtype), rotor, p.drag_scale)
+        z = nominal.rotate(q, jnp.array([0.0, 0.0, 1.0], x.dtype))
+        gain = 1.0 / p.mass_scale - 1.0
+        return z * u[0] * gain + f_aero / (prm.mass * p.mass_scale) + p.correction
+
+    def __call__(self, x, u, p: OracleInput):
+        def xdot(x, u):
+            dx = nominal.xdot(x, u)
+            return jnp.concatenate([dx[: nominal.VEL.start], dx[nominal.VEL] + self.residual(x, u, p)])
+
+        return nominal.rk4(xdot, self.dt)(x, u)
 
 
 @struct.dataclass
@@ -276,6 +330,17 @@ class MPCController:
     # "aware": track the reference that flies the trajectory in the disturbance the MPC is
     # given (``disturbance_aware``); "paper": the wind-free flatness reference.
     reference: str = struct.field(pytree_node=False, default=defaults.DEFAULT_REFERENCE)
+    # Actuation delay in physics steps (of ``physics_dt``): the controller predicts its
+    # observation forward through the commands still in the pipe and previews the
+    # reference that much later, so it solves for the instant its command lands.
+    delay: int = struct.field(pytree_node=False, default=0)
+    physics_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT / 10)
+    # Control periods between solves (onboard rates); in between, the last solution's
+    # inputs are played out in order.
+    solve_every: int = struct.field(pytree_node=False, default=1)
+    # The oracle: the MPC's model holds the plant's law (``OracleDynamics``) and is told
+    # the truth (``Observation.truth``); its estimator is "none".
+    oracle: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def horizon(self) -> int:
@@ -285,19 +350,71 @@ class MPCController:
     def preview_dt(self) -> float:
         return self.mpc.dt
 
+    @property
+    def lead(self) -> float:
+        """Seconds ahead of the observation at which this controller's command lands."""
+        return self.delay * self.physics_dt
+
+    @property
+    def privileged(self) -> bool:
+        return self.oracle
+
+    @property
+    def _split(self) -> tuple[int, int]:
+        return divmod(self.delay, int(round(self.control_dt / self.physics_dt)))
+
     def init(self, x0, reference: Reference) -> MPCControllerState:
         correction = self.correction.astype(x0.dtype)
+        p0 = self._oracle_input(None, correction, x0.dtype) if self.oracle else correction
+        m, _ = self._split
         return MPCControllerState(
-            mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], correction),
+            mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], p0),
             estimator=estimator_lib.init(self.estimator, x0, reference.inputs[0]),
             last_x=x0,
             last_u=reference.inputs[0],
             started=jnp.zeros((), bool),
+            pipe=jnp.tile(reference.inputs[0][None], (m + 2, 1)),
+            age=jnp.zeros((), jnp.int32),
         )
 
+    def _oracle_input(self, truth: Truth | None, correction, dtype) -> OracleInput:
+        if truth is None:  # before the first observation: still air, nominal vehicle
+            return OracleInput(
+                wind=jnp.zeros(3, dtype), mass_scale=jnp.ones((), dtype),
+                drag_scale=jnp.ones((), dtype), correction=correction,
+            )  # fmt: skip
+        return OracleInput(
+            wind=truth.wind.astype(dtype), mass_scale=truth.mass_scale.astype(dtype),
+            drag_scale=truth.drag_scale.astype(dtype), correction=correction,
+        )  # fmt: skip
+
+    def _dynamics_for(self, dt: float):
+        dyn = self.mpc.dynamics
+        if dataclasses.is_dataclass(dyn) and hasattr(dyn, "dt"):
+            return dataclasses.replace(dyn, dt=dt)
+        return mpc_lib.nominal_dynamics(dt)
+
+    def _predict(self, x, pipe, p):
+        """``x`` carried over the actuation delay through the commands in flight: ``r``
+        substeps of the oldest, then ``m`` whole periods of the newer ones."""
+        m, r = self._split
+        if r:
+            x = self._dynamics_for(r * self.physics_dt)(x, pipe[-(m + 1)], p)
+        step = self._dynamics_for(self.control_dt)
+        for j in range(m):
+            x = step(x, pipe[-(m - j)], p)
+        return x.at[nominal.QUAT].set(nominal.quat_normalize(x[nominal.QUAT]))
+
+    def _applied(self, pipe):
+        """The mean input the plant received over the step just flown (known delay)."""
+        m, r = self._split
+        frac = r * self.physics_dt / self.control_dt
+        return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
+
     def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
+        last_u = state.last_u if self.delay == 0 else self._applied(state.pipe)
         observed = estimator_lib.observe(
-            self.estimator, state.estimator, state.last_x, state.last_u, obs.accel
+            self.estimator, state.estimator, state.last_x, last_u, obs.accel
         )
         est_state = jax.tree.map(
             lambda new, old: jnp.where(state.started, new, old), observed, state.estimator
@@ -305,23 +422,42 @@ class MPCController:
         p = self.correction.astype(obs.x.dtype) + estimator_lib.disturbance(
             self.estimator, est_state
         )
+        p_model = p
+        if self.oracle:
+            p_model = self._oracle_input(obs.truth, p, obs.x.dtype)
+            # Its aware reference and its record: the plant's residual at the observed state.
+            p = self.mpc.dynamics.residual(obs.x, last_u, p_model)
+        x = obs.x if self.delay == 0 else self._predict(obs.x, state.pipe, p_model)
         if self.reference == "aware":
             reference = disturbance_aware(reference, p)
         u, mpc_state = mpc_lib.update(
             self.mpc,
             state.mpc,
-            obs.x,
+            x,
             reference.states,
             reference.inputs[:-1],
-            p,
-            steps=self.control_dt / self.mpc.dt,
+            p_model,
+            steps=self.solve_every * self.control_dt / self.mpc.dt,
         )
+        age = jnp.zeros((), jnp.int32)
+        if self.solve_every > 1:
+            # Re-solve every ``solve_every`` periods (and at the first step); in between,
+            # play the last solution out and keep its warm start.
+            solve = (~state.started) | (state.age + 1 >= self.solve_every)
+            age = jnp.where(solve, 0, state.age + 1)
+            played = state.mpc.inputs[jnp.minimum(age, self.mpc.horizon - 1)]
+            u = jnp.where(solve, u, played)
+            mpc_state = jax.tree.map(
+                lambda new, old: jnp.where(solve, new, old), mpc_state, state.mpc
+            )
         new = MPCControllerState(
             mpc=mpc_state,
             estimator=est_state,
             last_x=obs.x,
             last_u=u,
             started=jnp.ones((), bool),
+            pipe=jnp.concatenate([state.pipe[1:], u[None]]),
+            age=age,
         )
         info = ControlInfo(disturbance=p, fallback=mpc_state.fallbacks - state.mpc.fallbacks)
         return u, new, info
@@ -396,6 +532,9 @@ class FlightResult:
     fallbacks: jax.Array  # () int, control steps whose MPC solve was non-finite and replaced
     # (N, 3) m/s^2: the acceleration the MPC added to f_nom, correction + Λ f_w (0 for nom)
     disturbance: jax.Array
+    # What the controller was told (the true values under ``ideal`` sensing):
+    observed_states: jax.Array  # (N, 10) the state estimate at the start of each step
+    observed_accel: jax.Array  # (N, 3) m/s^2, the acceleration estimate of the step before
 
 
 @struct.dataclass
@@ -410,6 +549,8 @@ class _Record:
     wind: jax.Array  # (3,)
     disturbance: jax.Array  # (3,)
     fallback: jax.Array  # ()
+    x_obs: jax.Array  # (10,)
+    accel_obs: jax.Array  # (3,)
 
 
 @struct.dataclass
@@ -491,16 +632,24 @@ def episode(
     stride = _stride(controller.preview_dt, dt)
     ref_kw = dict(horizon=horizon, stride=stride, dt=dt)
     batch = jax.tree.leaves(scenarios.t0)[0].shape[0]
+    # A controller whose commands land ``lead`` seconds late previews the reference from
+    # then on; the record still compares the vehicle with the reference of its own instant.
+    lead = float(getattr(controller, "lead", 0.0))
+    privileged = bool(getattr(controller, "privileged", False))
 
     def table_of(sc: Scenario):
         if stride is None:
             return None
-        return reference_table(sc.trajectory, sc.t0, steps=steps, **ref_kw)
+        return reference_table(sc.trajectory, sc.t0 + lead, steps=steps, **ref_kw)
 
     def reference(sc, table, k):
         return reference_at(
-            sc.trajectory, sc.t0, table, k, preview_dt=controller.preview_dt, **ref_kw
+            sc.trajectory, sc.t0 + lead, table, k, preview_dt=controller.preview_dt, **ref_kw
         )
+
+    def now_reference(sc, k):
+        x_ref, u_ref = sc.trajectory.reference(sc.t0 + k * dt)
+        return x_ref, u_ref
 
     def init_one(sc: Scenario, table) -> LoopState:
         x0 = start_state(sc)
@@ -518,22 +667,30 @@ def episode(
     def sense(ls: LoopState, sc: Scenario, table, k):
         key = jax.random.fold_in(sc.key, k)
         obs, obs_carry = hooks.observation(ls.observation, ls.plant, ls.last, key)
+        if privileged:
+            wind_now = wind_lib.velocity(sc.wind, ls.plant.wind, ls.plant.time)
+            obs = obs.replace(
+                truth=Truth(wind=wind_now, mass_scale=sc.mass_scale, drag_scale=sc.drag_scale)
+            )
         return obs, obs_carry, reference(sc, table, k)
 
-    def actuate(ls: LoopState, sc: Scenario, ref: Reference, u, ctrl, info, obs_carry):
+    def actuate(ls: LoopState, sc: Scenario, ref: Reference, u, ctrl, info, obs_carry, obs, k):
         u_plant, act = hooks.actuation(ls.actuation, u)
         ps, out = plant_lib.step(
             plant, ls.plant, u_plant, sc.wind, sc.mass_scale, sc.drag_scale, sample=hooks.sample
         )
+        x_ref, u_ref = (ref.states[0], ref.inputs[0]) if lead == 0 else now_reference(sc, k)
         record = _Record(
             x=plant_lib.state_of(ls.plant),
-            x_ref=ref.states[0],
-            u_ref=ref.inputs[0],
-            u=u_plant,
+            x_ref=x_ref,
+            u_ref=u_ref,
+            u=u_plant if u_plant.ndim == 1 else jnp.mean(u_plant, axis=0),
             accel=out.accel,
             wind=out.wind,
             disturbance=info.disturbance,
             fallback=info.fallback,
+            x_obs=obs.x,
+            accel_obs=obs.accel,
         )
         new = LoopState(plant=ps, last=out, controller=ctrl, observation=obs_carry, actuation=act)
         return new, record
@@ -548,7 +705,9 @@ def episode(
     def body(carry: LoopState, k):
         obs, obs_carry, ref = jax.vmap(sense, in_axes=(0, 0, 0, None))(carry, scenarios, tables, k)
         u, ctrl, info = control(carry.controller, obs, ref)
-        return jax.vmap(actuate)(carry, scenarios, ref, u, ctrl, info, obs_carry)
+        return jax.vmap(actuate, in_axes=(0,) * 8 + (None,))(
+            carry, scenarios, ref, u, ctrl, info, obs_carry, obs, k
+        )
 
     _, records = jax.lax.scan(body, carry, jnp.arange(steps))
     records = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), records)  # (B, N, ...)
@@ -575,6 +734,8 @@ def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:
         cost=cost,
         fallbacks=jnp.sum(r.fallback),
         disturbance=r.disturbance,
+        observed_states=r.x_obs,
+        observed_accel=r.accel_obs,
     )
 
 

@@ -204,16 +204,29 @@ def step(
     drag_scale=1.0,
     sample=None,
 ) -> tuple[PlantState, StepOutput]:
-    """Advance one control step under input ``u (4,)``. Pure; compose it inside ``jit``.
+    """Advance one control step under input ``u (4,)``, or ``u (substeps, 4)``: one input per
+    physics substep (a command that arrives inside the step, as an actuation delay shorter
+    than the control period makes it). Pure; compose it inside ``jit``.
     ``sample(Substep) -> pytree`` runs at every physics substep (see the module notes)."""
     params = plant.params
     dtype = ps.qvel.dtype
     u = jnp.asarray(u, dtype)
+    if u.shape not in ((nominal.INPUT_DIM,), (params.substeps, nominal.INPUT_DIM)):
+        raise ValueError(
+            f"u must have shape (4,) or (substeps={params.substeps}, 4), got {u.shape}"
+        )
+    per_substep = u.ndim == 2
+    if per_substep and plant.backend == "nominal":
+        raise ValueError(
+            "the nominal plant integrates a whole control period at once; inputs per substep "
+            "(an actuation delay shorter than the control period) need the mjx or jax plant"
+        )
+    u_sub = u if per_substep else jnp.broadcast_to(u, (params.substeps, nominal.INPUT_DIM))
     mass_scale = jnp.asarray(mass_scale, dtype)
     drag_scale = jnp.asarray(drag_scale, dtype)
     wind_vel = wind_lib.velocity(wind, ps.wind, ps.time).astype(dtype)
 
-    def forces(qpos, qvel, rotor):
+    def forces(qpos, qvel, rotor, u):
         ctrl = physics.rate_controller(params, u[0], u[1:], qvel[3:])
         f_aero = physics.aero_force(
             params, qpos[nominal.QUAT], qvel[:3], wind_vel, rotor, drag_scale
@@ -240,24 +253,24 @@ def step(
         )
         data = mjx.make_data(model).replace(qpos=ps.qpos, qvel=ps.qvel, act=ps.rotor)
 
-        def substep(d, _):
-            ctrl, f_aero = forces(d.qpos, d.qvel, d.act)
+        def substep(d, u_i):
+            ctrl, f_aero = forces(d.qpos, d.qvel, d.act, u_i)
             xfrc = jnp.zeros_like(d.xfrc_applied).at[_BODY, :3].set(f_aero)
             new = mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
             return new, record(new.qpos, new.qvel, d.qvel, params.physics_dt)
 
-        data, samples = jax.lax.scan(substep, data, None, length=params.substeps)
+        data, samples = jax.lax.scan(substep, data, u_sub)
         qpos, qvel, rotor = data.qpos, data.qvel, data.act
     else:
 
-        def substep(carry, _):
+        def substep(carry, u_i):
             qpos, qvel, rotor = carry
-            ctrl, f_aero = forces(qpos, qvel, rotor)
+            ctrl, f_aero = forces(qpos, qvel, rotor, u_i)
             new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale)
             return new, record(new[0], new[1], qvel, params.physics_dt)
 
         (qpos, qvel, rotor), samples = jax.lax.scan(
-            substep, (ps.qpos, ps.qvel, ps.rotor), None, length=params.substeps
+            substep, (ps.qpos, ps.qvel, ps.rotor), u_sub
         )
 
     accel = (qvel[:3] - ps.qvel[:3]) / params.control_dt
