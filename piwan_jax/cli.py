@@ -80,6 +80,63 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
     )
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    values = tuple(_seed(v) for v in text.split(","))
+    return values
+
+
+def _add_sensing_args(p: argparse.ArgumentParser, *, many: bool = False) -> None:
+    p.add_argument(
+        "--sensing",
+        choices=defaults.SENSING_PROFILES,
+        default=defaults.DEFAULT_SENSING,
+        help="what the controller sees: ideal (the true state, the paper's simulation; "
+        "default), mocap (motion capture + IMU + estimator, 20 ms latency), onboard (mocap "
+        "at the paper's onboard rates: MPC 16.7 Hz, estimators 5 Hz, 10 ms serial link), "
+        "outdoor (GNSS/VIO-class position)",
+    )
+    p.add_argument(
+        "--sensing-set",
+        default="",
+        metavar="K=V,...",
+        help="override single sensing parameters, e.g. mocap_latency=0.04,pos_sigma=0.002 "
+        "(seconds, metres, radians, Hz; see piwan_jax.sensing)",
+    )
+    if many:
+        p.add_argument(
+            "--sensing-seeds", type=_seeds, default=(0,), metavar="LIST",
+            help="seeds of the sensor noise, each flown in the same batch (default 0)",
+        )  # fmt: skip
+    else:
+        p.add_argument(
+            "--sensing-seed", type=_seed, default=0, metavar="N", help="seed of the sensor noise"
+        )
+
+
+def _sensing(args):
+    """The profile the arguments ask for (a ValueError, exit 2, names what is wrong)."""
+    from piwan_jax import sensing
+
+    return sensing.resolve(args.sensing, args.sensing_set)
+
+
+def _sensing_json(args, plant=None) -> dict:
+    from piwan_jax import evaluate
+
+    seeds = getattr(args, "sensing_seeds", None) or (getattr(args, "sensing_seed", 0),)
+    return evaluate.sensing_record(_sensing(args), seeds, plant)
+
+
 def _add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trajectory",
@@ -166,6 +223,7 @@ def _setup_demo(sub) -> None:
     demo.add_argument("--json", action="store_true")
     _add_models_arg(demo)
     _add_reference_arg(demo)
+    _add_sensing_args(demo)
     demo.set_defaults(func=_cmd_demo)
 
 
@@ -176,6 +234,7 @@ def _cmd_demo(args) -> int:
     traj = pw.trajectories.get(args.trajectory)
     wind = pw.wind.constant(5.0, 0.0)
     plant = pw.plant.make(args.backend)
+    sensing = _sensing(args)
     start = time.perf_counter()
     results = {
         c: pw.closed_loop.track(
@@ -186,6 +245,8 @@ def _cmd_demo(args) -> int:
             seconds=args.seconds,
             models_dir=args.models,
             reference=args.reference,
+            sensing=sensing,
+            sensing_seed=args.sensing_seed,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -196,6 +257,7 @@ def _cmd_demo(args) -> int:
         "rmse": rmse,
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
         "reference": args.reference,
+        "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
         "checkpoints": str(pw.controllers.checkpoint_root(args.models)),
     }
@@ -203,7 +265,8 @@ def _cmd_demo(args) -> int:
         caption = (
             f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
             f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
-            f"5 m/s x-wind, {args.reference} references; piwan_jax {pw.__version__}"
+            f"5 m/s x-wind, {args.reference} references, {args.sensing} sensing "
+            f"(seed {args.sensing_seed}); piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
             args.out,
@@ -221,7 +284,7 @@ def _cmd_demo(args) -> int:
         out["figure"] = str(args.out)
     lines = [
         f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant, "
-        f"{args.reference} references:",
+        f"{args.reference} references, {args.sensing} sensing:",
         f"  Nom-MPC     RMSE {rmse['nom']:.3f} m",
         f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)",
     ]
@@ -310,6 +373,7 @@ def _setup_track(sub) -> None:
     track.add_argument("--out", default="", help="figure path (PNG); none by default")
     _add_models_arg(track)
     _add_reference_arg(track)
+    _add_sensing_args(track)
     track.set_defaults(func=_cmd_track)
 
 
@@ -321,18 +385,13 @@ def _cmd_track(args) -> int:
     pw.controllers.check(args.controller)
     wind = _make_wind(args)
     plant = pw.plant.make(args.backend)
+    sensing = _sensing(args)
     start = time.perf_counter()
     result = pw.closed_loop.track(
-        args.controller,
-        traj,
-        wind,
-        plant=plant,
-        mass_scale=args.mass_scale,
-        drag_scale=args.drag_scale,
-        seconds=args.seconds,
-        models_dir=args.models,
-        reference=args.reference,
-    )
+        args.controller, traj, wind, plant=plant, mass_scale=args.mass_scale,
+        drag_scale=args.drag_scale, seconds=args.seconds, models_dir=args.models,
+        reference=args.reference, sensing=sensing, sensing_seed=args.sensing_seed,
+    )  # fmt: skip
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
     out = {
@@ -345,6 +404,7 @@ def _cmd_track(args) -> int:
         "drag_scale": args.drag_scale,
         "backend": args.backend,
         "reference": args.reference,
+        "sensing": _sensing_json(args, plant),
         "rmse": rmse,
         "max_error": float(result.max_error),
         "cost": float(result.cost),
@@ -356,7 +416,8 @@ def _cmd_track(args) -> int:
         caption = (
             f"piwan track --controller {args.controller} --trajectory {args.trajectory} "
             f"--wind {','.join(map(str, args.wind))} --gust {args.gust} --seed {args.seed} "
-            f"--backend {args.backend}; piwan_jax {pw.__version__}"
+            f"--backend {args.backend} --reference {args.reference} --sensing {args.sensing} "
+            f"--sensing-seed {args.sensing_seed}; piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
             args.out,
@@ -396,6 +457,7 @@ def _setup_collect(sub) -> None:
     )
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--json", action="store_true")
+    _add_sensing_args(collect)
     collect.set_defaults(func=_cmd_collect)
 
 
@@ -410,6 +472,9 @@ def _cmd_collect(args) -> int:
         seconds=args.seconds,
         backend=args.backend,
         seed=args.seed,
+        sensing=args.sensing,
+        sensing_set=args.sensing_set,
+        sensing_seed=args.sensing_seed,
     )
     start = time.perf_counter()
     data = collect.collect(cfg, progress=not args.json)
@@ -419,7 +484,8 @@ def _cmd_collect(args) -> int:
         "episodes": data.num_episodes,
         "steps": data.steps,
         "wall_s": round(time.perf_counter() - start, 1),
-        "nominal_rmse": float(((data.accel - data.nominal) ** 2).sum(-1).mean() ** 0.5),
+        "nominal_rmse": float(((data.label_truth - data.nominal) ** 2).sum(-1).mean() ** 0.5),
+        "sensing": _sensing_json(args),
     }
     return _emit(args, out, f"wrote {path}: {out}")
 
@@ -559,13 +625,17 @@ def _setup_reproduce(sub) -> None:
         default=None,
         help="the MPC's reference (default: the profile's; paper for --profile paper, else aware)",
     )
+    _add_sensing_args(rep, many=True)
     rep.set_defaults(func=_cmd_reproduce)
 
 
 def _cmd_reproduce(args) -> int:
     from piwan_jax import reproduce
 
-    report = reproduce.run(args.profile, args.out, backend=args.backend, reference=args.reference)
+    report = reproduce.run(
+        args.profile, args.out, backend=args.backend, reference=args.reference,
+        sensing=_sensing(args), sensing_seeds=args.sensing_seeds,
+    )  # fmt: skip
     print(f"report: {report}")
     return 0
 
@@ -589,6 +659,7 @@ def _setup_sweep(sub) -> None:
     sweep.add_argument("--json", action="store_true")
     _add_models_arg(sweep)
     _add_reference_arg(sweep)
+    _add_sensing_args(sweep)
     sweep.set_defaults(func=_cmd_sweep)
 
 
@@ -613,6 +684,8 @@ def _cmd_sweep(args) -> int:
         models_dir=args.models,
         progress=not args.json,
         reference=args.reference,
+        sensing=_sensing(args),
+        sensing_seed=args.sensing_seed,
     )
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
     sweep["backend"] = args.backend
@@ -621,7 +694,8 @@ def _cmd_sweep(args) -> int:
     caption = (
         f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
         f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
-        f"controllers from their seed-0 checkpoint, {args.reference} references; "
+        f"controllers from their seed-0 checkpoint, {args.reference} references, "
+        f"{args.sensing} sensing (seed {args.sensing_seed}); "
         f"piwan_jax {pw.__version__}"
     )
     rmse = np.array([sweep["rmse"][c] for c in args.controllers])
@@ -639,6 +713,7 @@ def _cmd_sweep(args) -> int:
         "mean_rmse": {c: float(np.mean(sweep["rmse"][c])) for c in args.controllers},
         "episodes": int(rmse.size),
         "reference": args.reference,
+        "sensing": sweep["sensing"],
         "wall_s": sweep["wall_s"],
     }
     return _emit(args, summary, f"wrote {out_dir}/heatmap.png: {summary}")
@@ -666,6 +741,7 @@ def _setup_evaluate(sub) -> None:
     ev.add_argument("--seconds", type=_positive, default=defaults.EPISODE_SECONDS)
     ev.add_argument("--json", action="store_true")
     _add_reference_arg(ev)
+    _add_sensing_args(ev, many=True)
     ev.set_defaults(func=_cmd_evaluate)
 
 
@@ -692,10 +768,13 @@ def _evaluate_tracking(args, root: Path) -> None:
         models_dir=root,
         progress=not args.json,
         reference=args.reference,
+        sensing=_sensing(args),
+        sensing_seeds=args.sensing_seeds,
     )
     text = (
         f"Table II: tracking RMSE [m], wind {table['wind']} m/s, mean ± std over "
-        f"{table['seeds']} seeds, Δ against Nom-MPC, {table['reference']} references "
+        f"{table['seeds']} runs (model seeds x sensing seeds {list(args.sensing_seeds)}), "
+        f"Δ against Nom-MPC, {table['reference']} references, {args.sensing} sensing "
         f"(models: {root})\n" + evaluate.markdown(table)
     )
     _emit(args, table, text)
@@ -715,7 +794,10 @@ def _evaluate_prediction(args, root: Path) -> None:
     if test_path.is_file():
         test = dataset.load(test_path)
     else:
-        test = evaluate.collect_test(seconds=args.seconds, progress=not args.json)
+        test = evaluate.collect_test(
+            seconds=args.seconds, progress=not args.json, sensing=args.sensing,
+            sensing_set=args.sensing_set,
+        )  # fmt: skip
         dataset.save(test, test_path)
     window = max(m.spec.window for m in trained.values())
     if test.steps < window:
@@ -724,7 +806,11 @@ def _evaluate_prediction(args, root: Path) -> None:
             f"of {window}: nothing to score (import with a longer --segment-seconds)"
         )
     table = evaluate.prediction_table(test, trained, window)
-    head = f"Table I: prediction RMSE of v' [m/s^2], mean ± std over {table['seeds']} seeds"
+    table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
+    head = (
+        f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "
+        f"over {table['seeds']} seeds, data sensed {table['sensing']['profile']}"
+    )
     if evaluate.has_paper_rows(table):
         text = "\n".join(
             [

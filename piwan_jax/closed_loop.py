@@ -308,7 +308,8 @@ class OracleDynamics:
     def __call__(self, x, u, p: OracleInput):
         def xdot(x, u):
             dx = nominal.xdot(x, u)
-            return jnp.concatenate([dx[: nominal.VEL.start], dx[nominal.VEL] + self.residual(x, u, p)])
+            dv = dx[nominal.VEL] + self.residual(x, u, p)
+            return jnp.concatenate([dx[: nominal.VEL.start], dv])
 
         return nominal.rk4(xdot, self.dt)(x, u)
 
@@ -773,24 +774,33 @@ def mpc_controller(
     correction=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    profile: str = defaults.DEFAULT_SENSING,
 ) -> MPCController:
-    """The MPC controller named ``controller`` (or a model directory) on ``plant``:
+    """The MPC controller named ``controller`` (or a model directory) on ``plant``
+    (``profile``: the sensing profile whose model a learned name loads, see
+    ``controllers.model_directory``):
     ``estimator`` overrides its default estimator (``controllers.make_estimator``),
     ``correction`` is a constant acceleration ``(3,)`` m/s^2 added to the prediction model,
     ``reference`` is ``"aware"`` or ``"paper"`` (see ``MPCController``)."""
     check_reference(reference)
     plant = plant or plant_lib.make("jax")
     est = (
-        controllers.make_estimator(controller, models_dir=models_dir)
+        controllers.make_estimator(controller, models_dir=models_dir, profile=profile)
         if estimator is None
         else estimator
     )
+    oracle = controller == "oracle"
+    mpc = default_mpc(plant) if mpc is None else mpc
+    if oracle:
+        mpc = mpc.replace(dynamics=OracleDynamics(mpc.dt, plant.params))
     return MPCController(
-        mpc=default_mpc(plant) if mpc is None else mpc,
+        mpc=mpc,
         estimator=est,
         correction=_check_correction(correction),
         control_dt=plant.params.control_dt,
         reference=reference,
+        physics_dt=plant.params.physics_dt,
+        oracle=oracle,
     )
 
 
@@ -859,14 +869,29 @@ def _first(result: FlightResult) -> FlightResult:
     return jax.tree.map(lambda a: a[0], result)
 
 
-def run(plant, controller, scenarios, *, seconds=None, hooks: Hooks = Hooks(), devices=None):
+def run(
+    plant, controller, scenarios, *, seconds=None, hooks: Hooks | None = None, sensing=None,
+    devices=None,
+):  # fmt: skip
     """Fly ``scenarios`` (a list of ``Scenario``) with ``controller`` in one jitted, batched
     episode, split over ``devices`` (default all) along a ``"batch"`` mesh (padded to a
     multiple of the device count by repeating the last scenario; the padding is dropped).
-    The episode lasts the longest trajectory's duration, or ``seconds``."""
+    The episode lasts the longest trajectory's duration, or ``seconds``. ``sensing`` (a
+    profile name, ``sensing.Sensing`` or dict) sets the hooks and the controller's onboard
+    settings (``sensing.hooks``, ``sensing.apply``); each scenario's seed draws its noise.
+    ``hooks`` sets the hooks directly instead."""
+    from piwan_jax import sensing as sensing_lib
+
     scenarios = list(scenarios)
     if not scenarios:
         raise ValueError("run needs at least one scenario")
+    if sensing is not None:
+        if hooks is not None:
+            raise ValueError("give run either sensing= or hooks=, not both")
+        profile = sensing_lib.resolve(sensing)
+        hooks = sensing_lib.hooks(profile, plant.params)
+        controller = sensing_lib.apply(controller, profile, plant.params)
+    hooks = Hooks() if hooks is None else hooks
     duration = max(float(s.trajectory.duration) for s in scenarios)
     steps = episode_steps(duration, plant.params.control_dt, seconds)
     n = len(scenarios)
@@ -914,6 +939,8 @@ def track(
     t0=0.0,
     x0_offset=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seed: int = 0,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -925,18 +952,32 @@ def track(
     change ``N_T`` or ``Λ``; ``models_dir`` where named variants are loaded from
     (``controllers.checkpoint_root``). ``t0`` and ``x0_offset`` start the episode later on
     the trajectory and off its reference (see ``Scenario``). ``reference``: ``"aware"``
-    (default) or ``"paper"`` (see ``MPCController``).
+    (default) or ``"paper"`` (see ``MPCController``). ``sensing``: a profile name
+    (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict of its parameters;
+    ``sensing_seed`` draws its noise.
     """
+    from piwan_jax import sensing as sensing_lib
+
     controllers.check(controller)
+    profile = sensing_lib.resolve(sensing)
     plant = plant or plant_lib.make()
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
-        models_dir=models_dir, reference=reference,
+        models_dir=models_dir, reference=reference, profile=profile.profile,
     )  # fmt: skip
     sc = scenario(
-        trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0, x0_offset=x0_offset
+        trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
+        x0_offset=x0_offset, seed=_check_seed(sensing_seed),
+    )  # fmt: skip
+    return _first(
+        run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.devices()[:1])
     )
-    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.devices()[:1]))
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise ValueError(f"sensing seed must be a non-negative whole number, got {seed!r}")
+    return int(seed)
 
 
 def track_many(
@@ -953,12 +994,17 @@ def track_many(
     devices=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seeds=None,
 ) -> FlightResult:
     """``track`` over a batch in one graph: the ``i``-th episode flies ``trajectories[i]`` in
-    ``winds[i]`` with ``mass_scales[i]`` and ``drag_scales[i]`` (lists of equal length;
-    scales default to 1). Every field of the result gains a leading batch axis; the batch is
-    split over ``devices`` (default all, see ``run``)."""
+    ``winds[i]`` with ``mass_scales[i]``, ``drag_scales[i]`` and ``sensing_seeds[i]`` (lists
+    of equal length; scales default to 1, seeds to 0). Every field of the result gains a
+    leading batch axis; the batch is split over ``devices`` (default all, see ``run``)."""
+    from piwan_jax import sensing as sensing_lib
+
     controllers.check(controller)
+    profile = sensing_lib.resolve(sensing)
     trajectories, winds = list(trajectories), list(winds)
     n = len(trajectories)
     if n == 0 or len(winds) != n:
@@ -970,13 +1016,16 @@ def track_many(
     for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
         if values.shape != (n,):
             raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
+    seeds = [0] * n if sensing_seeds is None else [_check_seed(s) for s in sensing_seeds]
+    if len(seeds) != n:
+        raise ValueError(f"sensing_seeds must have one seed per episode ({n}), got {len(seeds)}")
     scenarios = [
-        scenario(t, w, mass_scale=m, drag_scale=d)
-        for t, w, m, d in zip(trajectories, winds, mass_scales, drag_scales, strict=True)
+        scenario(t, w, mass_scale=m, drag_scale=d, seed=s)
+        for t, w, m, d, s in zip(trajectories, winds, mass_scales, drag_scales, seeds, strict=True)
     ]
     plant = plant or plant_lib.make()
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
-        reference=reference,
+        reference=reference, profile=profile.profile,
     )  # fmt: skip
-    return run(plant, ctrl, scenarios, seconds=seconds, devices=devices)
+    return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)

@@ -33,6 +33,11 @@ class CollectConfig:
     backend: str = defaults.DEFAULT_BACKEND
     seed: int = 0
     chunk: int = 12  # episodes per compiled batch (one progress-bar tick each)
+    # Sensing (piwan_jax.sensing): the profile, single-parameter overrides "k=v,...", and
+    # the seed of its noise (episode i draws from sensing_seed * 100_003 + i).
+    sensing: str = defaults.DEFAULT_SENSING
+    sensing_set: str = ""
+    sensing_seed: int = 0
 
     def __post_init__(self):
         for name in ("wind_x", "wind_y", "trajectories"):
@@ -50,6 +55,14 @@ class CollectConfig:
             )
         if not self.gust >= 0 or not self.seconds > 0 or self.chunk < 1:
             raise ValueError("gust must be >= 0, seconds > 0 and chunk >= 1")
+        self.profile()  # raises a ValueError naming what is wrong
+        if int(self.sensing_seed) != self.sensing_seed or self.sensing_seed < 0:
+            raise ValueError(f"sensing_seed must be a whole number >= 0, got {self.sensing_seed}")
+
+    def profile(self):
+        from piwan_jax import sensing as sensing_lib
+
+        return sensing_lib.resolve(self.sensing, self.sensing_set)
 
     def episodes(self) -> list[tuple[str, tuple[float, float, float]]]:
         """(trajectory name, wind mean) of every episode, trajectory-major."""
@@ -64,9 +77,21 @@ class CollectConfig:
         return dataclasses.asdict(self)
 
 
-def _episode_arrays(result: closed_loop.FlightResult):
-    nom = jax.vmap(jax.vmap(nominal.accel))(result.states, result.inputs)
-    return result.states, result.inputs, result.accel, nom, result.wind
+def _episode_arrays(result: closed_loop.FlightResult, sensed: bool):
+    """The dataset's arrays of a batch. Under a sensing profile, what a user would record:
+    the estimated states, the inputs as the plant received them, the IMU's acceleration
+    estimate of each step as the label (the observation of the step after it, so the
+    episode was flown one step longer), and the plant's true states and accelerations
+    beside them for evaluation."""
+    if not sensed:
+        nom = jax.vmap(jax.vmap(nominal.accel))(result.states, result.inputs)
+        return result.states, result.inputs, result.accel, nom, result.wind, None, None
+    states, inputs = result.observed_states[:, :-1], result.inputs[:, :-1]
+    nom = jax.vmap(jax.vmap(nominal.accel))(states, inputs)
+    return (
+        states, inputs, result.observed_accel[:, 1:], nom, result.wind[:, :-1],
+        result.states[:, :-1], result.accel[:, :-1],
+    )  # fmt: skip
 
 
 def collect(
@@ -77,6 +102,10 @@ def collect(
     plant = plant or plant_lib.make(config.backend)
     mpc = mpc or closed_loop.default_mpc(plant)
     plan = config.episodes()
+    profile = config.profile()
+    sensed = not profile.is_ideal
+    # One more step when sensed: the label of the last step is measured in the next one.
+    seconds = config.seconds + (plant.params.control_dt if sensed else 0.0)
     winds = []
     for i, (_, mean) in enumerate(plan):
         if config.gust > 0:
@@ -90,13 +119,18 @@ def collect(
         ws = winds[start : start + config.chunk]
         pad = config.chunk - len(names)  # equal batch sizes share one compiled graph
         trajs = [trajectories.get(n) for n in names] + [trajectories.get(names[-1])] * pad
+        seeds = [config.sensing_seed * 100_003 + start + i for i in range(config.chunk)]
         result = closed_loop.track_many(
-            "nom", trajs, ws + [ws[-1]] * pad, plant=plant, mpc=mpc, seconds=config.seconds
-        )
-        parts.append([np.asarray(a)[: len(names)] for a in _episode_arrays(result)])
+            "nom", trajs, ws + [ws[-1]] * pad, plant=plant, mpc=mpc, seconds=seconds,
+            sensing=profile, sensing_seeds=seeds,
+        )  # fmt: skip
+        arrays = _episode_arrays(result, sensed)
+        parts.append([None if a is None else np.asarray(a)[: len(names)] for a in arrays])
         bar.update(len(names))
     bar.close()
-    states, inputs, accel, nom, wind = (np.concatenate(p) for p in zip(*parts, strict=True))
+    states, inputs, accel, nom, wind, true_states, true_accel = (
+        None if p[0] is None else np.concatenate(p) for p in zip(*parts, strict=True)
+    )
     meta = {
         "format": dataset_lib.FORMAT,
         "kind": "collect",
@@ -105,6 +139,13 @@ def collect(
         "mpc": {"horizon": mpc.horizon, "dt": mpc.dt, "iterations": mpc.iterations},
         "version": dataset_lib.version(),
     }
+    if sensed:
+        from piwan_jax import sensing as sensing_lib
+
+        meta["sensing"] = sensing_lib.describe(
+            profile, plant.params.physics_dt, plant.params.control_dt
+        )
+        meta["labels"] = "IMU acceleration estimate (sensing); true values in true_*"
     return dataset_lib.Dataset(
         states=jnp.asarray(states),
         inputs=jnp.asarray(inputs),
@@ -115,6 +156,8 @@ def collect(
         names=tuple(n for n, _ in plan),
         meta=json.dumps(meta, sort_keys=True),
         control_dt=plant.params.control_dt,
+        true_states=None if true_states is None else jnp.asarray(true_states),
+        true_accel=None if true_accel is None else jnp.asarray(true_accel),
     )
 
 
@@ -123,6 +166,9 @@ def test_configs(
     seconds: float = defaults.EPISODE_SECONDS,
     backend: str = defaults.DEFAULT_BACKEND,
     seed: int = 1,
+    sensing: str = defaults.DEFAULT_SENSING,
+    sensing_set: str = "",
+    sensing_seed: int = 1,
 ) -> list[CollectConfig]:
     """One ``CollectConfig`` per test wind, each flying all seven trajectories."""
     return [
@@ -134,6 +180,9 @@ def test_configs(
             backend=backend,
             seed=seed,
             chunk=len(trajectories.names()),
+            sensing=sensing,
+            sensing_set=sensing_set,
+            sensing_seed=sensing_seed,
         )
         for vx, vy in winds
     ]
@@ -146,8 +195,10 @@ def collect_test(
     backend=defaults.DEFAULT_BACKEND,
     plant=None,
     progress=True,
+    sensing: str = defaults.DEFAULT_SENSING,
+    sensing_set: str = "",
 ) -> dataset_lib.Dataset:
-    """The test dataset: every trajectory at every wind of ``winds``."""
-    return dataset_lib.concatenate(
-        collect(c, plant=plant, progress=progress) for c in test_configs(winds, seconds, backend)
-    )
+    """The test dataset: every trajectory at every wind of ``winds`` (under ``sensing``,
+    the recorded states and labels are estimates and the truth is kept beside them)."""
+    configs = test_configs(winds, seconds, backend, sensing=sensing, sensing_set=sensing_set)
+    return dataset_lib.concatenate(collect(c, plant=plant, progress=progress) for c in configs)

@@ -15,6 +15,7 @@ The library reads ``$PIWAN_CHECKPOINTS`` but never writes it: a directory is pas
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 from piwan_jax import checkpoint, defaults
@@ -57,19 +58,35 @@ def is_learned(controller: str) -> bool:
     return controller not in defaults.UNLEARNED_CONTROLLERS
 
 
-def model_directory(controller: str, models_dir=None) -> Path:
-    """The directory of a learned controller's model."""
+_NOTICED: set = set()
+
+
+def model_directory(controller: str, models_dir=None, profile: str = "ideal") -> Path:
+    """The directory of a learned controller's model: for a sensing ``profile`` other than
+    ``ideal``, ``<root>/<profile>/<variant>`` when it exists (a model trained on the data
+    that profile records), else ``<root>/<variant>`` with a one-line notice on stderr."""
     check(controller)
-    if controller in LEARNED:
-        return checkpoint_root(models_dir) / controller
-    return Path(controller)
+    if controller not in LEARNED:
+        return Path(controller)
+    root = checkpoint_root(models_dir)
+    if profile != defaults.DEFAULT_SENSING:
+        own = root / profile / controller
+        if own.is_dir():
+            return own
+        if (profile, controller, str(root)) not in _NOTICED:
+            _NOTICED.add((profile, controller, str(root)))
+            print(
+                f"notice: no {profile} model of {controller} in {root}; using {root / controller}",
+                file=sys.stderr,
+            )
+    return root / controller
 
 
-def load_model(controller: str, models_dir=None) -> checkpoint.TrainedModel:
+def load_model(controller: str, models_dir=None, profile: str = "ideal") -> checkpoint.TrainedModel:
     """The trained model behind a learned controller name or a model directory."""
     if not is_learned(check(controller)):
         raise ValueError(f"controller {controller!r} has no trained model")
-    return checkpoint.load_model(model_directory(controller, models_dir))
+    return checkpoint.load_model(model_directory(controller, models_dir, profile))
 
 
 def make_estimator(
@@ -81,14 +98,16 @@ def make_estimator(
     every: int = defaults.ESTIMATOR_EVERY,
     model: checkpoint.TrainedModel | None = None,
     models_dir=None,
+    profile: str = "ideal",
 ) -> estimator_lib.Estimator:
-    """The estimator of a controller: ``nom`` none, ``dob`` the observer, a variant name its
-    model (training seed ``seed``) from ``checkpoint_root(models_dir)``, or any model
-    directory; ``model`` reuses one already loaded with ``load_model``."""
+    """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
+    is in its prediction model), ``dob`` the observer, a variant name its model (training
+    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile``, see
+    ``model_directory``), or any model directory; ``model`` reuses one already loaded."""
     check(controller)
-    if controller == "nom":
+    if controller in ("nom", "oracle"):
         return estimator_lib.make("none", n_t=n_t, every=every)
     if controller == "dob":
         return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
-    model = load_model(controller, models_dir) if model is None else model
+    model = load_model(controller, models_dir, profile) if model is None else model
     return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)

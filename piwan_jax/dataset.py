@@ -33,6 +33,9 @@ from piwan_jax import io as io_lib
 
 FORMAT = 1
 ARRAYS = ("states", "inputs", "accel", "nominal", "wind", "episode_wind")
+# Present when the data were flown under a sensing profile: the plant's true values, for
+# evaluation only (training reads ``states`` and ``accel``, what a user would have).
+TRUTH_ARRAYS = ("true_states", "true_accel")
 
 
 @struct.dataclass
@@ -48,6 +51,13 @@ class Dataset:
     names: tuple[str, ...] = struct.field(pytree_node=False, default=())  # (E,) trajectory
     meta: str = struct.field(pytree_node=False, default="{}")  # JSON metadata
     control_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)  # s/row
+    true_states: jax.Array | None = None  # (E, N, 10) the plant's state, when states are estimates
+    true_accel: jax.Array | None = None  # (E, N, 3) the plant's mean v', when accel is measured
+
+    @property
+    def label_truth(self) -> jax.Array:
+        """The true acceleration ``(E, N, 3)``: what every model is scored against."""
+        return self.accel if self.true_accel is None else self.true_accel
 
     @property
     def num_episodes(self) -> int:
@@ -80,6 +90,12 @@ def concatenate(parts) -> Dataset:
     if len({p.control_dt for p in parts}) != 1 or len({p.steps for p in parts}) != 1:
         raise ValueError("datasets to concatenate must share the control period and length")
     cat = {k: jnp.concatenate([getattr(p, k) for p in parts]) for k in ARRAYS}
+    for k in TRUTH_ARRAYS:
+        present = [getattr(p, k) is not None for p in parts]
+        if any(present) and not all(present):
+            raise ValueError(f"datasets to concatenate must all have {k} or none")
+        if all(present):
+            cat[k] = jnp.concatenate([getattr(p, k) for p in parts])
     names = tuple(n for p in parts for n in p.names)
     return Dataset(**cat, names=names, meta=parts[0].meta, control_dt=parts[0].control_dt)
 
@@ -103,6 +119,9 @@ def save(dataset: Dataset, path) -> Path:
     )
     buf = _io.BytesIO()
     arrays = {k: np.asarray(getattr(dataset, k)) for k in ARRAYS}
+    for k in TRUTH_ARRAYS:
+        if getattr(dataset, k) is not None:
+            arrays[k] = np.asarray(getattr(dataset, k))
     np.savez_compressed(
         buf, names=np.asarray(dataset.names), meta=np.asarray(json.dumps(meta, sort_keys=True)),
         **arrays,
@@ -123,6 +142,7 @@ def load(path) -> Dataset:
     try:
         with np.load(_io.BytesIO(blob)) as z:
             arrays = {k: jnp.asarray(z[k]) for k in ARRAYS}
+            arrays.update({k: jnp.asarray(z[k]) for k in TRUTH_ARRAYS if k in z.files})
             names = tuple(str(n) for n in z["names"])
             embedded = json.loads(str(z["meta"])) if "meta" in z.files else None
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:
@@ -175,9 +195,10 @@ def window_at(feats: jax.Array, episode, step, window: int) -> jax.Array:
     )[0]
 
 
-def all_windows(dataset: Dataset, window: int):
+def all_windows(dataset: Dataset, window: int, *, truth: bool = True):
     """Every window of the dataset: ``(windows (M, T, 11), labels (M, 3), nominal (M, 3),
-    episode (M,))``, for evaluation."""
+    episode (M,))``; labels the true acceleration (``label_truth``, for evaluation) or,
+    with ``truth=False``, the recorded one (what training may use)."""
     feats = dataset.features()
     e, n = dataset.num_episodes, dataset.steps
     if n < window:
@@ -185,4 +206,5 @@ def all_windows(dataset: Dataset, window: int):
     ep, st = np.meshgrid(np.arange(e), np.arange(window - 1, n), indexing="ij")
     ep, st = jnp.asarray(ep.ravel()), jnp.asarray(st.ravel())
     wins = jax.jit(jax.vmap(lambda a, b: window_at(feats, a, b, window)))(ep, st)
-    return wins, dataset.accel[ep, st], dataset.nominal[ep, st], ep
+    labels = dataset.label_truth if truth else dataset.accel
+    return wins, labels[ep, st], dataset.nominal[ep, st], ep

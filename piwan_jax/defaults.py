@@ -29,8 +29,14 @@ HEATMAP_WIND_X = (0.0, 2.0, 4.0, 6.0, 8.0)  # m/s
 HEATMAP_WIND_Y = (-4.0, -2.0, 0.0, 2.0, 4.0)  # m/s
 
 VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")  # trained models
-CONTROLLERS = ("nom", *VARIANTS, "dob")  # named controllers of the closed loop
-UNLEARNED_CONTROLLERS = ("nom", "dob")  # no training seeds
+# named controllers of the closed loop; "oracle" is the floor: the MPC's model holds the
+# plant's own aerodynamic law, mass and drag scales and the wind of the current instant
+CONTROLLERS = ("nom", *VARIANTS, "dob", "oracle")
+UNLEARNED_CONTROLLERS = ("nom", "dob", "oracle")  # no training seeds
+
+# Sensing profiles (piwan_jax.sensing): "ideal" is the paper's simulation (true state).
+SENSING_PROFILES = ("ideal", "mocap", "onboard", "outdoor")
+DEFAULT_SENSING = "ideal"
 
 # The MPC's reference: "aware" flies the trajectory in the disturbance the MPC is given
 # (flatness of a_ref - d); "paper" is the wind-free flatness reference of the paper.

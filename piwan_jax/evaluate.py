@@ -171,39 +171,70 @@ def fly_cells(
     progress: bool = True,
     desc: str = "track",
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seeds=(0,),
 ) -> dict:
     """Fly every controller on every cell: ``cells`` is a list of ``(trajectory, wind,
     mass_scale, drag_scale)`` (``wind`` a ``Wind`` or ``(vx, vy[, vz])``). A learned
-    controller flies once per training seed (``all_seeds``) or with seed 0 only. Returns
+    controller flies once per training seed (``all_seeds``) or with seed 0 only; every
+    cell flies once per sensing seed (``sensing_seeds``, in the same batch). Returns
     ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
-    ``(seeds, cells)``; all cells of a controller and seed are one batched episode.
-    ``reference`` is the MPC's reference mode (``closed_loop.MPCController``)."""
+    ``(model seeds x sensing seeds, cells)``; all cells of a controller and model seed are
+    one batched episode. ``reference`` is the MPC's reference mode
+    (``closed_loop.MPCController``), ``sensing`` the profile (``sensing.resolve``)."""
     from piwan_jax import closed_loop
     from piwan_jax import plant as plant_lib
+    from piwan_jax import sensing as sensing_lib
 
     plant = plant or plant_lib.make()
+    profile = sensing_lib.resolve(sensing)
     for name in controller_names:
         controllers.check(name)
-    scenarios = [closed_loop.scenario(t, w, mass_scale=m, drag_scale=d) for t, w, m, d in cells]
+    sensing_seeds = [closed_loop._check_seed(s) for s in sensing_seeds]
+    if not sensing_seeds:
+        raise ValueError("sensing_seeds needs at least one seed")
+    scenarios = [
+        closed_loop.scenario(t, w, mass_scale=m, drag_scale=d, seed=seed)
+        for seed in sensing_seeds
+        for t, w, m, d in cells
+    ]
+    n_cells, n_sense = len(cells), len(sensing_seeds)
     out = {}
     bar = io_lib.progress_bar(len(controller_names), desc, progress, unit="controller")
     for name in controller_names:
         model = None
         if controllers.is_learned(name):
-            model = controllers.load_model(name, models_dir)  # once, for every seed
+            # once, for every seed; per profile where a model was trained on its data
+            model = controllers.load_model(name, models_dir, profile.profile)
         seeds = 1 if model is None or not all_seeds else model.seeds
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
             est = controllers.make_estimator(name, seed=s, model=model, models_dir=models_dir)
             ctrl = closed_loop.mpc_controller(name, plant, estimator=est, reference=reference)
-            result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds)
-            rows["rmse"].append(np.asarray(result.rmse))
-            rows["max_error"].append(np.asarray(result.max_error))
-            rows["finite"].append(np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2)))
-            rows["fallbacks"].append(np.asarray(result.fallbacks))
+            result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds, sensing=profile)
+            finite = np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2))
+            per = {
+                "rmse": np.asarray(result.rmse),
+                "max_error": np.asarray(result.max_error),
+                "finite": finite,
+                "fallbacks": np.asarray(result.fallbacks),
+            }
+            for key, value in per.items():  # (sensing seeds, cells), one row per seed
+                rows[key].extend(value.reshape(n_sense, n_cells))
         out[name] = {k: np.stack(v) for k, v in rows.items()}
         bar.update(1)
     bar.close()
+    return out
+
+
+def sensing_record(sensing, sensing_seeds, plant=None) -> dict:
+    """The ``sensing`` object of a JSON output: every parameter, the rounding, the seeds."""
+    from piwan_jax import plant as plant_lib
+    from piwan_jax import sensing as sensing_lib
+
+    params = (plant or plant_lib.make("jax")).params
+    out = sensing_lib.describe(sensing_lib.resolve(sensing), params.physics_dt, params.control_dt)
+    out["seeds"] = [int(s) for s in sensing_seeds]
     return out
 
 
@@ -222,16 +253,19 @@ def tracking_table(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seeds=(0,),
 ) -> dict:
     """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
-    learned controllers: mean and std over their training seeds (each seed's model flies);
+    mean and std over the training seeds of learned controllers (each seed's model flies)
+    and over ``sensing_seeds``;
     ``change_vs_nom`` is the relative change of the mean against Nom-MPC, in percent."""
     names = trajectories.names()
     vx, vy = float(wind[0]), float(wind[1])
     cells = [(n, (vx, vy), 1.0, 1.0) for n in names]
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
-        progress=progress, reference=reference,
+        progress=progress, reference=reference, sensing=sensing, sensing_seeds=sensing_seeds,
     )  # fmt: skip
     rows = {}
     for name, res in flown.items():
@@ -251,6 +285,7 @@ def tracking_table(
         "table": "tracking_rmse",
         "unit": "m",
         "reference": reference,
+        "sensing": sensing_record(sensing, sensing_seeds, plant),
         "wind": [vx, vy, 0.0],
         "seeds": max(res["rmse"].shape[0] for res in flown.values()),
         "rows": rows,
@@ -270,6 +305,8 @@ def wind_sweep(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seed: int = 0,
 ) -> dict:
     """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones) over
     trajectories x winds. Returns a JSON-ready object with ``rmse[controller]`` of shape
@@ -278,12 +315,14 @@ def wind_sweep(
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
         models_dir=models_dir, progress=progress, desc="sweep", reference=reference,
+        sensing=sensing, sensing_seeds=(sensing_seed,),
     )  # fmt: skip
     shape = (len(trajectories_), len(wind_y), len(wind_x))
     return {
         "table": "wind_sweep_rmse",
         "unit": "m",
         "reference": reference,
+        "sensing": sensing_record(sensing, (sensing_seed,), plant),
         "trajectories": list(trajectories_),
         "wind_x": list(wind_x),
         "wind_y": list(wind_y),
@@ -311,6 +350,8 @@ def stress_sweep(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seed: int = 0,
 ) -> dict:
     """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
     Dryden gusts, the wind heading and gust seed drawn per episode from ``seed`` (the same
@@ -337,11 +378,13 @@ def stress_sweep(
     flown = fly_cells(
         controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
         models_dir=models_dir, progress=progress, desc="stress", reference=reference,
+        sensing=sensing, sensing_seeds=(sensing_seed,),
     )  # fmt: skip
     speed_of = np.array([v for _, v, _, _ in grid])
     out = {
         "table": "stress_diverged_fraction",
         "reference": reference,
+        "sensing": sensing_record(sensing, (sensing_seed,), plant),
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
         "trajectories": list(trajectories_),
         "speeds": list(speeds),

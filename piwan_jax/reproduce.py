@@ -23,6 +23,7 @@ from piwan_jax import closed_loop, collect, defaults, evaluate, plots, train
 from piwan_jax import dataset as data_lib
 from piwan_jax import io as io_lib
 from piwan_jax import plant as plant_lib
+from piwan_jax import sensing as sensing_lib
 from piwan_jax import wind as wind_lib
 
 VERSION = defaults.VERSION
@@ -80,6 +81,7 @@ def figures(
     how: str = "",
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    sensing=defaults.DEFAULT_SENSING,
 ):
     """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
     Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
@@ -99,6 +101,7 @@ def figures(
             seconds=seconds,
             models_dir=models_dir,
             reference=reference,
+            sensing=sensing,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -158,11 +161,21 @@ class _Run:
     plant: plant_lib.Plant
     log: object
     reference: str = defaults.DEFAULT_REFERENCE
+    sensing: sensing_lib.Sensing = sensing_lib.PROFILES[defaults.DEFAULT_SENSING]
+    sensing_seeds: tuple[int, ...] = (0,)
     stages: list = dataclasses.field(default_factory=list)
 
     @property
     def ckpt(self) -> Path:
         return self.out / "checkpoints"
+
+    def model_dir(self, variant: str) -> Path:
+        """Where a variant trained on this run's data goes: ``checkpoints/<variant>``, or
+        ``checkpoints/<profile>/<variant>`` under a sensing profile (the lookup rule of
+        ``controllers.model_directory``)."""
+        if self.sensing.profile == defaults.DEFAULT_SENSING:
+            return self.ckpt / variant
+        return self.ckpt / self.sensing.profile / variant
 
     @property
     def variants(self) -> tuple[str, ...]:
@@ -170,14 +183,24 @@ class _Run:
 
     @property
     def controllers(self) -> tuple[str, ...]:
-        return ("nom", *self.variants, "dob")
+        return ("nom", *self.variants, "dob", "oracle")
 
     @property
     def how(self) -> str:
         return (
             f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
-            f" --reference {self.reference}"
+            f" --reference {self.reference} --sensing {self.sensing.profile}"
+            + (f" --sensing-set {self.sensing_set}" if self.sensing_set else "")
+            + f" --sensing-seeds {','.join(map(str, self.sensing_seeds))}"
         )
+
+    @property
+    def sensing_set(self) -> str:
+        return sensing_lib.overrides_of(self.sensing)
+
+    @property
+    def sensing_kw(self) -> dict:
+        return dict(sensing=self.sensing.profile, sensing_set=self.sensing_set)
 
     def stage(self, name, fn, config):
         """Run one stage, logging its configuration and wall time into the report."""
@@ -191,7 +214,9 @@ class _Run:
 
 
 def _collect_stage(run: _Run) -> data_lib.Dataset:
-    cfg = collect.CollectConfig(backend=run.backend, **run.prof.get("collect", {}))
+    cfg = collect.CollectConfig(
+        backend=run.backend, **run.prof.get("collect", {}), **run.sensing_kw
+    )
     path = run.out / "data" / "train.npz"
 
     def fn():
@@ -214,7 +239,7 @@ def _train_stage(run: _Run, dataset: data_lib.Dataset, variant: str) -> None:
     )
 
     def fn():
-        target = run.ckpt / cfg.variant
+        target = run.model_dir(cfg.variant)
         if (target / "model.json").is_file():
             return
         state, history, norm = train.fit(
@@ -240,14 +265,15 @@ def _test_data(run: _Run) -> data_lib.Dataset:
     if path.is_file():
         return data_lib.load(path)
     test = collect.collect_test(
-        plant=run.plant, backend=run.backend, seconds=run.prof.get("test_seconds", 20.0)
-    )
+        plant=run.plant, backend=run.backend, seconds=run.prof.get("test_seconds", 20.0),
+        **run.sensing_kw,
+    )  # fmt: skip
     data_lib.save(test, path)
     return test
 
 
 def _trained(run: _Run) -> dict:
-    return {v: train.load_model(run.ckpt / v) for v in run.variants}
+    return {v: train.load_model(run.model_dir(v)) for v in run.variants}
 
 
 def _table1_stage(run: _Run) -> dict:
@@ -268,7 +294,7 @@ def _table2_stage(run: _Run) -> dict:
     def fn():
         table = evaluate.tracking_table(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference,
+            reference=run.reference, sensing=run.sensing, sensing_seeds=run.sensing_seeds,
         )  # fmt: skip
         io_lib.write_text(run.out / "table2.json", json.dumps(table))
         return table
@@ -290,7 +316,8 @@ def _heatmap_stage(run: _Run) -> dict:
     def fn():
         sweep = evaluate.wind_sweep(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference, **grid,
+            reference=run.reference, sensing=run.sensing, sensing_seed=run.sensing_seeds[0],
+            **grid,
         )  # fmt: skip
         io_lib.write_text(run.out / "sweep.json", json.dumps(sweep))
         plots.heatmap_figure(
@@ -302,7 +329,7 @@ def _heatmap_stage(run: _Run) -> dict:
             sweep["wind_y"],
             f"piwan reproduce --profile {run.profile}: one {seconds or 20.0:g} s episode "
             f"per cell, seed-0 models, {run.backend.upper()} plant, {run.reference} "
-            f"references; piwan_jax {VERSION}",
+            f"references, {run.sensing.profile} sensing; piwan_jax {VERSION}",
         )
         return sweep
 
@@ -320,7 +347,7 @@ def _figures_stage(run: _Run) -> None:
         return figures(
             run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
             seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
-            reference=run.reference,
+            reference=run.reference, sensing=run.sensing,
         )  # fmt: skip
 
     run.stage("figures", fn, {"trajectories": FIGURE_TRAJECTORIES, "seconds": seconds or 20.0})
@@ -344,8 +371,9 @@ def _report(run: _Run, t1: dict, t2: dict) -> Path:
         "",
         evaluate.markdown(t1, "rows_wind_average"),
         "",
-        f"## Table II: tracking RMSE [m], wind {t2['wind']} m/s, over {t2['seeds']} seeds, "
-        f"{t2['reference']} references",
+        f"## Table II: tracking RMSE [m], wind {t2['wind']} m/s, over {t2['seeds']} runs "
+        f"(model seeds x sensing seeds), {t2['reference']} references, "
+        f"{t2['sensing']['profile']} sensing",
         "",
         evaluate.markdown(t2),
         "",
@@ -381,6 +409,8 @@ def run(
     backend: str = "mjx",
     log=print,
     reference: str | None = None,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seeds=(0,),
 ):
     """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
     MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper
@@ -392,7 +422,12 @@ def run(
     prof = PROFILES[profile]
     reference = reference or prof.get("reference", defaults.DEFAULT_REFERENCE)
     closed_loop.check_reference(reference)
-    job = _Run(profile, prof, out, backend, plant_lib.make(backend), log, reference)
+    sensing = sensing_lib.resolve(sensing)
+    sensing_seeds = tuple(closed_loop._check_seed(s) for s in sensing_seeds)
+    job = _Run(
+        profile, prof, out, backend, plant_lib.make(backend), log, reference, sensing,
+        sensing_seeds,
+    )  # fmt: skip
     dataset = _collect_stage(job)
     for variant in job.variants:
         _train_stage(job, dataset, variant)

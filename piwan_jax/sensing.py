@@ -65,10 +65,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import nominal
+from piwan_jax import defaults, nominal
 
-PROFILE_NAMES = ("ideal", "mocap", "onboard", "outdoor")
-DEFAULT_PROFILE = "ideal"
+PROFILE_NAMES = defaults.SENSING_PROFILES
+DEFAULT_PROFILE = defaults.DEFAULT_SENSING
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,8 +101,14 @@ class Sensing:
 
     @property
     def is_ideal(self) -> bool:
-        """True when the controller reads the true state: no pose source, no delays."""
-        return self.mocap_rate == 0.0 and self.actuation_delay == 0.0
+        """True when nothing differs from the paper's simulation: the true state, no delay,
+        the MPC and the estimator at every control step."""
+        return (
+            self.mocap_rate == 0.0
+            and self.actuation_delay == 0.0
+            and self.mpc_every == 1
+            and self.estimator_period == 0.0
+        )
 
     def steps(self, physics_dt: float) -> dict:
         """Rates and latencies as whole numbers of physics steps."""
@@ -203,6 +209,14 @@ def parse_overrides(text: str | None) -> dict:
 def resolve(sensing: Any = DEFAULT_PROFILE, overrides: dict | str | None = None) -> Sensing:
     """A validated ``Sensing`` from a profile name or a ``Sensing``, with ``overrides``
     (a dict or ``"k=v,..."``) of single parameters applied."""
+    if sensing is None:
+        sensing = DEFAULT_PROFILE
+    if isinstance(sensing, dict):  # {"profile": name, **parameters}, e.g. a JSON record
+        sensing = dict(sensing)
+        name = sensing.pop("profile", DEFAULT_PROFILE)
+        extra = {k: v for k, v in sensing.items() if k in _FIELDS}
+        extra.update(parse_overrides(overrides) if isinstance(overrides, str) else overrides or {})
+        return resolve(name, extra)
     if isinstance(sensing, Sensing):
         base = sensing
     elif isinstance(sensing, str) and sensing in PROFILES:
@@ -230,12 +244,22 @@ def resolve(sensing: Any = DEFAULT_PROFILE, overrides: dict | str | None = None)
             v = int(v)
         values[key] = v
     out = dataclasses.replace(base, **values) if values else base
-    if out.is_ideal and (out.pos_sigma > 0 or out.accel_noise > 0 or out.vibration > 0):
+    noisy = (out.pos_sigma, out.att_sigma, out.accel_noise, out.gyro_noise, out.vibration)
+    if out.mocap_rate == 0.0 and any(v > 0 for v in noisy):
         raise ValueError(
             "sensor noise needs a pose source: set mocap_rate > 0 (Hz) or start from a profile "
             "that has one (mocap, onboard, outdoor)"
         )
     return out
+
+
+def overrides_of(sensing: Sensing) -> str:
+    """``"k=v,..."`` of the parameters where ``sensing`` differs from its named profile
+    (``resolve(sensing.profile, overrides_of(sensing)) == sensing``)."""
+    base = PROFILES[sensing.profile]
+    return ",".join(
+        f"{k}={getattr(sensing, k)!r}" for k in _FIELDS if getattr(sensing, k) != getattr(base, k)
+    )
 
 
 def describe(sensing: Sensing, physics_dt: float, control_dt: float) -> dict:
@@ -316,10 +340,9 @@ def gains(sensing: Sensing, physics_dt: float) -> Gains:
     s_g2 = sensing.gyro_noise**2 / dt
     f_r = np.array([[1.0, -dt], [0.0, 1.0]])
     g_r = np.array([dt, 0.0])
-    q_r = np.outer(g_r, g_r) * max(s_g2, 1e-10) + np.diag([0.0, max(sensing.gyro_bias_rw, 1e-4) ** 2 * dt])
-    kr = _steady_gain(
-        f_r, q_r, np.array([1.0, 0.0]), max(sensing.att_sigma, 1e-5) ** 2, period
-    )
+    s_bg2 = max(sensing.gyro_bias_rw, 1e-4) ** 2 * dt
+    q_r = np.outer(g_r, g_r) * max(s_g2, 1e-10) + np.diag([0.0, s_bg2])
+    kr = _steady_gain(f_r, q_r, np.array([1.0, 0.0]), max(sensing.att_sigma, 1e-5) ** 2, period)
     return Gains(translation=tuple(float(v) for v in kt), rotation=tuple(float(v) for v in kr))
 
 
@@ -474,9 +497,7 @@ class SensedObservation:
         """One IMU step: attitude by the gyro, then ``[p, v]`` by the world acceleration."""
         dt = self.physics_dt
         g = nominal.gravity().astype(imu.dtype)
-        q = nominal.quat_normalize(
-            nominal.quat_mul(est.q, _rotvec_quat((imu[3:] - est.b_g) * dt))
-        )
+        q = nominal.quat_normalize(nominal.quat_mul(est.q, _rotvec_quat((imu[3:] - est.b_g) * dt)))
         a = nominal.rotate(q, imu[:3]) + g - est.b_a
         v = est.v + dt * a
         p = est.p + dt * est.v + 0.5 * dt * dt * a
@@ -502,9 +523,10 @@ class SensedObservation:
         # Before the first step nothing has been flown and the samples are zeros: measure
         # the vehicle at rest where it stands instead (discarded below), so nothing is NaN.
         dtype = ps.qvel.dtype
+        q_now = ps.qpos[nominal.QUAT]
         rest = ImuSample(
-            pos=ps.qpos[:3], quat=ps.qpos[nominal.QUAT], vel=ps.qvel[:3],
-            specific_force=nominal.rotate_inv(ps.qpos[nominal.QUAT], -nominal.gravity().astype(dtype)),
+            pos=ps.qpos[:3], quat=q_now, vel=ps.qvel[:3],
+            specific_force=nominal.rotate_inv(q_now, -nominal.gravity().astype(dtype)),
             omega=ps.qvel[3:], accel=jnp.zeros(3, dtype),
         )  # fmt: skip
         samples = jax.tree.map(
@@ -522,9 +544,7 @@ class SensedObservation:
             est = self._correct(est, pose_i, gains_)
             return est, (est.q, a)
 
-        delayed, (q_d, _) = jax.lax.scan(
-            delayed_step, carry.delayed, (imu_all[:n], pose_all[:n])
-        )
+        delayed, (q_d, _) = jax.lax.scan(delayed_step, carry.delayed, (imu_all[:n], pose_all[:n]))
 
         # Forward to now through the L newest IMU samples (no pose has arrived for them).
         def forward_step(est, imu_i):
@@ -562,9 +582,7 @@ class SensedObservation:
             started=jnp.ones((), bool),
         )
         d0 = carry.delayed  # at the first step: the aligned start estimate, nothing measured
-        first = Observation(
-            x=jnp.concatenate([d0.p, d0.q, d0.v]), accel=jnp.zeros(3, accel.dtype)
-        )
+        first = Observation(x=jnp.concatenate([d0.p, d0.q, d0.v]), accel=jnp.zeros(3, accel.dtype))
         pick = lambda a, b: jnp.where(carry.started, a, b)  # noqa: E731
         obs = jax.tree.map(pick, Observation(x=x_hat, accel=accel), first)
         new = jax.tree.map(pick, new, carry.replace(started=jnp.ones((), bool)))
@@ -616,3 +634,24 @@ def hooks(sensing: Sensing, plant_params):
     )
     sample = Sampler() if sensing.mocap_rate > 0 else None
     return closed_loop.Hooks(observation=observation, actuation=actuation, sample=sample)
+
+
+def apply(controller, sensing: Sensing, plant_params):
+    """``controller`` with the profile's onboard settings: the actuation delay it
+    compensates, its solve period and its estimator's refresh period (an ``MPCController``;
+    any other controller, and every controller under ``ideal``, is returned as it is)."""
+    from piwan_jax import closed_loop
+
+    if not isinstance(controller, closed_loop.MPCController) or sensing.is_ideal:
+        return controller
+    steps = sensing.steps(plant_params.physics_dt)
+    est = controller.estimator
+    every = sensing.estimator_every(plant_params.control_dt)
+    if every is not None:
+        est = est.replace(every=every)
+    return controller.replace(
+        estimator=est,
+        delay=steps["actuation_delay"],
+        physics_dt=plant_params.physics_dt,
+        solve_every=int(sensing.mpc_every),
+    )

@@ -222,12 +222,12 @@ def prepare(cfg: TrainConfig, dataset: data_lib.Dataset) -> TrainData:
     train_set, val_set = data_lib.split(dataset, cfg.val_fraction, cfg.split_seed)
     if train_set.steps < cfg.window:
         raise ValueError(f"episodes of {train_set.steps} steps are shorter than T={cfg.window}")
-    wins, labels, _, _ = data_lib.all_windows(train_set, cfg.window)
+    wins, labels, _, _ = data_lib.all_windows(train_set, cfg.window, truth=False)
     norm = models.Normalizer.fit(wins, labels)
     if val_set is None:  # a single episode: validate on the training windows
         val_wins, val_labels = wins, labels
     else:
-        val_wins, val_labels, _, _ = data_lib.all_windows(val_set, cfg.window)
+        val_wins, val_labels, _, _ = data_lib.all_windows(val_set, cfg.window, truth=False)
     if val_wins.shape[0] > cfg.val_windows:
         idx = np.random.default_rng(cfg.split_seed).choice(
             val_wins.shape[0], cfg.val_windows, replace=False

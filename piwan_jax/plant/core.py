@@ -269,9 +269,7 @@ def step(
             new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale)
             return new, record(new[0], new[1], qvel, params.physics_dt)
 
-        (qpos, qvel, rotor), samples = jax.lax.scan(
-            substep, (ps.qpos, ps.qvel, ps.rotor), u_sub
-        )
+        (qpos, qvel, rotor), samples = jax.lax.scan(substep, (ps.qpos, ps.qvel, ps.rotor), u_sub)
 
     accel = (qvel[:3] - ps.qvel[:3]) / params.control_dt
     new = PlantState(
