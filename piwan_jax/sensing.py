@@ -49,6 +49,12 @@ Profiles (``PROFILES``), every figure with its source:
   ZED-F9P datasheet: RTK 0.01 m + 1 ppm CEP, navigation rate up to 20 Hz), attitude 1 degree
   (VIO-class), 50 ms latency ("tens of milliseconds"); the same IMU.
 
+The estimator's errors under ``mocap`` on the training trajectories in training winds (the
+bounds ``tests/test_sensing.py`` holds it to; RMS over an episode, per axis): position
+under 2 mm, velocity under 3 cm/s, the acceleration estimate of a control step under
+0.5 m/s^2 (the vibration averaged over 10 samples is 0.32 m/s^2). Finite differences of the
+mocap positions at 100 Hz would give sqrt(2) 1 mm / 10 ms = 0.14 m/s of velocity noise alone.
+
 Rates and latencies in seconds become whole numbers of physics steps (rounded; ``describe``
 says where a value was rounded). Everything here is pure JAX with a keyed PRNG: the noise of
 one episode comes from its ``Scenario.key``, so sensing seeds ``vmap`` like winds.
@@ -141,8 +147,10 @@ _MOCAP = dict(
     gyro_bias_tau=1000.0,
     gyro_turn_on=math.radians(0.5),
     vibration=1.0,
-    # Chosen on the training trajectories and winds only (experiments/tune_sensing.py).
-    accel_cutoff=0.0,
+    # Chosen on the training trajectories and winds only: `python experiments/tune_sensing.py`
+    # (DOB-MPC, twin plant, 10 s, sensing seeds 0-1): mean RMSE 0.0504 m unfiltered, 0.0493
+    # at 5 Hz, 0.0487 at 10 Hz (best), 0.0494 at 20 Hz, 0.0499 at 40 Hz.
+    accel_cutoff=10.0,
 )
 
 PROFILES: dict[str, Sensing] = {
@@ -536,6 +544,7 @@ class SensedObservation:
         imu, pose, b_a, b_g = self.measure(carry, samples, key)
         imu_all = jnp.concatenate([carry.imu_buffer, imu])  # (L + S, 6), oldest first
         pose_all = jnp.concatenate([carry.pose_buffer, pose])
+        # The S oldest entries are those measured L physics steps ago: due now.
 
         # The delayed horizon: the S samples that are L steps old now reach the estimator.
         def delayed_step(est, inputs):
@@ -555,7 +564,7 @@ class SensedObservation:
         # Attitudes at the S newest samples, to rotate their specific forces to the world.
         q_new = jnp.concatenate([q_d, q_f])[-n:]
         g = nominal.gravity().astype(imu.dtype)
-        a_world = jax.vmap(nominal.rotate)(q_new, imu[:, :3]) + g - now.b_a
+        a_world = jax.vmap(nominal.rotate)(q_new, imu[:, :3]) + (g - now.b_a)[None]
         cutoff = self.sensing.accel_cutoff
         if cutoff > 0:
             alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff * self.physics_dt)
@@ -602,16 +611,19 @@ class DelayedActuation:
         return divmod(self.delay, self.substeps)
 
     def init(self, u0: jax.Array):
-        m, _ = self.split
-        return jnp.tile(u0[None], (m + 1, 1))  # (m + 1, 4) commands in flight, oldest first
+        m, r = self.split
+        # The commands in flight, oldest first: m whole periods, one more when the
+        # remainder splits a step between two of them.
+        return jnp.tile(u0[None], (m + (1 if r else 0), 1))
 
     def __call__(self, pipe, u):
         m, r = self.split
-        pipe = jnp.concatenate([pipe, u[None]])  # (m + 2, 4)
-        older, newer = pipe[0], pipe[1]
+        pipe = jnp.concatenate([pipe, u[None]])
         if r == 0:
-            return older, pipe[1:]
-        per_substep = jnp.where((jnp.arange(self.substeps) < r)[:, None], older, newer)
+            return pipe[0], pipe[1:]
+        older, newer = pipe[0], pipe[1]
+        early = (jnp.arange(self.substeps) < r)[:, None]
+        per_substep = jnp.where(early, older[None], newer[None])
         return per_substep, pipe[1:]
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +93,10 @@ class TuneConfig:
     winds: tuple[tuple[float, float], ...] = TUNE_WINDS
     seed: int = 0
     reference: str = defaults_lib.DEFAULT_REFERENCE  # the MPC's reference ("aware", "paper")
+    # Sensing profile of the loss episodes (piwan_jax.sensing); each window draws its own
+    # noise seed from ``seed``.
+    sensing: str = defaults_lib.DEFAULT_SENSING
+    sensing_set: str = ""
 
     def __post_init__(self):
         if self.steps < 0 or self.batch < 1:
@@ -105,6 +110,12 @@ class TuneConfig:
         for name in self.trajectories:
             trajectories.get(name)
         closed_loop.check_reference(self.reference)
+        self.profile()
+
+    def profile(self):
+        from piwan_jax import sensing as sensing_lib
+
+        return sensing_lib.resolve(self.sensing, self.sensing_set)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -122,6 +133,7 @@ class _Step:
     learn_gain: bool
     learn_window: bool
     reference: str
+    sensing: Any  # a sensing.Sensing (hashable)
 
     @classmethod
     def of(cls, cfg: TuneConfig) -> _Step:
@@ -133,6 +145,7 @@ class _Step:
             cfg.learn_gain,
             cfg.learn_window,
             cfg.reference,
+            cfg.profile(),
         )
 
 
@@ -171,11 +184,19 @@ def batch_loss(
     steps,
     burn_in,
     reference: str = defaults_lib.DEFAULT_REFERENCE,
+    sensing=None,
 ):
     """Mean squared position error (m^2) over a batch of closed-loop windows (``scenarios``
-    with a leading batch axis), the first ``burn_in`` steps of each flown but not scored."""
+    with a leading batch axis), the first ``burn_in`` steps of each flown but not scored;
+    ``sensing`` a ``sensing.Sensing`` (``None``: ideal), its noise from each scenario's key."""
+    from piwan_jax import sensing as sensing_lib
+
     ctrl = controller(params, plant, mpc, est, reference)
-    result = closed_loop.episode(plant, ctrl, scenarios, steps=steps)
+    hooks = closed_loop.Hooks()
+    if sensing is not None:
+        ctrl = sensing_lib.apply(ctrl, sensing, plant.params)
+        hooks = sensing_lib.hooks(sensing, plant.params)
+    result = closed_loop.episode(plant, ctrl, scenarios, steps=steps, hooks=hooks)
     err = result.positions[:, burn_in:] - result.references[:, burn_in:]
     return jnp.mean(jnp.sum(err**2, axis=-1))
 
@@ -192,13 +213,16 @@ def episode_loss(
     steps: int,
     burn_in: int,
     reference: str = defaults_lib.DEFAULT_REFERENCE,
+    sensing=None,
+    sensing_seed: int = 0,
 ):
     """``batch_loss`` of one window of ``trajectory`` in ``wind`` started at ``t0``."""
-    sc = closed_loop.scenario(trajectory, wind, t0=t0)
+    sc = closed_loop.scenario(trajectory, wind, t0=t0, seed=sensing_seed)
     batch = jax.tree.map(lambda a: a[None], sc)
     return batch_loss(
-        params, plant, mpc, est, batch, steps=steps, burn_in=burn_in, reference=reference
-    )
+        params, plant, mpc, est, batch, steps=steps, burn_in=burn_in, reference=reference,
+        sensing=sensing,
+    )  # fmt: skip
 
 
 def _regularised(params, defaults_, cfg, *args, **kw):
@@ -217,7 +241,7 @@ def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, bur
     non-finite entries of a gradient are dropped rather than poisoning the optimiser."""
     (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
         params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in,
-        reference=cfg.reference,
+        reference=cfg.reference, sensing=None if cfg.sensing.is_ideal else cfg.sensing,
     )  # fmt: skip
     mask = _mask(start, cfg)
     grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
@@ -230,9 +254,10 @@ def _draw_batch(rng: np.random.Generator, cfg: TuneConfig, duration: float):
     names = rng.choice(len(cfg.trajectories), cfg.batch)
     winds = rng.choice(len(cfg.winds), cfg.batch)
     t0 = rng.uniform(0.0, duration - cfg.window_seconds, cfg.batch)
+    seeds = rng.integers(0, 2**31 - 1, cfg.batch)
     return closed_loop.stack_scenarios(
-        closed_loop.scenario(cfg.trajectories[i], cfg.winds[j], t0=float(t))
-        for i, j, t in zip(names, winds, t0, strict=True)
+        closed_loop.scenario(cfg.trajectories[i], cfg.winds[j], t0=float(t), seed=int(s))
+        for i, j, t, s in zip(names, winds, t0, seeds, strict=True)
     )
 
 
@@ -298,6 +323,8 @@ def flown_rmse(
     estimator=None,
     seconds=None,
     reference: str = defaults_lib.DEFAULT_REFERENCE,
+    sensing=defaults_lib.DEFAULT_SENSING,
+    sensing_seeds=None,
 ) -> np.ndarray:
     """Tracking RMSE (m) of full episodes, one per ``(trajectory name, (vx, vy))`` of
     ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
@@ -315,6 +342,8 @@ def flown_rmse(
         seconds=seconds,
         estimator=est,
         reference=reference,
+        sensing=sensing,
+        sensing_seeds=sensing_seeds,
     )
     return np.asarray(result.rmse)
 
