@@ -174,7 +174,8 @@ def test_profiles_record_rounding_and_refuse_bad_input():
     mocap = sensing.resolve("mocap")
     assert mocap.steps(DT) == {"mocap_period": 5, "mocap_latency": 10, "actuation_delay": 0}
     onboard = sensing.resolve("onboard")
-    assert (onboard.mpc_every, onboard.estimator_every(0.02), onboard.steps(DT)["actuation_delay"]) == (3, 10, 5)
+    delay = onboard.steps(DT)["actuation_delay"]
+    assert (onboard.mpc_every, onboard.estimator_every(0.02), delay) == (3, 10, 5)
     rounded = sensing.resolve("mocap", "mocap_latency=0.0213,pos_sigma=0.002")
     record = sensing.describe(rounded, DT, 0.02)
     assert rounded.pos_sigma == 0.002 and record["physics_steps"]["mocap_latency"] == 11
