@@ -17,7 +17,7 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import defaults, evaluate
+from piwan_jax import defaults, evaluate, sensing
 
 
 def main(argv=None) -> int:
@@ -33,6 +33,9 @@ def main(argv=None) -> int:
     parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sensing", choices=defaults.SENSING_PROFILES, default="ideal")
+    parser.add_argument("--sensing-set", default="", metavar="K=V,...")
+    parser.add_argument("--sensing-seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     scales = tuple(float(v) for v in args.scales.split(","))
@@ -49,6 +52,8 @@ def main(argv=None) -> int:
         seed=args.seed,
         progress=not args.json,
         reference=args.reference,
+        sensing=sensing.resolve(args.sensing, args.sensing_set),
+        sensing_seed=args.sensing_seed,
     )
     out.update(
         backend=args.backend,

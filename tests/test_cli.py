@@ -44,6 +44,22 @@ def test_track_json_follows_the_contract(capsys):
     assert out["wind"] == [0.0, 0.0, 0.0] and out["backend"] == "mjx"
     assert 0.0 < out["rmse"] < 0.15 and out["seconds"] == pytest.approx(20.0)
     assert out["mpc_fallbacks"] == 0 and out["reference"] == "aware"
+    assert out["sensing"]["profile"] == "ideal" and out["sensing"]["seeds"] == [0]
+
+
+def test_track_under_a_sensing_profile_records_it_and_refuses_bad_values(capsys):
+    argv = ["track", "--controller", "oracle", "--trajectory", "circle", "--wind", "3,0"]
+    argv += ["--backend", "jax", "--seconds", "1", "--json", "--sensing", "onboard"]
+    argv += ["--sensing-set", "mocap_latency=0.031", "--sensing-seed", "4"]
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    sensing = out["sensing"]
+    assert sensing["profile"] == "onboard" and sensing["mpc_every"] == 3
+    assert sensing["physics_steps"]["mocap_latency"] == 16 and sensing["seeds"] == [4]
+    assert sensing["rounding"] and 0 < out["rmse"] < 0.1
+    for bad in ("pos_sigma=-1", "nope=1", "mpc_every=0"):
+        assert cli.main([*argv[:-4], "--sensing-set", bad]) == 2
+        assert "sensing" in capsys.readouterr().err
 
 
 def test_console_script_is_installed():

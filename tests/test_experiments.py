@@ -112,6 +112,41 @@ def test_stress_sweep_prints_its_keys(capsys):
     assert row["diverged_fraction"] == pytest.approx(by_speed) and result["wall_s"] > 0
 
 
+def test_stress_sweep_takes_a_sensing_profile(capsys):
+    from experiments import stress_sweep
+
+    argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "dob"]
+    argv += ["--trajectories", "spiral", "--speeds", "4", "--scales", "1"]
+    argv += ["--sensing", "mocap", "--sensing-set", "pos_sigma=0.002", "--sensing-seed", "2"]
+    assert stress_sweep.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["sensing"]["profile"] == "mocap" and result["sensing"]["pos_sigma"] == 0.002
+    assert result["sensing"]["seeds"] == [2]
+    assert result["controllers"]["dob"]["non_finite_episodes"] == 0
+
+
+def test_tune_sensing_prints_its_keys(capsys):
+    from experiments import tune_sensing
+
+    argv = ["--json", "--cutoffs", "0,10", "--seeds", "0", "--seconds", "0.3"]
+    assert tune_sensing.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["rmse_m"]) == {"0", "10"}
+    assert result["best_rmse_m"] == min(result["rmse_m"].values()) > 0
+
+
+def test_bench_sensing_prints_its_keys(capsys):
+    from experiments import bench_sensing
+
+    argv = ["--json", "--batch", "4", "--seconds", "0.1", "--repeats", "1", "--profiles", "mocap"]
+    assert bench_sensing.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    ideal, mocap = result["ideal"], result["mocap"]
+    assert ideal["steps_per_s"] > 0 and mocap["steps_per_s"] > 0
+    expect = (mocap["step_us"] - ideal["step_us"]) / ideal["step_us"]
+    assert mocap["overhead_fraction"] == pytest.approx(expect, abs=2e-3)
+
+
 def test_learn_through_loop_prints_its_keys(capsys):
     from experiments import learn_through_loop
 

@@ -163,9 +163,7 @@ def test_sensing_seeds_reproduce_differ_and_vmap_like_winds(twin_plant):
     other = cl.track("dob", "circle", (3.0, 1.0), sensing_seed=1, **kw)
     np.testing.assert_array_equal(np.asarray(a.states), np.asarray(again.states))
     assert not np.allclose(np.asarray(a.observed_states), np.asarray(other.observed_states))
-    batch = cl.track_many(
-        "dob", ["circle", "circle"], [(3.0, 1.0)] * 2, sensing_seeds=[0, 1], **kw
-    )
+    batch = cl.track_many("dob", ["circle", "circle"], [(3.0, 1.0)] * 2, sensing_seeds=[0, 1], **kw)
     np.testing.assert_allclose(batch.states[0], a.states, atol=1e-5)
     np.testing.assert_allclose(batch.states[1], other.states, atol=1e-5)
 
