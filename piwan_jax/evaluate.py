@@ -126,7 +126,10 @@ def markdown(table: dict, rows_key: str = "rows") -> str:
     cols += [f"Δ {n} vs nom" for n in unseen]
     lines = ["| model | " + " | ".join(cols) + " |", "|" + " --- |" * (len(cols) + 1)]
     for model, row in table[rows_key].items():
-        single = model in defaults.UNLEARNED_CONTROLLERS  # no training seeds: no spread
+        # No training seeds and no sensing seeds: no spread to show.
+        single = model in defaults.UNLEARNED_CONTROLLERS and all(
+            c["std"] < 1e-6 for c in row.values() if c is not None
+        )
         cells = []
         for n in names:
             c = row.get(n)
