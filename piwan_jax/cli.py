@@ -781,13 +781,11 @@ def _evaluate_tracking(args, root: Path) -> None:
 
 
 def _evaluate_prediction(args, root: Path) -> None:
-    from piwan_jax import dataset, evaluate, train
+    from piwan_jax import controllers, dataset, evaluate, train
 
-    trained = {
-        variant: train.load_model(root / variant)
-        for variant in defaults.VARIANTS
-        if (root / variant).is_dir()
-    }
+    # The models of the profile the test data are sensed with (the one lookup rule).
+    dirs = {v: controllers.model_directory(v, root, args.sensing) for v in defaults.VARIANTS}
+    trained = {v: train.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
         raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
     test_path = Path(args.test_data)
