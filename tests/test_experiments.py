@@ -170,3 +170,15 @@ def test_bench_scaling_prints_its_keys(capsys):
     batch = two["batches"]["3"]
     assert two["devices"] == 2 and batch["steps_per_s"] > 0
     assert batch["steps_per_s"] == pytest.approx(5 * batch["episodes_per_s"], rel=0.02)
+
+
+def test_bench_first_answer_prints_its_split(capsys):
+    from experiments import bench_first_answer
+
+    argv = ["--json", "--controller", "nom", "--backend", "jax", "--seconds", "0.1"]
+    assert bench_first_answer.main([*argv, "--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    split = result["passes"][0]
+    for key in ("import_s", "plant_s", "controller_s", "trace_lower_s", "compile_s", "run_s"):
+        assert split[key] > 0, key
+    assert split["command_wall_s"] > split["import_s"] and split["rmse"] > 0
