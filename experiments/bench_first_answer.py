@@ -68,7 +68,7 @@ def run(controller="pi-wan", backend="mjx", seconds=20.0, repeats=2):
     for _ in range(repeats):
         split = _child(controller, backend, seconds)
         split["command_wall_s"] = _command(controller, backend, seconds)
-        passes.append({k: round(v, 3) for k, v in split.items()})
+        passes.append({k: round(v, 4) for k, v in split.items()})
     return {
         "controller": controller,
         "backend": backend,

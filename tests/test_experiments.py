@@ -179,6 +179,7 @@ def test_bench_first_answer_prints_its_split(capsys):
     assert bench_first_answer.main([*argv, "--repeats", "1"]) == 0
     result = json.loads(capsys.readouterr().out)
     split = result["passes"][0]
-    for key in ("import_s", "plant_s", "controller_s", "trace_lower_s", "compile_s", "run_s"):
+    for key in ("import_s", "controller_s", "trace_lower_s", "compile_s", "run_s"):
         assert split[key] > 0, key
+    assert split["plant_s"] >= 0  # the twin has no model to build
     assert split["command_wall_s"] > split["import_s"] and split["rmse"] > 0
