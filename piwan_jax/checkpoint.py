@@ -128,7 +128,9 @@ def _load(directory: Path) -> TrainedModel:
         )
     spec = models.ModelSpec.from_dict(meta["spec"])
     seeds = int(meta["seeds"])
-    one = models.init(spec, jax.random.PRNGKey(0))
+    # Shapes only: initialising the network for real would compile its init (seconds, most of
+    # a warm `piwan track`); abstract evaluation traces it and allocates nothing.
+    one = jax.eval_shape(lambda: models.init(spec, jax.random.PRNGKey(0)))
     abstract = {
         "params": jax.tree.map(lambda a: jax.ShapeDtypeStruct((seeds, *a.shape), a.dtype), one),
         "norm": jax.tree.map(ocp.utils.to_shape_dtype_struct, models.Normalizer.identity()),
