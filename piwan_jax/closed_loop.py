@@ -613,13 +613,26 @@ def horizon_reference(trajectory, mpc: mpc_lib.MPC, t):
 
 
 def _zero_output(plant, ps, wind, hooks: Hooks, dtype) -> plant_lib.StepOutput:
-    """A ``StepOutput`` of zeros shaped like the plant's (the 'last step' before the first)."""
-    u = jnp.zeros(nominal.INPUT_DIM, dtype)
-    shape = jax.eval_shape(
-        lambda ps: plant_lib.step(plant, ps, u, wind, sample=hooks.sample)[1], ps
+    """A ``StepOutput`` of zeros shaped like the plant's (the 'last step' before the first).
+    Built field by field: tracing a whole plant step for its shape (``eval_shape``) cost
+    about 2 s of every MJX episode's first trace; only the sample hook's output is traced."""
+    samples = None
+    if hooks.sample is not None:
+        substeps = 1 if plant.backend == "nominal" else plant.params.substeps
+        sub = plant_lib.Substep(
+            qpos=ps.qpos, qvel=ps.qvel, accel=jnp.zeros(3, ps.qvel.dtype),
+            dt=jnp.asarray(plant.params.physics_dt, ps.qvel.dtype),
+        )  # fmt: skip
+        shape = jax.eval_shape(hooks.sample, sub)
+        samples = jax.tree.map(lambda s: jnp.zeros((substeps, *s.shape), s.dtype), shape)
+    vel_dtype = ps.qvel.dtype
+    return plant_lib.StepOutput(
+        x=plant_lib.state_of(ps),
+        accel=jnp.zeros(3, vel_dtype),
+        wind=jnp.zeros(3, vel_dtype),
+        rotor=ps.rotor,
+        samples=samples,
     )
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
-    return zeros.replace(x=plant_lib.state_of(ps), rotor=ps.rotor)
 
 
 def episode(
