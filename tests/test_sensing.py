@@ -202,12 +202,13 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
     ref = cl.reference_points(sc.trajectory, 0.02 * jnp.arange(ctrl.horizon + 1))
     state = ctrl.init(x0, ref)
     obs = cl.Observation(x=x0, accel=jnp.zeros(3))
-    u0, state, _ = ctrl.step(state, obs, ref)
+    step = jax.jit(ctrl.step)  # one compile; run eagerly, the MPC step is thousands of ops
+    u0, state, _ = step(state, obs, ref)
     plan = np.asarray(state.mpc.inputs)
-    u1, state, _ = ctrl.step(state, obs, ref)
-    u2, state, _ = ctrl.step(state, obs, ref)
+    u1, state, _ = step(state, obs, ref)
+    u2, state, _ = step(state, obs, ref)
     np.testing.assert_array_equal(np.asarray([u0, u1, u2]), plan[:3])
-    u3, state, _ = ctrl.step(state, obs, ref)
+    u3, state, _ = step(state, obs, ref)
     assert not np.allclose(np.asarray(u3), plan[3])  # re-solved from the shifted plan
 
     res = cl.run(twin_plant, ctrl, [sc], seconds=1.2, sensing=prof)
