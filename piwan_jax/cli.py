@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -863,9 +864,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train" and args.out is None:
         args.out = f"checkpoints/{args.variant}"
-    from piwan_jax import io
+    from piwan_jax import graphs, io
 
-    io.enable_compilation_cache()  # here, not on import: the library has no side effects
+    cache = io.enable_compilation_cache()  # here, not on import: no side effects there
+    previous_graphs = graphs.directory()
+    if cache is not None and os.environ.get("PIWAN_EXPORTED", "1") != "0":
+        graphs.enable(cache.parent / "exported")  # traced episode graphs, beside the cache
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return args.func(args)
@@ -886,6 +890,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        graphs.enable(previous_graphs)  # a command's setting ends with it
 
 
 if __name__ == "__main__":

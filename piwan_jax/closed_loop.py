@@ -28,6 +28,7 @@ The MPC benchmark closes the same loop around the nominal model: ``plant.make("n
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -35,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import controllers, defaults, nominal, sharding
+from piwan_jax import controllers, defaults, graphs, nominal, sharding
 from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
@@ -756,6 +757,12 @@ def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:
 _episode_jit = jax.jit(episode, static_argnames=("steps", "hooks"))
 
 
+@functools.lru_cache(maxsize=32)
+def _episode_fn(steps: int, hooks: Hooks):
+    """The episode with its static settings bound, as ``graphs.call`` exports it."""
+    return jax.jit(functools.partial(episode, steps=steps, hooks=hooks))
+
+
 # --- building controllers ---------------------------------------------------------------------
 
 
@@ -911,7 +918,12 @@ def run(
     mesh = sharding.batch_mesh(devices)
     pad = sharding.padded(n, mesh) - n
     batch = sharding.shard_leading(stack_scenarios(scenarios + scenarios[-1:] * pad), mesh)
-    result = _episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
+    if graphs.directory() is not None and mesh.size == 1:
+        # A stored graph skips tracing on a second run (the piwan command enables it).
+        fn = _episode_fn(steps, hooks)
+        result = graphs.call("episode", fn, (plant, controller, batch), static=(steps, hooks))
+    else:
+        result = _episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
     return jax.tree.map(lambda a: a[:n], result) if pad else result
 
 

@@ -1,0 +1,57 @@
+"""Stored episode graphs: the same numbers as tracing, keys that see every setting, and a
+bad file never costs more than a fresh export."""
+
+import numpy as np
+import pytest
+
+import piwan_jax as pw
+from piwan_jax import closed_loop as cl
+from piwan_jax import graphs
+
+
+@pytest.fixture
+def graph_dir(tmp_path):
+    graphs._CALLABLES.clear()
+    graphs.enable(tmp_path / "exported")
+    yield tmp_path / "exported"
+    graphs.enable(None)
+    graphs._CALLABLES.clear()
+
+
+def test_a_stored_graph_flies_the_traced_numbers(graph_dir, twin_plant):
+    ctrl = cl.mpc_controller("dob", twin_plant)
+    sc = [cl.scenario("circle", (3.0, 1.0))]
+    graphs.enable(None)
+    plain = cl.run(twin_plant, ctrl, sc, seconds=0.3)
+    graphs.enable(graph_dir)
+    first = cl.run(twin_plant, ctrl, sc, seconds=0.3)  # exports and stores
+    files = list(graph_dir.iterdir())
+    assert len(files) == 1 and files[0].stat().st_size > 1000
+    graphs._CALLABLES.clear()  # as a new process would: read the file back
+    again = cl.run(twin_plant, ctrl, sc, seconds=0.3)
+    for result in (first, again):
+        np.testing.assert_array_equal(np.asarray(result.states), np.asarray(plain.states))
+        np.testing.assert_array_equal(np.asarray(result.rmse), np.asarray(plain.rmse))
+    assert len(list(graph_dir.iterdir())) == 1  # nothing new was exported
+
+    # A torn file is exported again, with the same numbers.
+    files[0].write_bytes(b"torn")
+    graphs._CALLABLES.clear()
+    torn = cl.run(twin_plant, ctrl, sc, seconds=0.3)
+    np.testing.assert_array_equal(np.asarray(torn.states), np.asarray(plain.states))
+    assert files[0].stat().st_size > 1000
+
+
+def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
+    ctrl = cl.mpc_controller("nom", twin_plant)
+    batch = cl.stack_scenarios([cl.scenario("circle")])
+    args = (twin_plant, ctrl, batch)
+    base = graphs.key("episode", args, (10, cl.Hooks()))
+    assert base == graphs.key("episode", args, (10, cl.Hooks()))
+    shorter = ctrl.replace(mpc=ctrl.mpc.replace(horizon=19))
+    assert graphs.key("episode", (twin_plant, shorter, batch), (10, cl.Hooks())) != base
+    assert graphs.key("episode", args, (11, cl.Hooks())) != base
+    sensed = pw.sensing.hooks(pw.sensing.resolve("mocap"), twin_plant.params)
+    assert graphs.key("episode", args, (10, sensed)) != base
+    two = cl.stack_scenarios([cl.scenario("circle")] * 2)
+    assert graphs.key("episode", (twin_plant, ctrl, two), (10, cl.Hooks())) != base
