@@ -35,7 +35,9 @@ sc = cl.stack_scenarios([cl.scenario("circle", (3.0, 1.0))])
 t["controller_s"] = time.perf_counter() - s
 steps = cl.episode_steps(20.0, plant.params.control_dt, seconds)
 s = time.perf_counter()
-lowered = cl._episode_jit.lower(plant, ctrl, sc, steps=steps, hooks=cl.Hooks())
+lowered = cl._episode_typed_jit.lower(
+    plant, ctrl, sc, steps=steps, hooks=cl.Hooks(), controller_type=type(ctrl)
+)
 t["trace_lower_s"] = time.perf_counter() - s
 s = time.perf_counter(); compiled = lowered.compile(); t["compile_s"] = time.perf_counter() - s
 s = time.perf_counter()

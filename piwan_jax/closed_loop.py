@@ -754,12 +754,28 @@ def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:
     )
 
 
-_episode_jit = jax.jit(episode, static_argnames=("steps", "hooks"))
+def _typed_episode(plant, controller, scenarios, *, steps, hooks, controller_type):
+    # ``controller_type`` only keys the compiled graph: a flax subclass (say, one that adds a
+    # ``step_batch``) flattens to a tree equal to its base class's, so without the type the
+    # two would share one traced episode.
+    del controller_type
+    return episode(plant, controller, scenarios, steps=steps, hooks=hooks)
+
+
+_episode_typed_jit = jax.jit(_typed_episode, static_argnames=("steps", "hooks", "controller_type"))
+
+
+def _episode_jit(plant, controller, scenarios, *, steps: int, hooks: Hooks = Hooks()):
+    """``episode`` jitted, one compiled graph per controller type, step count and hooks."""
+    return _episode_typed_jit(
+        plant, controller, scenarios, steps=steps, hooks=hooks, controller_type=type(controller)
+    )
 
 
 @functools.lru_cache(maxsize=32)
-def _episode_fn(steps: int, hooks: Hooks):
+def _episode_fn(steps: int, hooks: Hooks, controller_type):
     """The episode with its static settings bound, as ``graphs.call`` exports it."""
+    del controller_type  # a key only (see ``_typed_episode``)
     return jax.jit(functools.partial(episode, steps=steps, hooks=hooks))
 
 
@@ -920,8 +936,9 @@ def run(
     batch = sharding.shard_leading(stack_scenarios(scenarios + scenarios[-1:] * pad), mesh)
     if graphs.directory() is not None and mesh.size == 1:
         # A stored graph skips tracing on a second run (the piwan command enables it).
-        fn = _episode_fn(steps, hooks)
-        result = graphs.call("episode", fn, (plant, controller, batch), static=(steps, hooks))
+        fn = _episode_fn(steps, hooks, type(controller))
+        static = (steps, hooks, type(controller).__qualname__)
+        result = graphs.call("episode", fn, (plant, controller, batch), static=static)
     else:
         result = _episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
     return jax.tree.map(lambda a: a[:n], result) if pad else result

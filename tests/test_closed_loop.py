@@ -58,7 +58,7 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
 def test_second_call_with_new_data_does_not_recompile(twin_plant):
     kw = dict(plant=twin_plant, seconds=0.5)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
-    size = cl._episode_jit._cache_size()
+    size = cl._episode_typed_jit._cache_size()
     cl.track(
         "nom",
         pw.trajectories.get("spiral"),
@@ -68,7 +68,7 @@ def test_second_call_with_new_data_does_not_recompile(twin_plant):
         mpc=cl.default_mpc(twin_plant),
         **kw,
     )
-    assert cl._episode_jit._cache_size() == size
+    assert cl._episode_typed_jit._cache_size() == size
 
 
 # The closed-loop gradient against finite differences (MPC weights, Λ, window weights)
