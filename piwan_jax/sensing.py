@@ -473,16 +473,19 @@ class SensedObservation:
         normal = lambda k, shape: jax.random.normal(k, shape, dtype)  # noqa: E731
 
         def wander(bias, tau, rw, k):
-            # First-order Gauss-Markov: exact discretisation over each physics step.
+            # First-order Gauss-Markov, exact discretisation over each physics step:
+            # b_i = phi b_{i-1} + w_i, unrolled as b = phi^(i+1) b_0 + L w with the constant
+            # lower-triangular L_ij = phi^(i-j) (a scan of ten tiny steps cost more).
             phi = math.exp(-dt / tau)
             sigma = rw * math.sqrt(tau / 2.0 * (1.0 - phi**2))
             noise = sigma * normal(k, (n, 3))
-
-            def body(b, w):
-                b = phi * b + w
-                return b, b
-
-            return jax.lax.scan(body, bias, noise)
+            if n > 64:  # long samples (tests): the n x n unrolling would not fit
+                return jax.lax.scan(lambda b, w: (phi * b + w,) * 2, bias, noise)
+            i = np.arange(n)
+            lower = np.where(i[:, None] >= i[None, :], phi ** (i[:, None] - i[None, :]), 0.0)
+            decay = jnp.asarray(phi ** (i + 1.0), dtype)[:, None]
+            b = decay * bias[None] + jnp.asarray(lower, dtype) @ noise
+            return b[-1], b
 
         turn_a = carry.accel_bias  # carried as the total bias (turn-on plus wander)
         b_a_end, b_a = wander(turn_a, s.accel_bias_tau, s.accel_bias_rw, keys[0])
