@@ -266,9 +266,10 @@ class MPCControllerState:
     mpc: mpc_lib.MPCState
     estimator: estimator_lib.EstimatorState
     last_x: jax.Array  # (10,) observed state at the start of the previous step
-    last_u: jax.Array  # (4,) input commanded for the previous step
     started: jax.Array  # () bool, False before the first step
-    pipe: jax.Array  # (m + 2, 4) the last commands, newest last (actuation delay m S + r)
+    # (m + 2, 4) the last commands, newest last (the previous step's is ``pipe[-1]``; an
+    # actuation delay of m S + r physics steps needs the m + 2 newest)
+    pipe: jax.Array
     age: jax.Array  # () int, control steps since the last solve (onboard rates)
 
 
@@ -373,7 +374,6 @@ class MPCController:
             mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], p0),
             estimator=estimator_lib.init(self.estimator, x0, reference.inputs[0]),
             last_x=x0,
-            last_u=reference.inputs[0],
             started=jnp.zeros((), bool),
             pipe=jnp.tile(reference.inputs[0][None], (m + 2, 1)),
             age=jnp.zeros((), jnp.int32),
@@ -381,10 +381,8 @@ class MPCController:
 
     def _oracle_input(self, truth: Truth | None, correction, dtype) -> OracleInput:
         if truth is None:  # before the first observation: still air, nominal vehicle
-            return OracleInput(
-                wind=jnp.zeros(3, dtype), mass_scale=jnp.ones((), dtype),
-                drag_scale=jnp.ones((), dtype), correction=correction,
-            )  # fmt: skip
+            one = jnp.ones((), dtype)
+            truth = Truth(wind=jnp.zeros(3, dtype), mass_scale=one, drag_scale=one)
         return OracleInput(
             wind=truth.wind.astype(dtype), mass_scale=truth.mass_scale.astype(dtype),
             drag_scale=truth.drag_scale.astype(dtype), correction=correction,
@@ -414,7 +412,7 @@ class MPCController:
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
     def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
-        last_u = state.last_u if self.delay == 0 else self._applied(state.pipe)
+        last_u = state.pipe[-1] if self.delay == 0 else self._applied(state.pipe)
         observed = estimator_lib.observe(
             self.estimator, state.estimator, state.last_x, last_u, obs.accel
         )
@@ -456,7 +454,6 @@ class MPCController:
             mpc=mpc_state,
             estimator=est_state,
             last_x=obs.x,
-            last_u=u,
             started=jnp.ones((), bool),
             pipe=jnp.concatenate([state.pipe[1:], u[None]]),
             age=age,
@@ -1009,14 +1006,15 @@ def track(
     )  # fmt: skip
     sc = scenario(
         trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
-        x0_offset=x0_offset, seed=_check_seed(sensing_seed),
+        x0_offset=x0_offset, seed=check_seed(sensing_seed),
     )  # fmt: skip
     return _first(
         run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.devices()[:1])
     )
 
 
-def _check_seed(seed) -> int:
+def check_seed(seed) -> int:
+    """``seed`` as an int if it is a whole number >= 0 (a sensing seed), else ``ValueError``."""
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ValueError(f"sensing seed must be a non-negative whole number, got {seed!r}")
     return int(seed)
@@ -1058,7 +1056,7 @@ def track_many(
     for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
         if values.shape != (n,):
             raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
-    seeds = [0] * n if sensing_seeds is None else [_check_seed(s) for s in sensing_seeds]
+    seeds = [0] * n if sensing_seeds is None else [check_seed(s) for s in sensing_seeds]
     if len(seeds) != n:
         raise ValueError(f"sensing_seeds must have one seed per episode ({n}), got {len(seeds)}")
     scenarios = [

@@ -193,7 +193,7 @@ def fly_cells(
     profile = sensing_lib.resolve(sensing)
     for name in controller_names:
         controllers.check(name)
-    sensing_seeds = [closed_loop._check_seed(s) for s in sensing_seeds]
+    sensing_seeds = [closed_loop.check_seed(s) for s in sensing_seeds]
     if not sensing_seeds:
         raise ValueError("sensing_seeds needs at least one seed")
     scenarios = [

@@ -423,7 +423,7 @@ def run(
     reference = reference or prof.get("reference", defaults.DEFAULT_REFERENCE)
     closed_loop.check_reference(reference)
     sensing = sensing_lib.resolve(sensing)
-    sensing_seeds = tuple(closed_loop._check_seed(s) for s in sensing_seeds)
+    sensing_seeds = tuple(closed_loop.check_seed(s) for s in sensing_seeds)
     job = _Run(
         profile, prof, out, backend, plant_lib.make(backend), log, reference, sensing,
         sensing_seeds,

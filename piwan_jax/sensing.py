@@ -63,6 +63,7 @@ one episode comes from its ``Scenario.key``, so sensing seeds ``vmap`` like wind
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -333,6 +334,7 @@ class Gains:
     rotation: tuple[float, float]  # K on [angle, b_g] per axis at an attitude sample
 
 
+@functools.lru_cache(maxsize=32)
 def gains(sensing: Sensing, physics_dt: float) -> Gains:
     """The steady-state gains of the profile's noise at its pose rate."""
     dt = physics_dt
@@ -382,10 +384,8 @@ class ImuSample:
 
     pos: jax.Array  # (3,) m, true position
     quat: jax.Array  # (4,) true attitude
-    vel: jax.Array  # (3,) m/s, true velocity
     specific_force: jax.Array  # (3,) m/s^2, body frame, R' (a - g)
     omega: jax.Array  # (3,) rad/s, body rates
-    accel: jax.Array  # (3,) m/s^2, world frame (the truth, for the record)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -395,10 +395,7 @@ class Sampler:
     def __call__(self, sub) -> ImuSample:
         q = sub.qpos[nominal.QUAT]
         f = nominal.rotate_inv(q, sub.accel - nominal.gravity().astype(sub.accel.dtype))
-        return ImuSample(
-            pos=sub.qpos[:3], quat=q, vel=sub.qvel[:3], specific_force=f, omega=sub.qvel[3:],
-            accel=sub.accel,
-        )  # fmt: skip
+        return ImuSample(pos=sub.qpos[:3], quat=q, specific_force=f, omega=sub.qvel[3:])
 
 
 @struct.dataclass
@@ -487,8 +484,8 @@ class SensedObservation:
             b = decay * bias[None] + jnp.asarray(lower, dtype) @ noise
             return b[-1], b
 
-        turn_a = carry.accel_bias  # carried as the total bias (turn-on plus wander)
-        b_a_end, b_a = wander(turn_a, s.accel_bias_tau, s.accel_bias_rw, keys[0])
+        # The biases are carried as totals (turn-on plus wander).
+        b_a_end, b_a = wander(carry.accel_bias, s.accel_bias_tau, s.accel_bias_rw, keys[0])
         b_g_end, b_g = wander(carry.gyro_bias, s.gyro_bias_tau, s.gyro_bias_rw, keys[1])
         accel_white = math.sqrt(s.accel_noise**2 / dt + s.vibration**2)
         gyro_white = s.gyro_noise / math.sqrt(dt)
@@ -536,9 +533,9 @@ class SensedObservation:
         dtype = ps.qvel.dtype
         q_now = ps.qpos[nominal.QUAT]
         rest = ImuSample(
-            pos=ps.qpos[:3], quat=q_now, vel=ps.qvel[:3],
+            pos=ps.qpos[:3], quat=q_now,
             specific_force=nominal.rotate_inv(q_now, -nominal.gravity().astype(dtype)),
-            omega=ps.qvel[3:], accel=jnp.zeros(3, dtype),
+            omega=ps.qvel[3:],
         )  # fmt: skip
         samples = jax.tree.map(
             lambda a, r: jnp.where(carry.started, a, jnp.broadcast_to(r, a.shape)),

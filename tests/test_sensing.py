@@ -20,9 +20,9 @@ def _still_samples(n, dtype=jnp.float32):
     q = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0], dtype), (n, 1))
     zeros = jnp.zeros((n, 3), dtype)
     return sensing.ImuSample(
-        pos=zeros, quat=q, vel=zeros,
+        pos=zeros, quat=q,
         specific_force=jnp.tile(jnp.array([0.0, 0.0, 9.81], dtype), (n, 1)),
-        omega=zeros, accel=zeros,
+        omega=zeros,
     )  # fmt: skip
 
 
