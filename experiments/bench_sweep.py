@@ -43,7 +43,7 @@ def run(
     controllers=None,
     reference: str = defaults.DEFAULT_REFERENCE,
 ):
-    controllers = tuple(controllers or [c for c in defaults.CONTROLLERS if c != "oracle"])
+    controllers = tuple(controllers or list(defaults.PAPER_CONTROLLERS))
     plant = pw.plant.make(backend)
     n_table2, n_sweep = _episodes(controllers, seconds)
     steps_per_episode = int(round(seconds / plant.params.control_dt))
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="episode length")
     parser.add_argument("--repeats", type=int, default=1)
     # The paper's six (the oracle, a floor, is not part of the workload measured since 0.1).
-    paper_six = [c for c in defaults.CONTROLLERS if c != "oracle"]
+    paper_six = list(defaults.PAPER_CONTROLLERS)
     parser.add_argument("--controllers", default=",".join(paper_six))
     parser.add_argument(
         "--reference", choices=defaults.REFERENCES, default=defaults.DEFAULT_REFERENCE

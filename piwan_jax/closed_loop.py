@@ -167,13 +167,20 @@ def reference_points(trajectory, times) -> Reference:
     return jax.vmap(one)(times)
 
 
-def disturbance_aware(reference: Reference, d: jax.Array) -> Reference:
-    """The reference that flies the same trajectory in a disturbance ``d`` ``(3,)`` m/s^2
-    held over the horizon: at each point the attitude, thrust and body rates of flatness of
-    ``a_ref - d`` (so ``nominal.accel(x, u) + d = a_ref``); positions and velocities are the
-    trajectory's. ``d = 0`` gives the wind-free (paper) reference back."""
-    thrust = reference.accel - (nominal.gravity().astype(reference.accel.dtype) + d)[None]
+def disturbance_aware(reference: Reference, d: jax.Array, thrust_gain=None) -> Reference:
+    """The reference that flies the same trajectory in a disturbance ``d`` m/s^2, ``(3,)``
+    held over the horizon or ``(P, 3)`` one per point: at each point the attitude, thrust
+    and body rates of flatness of ``a_ref - d`` (so ``nominal.accel(x, u) + d = a_ref``;
+    with a ``thrust_gain`` ``g``, ``()`` or ``(P,)``, the thrust divided by ``1 + g``);
+    positions and velocities are the trajectory's. ``d = 0`` gives the wind-free (paper)
+    reference back."""
+    thrust = reference.accel - (
+        nominal.gravity().astype(reference.accel.dtype)[None]
+        + jnp.broadcast_to(d, reference.accel.shape)
+    )
     q, u = jax.vmap(trajectories_lib.flat_attitude_and_input)(thrust, reference.jerk)
+    if thrust_gain is not None:  # the model's thrust is (1 + g) T: command less for as much
+        u = u.at[:, 0].divide(1.0 + jnp.broadcast_to(thrust_gain, u.shape[:1]))
     return reference.replace(states=reference.states.at[:, nominal.QUAT].set(q), inputs=u)
 
 
@@ -271,6 +278,9 @@ class MPCControllerState:
     # actuation delay of m S + r physics steps needs the m + 2 newest)
     pipe: jax.Array
     age: jax.Array  # () int, control steps since the last solve (onboard rates)
+    # what a horizon estimator last handed the MPC (held between its refreshes); None for
+    # an estimate held over the horizon
+    horizon: mpc_lib.HorizonInput | None = None
 
 
 @struct.dataclass
@@ -366,9 +376,27 @@ class MPCController:
     def _split(self) -> tuple[int, int]:
         return divmod(self.delay, int(round(self.control_dt / self.physics_dt)))
 
+    @property
+    def staged(self) -> bool:
+        """True when the estimator hands the MPC a disturbance per horizon stage."""
+        return self.estimator.staged
+
     def init(self, x0, reference: Reference) -> MPCControllerState:
+        if self.staged != mpc_lib.is_staged(self.mpc):
+            raise ValueError(
+                "an estimator along the horizon (or with a thrust gain) needs the MPC's model "
+                "mpc.HorizonDynamics and no other estimator may use it: build the controller "
+                "with closed_loop.mpc_controller or closed_loop.prediction_mpc"
+            )
         correction = self.correction.astype(x0.dtype)
         p0 = self._oracle_input(None, correction, x0.dtype) if self.oracle else correction
+        horizon = None
+        if self.staged:
+            h = self.mpc.horizon
+            horizon = mpc_lib.HorizonInput(
+                offsets=jnp.tile(correction[None], (h, 1)), thrust_gain=jnp.zeros(h, x0.dtype)
+            )
+            p0 = horizon
         m, _ = self._split
         return MPCControllerState(
             mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], p0),
@@ -377,6 +405,7 @@ class MPCController:
             started=jnp.zeros((), bool),
             pipe=jnp.tile(reference.inputs[0][None], (m + 2, 1)),
             age=jnp.zeros((), jnp.int32),
+            horizon=horizon,
         )
 
     def _oracle_input(self, truth: Truth | None, correction, dtype) -> OracleInput:
@@ -411,6 +440,19 @@ class MPCController:
         frac = r * self.physics_dt / self.control_dt
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
+    def _along_horizon(self, state, est_state, x, shift):
+        """The estimator's disturbance at each stage of the warm start from ``x``; between
+        the estimator's refreshes the last one handed over, shifted."""
+        warm_u = mpc_lib.shift(state.mpc.inputs, shift)
+        warm_x = mpc_lib.shift(state.mpc.states, shift).at[0].set(x)
+        new = estimator_lib.along_horizon(self.estimator, est_state, warm_x, warm_u)
+        new = new.replace(offsets=new.offsets + self.correction.astype(x.dtype)[None])
+        if self.estimator.every == 1:
+            return new
+        fresh = estimator_lib.refreshed(self.estimator, est_state) | ~state.started
+        held = jax.tree.map(lambda a: mpc_lib.shift(a, shift), state.horizon)
+        return jax.tree.map(lambda a, b: jnp.where(fresh, a, b), new, held)
+
     def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
         last_u = state.pipe[-1] if self.delay == 0 else self._applied(state.pipe)
         observed = estimator_lib.observe(
@@ -423,21 +465,32 @@ class MPCController:
             self.estimator, est_state
         )
         p_model = p
+        shift = self.solve_every * self.control_dt / self.mpc.dt
         if self.oracle:
             p_model = self._oracle_input(obs.truth, p, obs.x.dtype)
             # Its aware reference and its record: the plant's residual at the observed state.
             p = self.mpc.dynamics.residual(obs.x, last_u, p_model)
+        if self.staged:  # the delay is bridged with the estimate of now
+            p_model = mpc_lib.HorizonInput(
+                offsets=p, thrust_gain=estimator_lib.thrust_gain(self.estimator, est_state)
+            )
         x = obs.x if self.delay == 0 else self._predict(obs.x, state.pipe, p_model)
+        horizon = state.horizon
+        gain = None
+        if self.staged:
+            horizon = self._along_horizon(state, est_state, x, shift)
+            p_model, p, gain = horizon, horizon.offsets[0], horizon.thrust_gain
         if self.reference == "aware":
-            reference = disturbance_aware(reference, p)
+            if self.staged:  # one disturbance per reference point (the last one held)
+                reference = disturbance_aware(
+                    reference,
+                    jnp.concatenate([horizon.offsets, horizon.offsets[-1:]]),
+                    jnp.concatenate([gain, gain[-1:]]),
+                )
+            else:
+                reference = disturbance_aware(reference, p)
         u, mpc_state = mpc_lib.update(
-            self.mpc,
-            state.mpc,
-            x,
-            reference.states,
-            reference.inputs[:-1],
-            p_model,
-            steps=self.solve_every * self.control_dt / self.mpc.dt,
+            self.mpc, state.mpc, x, reference.states, reference.inputs[:-1], p_model, steps=shift
         )
         age = jnp.zeros((), jnp.int32)
         if self.solve_every > 1:
@@ -457,6 +510,7 @@ class MPCController:
             started=jnp.ones((), bool),
             pipe=jnp.concatenate([state.pipe[1:], u[None]]),
             age=age,
+            horizon=horizon,
         )
         info = ControlInfo(disturbance=p, fallback=mpc_state.fallbacks - state.mpc.fallbacks)
         return u, new, info
@@ -798,6 +852,14 @@ def flatness_controller(plant: plant_lib.Plant, gains: FeedbackGains | None = No
     )
 
 
+def prediction_mpc(mpc: mpc_lib.MPC, est: estimator_lib.Estimator) -> mpc_lib.MPC:
+    """``mpc`` with the prediction model ``est`` needs: ``mpc.HorizonDynamics`` for an
+    estimator that hands over a disturbance per stage, else ``mpc`` as it is."""
+    if est.staged and not mpc_lib.is_staged(mpc):
+        return mpc.replace(dynamics=mpc_lib.HorizonDynamics(mpc.dt))
+    return mpc
+
+
 def mpc_controller(
     controller: str = "nom",
     plant: plant_lib.Plant | None = None,
@@ -823,7 +885,7 @@ def mpc_controller(
         else estimator
     )
     oracle = controller == "oracle"
-    mpc = default_mpc(plant) if mpc is None else mpc
+    mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
     if oracle:
         mpc = mpc.replace(dynamics=OracleDynamics(mpc.dt, plant.params))
     return MPCController(

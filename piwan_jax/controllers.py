@@ -66,6 +66,7 @@ def model_directory(controller: str, models_dir=None, profile: str = "ideal") ->
     ``ideal``, ``<root>/<profile>/<variant>`` when it exists (a model trained on the data
     that profile records), else ``<root>/<variant>`` with a one-line notice on stderr."""
     check(controller)
+    controller = defaults.DERIVED.get(controller, controller)
     if controller not in LEARNED:
         return Path(controller)
     root = checkpoint_root(models_dir)
@@ -99,15 +100,75 @@ def make_estimator(
     model: checkpoint.TrainedModel | None = None,
     models_dir=None,
     profile: str = "ideal",
+    tuned: dict | None = None,
 ) -> estimator_lib.Estimator:
     """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
     is in its prediction model), ``dob`` the observer, a variant name its model (training
     seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile``, see
-    ``model_directory``), or any model directory; ``model`` reuses one already loaded."""
+    ``model_directory``), or any model directory; ``model`` reuses one already loaded.
+    ``pi-wan-horizon`` and ``pi-wan-adaptive`` are PI-WAN's model with the residual along
+    the horizon (and online adaptation); their tuned parameters come from the model
+    directory's ``adaptation.json`` (the DOB's from the shipped ``checkpoints/dob.json``),
+    else the defaults; ``tuned`` (``{}``: the defaults) overrides the file."""
     check(controller)
     if controller in ("nom", "oracle"):
         return estimator_lib.make("none", n_t=n_t, every=every)
     if controller == "dob":
-        return estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
-    model = load_model(controller, models_dir, profile) if model is None else model
-    return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
+        est = estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
+        tuned = _tuned(shipped_root() / "dob.json", "dob") if tuned is None else tuned
+        return _with_tuned(est, tuned)
+    if model is None:
+        model = load_model(controller, models_dir, profile)
+    if controller not in defaults.DERIVED:
+        return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
+    if tuned is None:
+        tuned = _tuned(model_directory(controller, models_dir, profile) / _SIDE, controller)
+    settings = dict(horizon_points=defaults.HORIZON_POINTS, horizon_gain=defaults.HORIZON_GAIN)
+    if controller == "pi-wan-adaptive":
+        settings.update(adaptation="lowpass", adapt={"bandwidth": defaults.ADAPT_BANDWIDTH})
+    est = estimator_lib.make(
+        "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every, **settings
+    )
+    return _with_tuned(est, tuned)
+
+
+_SIDE = defaults.ADAPTATION_FILE
+
+
+def _tuned(path: Path, controller: str) -> dict:
+    """The tuned parameters of ``controller`` in a sidecar JSON file (``{}`` when absent)."""
+    if not path.is_file():
+        return {}
+    import json
+
+    try:
+        entry = json.loads(path.read_text()).get("controllers", {}).get(controller, {})
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read tuned parameters from {path}: {err}") from err
+    return entry.get("params", {})
+
+
+def _with_tuned(est: estimator_lib.Estimator, tuned: dict) -> estimator_lib.Estimator:
+    """``est`` with the traced parameters a tuning run learned (``tuning.describe``'s keys:
+    ``gain``, ``window_weights``, ``horizon_gain``, ``bandwidth``)."""
+    if not tuned:
+        return est
+    import jax.numpy as jnp
+    import numpy as np
+
+    out = est
+    if "gain" in tuned:
+        out = out.replace(gain=jnp.asarray(tuned["gain"], jnp.float32).reshape(3))
+    if "window_weights" in tuned:
+        w = np.asarray(tuned["window_weights"], dtype=float)
+        if w.shape != (est.n_t,) or not np.all(w > 0):
+            raise ValueError(f"tuned window_weights must be {est.n_t} positive numbers, got {w}")
+        out = out.replace(log_weights=jnp.asarray(np.log(w), jnp.float32))
+    if "horizon_gain" in tuned and est.horizon_points:
+        out = out.replace(horizon_gain=jnp.asarray(tuned["horizon_gain"], jnp.float32).reshape(3))
+    if "bandwidth" in tuned and est.adaptation != "none":
+        adapt = est.adapt.replace(
+            log_bandwidth=jnp.asarray(np.log(float(tuned["bandwidth"])), jnp.float32)
+        )
+        out = out.replace(adapt=adapt)
+    return out

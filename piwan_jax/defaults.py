@@ -29,9 +29,13 @@ HEATMAP_WIND_X = (0.0, 2.0, 4.0, 6.0, 8.0)  # m/s
 HEATMAP_WIND_Y = (-4.0, -2.0, 0.0, 2.0, 4.0)  # m/s
 
 VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")  # trained models
+# Controllers on PI-WAN's model beyond the paper (piwan_jax.estimator): its residual along
+# the MPC's horizon, and that plus online adaptation to what the vehicle measures.
+DERIVED = {"pi-wan-horizon": "pi-wan", "pi-wan-adaptive": "pi-wan"}  # name -> its model
 # named controllers of the closed loop; "oracle" is the floor: the MPC's model holds the
 # plant's own aerodynamic law, mass and drag scales and the wind of the current instant
-CONTROLLERS = ("nom", *VARIANTS, "dob", "oracle")
+CONTROLLERS = ("nom", *VARIANTS, *DERIVED, "dob", "oracle")
+PAPER_CONTROLLERS = ("nom", *VARIANTS, "dob")  # the paper's six (Table II, heat maps)
 UNLEARNED_CONTROLLERS = ("nom", "dob", "oracle")  # no training seeds
 
 # Sensing profiles (piwan_jax.sensing): "ideal" is the paper's simulation (true state).
@@ -51,5 +55,13 @@ DEFAULT_BACKEND = "mjx"
 ESTIMATOR_N_T = 10
 ESTIMATOR_GAIN = 1.0
 ESTIMATOR_EVERY = 1
+# The derived controllers before tuning (each model directory's ``adaptation.json``, written
+# by experiments/tune_adaptation.py, overrides them): the horizon stages the model is
+# evaluated at, β on its change along the horizon, the low-pass bandwidth (rad/s) of the
+# adaptation on its own error.
+HORIZON_POINTS = (0, 6, 12, 19)
+HORIZON_GAIN = 0.5
+ADAPT_BANDWIDTH = 20.0
+ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the checkpoint root
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set

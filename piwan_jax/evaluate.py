@@ -212,7 +212,9 @@ def fly_cells(
         seeds = 1 if model is None or not all_seeds else model.seeds
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
-            est = controllers.make_estimator(name, seed=s, model=model, models_dir=models_dir)
+            est = controllers.make_estimator(
+                name, seed=s, model=model, models_dir=models_dir, profile=profile.profile
+            )
             ctrl = closed_loop.mpc_controller(name, plant, estimator=est, reference=reference)
             result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds, sensing=profile)
             finite = np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2))

@@ -4,7 +4,9 @@ Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
 
 * ``dynamics(x, u, p) -> x'`` is the prediction model, one MPC step long; ``p`` is any pytree
   the caller threads through ``update`` (the learned disturbance estimate for PI-WAN-MPC,
-  ``None`` for Nom-MPC). It is pluggable: any JAX function of that signature works; one that
+  ``None`` for Nom-MPC); a model with ``staged = True`` (``HorizonDynamics``) is handed a
+  ``p`` with a leading horizon axis and reads its own row at each stage. It is pluggable:
+  any JAX function of that signature works; one that
   also has a method ``jacobians(x, u, p) -> (d x'/d x (10, 10), d x'/d u (10, 4))`` is
   linearised by it, any other by ``jax.jacfwd``.
 * The cost is the paper's eq. 4, ``R`` on the deviation from the flatness reference input:
@@ -128,6 +130,49 @@ class NominalDynamics:
         return nominal.step_jacobians(x, u, self.dt)
 
 
+@struct.dataclass
+class HorizonInput:
+    """What ``HorizonDynamics`` reads at one stage: an additive acceleration and a thrust
+    gain. The MPC is handed it with a leading horizon axis, ``offsets (H, 3)``,
+    ``thrust_gain (H,)``; each stage of a rollout reads its own row."""
+
+    offsets: jax.Array  # (3,) m/s^2 (per stage), (H, 3) along the horizon
+    thrust_gain: jax.Array  # () (per stage), (H,) along the horizon: thrust scaled by 1 + g
+
+
+@dataclasses.dataclass(frozen=True)
+class HorizonDynamics:
+    """The nominal model with a disturbance that changes along the horizon: stage ``k``
+    predicts with ``f_nom(x, [(1 + g_k) T, w]) + offsets_k``, both held over the step (the
+    learned residual at the predicted states of the warm start, and an adapted thrust gain;
+    a payload scales the thrust). ``staged``: ``p`` is a ``HorizonInput`` with a leading
+    horizon axis, sliced per stage by ``rollout`` and the solver."""
+
+    dt: float
+    staged = True
+
+    def _scaled(self, u, p: HorizonInput):
+        return u.at[0].multiply(1.0 + p.thrust_gain.astype(u.dtype))
+
+    def __call__(self, x: jax.Array, u: jax.Array, p: HorizonInput) -> jax.Array:
+        return NominalDynamics(self.dt)(x, self._scaled(u, p), p.offsets.astype(x.dtype))
+
+    def jacobians(self, x: jax.Array, u: jax.Array, p: HorizonInput):
+        """Exact: the offset changes no derivative, the gain scales the thrust column."""
+        jx, ju = nominal.step_jacobians(x, self._scaled(u, p), self.dt)
+        return jx, ju.at[:, 0].multiply(1.0 + p.thrust_gain.astype(u.dtype))
+
+
+def is_staged(mpc: MPC) -> bool:
+    """True when the MPC's model reads its ``p`` per stage (a leading horizon axis)."""
+    return bool(getattr(mpc.dynamics, "staged", False))
+
+
+def stage(p, k: int):
+    """Stage ``k``'s slice of a staged ``p``."""
+    return jax.tree.map(lambda a: a[k], p)
+
+
 def nominal_dynamics(dt: float) -> Dynamics:
     """``NominalDynamics(dt)``: the default prediction model."""
     return NominalDynamics(float(dt))
@@ -176,11 +221,14 @@ def make(
 def rollout(mpc: MPC, x0: jax.Array, inputs: jax.Array, p=None) -> jax.Array:
     """Predicted states ``(H + 1, 10)`` of ``inputs`` ``(H, 4)`` from ``x0``."""
 
-    def body(x, u):
-        x_next = mpc.dynamics(x, u, p)
+    staged = is_staged(mpc)
+
+    def body(x, stage_in):
+        u, pk = stage_in
+        x_next = mpc.dynamics(x, u, pk if staged else p)
         return x_next, x_next
 
-    _, xs = jax.lax.scan(body, x0, inputs)
+    _, xs = jax.lax.scan(body, x0, (inputs, p if staged else None))
     return jnp.concatenate([x0[None], xs])
 
 
@@ -243,14 +291,17 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
 def _forward(mpc: MPC, x0, states, inputs, k, gain, alpha, p):
     """Closed-loop rollout of the feedback law with step length ``alpha``, inputs clamped."""
 
-    def body(x, stage):
-        x_bar, u_bar, k_t, gain_t = stage
+    staged = is_staged(mpc)
+
+    def body(x, stage_in):
+        x_bar, u_bar, k_t, gain_t, pk = stage_in
         u = u_bar + alpha * k_t + _mv(gain_t, x - x_bar)
         u = jnp.clip(u, mpc.bounds.lower, mpc.bounds.upper)
-        x_next = mpc.dynamics(x, u, p)
+        x_next = mpc.dynamics(x, u, pk if staged else p)
         return x_next, (x_next, u)
 
-    _, (xs, us) = jax.lax.scan(body, x0, (states[:-1], inputs, k, gain))
+    stages = (states[:-1], inputs, k, gain, p if staged else None)
+    _, (xs, us) = jax.lax.scan(body, x0, stages)
     return jnp.concatenate([x0[None], xs]), us
 
 
@@ -258,13 +309,19 @@ def linearize(mpc: MPC, states: jax.Array, inputs: jax.Array, p=None):
     """Jacobians ``(H, 10, 10)`` and ``(H, 10, 4)`` of the model along ``states[k]``,
     ``inputs[k]``: the model's own ``jacobians`` where it has one, else ``jax.jacfwd``."""
     own = getattr(mpc.dynamics, "jacobians", None)
+    staged = is_staged(mpc)
     if own is not None:
+        if staged:
+            return jax.vmap(own)(states, inputs, p)
         return jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
 
-    def f(x, u):
-        return mpc.dynamics(x, u, p)
+    def f(x, u, pk):
+        return mpc.dynamics(x, u, pk)
 
-    return jax.vmap(jax.jacfwd(f, argnums=(0, 1)))(states, inputs)
+    jac = jax.jacfwd(f, argnums=(0, 1))
+    if staged:
+        return jax.vmap(jac)(states, inputs, p)
+    return jax.vmap(lambda x, u: jac(x, u, p))(states, inputs)
 
 
 @struct.dataclass

@@ -210,11 +210,20 @@ _SPECS = {
         "extended, slower figure-eight",
         "7 m x 3.5 m",
     ),
+    # Beyond the paper's seven: the training circle's shape at 1.7x its rate (4.4 m/s peak),
+    # where the drag changes along the MPC's horizon (the disturbance matrix's fast case).
+    "fast_circle": (
+        lambda: _harmonic("fast_circle", 2.2, cos=[(X, 1, 2.0)], sin=[(Y, 1, 2.0)]),
+        "circle in the xy-plane, fast",
+        "radius 2 m",
+    ),
 }
+EXTRA = ("fast_circle",)  # named, but in neither the training nor the paper's unseen set
 
 
 def names() -> tuple[str, ...]:
-    """The seven named trajectories: the five training ones, then the two unseen ones."""
+    """The seven trajectories of the paper: the five training ones, then the two unseen
+    ones (``get`` also knows the ``EXTRA`` ones)."""
     return TRAINING + UNSEEN
 
 

@@ -166,7 +166,7 @@ def controller(
     """The MPC controller that ``params`` describe, for ``closed_loop.episode``."""
     m, e = apply(params, mpc, est)
     return closed_loop.MPCController(
-        mpc=m,
+        mpc=closed_loop.prediction_mpc(m, e),
         estimator=e,
         correction=jnp.zeros(3),
         control_dt=plant.params.control_dt,
