@@ -115,14 +115,14 @@ def make_estimator(
         return estimator_lib.make("none", n_t=n_t, every=every)
     if controller == "dob":
         est = estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
-        tuned = _tuned(shipped_root() / "dob.json", "dob") if tuned is None else tuned
+        tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
         return _with_tuned(est, tuned)
     if model is None:
         model = load_model(controller, models_dir, profile)
     if controller not in defaults.DERIVED:
         return estimator_lib.make("model", model=model, seed=seed, gain=gain, n_t=n_t, every=every)
     if tuned is None:
-        tuned = _tuned(model_directory(controller, models_dir, profile) / _SIDE, controller)
+        tuned = _tuned(adaptation_file(controller, models_dir), controller)
     settings = dict(horizon_points=defaults.HORIZON_POINTS, horizon_gain=defaults.HORIZON_GAIN)
     if controller == "pi-wan-adaptive":
         settings.update(adaptation="lowpass", adapt={"bandwidth": defaults.ADAPT_BANDWIDTH})
@@ -132,7 +132,14 @@ def make_estimator(
     return _with_tuned(est, tuned)
 
 
-_SIDE = defaults.ADAPTATION_FILE
+def adaptation_file(controller: str, models_dir=None) -> Path:
+    """Where a derived controller's tuned parameters live: ``adaptation.json`` in its
+    model's directory of ``checkpoint_root(models_dir)``, one file for every sensing profile
+    (the parameters are learned under ``mocap``; see experiments/tune_adaptation.py); the
+    observer's in the shipped ``checkpoints/dob.json``."""
+    if controller == "dob":
+        return shipped_root() / "dob.json"
+    return checkpoint_root(models_dir) / defaults.DERIVED[controller] / defaults.ADAPTATION_FILE
 
 
 def _tuned(path: Path, controller: str) -> dict:

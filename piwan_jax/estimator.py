@@ -274,11 +274,12 @@ def _split_theta(est: Estimator, theta: jax.Array):
 def _corrected(est: Estimator, state: EstimatorState, base: jax.Array):
     """``(acceleration (..., 3), thrust gain ())`` that the adaptation makes of a model
     residual ``base (..., 3)`` (before ``Λ``)."""
+    full = lambda a: jnp.broadcast_to(a, base.shape)  # noqa: E731
     if est.adaptation == "lowpass":
-        return base + state.held_correction, jnp.zeros((), base.dtype)
+        return base + full(state.held_correction), jnp.zeros((), base.dtype)
     if est.adaptation == "rls":
         offset, model_gain, thrust = _split_theta(est, state.held_theta)
-        return base * (1.0 + model_gain) + offset, thrust
+        return base * (1.0 + full(model_gain)) + full(offset), thrust
     return base, jnp.zeros((), base.dtype)
 
 

@@ -52,15 +52,22 @@ class LoopParams:
     log_r: jax.Array  # (4,) log scale on the paper's R
     gain: jax.Array  # (3,) Λ
     log_window: jax.Array  # (N_T,) log-weights of the estimator's window average
+    # the estimator's horizon and adaptation parameters (None where it has none)
+    horizon_gain: jax.Array | None = None  # (3,) β
+    adapt: estimator_lib.Adaptation | None = None
 
 
 def defaults(est: estimator_lib.Estimator) -> LoopParams:
-    """The hand-set controller: paper weights, the estimator's Λ, a plain window mean."""
+    """The hand-set controller: paper weights, the estimator's Λ, its window weights (a
+    plain mean when it has none), β and adaptation."""
+    log_window = jnp.zeros(est.n_t) if est.log_weights is None else est.log_weights
     return LoopParams(
         log_q=jnp.zeros(10),
         log_r=jnp.zeros(4),
         gain=jnp.asarray(est.gain, jnp.float32),
-        log_window=jnp.zeros(est.n_t),
+        log_window=jnp.asarray(log_window, jnp.float32),
+        horizon_gain=est.horizon_gain,
+        adapt=est.adapt,
     )
 
 
@@ -71,7 +78,12 @@ def apply(params: LoopParams, mpc: mpc_lib.MPC, est: estimator_lib.Estimator):
     log_r = jnp.clip(params.log_r, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
     q = paper.q * jnp.exp(log_q)
     weights = mpc_lib.Weights(q=q, r=paper.r * jnp.exp(log_r), qf=q)
-    est = est.replace(gain=params.gain, log_weights=params.log_window)
+    est = est.replace(
+        gain=params.gain,
+        log_weights=params.log_window,
+        horizon_gain=params.horizon_gain,
+        adapt=params.adapt,
+    )
     return mpc.replace(weights=weights), est
 
 
@@ -89,6 +101,7 @@ class TuneConfig:
     learn_weights: bool = True
     learn_gain: bool = True
     learn_window: bool = False
+    learn_adapt: bool = False  # β and the adaptation's parameters, where the estimator has them
     trajectories: tuple[str, ...] = trajectories.TRAINING
     winds: tuple[tuple[float, float], ...] = TUNE_WINDS
     seed: int = 0
@@ -105,8 +118,10 @@ class TuneConfig:
             raise ValueError("burn_in_seconds must be in [0, window_seconds)")
         if not self.learning_rate > 0 or not self.clip > 0 or not self.decay >= 0:
             raise ValueError("learning_rate and clip must be > 0, decay >= 0")
-        if not (self.learn_weights or self.learn_gain or self.learn_window):
-            raise ValueError("nothing to learn: set learn_weights, learn_gain or learn_window")
+        if not (self.learn_weights or self.learn_gain or self.learn_window or self.learn_adapt):
+            raise ValueError(
+                "nothing to learn: set learn_weights, learn_gain, learn_window or learn_adapt"
+            )
         for name in self.trajectories:
             trajectories.get(name)
         closed_loop.check_reference(self.reference)
@@ -134,6 +149,7 @@ class _Step:
     learn_window: bool
     reference: str
     sensing: Any  # a sensing.Sensing (hashable)
+    learn_adapt: bool = False
 
     @classmethod
     def of(cls, cfg: TuneConfig) -> _Step:
@@ -146,6 +162,7 @@ class _Step:
             cfg.learn_window,
             cfg.reference,
             cfg.profile(),
+            cfg.learn_adapt,
         )
 
 
@@ -157,6 +174,8 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
         log_r=on(cfg.learn_weights, params.log_r),
         gain=on(cfg.learn_gain, params.gain),
         log_window=on(cfg.learn_window, params.log_window),
+        horizon_gain=jax.tree.map(lambda a: on(cfg.learn_adapt, a), params.horizon_gain),
+        adapt=jax.tree.map(lambda a: on(cfg.learn_adapt, a), params.adapt),
     )
 
 
@@ -352,9 +371,14 @@ def describe(params: LoopParams) -> dict:
     """JSON-ready values of the learned parameters (scales, not logs)."""
     limit = LOG_SCALE_LIMIT
     window = np.exp(np.asarray(params.log_window))
-    return {
+    out = {
         "q_scale": np.exp(np.clip(np.asarray(params.log_q), -limit, limit)).round(4).tolist(),
         "r_scale": np.exp(np.clip(np.asarray(params.log_r), -limit, limit)).round(4).tolist(),
         "gain": np.asarray(params.gain).round(4).tolist(),
         "window_weights": (window / window.sum()).round(4).tolist(),
     }
+    if params.horizon_gain is not None:
+        out["horizon_gain"] = np.asarray(params.horizon_gain).round(4).tolist()
+    if params.adapt is not None:
+        out.update({k: round(v, 6) for k, v in params.adapt.describe().items()})
+    return out
