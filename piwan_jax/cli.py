@@ -731,6 +731,19 @@ def _setup_evaluate(sub) -> None:
     ev.add_argument("--prediction", action="store_true", help="Table I")
     ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
     ev.add_argument(
+        "--matrix",
+        action="store_true",
+        help="the disturbance matrix: steady wind, Dryden gusts, a 1 Hz sinusoid, a payload "
+        "and more drag x sensing profiles x controllers, on the unseen trajectories and "
+        "fast_circle (MJX plant by default)",
+    )
+    ev.add_argument("--matrix-sensing", type=_names, default=None, help="profiles of the matrix")
+    ev.add_argument("--controllers", type=_names, default=None, help="of the matrix")
+    ev.add_argument(
+        "--matrix-trajectories", type=_names, default=None, help="trajectories of the matrix"
+    )
+    ev.add_argument("--figure", default=None, help="the matrix figure (PNG)")
+    ev.add_argument(
         "--backend",
         choices=defaults.PLANT_BACKENDS,
         default=defaults.DEFAULT_BACKEND,
@@ -749,9 +762,13 @@ def _setup_evaluate(sub) -> None:
 def _cmd_evaluate(args) -> int:
     from piwan_jax import controllers
 
-    if not args.prediction and not args.tracking:
-        raise ValueError("choose what to evaluate: --prediction (Table I) or --tracking (II)")
+    if not args.prediction and not args.tracking and not args.matrix:
+        raise ValueError(
+            "choose what to evaluate: --prediction (Table I), --tracking (II) or --matrix"
+        )
     root = controllers.checkpoint_root(args.models)
+    if args.matrix:
+        _evaluate_matrix(args, root)
     if args.tracking:
         _evaluate_tracking(args, root)
     if args.prediction:
@@ -781,6 +798,39 @@ def _evaluate_tracking(args, root: Path) -> None:
     _emit(args, table, text)
 
 
+def _evaluate_matrix(args, root: Path) -> None:
+    from piwan_jax import controllers, evaluate, plots
+    from piwan_jax import plant as plant_lib
+
+    names = tuple(args.controllers or evaluate.MATRIX_CONTROLLERS)
+    for name in names:
+        controllers.check(name)
+    sensings = tuple(args.matrix_sensing or evaluate.MATRIX_SENSING)
+    for profile in sensings:
+        if profile not in defaults.SENSING_PROFILES:
+            raise ValueError(
+                f"unknown sensing profile {profile!r} in --matrix-sensing: choose of "
+                + ", ".join(defaults.SENSING_PROFILES)
+            )
+    trajs = tuple(args.matrix_trajectories or evaluate.MATRIX_TRAJECTORIES)
+    table = evaluate.disturbance_matrix(
+        names, sensings=sensings, trajectory_names=trajs, plant=plant_lib.make(args.backend),
+        seconds=args.track_seconds, models_dir=root, progress=not args.json,
+        reference=args.reference, sensing_seeds=args.sensing_seeds,
+    )  # fmt: skip
+    how = (
+        f"piwan evaluate --matrix --backend {args.backend} --sensing-seeds "
+        f"{','.join(map(str, args.sensing_seeds))} (models: {root})"
+    )
+    table["command"] = how
+    if args.figure:
+        table["figure"] = str(plots.matrix_figure(args.figure, table, how))
+    text = f"Disturbance matrix, {table['reference']} references; {how}\n" + (
+        evaluate.matrix_markdown(table)
+    )
+    _emit(args, table, text)
+
+
 def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax import controllers, dataset, evaluate, train
 
@@ -804,7 +854,8 @@ def _evaluate_prediction(args, root: Path) -> None:
             f"{test_path} has episodes of {test.steps} steps, shorter than the models' window "
             f"of {window}: nothing to score (import with a longer --segment-seconds)"
         )
-    table = evaluate.prediction_table(test, trained, window)
+    online = evaluate.online_estimators(trained, models_dir=root)
+    table = evaluate.prediction_table(test, trained, window, online)
     table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
     head = (
         f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "

@@ -408,3 +408,20 @@ def observe(est: Estimator, state: EstimatorState, x, u, accel_meas) -> Estimato
 def refreshed(est: Estimator, state: EstimatorState) -> jax.Array:
     """``()`` bool: the estimate was refreshed at the step just observed."""
     return (state.step % est.every) == 0
+
+
+def one_step_predictions(est: Estimator, states, inputs, accel_meas) -> jax.Array:
+    """What the estimator hands the MPC for each step of a recorded flight, as a prediction
+    of ``v'`` ``(N, 3)``: at step ``k``, ``f_nom`` (thrust scaled by the adapted gain) plus
+    the disturbance of stage 0, from the steps ``0..k-1`` only (``states (N, 10)``,
+    ``inputs (N, 4)``, measured ``accel_meas (N, 3)``); as in the closed loop, where step
+    ``k``'s own measurement arrives after its command."""
+
+    def body(st, row):
+        x, u, a = row
+        g = thrust_gain(est, st)
+        pred = nominal.accel(x, u.at[0].multiply(1.0 + g)) + disturbance(est, st)
+        return observe(est, st, x, u, a), pred
+
+    _, preds = jax.lax.scan(body, init(est, states[0], inputs[0]), (states, inputs, accel_meas))
+    return preds

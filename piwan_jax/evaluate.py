@@ -41,8 +41,42 @@ def _episode_rmse(pred, true) -> float:
     return float(np.sqrt(np.mean(np.sum((np.asarray(pred) - np.asarray(true)) ** 2, axis=-1))))
 
 
-def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int):
-    """``{model: {episode index: [rmse per seed]}}`` with ``"nom"`` the nominal model."""
+ONLINE_ROW = "pi-wan + online correction"  # Table I's row for what pi-wan-adaptive hands over
+
+
+def online_estimators(trained: dict, models_dir=None) -> dict:
+    """The one-step rows of Table I beyond the models: ``pi-wan + online correction`` (the
+    ``pi-wan-adaptive`` estimator on PI-WAN's model, one per seed) when PI-WAN is among
+    ``trained``, and the observer ``dob``: ``{row: [estimator per seed]}``."""
+    out = {}
+    if "pi-wan" in trained:
+        model = trained["pi-wan"]
+        out[ONLINE_ROW] = [
+            controllers.make_estimator(
+                "pi-wan-adaptive", seed=s, model=model, models_dir=models_dir
+            )
+            for s in range(model.seeds)
+        ]
+    out["dob"] = [controllers.make_estimator("dob")]
+    return out
+
+
+def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
+    """``(M,)``-ordered one-step predictions of an estimator over every episode, at the
+    steps ``all_windows`` scores (``window - 1`` on), from the recorded measurements."""
+    import jax
+
+    from piwan_jax import estimator as estimator_lib
+
+    fn = jax.jit(jax.vmap(lambda x, u, a: estimator_lib.one_step_predictions(est, x, u, a)))
+    preds = np.asarray(fn(test.states, test.inputs, test.accel))  # (E, N, 3)
+    return preds[:, window - 1 :].reshape(-1, 3)
+
+
+def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int, online=None):
+    """``{model: {episode index: [rmse per seed]}}`` with ``"nom"`` the nominal model;
+    ``online`` (``online_estimators``) adds rows scored one step ahead: the estimator sees
+    the recorded measurements up to the step before the one it predicts."""
     if test.num_episodes == 0:
         raise ValueError("the test dataset has no episodes: nothing to score")
     wins, labels, nominal, episode = data_lib.all_windows(test, window)
@@ -60,6 +94,12 @@ def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int):
         for e in range(test.num_episodes):
             sel = episode == e
             out[name][e] = [_episode_rmse(p[sel], labels[sel]) for p in preds]
+    for name, ests in (online or {}).items():
+        preds = [_online_predictions(test, est, window) for est in ests]
+        out[name] = {
+            e: [_episode_rmse(p[episode == e], labels[episode == e]) for p in preds]
+            for e in range(test.num_episodes)
+        }
     return out
 
 
@@ -69,12 +109,13 @@ def _seed_stats(per_episode: dict, idx) -> dict:
     return {"mean": float(np.mean(by_seed)), "std": float(np.std(by_seed))}
 
 
-def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) -> dict:
+def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20, online=None) -> dict:
     """Table I as one JSON-ready object: ``rows`` (the paper's layout: the seven
     trajectories at 5 m/s x-wind), ``rows_wind_average`` (over every wind of the data),
     ``rows_by_flight`` (grouped by the episodes' own names, e.g. an imported log's flights)
-    and ``overall`` (every episode). Rows the data has no episode for are left out."""
-    per = prediction_rmse(test, trained, window)
+    and ``overall`` (every episode). Rows the data has no episode for are left out.
+    ``online`` adds one-step rows (``online_estimators``)."""
+    per = prediction_rmse(test, trained, window, online)
     winds = [tuple(float(v) for v in w[:2]) for w in np.asarray(test.episode_wind)]
     seeds = max((m.seeds for m in trained.values()), default=1)
     flights = list(dict.fromkeys(test.names))  # in order of appearance
@@ -106,6 +147,7 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20) ->
         },
         "overall": {model: _seed_stats(eps, list(eps)) for model, eps in per.items()},
         "episodes": test.num_episodes,
+        "one_step_rows": sorted(online or {}),
         "split": _split(),
     }
 
@@ -413,3 +455,185 @@ def stress_sweep(
             "median_rmse_held": float(np.median(rmse[~diverged])) if (~diverged).any() else None,
         }
     return out
+
+
+# --- the disturbance matrix -------------------------------------------------------------------
+
+MATRIX_CONTROLLERS = ("nom", "pi-wan", "dob", "pi-wan-horizon", "pi-wan-adaptive", "oracle")
+MATRIX_SENSING = ("ideal", "mocap", "onboard")
+MATRIX_TRAJECTORIES = (*defaults.UNSEEN_TRAJECTORIES, "fast_circle")
+GUST_SEEDS = (0, 1, 2)
+# Where the disturbance the vehicle meets changes along the MPC's horizon.
+CHANGING = ("dryden", "sinusoid")
+CHANGING_TRAJECTORIES = ("fast_circle",)
+
+
+def matrix_disturbances() -> dict:
+    """``{name: (description, [(wind, mass_scale, drag_scale), ...])}``: the cases of the
+    disturbance matrix, the Dryden case once per gust seed."""
+    from piwan_jax import wind as wind_lib
+
+    steady = wind_lib.constant(5.0, 0.0)
+    return {
+        "steady": ("steady 5 m/s x-wind", [(steady, 1.0, 1.0)]),
+        "dryden": (
+            "Dryden gusts sigma 1.5 m/s, length 5 m on all axes, over a 4 m/s x mean, seeds "
+            + ",".join(map(str, GUST_SEEDS)),
+            [
+                (wind_lib.dryden((4.0, 0.0, 0.0), sigma=1.5, seed=s, length=5.0), 1.0, 1.0)
+                for s in GUST_SEEDS
+            ],
+        ),
+        "sinusoid": (
+            "sinusoidal x-wind 3 +- 2 m/s at 1 Hz",
+            [(wind_lib.sinusoid((3.0, 0.0, 0.0), (2.0, 0.0, 0.0), frequency=1.0), 1.0, 1.0)],
+        ),
+        "payload": ("20 % payload (mass x 1.2) in 5 m/s x-wind", [(steady, 1.2, 1.0)]),
+        "drag": ("drag x 1.3 in 5 m/s x-wind", [(steady, 1.0, 1.3)]),
+    }
+
+
+def disturbance_matrix(
+    controller_names=MATRIX_CONTROLLERS,
+    *,
+    sensings=MATRIX_SENSING,
+    trajectory_names=MATRIX_TRAJECTORIES,
+    plant=None,
+    seconds=None,
+    models_dir=None,
+    progress: bool = True,
+    reference: str = defaults.DEFAULT_REFERENCE,
+    sensing_seeds=(0, 1, 2),
+) -> dict:
+    """Tracking RMSE (m) of every controller in every disturbance case on every trajectory
+    under every sensing profile: mean and std over model seeds x sensing seeds (x gust seeds
+    for Dryden). Under ``ideal`` the sensing seeds change nothing and only the first flies.
+    ``ratio_to_dob`` divides each controller's mean by DOB-MPC's in the same cell; the
+    ``checks`` are issue 15's targets for ``pi-wan-adaptive``."""
+    for t in trajectory_names:
+        trajectories.get(t)
+    cases = matrix_disturbances()
+    cells, where = [], []
+    for dist, (_, variants) in cases.items():
+        for t in trajectory_names:
+            for wind, mass, drag in variants:
+                where.append((dist, t))
+                cells.append((t, wind, mass, drag))
+    rows, records = {}, {}
+    for profile in sensings:
+        seeds = (sensing_seeds[0],) if profile == "ideal" else tuple(sensing_seeds)
+        flown = fly_cells(
+            controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
+            progress=progress, desc=f"matrix {profile}", reference=reference,
+            sensing=profile, sensing_seeds=seeds,
+        )  # fmt: skip
+        records[profile] = sensing_record(profile, seeds, plant)
+        table = {}
+        for name, res in flown.items():
+            table[name] = {}
+            for dist in cases:
+                table[name][dist] = {}
+                for t in trajectory_names:
+                    idx = [i for i, w in enumerate(where) if w == (dist, t)]
+                    vals = res["rmse"][:, idx].ravel()
+                    finite = res["finite"][:, idx].ravel()
+                    table[name][dist][t] = {
+                        "mean": float(vals.mean()),
+                        "std": float(vals.std()),
+                        "diverged": int((~finite).sum()),
+                    }
+        rows[profile] = table
+    out = {
+        "table": "disturbance_matrix",
+        "unit": "m",
+        "reference": reference,
+        "controllers": list(controller_names),
+        "trajectories": list(trajectory_names),
+        "peak_speed": {t: trajectories.describe(t)["peak_speed"] for t in trajectory_names},
+        "disturbances": {k: v[0] for k, v in cases.items()},
+        "sensing": records,
+        "rows": rows,
+    }
+    out["ratio_to_dob"] = _ratios(out)
+    out["checks"] = _matrix_checks(out)
+    return out
+
+
+def _ratios(table: dict) -> dict:
+    out = {}
+    for profile, rows in table["rows"].items():
+        if "dob" not in rows:
+            continue
+        out[profile] = {
+            name: {
+                d: {t: row[d][t]["mean"] / rows["dob"][d][t]["mean"] for t in row[d]} for d in row
+            }
+            for name, row in rows.items()
+        }
+    return out
+
+
+def _changing(dist: str, trajectory: str) -> bool:
+    return dist in CHANGING or trajectory in CHANGING_TRAJECTORIES
+
+
+def _matrix_checks(table: dict, name: str = "pi-wan-adaptive") -> dict:
+    """Issue 15's numbers for ``name`` under mocap and onboard: the worst ratio to DOB-MPC,
+    the mean ratio over the cells whose disturbance changes along the horizon (with the
+    oracle's beside it), and the smallest reduction against Nom-MPC."""
+    out = {}
+    for profile, ratios in table.get("ratio_to_dob", {}).items():
+        rows = table["rows"][profile]
+        if profile == "ideal" or name not in ratios or "nom" not in rows:
+            continue
+        cells = [(d, t) for d in ratios[name] for t in ratios[name][d]]
+        changing = [c for c in cells if _changing(*c)]
+        mean_ratio = float(np.mean([ratios[name][d][t] for d, t in changing]))
+        entry = {
+            "worst_ratio_to_dob": float(max(ratios[name][d][t] for d, t in cells)),
+            "changing_cells": [list(c) for c in changing],
+            "mean_ratio_changing": mean_ratio,
+            "reduction_vs_nom_min_percent": float(
+                min(
+                    100.0 * (1.0 - rows[name][d][t]["mean"] / rows["nom"][d][t]["mean"])
+                    for d, t in cells
+                )
+            ),
+            "diverged": int(sum(rows[name][d][t]["diverged"] for d, t in cells)),
+        }
+        if "oracle" in ratios:
+            entry["oracle_mean_ratio_changing"] = float(
+                np.mean([ratios["oracle"][d][t] for d, t in changing])
+            )
+        out[profile] = entry
+    return out
+
+
+def matrix_markdown(table: dict) -> str:
+    """One table per sensing profile: a row per (disturbance, trajectory), a column per
+    controller, mean ± std in m; then the ratio of each controller to DOB-MPC."""
+    parts = []
+    names = table["controllers"]
+    for profile, rows in table["rows"].items():
+        parts.append(f"**{profile}** (RMSE [m], mean ± std)\n")
+        head = "| disturbance | trajectory | " + " | ".join(names) + " |"
+        lines = [head, "|" + " --- |" * (len(names) + 2)]
+        for d in table["disturbances"]:
+            for t in table["trajectories"]:
+                cells = [
+                    f"{rows[n][d][t]['mean']:.3f} ± {rows[n][d][t]['std']:.3f}"
+                    + (f" ({rows[n][d][t]['diverged']} div.)" if rows[n][d][t]["diverged"] else "")
+                    for n in names
+                ]
+                lines.append(f"| {d} | {t} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines) + "\n")
+    for profile, check in table.get("checks", {}).items():
+        parts.append(
+            f"pi-wan-adaptive under {profile}: worst ratio to DOB-MPC "
+            f"{check['worst_ratio_to_dob']:.2f}, mean ratio on the changing cells "
+            f"{check['mean_ratio_changing']:.2f} (oracle "
+            f"{check.get('oracle_mean_ratio_changing', float('nan')):.2f}), at least "
+            f"{check['reduction_vs_nom_min_percent']:.0f} % below Nom-MPC, "
+            f"{check['diverged']} diverged\n"
+        )
+    return "\n".join(parts)

@@ -165,3 +165,30 @@ def rmse_bars_figure(path: str | os.PathLike, table: dict, caption: str) -> Path
     ax.legend(fontsize=8, ncol=len(models))
     fig.supxlabel(caption, fontsize=7, color="0.3")
     return _save(fig, path, dpi=110)
+
+
+def matrix_figure(path: str | os.PathLike, table: dict, caption: str) -> Path:
+    """The disturbance matrix as the ratio of each controller's RMSE to DOB-MPC's (log
+    colour scale, 1 = the observer): a panel per sensing profile, a row per (disturbance,
+    trajectory) cell, a column per controller, each cell annotated."""
+    from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
+
+    ratios = table["ratio_to_dob"]
+    names = table["controllers"]
+    cells = [(d, t) for d in table["disturbances"] for t in table["trajectories"]]
+    profiles = list(ratios)
+    fig = Figure(figsize=(3.3 * len(profiles) + 2.4, 0.32 * len(cells) + 1.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(profiles), squeeze=False)[0])
+    norm = LogNorm(vmin=0.2, vmax=20.0)
+    for ax, profile in zip(axes, profiles, strict=True):
+        grid = np.array([[ratios[profile][n][d][t] for n in names] for d, t in cells])
+        im = ax.imshow(np.clip(grid, 0.2, 20.0), cmap="RdYlGn_r", norm=norm, aspect="auto")
+        for (i, j), v in np.ndenumerate(grid):
+            ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=6)
+        ax.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=7)
+        ax.set_yticks(range(len(cells)), [f"{d} / {t}" for d, t in cells], fontsize=7)
+        ax.set_title(f"{profile}: RMSE / DOB-MPC's", fontsize=9)
+    fig.colorbar(im, ax=axes.tolist(), shrink=0.8, label="RMSE ratio to DOB-MPC")
+    fig.supxlabel(caption, fontsize=7, color="0.3")
+    return _save(fig, path, dpi=110)

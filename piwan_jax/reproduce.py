@@ -183,7 +183,8 @@ class _Run:
 
     @property
     def controllers(self) -> tuple[str, ...]:
-        return ("nom", *self.variants, "dob", "oracle")
+        derived = tuple(d for d, base in defaults.DERIVED.items() if base in self.variants)
+        return ("nom", *self.variants, *derived, "dob", "oracle")
 
     @property
     def how(self) -> str:
@@ -280,7 +281,8 @@ def _table1_stage(run: _Run) -> dict:
     def fn():
         test, trained = _test_data(run), _trained(run)
         window = max(m.spec.window for m in trained.values())
-        table = evaluate.prediction_table(test, trained, window)
+        online = evaluate.online_estimators(trained, models_dir=run.ckpt)
+        table = evaluate.prediction_table(test, trained, window, online)
         io_lib.write_text(run.out / "table1.json", json.dumps(table))
         return table
 
