@@ -440,12 +440,25 @@ class MPCController:
         frac = r * self.physics_dt / self.control_dt
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
-    def _along_horizon(self, state, est_state, x, shift):
-        """The estimator's disturbance at each stage of the warm start from ``x``; between
-        the estimator's refreshes the last one handed over, shifted."""
-        warm_u = mpc_lib.shift(state.mpc.inputs, shift)
-        warm_x = mpc_lib.shift(state.mpc.states, shift).at[0].set(x)
-        new = estimator_lib.along_horizon(self.estimator, est_state, warm_x, warm_u)
+    def _along_horizon(self, state, est_state, x, shift, reference: Reference):
+        """The estimator's disturbance at each stage of the horizon (along the reference or
+        the warm start from ``x``, ``Estimator.horizon_source``); between the estimator's
+        refreshes the last one handed over, shifted."""
+        h = self.mpc.horizon
+        if self.estimator.horizon_source == "reference":
+            # the reference that flies the trajectory in the disturbance of now: the
+            # attitude and thrust the vehicle will hold, not the wind-free ones
+            d_now = self.correction.astype(x.dtype) + estimator_lib.disturbance(
+                self.estimator, est_state
+            )
+            aware = disturbance_aware(
+                reference, d_now, estimator_lib.thrust_gain(self.estimator, est_state)
+            )
+            rows_x, rows_u = aware.states[: h + 1], aware.inputs[:h]
+        else:
+            rows_u = mpc_lib.shift(state.mpc.inputs, shift)
+            rows_x = mpc_lib.shift(state.mpc.states, shift).at[0].set(x)
+        new = estimator_lib.along_horizon(self.estimator, est_state, rows_x, rows_u)
         new = new.replace(offsets=new.offsets + self.correction.astype(x.dtype)[None])
         if self.estimator.every == 1:
             return new
@@ -478,7 +491,7 @@ class MPCController:
         horizon = state.horizon
         gain = None
         if self.staged:
-            horizon = self._along_horizon(state, est_state, x, shift)
+            horizon = self._along_horizon(state, est_state, x, shift, reference)
             p_model, p, gain = horizon, horizon.offsets[0], horizon.thrust_gain
         if self.reference == "aware":
             if self.staged:  # one disturbance per reference point (the last one held)

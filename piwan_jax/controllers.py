@@ -126,6 +126,7 @@ def make_estimator(
     settings = dict(horizon_points=defaults.HORIZON_POINTS, horizon_gain=defaults.HORIZON_GAIN)
     if controller == "pi-wan-adaptive":
         settings.update(adaptation="lowpass", adapt={"bandwidth": defaults.ADAPT_BANDWIDTH})
+        n_t = defaults.ADAPTIVE_N_T
     est = estimator_lib.make(
         "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every, **settings
     )

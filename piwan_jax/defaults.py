@@ -62,6 +62,10 @@ ESTIMATOR_EVERY = 1
 HORIZON_POINTS = (0, 6, 12, 19)
 HORIZON_GAIN = 0.5
 ADAPT_BANDWIDTH = 20.0
+# pi-wan-adaptive reads the newest model residual (N_T = 1): its low-pass correction removes
+# the model's bias, and averaging would only add lag (training trajectories, twin, ideal:
+# 0.026 m with N_T = 1 against 0.043 m with 10, held over the horizon).
+ADAPTIVE_N_T = 1
 ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the checkpoint root
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set

@@ -107,6 +107,10 @@ class Estimator:
     horizon_points: tuple[int, ...] = struct.field(pytree_node=False, default=())
     adaptation: str = struct.field(pytree_node=False, default="none")
     basis: tuple[str, ...] = struct.field(pytree_node=False, default=("bias", "thrust"))
+    # The rows the model reads along the horizon: "reference" (the trajectory's flatness
+    # states and inputs: feed-forward) or "warm" (the warm start's plan: the model's
+    # sensitivity to the inputs then feeds back through the MPC)
+    horizon_source: str = struct.field(pytree_node=False, default="reference")
     dt: float = struct.field(pytree_node=False, default=0.02)  # control period, s
 
     @property
@@ -153,6 +157,7 @@ def make(
     basis=("bias", "thrust"),
     adapt: Adaptation | dict | None = None,
     horizon_gain=1.0,
+    horizon_source: str = "reference",
     dt: float = 0.02,
 ) -> Estimator:
     """An estimator; ``model`` is a ``checkpoint.TrainedModel`` (its training seed ``seed``)
@@ -175,6 +180,8 @@ def make(
             "horizon_points must be at least two increasing stages >= 0 (e.g. 0,6,12,19), "
             f"got {horizon_points!r}"
         )
+    if horizon_source not in ("reference", "warm"):
+        raise ValueError(f"horizon_source must be 'reference' or 'warm', got {horizon_source!r}")
     if (points or adaptation != "none") and kind != "model":
         raise ValueError("horizon_points and adaptation need a learned model (kind 'model')")
     if isinstance(adapt, dict):
@@ -186,7 +193,7 @@ def make(
         beta = jnp.broadcast_to(jnp.asarray(horizon_gain, jnp.float32), (3,))
     extra = dict(
         horizon_points=points, adaptation=adaptation, basis=basis, adapt=adapt, dt=float(dt),
-        horizon_gain=beta,
+        horizon_gain=beta, horizon_source=horizon_source,
     )  # fmt: skip
     if not isinstance(gain, jax.core.Tracer):  # a traced gain is being learned: no check
         arr = np.asarray(gain, dtype=float)
