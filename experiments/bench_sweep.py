@@ -6,7 +6,9 @@ Prints one JSON object: wall time, episodes per second and closed-loop control s
 second of ``evaluate.tracking_table`` (six controllers, seven trajectories, every training
 seed of the learned ones, 5 m/s) followed by ``evaluate.wind_sweep`` (six controllers, three
 trajectories, 5 x 5 winds), with the shipped checkpoints. The first pass includes XLA
-compilation; with ``--repeats 2`` the second, warm pass is reported too.
+compilation; with ``--repeats 2`` the second, warm pass is reported too. ``step_cost_us``:
+the warm cost of one control step of PI-WAN-MPC and the controllers beyond the paper
+(``--step-costs``), and their ratio to PI-WAN-MPC's.
 """
 
 from __future__ import annotations
@@ -36,12 +38,33 @@ def _episodes(controllers, seconds: float) -> tuple[int, int]:
     return table2, sweep
 
 
+def step_costs(plant, names, seconds: float, repeats: int = 2) -> dict:
+    """Warm cost of one closed-loop control step of each controller, in microseconds per
+    episode-step: a batch of the seven trajectories at 5 m/s, the best of ``repeats``."""
+    from piwan_jax import closed_loop
+
+    scenarios = [closed_loop.scenario(t, defaults.PAPER_WIND) for t in pw.trajectories.names()]
+    steps = int(round(seconds / plant.params.control_dt))
+    out = {}
+    for name in names:
+        ctrl = closed_loop.mpc_controller(name, plant)
+        jax.block_until_ready(closed_loop.run(plant, ctrl, scenarios, seconds=seconds).states)
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(closed_loop.run(plant, ctrl, scenarios, seconds=seconds).states)
+            best = min(best, time.perf_counter() - start)
+        out[name] = round(1e6 * best / (steps * len(scenarios)), 2)
+    return out
+
+
 def run(
     backend: str = "mjx",
     seconds: float = 20.0,
     repeats: int = 1,
     controllers=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    cost_of=("pi-wan", "pi-wan-horizon", "pi-wan-adaptive"),
 ):
     controllers = tuple(controllers or list(defaults.PAPER_CONTROLLERS))
     plant = pw.plant.make(backend)
@@ -65,9 +88,13 @@ def run(
                 "steps_per_s": round(episodes * steps_per_episode / (end - start)),
             }
         )
+    costs = step_costs(plant, cost_of, seconds) if cost_of else {}
+    base = costs.get("pi-wan")
     return {
         "backend": backend,
         "reference": reference,
+        "step_cost_us": costs,
+        "step_cost_vs_pi_wan": {k: round(v / base, 3) for k, v in costs.items()} if base else {},
         "episodes": n_table2 + n_sweep,
         "episodes_table2": n_table2,
         "episodes_heatmaps": n_sweep,
@@ -96,9 +123,15 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--reference", choices=defaults.REFERENCES, default=defaults.DEFAULT_REFERENCE
     )
+    parser.add_argument(
+        "--step-costs",
+        default="pi-wan,pi-wan-horizon,pi-wan-adaptive",
+        help="controllers whose warm step cost is measured on its own ('' for none)",
+    )
     args = parser.parse_args(argv)
     controllers = tuple(c for c in args.controllers.split(",") if c)
-    result = run(args.backend, args.seconds, args.repeats, controllers, args.reference)
+    cost_of = tuple(c for c in args.step_costs.split(",") if c)
+    result = run(args.backend, args.seconds, args.repeats, controllers, args.reference, cost_of)
     print(json.dumps(result))
     return 0
 

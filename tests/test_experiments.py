@@ -86,10 +86,13 @@ def test_tune_estimator_prints_its_keys(capsys):
 def test_bench_sweep_prints_its_keys(capsys):
     from experiments import bench_sweep
 
-    argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "nom"]
+    argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "nom",
+            "--step-costs", "nom,dob"]  # fmt: skip
     assert bench_sweep.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 7 + 75
+    assert set(result["step_cost_us"]) == {"nom", "dob"} and result["step_cost_us"]["dob"] > 0
+    assert result["step_cost_vs_pi_wan"] == {}  # no PI-WAN-MPC measured: no ratio
     first = result["first_pass"]
     assert first["episodes_per_s"] == pytest.approx(82 / first["wall_s"], rel=0.02)
     assert first["steps_per_s"] == pytest.approx(82 * 10 / first["wall_s"], rel=0.02)
@@ -183,3 +186,29 @@ def test_bench_first_answer_prints_its_split(capsys):
         assert split[key] > 0, key
     assert split["plant_s"] >= 0  # the twin has no model to build
     assert split["command_wall_s"] > split["import_s"] and split["rmse"] > 0
+
+
+def test_tune_adaptation_prints_its_keys_and_writes_nothing_unasked(capsys, tmp_path):
+    from experiments import tune_adaptation
+
+    argv = ["--json", "--controllers", "dob", "--steps", "0", "--eval-seconds", "0.2",
+            "--trajectories", "circle"]  # fmt: skip
+    assert tune_adaptation.main(argv) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["controller"] == "dob" and "written" not in result
+    # No step taken: the learned values are the start, and fly the same.
+    assert result["rmse_training_after"] == result["rmse_training_before"] > 0
+
+
+def test_check_adaptation_compares_against_a_recorded_matrix(capsys, tmp_path):
+    from experiments import check_adaptation
+
+    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--controllers", "dob", "--backend", "jax",
+            "--trajectories", "warped_ellipse", "--disturbances", "steady"]  # fmt: skip
+    record = tmp_path / "matrix.json"
+    assert check_adaptation.main([*argv, "--record", str(record), "--write-record"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["compared"] == 0 and record.is_file()
+    assert check_adaptation.main([*argv, "--record", str(record)]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["compared"] == 1 and again["max_relative_difference"] < 1e-6 and again["ok"]
