@@ -63,6 +63,13 @@ def main(argv=None) -> int:
     parser.add_argument("--trajectories", default=",".join(trajectories.TRAINING))
     parser.add_argument("--models", default=None, help="model directory root")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--dob-window",
+        type=int,
+        default=2,
+        help="the observer's N_T (a grid on the training trajectories under mocap: 1, 2, 3, "
+        "5, 10 -> 0.136, 0.036, 0.037, 0.039, 0.047 m)",
+    )
     parser.add_argument("--write", action="store_true", help="ship the learned values")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -90,8 +97,9 @@ def main(argv=None) -> int:
             sensing=args.sensing,
         )  # fmt: skip
         # the model this sensing profile flies (checkpoints/<profile>/ where trained there)
+        window = {"n_t": args.dob_window} if name == "dob" else {}
         est = controllers.make_estimator(
-            name, models_dir=args.models, profile=args.sensing, tuned={}
+            name, models_dir=args.models, profile=args.sensing, tuned=dict(window)
         )
         start = time.perf_counter()
         params, history = tuning.tune(
@@ -110,6 +118,7 @@ def main(argv=None) -> int:
         learned = {k: v for k, v in tuning.describe(params).items() if k in KEYS}
         if "window" not in learn:
             learned.pop("window_weights", None)
+        learned.update(window)
         out = {
             "controller": name,
             "learned": learned,
@@ -127,7 +136,7 @@ def main(argv=None) -> int:
         if args.write:
             # The learned values ship only where they fly the training cells no worse.
             entry = {
-                "params": learned if after <= before else {},
+                "params": learned if after <= before else dict(window),
                 "command": command,
                 "rmse_training_before_after": [before, after],
                 "config": cfg.to_dict(),

@@ -114,8 +114,9 @@ def make_estimator(
     if controller in ("nom", "oracle"):
         return estimator_lib.make("none", n_t=n_t, every=every)
     if controller == "dob":
-        est = estimator_lib.make("dob", gain=gain, n_t=n_t, every=every)
         tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
+        # its window is chosen with the rest (a grid on the training trajectories)
+        est = estimator_lib.make("dob", gain=gain, n_t=int(tuned.get("n_t", n_t)), every=every)
         return _with_tuned(est, tuned)
     if model is None:
         model = load_model(controller, models_dir, profile)
