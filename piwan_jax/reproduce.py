@@ -44,6 +44,9 @@ PROFILES = {
         epochs=1,
         steps_per_epoch=5,
         variants=("pi-wan",),
+        # a smoke check: the paper's controllers and the oracle (the derived ones have
+        # their own tests, and two more compiled loops would double its time)
+        derived=False,
         sweep_seconds=1.0,
         track_seconds=1.0,
         test_seconds=1.0,
@@ -183,7 +186,9 @@ class _Run:
 
     @property
     def controllers(self) -> tuple[str, ...]:
-        derived = tuple(d for d, base in defaults.DERIVED.items() if base in self.variants)
+        derived = ()
+        if self.prof.get("derived", True):
+            derived = tuple(d for d, base in defaults.DERIVED.items() if base in self.variants)
         return ("nom", *self.variants, *derived, "dob", "oracle")
 
     @property

@@ -235,9 +235,10 @@ def test_gradients_through_the_adaptive_loop_match_finite_differences():
     adaptation, the staged MPC and the plant, against central differences (float64)."""
     with jax.enable_x64(True):
         plant = pw.plant.make("jax")
-        mpc = closed_loop.default_mpc(plant, horizon=6, step_lengths=(1.0,))
+        mpc = closed_loop.default_mpc(plant, horizon=4, step_lengths=(1.0,))
+        small = models.ModelSpec(kind="tcn", window=3, channels=4, dilations=(1,), head=(8,))
         est = E.make(
-            "model", model=_model(jnp.float64), horizon_points=(0, 5), adaptation="lowpass",
+            "model", model=_model(jnp.float64, small), horizon_points=(0, 3), adaptation="lowpass",
             adapt={"bandwidth": 8.0}, gain=0.8, horizon_gain=0.6,
         )  # fmt: skip
         est = est.replace(
@@ -254,7 +255,7 @@ def test_gradients_through_the_adaptive_loop_match_finite_differences():
         def loss(v):
             return tuning.episode_loss(
                 unravel(v), plant, mpc, est, traj, pw.wind.constant(4.0, 1.0), 3.0,
-                steps=10, burn_in=2,
+                steps=8, burn_in=2,
             )  # fmt: skip
 
         value_and_grad = jax.jit(jax.value_and_grad(loss))

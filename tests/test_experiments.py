@@ -203,8 +203,9 @@ def test_tune_adaptation_prints_its_keys_and_writes_nothing_unasked(capsys, tmp_
 def test_check_adaptation_compares_against_a_recorded_matrix(capsys, tmp_path):
     from experiments import check_adaptation
 
-    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--controllers", "dob", "--backend", "jax",
-            "--trajectories", "warped_ellipse", "--disturbances", "steady"]  # fmt: skip
+    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--controllers", "dob",
+            "--backend", "jax", "--trajectories", "warped_ellipse",
+            "--disturbances", "steady"]  # fmt: skip
     record = tmp_path / "matrix.json"
     assert check_adaptation.main([*argv, "--record", str(record), "--write-record"]) == 0
     first = json.loads(capsys.readouterr().out)

@@ -141,11 +141,15 @@ def test_the_estimator_beats_finite_differences_within_the_stated_bounds(twin_pl
 def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     """``sensing="ideal"`` flies exactly the loop with the default hooks, and the numbers
     of the loop before sensing existed (golden values of ``track``, this machine's float32)."""
-    ctrl = cl.mpc_controller("dob", twin_plant)
+    # The hand-set observer (N_T = 10) the golden values were flown with, not the tuned one.
+    est = pw.estimator.make("dob")
+    ctrl = cl.mpc_controller("dob", twin_plant, estimator=est)
     sc = [cl.scenario("warped_ellipse", (5.0, 0.0))]
     plain = cl.run(twin_plant, ctrl, sc, seconds=1.0)
     ideal = cl.run(twin_plant, ctrl, sc, seconds=1.0, sensing="ideal")
-    via_track = cl.track("dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, seconds=1.0)
+    via_track = cl.track(
+        "dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, seconds=1.0, estimator=est
+    )
     np.testing.assert_array_equal(np.asarray(plain.states), np.asarray(ideal.states))
     np.testing.assert_array_equal(np.asarray(plain.states[0]), np.asarray(via_track.states))
     np.testing.assert_array_equal(np.asarray(ideal.observed_states), np.asarray(ideal.states))
