@@ -723,10 +723,12 @@ def _cmd_sweep(args) -> int:
 def _setup_evaluate(sub) -> None:
     ev = sub.add_parser(
         "evaluate",
-        help="Table I (prediction RMSE) and Table II (tracking RMSE)",
+        help="Table I (prediction RMSE), Table II (tracking RMSE), the disturbance matrix",
         description="Table I: prediction RMSE of v' for Nom and every variant found under "
-        "--models on all seven trajectories, at 5 m/s x-wind and averaged over unseen winds. "
-        "Table II: tracking RMSE of the six controllers at 5 m/s x-wind.",
+        "--models on all seven trajectories, at 5 m/s x-wind and averaged over unseen winds, "
+        "with one-step rows for PI-WAN + online correction and the observer. "
+        "Table II: tracking RMSE of every controller at 5 m/s x-wind. "
+        "--matrix: disturbances x sensing profiles x controllers.",
     )
     ev.add_argument("--prediction", action="store_true", help="Table I")
     ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
