@@ -440,20 +440,16 @@ class MPCController:
         frac = r * self.physics_dt / self.control_dt
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
-    def _along_horizon(self, state, est_state, x, shift, reference: Reference):
+    def _along_horizon(self, state, est_state, x, shift, reference: Reference, now):
         """The estimator's disturbance at each stage of the horizon (along the reference or
         the warm start from ``x``, ``Estimator.horizon_source``); between the estimator's
-        refreshes the last one handed over, shifted."""
+        refreshes the last one handed over, shifted. ``now``: its estimate of now held
+        (a ``mpc.HorizonInput`` of one stage)."""
         h = self.mpc.horizon
         if self.estimator.horizon_source == "reference":
             # the reference that flies the trajectory in the disturbance of now: the
             # attitude and thrust the vehicle will hold, not the wind-free ones
-            d_now = self.correction.astype(x.dtype) + estimator_lib.disturbance(
-                self.estimator, est_state
-            )
-            aware = disturbance_aware(
-                reference, d_now, estimator_lib.thrust_gain(self.estimator, est_state)
-            )
+            aware = disturbance_aware(reference, now.offsets, now.thrust_gain)
             rows_x, rows_u = aware.states[: h + 1], aware.inputs[:h]
         else:
             rows_u = mpc_lib.shift(state.mpc.inputs, shift)
@@ -491,7 +487,7 @@ class MPCController:
         horizon = state.horizon
         gain = None
         if self.staged:
-            horizon = self._along_horizon(state, est_state, x, shift, reference)
+            horizon = self._along_horizon(state, est_state, x, shift, reference, p_model)
             p_model, p, gain = horizon, horizon.offsets[0], horizon.thrust_gain
         if self.reference == "aware":
             if self.staged:  # one disturbance per reference point (the last one held)

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import models, nominal
+from piwan_jax import defaults, models, nominal
 
 KINDS = ("none", "model", "dob")
 ADAPTATIONS = ("none", "lowpass", "rls")
@@ -111,7 +111,7 @@ class Estimator:
     # states and inputs: feed-forward) or "warm" (the warm start's plan: the model's
     # sensitivity to the inputs then feeds back through the MPC)
     horizon_source: str = struct.field(pytree_node=False, default="reference")
-    dt: float = struct.field(pytree_node=False, default=0.02)  # control period, s
+    dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)  # control period, s
 
     @property
     def window(self) -> int:
@@ -158,7 +158,7 @@ def make(
     adapt: Adaptation | dict | None = None,
     horizon_gain=1.0,
     horizon_source: str = "reference",
-    dt: float = 0.02,
+    dt: float = defaults.CONTROL_DT,
 ) -> Estimator:
     """An estimator; ``model`` is a ``checkpoint.TrainedModel`` (its training seed ``seed``)
     for kind ``"model"``; ``horizon_points``, ``adaptation``, ``basis`` and ``adapt`` (an
@@ -309,14 +309,18 @@ def _interp_stages(points, values: jax.Array, horizon: int) -> jax.Array:
     return jax.vmap(lambda col: jnp.interp(grid, at, col), in_axes=1, out_axes=1)(values)
 
 
+def _stages(est: Estimator, horizon: int) -> list[int]:
+    """The horizon points inside a horizon of ``horizon`` stages (the last ones clipped)."""
+    return [min(j, horizon - 1) for j in est.horizon_points]
+
+
 def horizon_residual(est: Estimator, state: EstimatorState, states, inputs) -> jax.Array:
     """The model's residual ``f_model - f_nom`` at the horizon points ``(P, 3)``, each on
     the window that continues the history with the predicted ``states (H + 1, 10)`` and
     ``inputs (H, 4)`` up to that stage (point ``j`` reads rows ``0..j``)."""
     t = est.window
     rows = models.features(states[:-1], inputs)  # (H, 11)
-    h = inputs.shape[0]
-    points = [min(j, h - 1) for j in est.horizon_points]
+    points = _stages(est, inputs.shape[0])
     windows = []
     for j in points:
         if j + 1 >= t:
@@ -338,8 +342,7 @@ def along_horizon(est: Estimator, state: EstimatorState, states, inputs):
 
     h = inputs.shape[0]
     if est.horizon_points:
-        points = [min(j, h - 1) for j in est.horizon_points]
-        r = _interp_stages(points, horizon_residual(est, state, states, inputs), h)
+        r = _interp_stages(_stages(est, h), horizon_residual(est, state, states, inputs), h)
         beta = est.horizon_gain.astype(r.dtype)
         base = state.estimate[None] + beta[None] * (r - r[:1])
     else:

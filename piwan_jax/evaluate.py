@@ -14,6 +14,8 @@ flying a list of cells (trajectory, wind, mass and drag scale) in one batched ep
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from piwan_jax import controllers, defaults, trajectories
@@ -64,13 +66,19 @@ def online_estimators(trained: dict, models_dir=None) -> dict:
 def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
     """``(M,)``-ordered one-step predictions of an estimator over every episode, at the
     steps ``all_windows`` scores (``window - 1`` on), from the recorded measurements."""
+    preds = np.asarray(_replay()(est, test.states, test.inputs, test.accel))  # (E, N, 3)
+    return preds[:, window - 1 :].reshape(-1, 3)
+
+
+@functools.lru_cache(maxsize=1)
+def _replay():
+    """``estimator.one_step_predictions`` over episodes, jitted once: the estimator is an
+    argument, so every seed's (same structure, other parameters) reuses the graph."""
     import jax
 
     from piwan_jax import estimator as estimator_lib
 
-    fn = jax.jit(jax.vmap(lambda x, u, a: estimator_lib.one_step_predictions(est, x, u, a)))
-    preds = np.asarray(fn(test.states, test.inputs, test.accel))  # (E, N, 3)
-    return preds[:, window - 1 :].reshape(-1, 3)
+    return jax.jit(jax.vmap(estimator_lib.one_step_predictions, in_axes=(None, 0, 0, 0)))
 
 
 def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int, online=None):

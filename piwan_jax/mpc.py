@@ -168,11 +168,6 @@ def is_staged(mpc: MPC) -> bool:
     return bool(getattr(mpc.dynamics, "staged", False))
 
 
-def stage(p, k: int):
-    """Stage ``k``'s slice of a staged ``p``."""
-    return jax.tree.map(lambda a: a[k], p)
-
-
 def nominal_dynamics(dt: float) -> Dynamics:
     """``NominalDynamics(dt)``: the default prediction model."""
     return NominalDynamics(float(dt))
