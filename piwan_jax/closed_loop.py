@@ -327,6 +327,19 @@ class OracleDynamics:
 
 
 @struct.dataclass
+class _Solve:
+    """What one MPC step hands its solver, and keeps for after it."""
+
+    x: jax.Array  # (10,) the state the solve starts from (past the actuation delay)
+    x_ref: jax.Array  # (H + 1, 10) the reference it tracks
+    u_ref: jax.Array  # (H, 4)
+    p_model: Any  # the prediction model's input (per stage for a horizon estimator)
+    disturbance: jax.Array  # (3,) the acceleration added to f_nom now, for the record
+    estimator: estimator_lib.EstimatorState
+    horizon: mpc_lib.HorizonInput | None
+
+
+@struct.dataclass
 class MPCController:
     """The MPC on ``f_nom + correction + Λ f_w``, ``f_w`` from ``estimator``.
 
@@ -354,6 +367,9 @@ class MPCController:
     # The oracle: the MPC's model holds the plant's law (``OracleDynamics``) and is told
     # the truth (``Observation.truth``); its estimator is "none".
     oracle: bool = struct.field(pytree_node=False, default=False)
+    # From this many episodes in a batch on, ``step_batch`` solves batch-minor (the vector
+    # lanes across episodes); below it, the vmapped single-problem solver is faster.
+    batch_minor_from: int = struct.field(pytree_node=False, default=defaults.BATCH_MINOR_FROM)
 
     @property
     def horizon(self) -> int:
@@ -462,7 +478,9 @@ class MPCController:
         held = jax.tree.map(lambda a: mpc_lib.shift(a, shift), state.horizon)
         return jax.tree.map(lambda a, b: jnp.where(fresh, a, b), new, held)
 
-    def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
+    def _prepare(self, state: MPCControllerState, obs: Observation, reference: Reference):
+        """Everything of a step before the solve: the estimator shown the step just flown,
+        the model's input, the state the solve starts from and the reference it tracks."""
         last_u = state.pipe[-1] if self.delay == 0 else self._applied(state.pipe)
         observed = estimator_lib.observe(
             self.estimator, state.estimator, state.last_x, last_u, obs.accel
@@ -474,7 +492,6 @@ class MPCController:
             self.estimator, est_state
         )
         p_model = p
-        shift = self.solve_every * self.control_dt / self.mpc.dt
         if self.oracle:
             p_model = self._oracle_input(obs.truth, p, obs.x.dtype)
             # Its aware reference and its record: the plant's residual at the observed state.
@@ -487,7 +504,7 @@ class MPCController:
         horizon = state.horizon
         gain = None
         if self.staged:
-            horizon = self._along_horizon(state, est_state, x, shift, reference, p_model)
+            horizon = self._along_horizon(state, est_state, x, self._shift, reference, p_model)
             p_model, p, gain = horizon, horizon.offsets[0], horizon.thrust_gain
         if self.reference == "aware":
             if self.staged:  # one disturbance per reference point (the last one held)
@@ -498,9 +515,18 @@ class MPCController:
                 )
             else:
                 reference = disturbance_aware(reference, p)
-        u, mpc_state = mpc_lib.update(
-            self.mpc, state.mpc, x, reference.states, reference.inputs[:-1], p_model, steps=shift
-        )
+        return _Solve(
+            x=x, x_ref=reference.states, u_ref=reference.inputs[:-1], p_model=p_model,
+            disturbance=p, estimator=est_state, horizon=horizon,
+        )  # fmt: skip
+
+    @property
+    def _shift(self) -> float:
+        """MPC steps between two solves (the warm start's shift)."""
+        return self.solve_every * self.control_dt / self.mpc.dt
+
+    def _finish(self, state: MPCControllerState, obs: Observation, prep: _Solve, u, mpc_state):
+        """Everything of a step after the solve: the onboard solve rate, the new state."""
         age = jnp.zeros((), jnp.int32)
         if self.solve_every > 1:
             # Re-solve every ``solve_every`` periods (and at the first step); in between,
@@ -514,15 +540,36 @@ class MPCController:
             )
         new = MPCControllerState(
             mpc=mpc_state,
-            estimator=est_state,
+            estimator=prep.estimator,
             last_x=obs.x,
             started=jnp.ones((), bool),
             pipe=jnp.concatenate([state.pipe[1:], u[None]]),
             age=age,
-            horizon=horizon,
+            horizon=prep.horizon,
         )
-        info = ControlInfo(disturbance=p, fallback=mpc_state.fallbacks - state.mpc.fallbacks)
+        info = ControlInfo(
+            disturbance=prep.disturbance, fallback=mpc_state.fallbacks - state.mpc.fallbacks
+        )
         return u, new, info
+
+    def step(self, state: MPCControllerState, obs: Observation, reference: Reference):
+        prep = self._prepare(state, obs, reference)
+        u, mpc_state = mpc_lib.update(
+            self.mpc, state.mpc, prep.x, prep.x_ref, prep.u_ref, prep.p_model, steps=self._shift
+        )
+        return self._finish(state, obs, prep, u, mpc_state)
+
+    def step_batch(self, states: MPCControllerState, obs: Observation, references: Reference):
+        """``jax.vmap(step)`` over a batch-major batch, with the solve laid out batch-minor
+        (``mpc.update_batch``) from ``batch_minor_from`` episodes on."""
+        batch = jax.tree.leaves(states.started)[0].shape[0]
+        if batch < self.batch_minor_from:
+            return jax.vmap(self.step)(states, obs, references)
+        prep = jax.vmap(self._prepare)(states, obs, references)
+        u, mpc_state = mpc_lib.update_batch(
+            self.mpc, states.mpc, prep.x, prep.x_ref, prep.u_ref, prep.p_model, steps=self._shift
+        )
+        return jax.vmap(self._finish)(states, obs, prep, u, mpc_state)
 
     def cost_weights(self) -> mpc_lib.Weights:
         return self.mpc.weights
@@ -1002,6 +1049,7 @@ def run(
     mesh = sharding.batch_mesh(devices)
     pad = sharding.padded(n, mesh) - n
     batch = sharding.shard_leading(stack_scenarios(scenarios + scenarios[-1:] * pad), mesh)
+    plant, controller = sharding.replicate((plant, controller), mesh)
     if graphs.directory() is not None and mesh.size == 1:
         # A stored graph skips tracing on a second run (the piwan command enables it).
         fn = _episode_fn(steps, hooks, type(controller))

@@ -69,3 +69,8 @@ ADAPTIVE_N_T = 1
 ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the checkpoint root
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
+
+# The batched MPC solves batch-minor (the vector lanes across episodes) from this many
+# episodes per device call on; below it the vmapped single-problem solver is as fast
+# (experiments/bench_mpc.py, "batch_minor" section).
+BATCH_MINOR_FROM = 32

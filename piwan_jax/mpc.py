@@ -8,7 +8,9 @@ Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
   ``p`` with a leading horizon axis and reads its own row at each stage. It is pluggable:
   any JAX function of that signature works; one that
   also has a method ``jacobians(x, u, p) -> (d x'/d x (10, 10), d x'/d u (10, 4))`` is
-  linearised by it, any other by ``jax.jacfwd``.
+  linearised by it, any other by ``jax.jacfwd``. A model with ``batch_minor = True`` also
+  takes a trailing batch axis on every argument (``x (10, B)``, ``u (4, B)``, ``p``'s leaves);
+  any other is mapped over it.
 * The cost is the paper's eq. 4, ``R`` on the deviation from the flatness reference input:
   ``J = sum_{k<H} e_k' Q e_k + (u_k - u_ref_k)' R (u_k - u_ref_k) + e_H' Q_f e_H`` with
   ``e_k = x_k - x_ref_k``, subject to ``lower <= u_k <= upper``.
@@ -24,6 +26,14 @@ Warm start: ``update`` shifts the previous solution one step, so in closed loop 
 per control step reaches the cost of a fully converged solver (see ``experiments/bench_mpc.py``).
 Everything is a pure function of pytrees with a static iteration count: it jits, vmaps over
 batches of problems, and ``jax.grad`` flows through the iterations.
+
+Two layouts of a batch. ``jax.vmap(update)`` over batch-major arrays ``(B, H, 4)`` is what any
+JAX user would write; XLA:CPU then vectorises each 10 x 10 product of the Riccati pass along
+its 10-wide minor axis. The same functions also take the batch as a trailing axis
+(``(H, 4, B)``, "batch-minor"): every operation is then element-wise across the batch, which
+is the vector lanes. ``update_batch`` lays a batch-major batch out that way, solves, and lays
+the result back; it is plain JAX, so reverse-mode gradients flow through it as through the
+vmapped solver (``tuning`` relies on it), and the two agree to float32 rounding.
 """
 
 from __future__ import annotations
@@ -113,6 +123,7 @@ class NominalDynamics:
     MPC, and equal values must hash equal so that a rebuilt MPC reuses the compiled graph."""
 
     dt: float
+    batch_minor = True  # takes (10, *batch) states (see ``nominal``)
 
     def __call__(self, x: jax.Array, u: jax.Array, p=None) -> jax.Array:
         if p is None:
@@ -150,6 +161,7 @@ class HorizonDynamics:
 
     dt: float
     staged = True
+    batch_minor = True
 
     def _scaled(self, u, p: HorizonInput):
         return u.at[0].multiply(1.0 + p.thrust_gain.astype(u.dtype))
@@ -160,7 +172,7 @@ class HorizonDynamics:
     def jacobians(self, x: jax.Array, u: jax.Array, p: HorizonInput):
         """Exact: the offset changes no derivative, the gain scales the thrust column."""
         jx, ju = nominal.step_jacobians(x, self._scaled(u, p), self.dt)
-        return jx, ju.at[:, 0].multiply(1.0 + p.thrust_gain.astype(u.dtype))
+        return jx, ju.at[:, 0].multiply(1.0 + p.thrust_gain.astype(u.dtype)[None])
 
 
 def is_staged(mpc: MPC) -> bool:
@@ -213,27 +225,63 @@ def make(
     )
 
 
+# The rollouts are unrolled over the horizon: their steps are cheap element-wise work, which
+# XLA fuses across stages once the loop is gone (2-3x on the forward trials, measured at
+# H = 20); the Riccati pass stays a loop (unrolled, it ran slower).
+_UNROLL = True
+
+
+def _lanes(v: jax.Array, nb: int, lead: int = 0) -> jax.Array:
+    """A parameter ``v`` with a unit axis per trailing batch axis (``nb`` of them) and
+    ``lead`` leading ones, so it broadcasts over batch-minor arrays (explicitly: no rank
+    promotion); unchanged for one problem (``nb = lead = 0``)."""
+    return jnp.reshape(v, (1,) * lead + jnp.shape(v) + (1,) * nb)
+
+
+def _per_problem(v: jax.Array, like: jax.Array) -> jax.Array:
+    """A per-problem value ``v`` (``()`` or ``(*batch,)``) with unit axes in front to match
+    ``like``'s rank (its batch axes trail)."""
+    return jnp.reshape(v, (1,) * (like.ndim - v.ndim) + v.shape)
+
+
+def _model(mpc: MPC, nb: int):
+    """The prediction model for arrays with ``nb`` trailing batch axes: the model itself
+    when it takes them (``batch_minor = True``: the nominal and horizon models), else the
+    model mapped over those axes."""
+    dyn = mpc.dynamics
+    if nb == 0 or getattr(dyn, "batch_minor", False):
+        return dyn
+    for _ in range(nb):
+        dyn = jax.vmap(dyn, in_axes=-1, out_axes=-1)
+    return dyn
+
+
 def rollout(mpc: MPC, x0: jax.Array, inputs: jax.Array, p=None) -> jax.Array:
-    """Predicted states ``(H + 1, 10)`` of ``inputs`` ``(H, 4)`` from ``x0``."""
+    """Predicted states ``(H + 1, 10)`` of ``inputs`` ``(H, 4)`` from ``x0`` (batch-minor:
+    ``(H + 1, 10, B)`` of ``(H, 4, B)`` from ``(10, B)``)."""
 
     staged = is_staged(mpc)
+    model = _model(mpc, x0.ndim - 1)
 
     def body(x, stage_in):
         u, pk = stage_in
-        x_next = mpc.dynamics(x, u, pk if staged else p)
+        x_next = model(x, u, pk if staged else p)
         return x_next, x_next
 
-    _, xs = jax.lax.scan(body, x0, (inputs, p if staged else None))
+    _, xs = jax.lax.scan(body, x0, (inputs, p if staged else None), unroll=_UNROLL)
     return jnp.concatenate([x0[None], xs])
 
 
 def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
-    """The tracking cost ``()`` of a predicted trajectory (see the module notation)."""
+    """The tracking cost ``()`` of a predicted trajectory (see the module notation); ``(B,)``
+    for a batch-minor batch."""
     w = mpc.weights
+    nb = inputs.ndim - 2
     e = states - x_ref
     du = inputs - u_ref
-    stage = jnp.sum(e[:-1] ** 2 * w.q[None]) + jnp.sum(du**2 * w.r[None])
-    return stage + jnp.sum(e[-1] ** 2 * w.qf)
+    stage = jnp.sum(e[:-1] ** 2 * _lanes(w.q, nb, 1), axis=(0, 1))
+    stage = stage + jnp.sum(du**2 * _lanes(w.r, nb, 1), axis=(0, 1))
+    return stage + jnp.sum(e[-1] ** 2 * _lanes(w.qf, nb), axis=0)
 
 
 _mm = linalg.small_matmul
@@ -241,43 +289,62 @@ _mv = linalg.small_matvec
 _spd_solve = linalg.spd_solve
 
 
+def _t(a: jax.Array) -> jax.Array:
+    """The transpose of the matrix axes (the leading two; a batch trails)."""
+    return jnp.swapaxes(a, 0, 1)
+
+
 @struct.dataclass
 class _Backward:
     """Carry of the Riccati recursion: the value function's gradient and Hessian."""
 
-    vx: jax.Array  # (10,)
-    vxx: jax.Array  # (10, 10)
+    vx: jax.Array  # (10,) (batch-minor: (10, B))
+    vxx: jax.Array  # (10, 10) (batch-minor: (10, 10, B))
+
+
+def _box(mpc: MPC, nb: int, dtype):
+    return (
+        _lanes(mpc.bounds.lower.astype(dtype), nb),
+        _lanes(mpc.bounds.upper.astype(dtype), nb),
+    )
 
 
 def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
     """Feed-forward ``k (H, 4)`` and feedback ``K (H, 4, 10)`` of one Gauss-Newton step."""
     w = mpc.weights
-    lo, hi = mpc.bounds.lower, mpc.bounds.upper
-    eye = jnp.eye(inputs.shape[-1], dtype=inputs.dtype)
-    mu = mpc.regularization.astype(inputs.dtype)
+    dtype = inputs.dtype
+    nb = inputs.ndim - 2
+    lo, hi = _box(mpc, nb, dtype)
+    m = inputs.shape[1]
+    eye = _lanes(jnp.eye(m, dtype=dtype), nb)
+    mu = mpc.regularization.astype(dtype)
+    q2, r2 = _lanes(2.0 * w.q, nb), _lanes(2.0 * w.r, nb)
+    q_hess = _lanes(jnp.diag(2.0 * w.q), nb)
+    r_hess = _lanes(jnp.diag(2.0 * w.r) + mu * jnp.eye(m, dtype=dtype), nb)
 
     def body(carry: _Backward, stage):
         x, u, xr, ur, a, b = stage
-        qx = 2.0 * w.q * (x - xr) + _mv(a.T, carry.vx)
-        qu = 2.0 * w.r * (u - ur) + _mv(b.T, carry.vx)
+        qx = q2 * (x - xr) + _mv(_t(a), carry.vx)
+        qu = r2 * (u - ur) + _mv(_t(b), carry.vx)
         vxx_a = _mm(carry.vxx, a)
-        qxx = jnp.diag(2.0 * w.q) + _mm(a.T, vxx_a)
-        quu = jnp.diag(2.0 * w.r) + _mm(b.T, _mm(carry.vxx, b)) + mu * eye
-        qux = _mm(b.T, vxx_a)
+        qxx = q_hess + _mm(_t(a), vxx_a)
+        quu = r_hess + _mm(_t(b), _mm(carry.vxx, b))
+        qux = _mm(_t(b), vxx_a)
         # Active set of the box: an input at a bound whose gradient points out stays there.
         held = ((u <= lo) & (qu > 0)) | ((u >= hi) & (qu < 0))
         free = (~held).astype(u.dtype)
-        quu_free = quu * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+        quu_free = quu * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :]
         rhs = jnp.concatenate([(qu * free)[:, None], qux * free[:, None]], axis=1)
         sol = -_spd_solve(quu_free, rhs)
         k, gain = sol[:, 0], sol[:, 1:]
-        vx = qx + _mv(gain.T, _mv(quu, k) + qu) + _mv(qux.T, k)
+        vx = qx + _mv(_t(gain), _mv(quu, k) + qu) + _mv(_t(qux), k)
         quu_gain = _mm(quu, gain)
-        vxx = qxx + _mm(gain.T, quu_gain + qux) + _mm(qux.T, gain)
-        return _Backward(vx=vx, vxx=0.5 * (vxx + vxx.T)), (k, gain)
+        vxx = qxx + _mm(_t(gain), quu_gain + qux) + _mm(_t(qux), gain)
+        return _Backward(vx=vx, vxx=0.5 * (vxx + _t(vxx))), (k, gain)
 
     e_h = states[-1] - x_ref[-1]
-    terminal = _Backward(vx=2.0 * w.qf * e_h, vxx=jnp.diag(2.0 * w.qf).astype(states.dtype))
+    vxx_h = jnp.broadcast_to(_lanes(jnp.diag(2.0 * w.qf), nb), (e_h.shape[0],) + e_h.shape)
+    terminal = _Backward(vx=_lanes(2.0 * w.qf, nb) * e_h, vxx=vxx_h.astype(states.dtype))
     stages = (states[:-1], inputs, x_ref[:-1], u_ref, jac_x, jac_u)
     _, (k, gain) = jax.lax.scan(body, terminal, stages, reverse=True)
     return k, gain
@@ -287,45 +354,57 @@ def _forward(mpc: MPC, x0, states, inputs, k, gain, alpha, p):
     """Closed-loop rollout of the feedback law with step length ``alpha``, inputs clamped."""
 
     staged = is_staged(mpc)
+    nb = x0.ndim - 1
+    model = _model(mpc, nb)
+    lo, hi = _box(mpc, nb, inputs.dtype)
 
     def body(x, stage_in):
         x_bar, u_bar, k_t, gain_t, pk = stage_in
         u = u_bar + alpha * k_t + _mv(gain_t, x - x_bar)
-        u = jnp.clip(u, mpc.bounds.lower, mpc.bounds.upper)
-        x_next = mpc.dynamics(x, u, pk if staged else p)
+        u = jnp.clip(u, lo, hi)
+        x_next = model(x, u, pk if staged else p)
         return x_next, (x_next, u)
 
     stages = (states[:-1], inputs, k, gain, p if staged else None)
-    _, (xs, us) = jax.lax.scan(body, x0, stages)
+    _, (xs, us) = jax.lax.scan(body, x0, stages, unroll=_UNROLL)
     return jnp.concatenate([x0[None], xs]), us
 
 
 def linearize(mpc: MPC, states: jax.Array, inputs: jax.Array, p=None):
     """Jacobians ``(H, 10, 10)`` and ``(H, 10, 4)`` of the model along ``states[k]``,
-    ``inputs[k]``: the model's own ``jacobians`` where it has one, else ``jax.jacfwd``."""
-    own = getattr(mpc.dynamics, "jacobians", None)
+    ``inputs[k]``: the model's own ``jacobians`` where it has one, else ``jax.jacfwd``
+    (batch-minor: ``(H, 10, 10, B)``, ``(H, 10, 4, B)``)."""
+    dyn = mpc.dynamics
+    own = getattr(dyn, "jacobians", None)
     staged = is_staged(mpc)
-    if own is not None:
-        if staged:
-            return jax.vmap(own)(states, inputs, p)
-        return jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
-
-    def f(x, u, pk):
-        return mpc.dynamics(x, u, pk)
-
-    jac = jax.jacfwd(f, argnums=(0, 1))
+    if own is None or not getattr(dyn, "batch_minor", False):
+        # jacfwd, and a model of one problem, see one problem: map them over the lanes
+        if own is None:
+            own = jax.jacfwd(lambda x, u, pk: dyn(x, u, pk), argnums=(0, 1))
+        for _ in range(states.ndim - 2):
+            own = jax.vmap(own, in_axes=-1, out_axes=-1)
     if staged:
-        return jax.vmap(jac)(states, inputs, p)
-    return jax.vmap(lambda x, u: jac(x, u, p))(states, inputs)
+        return jax.vmap(own)(states, inputs, p)
+    return jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
 
 
 @struct.dataclass
 class _Iterate:
     """Carry of the solver loop: the current trajectory and its cost."""
 
-    states: jax.Array  # (H + 1, 10)
-    inputs: jax.Array  # (H, 4)
-    cost: jax.Array  # ()
+    states: jax.Array  # (H + 1, 10) (batch-minor: (H + 1, 10, B))
+    inputs: jax.Array  # (H, 4) (batch-minor: (H, 4, B))
+    cost: jax.Array  # () (batch-minor: (B,))
+
+
+def _pick(index: jax.Array, options: jax.Array) -> jax.Array:
+    """``options[index]`` per problem, ``options`` ``(A, ...)``: a chain of selects rather
+    than a gather, so that a batch-minor batch picks lane by lane (and a non-finite option
+    that is not picked never reaches the result)."""
+    out = options[0]
+    for j in range(1, options.shape[0]):
+        out = jnp.where(_per_problem(index == j, out), options[j], out)
+    return out
 
 
 def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
@@ -339,12 +418,13 @@ def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
         return xs, us, cost(mpc, xs, us, x_ref, u_ref)
 
     xs, us, costs = jax.vmap(trial)(alphas)
-    best = jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))
-    better = costs[best] < it.cost
+    best = jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf), axis=0)
+    best_cost = _pick(best, costs)
+    better = best_cost < it.cost
     return _Iterate(
-        states=jnp.where(better, xs[best], it.states),
-        inputs=jnp.where(better, us[best], it.inputs),
-        cost=jnp.where(better, costs[best], it.cost),
+        states=jnp.where(_per_problem(better, it.states), _pick(best, xs), it.states),
+        inputs=jnp.where(_per_problem(better, it.inputs), _pick(best, us), it.inputs),
+        cost=jnp.where(better, best_cost, it.cost),
     )
 
 
@@ -356,10 +436,21 @@ def clamp(mpc: MPC, inputs: jax.Array) -> jax.Array:
     )
 
 
+def _clamp(mpc: MPC, inputs: jax.Array) -> jax.Array:
+    """``inputs`` ``(H, 4, *batch)`` clipped into the box."""
+    nb = inputs.ndim - 2
+    lo, hi = _box(mpc, nb, inputs.dtype)
+    return jnp.clip(inputs, lo[None], hi[None])
+
+
 def solve(mpc: MPC, x0, x_ref, u_ref, inputs, p=None) -> MPCState:
     """Improve ``inputs`` ``(H, 4)`` for the problem from ``x0`` ``(10,)`` tracking
-    ``x_ref`` ``(H + 1, 10)`` and ``u_ref`` ``(H, 4)`` with ``mpc.iterations`` iterations."""
-    inputs = clamp(mpc, inputs)
+    ``x_ref`` ``(H + 1, 10)`` and ``u_ref`` ``(H, 4)`` with ``mpc.iterations`` iterations.
+
+    Batch-minor: every array takes a trailing batch axis (``x0 (10, B)``, ``inputs (H, 4, B)``,
+    each leaf of ``p`` too) and the problems are solved side by side in the vector lanes;
+    ``solve_batch`` lays a batch-major batch out that way."""
+    inputs = _clamp(mpc, inputs)
     states = rollout(mpc, x0, inputs, p)
     it = _Iterate(states=states, inputs=inputs, cost=cost(mpc, states, inputs, x_ref, u_ref))
 
@@ -368,7 +459,10 @@ def solve(mpc: MPC, x0, x_ref, u_ref, inputs, p=None) -> MPCState:
 
     it, _ = jax.lax.scan(body, it, None, length=mpc.iterations)
     return MPCState(
-        inputs=it.inputs, states=it.states, cost=it.cost, fallbacks=jnp.zeros((), jnp.int32)
+        inputs=it.inputs,
+        states=it.states,
+        cost=it.cost,
+        fallbacks=jnp.zeros(it.cost.shape, jnp.int32),
     )
 
 
@@ -376,13 +470,14 @@ def init(mpc: MPC, x0, u_ref=None, p=None) -> MPCState:
     """A first warm start: the reference inputs ``(H, 4)`` (hover when omitted), rolled out."""
     if u_ref is None:
         u_ref = jnp.tile(nominal.hover_input().astype(x0.dtype), (mpc.horizon, 1))
-    inputs = clamp(mpc, u_ref)
+    inputs = _clamp(mpc, u_ref)
     states = rollout(mpc, x0, inputs, p)
+    batch = x0.shape[1:]
     return MPCState(
         inputs=inputs,
         states=states,
-        cost=jnp.asarray(jnp.inf, dtype=x0.dtype),
-        fallbacks=jnp.zeros((), jnp.int32),
+        cost=jnp.full(batch, jnp.inf, dtype=x0.dtype),
+        fallbacks=jnp.zeros(batch, jnp.int32),
     )
 
 
@@ -413,13 +508,36 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float =
     """
     warm = shift(state.inputs, steps)
     new = solve(mpc, x, x_ref, u_ref, warm, p)
-    ok = jnp.all(jnp.isfinite(new.inputs)) & jnp.isfinite(new.cost)
-    safe_warm = jnp.where(jnp.all(jnp.isfinite(warm)), warm, u_ref)
-    inputs = jnp.where(ok, new.inputs, clamp(mpc, safe_warm))
+    ok = jnp.all(jnp.isfinite(new.inputs), axis=(0, 1)) & jnp.isfinite(new.cost)
+    finite = _per_problem(jnp.all(jnp.isfinite(warm), axis=(0, 1)), warm)
+    safe_warm = jnp.where(finite, warm, u_ref)
+    inputs = jnp.where(_per_problem(ok, warm), new.inputs, _clamp(mpc, safe_warm))
     new = new.replace(
         inputs=inputs,
-        states=jnp.where(ok, new.states, shift(state.states, steps)),
+        states=jnp.where(_per_problem(ok, new.states), new.states, shift(state.states, steps)),
         cost=jnp.where(ok, new.cost, jnp.asarray(jnp.inf, new.cost.dtype)),
         fallbacks=state.fallbacks + (~ok).astype(jnp.int32),
     )
     return inputs[0], new
+
+
+def to_minor(tree):
+    """Every leaf's leading (batch) axis moved last: batch-major to batch-minor."""
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
+def to_major(tree):
+    """Every leaf's last (batch) axis moved first: batch-minor to batch-major."""
+    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
+
+
+def update_batch(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float = 1.0):
+    """``jax.vmap(update)`` over a batch-major batch (``x (B, 10)``, ``x_ref (B, H + 1, 10)``,
+    ``u_ref (B, H, 4)``, ``state`` and ``p`` with a leading ``B``), solved batch-minor:
+    ``(u (B, 4), new_state)``, equal to the vmapped solver to float32 rounding and faster
+    from a few dozen problems on (``closed_loop.MPCController.batch_minor_from``)."""
+    u, new = update(
+        mpc, to_minor(state), to_minor(x), to_minor(x_ref), to_minor(u_ref), to_minor(p),
+        steps=steps,
+    )  # fmt: skip
+    return to_major(u), to_major(new)

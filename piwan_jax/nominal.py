@@ -8,7 +8,11 @@ Notation (shared by every module of piwan_jax):
   m/s^2, ``w`` the body rates in rad/s;
 * ``p' = v``, ``q' = 0.5 q ⊗ (0, w)``, ``v' = R(q) [0, 0, T] + g`` with ``g = [0, 0, -9.81]``.
 
-Every function takes unbatched arrays; batch with ``jax.vmap``.
+Every function takes the component axis first: ``x`` ``(10,)``, ``u`` ``(4,)``. The model's
+functions (``accel``, ``xdot``, ``step``, ``step_jacobians``) and the quaternion algebra also
+take trailing batch axes, ``x`` ``(10, *batch)``, ``u`` ``(4, *batch)``, and return the same
+layout (``(10, 10, *batch)`` for a Jacobian): the batch-minor layout of the batched MPC
+(``mpc``), where the batch is the vector lanes. Batch-major arrays go through ``jax.vmap``.
 """
 
 from __future__ import annotations
@@ -55,8 +59,8 @@ def quat_conj(q: jax.Array) -> jax.Array:
 
 
 def quat_normalize(q: jax.Array) -> jax.Array:
-    """Unit quaternion in the direction of ``q``."""
-    return q / jnp.linalg.norm(q)
+    """Unit quaternion in the direction of ``q`` ``(4, *batch)``."""
+    return q / jnp.linalg.norm(q, axis=0, keepdims=True)
 
 
 def quat_to_rot(q: jax.Array) -> jax.Array:
@@ -110,12 +114,21 @@ def hover_input() -> jax.Array:
 
 def _check_shapes(x, u) -> None:
     # Shapes are static, so this costs nothing under jit; a wrong layout would otherwise
-    # index silently into the wrong components.
-    if jnp.shape(x) != (STATE_DIM,) or jnp.shape(u) != (INPUT_DIM,):
+    # index silently into the wrong components. A batch-major pair (B, 10), (B, 4) can never
+    # pass: it would need B = 10 and B = 4 at once.
+    xs, us = jnp.shape(x), jnp.shape(u)
+    if not xs or not us or xs[0] != STATE_DIM or us[0] != INPUT_DIM or xs[1:] != us[1:]:
         raise ValueError(
-            f"x must have shape (10,) = [p, q, v] and u shape (4,) = [T, wx, wy, wz], got "
-            f"{jnp.shape(x)} and {jnp.shape(u)}; batch with jax.vmap"
+            f"x must have shape (10,) = [p, q, v] and u shape (4,) = [T, wx, wy, wz] (or "
+            f"(10, *batch) and (4, *batch), batch-minor), got {xs} and {us}; batch a "
+            "batch-major array with jax.vmap"
         )
+
+
+def _lanes(c: jax.Array, like: jax.Array, axes: int = 1) -> jax.Array:
+    """The constant ``c`` with a unit axis for each trailing batch axis of ``like`` (whose
+    first ``axes`` axes are components), so it broadcasts over a batch-minor array."""
+    return jnp.reshape(c, jnp.shape(c) + (1,) * (jnp.ndim(like) - axes))
 
 
 def _body_z(q: jax.Array) -> jax.Array:
@@ -130,14 +143,14 @@ def _body_z(q: jax.Array) -> jax.Array:
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
     _check_shapes(x, u)
-    return u[0] * _body_z(x[QUAT]) + gravity().astype(u.dtype)
+    return u[:1] * _body_z(x[QUAT]) + _lanes(gravity().astype(u.dtype), u)
 
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
     """Time derivative ``(10,)`` of the state under the nominal model (paper eq. 1)."""
     _check_shapes(x, u)
     q = x[QUAT]
-    omega = jnp.concatenate([jnp.zeros(1, dtype=u.dtype), u[1:4]])
+    omega = jnp.concatenate([jnp.zeros_like(u[:1]), u[1:4]])
     qdot = 0.5 * quat_mul(q, omega)
     return jnp.concatenate([x[VEL], qdot, accel(x, u)])
 
@@ -204,16 +217,23 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     """
     _check_shapes(x, u)
     dtype = x.dtype
+    batch = jnp.shape(x)[1:]
     q, thrust, rates = x[QUAT], u[0], u[1:4]
-    omega = jnp.concatenate([jnp.zeros(1, dtype=dtype), rates])
-    eye7 = jnp.eye(4, 7, dtype=dtype)  # d q / d [q, w]
+    omega = jnp.concatenate([jnp.zeros_like(rates[:1]), rates])
+
+    def const(c):  # a constant matrix broadcast over the batch lanes
+        c = jnp.asarray(c, dtype)
+        return jnp.broadcast_to(jnp.reshape(c, c.shape + (1,) * len(batch)), c.shape + batch)
+
+    eye7 = const(jnp.eye(4, 7))  # d q / d [q, w]
+    zeros44 = const(jnp.zeros((4, 4)))
 
     def slope(qi, jac):
         """Stage slope ``M qi`` and its Jacobian ``(4, 7)`` w.r.t. ``[q, w]``."""
         k = 0.5 * quat_mul(qi, omega)
         # d (M qi) / d qi = M, applied to jac; M qi is bilinear, hence the rate term.
         m_jac = 0.5 * jnp.stack([quat_mul(jac[:, j], omega) for j in range(7)], axis=1)
-        k_jac = m_jac + jnp.concatenate([jnp.zeros((4, 4), dtype), _rate_jacobian(qi)], axis=1)
+        k_jac = m_jac + jnp.concatenate([zeros44, _rate_jacobian(qi)], axis=1)
         return k, k_jac
 
     stages, jacs = [q], [eye7]
@@ -229,14 +249,15 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     weights = (1.0, 2.0, 2.0, 1.0)
     raw = q + (dt / 6.0) * sum(c * k for c, k in zip(weights, slopes, strict=True))
     raw_jac = eye7 + (dt / 6.0) * sum(c * j for c, j in zip(weights, slope_jacs, strict=True))
-    norm = jnp.linalg.norm(raw)
+    norm = jnp.linalg.norm(raw, axis=0, keepdims=True)  # (1, *batch)
     unit = raw / norm
-    normalize = (jnp.eye(4, dtype=dtype) - unit[:, None] * unit[None, :]) / norm
+    normalize = (const(jnp.eye(4)) - unit[:, None] * unit[None, :]) / norm[None]
     quat_jac = small_matmul(normalize, raw_jac)  # (4, 7)
 
     # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. [q, w] and T.
     acc_jac = [
-        thrust * small_matmul(_body_z_jacobian(qi), ji) for qi, ji in zip(stages, jacs, strict=True)
+        thrust[None, None] * small_matmul(_body_z_jacobian(qi), ji)
+        for qi, ji in zip(stages, jacs, strict=True)
     ]
     acc_thrust = [_body_z(qi) for qi in stages]
     # v' = v + dt/6 sum c_i a_i ;  p' = p + dt v + dt^2/6 (a_1 + a_2 + a_3).
@@ -245,20 +266,19 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     pos_jac = (dt * dt / 6.0) * sum(acc_jac[:3])
     pos_thrust = (dt * dt / 6.0) * sum(acc_thrust[:3])
 
-    eye3, zero3 = jnp.eye(3, dtype=dtype), jnp.zeros((3, 3), dtype)
+    eye3, zero3 = const(jnp.eye(3)), const(jnp.zeros((3, 3)))
+    zero43 = const(jnp.zeros((4, 3)))
     jac_x = jnp.concatenate(
         [
             jnp.concatenate([eye3, pos_jac[:, :4], dt * eye3], axis=1),
-            jnp.concatenate(
-                [jnp.zeros((4, 3), dtype), quat_jac[:, :4], jnp.zeros((4, 3), dtype)], axis=1
-            ),
+            jnp.concatenate([zero43, quat_jac[:, :4], zero43], axis=1),
             jnp.concatenate([zero3, vel_jac[:, :4], eye3], axis=1),
         ]
     )
     jac_u = jnp.concatenate(
         [
             jnp.concatenate([pos_thrust[:, None], pos_jac[:, 4:]], axis=1),
-            jnp.concatenate([jnp.zeros((4, 1), dtype), quat_jac[:, 4:]], axis=1),
+            jnp.concatenate([const(jnp.zeros((4, 1))), quat_jac[:, 4:]], axis=1),
             jnp.concatenate([vel_thrust[:, None], vel_jac[:, 4:]], axis=1),
         ]
     )

@@ -40,6 +40,15 @@ def shard_leading(tree, mesh: Mesh):
     return jax.tree.map(lambda a: jax.device_put(a, spec), tree)
 
 
+def replicate(tree, mesh: Mesh):
+    """Place every array of ``tree`` whole on every device of the mesh: parameters restored
+    from a checkpoint are committed to one device, which a sharded call would refuse."""
+    if mesh.size == 1:
+        return tree
+    spec = NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda a: jax.device_put(a, spec), tree)
+
+
 def constrain_leading(x: jax.Array, mesh: Mesh | None) -> jax.Array:
     """Inside a jitted function: ask for ``x``'s leading axis to be split across ``mesh``
     (a no-op on one device, or when the axis does not divide evenly)."""
