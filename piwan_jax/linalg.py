@@ -24,7 +24,8 @@ def small_matvec(a: jax.Array, v: jax.Array) -> jax.Array:
 def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     """Solve ``a x = b`` for a small symmetric positive definite ``a`` ``(m, m)`` by an
     unrolled Cholesky factorisation; ``b`` is ``(m, r)``. Element-wise ops only, so it fuses
-    (LAPACK's custom call costs more than the arithmetic at m = 4)."""
+    (LAPACK's custom call costs more than the arithmetic at m = 4). Trailing batch axes
+    (``a (m, m, *batch)``, ``b (m, r, *batch)``) solve side by side, batch-minor."""
     m = a.shape[0]
     low = [[None] * m for _ in range(m)]
     for j in range(m):
@@ -32,6 +33,8 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
         low[j][j] = d
         for i in range(j + 1, m):
             low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
+    # each factor entry against a row of b (r, *batch): a unit axis in front, no rank promotion
+    low = [[None if e is None else e[None] for e in row] for row in low]
     y = []
     for i in range(m):
         y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])

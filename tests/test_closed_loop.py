@@ -241,3 +241,19 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
     batched = cl.run(twin_plant, mine, scenarios, seconds=0.5)
     assert called == [2]  # traced once, on the whole batch
     np.testing.assert_allclose(batched.positions, plain.positions, atol=1e-6)
+
+
+def test_the_batch_minor_step_flies_the_vmapped_one(twin_plant):
+    """``MPCController.step_batch`` solves batch-minor from ``batch_minor_from`` episodes on
+    (here: always); the episodes equal the vmapped solver's."""
+    base = cl.mpc_controller("dob", twin_plant)
+    scenarios = [
+        cl.scenario("circle", (4.0, 0.0)),
+        cl.scenario("spiral", (0.0, 3.0), mass_scale=1.2),
+        cl.scenario("lemniscate", (6.0, -2.0), x0_offset=[0.3, 0, 0, 0, 0, 0, 0, 0, 0, 0]),
+    ]
+    vmapped = cl.run(twin_plant, base.replace(batch_minor_from=10**9), scenarios, seconds=0.4)
+    minor = cl.run(twin_plant, base.replace(batch_minor_from=1), scenarios, seconds=0.4)
+    np.testing.assert_allclose(minor.positions, vmapped.positions, atol=2e-5)
+    np.testing.assert_allclose(minor.inputs, vmapped.inputs, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(minor.disturbance, vmapped.disturbance, atol=1e-4)

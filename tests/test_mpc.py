@@ -192,3 +192,99 @@ def test_pluggable_dynamics_and_disturbance_term():
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         mpc_lib.make(**kwargs)
+
+
+def _batch_of_problems(m, n: int, seed: int = 0):
+    """``n`` problems from scattered starts towards a moving hover point, batch-major."""
+    rng = np.random.default_rng(seed)
+    x0 = np.tile(np.asarray(nominal.hover_state(HOVER)), (n, 1))
+    x0[:, :3] += rng.uniform(-1.5, 1.5, (n, 3))
+    x0[:, 7:] += rng.uniform(-2.0, 2.0, (n, 3))
+    q = np.array([1.0, 0.0, 0.0, 0.0]) + rng.uniform(-0.2, 0.2, (n, 4))
+    x0[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x_ref, u_ref = _hover_problem(m)
+    drift = np.linspace(0.0, 1.0, m.horizon + 1)[:, None] * rng.uniform(-1, 1, (n, 1, 3))
+    x_ref = np.tile(np.asarray(x_ref), (n, 1, 1))
+    x_ref[:, :, :3] += drift
+    return jnp.asarray(x0), jnp.asarray(x_ref), jnp.tile(u_ref, (n, 1, 1))
+
+
+def _closed_around(m, update, x0, x_ref, u_ref, p, steps=4):
+    """A few control steps of ``update`` (vmapped or batch-minor) around the model."""
+    state = jax.vmap(lambda x, u, pk: mpc_lib.init(m, x, u, pk))(x0, u_ref, p)
+    x, us = x0, []
+    staged = mpc_lib.is_staged(m)
+    for _ in range(steps):
+        u, state = update(m, state, x, x_ref, u_ref, p)
+        x = jax.vmap(
+            lambda x, u, pk: m.dynamics(x, u, jax.tree.map(lambda a: a[0], pk) if staged else pk)
+        )(x, u, p)
+        us.append(u)
+    return jnp.stack(us, axis=1), state
+
+
+def _vmapped(m, state, x, x_ref, u_ref, p):
+    return jax.vmap(lambda s, x, xr, ur, pk: mpc_lib.update(m, s, x, xr, ur, pk))(
+        state, x, x_ref, u_ref, p
+    )
+
+
+def _user_model(dt):
+    """A model without ``batch_minor`` or ``jacobians`` (a user's function with linear drag):
+    the batch-minor solver maps it over the lanes and linearises it by ``jacfwd``."""
+
+    def f(x, u, p):
+        def xdot(x, u):
+            return nominal.xdot(x, u).at[nominal.VEL].add(p - 0.3 * x[nominal.VEL])
+
+        return nominal.rk4(xdot, dt)(x, u)
+
+    return f
+
+
+@pytest.mark.parametrize("model", ["nominal", "horizon", "user"])
+def test_batch_minor_solver_equals_the_vmapped_one_with_active_bounds(model):
+    n = 12
+    rng = np.random.default_rng(1)
+    if model == "horizon":
+        m = mpc_lib.make(mpc_lib.HorizonDynamics(0.02), thrust_max=12.0, rate_max=1.0, iterations=2)
+        p = mpc_lib.HorizonInput(
+            offsets=jnp.asarray(rng.uniform(-2, 2, (n, m.horizon, 3)), jnp.float32),
+            thrust_gain=jnp.asarray(rng.uniform(-0.2, 0.2, (n, m.horizon)), jnp.float32),
+        )
+    else:
+        dyn = None if model == "nominal" else _user_model(0.02)
+        m = mpc_lib.make(dyn, horizon=8, thrust_max=12.0, rate_max=1.0, iterations=2)
+        p = jnp.asarray(rng.uniform(-2, 2, (n, 3)), jnp.float32)
+    x0, x_ref, u_ref = _batch_of_problems(m, n)
+    u_v, s_v = _closed_around(m, jax.jit(_vmapped), x0, x_ref, u_ref, p)
+    u_b, s_b = _closed_around(m, jax.jit(mpc_lib.update_batch), x0, x_ref, u_ref, p)
+    # The bounds bite in this batch: thrust and body rates saturate.
+    u = np.asarray(u_v)
+    assert np.isclose(u[..., 0].max(), 12.0) and np.isclose(np.abs(u[..., 1:]).max(), 1.0)
+    np.testing.assert_allclose(u_b, u_v, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s_b.states, s_v.states, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s_b.cost, s_v.cost, rtol=1e-4)
+    assert s_b.fallbacks.shape == (n,) and int(jnp.sum(s_b.fallbacks)) == 0
+
+
+def test_batch_minor_gradients_equal_the_vmapped_ones():
+    """Reverse mode through the batch-minor solver (plain JAX, no custom batching rule):
+    d(total cost)/d(weights, starts, disturbance) equal the vmapped solver's."""
+    n = 6
+    m = mpc_lib.make(horizon=6, thrust_max=14.0, rate_max=1.0, step_lengths=(1.0, 0.5))
+    x0, x_ref, u_ref = _batch_of_problems(m, n, seed=2)
+    p = jnp.asarray(np.random.default_rng(3).uniform(-2, 2, (n, 3)), jnp.float32)
+
+    def loss(q, x0, p, update):
+        mm = m.replace(weights=m.weights.replace(q=q))
+        state = jax.vmap(lambda x, u: mpc_lib.init(mm, x, u))(x0, u_ref)
+        u, state = update(mm, state, x0, x_ref, u_ref, p)
+        return jnp.sum(state.cost) + jnp.sum(u**2)
+
+    args = (m.weights.q, x0, p)
+    g_v = jax.jit(jax.grad(lambda *a: loss(*a, _vmapped), argnums=(0, 1, 2)))(*args)
+    g_b = jax.jit(jax.grad(lambda *a: loss(*a, mpc_lib.update_batch), argnums=(0, 1, 2)))(*args)
+    for a, b in zip(g_b, g_v, strict=True):
+        assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(jnp.max(jnp.abs(b))))
