@@ -4,9 +4,13 @@
 
 Prints one JSON object: ``jax_samples_per_s`` (training windows per second of the jitted
 PI-WAN step: data windows gathered on device, the PI pool redrawn every K steps on device,
-Adam), and ``torch_samples_per_s`` for a PyTorch implementation of the same network (dilated
-causal TCN, same widths), the same loss ``L_SL + λ L_PI`` and the same redraw of the PI pool
-(nominal RK4 rollouts in torch), at the thread setting that ran fastest (reported). The
+Adam), with XLA's ``flops_per_step`` and the ``gflops_per_s`` they make; the same for the
+textbook TCN whose every layer computes every position (``jax_full_sequence_*``; the
+library's TCN computes only what its last output depends on); and ``torch_samples_per_s``
+for a PyTorch implementation of the same network (dilated causal TCN, same widths), the same
+loss ``L_SL + λ L_PI`` and the same redraw of the PI pool (nominal RK4 rollouts in torch), at
+the setting that ran fastest of 1 / all threads x full-sequence ``nn.Conv1d`` / the same
+pruning x fp32 / bf16 autocast (all reported in ``torch_by_setting``). The
 dataset is synthetic (throughput does not depend on its values). PyTorch is optional: the
 script says so when it is missing (``pip install torch==2.13.0`` takes the CPU build).
 """
@@ -14,6 +18,8 @@ script says so when it is missing (``pip install torch==2.13.0`` takes the CPU b
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -23,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piwan_jax import data, nominal, train
+from piwan_jax import data, models, nominal, train
 
 
 def _synthetic(episodes: int = 40, steps: int = 1000) -> data.Dataset:
@@ -47,6 +53,39 @@ def _synthetic(episodes: int = 40, steps: int = 1000) -> data.Dataset:
     )
 
 
+@contextlib.contextmanager
+def _full_sequence():
+    """Train the textbook TCN (every layer computes every position) for comparison; the
+    library's TCN computes only the positions its last output depends on."""
+    original = models.ModelSpec.module
+
+    def module(spec):
+        net = original(spec)
+        return net.clone(pruned=False) if isinstance(net, models.TCN) else net
+
+    models.ModelSpec.module = module
+    try:
+        yield
+    finally:
+        models.ModelSpec.module = original
+
+
+def _flops_per_step(cfg: train.TrainConfig, dataset) -> float | None:
+    """XLA's count of floating-point operations in one jitted training step: an epoch of one
+    step with a one-window validation (XLA counts a loop's body once, whatever its trip
+    count, so the real epoch's count would not divide by its steps)."""
+    cfg = dataclasses.replace(cfg, steps_per_epoch=1, val_windows=1)
+    d = train.prepare(cfg, dataset)
+    init, epoch, _ = train.make_train(cfg)
+    state = jax.jit(init)(jax.random.PRNGKey(0), d)
+    try:
+        cost = jax.jit(epoch).lower(state, d).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        return float(cost["flops"])
+    except Exception:  # cost analysis is best-effort across jax versions
+        return None
+
+
 def jax_rate(cfg: train.TrainConfig, dataset, epochs: int) -> tuple[float, float]:
     d = train.prepare(cfg, dataset)
     init, epoch, _ = train.make_train(cfg)
@@ -64,37 +103,66 @@ def jax_rate(cfg: train.TrainConfig, dataset, epochs: int) -> tuple[float, float
     return epochs * cfg.steps_per_epoch * cfg.batch_size / wall, compile_s
 
 
-def torch_rate(cfg: train.TrainConfig, dataset, steps: int, threads: int) -> float:
+def torch_rate(
+    cfg: train.TrainConfig, dataset, steps: int, threads: int, pruned: bool = False,
+    bf16: bool = False,
+) -> float:  # fmt: skip
+    """PyTorch's training windows per second: ``nn.Conv1d`` over the whole sequence, or
+    (``pruned``) only the positions the last output depends on, as the library's TCN does
+    (the same plan, gathered with ``index_select`` and one ``F.linear`` per convolution);
+    ``bf16``: the forward pass under CPU bf16 autocast."""
     import torch
     from torch import nn
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     c, k, t = cfg.channels, 3, cfg.window
+    dilations = (1, 2, 4, 8)
+    plan = models.TCN(c, k, dilations, pruned=pruned).plan(t)
+
+    def gather(x, have, want):  # x (B, C, len(have)) -> (B, C, len(want)), zero before 0
+        zero = torch.zeros_like(x[:, :, :1])
+        index = torch.tensor([have.index(p) if p >= 0 else len(have) for p in want])
+        return torch.cat([x, zero], 2).index_select(2, index)
+
+    class Conv(nn.Conv1d):
+        def run(self, x, have, want):
+            d = self.dilation[0]
+            # Conv1d's tap j reads x[t - (k - 1 - j) d]
+            taps = [gather(x, have, [p - (k - 1 - j) * d for p in want]) for j in range(k)]
+            z = torch.stack(taps, -1).permute(0, 2, 1, 3).flatten(2)  # (B, n, C k)
+            return nn.functional.linear(z, self.weight.flatten(1), self.bias).transpose(1, 2)
 
     class Block(nn.Module):
-        def __init__(self, cin, d):
+        def __init__(self, cin, d, rows):
             super().__init__()
-            self.pad = (k - 1) * d
-            self.c1 = nn.Conv1d(cin, c, k, dilation=d)
-            self.c2 = nn.Conv1d(c, c, k, dilation=d)
+            self.pad, self.rows = (k - 1) * d, rows
+            self.c1 = Conv(cin, c, k, dilation=d)
+            self.c2 = Conv(c, c, k, dilation=d)
             self.skip = nn.Identity() if cin == c else nn.Conv1d(cin, c, 1)
 
-        def forward(self, x):  # (B, C, T)
-            y = nn.functional.gelu(self.c1(nn.functional.pad(x, (self.pad, 0))))
-            y = self.c2(nn.functional.pad(y, (self.pad, 0)))
-            return nn.functional.gelu(y + self.skip(x))
+        def forward(self, x):  # (B, C, T) or, pruned, (B, C, len(have))
+            if not pruned:
+                y = nn.functional.gelu(self.c1(nn.functional.pad(x, (self.pad, 0))))
+                y = self.c2(nn.functional.pad(y, (self.pad, 0)))
+                return nn.functional.gelu(y + self.skip(x))
+            have, mid, want = self.rows
+            y = nn.functional.gelu(self.c1.run(x, have, mid))
+            y = self.c2.run(y, mid, want)
+            return nn.functional.gelu(y + self.skip(gather(x, have, want)))
 
     class Net(nn.Module):
         def __init__(self):
             super().__init__()
             self.blocks = nn.Sequential(
-                *[Block(11 if i == 0 else c, d) for i, d in enumerate((1, 2, 4, 8))]
+                *[Block(11 if i == 0 else c, d, plan[i]) for i, d in enumerate(dilations)]
             )
             self.head = nn.Sequential(nn.Linear(c, 64), nn.GELU(), nn.Linear(64, 3))
 
         def forward(self, w):  # (B, T, 11)
-            return self.head(self.blocks(w.transpose(1, 2))[:, :, -1])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                out = self.head(self.blocks(w.transpose(1, 2))[:, :, -1])
+            return out.float()
 
     net = Net()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
@@ -174,12 +242,22 @@ def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> 
     cfg = train.TrainConfig(variant="pi-wan", steps_per_epoch=steps_per_epoch)
     dataset = _synthetic()
     rate, compile_s = jax_rate(cfg, dataset, epochs)
+    flops = _flops_per_step(cfg, dataset)
+    with _full_sequence():
+        full_rate, _ = jax_rate(cfg, dataset, epochs)
+        full_flops = _flops_per_step(cfg, dataset)
+    steps_per_s = rate / cfg.batch_size
     result = {
         "jax_samples_per_s": round(rate),
         "compile_s": round(compile_s, 2),
+        "flops_per_step": None if flops is None else round(flops),
+        "gflops_per_s": None if flops is None else round(flops * steps_per_s / 1e9, 2),
+        # the textbook TCN (every position of every layer), same network and loss
+        "jax_full_sequence_samples_per_s": round(full_rate),
+        "full_sequence_flops_per_step": None if full_flops is None else round(full_flops),
         "torch_samples_per_s": None,
-        "torch_threads": None,
-        "torch_by_threads": {},
+        "torch_setting": None,
+        "torch_by_setting": {},
         "config": {
             k: cfg.to_dict()[k]
             for k in ("batch_size", "pi_batch", "pi_pool", "pi_every", "window", "channels", "lam")
@@ -189,14 +267,23 @@ def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> 
         import torch
 
         result["torch"] = torch.__version__
+        by = result["torch_by_setting"]
         for threads in sorted({1, os.cpu_count() or 1}):
-            result["torch_by_threads"][str(threads)] = round(
-                torch_rate(cfg, dataset, torch_steps, threads)
+            for pruned in (False, True):
+                name = f"{threads} threads, {'pruned' if pruned else 'full sequence'}, fp32"
+                by[name] = round(torch_rate(cfg, dataset, torch_steps, threads, pruned))
+        best_threads = max(by, key=by.get).split(" ")[0]
+        for pruned in (False, True):
+            name = f"{best_threads} threads, {'pruned' if pruned else 'full sequence'}, bf16"
+            by[name] = round(
+                torch_rate(cfg, dataset, torch_steps, int(best_threads), pruned, bf16=True)
             )
-        best = max(result["torch_by_threads"], key=result["torch_by_threads"].get)
-        result["torch_threads"] = int(best)
-        result["torch_samples_per_s"] = result["torch_by_threads"][best]
-        result["jax_over_torch"] = round(rate / result["torch_samples_per_s"], 2)
+        best = max(by, key=by.get)
+        result["torch_setting"] = best
+        result["torch_samples_per_s"] = by[best]
+        result["jax_over_torch"] = round(rate / by[best], 2)
+        textbook = max(v for n, v in by.items() if "full sequence" in n)
+        result["jax_full_sequence_over_torch_full_sequence"] = round(full_rate / textbook, 2)
     except ImportError:
         result["torch_missing"] = "PyTorch not installed: pip install torch==2.13.0 (CPU build)"
     result["machine"] = {

@@ -24,61 +24,111 @@ FEATURES = 11  # [q(4), v(3), u(4)]
 OUTPUTS = 3  # v'
 
 
+def _taps(positions, dilation: int, kernel: int) -> tuple[int, ...]:
+    """The input positions a causal convolution reads to give ``positions`` (negative ones
+    are the zero padding)."""
+    return tuple(sorted({p - j * dilation for p in positions for j in range(kernel)}))
+
+
+def _rows(x: jax.Array, have: tuple[int, ...], want: tuple[int, ...]) -> jax.Array:
+    """The rows of ``x`` (``(len(have), C)``, the values at positions ``have``) at positions
+    ``want`` (increasing; zero before 0): a zero block, then one strided slice where the
+    wanted positions are evenly spaced (always, for dilations that divide each other), a
+    static gather otherwise."""
+    neg = sum(1 for p in want if p < 0)
+    pos = [have.index(p) for p in want[neg:]]
+    parts = [jnp.zeros((neg, x.shape[-1]), x.dtype)] if neg else []
+    if pos:
+        step = pos[1] - pos[0] if len(pos) > 1 else 1
+        if step > 0 and pos == list(range(pos[0], pos[0] + step * len(pos), step)):
+            parts.append(x[pos[0] : pos[-1] + 1 : step])
+        else:
+            parts.append(x[jnp.asarray(pos)])
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+
 class CausalConv(nn.Module):
     """A dilated causal 1-D convolution, ``y[t] = sum_j W_j x[t - j d]`` (zero before t = 0).
 
     Written as shifted copies of the input concatenated along features and one ``Dense``: on
     CPU that is one large matrix product per layer, several times faster than XLA's
-    dilated convolution at these sizes (measured in training samples/s)."""
+    dilated convolution at these sizes (measured in training samples/s). ``have`` lists the
+    positions ``x``'s rows hold (default: all ``0..T-1``), ``want`` the output positions to
+    compute (default: ``have``); only those rows are computed."""
 
     features: int
     kernel: int
     dilation: int
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:  # (T, C) -> (T, features)
-        t = x.shape[0]
-        taps = []
-        for j in range(self.kernel):
-            shift = j * self.dilation
-            if shift >= t:
-                taps.append(jnp.zeros_like(x))
-            else:
-                taps.append(
-                    jnp.concatenate([jnp.zeros((shift, x.shape[1]), x.dtype), x[: t - shift]])
-                )
+    def __call__(self, x: jax.Array, have=None, want=None) -> jax.Array:  # (T, C) -> (T, f)
+        have = tuple(range(x.shape[0])) if have is None else have
+        want = have if want is None else want
+        taps = [
+            _rows(x, have, tuple(p - j * self.dilation for p in want)) for j in range(self.kernel)
+        ]
         return nn.Dense(self.features)(jnp.concatenate(taps, axis=-1))
 
 
 class CausalBlock(nn.Module):
-    """Two dilated causal convolutions with a residual connection (WaveNet / Bai et al.)."""
+    """Two dilated causal convolutions with a residual connection (WaveNet / Bai et al.);
+    ``have``/``mid``/``want``: the positions of its input rows, of the first convolution's
+    outputs and of its own outputs (all of them by default)."""
 
     channels: int
     kernel: int
     dilation: int
 
     @nn.compact
-    def __call__(self, h: jax.Array) -> jax.Array:  # (T, C) -> (T, channels)
-        y = nn.gelu(CausalConv(self.channels, self.kernel, self.dilation)(h))
-        y = CausalConv(self.channels, self.kernel, self.dilation)(y)
-        skip = h if h.shape[-1] == self.channels else nn.Dense(self.channels)(h)
+    def __call__(self, h: jax.Array, have=None, mid=None, want=None) -> jax.Array:
+        have = tuple(range(h.shape[0])) if have is None else have
+        mid = have if mid is None else mid
+        want = mid if want is None else want
+        y = nn.gelu(CausalConv(self.channels, self.kernel, self.dilation)(h, have, mid))
+        y = CausalConv(self.channels, self.kernel, self.dilation)(y, mid, want)
+        skip = _rows(h, have, want)
+        skip = skip if h.shape[-1] == self.channels else nn.Dense(self.channels)(skip)
         return nn.gelu(y + skip)
 
 
 class TCN(nn.Module):
-    """Dilated causal TCN, then an MLP head on the last step's features."""
+    """Dilated causal TCN, then an MLP head on the last step's features.
+
+    Only the last step's features reach the head, so each layer computes only the positions
+    that the last output depends on (``plan``): for T = 20 and dilations (1, 2, 4, 8), 57 of
+    the 160 convolution rows, the same function and parameters as the full sequence."""
 
     channels: int = 32
     kernel: int = 3
     dilations: tuple[int, ...] = (1, 2, 4, 8)
     head: tuple[int, ...] = (64,)
+    # False: every layer computes every position (the textbook form; same outputs, same
+    # parameters; experiments/bench_train.py measures both)
+    pruned: bool = True
+
+    def plan(self, t: int) -> list[tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]]:
+        """Per block: the positions of its input rows, of its first convolution's outputs
+        and of its outputs, for a window of ``t`` steps (read backwards from ``t - 1``)."""
+        if not self.pruned:
+            every = tuple(range(t))
+            return [(every, every, every)] * len(self.dilations)
+        blocks, want = [], (t - 1,)
+        for d in reversed(self.dilations):
+            mid = tuple(p for p in _taps(want, d, self.kernel) if p >= 0)
+            have = tuple(p for p in _taps(mid, d, self.kernel) if p >= 0)
+            blocks.append((have, mid, want))
+            want = have
+        blocks.reverse()
+        # the window holds every position: the first block reads from all of them
+        blocks[0] = (tuple(range(t)),) + blocks[0][1:]
+        return blocks
 
     @nn.compact
     def __call__(self, window: jax.Array) -> jax.Array:  # (T, 11) -> (3,)
         h = window
-        for d in self.dilations:
-            h = CausalBlock(self.channels, self.kernel, d)(h)
-        z = h[-1]
+        for d, (have, mid, want) in zip(self.dilations, self.plan(window.shape[0]), strict=True):
+            h = CausalBlock(self.channels, self.kernel, d)(h, have, mid, want)
+        z = h[-1]  # the last step (the only row left when pruned)
         for width in self.head:
             z = nn.gelu(nn.Dense(width)(z))
         return nn.Dense(OUTPUTS)(z)

@@ -107,6 +107,34 @@ def test_tcn_and_mlp_shapes_and_inputs():
         models.ModelSpec(kind="lstm")
 
 
+@pytest.mark.parametrize("window,dilations", [(20, (1, 2, 4, 8)), (13, (1, 3)), (7, (2, 3, 5))])
+def test_pruned_tcn_equals_the_full_sequence_one(window, dilations):
+    """The TCN computes only the positions its last output depends on: outputs and
+    gradients equal the textbook form's (every position of every layer), for dilations
+    that divide each other (strided slices) and ones that do not (gathers)."""
+    net = models.TCN(channels=8, dilations=dilations, head=(16,))
+    full = net.clone(pruned=False)
+    x = jax.random.normal(jax.random.PRNGKey(0), (5, window, models.FEATURES))
+    params = net.init(jax.random.PRNGKey(1), x[0])
+    assert jax.tree.structure(params) == jax.tree.structure(full.init(jax.random.PRNGKey(1), x[0]))
+
+    def loss(p, m):
+        return jnp.sum(jax.vmap(lambda w: m.apply(p, w))(x) ** 2)
+
+    np.testing.assert_allclose(
+        jax.vmap(lambda w: net.apply(params, w))(x),
+        jax.vmap(lambda w: full.apply(params, w))(x),
+        rtol=1e-5, atol=1e-6,
+    )  # fmt: skip
+    g, g_full = jax.grad(loss)(params, net), jax.grad(loss)(params, full)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_full), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    rows = sum(len(mid) + len(want) for _, mid, want in net.plan(window))
+    assert rows < 2 * window * len(dilations)  # it does prune
+    if window == 20:
+        assert rows == 57  # of 160
+
+
 def test_pi_samples_follow_the_nominal_model():
     cfg = train.TrainConfig(**SMALL)
     pool = train.draw_pi_samples(jax.random.PRNGKey(3), 64, cfg)
