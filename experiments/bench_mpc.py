@@ -265,23 +265,68 @@ def _flops_per_solve() -> float | None:
     return float(analysis.get("flops", float("nan"))) if analysis else None
 
 
-def _throughput(plant, batch: int, seconds: float, repeats: int) -> tuple[float, float]:
+SOLVERS = ("vmapped", "batch-minor")
+
+
+def _throughput(
+    plant, batch: int, seconds: float, repeats: int, controller: str = "nom",
+    solver: str = "batch-minor",
+) -> tuple[float, float]:  # fmt: skip
+    """Closed-loop control steps per second of ``batch`` episodes (``closed_loop.run``, the
+    batch sharded over every device), the fixed workload of issue 16: the paper's
+    references, ideal sensing, the training trajectories in winds of 0-8 m/s; ``solver``
+    forces the vmapped or the batch-minor MPC."""
     names = pw.trajectories.TRAINING
-    trajs = [pw.trajectories.get(names[i % len(names)]) for i in range(batch)]
-    winds = [pw.wind.constant(8.0 * i / max(batch, 1), 1.0) for i in range(batch)]
+    scenarios = [
+        cl.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0)) for i in range(batch)
+    ]
+    ctrl = cl.mpc_controller(controller, plant, reference="paper")
+    ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
+
+    def fly():
+        jax.block_until_ready(cl.run(plant, ctrl, scenarios, seconds=seconds).rmse)
+
     start = time.perf_counter()
-    jax.block_until_ready(cl.track_many("nom", trajs, winds, plant=plant, seconds=seconds).rmse)
+    fly()
     compile_s = time.perf_counter() - start
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        jax.block_until_ready(cl.track_many("nom", trajs, winds, plant=plant, seconds=seconds).rmse)
+        fly()
         best = min(best, time.perf_counter() - start)
     steps = batch * int(round(seconds / plant.params.control_dt))
     return steps / best, compile_s - best
 
 
-def _throughput_all_cores(batches, seconds: float, repeats: int) -> dict:
+def _plant_rate(plant, batch: int, seconds: float, repeats: int) -> float:
+    """The plant's own rate in control steps per second (hover input held, no controller):
+    what a closed loop on it could reach at most."""
+    steps = int(round(seconds / plant.params.control_dt))
+    x0 = pw.nominal.hover_state((0.0, 0.0, 1.0))
+    u = pw.nominal.hover_input()
+    wind = pw.wind.constant(3.0, 1.0)
+
+    def one(_):
+        ps = pw.plant.init(plant, x0, wind)
+
+        def body(ps, _):
+            ps, _ = pw.plant.step(plant, ps, u, wind, 1.0, 1.0)
+            return ps, None
+
+        return jax.lax.scan(body, ps, None, length=steps)[0].time
+
+    run_batch = jax.jit(lambda k: jax.vmap(one)(k))
+    keys = jnp.arange(batch)
+    jax.block_until_ready(run_batch(keys))
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(run_batch(keys))
+        best = min(best, time.perf_counter() - start)
+    return batch * steps / best
+
+
+def _throughput_all_cores(batches, seconds: float, repeats: int, controllers) -> dict:
     """Twin-plant throughput with one forced host device per core (a child process): XLA:CPU
     runs one vmapped scan on about one core, so splitting the batch over a ``batch`` mesh is
     how a CPU user gets all of them (``track_many`` shards over every device by default)."""
@@ -291,15 +336,29 @@ def _throughput_all_cores(batches, seconds: float, repeats: int) -> dict:
     env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flag}".strip()
     cmd = [sys.executable, os.path.abspath(__file__), "--throughput-child"]
     cmd += ["--batches", ",".join(str(b) for b in batches), "--seconds", str(seconds)]
-    cmd += ["--repeats", str(repeats)]
+    cmd += ["--repeats", str(repeats), "--controllers", ",".join(controllers)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _throughput_child(batches, seconds: float, repeats: int) -> dict:
+def _throughput_child(batches, seconds: float, repeats: int, controllers) -> dict:
+    """Each controller x solver x batch, the two solvers interleaved per batch size (this
+    machine drifts between runs; their ratio is what is compared)."""
     plant = pw.plant.make("jax")
-    rates = {str(b): round(_throughput(plant, b, seconds, repeats)[0]) for b in batches}
-    return {"devices": jax.device_count(), "steps_per_s": rates}
+    out = {"devices": jax.device_count(), "steps_per_s": {}, "batch_minor_speedup": {}}
+    for name in controllers:
+        rates = {solver: {} for solver in SOLVERS}
+        for b in batches:
+            for solver in SOLVERS:
+                rates[solver][str(b)] = round(
+                    _throughput(plant, b, seconds, repeats, name, solver)[0]
+                )
+        out["steps_per_s"][name] = rates
+        out["batch_minor_speedup"][name] = {
+            str(b): round(rates["batch-minor"][str(b)] / rates["vmapped"][str(b)], 2)
+            for b in batches
+        }
+    return out
 
 
 def _ms(case: dict, solver: str) -> float | None:
@@ -315,6 +374,7 @@ def run(
     peers=("casadi", "acados"),
     acados_python: str | None = None,
     all_cores: bool = True,
+    controllers=("nom", "pi-wan"),
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
@@ -350,9 +410,16 @@ def run(
             rate, comp = _throughput(plant, b, seconds, repeats)
             result[key][str(b)] = round(rate)
             result["compile_s"]["twin" if backend == "jax" else "mjx"][str(b)] = round(comp, 2)
+        if backend == "mjx":
+            # the share of MJX's own step rate that the closed loop reaches
+            own = {str(b): _plant_rate(plant, b, seconds, repeats) for b in batches}
+            result["mjx_plant_steps_per_s"] = {b: round(r) for b, r in own.items()}
+            result["mjx_loop_fraction_of_plant"] = {
+                b: round(result[key][b] / r, 3) for b, r in own.items()
+            }
     if all_cores and "jax" in backends and (os.cpu_count() or 1) > 1:
         result["closed_loop_steps_per_s_all_cores"] = _throughput_all_cores(
-            batches, seconds, repeats
+            batches, seconds, repeats, controllers
         )
     result["machine"] = {
         "cpu_count": os.cpu_count(),
@@ -394,6 +461,9 @@ def main(argv=None) -> int:
         default=True,
         help="also measure the twin loop with one forced host device per core",
     )
+    parser.add_argument(
+        "--controllers", default="nom,pi-wan", help="controllers of the all-cores loops"
+    )
     parser.add_argument("--throughput-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.pin is not None:
@@ -410,7 +480,8 @@ def main(argv=None) -> int:
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
     if args.throughput_child:
-        print(json.dumps(_throughput_child(batches, args.seconds, args.repeats)))
+        controllers = tuple(args.controllers.split(","))
+        print(json.dumps(_throughput_child(batches, args.seconds, args.repeats, controllers)))
         return 0
     backends = tuple(args.backends.split(","))
     result = run(
@@ -422,6 +493,7 @@ def main(argv=None) -> int:
         peers,
         args.acados_python,
         args.all_cores,
+        tuple(args.controllers.split(",")),
     )
     print(json.dumps(result))
     return 0

@@ -225,10 +225,12 @@ def make(
     )
 
 
-# The rollouts are unrolled over the horizon: their steps are cheap element-wise work, which
-# XLA fuses across stages once the loop is gone (2-3x on the forward trials, measured at
-# H = 20); the Riccati pass stays a loop (unrolled, it ran slower).
-_UNROLL = True
+def _unroll(nb: int) -> bool:
+    """Whether a rollout is unrolled over the horizon: batch-minor, its steps are wide
+    element-wise work that XLA fuses across stages once the loop is gone (2-3x on the
+    forward trials at H = 20, B = 256); for one problem (and under vmap) the unrolled graph
+    ran slower (0.23 against 0.165 ms per solve). The Riccati pass always stays a loop."""
+    return nb > 0
 
 
 def _lanes(v: jax.Array, nb: int, lead: int = 0) -> jax.Array:
@@ -268,7 +270,7 @@ def rollout(mpc: MPC, x0: jax.Array, inputs: jax.Array, p=None) -> jax.Array:
         x_next = model(x, u, pk if staged else p)
         return x_next, x_next
 
-    _, xs = jax.lax.scan(body, x0, (inputs, p if staged else None), unroll=_UNROLL)
+    _, xs = jax.lax.scan(body, x0, (inputs, p if staged else None), unroll=_unroll(x0.ndim - 1))
     return jnp.concatenate([x0[None], xs])
 
 
@@ -366,7 +368,7 @@ def _forward(mpc: MPC, x0, states, inputs, k, gain, alpha, p):
         return x_next, (x_next, u)
 
     stages = (states[:-1], inputs, k, gain, p if staged else None)
-    _, (xs, us) = jax.lax.scan(body, x0, stages, unroll=_UNROLL)
+    _, (xs, us) = jax.lax.scan(body, x0, stages, unroll=_unroll(nb))
     return jnp.concatenate([x0[None], xs]), us
 
 
