@@ -33,6 +33,7 @@ import piwan_jax as pw
 from piwan_jax import closed_loop as cl
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import nominal
+from piwan_jax import plant as plant_lib
 
 try:  # imported as experiments.bench_mpc (tests) or run as a script
     from experiments import peer_model
@@ -88,6 +89,40 @@ def _jax_loop(trajectory, mpc, x0, steps: int):
         x = plant(x, u)
     cost = _closed_loop_cost(np.array(xs), np.array(us), x_ref, u_ref)
     return {"solve_ms": 1e3 * float(np.median(times)), "cost": cost, "compile_s": compile_s}
+
+
+def _jax_split(trajectory, mpc, x0, solves: int = 300) -> dict:
+    """Where a single solve's time goes: the solve inside the graph (``solves`` solves in
+    one ``lax.scan``, per solve) and the round trip of a jitted call that does nothing with
+    the same arguments; the per-call time of ``_jax_loop`` minus the two is the rest of the
+    call (buffers, the runtime's thread hand-off)."""
+    x_ref, u_ref = _references(trajectory, 1)
+    xr, ur = jnp.asarray(x_ref[: H + 1]), jnp.asarray(u_ref[:H])
+    state = mpc_lib.init(mpc, x0, ur)
+
+    def many(s, x):
+        def body(s, _):
+            u, s = mpc_lib.update(mpc, s, x, xr, ur)
+            return s, u
+
+        return jax.lax.scan(body, s, None, length=solves)[1]
+
+    run = jax.jit(many)
+    jax.block_until_ready(run(state, x0))
+    start = time.perf_counter()
+    jax.block_until_ready(run(state, x0))
+    in_graph = (time.perf_counter() - start) / solves
+    nothing = jax.jit(lambda s, x, xr, ur: (x[0] + xr[0, 0] + ur[0, 0], s))
+    jax.block_until_ready(nothing(state, x0, xr, ur))
+    calls = []
+    for _ in range(solves):
+        start = time.perf_counter()
+        jax.block_until_ready(nothing(state, x0, xr, ur))
+        calls.append(time.perf_counter() - start)
+    return {
+        "in_graph_ms": round(1e3 * in_graph, 4),
+        "empty_call_ms": round(1e3 * float(np.median(calls)), 4),
+    }
 
 
 def _episode_cost(trajectory, mpc, x0, steps: int) -> float:
@@ -214,7 +249,9 @@ def _acados_loops(python: str, trajectory, mpc, x0, steps: int) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def single(steps: int, peers=("casadi", "acados"), acados_python: str | None = None) -> dict:
+def single(
+    steps: int, peers=("casadi", "acados"), acados_python: str | None = None, rounds: int = 5
+) -> dict:
     """The single-instance comparison (run pinned to one core by ``run``)."""
     out: dict = {"cases": {}, "peers_missing": {}}
     have_casadi = "casadi" in peers
@@ -233,14 +270,27 @@ def single(steps: int, peers=("casadi", "acados"), acados_python: str | None = N
         out["peers_missing"]["acados"] = acados_missing
     for name in ("paper", "tight"):
         trajectory, mpc, x0 = _case(name)
-        case = {"jax": _jax_loop(trajectory, mpc, x0, steps)}
+        # The paper's case is flown ``rounds`` times, JAX and acados interleaved (this
+        # machine drifts up to 1.6x between runs); each solver reports its median run.
+        n = rounds if name == "paper" else 1
+        runs: dict[str, list] = {"jax": [], "acados_rti": [], "acados_sqp": []}
+        for _ in range(n):
+            runs["jax"].append(_jax_loop(trajectory, mpc, x0, steps))
+            if acados_exe:
+                peer = _acados_loops(acados_exe, trajectory, mpc, x0, steps)
+                runs["acados_rti"].append(peer["rti"])
+                runs["acados_sqp"].append(peer["sqp"])
+        case = {}
+        for solver, done in runs.items():
+            if done:
+                ms = [r["solve_ms"] for r in done]
+                case[solver] = sorted(done, key=lambda r: r["solve_ms"])[len(done) // 2]
+                case[solver]["solve_ms_runs"] = [round(v, 4) for v in ms]
         case["jax"]["episode_cost"] = _episode_cost(trajectory, mpc, x0, steps)
+        case["jax"].update(_jax_split(trajectory, mpc, x0))
         if have_casadi:
             for kind in ("ipopt", "sqp"):
                 case[f"casadi_{kind}"] = _casadi_loop(kind, trajectory, mpc, x0, steps)
-        if acados_exe:
-            peer = _acados_loops(acados_exe, trajectory, mpc, x0, steps)
-            case["acados_rti"], case["acados_sqp"] = peer["rti"], peer["sqp"]
         if have_casadi:
             ipopt = case["casadi_ipopt"]["cost"]
             for solver in ("jax", "casadi_sqp", "acados_rti", "acados_sqp"):
@@ -299,29 +349,28 @@ def _throughput(
 
 
 def _plant_rate(plant, batch: int, seconds: float, repeats: int) -> float:
-    """The plant's own rate in control steps per second (hover input held, no controller):
-    what a closed loop on it could reach at most."""
+    """The plant's own rate in control steps per second (hover input held, no controller,
+    a different wind per episode): what a closed loop on it could reach at most."""
     steps = int(round(seconds / plant.params.control_dt))
     x0 = pw.nominal.hover_state((0.0, 0.0, 1.0))
     u = pw.nominal.hover_input()
-    wind = pw.wind.constant(3.0, 1.0)
+    winds = pw.wind.stack([pw.wind.constant(8.0 * i / max(batch, 1), 1.0) for i in range(batch)])
 
-    def one(_):
-        ps = pw.plant.init(plant, x0, wind)
-
+    def one(wind):
         def body(ps, _):
-            ps, _ = pw.plant.step(plant, ps, u, wind, 1.0, 1.0)
+            ps, _ = plant_lib.step(plant, ps, u, wind, 1.0, 1.0)
             return ps, None
 
-        return jax.lax.scan(body, ps, None, length=steps)[0].time
+        ps = plant_lib.init(plant, x0, wind)
+        # the whole final state, so that XLA cannot drop the physics as dead code
+        return plant_lib.state_of(jax.lax.scan(body, ps, None, length=steps)[0])
 
-    run_batch = jax.jit(lambda k: jax.vmap(one)(k))
-    keys = jnp.arange(batch)
-    jax.block_until_ready(run_batch(keys))
+    run_batch = jax.jit(jax.vmap(one))
+    jax.block_until_ready(run_batch(winds))
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        jax.block_until_ready(run_batch(keys))
+        jax.block_until_ready(run_batch(winds))
         best = min(best, time.perf_counter() - start)
     return batch * steps / best
 
@@ -375,10 +424,12 @@ def run(
     acados_python: str | None = None,
     all_cores: bool = True,
     controllers=("nom", "pi-wan"),
+    rounds: int = 5,
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
     cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
+    cmd += ["--rounds", str(rounds)]
     cmd += ["--peers", ",".join(peers) or "none"]
     if acados_python:
         cmd += ["--acados-python", acados_python]
@@ -433,6 +484,7 @@ def run(
         "dt": DT,
         "iterations_per_step": 1,
         "closed_loop_steps_per_solver": steps,
+        "interleaved_rounds_single_solve": rounds,
         "throughput_episode_s": seconds,
     }
     return result
@@ -445,6 +497,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=2.0, help="episode length, throughput")
     parser.add_argument("--steps", type=int, default=300, help="closed-loop steps per solver")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument(
+        "--rounds", type=int, default=5, help="interleaved runs of the single-solve comparison"
+    )
     parser.add_argument("--backends", default="jax,mjx", help="plants of the batched loops")
     parser.add_argument("--peers", default="casadi,acados", help="peers to compare, or none")
     parser.add_argument(
@@ -476,7 +531,7 @@ def main(argv=None) -> int:
     io.enable_compilation_cache()
     peers = tuple(p for p in args.peers.split(",") if p and p != "none")
     if args.single:
-        print(json.dumps(single(args.steps, peers, args.acados_python)))
+        print(json.dumps(single(args.steps, peers, args.acados_python, args.rounds)))
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
     if args.throughput_child:
@@ -494,6 +549,7 @@ def main(argv=None) -> int:
         args.acados_python,
         args.all_cores,
         tuple(args.controllers.split(",")),
+        args.rounds,
     )
     print(json.dumps(result))
     return 0

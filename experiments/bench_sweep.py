@@ -102,13 +102,22 @@ def run(
         "controllers": list(controllers),
         "first_pass": passes[0],
         "warm_pass": passes[-1] if repeats > 1 else None,
-        "target_wall_s": 120,
+        "target_wall_s": 40,
+        "devices": jax.device_count(),
         "machine": {
             "cpu_count": os.cpu_count(),
             "processor": platform.processor() or platform.machine(),
             "jax": jax.__version__,
         },
     }
+
+
+def _force_devices(n: int) -> None:
+    """Ask XLA:CPU for ``n`` host devices; it reads the flag when its backend starts, so
+    this works until the first computation (a flag already in ``XLA_FLAGS`` wins)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
 def main(argv=None) -> int:
@@ -128,7 +137,15 @@ def main(argv=None) -> int:
         default="pi-wan,pi-wan-horizon,pi-wan-adaptive",
         help="controllers whose warm step cost is measured on its own ('' for none)",
     )
+    parser.add_argument(
+        "--devices",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="forced host devices on CPU, one per core by default (the sweeps shard their "
+        "batch over them: how a CPU user gets every core); 1 for one device",
+    )
     args = parser.parse_args(argv)
+    _force_devices(args.devices)
     controllers = tuple(c for c in args.controllers.split(",") if c)
     cost_of = tuple(c for c in args.step_costs.split(",") if c)
     result = run(args.backend, args.seconds, args.repeats, controllers, args.reference, cost_of)

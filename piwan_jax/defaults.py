@@ -71,6 +71,7 @@ ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the chec
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
 
 # The batched MPC solves batch-minor (the vector lanes across episodes) from this many
-# episodes per device call on; below it the vmapped single-problem solver is as fast
-# (experiments/bench_mpc.py, "batch_minor" section).
-BATCH_MINOR_FROM = 32
+# episodes in a batch on; below it the vmapped single-problem solver is as fast or faster
+# (experiments/bench_mpc.py, twin plant, both cores: batch-minor over vmapped 0.8-1.0x at 1
+# episode, 0.9-1.2x at 64, 1.7x at 1024).
+BATCH_MINOR_FROM = 64

@@ -24,6 +24,7 @@ def test_bench_plant_prints_its_keys(capsys):
 
 def test_bench_mpc_prints_its_keys(capsys):
     argv = ["--json", "--batches", "2", "--seconds", "0.1", "--steps", "4", "--repeats", "1"]
+    argv += ["--rounds", "2"]
     # CasADi is measured by the benchmark itself; here only that a skipped peer is said.
     # The batched loops are bench_scaling's (smoke-tested below): only the solver part here.
     assert bench_mpc.main([*argv, "--backends", "none", "--peers", "none", "--no-all-cores"]) == 0
@@ -87,7 +88,7 @@ def test_bench_sweep_prints_its_keys(capsys):
     from experiments import bench_sweep
 
     argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "nom",
-            "--step-costs", "nom,dob"]  # fmt: skip
+            "--step-costs", "nom,dob", "--devices", "1"]  # fmt: skip
     assert bench_sweep.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 7 + 75
