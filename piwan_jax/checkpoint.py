@@ -22,7 +22,7 @@ import jax
 from flax import struct
 
 from piwan_jax import io as io_lib
-from piwan_jax import models
+from piwan_jax import models, pytrees
 
 MODEL_FORMAT = 1
 
@@ -41,7 +41,7 @@ class TrainedModel:
         return int(jax.tree.leaves(self.params)[0].shape[0])
 
     def seed_params(self, i: int):
-        return jax.tree.map(lambda a: a[i], self.params)
+        return pytrees.index(self.params, i)
 
     def predict(self, windows: jax.Array, seed: int = 0) -> jax.Array:
         """Predicted ``v'`` ``(M, 3)`` for windows ``(M, T, 11)`` with one seed's model."""

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import controllers, defaults, graphs, nominal, sharding
+from piwan_jax import controllers, defaults, graphs, nominal, pytrees, sharding
 from piwan_jax import estimator as estimator_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
@@ -107,7 +107,7 @@ def stack_scenarios(scenarios) -> Scenario:
         trajectory=trajectories_lib.stack([s.trajectory for s in scenarios]),
         wind=wind_lib.stack([s.wind for s in scenarios]),
         **{
-            f: jnp.stack([getattr(s, f) for s in scenarios])
+            f: pytrees.stack([getattr(s, f) for s in scenarios])
             for f in ("mass_scale", "drag_scale", "t0", "x0_offset", "key")
         },
     )
@@ -1017,7 +1017,7 @@ def episode_steps(duration: float, control_dt: float, seconds: float | None = No
 
 
 def _first(result: FlightResult) -> FlightResult:
-    return jax.tree.map(lambda a: a[0], result)
+    return pytrees.index(result, 0)
 
 
 def run(

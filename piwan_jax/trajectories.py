@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import defaults, nominal
+from piwan_jax import defaults, nominal, pytrees
 
 DURATION = defaults.EPISODE_SECONDS  # s, every named trajectory (the paper's)
 RAMP = 3.0  # s, phase ramp from rest
@@ -265,7 +265,7 @@ def stack(trajectories):
         )
     # Names are static metadata; a batch shares one so that it is one pytree structure.
     same = [t.replace(name="batch") for t in trajectories]
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *same)
+    return pytrees.stack(same)
 
 
 def anonymous(trajectory):

@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from piwan_jax import pytrees
+
 # Low-altitude MIL-F-8785C scales at about 3 m height: L_u = L_v ~ 23 m, L_w = h ~ 3 m.
 DEFAULT_LENGTH = (23.0, 23.0, 3.0)  # m
 MIN_AIRSPEED = 1.0  # m/s, keeps tau = L / V finite in still air
@@ -115,7 +117,7 @@ def stack(winds) -> Wind:
     winds = list(winds)
     if not winds:
         raise ValueError("stack() needs at least one wind")
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *winds)
+    return pytrees.stack(winds)
 
 
 def _tau(wind: Wind) -> jax.Array:
