@@ -33,11 +33,11 @@ import piwan_jax as pw
 from piwan_jax import closed_loop as cl
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import nominal
-from piwan_jax import plant as plant_lib
 
 try:  # imported as experiments.bench_mpc (tests) or run as a script
-    from experiments import peer_model
+    from experiments import bench_plant, peer_model
 except ImportError:
+    import bench_plant
     import peer_model
 
 H, DT = 20, 0.02
@@ -349,30 +349,11 @@ def _throughput(
 
 
 def _plant_rate(plant, batch: int, seconds: float, repeats: int) -> float:
-    """The plant's own rate in control steps per second (hover input held, no controller,
-    a different wind per episode): what a closed loop on it could reach at most."""
+    """The plant's own rate in control steps per second (``bench_plant``'s measurement: a
+    batch of open-loop rollouts, no controller): what a closed loop on it could reach."""
     steps = int(round(seconds / plant.params.control_dt))
-    x0 = pw.nominal.hover_state((0.0, 0.0, 1.0))
-    u = pw.nominal.hover_input()
-    winds = pw.wind.stack([pw.wind.constant(8.0 * i / max(batch, 1), 1.0) for i in range(batch)])
-
-    def one(wind):
-        def body(ps, _):
-            ps, _ = plant_lib.step(plant, ps, u, wind, 1.0, 1.0)
-            return ps, None
-
-        ps = plant_lib.init(plant, x0, wind)
-        # the whole final state, so that XLA cannot drop the physics as dead code
-        return plant_lib.state_of(jax.lax.scan(body, ps, None, length=steps)[0])
-
-    run_batch = jax.jit(jax.vmap(one))
-    jax.block_until_ready(run_batch(winds))
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(run_batch(winds))
-        best = min(best, time.perf_counter() - start)
-    return batch * steps / best
+    physics_per_s, _ = bench_plant._jax_throughput(plant, batch, steps, repeats)
+    return physics_per_s / plant.params.substeps
 
 
 def _throughput_all_cores(batches, seconds: float, repeats: int, controllers) -> dict:

@@ -562,8 +562,7 @@ class MPCController:
     def step_batch(self, states: MPCControllerState, obs: Observation, references: Reference):
         """``jax.vmap(step)`` over a batch-major batch, with the solve laid out batch-minor
         (``mpc.update_batch``) from ``batch_minor_from`` episodes on."""
-        batch = jax.tree.leaves(states.started)[0].shape[0]
-        if batch < self.batch_minor_from:
+        if states.started.shape[0] < self.batch_minor_from:
             return jax.vmap(self.step)(states, obs, references)
         prep = jax.vmap(self._prepare)(states, obs, references)
         u, mpc_state = mpc_lib.update_batch(

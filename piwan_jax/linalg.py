@@ -11,6 +11,13 @@ import jax
 import jax.numpy as jnp
 
 
+def lanes(v: jax.Array, nb: int, lead: int = 0) -> jax.Array:
+    """``v`` with ``lead`` unit axes in front and one per trailing batch axis (``nb``), so a
+    constant or parameter broadcasts over batch-minor arrays explicitly (no rank promotion);
+    unchanged for one problem (``nb = lead = 0``)."""
+    return jnp.reshape(v, (1,) * lead + jnp.shape(v) + (1,) * nb)
+
+
 def small_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     """``a @ b`` ``(n, k) x (k, m)`` as a broadcast multiply and sum."""
     return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)

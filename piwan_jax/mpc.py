@@ -225,6 +225,9 @@ def make(
     )
 
 
+_lanes = linalg.lanes
+
+
 def _unroll(nb: int) -> bool:
     """Whether a rollout is unrolled over the horizon: batch-minor, its steps are wide
     element-wise work that XLA fuses across stages once the loop is gone (2-3x on the
@@ -233,17 +236,17 @@ def _unroll(nb: int) -> bool:
     return nb > 0
 
 
-def _lanes(v: jax.Array, nb: int, lead: int = 0) -> jax.Array:
-    """A parameter ``v`` with a unit axis per trailing batch axis (``nb`` of them) and
-    ``lead`` leading ones, so it broadcasts over batch-minor arrays (explicitly: no rank
-    promotion); unchanged for one problem (``nb = lead = 0``)."""
-    return jnp.reshape(v, (1,) * lead + jnp.shape(v) + (1,) * nb)
-
-
 def _per_problem(v: jax.Array, like: jax.Array) -> jax.Array:
     """A per-problem value ``v`` (``()`` or ``(*batch,)``) with unit axes in front to match
     ``like``'s rank (its batch axes trail)."""
     return jnp.reshape(v, (1,) * (like.ndim - v.ndim) + v.shape)
+
+
+def _over_lanes(f, nb: int):
+    """``f`` of one problem mapped over ``nb`` trailing batch axes of every argument."""
+    for _ in range(nb):
+        f = jax.vmap(f, in_axes=-1, out_axes=-1)
+    return f
 
 
 def _model(mpc: MPC, nb: int):
@@ -251,11 +254,7 @@ def _model(mpc: MPC, nb: int):
     when it takes them (``batch_minor = True``: the nominal and horizon models), else the
     model mapped over those axes."""
     dyn = mpc.dynamics
-    if nb == 0 or getattr(dyn, "batch_minor", False):
-        return dyn
-    for _ in range(nb):
-        dyn = jax.vmap(dyn, in_axes=-1, out_axes=-1)
-    return dyn
+    return dyn if getattr(dyn, "batch_minor", False) else _over_lanes(dyn, nb)
 
 
 def rollout(mpc: MPC, x0: jax.Array, inputs: jax.Array, p=None) -> jax.Array:
@@ -383,8 +382,7 @@ def linearize(mpc: MPC, states: jax.Array, inputs: jax.Array, p=None):
         # jacfwd, and a model of one problem, see one problem: map them over the lanes
         if own is None:
             own = jax.jacfwd(lambda x, u, pk: dyn(x, u, pk), argnums=(0, 1))
-        for _ in range(states.ndim - 2):
-            own = jax.vmap(own, in_axes=-1, out_axes=-1)
+        own = _over_lanes(own, states.ndim - 2)
     if staged:
         return jax.vmap(own)(states, inputs, p)
     return jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
@@ -431,15 +429,7 @@ def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
 
 
 def clamp(mpc: MPC, inputs: jax.Array) -> jax.Array:
-    """``inputs`` ``(..., 4)`` clipped into the box."""
-    shape = inputs.shape
-    return jnp.clip(
-        inputs, jnp.broadcast_to(mpc.bounds.lower, shape), jnp.broadcast_to(mpc.bounds.upper, shape)
-    )
-
-
-def _clamp(mpc: MPC, inputs: jax.Array) -> jax.Array:
-    """``inputs`` ``(H, 4, *batch)`` clipped into the box."""
+    """``inputs`` ``(H, 4)`` (batch-minor: ``(H, 4, *batch)``) clipped into the box."""
     nb = inputs.ndim - 2
     lo, hi = _box(mpc, nb, inputs.dtype)
     return jnp.clip(inputs, lo[None], hi[None])
@@ -451,8 +441,8 @@ def solve(mpc: MPC, x0, x_ref, u_ref, inputs, p=None) -> MPCState:
 
     Batch-minor: every array takes a trailing batch axis (``x0 (10, B)``, ``inputs (H, 4, B)``,
     each leaf of ``p`` too) and the problems are solved side by side in the vector lanes;
-    ``solve_batch`` lays a batch-major batch out that way."""
-    inputs = _clamp(mpc, inputs)
+    ``update_batch`` lays a batch-major batch out that way."""
+    inputs = clamp(mpc, inputs)
     states = rollout(mpc, x0, inputs, p)
     it = _Iterate(states=states, inputs=inputs, cost=cost(mpc, states, inputs, x_ref, u_ref))
 
@@ -472,7 +462,7 @@ def init(mpc: MPC, x0, u_ref=None, p=None) -> MPCState:
     """A first warm start: the reference inputs ``(H, 4)`` (hover when omitted), rolled out."""
     if u_ref is None:
         u_ref = jnp.tile(nominal.hover_input().astype(x0.dtype), (mpc.horizon, 1))
-    inputs = _clamp(mpc, u_ref)
+    inputs = clamp(mpc, u_ref)
     states = rollout(mpc, x0, inputs, p)
     batch = x0.shape[1:]
     return MPCState(
@@ -513,7 +503,7 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float =
     ok = jnp.all(jnp.isfinite(new.inputs), axis=(0, 1)) & jnp.isfinite(new.cost)
     finite = _per_problem(jnp.all(jnp.isfinite(warm), axis=(0, 1)), warm)
     safe_warm = jnp.where(finite, warm, u_ref)
-    inputs = jnp.where(_per_problem(ok, warm), new.inputs, _clamp(mpc, safe_warm))
+    inputs = jnp.where(_per_problem(ok, warm), new.inputs, clamp(mpc, safe_warm))
     new = new.replace(
         inputs=inputs,
         states=jnp.where(_per_problem(ok, new.states), new.states, shift(state.states, steps)),

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from piwan_jax.linalg import small_matmul
+from piwan_jax.linalg import lanes, small_matmul
 
 GRAVITY = 9.81  # m/s^2
 STATE_DIM = 10
@@ -125,12 +125,6 @@ def _check_shapes(x, u) -> None:
         )
 
 
-def _lanes(c: jax.Array, like: jax.Array, axes: int = 1) -> jax.Array:
-    """The constant ``c`` with a unit axis for each trailing batch axis of ``like`` (whose
-    first ``axes`` axes are components), so it broadcasts over a batch-minor array."""
-    return jnp.reshape(c, jnp.shape(c) + (1,) * (jnp.ndim(like) - axes))
-
-
 def _body_z(q: jax.Array) -> jax.Array:
     """The body z axis ``(3,)`` in the world frame (third column of ``R(q)``), written out: no
     scatter and no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap."""
@@ -143,7 +137,7 @@ def _body_z(q: jax.Array) -> jax.Array:
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
     _check_shapes(x, u)
-    return u[:1] * _body_z(x[QUAT]) + _lanes(gravity().astype(u.dtype), u)
+    return u[:1] * _body_z(x[QUAT]) + lanes(gravity().astype(u.dtype), u.ndim - 1)
 
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
@@ -223,7 +217,7 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
 
     def const(c):  # a constant matrix broadcast over the batch lanes
         c = jnp.asarray(c, dtype)
-        return jnp.broadcast_to(jnp.reshape(c, c.shape + (1,) * len(batch)), c.shape + batch)
+        return jnp.broadcast_to(lanes(c, len(batch)), c.shape + batch)
 
     eye7 = const(jnp.eye(4, 7))  # d q / d [q, w]
     zeros44 = const(jnp.zeros((4, 4)))
