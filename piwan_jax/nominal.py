@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from piwan_jax.linalg import lanes, small_matmul
+from piwan_jax.linalg import small_matvec as _mv
 
 GRAVITY = 9.81  # m/s^2
 STATE_DIM = 10
@@ -198,82 +199,111 @@ def _rate_jacobian(q: jax.Array) -> jax.Array:
     )
 
 
+def _rate_matrix(rates: jax.Array) -> jax.Array:
+    """``M`` ``(4, 4)`` with ``M q = 0.5 q ⊗ (0, w)``: the quaternion ODE is ``q' = M q``."""
+    wx, wy, wz = rates[0], rates[1], rates[2]
+    zero = jnp.zeros_like(wx)
+    return 0.5 * jnp.stack(
+        [
+            jnp.stack([zero, -wx, -wy, -wz]),
+            jnp.stack([wx, zero, wz, -wy]),
+            jnp.stack([wy, -wz, zero, wx]),
+            jnp.stack([wz, wy, -wx, zero]),
+        ]
+    )
+
+
 def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
     """Exact Jacobians ``(d x' / d x (10, 10), d x' / d u (10, 4))`` of ``step(x, u, dt)``.
 
     Written out from the model's structure instead of pushing 14 dense tangents through RK4
-    (``jax.jacfwd``): the quaternion obeys a linear ODE ``q' = M(w) q`` with ``M`` fixed over
-    the step, the acceleration depends only on the stage quaternion and the thrust, and
-    position and velocity enter linearly, so only the four stage quaternions need derivatives
-    (4 x 7 each). An additive acceleration held over the step (PI-WAN's ``Λ f_w``) shifts
-    ``v`` and ``p`` but leaves both Jacobians unchanged. About 4x cheaper than ``jacfwd``
-    when vmapped over an MPC horizon and a batch of problems.
+    (``jax.jacfwd``). The quaternion obeys ``q' = M(w) q`` with ``M`` fixed over the step and
+    ``M^2 = -s I``, ``s = |w|^2 / 4`` (a pure quaternion squares to ``-|w|^2``), so every RK4
+    stage quaternion is ``alpha_i(s) q + beta_i(s) M q`` in closed form, and so is the raw
+    update: the Jacobians need no chain through the stages. The acceleration depends only on
+    the stage quaternion and the thrust, position and velocity enter linearly. An additive
+    acceleration held over the step (PI-WAN's ``Λ f_w``) shifts ``v`` and ``p`` but leaves
+    both Jacobians unchanged.
     """
     _check_shapes(x, u)
     dtype = x.dtype
     batch = jnp.shape(x)[1:]
+    nb = len(batch)
     q, thrust, rates = x[QUAT], u[0], u[1:4]
-    omega = jnp.concatenate([jnp.zeros_like(rates[:1]), rates])
 
     def const(c):  # a constant matrix broadcast over the batch lanes
         c = jnp.asarray(c, dtype)
-        return jnp.broadcast_to(lanes(c, len(batch)), c.shape + batch)
+        return jnp.broadcast_to(lanes(c, nb), c.shape + batch)
 
-    eye7 = const(jnp.eye(4, 7))  # d q / d [q, w]
-    zeros44 = const(jnp.zeros((4, 4)))
+    m = _rate_matrix(rates)  # (4, 4)
+    mq = _mv(m, q)  # (4,)
+    mq_rates = _rate_jacobian(q)  # d (M q) / d w (4, 3)
+    s = 0.25 * jnp.sum(rates * rates, axis=0)
+    s_rates = 0.5 * rates  # d s / d w (3,)
+    eye4 = const(jnp.eye(4))
+    h2, h3, h4 = dt * dt, dt**3, dt**4
 
-    def slope(qi, jac):
-        """Stage slope ``M qi`` and its Jacobian ``(4, 7)`` w.r.t. ``[q, w]``."""
-        k = 0.5 * quat_mul(qi, omega)
-        # d (M qi) / d qi = M, applied to jac; M qi is bilinear, hence the rate term.
-        m_jac = 0.5 * jnp.stack([quat_mul(jac[:, j], omega) for j in range(7)], axis=1)
-        k_jac = m_jac + jnp.concatenate([zeros44, _rate_jacobian(qi)], axis=1)
-        return k, k_jac
+    def quaternion(alpha, beta, d_alpha, d_beta):
+        """``alpha q + beta M q`` and its Jacobians w.r.t. ``q`` (4, 4) and ``w`` (4, 3);
+        ``d_alpha``, ``d_beta`` are the coefficients' slopes in ``s`` (Python 0 when nil)."""
+        value = alpha * q + beta * mq
+        d_q = alpha * eye4 + beta * m
+        d_w = beta * mq_rates
+        if d_alpha is not None:
+            d_w = d_w + (d_alpha * q)[:, None] * s_rates[None]
+        if d_beta is not None:
+            d_w = d_w + (d_beta * mq)[:, None] * s_rates[None]
+        return value, d_q, d_w
 
-    stages, jacs = [q], [eye7]
-    k, k_jac = slope(q, eye7)
-    slopes, slope_jacs = [k], [k_jac]
-    for h in (0.5 * dt, 0.5 * dt, dt):
-        qi, ji = q + h * k, eye7 + h * k_jac
-        stages.append(qi)
-        jacs.append(ji)
-        k, k_jac = slope(qi, ji)
-        slopes.append(k)
-        slope_jacs.append(k_jac)
-    weights = (1.0, 2.0, 2.0, 1.0)
-    raw = q + (dt / 6.0) * sum(c * k for c, k in zip(weights, slopes, strict=True))
-    raw_jac = eye7 + (dt / 6.0) * sum(c * j for c, j in zip(weights, slope_jacs, strict=True))
+    one = jnp.ones_like(s)
+    # Stage quaternions: q, (1 + h M / 2) q, (1 + h M / 2 + h^2 M^2 / 4) q, (1 + h M + ...) q.
+    stages = [
+        quaternion(one, 0.0, None, None),
+        quaternion(one, 0.5 * dt, None, None),
+        quaternion(1.0 - 0.25 * h2 * s, 0.5 * dt, -0.25 * h2, None),
+        quaternion(1.0 - 0.5 * h2 * s, dt - 0.25 * h3 * s, -0.5 * h2, -0.25 * h3),
+    ]
+    # The raw update is the exponential's fourth-order Taylor polynomial in h M.
+    raw, raw_q, raw_w = quaternion(
+        1.0 - 0.5 * h2 * s + h4 * s * s / 24.0,
+        dt - h3 * s / 6.0,
+        -0.5 * h2 + h4 * s / 12.0,
+        -h3 / 6.0,
+    )
     norm = jnp.linalg.norm(raw, axis=0, keepdims=True)  # (1, *batch)
     unit = raw / norm
-    normalize = (const(jnp.eye(4)) - unit[:, None] * unit[None, :]) / norm[None]
-    quat_jac = small_matmul(normalize, raw_jac)  # (4, 7)
+    normalize = (eye4 - unit[:, None] * unit[None, :]) / norm[None]
+    quat_q, quat_w = small_matmul(normalize, raw_q), small_matmul(normalize, raw_w)
 
-    # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. [q, w] and T.
-    acc_jac = [
-        thrust[None, None] * small_matmul(_body_z_jacobian(qi), ji)
-        for qi, ji in zip(stages, jacs, strict=True)
-    ]
-    acc_thrust = [_body_z(qi) for qi in stages]
-    # v' = v + dt/6 sum c_i a_i ;  p' = p + dt v + dt^2/6 (a_1 + a_2 + a_3).
-    vel_jac = (dt / 6.0) * sum(c * j for c, j in zip(weights, acc_jac, strict=True))
-    vel_thrust = (dt / 6.0) * sum(c * a for c, a in zip(weights, acc_thrust, strict=True))
-    pos_jac = (dt * dt / 6.0) * sum(acc_jac[:3])
-    pos_thrust = (dt * dt / 6.0) * sum(acc_thrust[:3])
+    # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. q, w and T.
+    acc_q, acc_w, acc_thrust = [], [], []
+    for qi, qi_q, qi_w in stages:
+        bz_q = thrust[None, None] * _body_z_jacobian(qi)  # (3, 4)
+        acc_q.append(small_matmul(bz_q, qi_q))
+        acc_w.append(small_matmul(bz_q, qi_w))
+        acc_thrust.append(_body_z(qi))
+    weights = (1.0, 2.0, 2.0, 1.0)
+
+    def rk4_sum(terms):  # v' = v + dt/6 sum c_i a_i
+        return (dt / 6.0) * sum(c * t for c, t in zip(weights, terms, strict=True))
+
+    def pos_sum(terms):  # p' = p + dt v + dt^2/6 (a_1 + a_2 + a_3)
+        return (h2 / 6.0) * sum(terms[:3])
 
     eye3, zero3 = const(jnp.eye(3)), const(jnp.zeros((3, 3)))
     zero43 = const(jnp.zeros((4, 3)))
     jac_x = jnp.concatenate(
         [
-            jnp.concatenate([eye3, pos_jac[:, :4], dt * eye3], axis=1),
-            jnp.concatenate([zero43, quat_jac[:, :4], zero43], axis=1),
-            jnp.concatenate([zero3, vel_jac[:, :4], eye3], axis=1),
+            jnp.concatenate([eye3, pos_sum(acc_q), dt * eye3], axis=1),
+            jnp.concatenate([zero43, quat_q, zero43], axis=1),
+            jnp.concatenate([zero3, rk4_sum(acc_q), eye3], axis=1),
         ]
     )
     jac_u = jnp.concatenate(
         [
-            jnp.concatenate([pos_thrust[:, None], pos_jac[:, 4:]], axis=1),
-            jnp.concatenate([const(jnp.zeros((4, 1))), quat_jac[:, 4:]], axis=1),
-            jnp.concatenate([vel_thrust[:, None], vel_jac[:, 4:]], axis=1),
+            jnp.concatenate([pos_sum(acc_thrust)[:, None], pos_sum(acc_w)], axis=1),
+            jnp.concatenate([const(jnp.zeros((4, 1))), quat_w], axis=1),
+            jnp.concatenate([rk4_sum(acc_thrust)[:, None], rk4_sum(acc_w)], axis=1),
         ]
     )
     return jac_x, jac_u
