@@ -49,3 +49,67 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     for i in reversed(range(m)):
         x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
     return jnp.stack(x)
+
+
+# A static block pattern of a square matrix: the sizes of its row (= column) blocks and, per
+# block, ``None`` where the block is dense (read from the array) or a number ``c`` where the
+# block is ``c I`` whatever the array holds there (0 for a zero block). A model declares it
+# for its state Jacobian so that products with it skip the blocks known at trace time.
+BlockPattern = tuple[tuple[int, ...], tuple[tuple[float | None, ...], ...]]
+
+
+def dense_pattern(n: int) -> BlockPattern:
+    """The pattern of an ``(n, n)`` matrix with no known structure: one dense block."""
+    return (n,), ((None,),)
+
+
+def _cuts(sizes: tuple[int, ...]) -> list[slice]:
+    edges = [0]
+    for s in sizes:
+        edges.append(edges[-1] + s)
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def _known_terms(y: jax.Array, cuts, column, axis: int):
+    """``sum_k c_k y[block k]`` over a column of known blocks ``c_k I`` (``None`` if empty)."""
+    terms = []
+    for ck, c in zip(cuts, column, strict=True):
+        if c != 0.0:
+            part = jax.lax.slice_in_dim(y, ck.start, ck.stop, axis=axis)
+            terms.append(part if c == 1.0 else c * part)
+    return sum(terms) if terms else None
+
+
+def pattern_matmul(x: jax.Array, a: jax.Array, pattern: BlockPattern) -> jax.Array:
+    """``x @ a`` ``(r, n) x (n, n)`` for an ``a`` of that block ``pattern``: a column block
+    with any dense block is one product with the array's columns, one of known blocks only
+    is a sum of ``x``'s scaled columns (no product)."""
+    sizes, blocks = pattern
+    cuts = _cuts(sizes)
+    columns = []
+    for j, cj in enumerate(cuts):
+        column = [blocks[k][j] for k in range(len(cuts))]
+        if any(c is None for c in column):
+            columns.append(small_matmul(x, a[:, cj]))
+        else:
+            known = _known_terms(x, cuts, column, axis=1)
+            columns.append(jnp.zeros_like(x[:, cj]) if known is None else known)
+    return columns[0] if len(columns) == 1 else jnp.concatenate(columns, axis=1)
+
+
+def pattern_tmatmul(a: jax.Array, y: jax.Array, pattern: BlockPattern) -> jax.Array:
+    """``a' @ y`` ``(n, n)' x (n, c)`` (``y`` ``(n,)`` too) for an ``a`` of that block
+    ``pattern`` (see ``pattern_matmul``)."""
+    sizes, blocks = pattern
+    cuts = _cuts(sizes)
+    vector = y.ndim == a.ndim - 1
+    rows = []
+    for j, cj in enumerate(cuts):
+        column = [blocks[k][j] for k in range(len(cuts))]
+        if any(c is None for c in column):
+            at = jnp.swapaxes(a[:, cj], 0, 1)
+            rows.append(small_matvec(at, y) if vector else small_matmul(at, y))
+        else:
+            known = _known_terms(y, cuts, column, axis=0)
+            rows.append(jnp.zeros_like(y[cj]) if known is None else known)
+    return rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=0)

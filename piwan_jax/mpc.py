@@ -8,7 +8,9 @@ Notation (``H`` the horizon, ``n = 10`` states, ``m = 4`` inputs):
   ``p`` with a leading horizon axis and reads its own row at each stage. It is pluggable:
   any JAX function of that signature works; one that
   also has a method ``jacobians(x, u, p) -> (d x'/d x (10, 10), d x'/d u (10, 4))`` is
-  linearised by it, any other by ``jax.jacfwd``. A model with ``batch_minor = True`` also
+  linearised by it, any other by ``jax.jacfwd``; one that declares ``jacobian_pattern`` (a
+  ``linalg.BlockPattern``: the identity, ``dt I`` and zero blocks of its state Jacobian) has
+  the Riccati pass skip those blocks. A model with ``batch_minor = True`` also
   takes a trailing batch axis on every argument (``x (10, B)``, ``u (4, B)``, ``p``'s leaves);
   any other is mapped over it.
 * The cost is the paper's eq. 4, ``R`` on the deviation from the flatness reference input:
@@ -135,6 +137,11 @@ class NominalDynamics:
 
         return nominal.rk4(xdot, self.dt)(x, u)
 
+    @property
+    def jacobian_pattern(self) -> linalg.BlockPattern:
+        """The known blocks of ``jacobians``' state Jacobian (the Riccati pass skips them)."""
+        return nominal.jacobian_pattern(self.dt)
+
     def jacobians(self, x: jax.Array, u: jax.Array, p=None) -> tuple[jax.Array, jax.Array]:
         """Exact ``(d x'/d x, d x'/d u)``; ``p`` shifts ``v`` and ``p`` additively and so
         changes neither (see ``nominal.step_jacobians``)."""
@@ -168,6 +175,10 @@ class HorizonDynamics:
 
     def __call__(self, x: jax.Array, u: jax.Array, p: HorizonInput) -> jax.Array:
         return NominalDynamics(self.dt)(x, self._scaled(u, p), p.offsets.astype(x.dtype))
+
+    @property
+    def jacobian_pattern(self) -> linalg.BlockPattern:
+        return nominal.jacobian_pattern(self.dt)
 
     def jacobians(self, x: jax.Array, u: jax.Array, p: HorizonInput):
         """Exact: the offset changes no derivative, the gain scales the thrust column."""
@@ -323,14 +334,20 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
     q_hess = _lanes(jnp.diag(2.0 * w.q), nb)
     r_hess = _lanes(jnp.diag(2.0 * w.r) + mu * jnp.eye(m, dtype=dtype), nb)
 
+    pattern = getattr(mpc.dynamics, "jacobian_pattern", None) or linalg.dense_pattern(
+        states.shape[1]
+    )
+
     def body(carry: _Backward, stage):
         x, u, xr, ur, a, b = stage
-        qx = q2 * (x - xr) + _mv(_t(a), carry.vx)
+        qx = q2 * (x - xr) + linalg.pattern_tmatmul(a, carry.vx, pattern)
         qu = r2 * (u - ur) + _mv(_t(b), carry.vx)
-        vxx_a = _mm(carry.vxx, a)
-        qxx = q_hess + _mm(_t(a), vxx_a)
-        quu = r_hess + _mm(_t(b), _mm(carry.vxx, b))
-        qux = _mm(_t(b), vxx_a)
+        vxx_b = _mm(carry.vxx, b)
+        qxx = q_hess + linalg.pattern_tmatmul(
+            a, linalg.pattern_matmul(carry.vxx, a, pattern), pattern
+        )
+        quu = r_hess + _mm(_t(b), vxx_b)
+        qux = linalg.pattern_matmul(_t(vxx_b), a, pattern)  # B' V A, V symmetric
         # Active set of the box: an input at a bound whose gradient points out stays there.
         held = ((u <= lo) & (qu > 0)) | ((u >= hi) & (qu < 0))
         free = (~held).astype(u.dtype)
@@ -338,9 +355,11 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
         rhs = jnp.concatenate([(qu * free)[:, None], qux * free[:, None]], axis=1)
         sol = -_spd_solve(quu_free, rhs)
         k, gain = sol[:, 0], sol[:, 1:]
-        vx = qx + _mv(_t(gain), _mv(quu, k) + qu) + _mv(_t(qux), k)
-        quu_gain = _mm(quu, gain)
-        vxx = qxx + _mm(_t(gain), quu_gain + qux) + _mm(_t(qux), gain)
+        # The value function's update reduces to these because the step is the exact
+        # minimiser on the free inputs (and zero on the held ones): K' Quu k = -Qux' k and
+        # K' Quu K = -K' Qux there, so those terms of the general form cancel.
+        vx = qx + _mv(_t(gain), qu)
+        vxx = qxx + _mm(_t(qux), gain)
         return _Backward(vx=vx, vxx=0.5 * (vxx + _t(vxx))), (k, gain)
 
     e_h = states[-1] - x_ref[-1]

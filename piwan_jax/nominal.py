@@ -199,6 +199,13 @@ def _rate_jacobian(q: jax.Array) -> jax.Array:
     )
 
 
+def jacobian_pattern(dt: float):
+    """The block pattern (``linalg.BlockPattern``) of ``step_jacobians``' state Jacobian over
+    ``[p, q, v]``: ``d p'/d p = I``, ``d p'/d v = dt I``, ``d v'/d v = I``, neither ``q'`` nor
+    ``v'`` depends on ``p``, ``q'`` not on ``v``; only the quaternion columns are dense."""
+    return (3, 4, 3), ((1.0, None, float(dt)), (0.0, None, 0.0), (0.0, None, 1.0))
+
+
 def _rate_matrix(rates: jax.Array) -> jax.Array:
     """``M`` ``(4, 4)`` with ``M q = 0.5 q ⊗ (0, w)``: the quaternion ODE is ``q' = M q``."""
     wx, wy, wz = rates[0], rates[1], rates[2]
@@ -246,20 +253,22 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     def quaternion(alpha, beta, d_alpha, d_beta):
         """``alpha q + beta M q`` and its Jacobians w.r.t. ``q`` (4, 4) and ``w`` (4, 3);
         ``d_alpha``, ``d_beta`` are the coefficients' slopes in ``s`` (Python 0 when nil)."""
-        value = alpha * q + beta * mq
-        d_q = alpha * eye4 + beta * m
-        d_w = beta * mq_rates
+        def lead(c, n):  # a per-problem coefficient against an array with n more axes
+            return c if isinstance(c, float) else c[(None,) * n]
+
+        value = lead(alpha, 1) * q + lead(beta, 1) * mq
+        d_q = lead(alpha, 2) * eye4 + lead(beta, 2) * m
+        d_w = lead(beta, 2) * mq_rates
         if d_alpha is not None:
-            d_w = d_w + (d_alpha * q)[:, None] * s_rates[None]
+            d_w = d_w + (lead(d_alpha, 1) * q)[:, None] * s_rates[None]
         if d_beta is not None:
-            d_w = d_w + (d_beta * mq)[:, None] * s_rates[None]
+            d_w = d_w + (lead(d_beta, 1) * mq)[:, None] * s_rates[None]
         return value, d_q, d_w
 
-    one = jnp.ones_like(s)
     # Stage quaternions: q, (1 + h M / 2) q, (1 + h M / 2 + h^2 M^2 / 4) q, (1 + h M + ...) q.
     stages = [
-        quaternion(one, 0.0, None, None),
-        quaternion(one, 0.5 * dt, None, None),
+        quaternion(1.0, 0.0, None, None),
+        quaternion(1.0, 0.5 * dt, None, None),
         quaternion(1.0 - 0.25 * h2 * s, 0.5 * dt, -0.25 * h2, None),
         quaternion(1.0 - 0.5 * h2 * s, dt - 0.25 * h3 * s, -0.5 * h2, -0.25 * h3),
     ]

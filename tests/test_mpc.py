@@ -288,3 +288,33 @@ def test_batch_minor_gradients_equal_the_vmapped_ones():
     for a, b in zip(g_b, g_v, strict=True):
         assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
         np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(jnp.max(jnp.abs(b))))
+
+
+def test_the_jacobian_pattern_changes_no_solution():
+    """The Riccati pass skips the state Jacobian's known blocks (``jacobian_pattern``); the
+    same model without the declaration (every block read from the array) solves to the same
+    inputs, batch-minor and for one problem."""
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class Unpatterned:
+        dt: float
+        batch_minor = True
+
+        def __call__(self, x, u, p=None):
+            return mpc_lib.NominalDynamics(self.dt)(x, u, p)
+
+        def jacobians(self, x, u, p=None):
+            return mpc_lib.NominalDynamics(self.dt).jacobians(x, u, p)
+
+    n = 8
+    kw = dict(horizon=8, thrust_max=12.0, rate_max=1.0, iterations=2)
+    m = mpc_lib.make(**kw)
+    plain = mpc_lib.make(Unpatterned(0.02), **kw)
+    x0, x_ref, u_ref = _batch_of_problems(m, n, seed=4)
+    p = jnp.asarray(np.random.default_rng(6).uniform(-2, 2, (n, 3)), jnp.float32)
+    for update in (jax.jit(_vmapped), jax.jit(mpc_lib.update_batch)):
+        u_a, s_a = _closed_around(m, update, x0, x_ref, u_ref, p)
+        u_b, s_b = _closed_around(plain, update, x0, x_ref, u_ref, p)
+        np.testing.assert_allclose(u_a, u_b, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(s_a.cost, s_b.cost, rtol=1e-4)

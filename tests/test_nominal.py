@@ -96,3 +96,39 @@ def test_analytic_step_jacobians_equal_autodiff():
             shifted = jax.jacfwd(lambda x, u, p=p, m=model: m(x, u, p), argnums=(0, 1))(x, u)
             for a, b in zip(shifted, model.jacobians(x, u, p), strict=True):
                 np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
+
+
+def test_step_jacobian_has_its_declared_block_pattern():
+    """What the MPC's Riccati pass skips (``jacobian_pattern``: identity, ``dt I`` and zero
+    blocks) is what ``step_jacobians`` returns there, at random tilted, spinning states, and
+    the pattern's products equal dense ones on a matrix of that pattern."""
+    from piwan_jax import linalg
+
+    dt = 0.05
+    sizes, blocks = nominal.jacobian_pattern(dt)
+    cuts = np.cumsum((0,) + sizes)
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(10, 16)).astype(np.float32)
+    x[3:7] /= np.linalg.norm(x[3:7], axis=0)
+    u = (np.array([9.81, 0, 0, 0])[:, None] + 3 * rng.normal(size=(4, 16))).astype(np.float32)
+    jac_x, _ = jax.jit(nominal.step_jacobians, static_argnums=2)(x, u, dt)
+    jac_x = np.asarray(jac_x)
+    dense = 0
+    for i in range(3):
+        for j in range(3):
+            block = jac_x[cuts[i] : cuts[i + 1], cuts[j] : cuts[j + 1]]
+            if blocks[i][j] is None:
+                dense += 1
+                assert np.abs(block).max() > 1e-3  # a dense block is not secretly constant
+            else:
+                want = (blocks[i][j] * np.eye(*block.shape[:2]))[..., None].astype(np.float32)
+                np.testing.assert_array_equal(block, np.broadcast_to(want, block.shape))
+    assert dense == 3
+    pattern = (sizes, blocks)
+    a = jac_x[..., 0]
+    y = rng.normal(size=(10, 10)).astype(np.float32)
+    v = rng.normal(size=(10,)).astype(np.float32)
+    xr = rng.normal(size=(4, 10)).astype(np.float32)
+    np.testing.assert_allclose(linalg.pattern_matmul(xr, a, pattern), xr @ a, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(linalg.pattern_tmatmul(a, y, pattern), a.T @ y, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(linalg.pattern_tmatmul(a, v, pattern), a.T @ v, rtol=1e-5, atol=1e-5)
