@@ -379,6 +379,8 @@ def _setup_track(sub) -> None:
 
 
 def _cmd_track(args) -> int:
+    import numpy as np
+
     import piwan_jax as pw
     from piwan_jax import plots
 
@@ -410,7 +412,7 @@ def _cmd_track(args) -> int:
         "max_error": float(result.max_error),
         "cost": float(result.cost),
         "mpc_fallbacks": int(result.fallbacks),
-        "seconds": float(result.times[-1] + plant.params.control_dt),
+        "seconds": float(np.asarray(result.times)[-1] + plant.params.control_dt),
         "wall_s": round(wall, 2),
     }
     if args.out:

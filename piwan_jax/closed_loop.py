@@ -90,11 +90,11 @@ def scenario(
     return Scenario(
         trajectory=trajectories_lib.anonymous(trajectory),
         wind=wind,
-        mass_scale=jnp.asarray(mass_scale, dtype=float),
-        drag_scale=jnp.asarray(drag_scale, dtype=float),
-        t0=jnp.asarray(t0, dtype=float),
-        x0_offset=jnp.asarray(offset, dtype=float),
-        key=jax.random.PRNGKey(int(seed)),
+        mass_scale=pytrees.array(mass_scale, dtype=float),
+        drag_scale=pytrees.array(drag_scale, dtype=float),
+        t0=pytrees.array(t0, dtype=float),
+        x0_offset=pytrees.array(offset, dtype=float),
+        key=pytrees.prng_key(int(seed)),
     )
 
 

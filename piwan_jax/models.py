@@ -18,7 +18,10 @@ import dataclasses
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+from piwan_jax import pytrees
 
 FEATURES = 11  # [q(4), v(3), u(4)]
 OUTPUTS = 3  # v'
@@ -212,10 +215,10 @@ class Normalizer:
     @classmethod
     def identity(cls) -> Normalizer:
         return cls(
-            x_mean=jnp.zeros(FEATURES),
-            x_std=jnp.ones(FEATURES),
-            y_mean=jnp.zeros(OUTPUTS),
-            y_std=jnp.ones(OUTPUTS),
+            x_mean=pytrees.array(np.zeros(FEATURES)),
+            x_std=pytrees.array(np.ones(FEATURES)),
+            y_mean=pytrees.array(np.zeros(OUTPUTS)),
+            y_std=pytrees.array(np.ones(OUTPUTS)),
         )
 
 

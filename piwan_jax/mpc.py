@@ -46,9 +46,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from piwan_jax import linalg, nominal
+from piwan_jax import linalg, nominal, pytrees
 
 Dynamics = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -68,8 +69,8 @@ class Weights:
     @classmethod
     def paper(cls) -> Weights:
         """The paper's weights, with the terminal weight equal to the stage weight."""
-        q = jnp.asarray(PAPER_Q)
-        return cls(q=q, r=jnp.asarray(PAPER_R), qf=q)
+        q = pytrees.array(PAPER_Q)
+        return cls(q=q, r=pytrees.array(PAPER_R), qf=q)
 
 
 @struct.dataclass
@@ -82,6 +83,11 @@ class Bounds:
     @classmethod
     def box(cls, thrust_max: float, rate_max=6.0, thrust_min: float = 0.0) -> Bounds:
         """Thrust in ``[thrust_min, thrust_max]`` m/s^2, each body rate within ``±rate_max``."""
+        if not any(isinstance(v, jax.core.Tracer) for v in (thrust_max, rate_max, thrust_min)):
+            rate = np.broadcast_to(np.asarray(rate_max, dtype=float), (3,))
+            low = np.concatenate([[float(thrust_min)], -rate])
+            high = np.concatenate([[float(thrust_max)], rate])
+            return cls(lower=pytrees.array(low), upper=pytrees.array(high))
         rate = jnp.broadcast_to(jnp.asarray(rate_max, dtype=float), (3,))
         return cls(
             lower=jnp.concatenate([jnp.array([thrust_min], dtype=float), -rate]),
@@ -227,7 +233,7 @@ def make(
     return MPC(
         weights=Weights.paper() if weights is None else weights,
         bounds=Bounds.box(thrust_max, rate_max) if bounds is None else bounds,
-        regularization=jnp.asarray(regularization, dtype=float),
+        regularization=pytrees.array(regularization, dtype=float),
         dynamics=nominal_dynamics(dt) if dynamics is None else dynamics,
         horizon=int(horizon),
         dt=float(dt),

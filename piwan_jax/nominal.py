@@ -253,6 +253,7 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     def quaternion(alpha, beta, d_alpha, d_beta):
         """``alpha q + beta M q`` and its Jacobians w.r.t. ``q`` (4, 4) and ``w`` (4, 3);
         ``d_alpha``, ``d_beta`` are the coefficients' slopes in ``s`` (Python 0 when nil)."""
+
         def lead(c, n):  # a per-problem coefficient against an array with n more axes
             return c if isinstance(c, float) else c[(None,) * n]
 

@@ -44,3 +44,26 @@ def index(tree, i: int):
         return a[i]
 
     return jax.tree.map(one, tree)
+
+
+def array(value, dtype=None) -> jax.Array:
+    """``jnp.asarray(value, dtype)`` built on the host when ``value`` is concrete (numbers,
+    lists, numpy arrays): the dtype canonicalised as JAX would (float64 to float32 unless x64
+    is on) and put on the device without compiling a conversion; a traced value is
+    ``jnp.asarray``."""
+    if isinstance(value, jax.core.Tracer) or (
+        isinstance(value, jax.Array) and not _concrete([value])
+    ):
+        return jnp.asarray(value, dtype)
+    a = np.asarray(value, dtype=dtype)
+    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
+
+
+def prng_key(seed: int) -> jax.Array:
+    """``jax.random.PRNGKey(seed)`` without compiling its seeding program when JAX's default
+    generator is threefry (a raw key is the seed's high and low 32-bit words)."""
+    if jax.config.jax_default_prng_impl != "threefry2x32":
+        return jax.random.PRNGKey(seed)
+    seed = int(seed) % 2**64
+    high = seed >> 32 if jax.config.jax_enable_x64 else 0  # a 32-bit seed without x64
+    return jax.device_put(np.array([high, seed & 0xFFFFFFFF], dtype=np.uint32))

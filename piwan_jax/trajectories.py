@@ -159,12 +159,12 @@ def _harmonic(name, omega, cos=(), sin=(), drift=(0.0, 0.0, 0.0)) -> Harmonic:
     # Centre so that the start point sits at (0, 0, ALTITUDE) for every trajectory.
     center = np.array([0.0, 0.0, ALTITUDE]) - c.sum(axis=1)
     return Harmonic(
-        center=jnp.asarray(center),
-        cos=jnp.asarray(c),
-        sin=jnp.asarray(s),
-        drift=jnp.asarray(drift, dtype=float),
-        omega=jnp.asarray(omega, dtype=float),
-        ramp=jnp.asarray(RAMP),
+        center=pytrees.array(center),
+        cos=pytrees.array(c),
+        sin=pytrees.array(s),
+        drift=pytrees.array(drift, dtype=float),
+        omega=pytrees.array(omega, dtype=float),
+        ramp=pytrees.array(RAMP, dtype=float),
         name=name,
     )
 

@@ -82,13 +82,13 @@ def _make(mean, amplitude=0.0, frequency=0.0, phase=0.0, sigma=0.0, length=DEFAU
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed}")
     return Wind(
-        mean=jnp.asarray(mean),
-        amplitude=jnp.asarray(amplitude),
-        frequency=jnp.asarray(frequency),
-        phase=jnp.asarray(_vec3(phase, "phase")),
-        sigma=jnp.asarray(sigma),
-        length=jnp.asarray(length),
-        key=jax.random.PRNGKey(int(seed)),
+        mean=pytrees.array(mean),
+        amplitude=pytrees.array(amplitude),
+        frequency=pytrees.array(frequency),
+        phase=pytrees.array(_vec3(phase, "phase")),
+        sigma=pytrees.array(sigma),
+        length=pytrees.array(length),
+        key=pytrees.prng_key(int(seed)),
     )
 
 

@@ -55,3 +55,40 @@ def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
     assert graphs.key("episode", args, (10, sensed)) != base
     two = cl.stack_scenarios([cl.scenario("circle")] * 2)
     assert graphs.key("episode", (twin_plant, ctrl, two), (10, cl.Hooks())) != base
+
+
+def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
+    """``pytrees.array`` / ``prng_key`` (what the constructors of trajectories, winds,
+    scenarios and the MPC use) give what ``jnp.asarray`` / ``jax.random.PRNGKey`` give, and
+    building a scenario, the MPC and a model-free estimator compiles no XLA program."""
+    import jax
+    import jax.numpy as jnp
+
+    from piwan_jax import mpc as mpc_lib
+    from piwan_jax import pytrees
+
+    for value, dtype in [((1.0, 2.0), None), (3, None), (0.5, float), (np.zeros((2, 3)), None)]:
+        mine, theirs = pytrees.array(value, dtype), jnp.asarray(value, dtype)
+        assert mine.dtype == theirs.dtype and mine.shape == theirs.shape
+        np.testing.assert_array_equal(mine, theirs)
+    for seed in (0, 7, 2**31 + 5, 2**40 + 3):
+        np.testing.assert_array_equal(pytrees.prng_key(seed), jax.random.PRNGKey(seed))
+    traced = jax.jit(lambda v: pytrees.array(v, float) * 2.0)(jnp.ones(3))
+    np.testing.assert_array_equal(traced, 2.0 * np.ones(3))
+
+    jax.clear_caches()
+    compiled = []
+    real = jax._src.interpreters.pxla._cached_compilation
+
+    def counting(*args, **kwargs):
+        compiled.append(1)
+        return real(*args, **kwargs)
+
+    jax._src.interpreters.pxla._cached_compilation = counting
+    try:
+        cl.scenario("circle", (3.0, 1.0), seed=4)
+        mpc_lib.make()
+        pw.estimator.make("dob", gain=(1.0, 1.0, 1.0))
+    finally:
+        jax._src.interpreters.pxla._cached_compilation = real
+    assert not compiled
