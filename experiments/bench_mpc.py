@@ -48,18 +48,23 @@ def _case(name: str):
     lem = pw.trajectories.get("lemniscate")
     if name == "paper":
         mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=pw.plant.QuadParams().thrust_max)
-        return pw.trajectories.anonymous(lem), mpc, lem.reference(0.0)[0]
+        return pw.trajectories.anonymous(lem), mpc, _start(lem)
     if name == "tight":
         fast = pw.trajectories.custom(lambda t: lem.position(1.5 * t), duration=20.0 / 1.5)
         mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=15.0, rate_max=2.0)
-        x0 = fast.reference(0.0)[0].at[:3].add(jnp.array([0.5, -0.5, 0.3]))
+        x0 = _start(fast) + jnp.array([0.5, -0.5, 0.3] + [0.0] * 7)
         return fast, mpc, x0
     raise ValueError(f"unknown case {name!r}")
 
 
+def _start(trajectory) -> jax.Array:
+    # jitted: run eagerly, the flatness reference compiles dozens of tiny programs
+    return jax.jit(lambda t: trajectory.reference(t)[0])(0.0)
+
+
 def _references(trajectory, steps: int):
     times = DT * jnp.arange(steps + H + 1)
-    x_ref, u_ref = jax.vmap(trajectory.reference)(times)
+    x_ref, u_ref = jax.jit(jax.vmap(trajectory.reference))(times)
     return np.asarray(x_ref, dtype=float), np.asarray(u_ref, dtype=float)
 
 
@@ -68,10 +73,24 @@ def _closed_loop_cost(states, inputs, x_ref, u_ref) -> float:
     return peer_model.closed_loop_cost(states, inputs, x_ref, u_ref, q, r)
 
 
+_JITTED: dict = {}
+
+
+def _jitted(mpc):
+    """One jitted solve per MPC and one jitted plant step, reused by every round: the rounds
+    then measure the same executable (and compile it once)."""
+    key = id(mpc)
+    if key not in _JITTED:
+        update = jax.jit(lambda s, x, xr, ur: mpc_lib.update(mpc, s, x, xr, ur))
+        _JITTED[key] = (mpc, update)  # holds ``mpc``, so its id is not reused
+    if "plant" not in _JITTED:
+        _JITTED["plant"] = jax.jit(lambda x, u: nominal.step(x, u, DT))
+    return _JITTED[key][1], _JITTED["plant"]
+
+
 def _jax_loop(trajectory, mpc, x0, steps: int):
     x_ref, u_ref = _references(trajectory, steps)
-    update = jax.jit(lambda s, x, xr, ur: mpc_lib.update(mpc, s, x, xr, ur))
-    plant = jax.jit(lambda x, u: nominal.step(x, u, DT))
+    update, plant = _jitted(mpc)
     state = mpc_lib.init(mpc, x0, jnp.asarray(u_ref[:H], jnp.float32))
     start = time.perf_counter()
     jax.block_until_ready(update(state, x0, x_ref[: H + 1], u_ref[:H]))
@@ -286,6 +305,7 @@ def single(
                 ms = [r["solve_ms"] for r in done]
                 case[solver] = sorted(done, key=lambda r: r["solve_ms"])[len(done) // 2]
                 case[solver]["solve_ms_runs"] = [round(v, 4) for v in ms]
+        case["jax"]["compile_s"] = runs["jax"][0]["compile_s"]  # later rounds reuse it
         case["jax"]["episode_cost"] = _episode_cost(trajectory, mpc, x0, steps)
         case["jax"].update(_jax_split(trajectory, mpc, x0))
         if have_casadi:

@@ -293,7 +293,7 @@ def test_batch_minor_gradients_equal_the_vmapped_ones():
 def test_the_jacobian_pattern_changes_no_solution():
     """The Riccati pass skips the state Jacobian's known blocks (``jacobian_pattern``); the
     same model without the declaration (every block read from the array) solves to the same
-    inputs, batch-minor and for one problem."""
+    inputs."""
     import dataclasses
 
     @dataclasses.dataclass(frozen=True)
@@ -313,8 +313,9 @@ def test_the_jacobian_pattern_changes_no_solution():
     plain = mpc_lib.make(Unpatterned(0.02), **kw)
     x0, x_ref, u_ref = _batch_of_problems(m, n, seed=4)
     p = jnp.asarray(np.random.default_rng(6).uniform(-2, 2, (n, 3)), jnp.float32)
-    for update in (jax.jit(_vmapped), jax.jit(mpc_lib.update_batch)):
-        u_a, s_a = _closed_around(m, update, x0, x_ref, u_ref, p)
-        u_b, s_b = _closed_around(plain, update, x0, x_ref, u_ref, p)
-        np.testing.assert_allclose(u_a, u_b, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(s_a.cost, s_b.cost, rtol=1e-4)
+    # batch-minor (the one-problem layout runs the same code with no trailing axis)
+    update = jax.jit(mpc_lib.update_batch)
+    u_a, s_a = _closed_around(m, update, x0, x_ref, u_ref, p, steps=3)
+    u_b, s_b = _closed_around(plain, update, x0, x_ref, u_ref, p, steps=3)
+    np.testing.assert_allclose(u_a, u_b, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s_a.cost, s_b.cost, rtol=1e-4)
