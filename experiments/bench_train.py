@@ -238,14 +238,18 @@ def torch_rate(
     return steps * cfg.batch_size / (time.perf_counter() - start)
 
 
-def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> dict:
+def run(
+    epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300, textbook: bool = True
+) -> dict:
     cfg = train.TrainConfig(variant="pi-wan", steps_per_epoch=steps_per_epoch)
     dataset = _synthetic()
     rate, compile_s = jax_rate(cfg, dataset, epochs)
     flops = _flops_per_step(cfg, dataset)
-    with _full_sequence():
-        full_rate, _ = jax_rate(cfg, dataset, epochs)
-        full_flops = _flops_per_step(cfg, dataset)
+    full_rate = full_flops = None
+    if textbook:
+        with _full_sequence():
+            full_rate, _ = jax_rate(cfg, dataset, epochs)
+            full_flops = _flops_per_step(cfg, dataset)
     steps_per_s = rate / cfg.batch_size
     result = {
         "jax_samples_per_s": round(rate),
@@ -253,7 +257,7 @@ def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> 
         "flops_per_step": None if flops is None else round(flops),
         "gflops_per_s": None if flops is None else round(flops * steps_per_s / 1e9, 2),
         # the textbook TCN (every position of every layer), same network and loss
-        "jax_full_sequence_samples_per_s": round(full_rate),
+        "jax_full_sequence_samples_per_s": None if full_rate is None else round(full_rate),
         "full_sequence_flops_per_step": None if full_flops is None else round(full_flops),
         "torch_samples_per_s": None,
         "torch_setting": None,
@@ -282,8 +286,10 @@ def run(epochs: int = 3, steps_per_epoch: int = 200, torch_steps: int = 300) -> 
         result["torch_setting"] = best
         result["torch_samples_per_s"] = by[best]
         result["jax_over_torch"] = round(rate / by[best], 2)
-        textbook = max(v for n, v in by.items() if "full sequence" in n)
-        result["jax_full_sequence_over_torch_full_sequence"] = round(full_rate / textbook, 2)
+        torch_textbook = max(v for n, v in by.items() if "full sequence" in n)
+        if full_rate is not None:
+            ratio = round(full_rate / torch_textbook, 2)
+            result["jax_full_sequence_over_torch_full_sequence"] = ratio
     except ImportError:
         result["torch_missing"] = "PyTorch not installed: pip install torch==2.13.0 (CPU build)"
     result["machine"] = {
@@ -300,8 +306,14 @@ def main(argv=None) -> int:
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--steps-per-epoch", type=int, default=200)
     parser.add_argument("--torch-steps", type=int, default=300)
+    parser.add_argument(
+        "--textbook",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also measure the textbook TCN (every position of every layer)",
+    )
     args = parser.parse_args(argv)
-    print(json.dumps(run(args.epochs, args.steps_per_epoch, args.torch_steps)))
+    print(json.dumps(run(args.epochs, args.steps_per_epoch, args.torch_steps, args.textbook)))
     return 0
 
 

@@ -77,6 +77,13 @@ class CollectConfig:
         return dataclasses.asdict(self)
 
 
+@jax.jit
+def _nominal_accels(states: jax.Array, inputs: jax.Array) -> jax.Array:
+    """``nominal.accel`` over episodes and steps ``(E, N, 3)``, in one compiled program (run
+    eagerly, each of its operations compiled a program of its own)."""
+    return jax.vmap(jax.vmap(nominal.accel))(states, inputs)
+
+
 def _episode_arrays(result: closed_loop.FlightResult, sensed: bool):
     """The dataset's arrays of a batch. Under a sensing profile, what a user would record:
     the estimated states, the inputs as the plant received them, the IMU's acceleration
@@ -84,10 +91,10 @@ def _episode_arrays(result: closed_loop.FlightResult, sensed: bool):
     episode was flown one step longer), and the plant's true states and accelerations
     beside them for evaluation."""
     if not sensed:
-        nom = jax.vmap(jax.vmap(nominal.accel))(result.states, result.inputs)
+        nom = _nominal_accels(result.states, result.inputs)
         return result.states, result.inputs, result.accel, nom, result.wind, None, None
     states, inputs = result.observed_states[:, :-1], result.inputs[:, :-1]
-    nom = jax.vmap(jax.vmap(nominal.accel))(states, inputs)
+    nom = _nominal_accels(states, inputs)
     return (
         states, inputs, result.observed_accel[:, 1:], nom, result.wind[:, :-1],
         result.states[:, :-1], result.accel[:, :-1],

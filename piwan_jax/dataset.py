@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import defaults, models
+from piwan_jax import defaults, models, pytrees
 from piwan_jax import io as io_lib
 
 FORMAT = 1
@@ -141,8 +141,8 @@ def load(path) -> Dataset:
     blob = path.read_bytes()
     try:
         with np.load(_io.BytesIO(blob)) as z:
-            arrays = {k: jnp.asarray(z[k]) for k in ARRAYS}
-            arrays.update({k: jnp.asarray(z[k]) for k in TRUTH_ARRAYS if k in z.files})
+            arrays = {k: pytrees.array(z[k]) for k in ARRAYS}
+            arrays.update({k: pytrees.array(z[k]) for k in TRUTH_ARRAYS if k in z.files})
             names = tuple(str(n) for n in z["names"])
             embedded = json.loads(str(z["meta"])) if "meta" in z.files else None
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:
@@ -204,7 +204,7 @@ def all_windows(dataset: Dataset, window: int, *, truth: bool = True):
     if n < window:
         raise ValueError(f"episodes of {n} steps are shorter than the window {window}")
     ep, st = np.meshgrid(np.arange(e), np.arange(window - 1, n), indexing="ij")
-    ep, st = jnp.asarray(ep.ravel()), jnp.asarray(st.ravel())
+    ep, st = pytrees.array(ep.ravel()), pytrees.array(st.ravel())
     wins = jax.jit(jax.vmap(lambda a, b: window_at(feats, a, b, window)))(ep, st)
     labels = dataset.label_truth if truth else dataset.accel
     return wins, labels[ep, st], dataset.nominal[ep, st], ep

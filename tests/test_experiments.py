@@ -66,7 +66,8 @@ def test_bench_train_prints_its_keys(capsys):
     from experiments import bench_train
 
     argv = ["--json", "--epochs", "1", "--steps-per-epoch", "3", "--torch-steps", "2"]
-    assert bench_train.main(argv) == 0
+    # the textbook TCN's rows are checked against the library's in test_learning
+    assert bench_train.main([*argv, "--no-textbook"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["jax_samples_per_s"] > 0
     assert result["torch_samples_per_s"] is None or result["torch_samples_per_s"] > 0
