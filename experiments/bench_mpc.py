@@ -10,7 +10,9 @@ previous solution. Two cases: ``paper`` (the lemniscate, 3.5 m/s, the plant's bo
 on the reference) and ``tight`` (the lemniscate 1.5x faster, 5.2 m/s, thrust <= 15 m/s^2, rates
 <= 2 rad/s, a 0.77 m start offset), where the bounds are active and a clamped iLQR is only
 approximate. The single-instance part runs in a subprocess pinned to one core, as acados and
-CasADi run single-threaded (on two cores XLA's thread hand-offs cost more than the solve).
+CasADi run single-threaded (on two cores XLA's thread hand-offs cost more than the solve), set
+up as a one-vehicle control loop would be (``piwan_jax.io.low_latency_cpu``;
+``--no-low-latency`` measures JAX's defaults).
 The batched part runs Nom-MPC with the plant in the loop on all cores.
 """
 
@@ -426,11 +428,13 @@ def run(
     all_cores: bool = True,
     controllers=("nom", "pi-wan"),
     rounds: int = 5,
+    low_latency: bool = True,
 ) -> dict:
     """Everything; returns the JSON object."""
     cpu = sorted(os.sched_getaffinity(0))[0]
     cmd = [sys.executable, os.path.abspath(__file__), "--single", "--steps", str(steps)]
     cmd += ["--rounds", str(rounds)]
+    cmd += ["--low-latency" if low_latency else "--no-low-latency"]
     cmd += ["--peers", ",".join(peers) or "none"]
     if acados_python:
         cmd += ["--acados-python", acados_python]
@@ -486,6 +490,7 @@ def run(
         "iterations_per_step": 1,
         "closed_loop_steps_per_solver": steps,
         "interleaved_rounds_single_solve": rounds,
+        "single_solve_low_latency_cpu": low_latency,
         "throughput_episode_s": seconds,
     }
     return result
@@ -510,6 +515,14 @@ def main(argv=None) -> int:
         "$PIWAN_ACADOS_PYTHON, then this interpreter)",
     )
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--low-latency",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="run the single-solve comparison with piwan_jax.io.low_latency_cpu() (XLA:CPU's "
+        "kernels in sequence, calls on the calling thread), as a one-vehicle control loop "
+        "would; --no-low-latency measures JAX's defaults",
+    )
     parser.add_argument("--pin", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument(
         "--all-cores",
@@ -525,6 +538,10 @@ def main(argv=None) -> int:
     if args.pin is not None:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
         os.sched_setaffinity(0, {args.pin})
+    if args.single and args.low_latency:
+        from piwan_jax import io as io_lib
+
+        io_lib.low_latency_cpu()  # before the backend starts
     # The persistent cache, as the `piwan` command uses it: compile time is not what this
     # benchmark measures (it reports compile_s from the first call separately).
     from piwan_jax import io
@@ -551,6 +568,7 @@ def main(argv=None) -> int:
         args.all_cores,
         tuple(args.controllers.split(",")),
         args.rounds,
+        args.low_latency,
     )
     print(json.dumps(result))
     return 0

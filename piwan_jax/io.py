@@ -162,3 +162,33 @@ def enable_compilation_cache(*, quiet: bool = True) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     return Path(directory)
+
+
+LOW_LATENCY_XLA_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def low_latency_cpu() -> None:
+    """Set up the CPU runtime for one small solve per call (a control loop flying one
+    vehicle): XLA:CPU schedules the kernels of a program one after another instead of handing
+    independent ones to its worker threads (``LOW_LATENCY_XLA_FLAG``), and a call runs on the
+    calling thread (``jax_cpu_enable_async_dispatch=False``). On this project's CPU a
+    single-problem MPC solve then makes no context switch (4.75 per call before) and runs
+    about 15 % faster (``experiments/bench_mpc.py``); batched sweeps gain nothing from it.
+    Must be called before JAX's CPU backend starts (before the first array is made): XLA
+    reads its flags then, so a later call raises a ``ValueError`` that says so."""
+    import jax
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        flags = os.environ.get("XLA_FLAGS", "")
+        if LOW_LATENCY_XLA_FLAG in flags and not jax.config.values["jax_cpu_enable_async_dispatch"]:
+            return  # already set up before the backend started
+        raise ValueError(
+            "low_latency_cpu() must run before JAX's backend starts (before the first jax "
+            "array or jit call); call it first thing, or set XLA_FLAGS="
+            f"{LOW_LATENCY_XLA_FLAG!r} and jax_cpu_enable_async_dispatch=False yourself"
+        )
+    flags = os.environ.get("XLA_FLAGS", "")
+    if LOW_LATENCY_XLA_FLAG not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {LOW_LATENCY_XLA_FLAG}".strip()
+    jax.config.update("jax_cpu_enable_async_dispatch", False)

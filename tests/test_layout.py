@@ -213,3 +213,36 @@ def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
         [sys.executable, "-c", loud], env=env, capture_output=True, text=True, timeout=120
     )
     assert "+prefer-no-gather is not" in run.stderr and "a genuine message" in run.stderr
+
+
+def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_after():
+    """``io.low_latency_cpu`` in a fresh process: XLA's sequential scheduling flag and
+    synchronous dispatch are set and a jitted solve still gives the same answer; once the
+    backend has started, it raises a ValueError that says so (and is a no-op when it was
+    already set up)."""
+    code = textwrap.dedent(
+        """
+        import os, jax, jax.numpy as jnp
+        from piwan_jax import io, mpc, nominal
+        io.low_latency_cpu()
+        assert io.LOW_LATENCY_XLA_FLAG in os.environ["XLA_FLAGS"]
+        assert not jax.config.values["jax_cpu_enable_async_dispatch"]
+        m = mpc.make(horizon=5)
+        x0 = nominal.hover_state((0.1, 0.0, 1.0))
+        x_ref = jnp.tile(nominal.hover_state((0, 0, 1.0)), (6, 1))
+        u_ref = jnp.tile(nominal.hover_input(), (5, 1))
+        solve = jax.jit(lambda s, x: mpc.update(m, s, x, x_ref, u_ref))
+        u, _ = solve(mpc.init(m, x0), x0)
+        print(float(u[0]))
+        io.low_latency_cpu()  # already set up: fine
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert 5.0 < float(out.stdout.strip().splitlines()[-1]) < 15.0  # a thrust near hover
+    late = "import jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
+    late += "from piwan_jax import io\ntry:\n    io.low_latency_cpu()\nexcept ValueError as e:\n"
+    late += "    print('refused:', e)\n"
+    out = subprocess.run([sys.executable, "-c", late], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "refused: low_latency_cpu() must run before" in out.stdout
