@@ -51,7 +51,11 @@ def test_the_closed_loop_does_not_load_checkpoints_itself():
     text = (PACKAGE / "closed_loop.py").read_text()
     assert "os.environ" not in text
     for path in PACKAGE.rglob("*.py"):  # the library reads the variable, never writes it
-        assert "os.environ[" not in path.read_text().replace('os.environ["PIWAN', ""), path
+        text = path.read_text().replace('os.environ["PIWAN', "")
+        if path.name == "io.py":  # the one write: XLA's flags, when a user asks for it
+            assert text.count("os.environ[") == 1
+            text = text.replace('os.environ["XLA_FLAGS"] = ', "")
+        assert "os.environ[" not in text, path
 
 
 def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
