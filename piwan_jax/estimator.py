@@ -199,10 +199,7 @@ def make(
         arr = np.asarray(gain, dtype=float)
         if arr.shape not in ((), (3,)) or not np.all(np.isfinite(arr)):
             raise ValueError(f"gain Λ must be a finite number or 3 numbers (x, y, z), got {gain!r}")
-    if isinstance(gain, jax.core.Tracer):
-        gain = jnp.broadcast_to(jnp.asarray(gain, dtype=jnp.float32), (3,))
-    else:
-        gain = pytrees.array(np.broadcast_to(np.asarray(gain, dtype=np.float32), (3,)))
+    gain = pytrees.array(gain, np.float32, shape=(3,))
     if kind == "model":
         if model is None:
             raise ValueError("kind 'model' needs a trained model (piwan_jax.checkpoint)")

@@ -46,16 +46,19 @@ def index(tree, i: int):
     return jax.tree.map(one, tree)
 
 
-def array(value, dtype=None) -> jax.Array:
-    """``jnp.asarray(value, dtype)`` built on the host when ``value`` is concrete (numbers,
-    lists, numpy arrays): the dtype canonicalised as JAX would (float64 to float32 unless x64
-    is on) and put on the device without compiling a conversion; a traced value is
-    ``jnp.asarray``."""
+def array(value, dtype=None, shape=None) -> jax.Array:
+    """``jnp.asarray(value, dtype)`` (broadcast to ``shape`` when given) built on the host when
+    ``value`` is concrete (numbers, lists, numpy arrays): the dtype canonicalised as JAX would
+    (float64 to float32 unless x64 is on) and put on the device without compiling a
+    conversion; a traced value goes through ``jnp``."""
     if isinstance(value, jax.core.Tracer) or (
         isinstance(value, jax.Array) and not _concrete([value])
     ):
-        return jnp.asarray(value, dtype)
+        a = jnp.asarray(value, dtype)
+        return a if shape is None else jnp.broadcast_to(a, shape)
     a = np.asarray(value, dtype=dtype)
+    if shape is not None:
+        a = np.broadcast_to(a, shape)
     return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
 
 
