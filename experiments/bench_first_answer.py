@@ -35,7 +35,7 @@ sc = cl.stack_scenarios([cl.scenario("circle", (3.0, 1.0))])
 t["controller_s"] = time.perf_counter() - s
 steps = cl.episode_steps(20.0, plant.params.control_dt, seconds)
 s = time.perf_counter()
-lowered = cl._episode_typed_jit.lower(
+lowered = pw.episode._episode_typed_jit.lower(
     plant, ctrl, sc, steps=steps, hooks=cl.Hooks(), controller_type=type(ctrl)
 )
 t["trace_lower_s"] = time.perf_counter() - s

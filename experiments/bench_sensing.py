@@ -48,7 +48,7 @@ def run(batch=256, seconds=2.0, profiles=("mocap",), repeats=3, backend="jax"):
     steps = int(round(seconds / plant.params.control_dt))
 
     def loop(hooks):
-        return lambda: cl._episode_jit(plant, ctrl, batch_sc, steps=steps, hooks=hooks).rmse
+        return lambda: cl.episode_jit(plant, ctrl, batch_sc, steps=steps, hooks=hooks).rmse
 
     ideal = _timed(loop(cl.Hooks()), repeats)
     out = {

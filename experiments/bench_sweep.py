@@ -22,16 +22,16 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import controllers as controllers_lib
 from piwan_jax import defaults, evaluate
+from piwan_jax import disturbance_registry as registry
 
 
 def _episodes(controllers, seconds: float) -> tuple[int, int]:
     table2 = 0
     for c in controllers:
         seeds = 1
-        if controllers_lib.is_learned(c):
-            seeds = controllers_lib.load_model(c).seeds
+        if registry.is_learned(c):
+            seeds = registry.load_model(c).seeds
         table2 += seeds * len(pw.trajectories.names())
     grid = len(evaluate.HEATMAP_TRAJECTORIES) * len(evaluate.HEATMAP_WIND_X)
     sweep = len(controllers) * grid * len(evaluate.HEATMAP_WIND_Y)

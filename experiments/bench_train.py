@@ -29,10 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piwan_jax import data, models, nominal, train
+from piwan_jax import dataset, models, nominal, train
 
 
-def _synthetic(episodes: int = 40, steps: int = 1000) -> data.Dataset:
+def _synthetic(episodes: int = 40, steps: int = 1000) -> dataset.Dataset:
     rng = np.random.default_rng(0)
     q = rng.normal(size=(episodes, steps, 4)) * 0.1 + np.array([1.0, 0, 0, 0])
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
@@ -42,7 +42,7 @@ def _synthetic(episodes: int = 40, steps: int = 1000) -> data.Dataset:
     inputs = rng.normal(size=(episodes, steps, 4)) + np.array([9.81, 0, 0, 0])
     accel = rng.normal(size=(episodes, steps, 3))
     f = jnp.float32
-    return data.Dataset(
+    return dataset.Dataset(
         states=jnp.asarray(states, f),
         inputs=jnp.asarray(inputs, f),
         accel=jnp.asarray(accel, f),

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     )
     plant = pw.plant.make(args.backend)
     mpc = pw.closed_loop.default_mpc(plant)
-    est = pw.controllers.make_estimator(args.controller)
+    est = pw.disturbance_registry.make_estimator(args.controller)
     start = time.perf_counter()
     params, history = tuning.tune(
         args.controller, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json

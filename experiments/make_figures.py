@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import piwan_jax as pw
-from piwan_jax import data, evaluate, io, reproduce, train
+from piwan_jax import dataset, evaluate, io, reproduce, train
 
 
 def main(argv=None) -> int:
@@ -32,14 +32,14 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    models = pw.controllers.checkpoint_root(args.models)
+    models = pw.disturbance_registry.checkpoint_root(args.models)
     plant = pw.plant.make(args.backend)
     test_path = Path(args.test_data)
     if test_path.is_file():
-        test = data.load(test_path)
+        test = dataset.load(test_path)
     else:
         test = evaluate.collect_test(seconds=args.seconds, plant=plant, progress=not args.json)
-        data.save(test, test_path)
+        dataset.save(test, test_path)
     trained = {v: train.load_model(models / v) for v in train.VARIANTS}
     window = max(m.spec.window for m in trained.values())
     out = Path(args.out)

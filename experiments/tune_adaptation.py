@@ -11,7 +11,7 @@ training trajectories in three training-grid winds before and after (the same se
 seeds). The MPC weights are the paper's for all. ``--write`` stores the learned values with
 this command in the PI-WAN model directory's ``adaptation.json`` (the derived controllers;
 one file for every sensing profile, learned with the model the profile flies) and in
-``checkpoints/dob.json`` (the observer), which ``controllers.make_estimator`` reads.
+``checkpoints/dob.json`` (the observer), which ``registry.make_estimator`` reads.
 Prints one JSON object per run (``--json``).
 """
 
@@ -28,7 +28,8 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import controllers, defaults, io, trajectories, tuning
+from piwan_jax import defaults, io, trajectories, tuning
+from piwan_jax import disturbance_registry as registry
 
 LEARN = {"pi-wan-adaptive": ("gain", "adapt"), "pi-wan-horizon": ("gain", "adapt"),
          "dob": ("gain", "window")}  # fmt: skip
@@ -37,7 +38,7 @@ EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # on the training grid
 
 
 def _sidecar(name: str, models_dir) -> str:
-    return str(controllers.adaptation_file(name, models_dir))
+    return str(registry.adaptation_file(name, models_dir))
 
 
 def _write(path: str, name: str, entry: dict) -> None:
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
         )  # fmt: skip
         # the model this sensing profile flies (checkpoints/<profile>/ where trained there)
         window = {"n_t": args.dob_window} if name == "dob" else {}
-        est = controllers.make_estimator(
+        est = registry.make_estimator(
             name, models_dir=args.models, profile=args.sensing, tuned=dict(window)
         )
         start = time.perf_counter()

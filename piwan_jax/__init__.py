@@ -2,22 +2,32 @@
 
 Import as ``import piwan_jax as pw``; the stages are submodules: ``pw.defaults``,
 ``pw.nominal``, ``pw.trajectories``, ``pw.wind``, ``pw.plant``, ``pw.mpc``, ``pw.models``,
-``pw.estimator``, ``pw.checkpoint``, ``pw.controllers``, ``pw.closed_loop``. The others are
-imported where used: ``piwan_jax.dataset`` and ``.collect`` (data), ``.train`` (optax),
-``.tuning`` (optax), ``.flight_log``, ``.evaluate``, ``.reproduce``, ``.plots``
+``pw.disturbance`` (the disturbance estimators), ``pw.checkpoint``,
+``pw.disturbance_registry`` (controller names -> disturbance estimators), ``pw.loop_types``,
+``pw.flatness``, ``pw.mpc_controller``, ``pw.episode``, ``pw.closed_loop``, ``pw.sensing``.
+``pw.estimator`` and ``pw.controllers`` are the old names of two of them (deprecated).
+The others are imported where used: ``piwan_jax.dataset`` and ``.collect`` (data),
+``.train`` (optax), ``.tuning`` (optax), ``.flight_log``, ``.evaluate``, ``.reproduce``, ``.plots``
 (matplotlib). orbax is imported only when a checkpoint is read or written.
 """
 
 from piwan_jax import (
     checkpoint,
     closed_loop,
-    controllers,
+    controllers,  # deprecated name of disturbance_registry
     defaults,
-    estimator,
+    disturbance,
+    disturbance_registry,
+    episode,
+    estimator,  # deprecated name of disturbance
+    flatness,
+    loop_types,
     models,
     mpc,
+    mpc_controller,
     nominal,
     plant,
+    sensing,
     trajectories,
     wind,
 )
@@ -29,11 +39,18 @@ __all__ = [
     "closed_loop",
     "controllers",
     "defaults",
+    "disturbance",
+    "disturbance_registry",
+    "episode",
     "estimator",
+    "flatness",
+    "loop_types",
     "models",
     "mpc",
+    "mpc_controller",
     "nominal",
     "plant",
+    "sensing",
     "trajectories",
     "wind",
     "__version__",

@@ -131,6 +131,17 @@ def _sensing(args):
     return sensing.resolve(args.sensing, args.sensing_set)
 
 
+def _flights(args, plant, *, seconds, models_dir):
+    """The ``closed_loop.FlightSettings`` of a command that flies evaluation episodes."""
+    from piwan_jax import closed_loop
+
+    seeds = getattr(args, "sensing_seeds", None) or (getattr(args, "sensing_seed", 0),)
+    return closed_loop.FlightSettings(
+        plant=plant, seconds=seconds, models_dir=models_dir, progress=not args.json,
+        reference=args.reference, sensing=_sensing(args), sensing_seeds=tuple(seeds),
+    )  # fmt: skip
+
+
 def _sensing_json(args, plant=None) -> dict:
     from piwan_jax import evaluate
 
@@ -260,7 +271,7 @@ def _cmd_demo(args) -> int:
         "reference": args.reference,
         "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
-        "checkpoints": str(pw.controllers.checkpoint_root(args.models)),
+        "checkpoints": str(pw.disturbance_registry.checkpoint_root(args.models)),
     }
     if args.out:
         caption = (
@@ -385,7 +396,7 @@ def _cmd_track(args) -> int:
     from piwan_jax import plots
 
     traj = pw.trajectories.resolve(args.trajectory)
-    pw.controllers.check(args.controller)
+    pw.disturbance_registry.check(args.controller)
     wind = _make_wind(args)
     plant = pw.plant.make(args.backend)
     sensing = _sensing(args)
@@ -675,20 +686,17 @@ def _cmd_sweep(args) -> int:
     for name in args.trajectories:
         pw.trajectories.get(name)
     for controller in args.controllers:
-        pw.controllers.check(controller)
+        pw.disturbance_registry.check(controller)
     start = time.perf_counter()
+    flights = _flights(
+        args, pw.plant.make(args.backend), seconds=args.seconds, models_dir=args.models
+    )
     sweep = evaluate.wind_sweep(
         args.controllers,
-        trajectories_=args.trajectories,
+        trajectory_names=args.trajectories,
         wind_x=args.wind_x,
         wind_y=args.wind_y,
-        plant=pw.plant.make(args.backend),
-        seconds=args.seconds,
-        models_dir=args.models,
-        progress=not args.json,
-        reference=args.reference,
-        sensing=_sensing(args),
-        sensing_seed=args.sensing_seed,
+        settings=flights,
     )
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
     sweep["backend"] = args.backend
@@ -764,13 +772,13 @@ def _setup_evaluate(sub) -> None:
 
 
 def _cmd_evaluate(args) -> int:
-    from piwan_jax import controllers
+    from piwan_jax import disturbance_registry as registry
 
     if not args.prediction and not args.tracking and not args.matrix:
         raise ValueError(
             "choose what to evaluate: --prediction (Table I), --tracking (II) or --matrix"
         )
-    root = controllers.checkpoint_root(args.models)
+    root = registry.checkpoint_root(args.models)
     if args.matrix:
         _evaluate_matrix(args, root)
     if args.tracking:
@@ -784,15 +792,10 @@ def _evaluate_tracking(args, root: Path) -> None:
     from piwan_jax import evaluate
     from piwan_jax import plant as plant_lib
 
-    table = evaluate.tracking_table(
-        plant=plant_lib.make(args.backend),
-        seconds=args.track_seconds,
-        models_dir=root,
-        progress=not args.json,
-        reference=args.reference,
-        sensing=_sensing(args),
-        sensing_seeds=args.sensing_seeds,
+    flights = _flights(
+        args, plant_lib.make(args.backend), seconds=args.track_seconds, models_dir=root
     )
+    table = evaluate.tracking_table(settings=flights)
     text = (
         f"Table II: tracking RMSE [m], wind {table['wind']} m/s, mean ± std over "
         f"{table['seeds']} runs (model seeds x sensing seeds {list(args.sensing_seeds)}), "
@@ -803,12 +806,13 @@ def _evaluate_tracking(args, root: Path) -> None:
 
 
 def _evaluate_matrix(args, root: Path) -> None:
-    from piwan_jax import controllers, evaluate, plots
+    from piwan_jax import disturbance_registry as registry
+    from piwan_jax import evaluate, plots
     from piwan_jax import plant as plant_lib
 
     names = tuple(args.controllers or evaluate.MATRIX_CONTROLLERS)
     for name in names:
-        controllers.check(name)
+        registry.check(name)
     sensings = tuple(args.matrix_sensing or evaluate.MATRIX_SENSING)
     for profile in sensings:
         if profile not in defaults.SENSING_PROFILES:
@@ -836,10 +840,11 @@ def _evaluate_matrix(args, root: Path) -> None:
 
 
 def _evaluate_prediction(args, root: Path) -> None:
-    from piwan_jax import controllers, dataset, evaluate, train
+    from piwan_jax import dataset, evaluate, train
+    from piwan_jax import disturbance_registry as registry
 
     # The models of the profile the test data are sensed with (the one lookup rule).
-    dirs = {v: controllers.model_directory(v, root, args.sensing) for v in defaults.VARIANTS}
+    dirs = {v: registry.model_directory(v, root, args.sensing) for v in defaults.VARIANTS}
     trained = {v: train.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
         raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")

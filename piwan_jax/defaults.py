@@ -9,7 +9,12 @@ from __future__ import annotations
 
 VERSION = "0.1.0"
 
-CONTROL_DT = 0.02  # s, the control period (50 Hz); the plant's physics_dt * substeps
+GRAVITY = 9.81  # m/s^2
+PHYSICS_DT = 0.002  # s, the plant's physics step (500 Hz)
+SUBSTEPS = 10  # physics steps per control step
+CONTROL_DT = PHYSICS_DT * SUBSTEPS  # s, the control period (0.02 s, 50 Hz)
+THRUST_TO_WEIGHT = 4.5  # the paper's platform
+THRUST_MAX = THRUST_TO_WEIGHT * GRAVITY  # m/s^2, the largest mass-normalised thrust
 EPISODE_SECONDS = 20.0  # s, the length of every shipped trajectory
 
 TRAINING_TRAJECTORIES = ("circle", "ellipse", "lemniscate", "lemniscate_t", "spiral")

@@ -15,11 +15,13 @@ flying a list of cells (trajectory, wind, mass and drag scale) in one batched ep
 from __future__ import annotations
 
 import functools
+import json
 
 import numpy as np
 
-from piwan_jax import controllers, defaults, trajectories
 from piwan_jax import dataset as data_lib
+from piwan_jax import defaults, trajectories
+from piwan_jax import disturbance_registry as registry
 from piwan_jax import io as io_lib
 
 PAPER_WIND = defaults.PAPER_WIND
@@ -54,12 +56,10 @@ def online_estimators(trained: dict, models_dir=None) -> dict:
     if "pi-wan" in trained:
         model = trained["pi-wan"]
         out[ONLINE_ROW] = [
-            controllers.make_estimator(
-                "pi-wan-adaptive", seed=s, model=model, models_dir=models_dir
-            )
+            registry.make_estimator("pi-wan-adaptive", seed=s, model=model, models_dir=models_dir)
             for s in range(model.seeds)
         ]
-    out["dob"] = [controllers.make_estimator("dob")]
+    out["dob"] = [registry.make_estimator("dob")]
     return out
 
 
@@ -72,13 +72,13 @@ def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def _replay():
-    """``estimator.one_step_predictions`` over episodes, jitted once: the estimator is an
+    """``disturbance.one_step_predictions`` over episodes, jitted once: the estimator is an
     argument, so every seed's (same structure, other parameters) reuses the graph."""
     import jax
 
-    from piwan_jax import estimator as estimator_lib
+    from piwan_jax import disturbance as disturbance_lib
 
-    return jax.jit(jax.vmap(estimator_lib.one_step_predictions, in_axes=(None, 0, 0, 0)))
+    return jax.jit(jax.vmap(disturbance_lib.one_step_predictions, in_axes=(None, 0, 0, 0)))
 
 
 def prediction_rmse(test: data_lib.Dataset, trained: dict, window: int, online=None):
@@ -122,7 +122,9 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20, on
     trajectories at 5 m/s x-wind), ``rows_wind_average`` (over every wind of the data),
     ``rows_by_flight`` (grouped by the episodes' own names, e.g. an imported log's flights)
     and ``overall`` (every episode). Rows the data has no episode for are left out.
-    ``online`` adds one-step rows (``online_estimators``)."""
+    ``online`` adds one-step rows (``online_estimators``). For a dataset of imported flight
+    logs (``piwan import-csv``) only the user's flights and the overall rows are written:
+    the paper's rows, split and wind do not apply to them."""
     per = prediction_rmse(test, trained, window, online)
     winds = [tuple(float(v) for v in w[:2]) for w in np.asarray(test.episode_wind)]
     seeds = max((m.seeds for m in trained.values()), default=1)
@@ -138,7 +140,7 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20, on
                     table[model][name] = _seed_stats(episodes, idx)
         return table
 
-    return {
+    out = {
         "table": "prediction_rmse",
         "unit": "m/s^2",
         "wind": [*PAPER_WIND, 0.0],
@@ -158,11 +160,25 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20, on
         "one_step_rows": sorted(online or {}),
         "split": _split(),
     }
+    if is_imported(test):
+        for key in ("wind", "rows", "rows_wind_average", "winds_averaged", "split"):
+            del out[key]
+        out["source"] = "imported flight logs"
+    return out
+
+
+def is_imported(test: data_lib.Dataset) -> bool:
+    """True for a dataset written by ``piwan import-csv`` (a user's flight logs)."""
+    try:
+        meta = json.loads(test.meta)
+    except (TypeError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("kind") == "import-csv"
 
 
 def has_paper_rows(table: dict) -> bool:
     """True when the table has any of the seven trajectories at the paper's wind."""
-    return any(table["rows"].values())
+    return any(table.get("rows", {}).values())
 
 
 def markdown(table: dict, rows_key: str = "rows") -> str:
@@ -217,35 +233,36 @@ def fly_cells(
     controller_names,
     cells,
     *,
-    plant=None,
-    seconds=None,
+    settings=None,
     all_seeds: bool = True,
-    models_dir=None,
-    progress: bool = True,
     desc: str = "track",
-    reference: str = defaults.DEFAULT_REFERENCE,
-    sensing=defaults.DEFAULT_SENSING,
-    sensing_seeds=(0,),
+    **flight,
 ) -> dict:
-    """Fly every controller on every cell: ``cells`` is a list of ``(trajectory, wind,
-    mass_scale, drag_scale)`` (``wind`` a ``Wind`` or ``(vx, vy[, vz])``). A learned
-    controller flies once per training seed (``all_seeds``) or with seed 0 only; every
-    cell flies once per sensing seed (``sensing_seeds``, in the same batch). Returns
-    ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
-    ``(model seeds x sensing seeds, cells)``; all cells of a controller and model seed are
-    one batched episode. ``reference`` is the MPC's reference mode
-    (``closed_loop.MPCController``), ``sensing`` the profile (``sensing.resolve``)."""
-    from piwan_jax import closed_loop
-    from piwan_jax import plant as plant_lib
-    from piwan_jax import sensing as sensing_lib
+    """Fly every controller on every cell.
 
-    plant = plant or plant_lib.make()
-    profile = sensing_lib.resolve(sensing)
+    Args:
+      controller_names: names of ``defaults.CONTROLLERS`` or model directories.
+      cells: a list of ``(trajectory, wind, mass_scale, drag_scale)`` (``wind`` a ``Wind``
+        or ``(vx, vy[, vz])``).
+      settings: a ``closed_loop.FlightSettings`` (plant, seconds, models, progress,
+        reference, sensing, sensing seeds), or its fields as keywords (``flight``).
+      all_seeds: a learned controller flies once per training seed, else with seed 0.
+      desc: the progress bar's label.
+
+    Returns:
+      ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
+      ``(model seeds x sensing seeds, cells)``; all cells of a controller and model seed
+      are one batched episode (every cell once per sensing seed).
+    """
+    from piwan_jax import closed_loop
+
+    if "sensing_seeds" in flight:
+        flight["sensing_seeds"] = tuple(flight["sensing_seeds"])
+    settings = closed_loop.FlightSettings.merge(settings, **flight)
+    plant, profile = settings.on_plant(), settings.profile
     for name in controller_names:
-        controllers.check(name)
-    sensing_seeds = [closed_loop.check_seed(s) for s in sensing_seeds]
-    if not sensing_seeds:
-        raise ValueError("sensing_seeds needs at least one seed")
+        registry.check(name)
+    sensing_seeds = settings.sensing_seeds
     scenarios = [
         closed_loop.scenario(t, w, mass_scale=m, drag_scale=d, seed=seed)
         for seed in sensing_seeds
@@ -253,20 +270,24 @@ def fly_cells(
     ]
     n_cells, n_sense = len(cells), len(sensing_seeds)
     out = {}
-    bar = io_lib.progress_bar(len(controller_names), desc, progress, unit="controller")
+    bar = io_lib.progress_bar(len(controller_names), desc, settings.progress, unit="controller")
     for name in controller_names:
         model = None
-        if controllers.is_learned(name):
+        if registry.is_learned(name):
             # once, for every seed; per profile where a model was trained on its data
-            model = controllers.load_model(name, models_dir, profile.profile)
+            model = registry.load_model(name, settings.models_dir, profile.profile)
         seeds = 1 if model is None or not all_seeds else model.seeds
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
-            est = controllers.make_estimator(
-                name, seed=s, model=model, models_dir=models_dir, profile=profile.profile
+            est = registry.make_estimator(
+                name, seed=s, model=model, models_dir=settings.models_dir, profile=profile.profile
             )
-            ctrl = closed_loop.mpc_controller(name, plant, estimator=est, reference=reference)
-            result = closed_loop.run(plant, ctrl, scenarios, seconds=seconds, sensing=profile)
+            ctrl = closed_loop.mpc_controller(
+                name, plant, estimator=est, reference=settings.reference
+            )
+            result = closed_loop.run(
+                plant, ctrl, scenarios, seconds=settings.seconds, sensing=profile
+            )
             finite = np.all(np.isfinite(np.asarray(result.states)), axis=(1, 2))
             per = {
                 "rmse": np.asarray(result.rmse),
@@ -293,6 +314,17 @@ def sensing_record(sensing, sensing_seeds, plant=None) -> dict:
     return out
 
 
+def _record(settings) -> dict:
+    """``sensing_record`` of a ``closed_loop.FlightSettings``."""
+    return sensing_record(settings.sensing, settings.sensing_seeds, settings.plant)
+
+
+def _settings(settings, **keywords):
+    from piwan_jax import closed_loop
+
+    return closed_loop.FlightSettings.merge(settings, **keywords)
+
+
 def _split():
     return {
         n: ("trained" if n in trajectories.TRAINING else "unseen") for n in trajectories.names()
@@ -310,18 +342,33 @@ def tracking_table(
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=(0,),
+    settings=None,
 ) -> dict:
-    """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``;
-    mean and std over the training seeds of learned controllers (each seed's model flies)
-    and over ``sensing_seeds``;
-    ``change_vs_nom`` is the relative change of the mean against Nom-MPC, in percent."""
+    """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``
+    ``(vx, vy)`` m/s; mean and std over the training seeds of learned controllers (each
+    seed's model flies) and over ``sensing_seeds``; ``change_vs_nom`` is the relative change
+    of the mean against Nom-MPC, in percent.
+
+    Args:
+      controller_names: the rows (names of ``defaults.CONTROLLERS`` or model directories).
+      wind: ``(vx, vy)`` m/s.
+      sensing_seeds: every cell flies once per seed.
+      plant: the plant (``plant.make()``, MJX, by default).
+      seconds: each episode's length (the trajectory's duration by default).
+      models_dir: where named variants load from (``disturbance_registry``).
+      progress: show a progress bar.
+      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      sensing: a sensing profile (``sensing.resolve``).
+      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+    """
+    settings = _settings(
+        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
+        reference=reference, sensing=sensing, sensing_seeds=tuple(sensing_seeds),
+    )  # fmt: skip
     names = trajectories.names()
     vx, vy = float(wind[0]), float(wind[1])
     cells = [(n, (vx, vy), 1.0, 1.0) for n in names]
-    flown = fly_cells(
-        controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
-        progress=progress, reference=reference, sensing=sensing, sensing_seeds=sensing_seeds,
-    )  # fmt: skip
+    flown = fly_cells(controller_names, cells, settings=settings)
     rows = {}
     for name, res in flown.items():
         per_seed = res["rmse"]  # (S, 7)
@@ -339,8 +386,8 @@ def tracking_table(
     return {
         "table": "tracking_rmse",
         "unit": "m",
-        "reference": reference,
-        "sensing": sensing_record(sensing, sensing_seeds, plant),
+        "reference": settings.reference,
+        "sensing": _record(settings),
         "wind": [vx, vy, 0.0],
         "seeds": max(res["rmse"].shape[0] for res in flown.values()),
         "rows": rows,
@@ -352,7 +399,7 @@ def tracking_table(
 def wind_sweep(
     controller_names=defaults.CONTROLLERS,
     *,
-    trajectories_=HEATMAP_TRAJECTORIES,
+    trajectory_names=HEATMAP_TRAJECTORIES,
     wind_x=HEATMAP_WIND_X,
     wind_y=HEATMAP_WIND_Y,
     plant=None,
@@ -362,23 +409,44 @@ def wind_sweep(
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
+    settings=None,
+    trajectories_=None,
 ) -> dict:
     """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones) over
-    trajectories x winds. Returns a JSON-ready object with ``rmse[controller]`` of shape
-    (trajectories, len(wind_y), len(wind_x))."""
-    cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectories_ for vy in wind_y for vx in wind_x]
-    flown = fly_cells(
-        controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
-        models_dir=models_dir, progress=progress, desc="sweep", reference=reference,
-        sensing=sensing, sensing_seeds=(sensing_seed,),
+    trajectories x winds.
+
+    Args:
+      controller_names: names of ``defaults.CONTROLLERS`` or model directories.
+      trajectory_names: the trajectories flown (``trajectories_`` is its old spelling).
+      wind_x, wind_y: the grid's constant winds, m/s.
+      sensing_seed: the seed of the profile's noise.
+      plant: the plant (``plant.make()``, MJX, by default).
+      seconds: each episode's length (the trajectory's duration by default).
+      models_dir: where named variants load from (``disturbance_registry``).
+      progress: show a progress bar.
+      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      sensing: a sensing profile (``sensing.resolve``).
+      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+
+    Returns:
+      A JSON-ready object with ``rmse[controller]`` of shape
+      ``(trajectories, len(wind_y), len(wind_x))``.
+    """
+    if trajectories_ is not None:
+        trajectory_names = trajectories_
+    settings = _settings(
+        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
+        reference=reference, sensing=sensing, sensing_seeds=(sensing_seed,),
     )  # fmt: skip
-    shape = (len(trajectories_), len(wind_y), len(wind_x))
+    cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectory_names for vy in wind_y for vx in wind_x]
+    flown = fly_cells(controller_names, cells, settings=settings, all_seeds=False, desc="sweep")
+    shape = (len(trajectory_names), len(wind_y), len(wind_x))
     return {
         "table": "wind_sweep_rmse",
         "unit": "m",
-        "reference": reference,
-        "sensing": sensing_record(sensing, (sensing_seed,), plant),
-        "trajectories": list(trajectories_),
+        "reference": settings.reference,
+        "sensing": _record(settings),
+        "trajectories": list(trajectory_names),
         "wind_x": list(wind_x),
         "wind_y": list(wind_y),
         "rmse": {c: res["rmse"][0].reshape(shape).tolist() for c, res in flown.items()},
@@ -394,7 +462,7 @@ DIVERGED_ERROR = 2.0  # m: an episode whose position error exceeds this has dive
 def stress_sweep(
     controller_names=defaults.CONTROLLERS,
     *,
-    trajectories_=HEATMAP_TRAJECTORIES,
+    trajectory_names=HEATMAP_TRAJECTORIES,
     speeds=STRESS_SPEEDS,
     gust: float = STRESS_GUST,
     mass_scales=STRESS_SCALES,
@@ -407,18 +475,42 @@ def stress_sweep(
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
+    settings=None,
+    trajectories_=None,
 ) -> dict:
     """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
     Dryden gusts, the wind heading and gust seed drawn per episode from ``seed`` (the same
     draws for every controller). An episode *diverged* when its position error exceeded
     ``DIVERGED_ERROR`` or its state went non-finite; the sweep itself never raises on a
     diverging episode. Returns the diverged fraction per controller, overall and per speed,
-    with the MPC fallback counts and the median RMSE of the episodes that held."""
+    with the MPC fallback counts and the median RMSE of the episodes that held.
+
+    Args:
+      controller_names: names of ``defaults.CONTROLLERS`` or model directories.
+      trajectory_names: the trajectories flown (``trajectories_`` is its old spelling).
+      speeds: mean wind speeds, m/s; gust: the Dryden sigma, m/s.
+      mass_scales, drag_scales: the plant's scales flown, each.
+      seed: draws the headings and gust seeds.
+      sensing_seed: the seed of the profile's noise.
+      plant: the plant (``plant.make()``, MJX, by default).
+      seconds: each episode's length (the trajectory's duration by default).
+      models_dir: where named variants load from (``disturbance_registry``).
+      progress: show a progress bar.
+      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      sensing: a sensing profile (``sensing.resolve``).
+      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+    """
     from piwan_jax import wind as wind_lib
 
+    if trajectories_ is not None:
+        trajectory_names = trajectories_
+    settings = _settings(
+        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
+        reference=reference, sensing=sensing, sensing_seeds=(sensing_seed,),
+    )  # fmt: skip
     grid = [
         (n, v, m, d)
-        for n in trajectories_
+        for n in trajectory_names
         for v in speeds
         for m in mass_scales
         for d in drag_scales
@@ -430,18 +522,14 @@ def stress_sweep(
         for i, ((_, v, _, _), h) in enumerate(zip(grid, headings, strict=True))
     ]
     cells = [(n, w, m, d) for (n, _, m, d), w in zip(grid, winds, strict=True)]
-    flown = fly_cells(
-        controller_names, cells, plant=plant, seconds=seconds, all_seeds=False,
-        models_dir=models_dir, progress=progress, desc="stress", reference=reference,
-        sensing=sensing, sensing_seeds=(sensing_seed,),
-    )  # fmt: skip
+    flown = fly_cells(controller_names, cells, settings=settings, all_seeds=False, desc="stress")
     speed_of = np.array([v for _, v, _, _ in grid])
     out = {
         "table": "stress_diverged_fraction",
-        "reference": reference,
-        "sensing": sensing_record(sensing, (sensing_seed,), plant),
+        "reference": settings.reference,
+        "sensing": _record(settings),
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
-        "trajectories": list(trajectories_),
+        "trajectories": list(trajectory_names),
         "speeds": list(speeds),
         "gust_sigma": gust,
         "mass_scales": list(mass_scales),
@@ -512,12 +600,23 @@ def disturbance_matrix(
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing_seeds=(0, 1, 2),
+    checked: str = "pi-wan-adaptive",
 ) -> dict:
     """Tracking RMSE (m) of every controller in every disturbance case on every trajectory
     under every sensing profile: mean and std over model seeds x sensing seeds (x gust seeds
     for Dryden). Under ``ideal`` the sensing seeds change nothing and only the first flies.
     ``ratio_to_dob`` divides each controller's mean by DOB-MPC's in the same cell; the
-    ``checks`` are issue 15's targets for ``pi-wan-adaptive``."""
+    ``checks`` summarise ``checked`` against the observer, Nom-MPC and the oracle under
+    each non-ideal profile (``matrix_checks``).
+
+    Args:
+      controller_names: the columns (names of ``defaults.CONTROLLERS``).
+      sensings: the sensing profiles, one table each.
+      trajectory_names: the trajectories (``trajectories.get`` names).
+      plant, seconds, models_dir, progress, reference: as for ``tracking_table``.
+      sensing_seeds: every non-ideal cell flies once per seed.
+      checked: the controller the ``checks`` describe.
+    """
     for t in trajectory_names:
         trajectories.get(t)
     cases = matrix_disturbances()
@@ -530,12 +629,12 @@ def disturbance_matrix(
     rows, records = {}, {}
     for profile in sensings:
         seeds = (sensing_seeds[0],) if profile == "ideal" else tuple(sensing_seeds)
-        flown = fly_cells(
-            controller_names, cells, plant=plant, seconds=seconds, models_dir=models_dir,
-            progress=progress, desc=f"matrix {profile}", reference=reference,
-            sensing=profile, sensing_seeds=seeds,
+        settings = _settings(
+            None, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
+            reference=reference, sensing=profile, sensing_seeds=seeds,
         )  # fmt: skip
-        records[profile] = sensing_record(profile, seeds, plant)
+        flown = fly_cells(controller_names, cells, settings=settings, desc=f"matrix {profile}")
+        records[profile] = _record(settings)
         table = {}
         for name, res in flown.items():
             table[name] = {}
@@ -563,7 +662,7 @@ def disturbance_matrix(
         "rows": rows,
     }
     out["ratio_to_dob"] = _ratios(out)
-    out["checks"] = _matrix_checks(out)
+    out["checks"] = matrix_checks(out, checked)
     return out
 
 
@@ -585,10 +684,11 @@ def _changing(dist: str, trajectory: str) -> bool:
     return dist in CHANGING or trajectory in CHANGING_TRAJECTORIES
 
 
-def _matrix_checks(table: dict, name: str = "pi-wan-adaptive") -> dict:
-    """Issue 15's numbers for ``name`` under mocap and onboard: the worst ratio to DOB-MPC,
-    the mean ratio over the cells whose disturbance changes along the horizon (with the
-    oracle's beside it), and the smallest reduction against Nom-MPC."""
+def matrix_checks(table: dict, name: str) -> dict:
+    """The summary of controller ``name`` in a disturbance matrix, per non-ideal profile:
+    the worst ratio to DOB-MPC, the mean ratio over the cells whose disturbance changes
+    along the horizon (with the oracle's beside it), the smallest reduction against
+    Nom-MPC and the diverged episodes."""
     out = {}
     for profile, ratios in table.get("ratio_to_dob", {}).items():
         rows = table["rows"][profile]
@@ -598,6 +698,7 @@ def _matrix_checks(table: dict, name: str = "pi-wan-adaptive") -> dict:
         changing = [c for c in cells if _changing(*c)]
         mean_ratio = float(np.mean([ratios[name][d][t] for d, t in changing]))
         entry = {
+            "controller": name,
             "worst_ratio_to_dob": float(max(ratios[name][d][t] for d, t in cells)),
             "changing_cells": [list(c) for c in changing],
             "mean_ratio_changing": mean_ratio,
@@ -637,7 +738,7 @@ def matrix_markdown(table: dict) -> str:
         parts.append("\n".join(lines) + "\n")
     for profile, check in table.get("checks", {}).items():
         parts.append(
-            f"pi-wan-adaptive under {profile}: worst ratio to DOB-MPC "
+            f"{check.get('controller', 'pi-wan-adaptive')} under {profile}: worst ratio to DOB-MPC "
             f"{check['worst_ratio_to_dob']:.2f}, mean ratio on the changing cells "
             f"{check['mean_ratio_changing']:.2f} (oracle "
             f"{check.get('oracle_mean_ratio_changing', float('nan')):.2f}), at least "

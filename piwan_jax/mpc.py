@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import linalg, nominal, pytrees
+from piwan_jax import defaults, linalg, nominal, pytrees
 
 Dynamics = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -83,8 +83,9 @@ class Bounds:
     @classmethod
     def box(cls, thrust_max: float, rate_max=6.0, thrust_min: float = 0.0) -> Bounds:
         """Thrust in ``[thrust_min, thrust_max]`` m/s^2, each body rate within ``±rate_max``."""
-        if not any(isinstance(v, jax.core.Tracer) for v in (thrust_max, rate_max, thrust_min)):
-            rate = np.broadcast_to(np.asarray(rate_max, dtype=float), (3,))
+        values = [pytrees.concrete(v) for v in (thrust_max, rate_max, thrust_min)]
+        if all(v is not None for v in values):
+            rate = np.broadcast_to(values[1], (3,))
             low = np.concatenate([[float(thrust_min)], -rate])
             high = np.concatenate([[float(thrust_max)], rate])
             return cls(lower=pytrees.array(low), upper=pytrees.array(high))
@@ -108,7 +109,7 @@ class MPC:
     regularization: jax.Array  # () Levenberg term added to the input Hessian
     dynamics: Dynamics = struct.field(pytree_node=False)
     horizon: int = struct.field(pytree_node=False, default=20)
-    dt: float = struct.field(pytree_node=False, default=0.02)
+    dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)
     iterations: int = struct.field(pytree_node=False, default=1)
     step_lengths: tuple[float, ...] = struct.field(pytree_node=False, default=(1.0, 0.5, 0.25))
 
@@ -206,11 +207,11 @@ def make(
     dynamics: Dynamics | None = None,
     *,
     horizon: int = 20,
-    dt: float = 0.02,
+    dt: float = defaults.CONTROL_DT,
     iterations: int = 1,
     weights: Weights | None = None,
     bounds: Bounds | None = None,
-    thrust_max: float = 4.5 * nominal.GRAVITY,
+    thrust_max: float = defaults.THRUST_MAX,
     rate_max: float = 6.0,
     regularization: float = 1e-6,
     step_lengths: tuple[float, ...] = (1.0, 0.5, 0.25),

@@ -22,10 +22,11 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from piwan_jax import defaults
 from piwan_jax.linalg import lanes, small_matmul
 from piwan_jax.linalg import small_matvec as _mv
 
-GRAVITY = 9.81  # m/s^2
+GRAVITY = defaults.GRAVITY  # m/s^2
 STATE_DIM = 10
 INPUT_DIM = 4
 
@@ -62,6 +63,17 @@ def quat_conj(q: jax.Array) -> jax.Array:
 def quat_normalize(q: jax.Array) -> jax.Array:
     """Unit quaternion in the direction of ``q`` ``(4, *batch)``."""
     return q / jnp.linalg.norm(q, axis=0, keepdims=True)
+
+
+def quat_exp(r: jax.Array) -> jax.Array:
+    """Unit quaternion ``(4,)`` of a rotation vector ``r (3,)`` (angle ``|r|`` about ``r``),
+    with the series form near zero so that its value and gradient stay finite there."""
+    half = 0.5 * r
+    n2 = jnp.sum(half**2)
+    small = n2 < 1e-12
+    n = jnp.sqrt(jnp.where(small, 1.0, n2))
+    sinc = jnp.where(small, 1.0 - n2 / 6.0, jnp.sin(n) / n)
+    return jnp.concatenate([jnp.cos(jnp.where(small, 0.0, n))[None], sinc * half])
 
 
 def quat_to_rot(q: jax.Array) -> jax.Array:

@@ -24,6 +24,18 @@ def _concrete(leaves) -> bool:
     )
 
 
+def concrete(value, dtype=float) -> np.ndarray | None:
+    """``value`` as a numpy array when it is concrete, ``None`` when it is traced (its values
+    are unknown until the graph runs): validators check what they can and let a tracer
+    through. Anything numpy cannot convert raises as ``np.asarray`` does."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
 def stack(trees):
     """The trees stacked leaf by leaf along a new leading axis (``jnp.stack``'s result)."""
 

@@ -91,7 +91,7 @@ def figures(
     ``prediction.png`` (predicted against true v' on warped_ellipse at 5 m/s, every
     variant's seed-0 model) and ``prediction_rmse.png`` (Table I as bars, from
     ``out/table1.json``). Named controllers resolve to the models under ``models_dir``
-    (``controllers.checkpoint_root``), flying ``reference`` MPC references; ``how`` is
+    (``disturbance_registry.checkpoint_root``), flying ``reference`` MPC references; ``how`` is
     prepended to every caption."""
     out = Path(out)
     wind = wind_lib.constant(*defaults.PAPER_WIND)
@@ -175,7 +175,7 @@ class _Run:
     def model_dir(self, variant: str) -> Path:
         """Where a variant trained on this run's data goes: ``checkpoints/<variant>``, or
         ``checkpoints/<profile>/<variant>`` under a sensing profile (the lookup rule of
-        ``controllers.model_directory``)."""
+        ``disturbance_registry.model_directory``)."""
         if self.sensing.profile == defaults.DEFAULT_SENSING:
             return self.ckpt / variant
         return self.ckpt / self.sensing.profile / variant

@@ -8,18 +8,20 @@ A **sensing profile** (``Sensing``, static and hashable) is a named set of param
   gyroscope, each with a white-noise density, a turn-on bias and a bias that wanders as a
   first-order Gauss-Markov process (PX4's simulated ADIS16448), plus broadband vibration on
   the accelerometer;
-* the state estimator: a fixed-gain (steady-state) Kalman filter per axis on ``[p, v, b_a]``
+* the **state estimator** (``StateEstimate``, ``state_estimator_gains``; not to be confused
+  with the *disturbance* estimators of ``piwan_jax.disturbance``): a fixed-gain
+  (steady-state) Kalman filter per axis on ``[p, v, b_a]``
   driven by the IMU and corrected by the position samples, and a complementary filter on the
   attitude and gyro bias corrected by the attitude samples. It runs on a *delayed horizon*
   (the measurement latency behind) and is predicted forward to now through the buffered IMU
   samples, as PX4's EKF2 output predictor does. It hands the controller ``[p, q, v]`` and an
   acceleration estimate (specific force rotated to the world frame plus gravity, minus the
   estimated bias, low-pass filtered as an INDI loop does, averaged over the control step);
-* an actuation delay (commands reach the plant late; the MPC predicts its estimate forward
-  through the commands still in the pipe, the same compensation for every controller);
-* onboard rates: the MPC re-solved every ``mpc_every`` control periods (the inputs of the
-  last solution played out in between) and every disturbance estimator refreshed every
-  ``estimator_period`` seconds.
+* an actuation delay (commands reach the plant late) and onboard rates: the MPC re-solved
+  every ``mpc_every`` control periods and every disturbance estimator refreshed every
+  ``estimator_period`` seconds. This module only *describes* them (``onboard`` returns a
+  ``loop_types.Onboard``); each controller applies them to itself (``with_onboard``: the
+  MPC predicts over the delay through the commands still in the pipe).
 
 Profiles (``PROFILES``), every figure with its source:
 
@@ -73,6 +75,14 @@ import numpy as np
 from flax import struct
 
 from piwan_jax import defaults, nominal
+from piwan_jax.loop_types import (
+    DirectActuation,
+    Hooks,
+    Observation,
+    Onboard,
+    TrueObservation,
+    delay_split,
+)
 
 PROFILE_NAMES = defaults.SENSING_PROFILES
 DEFAULT_PROFILE = defaults.DEFAULT_SENSING
@@ -327,7 +337,7 @@ def _steady_gain(f, q, h, r, period: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class Gains:
+class StateEstimatorGains:
     """Fixed gains of the estimator (numpy, static)."""
 
     translation: tuple[float, float, float]  # K on [p, v, b_a] per axis at a position sample
@@ -335,8 +345,8 @@ class Gains:
 
 
 @functools.lru_cache(maxsize=32)
-def gains(sensing: Sensing, physics_dt: float) -> Gains:
-    """The steady-state gains of the profile's noise at its pose rate."""
+def state_estimator_gains(sensing: Sensing, physics_dt: float) -> StateEstimatorGains:
+    """The state estimator's steady-state gains for the profile's noise at its pose rate."""
     dt = physics_dt
     period = max(1, sensing.steps(dt)["mocap_period"])
     # Accelerometer noise per sample: white density plus vibration (both per axis).
@@ -353,20 +363,12 @@ def gains(sensing: Sensing, physics_dt: float) -> Gains:
     s_bg2 = max(sensing.gyro_bias_rw, 1e-4) ** 2 * dt
     q_r = np.outer(g_r, g_r) * max(s_g2, 1e-10) + np.diag([0.0, s_bg2])
     kr = _steady_gain(f_r, q_r, np.array([1.0, 0.0]), max(sensing.att_sigma, 1e-5) ** 2, period)
-    return Gains(translation=tuple(float(v) for v in kt), rotation=tuple(float(v) for v in kr))
+    return StateEstimatorGains(
+        translation=tuple(float(v) for v in kt), rotation=tuple(float(v) for v in kr)
+    )
 
 
 # --- pure-JAX pieces -------------------------------------------------------------------------
-
-
-def _rotvec_quat(r: jax.Array) -> jax.Array:
-    """Unit quaternion of a rotation vector ``(3,)`` (small or not)."""
-    half = 0.5 * r
-    n2 = jnp.sum(half**2)
-    small = n2 < 1e-12
-    n = jnp.sqrt(jnp.where(small, 1.0, n2))
-    sinc = jnp.where(small, 1.0 - n2 / 6.0, jnp.sin(n) / n)
-    return jnp.concatenate([jnp.cos(jnp.where(small, 0.0, n))[None], sinc * half])
 
 
 def _quat_rotvec(q: jax.Array) -> jax.Array:
@@ -399,8 +401,8 @@ class Sampler:
 
 
 @struct.dataclass
-class Estimate:
-    """The estimator's state at one instant (delayed horizon or now)."""
+class StateEstimate:
+    """The state estimator's state at one instant (delayed horizon or now)."""
 
     p: jax.Array  # (3,) m
     v: jax.Array  # (3,) m/s
@@ -417,7 +419,7 @@ class SensorState:
     gyro_bias: jax.Array  # (3,) true gyro bias, body
     imu_buffer: jax.Array  # (L, 6) [f, w] measured, the last L samples (L = pose latency)
     pose_buffer: jax.Array  # (L, 8) [p, q, valid] pose samples in flight
-    delayed: Estimate  # the estimate L physics steps ago
+    delayed: StateEstimate  # the estimate L physics steps ago
     accel_filter: jax.Array  # (3,) low-pass state of the world acceleration
     tick: jax.Array  # () int, physics steps flown
     started: jax.Array  # () bool, False at the first control step (nothing flown yet)
@@ -447,7 +449,7 @@ class SensedObservation:
         pose = jnp.zeros((latency, 8), dtype)
         # A pre-flight alignment at rest: the estimator starts converged, knowing the turn-on
         # biases (what EKF2 learns on the ground); the wander is tracked in flight.
-        delayed = Estimate(
+        delayed = StateEstimate(
             p=x0[nominal.POS], v=x0[nominal.VEL], b_a=nominal.rotate(q0, b_a), q=q0, b_g=b_g
         )
         return SensorState(
@@ -493,7 +495,7 @@ class SensedObservation:
         w = samples.omega + b_g + gyro_white * normal(keys[3], (n, 3))
         imu = jnp.concatenate([f, w], axis=-1)
         p_meas = samples.pos + s.pos_sigma * normal(keys[4], (n, 3))
-        q_noise = jax.vmap(_rotvec_quat)(s.att_sigma * normal(keys[5], (n, 3)))
+        q_noise = jax.vmap(nominal.quat_exp)(s.att_sigma * normal(keys[5], (n, 3)))
         q_meas = jax.vmap(nominal.quat_mul)(samples.quat, q_noise)
         period = self._steps["mocap_period"]
         ticks = carry.tick + 1 + jnp.arange(n)
@@ -501,32 +503,34 @@ class SensedObservation:
         pose = jnp.concatenate([p_meas, q_meas, valid[:, None]], axis=-1)
         return imu, pose, b_a_end, b_g_end
 
-    def _propagate(self, est: Estimate, imu: jax.Array) -> tuple[Estimate, jax.Array]:
+    def _propagate(self, est: StateEstimate, imu: jax.Array) -> tuple[StateEstimate, jax.Array]:
         """One IMU step: attitude by the gyro, then ``[p, v]`` by the world acceleration."""
         dt = self.physics_dt
         g = nominal.gravity().astype(imu.dtype)
-        q = nominal.quat_normalize(nominal.quat_mul(est.q, _rotvec_quat((imu[3:] - est.b_g) * dt)))
+        q = nominal.quat_normalize(
+            nominal.quat_mul(est.q, nominal.quat_exp((imu[3:] - est.b_g) * dt))
+        )
         a = nominal.rotate(q, imu[:3]) + g - est.b_a
         v = est.v + dt * a
         p = est.p + dt * est.v + 0.5 * dt * dt * a
         return est.replace(p=p, v=v, q=q), a
 
-    def _correct(self, est: Estimate, pose: jax.Array, gains: Gains) -> Estimate:
+    def _correct(
+        self, est: StateEstimate, pose: jax.Array, gains: StateEstimatorGains
+    ) -> StateEstimate:
         kp, kv, kb = gains.translation
         kq, kbg = gains.rotation
         valid = pose[7]
         e = valid * (pose[:3] - est.p)
         err = valid * _quat_rotvec(nominal.quat_mul(nominal.quat_conj(est.q), pose[3:7]))
-        q = nominal.quat_normalize(nominal.quat_mul(est.q, _rotvec_quat(kq * err)))
+        q = nominal.quat_normalize(nominal.quat_mul(est.q, nominal.quat_exp(kq * err)))
         # The gains come from models where the biases enter as -b: their signs carry that.
-        return Estimate(
+        return StateEstimate(
             p=est.p + kp * e, v=est.v + kv * e, b_a=est.b_a + kb * e, q=q, b_g=est.b_g + kbg * err
         )
 
     def __call__(self, carry: SensorState, ps, last, key):
-        from piwan_jax.closed_loop import Observation  # the loop's type; no import cycle
-
-        gains_ = gains(self.sensing, self.physics_dt)
+        gains_ = state_estimator_gains(self.sensing, self.physics_dt)
         n = self.substeps
         # Before the first step nothing has been flown and the samples are zeros: measure
         # the vehicle at rest where it stands instead (discarded below), so nothing is NaN.
@@ -608,7 +612,7 @@ class DelayedActuation:
 
     @property
     def split(self) -> tuple[int, int]:
-        return divmod(self.delay, self.substeps)
+        return delay_split(self.delay, self.substeps)
 
     def init(self, u0: jax.Array):
         m, r = self.split
@@ -627,43 +631,48 @@ class DelayedActuation:
         return per_substep, pipe[1:]
 
 
-def hooks(sensing: Sensing, plant_params):
-    """The loop's ``Hooks`` for a profile (the default hooks for ``ideal``)."""
-    from piwan_jax import closed_loop
-
+def hooks(sensing: Sensing, plant_params, samples_per_step: int | None = None) -> Hooks:
+    """The loop's ``Hooks`` for a profile (the default hooks for ``ideal``) on a plant of
+    ``plant_params`` that samples ``samples_per_step`` substeps per control step (its
+    ``Plant.samples_per_step``; the physics substeps when not given). A profile whose
+    sensors sample the physics substeps, or whose delay splits a control period, needs a
+    plant that has them: a ``ValueError`` on the nominal plant."""
     if sensing.is_ideal:
-        return closed_loop.Hooks()
+        return Hooks()
     steps = sensing.steps(plant_params.physics_dt)
+    substeps = plant_params.substeps
+    if samples_per_step is not None and samples_per_step != substeps:
+        split = delay_split(steps["actuation_delay"], substeps)[1]
+        if sensing.mocap_rate > 0 or split:
+            raise ValueError(
+                f"sensing profile {sensing.profile!r} samples sensors or delays commands "
+                f"within a control period, and this plant has {samples_per_step} sample per "
+                "step: fly it on the mjx or jax plant (the nominal plant flies only ideal sensing)"
+            )
     observation = (
-        SensedObservation(sensing, plant_params.physics_dt, plant_params.substeps)
+        SensedObservation(sensing, plant_params.physics_dt, substeps)
         if sensing.mocap_rate > 0
-        else closed_loop.TrueObservation()
+        else TrueObservation()
     )
     actuation = (
-        DelayedActuation(steps["actuation_delay"], plant_params.substeps)
+        DelayedActuation(steps["actuation_delay"], substeps)
         if steps["actuation_delay"] > 0
-        else closed_loop.DirectActuation()
+        else DirectActuation()
     )
     sample = Sampler() if sensing.mocap_rate > 0 else None
-    return closed_loop.Hooks(observation=observation, actuation=actuation, sample=sample)
+    return Hooks(observation=observation, actuation=actuation, sample=sample)
 
 
-def apply(controller, sensing: Sensing, plant_params):
-    """``controller`` with the profile's onboard settings: the actuation delay it
-    compensates, its solve period and its estimator's refresh period (an ``MPCController``;
-    any other controller, and every controller under ``ideal``, is returned as it is)."""
-    from piwan_jax import closed_loop
-
-    if not isinstance(controller, closed_loop.MPCController) or sensing.is_ideal:
-        return controller
-    steps = sensing.steps(plant_params.physics_dt)
-    est = controller.estimator
-    every = sensing.estimator_every(plant_params.control_dt)
-    if every is not None:
-        est = est.replace(every=every)
-    return controller.replace(
-        estimator=est,
-        delay=steps["actuation_delay"],
+def onboard(sensing: Sensing, plant_params) -> Onboard | None:
+    """The onboard settings the profile describes, for a controller to apply to itself
+    (``Controller.with_onboard``): the actuation delay in physics steps, the solve period,
+    the estimator's refresh period; ``None`` under ``ideal``, where there are none."""
+    if sensing.is_ideal:
+        return None
+    return Onboard(
+        control_dt=plant_params.control_dt,
         physics_dt=plant_params.physics_dt,
+        delay=sensing.steps(plant_params.physics_dt)["actuation_delay"],
         solve_every=int(sensing.mpc_every),
+        estimator_every=sensing.estimator_every(plant_params.control_dt),
     )

@@ -302,9 +302,8 @@ def custom(position_fn: Callable, duration: float = DURATION, name: str = "custo
             f"position_fn(t) must return shape (3,), got {getattr(p0, 'shape', type(p0))}"
         )
     for t in (0.0, 0.5 * duration, duration):
-        try:
-            p = np.asarray(position_fn(jnp.float32(t)))
-        except jax.errors.TracerArrayConversionError:
+        p = pytrees.concrete(position_fn(jnp.float32(t)))
+        if p is None:
             break  # built inside a trace (e.g. differentiated through): values unknown
         if not np.all(np.isfinite(p)):
             raise ValueError(f"position_fn({t:g}) is not finite ({p.tolist()}): fix the function")

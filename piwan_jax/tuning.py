@@ -18,6 +18,8 @@ estimator's window average, the MPC's Gauss-Newton iteration and its warm start,
 
 ``LoopParams`` is a pytree; ``apply`` turns it into the MPC and estimator the closed loop
 flies, so a tuned controller is flown with ``closed_loop.track(..., mpc=, estimator=)``.
+The loss episodes build their controller with ``mpc_controller.mpc_controller`` and wire
+their sensing with ``episode.with_sensing``, as every other flight does.
 """
 
 from __future__ import annotations
@@ -32,10 +34,13 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import closed_loop, controllers, io, trajectories
+from piwan_jax import closed_loop, io, trajectories
 from piwan_jax import defaults as defaults_lib
-from piwan_jax import estimator as estimator_lib
+from piwan_jax import disturbance as disturbance_lib
+from piwan_jax import disturbance_registry as registry
+from piwan_jax import episode as episode_lib
 from piwan_jax import mpc as mpc_lib
+from piwan_jax import mpc_controller as mpc_controller_lib
 from piwan_jax import plant as plant_lib
 
 # Winds of the training grid (as collected) and a held-out set none of which is on it.
@@ -54,10 +59,10 @@ class LoopParams:
     log_window: jax.Array  # (N_T,) log-weights of the estimator's window average
     # the estimator's horizon and adaptation parameters (None where it has none)
     horizon_gain: jax.Array | None = None  # (3,) β
-    adapt: estimator_lib.Adaptation | None = None
+    adapt: disturbance_lib.Adaptation | None = None
 
 
-def defaults(est: estimator_lib.Estimator) -> LoopParams:
+def hand_set(est: disturbance_lib.Estimator) -> LoopParams:
     """The hand-set controller: paper weights, the estimator's Λ, its window weights (a
     plain mean when it has none), β and adaptation."""
     log_window = jnp.zeros(est.n_t) if est.log_weights is None else est.log_weights
@@ -71,7 +76,7 @@ def defaults(est: estimator_lib.Estimator) -> LoopParams:
     )
 
 
-def apply(params: LoopParams, mpc: mpc_lib.MPC, est: estimator_lib.Estimator):
+def apply(params: LoopParams, mpc: mpc_lib.MPC, est: disturbance_lib.Estimator):
     """The ``(mpc, estimator)`` that ``params`` describe."""
     paper = mpc_lib.Weights.paper()
     log_q = jnp.clip(params.log_q, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
@@ -124,7 +129,7 @@ class TuneConfig:
             )
         for name in self.trajectories:
             trajectories.get(name)
-        closed_loop.check_reference(self.reference)
+        mpc_controller_lib.check_reference(self.reference)
         self.profile()
 
     def profile(self):
@@ -150,9 +155,10 @@ class _Step:
     reference: str
     sensing: Any  # a sensing.Sensing (hashable)
     learn_adapt: bool = False
+    name: str = "nom"  # the controller tuned (the oracle's prediction model differs)
 
     @classmethod
-    def of(cls, cfg: TuneConfig) -> _Step:
+    def of(cls, cfg: TuneConfig, name: str = "nom") -> _Step:
         return cls(
             cfg.learning_rate,
             cfg.clip,
@@ -163,6 +169,7 @@ class _Step:
             cfg.reference,
             cfg.profile(),
             cfg.learn_adapt,
+            name,
         )
 
 
@@ -180,17 +187,12 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
 
 
 def controller(
-    params, plant, mpc, est, reference: str = defaults_lib.DEFAULT_REFERENCE
-) -> closed_loop.MPCController:
-    """The MPC controller that ``params`` describe, for ``closed_loop.episode``."""
+    params, plant, mpc, est, reference: str = defaults_lib.DEFAULT_REFERENCE, name: str = "nom"
+) -> mpc_controller_lib.MPCController:
+    """The MPC controller ``name`` (its prediction model: the oracle's holds the plant's law)
+    that ``params`` describe, for ``episode.episode``; built by the one constructor."""
     m, e = apply(params, mpc, est)
-    return closed_loop.MPCController(
-        mpc=closed_loop.prediction_mpc(m, e),
-        estimator=e,
-        correction=jnp.zeros(3),
-        control_dt=plant.params.control_dt,
-        reference=reference,
-    )
+    return mpc_controller_lib.mpc_controller(name, plant, mpc=m, estimator=e, reference=reference)
 
 
 def batch_loss(
@@ -204,18 +206,17 @@ def batch_loss(
     burn_in,
     reference: str = defaults_lib.DEFAULT_REFERENCE,
     sensing=None,
+    name: str = "nom",
 ):
     """Mean squared position error (m^2) over a batch of closed-loop windows (``scenarios``
     with a leading batch axis), the first ``burn_in`` steps of each flown but not scored;
-    ``sensing`` a ``sensing.Sensing`` (``None``: ideal), its noise from each scenario's key."""
-    from piwan_jax import sensing as sensing_lib
-
-    ctrl = controller(params, plant, mpc, est, reference)
+    ``sensing`` a ``sensing.Sensing`` (``None``: ideal), its noise from each scenario's key;
+    ``name`` the controller whose prediction model flies (only ``"oracle"`` differs)."""
+    ctrl = controller(params, plant, mpc, est, reference, name)
     hooks = closed_loop.Hooks()
     if sensing is not None:
-        ctrl = sensing_lib.apply(ctrl, sensing, plant.params)
-        hooks = sensing_lib.hooks(sensing, plant.params)
-    result = closed_loop.episode(plant, ctrl, scenarios, steps=steps, hooks=hooks)
+        ctrl, hooks = episode_lib.with_sensing(plant, ctrl, sensing)
+    result = episode_lib.episode(plant, ctrl, scenarios, steps=steps, hooks=hooks)
     err = result.positions[:, burn_in:] - result.references[:, burn_in:]
     return jnp.mean(jnp.sum(err**2, axis=-1))
 
@@ -234,13 +235,14 @@ def episode_loss(
     reference: str = defaults_lib.DEFAULT_REFERENCE,
     sensing=None,
     sensing_seed: int = 0,
+    name: str = "nom",
 ):
     """``batch_loss`` of one window of ``trajectory`` in ``wind`` started at ``t0``."""
     sc = closed_loop.scenario(trajectory, wind, t0=t0, seed=sensing_seed)
     batch = jax.tree.map(lambda a: a[None], sc)
     return batch_loss(
         params, plant, mpc, est, batch, steps=steps, burn_in=burn_in, reference=reference,
-        sensing=sensing,
+        sensing=sensing, name=name,
     )  # fmt: skip
 
 
@@ -261,6 +263,7 @@ def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, bur
     (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
         params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in,
         reference=cfg.reference, sensing=None if cfg.sensing.is_ideal else cfg.sensing,
+        name=cfg.name,
     )  # fmt: skip
     mask = _mask(start, cfg)
     grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)
@@ -286,7 +289,7 @@ def tune(
     *,
     plant: plant_lib.Plant | None = None,
     mpc: mpc_lib.MPC | None = None,
-    estimator: estimator_lib.Estimator | None = None,
+    estimator: disturbance_lib.Estimator | None = None,
     progress: bool = True,
     log=None,
 ):
@@ -298,15 +301,16 @@ def tune(
     (a fixed sequence, so the same seed gives the same result)."""
     cfg = TuneConfig() if cfg is None else cfg
     plant = plant or plant_lib.make("jax")
-    mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
-    est = controllers.make_estimator(controller) if estimator is None else estimator
+    mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
+    est = registry.make_estimator(controller) if estimator is None else estimator
     dt = plant.params.control_dt
     steps = int(round(cfg.window_seconds / dt))
     burn_in = int(round(cfg.burn_in_seconds / dt))
-    start = defaults(est)
+    start = hand_set(est)
     rng = np.random.default_rng(cfg.seed)
     duration = min(trajectories.get(n).duration for n in cfg.trajectories)
-    params, opt_state = start, _optimizer(_Step.of(cfg)).init(start)
+    step_cfg = _Step.of(cfg, controller)
+    params, opt_state = start, _optimizer(step_cfg).init(start)
     history = []
     bar = io.progress_bar(cfg.steps, "tune", progress, unit="step")
     for k in range(cfg.steps):
@@ -319,7 +323,7 @@ def tune(
             mpc,
             est,
             batch,
-            cfg=_Step.of(cfg),
+            cfg=step_cfg,
             steps=steps,
             burn_in=burn_in,
         )
@@ -348,10 +352,10 @@ def flown_rmse(
     """Tracking RMSE (m) of full episodes, one per ``(trajectory name, (vx, vy))`` of
     ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
     plant = plant or plant_lib.make("jax")
-    mpc = closed_loop.default_mpc(plant) if mpc is None else mpc
-    est = controllers.make_estimator(controller) if estimator is None else estimator
+    mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
+    est = registry.make_estimator(controller) if estimator is None else estimator
     # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.
-    mpc, est = apply(defaults(est) if params is None else params, mpc, est)
+    mpc, est = apply(hand_set(est) if params is None else params, mpc, est)
     result = closed_loop.track_many(
         controller,
         [n for n, _ in cells],

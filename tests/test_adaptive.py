@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, closed_loop, controllers, models, nominal, tuning
-from piwan_jax import estimator as E
+from piwan_jax import checkpoint, closed_loop, models, nominal, tuning
+from piwan_jax import disturbance as E
+from piwan_jax import disturbance_registry as registry
 from piwan_jax import mpc as mpc_lib
 
 SPEC = models.ModelSpec(kind="tcn", window=6, channels=8, dilations=(1, 2), head=(16,))
@@ -201,7 +202,7 @@ def test_derived_controllers_read_their_sidecar(tmp_path):
     import json
     import shutil
 
-    shutil.copytree(controllers.shipped_root() / "pi-wan", tmp_path / "pi-wan")
+    shutil.copytree(registry.shipped_root() / "pi-wan", tmp_path / "pi-wan")
     side = {
         "controllers": {
             "pi-wan-adaptive": {
@@ -214,16 +215,16 @@ def test_derived_controllers_read_their_sidecar(tmp_path):
         }
     }
     (tmp_path / "pi-wan" / "adaptation.json").write_text(json.dumps(side))  # fmt: skip
-    est = controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
+    est = registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
     np.testing.assert_allclose(est.gain, [0.9, 0.8, 1.1], rtol=1e-6)
     np.testing.assert_allclose(est.horizon_gain, [0.2, 0.3, 0.4], rtol=1e-6)
     assert est.adapt.describe()["bandwidth"] == pytest.approx(7.5, rel=1e-5)
-    plain = controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path, tuned={})
+    plain = registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path, tuned={})
     assert plain.adapt.describe()["bandwidth"] == pytest.approx(20.0, rel=1e-5)
-    assert controllers.make_estimator("pi-wan-horizon", models_dir=tmp_path).adaptation == "none"
+    assert registry.make_estimator("pi-wan-horizon", models_dir=tmp_path).adaptation == "none"
     (tmp_path / "pi-wan" / "adaptation.json").write_text("{not json")
     with pytest.raises(ValueError, match="cannot read tuned parameters"):
-        controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
+        registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
     with pytest.raises(ValueError, match="horizon_points"):
         E.make("model", model=_model(), horizon_points=(3, 1))
     with pytest.raises(ValueError, match="learned model"):
@@ -247,7 +248,7 @@ def test_gradients_through_the_adaptive_loop_match_finite_differences():
             horizon_gain=est.horizon_gain.astype(jnp.float64),
         )
         traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
-        start = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.defaults(est))
+        start = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.hand_set(est))
         from jax.flatten_util import ravel_pytree
 
         flat, unravel = ravel_pytree(start)

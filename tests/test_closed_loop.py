@@ -58,7 +58,7 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
 def test_second_call_with_new_data_does_not_recompile(twin_plant):
     kw = dict(plant=twin_plant, seconds=0.5)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
-    size = cl._episode_typed_jit._cache_size()
+    size = pw.episode._episode_typed_jit._cache_size()
     cl.track(
         "nom",
         pw.trajectories.get("spiral"),
@@ -68,7 +68,7 @@ def test_second_call_with_new_data_does_not_recompile(twin_plant):
         mpc=cl.default_mpc(twin_plant),
         **kw,
     )
-    assert cl._episode_typed_jit._cache_size() == size
+    assert pw.episode._episode_typed_jit._cache_size() == size
 
 
 # The closed-loop gradient against finite differences (MPC weights, Λ, window weights)
@@ -86,20 +86,34 @@ def test_track_rejects_bad_arguments(twin_plant):
 
 
 @pytest.mark.parametrize("mpc_dt", [0.02, 0.04, 0.05])
-def test_reference_schedule_equals_the_horizon_reference(mpc_dt):
-    """The closed loop's precomputed reference (MPC step a multiple of the control period)
-    and its per-step fallback (0.05 s over 0.02 s) both give what each step's own horizon
-    evaluation gives."""
+def test_the_episodes_reference_equals_the_horizon_reference(mpc_dt):
+    """The episode's precomputed reference table (MPC step a multiple of the control
+    period) and its per-step fallback (0.05 s over 0.02 s), as the episode slices them, both
+    give the trajectory's own reference at each horizon point."""
     import jax
     import jax.numpy as jnp
 
+    from piwan_jax import episode as episode_lib
+
     traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate_t"))
-    m = pw.mpc.make(horizon=8, dt=mpc_dt)
-    at = jax.jit(cl.reference_schedule(traj, m, 1.5, 0.02, 40))
+    h, dt, t0, steps = 8, 0.02, 1.5, 40
+    stride = episode_lib._stride(mpc_dt, dt)
+    assert (stride is None) == (mpc_dt == 0.05)
+    kw = dict(horizon=h, stride=stride, dt=dt)
+    table = None
+    if stride is not None:
+        table = episode_lib.reference_table(traj, t0, steps=steps, **kw)
+
+    @jax.jit
+    def at(k):
+        ref = episode_lib.reference_at(traj, t0, table, k, preview_dt=mpc_dt, **kw)
+        return ref.states, ref.inputs
+
     for k in (0, 7, 39):
         x_ref, u_ref = at(jnp.asarray(k))
-        want_x, want_u = cl.horizon_reference(traj, m, 1.5 + 0.02 * k)
-        assert x_ref.shape == (9, 10) and u_ref.shape == (8, 4)
+        times = t0 + dt * k + mpc_dt * jnp.arange(h + 1)
+        want_x, want_u = jax.vmap(traj.reference)(times)
+        assert x_ref.shape == (9, 10) and u_ref.shape == (9, 4)
         np.testing.assert_allclose(x_ref, want_x, atol=2e-5)
         np.testing.assert_allclose(u_ref, want_u, atol=2e-4)
 

@@ -6,33 +6,33 @@ import pytest
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
-from piwan_jax import estimator, nominal
+from piwan_jax import disturbance, nominal
 
 
 def test_window_average_and_refresh_period():
-    est = estimator.make("dob", n_t=4, every=3, gain=[1.0, 0.5, 0.0])
+    est = disturbance.make("dob", n_t=4, every=3, gain=[1.0, 0.5, 0.0])
     x, u = nominal.hover_state((0, 0, 1)), nominal.hover_input()
-    state = estimator.init(est, x, u)
+    state = disturbance.init(est, x, u)
     f_nom = nominal.accel(x, u)
     estimates = []
     for k in range(1, 10):
-        state = estimator.observe(est, state, x, u, f_nom + jnp.array([k, 2.0 * k, 1.0]))
+        state = disturbance.observe(est, state, x, u, f_nom + jnp.array([k, 2.0 * k, 1.0]))
         estimates.append(np.asarray(state.estimate))
     # Refreshed at steps 3, 6, 9 with the mean of the last (up to) 4 residuals; held between.
     np.testing.assert_allclose(estimates[2], [2.0, 4.0, 1.0], rtol=1e-6)  # mean of 1, 2, 3
     np.testing.assert_allclose(estimates[3], estimates[2])
     np.testing.assert_allclose(estimates[5], [4.5, 9.0, 1.0], rtol=1e-6)  # mean of 3..6
     np.testing.assert_allclose(estimates[8], [7.5, 15.0, 1.0], rtol=1e-6)  # mean of 6..9
-    np.testing.assert_allclose(estimator.disturbance(est, state), [7.5, 7.5, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(disturbance.disturbance(est, state), [7.5, 7.5, 0.0], rtol=1e-6)
 
 
 def test_bad_estimator_settings_are_refused():
     with pytest.raises(ValueError, match="kind"):
-        estimator.make("kalman")
+        disturbance.make("kalman")
     with pytest.raises(ValueError, match="positive"):
-        estimator.make("dob", n_t=0)
+        disturbance.make("dob", n_t=0)
     with pytest.raises(ValueError, match="trained model"):
-        estimator.make("model")
+        disturbance.make("model")
     with pytest.raises(ValueError, match="unknown controller"):
         cl.make_estimator("no-such-controller")
 

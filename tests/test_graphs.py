@@ -88,7 +88,7 @@ def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
     try:
         cl.scenario("circle", (3.0, 1.0), seed=4)
         mpc_lib.make()
-        pw.estimator.make("dob", gain=(1.0, 1.0, 1.0))
+        pw.disturbance.make("dob", gain=(1.0, 1.0, 1.0))
     finally:
         jax._src.interpreters.pxla._cached_compilation = real
     assert not compiled

@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piwan_jax import checkpoint, cli, controllers, defaults, io, models
+from piwan_jax import checkpoint, cli, defaults, io, models
 from piwan_jax import dataset as data_lib
+from piwan_jax import disturbance_registry as registry
 
 PACKAGE = Path(__file__).resolve().parents[1] / "piwan_jax"
 
@@ -29,6 +30,116 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.Import):
             found |= {a.name for a in node.names if a.name.startswith("piwan_jax")}
     return found
+
+
+# The package's layers, lowest first: a module imports only modules of its own layer or
+# of a layer below (only the command sits above the package root).
+LAYERS = (
+    ("defaults", "io", "pytrees", "linalg", "_compat"),  # constants, files, pytrees, algebra
+    ("nominal", "sharding", "graphs"),
+    ("trajectories", "wind"),
+    ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
+    ("loop_types",),  # the loop's interface types: a leaf above the plant
+    ("sensing", "mpc", "models"),
+    ("disturbance", "checkpoint"),  # disturbance estimators, model files
+    ("disturbance_registry",),  # names and model directories -> disturbance estimators
+    ("scenarios", "flatness", "mpc_controller"),  # what an episode is; the controllers
+    ("episode",),  # one batched episode scan
+    ("closed_loop",),  # run / fly / track / track_many
+    ("dataset", "flight_log"),
+    ("collect",),
+    ("train", "tuning"),
+    ("evaluate", "plots"),
+    ("reproduce",),
+    ("__init__", "estimator", "controllers"),  # the package root; deprecated names
+    ("cli",),  # the piwan command reads everything; nothing imports it
+)
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PACKAGE).with_suffix("")
+    name = ".".join(rel.parts)
+    return name[: -len(".__init__")] if name.endswith(".__init__") and "." in name else name
+
+
+def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
+    """``{module: modules of the package it imports}``, every import statement counted
+    (function-local ones too), module names relative to the package (``plant.core``)."""
+    modules = {_module_name(p): p for p in package.rglob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                # ``from piwan_jax.x import y`` reads x, or the module x.y when there is one
+                targets = [f"{node.module}.{a.name}" for a in node.names]
+            for target in targets:
+                if target != "piwan_jax" and not target.startswith("piwan_jax."):
+                    continue
+                target = target[len("piwan_jax.") :]
+                while target and target not in modules:
+                    target = target.rpartition(".")[0]
+                target = target or "__init__"  # the package root itself
+                if target != name and not name.startswith(target + "."):
+                    found.add(target)
+        graph[name] = found
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def layering_violations(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a higher layer, and every module no layer lists."""
+    layer = {m: i for i, names in enumerate(LAYERS) for m in names}
+    bad = [f"{m} is in no layer of LAYERS" for m in graph if m not in layer]
+    for module, targets in graph.items():
+        for target in targets:
+            if module in layer and target in layer and layer[target] > layer[module]:
+                bad.append(f"{module} (layer {layer[module]}) imports {target} ({layer[target]})")
+    return sorted(bad)
+
+
+def test_imports_run_one_way_function_local_ones_included():
+    graph = import_graph()
+    assert _cycles(graph) == []
+    assert layering_violations(graph) == []
+    # The pass sees function-local imports and would catch a cycle hidden by them.
+    assert "loop_types" in graph["sensing"] and "episode" in graph["tuning"]
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    upward = dict(graph, sensing=graph["sensing"] | {"closed_loop"})
+    assert layering_violations(upward) == ["sensing (layer 5) imports closed_loop (10)"]
 
 
 def test_no_library_module_imports_the_package_root_or_the_cli():
@@ -45,11 +156,18 @@ def test_no_library_module_imports_the_package_root_or_the_cli():
 
 
 def test_the_closed_loop_does_not_load_checkpoints_itself():
-    names = _imports(PACKAGE / "closed_loop.py")
-    assert "piwan_jax.checkpoint" not in names
-    assert not any(n.endswith(".checkpoint") for n in names)
-    text = (PACKAGE / "closed_loop.py").read_text()
-    assert "os.environ" not in text
+    for stage in (
+        "loop_types",
+        "scenarios",
+        "flatness",
+        "mpc_controller",
+        "episode",
+        "closed_loop",
+    ):
+        names = _imports(PACKAGE / f"{stage}.py")
+        assert "piwan_jax.checkpoint" not in names, stage
+        assert not any(n.endswith(".checkpoint") for n in names), stage
+        assert "os.environ" not in (PACKAGE / f"{stage}.py").read_text(), stage
     for path in PACKAGE.rglob("*.py"):  # the library reads the variable, never writes it
         text = path.read_text().replace('os.environ["PIWAN', "")
         if path.name == "io.py":  # the one write: XLA's flags, when a user asks for it
@@ -87,22 +205,22 @@ def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
     assert pw.plant.QuadParams().control_dt == pytest.approx(defaults.CONTROL_DT)
     assert collect.CollectConfig().wind_x == defaults.TRAIN_WIND_X
     assert tuning.TUNE_WINDS == defaults.TRAIN_WINDS and evaluate.TEST_WINDS == defaults.TEST_WINDS
-    assert train.VARIANTS == defaults.VARIANTS and controllers.NAMES == defaults.CONTROLLERS
+    assert train.VARIANTS == defaults.VARIANTS and registry.NAMES == defaults.CONTROLLERS
     assert pw.trajectories.names() == defaults.TRAJECTORIES
     assert pw.plant.BACKENDS == defaults.PLANT_BACKENDS
 
 
 def test_one_rule_finds_the_models(tmp_path, monkeypatch):
     monkeypatch.delenv(defaults.CHECKPOINTS_ENV, raising=False)
-    shipped = controllers.shipped_root()
+    shipped = registry.shipped_root()
     assert (shipped / "pi-wan" / "model.json").is_file()
-    assert controllers.checkpoint_root() == shipped
+    assert registry.checkpoint_root() == shipped
     monkeypatch.setenv(defaults.CHECKPOINTS_ENV, str(tmp_path / "env"))
-    assert controllers.checkpoint_root() == tmp_path / "env"
-    assert controllers.checkpoint_root(tmp_path / "given") == tmp_path / "given"
-    assert controllers.model_directory("tcn", tmp_path) == tmp_path / "tcn"
+    assert registry.checkpoint_root() == tmp_path / "env"
+    assert registry.checkpoint_root(tmp_path / "given") == tmp_path / "given"
+    assert registry.model_directory("tcn", tmp_path) == tmp_path / "tcn"
     with pytest.raises(ValueError, match="no model directory"):
-        controllers.load_model("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
+        registry.load_model("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
 
 
 def test_written_files_get_the_usual_permissions(tmp_path):
@@ -210,13 +328,16 @@ def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
         assert run.returncode == 1 and float(run.stdout) == pytest.approx(69.85414)
         assert "cpu_aot_loader" not in run.stderr, run.stderr[:300]
         assert run.stderr.splitlines() == ["a genuine message", "the exit message"]
-    # Without the filter the same warm run logs them: the cache did hit, and the filter
-    # is what keeps stderr clean.
+    # Without the filter the same warm run logs them where this CPU's XLA build does (the
+    # mismatch is between feature sets: some machines never log it, and then the filter has
+    # nothing to drop); the genuine line passes either way.
     loud = script.replace("enable_compilation_cache()", "enable_compilation_cache(quiet=False)")
     run = subprocess.run(
         [sys.executable, "-c", loud], env=env, capture_output=True, text=True, timeout=120
     )
-    assert "+prefer-no-gather is not" in run.stderr and "a genuine message" in run.stderr
+    assert "a genuine message" in run.stderr
+    logged = [line for line in run.stderr.splitlines() if "cpu_aot_loader" in line]
+    assert all("+prefer-no-gather is not" in line or "-scatter" in line for line in logged)
 
 
 def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_after():

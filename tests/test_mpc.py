@@ -95,6 +95,12 @@ def _check_kkt():
     assert objective(u) == pytest.approx(float(sol.cost), rel=1e-10)
 
 
+def _horizon_reference(trajectory, m, t):
+    """Reference states ``(H + 1, 10)`` and inputs ``(H, 4)`` over the horizon from ``t``."""
+    x_ref, u_ref = jax.vmap(trajectory.reference)(t + m.dt * jnp.arange(m.horizon + 1))
+    return x_ref, u_ref[:-1]
+
+
 def test_warm_start_beats_cold_start_at_equal_iterations():
     m = mpc_lib.make()
     traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
@@ -103,13 +109,13 @@ def test_warm_start_beats_cold_start_at_equal_iterations():
     @jax.jit
     def compare(k, x, state):
         """One closed-loop step at step k: the warm and the cold solve of the same problem."""
-        x_ref, u_ref = pw.closed_loop.horizon_reference(traj, m, k * m.dt)
+        x_ref, u_ref = _horizon_reference(traj, m, k * m.dt)
         warm = mpc_lib.solve(m, x, x_ref, u_ref, mpc_lib.shift(state.inputs))
         cold = mpc_lib.solve(m, x, x_ref, u_ref, hover)
         return nominal.step(x, warm.inputs[0], m.dt), warm, warm.cost, cold.cost
 
     x = traj.reference(0.0)[0]
-    x_ref, u_ref = pw.closed_loop.horizon_reference(traj, m, 0.0)
+    x_ref, u_ref = _horizon_reference(traj, m, 0.0)
     state = mpc_lib.solve(m, x, x_ref, u_ref, u_ref)
     x = nominal.step(x, state.inputs[0], m.dt)
     warm_costs, cold_costs = [], []

@@ -108,10 +108,11 @@ def test_latencies_are_exactly_the_set_number_of_steps(twin_plant):
 
     # End to end: 5 physics steps of delay, the plant's mean input over a step is half the
     # command before and half this one.
-    ctrl = sensing.apply(cl.mpc_controller("nom", twin_plant), prof, twin_plant.params)
     delayed = sensing.resolve("mocap", {"actuation_delay": 0.01})
-    ctrl = sensing.apply(cl.mpc_controller("nom", twin_plant), delayed, twin_plant.params)
-    assert ctrl.delay == 5
+    onboard = sensing.onboard(delayed, twin_plant.params)
+    assert onboard.delay == 5 and onboard.split == (0, 5) and onboard.lead == pytest.approx(0.01)
+    ctrl = cl.mpc_controller("nom", twin_plant).with_onboard(onboard)
+    assert ctrl.onboard.delay == 5 and ctrl.lead == pytest.approx(0.01)
     hooks = sensing.hooks(sensing.resolve("ideal", {"actuation_delay": 0.01}), twin_plant.params)
     res = cl.run(twin_plant, ctrl, [cl.scenario("circle", (2.0, 0.0))], seconds=0.5, hooks=hooks)
     u = np.asarray(res.inputs[0])
@@ -142,7 +143,7 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     """``sensing="ideal"`` flies exactly the loop with the default hooks, and the numbers
     of the loop before sensing existed (golden values of ``track``, this machine's float32)."""
     # The hand-set observer (N_T = 10) the golden values were flown with, not the tuned one.
-    est = pw.estimator.make("dob")
+    est = pw.disturbance.make("dob")
     ctrl = cl.mpc_controller("dob", twin_plant, estimator=est)
     sc = [cl.scenario("warped_ellipse", (5.0, 0.0))]
     plain = cl.run(twin_plant, ctrl, sc, seconds=1.0)
@@ -154,7 +155,9 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     np.testing.assert_array_equal(np.asarray(plain.states[0]), np.asarray(via_track.states))
     np.testing.assert_array_equal(np.asarray(ideal.observed_states), np.asarray(ideal.states))
     assert sensing.hooks(sensing.resolve("ideal"), twin_plant.params) == cl.Hooks()
-    assert sensing.apply(ctrl, sensing.resolve("ideal"), twin_plant.params) is ctrl
+    assert sensing.onboard(sensing.resolve("ideal"), twin_plant.params) is None
+    wired, hooks = cl.with_sensing(twin_plant, ctrl, "ideal")
+    assert wired is ctrl and hooks == cl.Hooks()
     # Golden: the last state of this 1 s episode on the code before pw.sensing existed.
     golden = [0.043041, 0.047862, 1.540120]
     np.testing.assert_allclose(np.asarray(via_track.states[-1, :3]), golden, atol=2e-4)
@@ -200,7 +203,10 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
     """``mpc_every=3``: between solves the commands are the last solution's next inputs;
     ``estimator_period=0.2``: the disturbance handed to the MPC changes every 10 steps."""
     prof = sensing.resolve("ideal", {"mpc_every": 3, "estimator_period": 0.2})
-    ctrl = sensing.apply(cl.mpc_controller("dob", twin_plant), prof, twin_plant.params)
+    ctrl = cl.mpc_controller("dob", twin_plant).with_onboard(
+        sensing.onboard(prof, twin_plant.params)
+    )
+    assert ctrl.onboard.solve_every == 3 and ctrl.estimator.every == 10
     sc = cl.scenario("circle", (4.0, 0.0))
     x0 = cl.start_state(sc)
     ref = cl.reference_points(sc.trajectory, 0.02 * jnp.arange(ctrl.horizon + 1))
@@ -230,9 +236,11 @@ def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
     for wind, mass, drag in (((5.0, 0.0, 0.0), 1.0, 1.0), ((2.0, -3.0, 0.0), 1.2, 1.3)):
         u = jnp.array([9.81 * mass, 0.0, 0.0, 0.0])
         truth = cl.OracleInput(
-            wind=jnp.asarray(wind), mass_scale=jnp.asarray(mass), drag_scale=jnp.asarray(drag),
+            truth=cl.Truth(
+                wind=jnp.asarray(wind), mass_scale=jnp.asarray(mass), drag_scale=jnp.asarray(drag)
+            ),
             correction=jnp.zeros(3),
-        )  # fmt: skip
+        )
         ps = pw.plant.init(twin_plant, x, pw.wind.constant(*wind))
         ps = ps.replace(rotor=jnp.full(4, twin_plant.params.rotor_hover * mass))
         _, out = pw.plant.step(twin_plant, ps, u, pw.wind.constant(*wind), mass, drag)
@@ -273,10 +281,10 @@ def test_closed_loop_gradients_with_sensing_match_finite_differences():
     with jax.enable_x64(True):
         plant = pw.plant.make("jax")
         mpc = cl.default_mpc(plant, horizon=6, step_lengths=(1.0,))
-        est = pw.estimator.make("dob", gain=0.8, n_t=3)
+        est = pw.disturbance.make("dob", gain=0.8, n_t=3)
         prof = sensing.resolve("onboard")
         traj = pw.trajectories.anonymous(pw.trajectories.get("circle"))
-        start = tuning.defaults(est)
+        start = tuning.hand_set(est)
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) + 0.1, start)
         from jax.flatten_util import ravel_pytree
 

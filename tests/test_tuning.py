@@ -15,9 +15,9 @@ def _problem(dtype):
     # One step length in the MPC's line search: the same solver, a third of the graph to
     # compile (gradients through three trial rollouts compile for minutes on 2 cores).
     mpc = closed_loop.default_mpc(plant, horizon=10, step_lengths=(1.0,))
-    est = pw.estimator.make("dob", gain=0.6, n_t=4)
+    est = pw.disturbance.make("dob", gain=0.6, n_t=4)
     traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
-    start = tuning.defaults(est)
+    start = tuning.hand_set(est)
     rng = np.random.default_rng(0)
     # A point off the defaults, so no gradient vanishes by symmetry.
     params = jax.tree.map(
@@ -68,7 +68,7 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
 def test_tuning_learns_the_gain_a_weak_observer_needs():
     """DOB-MPC with Λ = 0.2 in steady 6 m/s wind under-corrects; tuning Λ alone raises it and
     lowers the closed-loop error on the training windows."""
-    est = pw.estimator.make("dob", gain=0.2)
+    est = pw.disturbance.make("dob", gain=0.2)
     cfg = tuning.TuneConfig(
         steps=6,
         batch=2,

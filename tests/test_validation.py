@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, cli, closed_loop, collect, estimator, mpc, nominal, train
+from piwan_jax import checkpoint, cli, closed_loop, collect, disturbance, mpc, nominal, train
 from piwan_jax import dataset as data_lib
 
 HOVER = np.asarray(nominal.hover_state())
@@ -47,9 +47,9 @@ API_CASES = {
     "module-function": (lambda: pw.trajectories.resolve("math:no_such_fn"), "no function"),
     "controller-name": (lambda: closed_loop.track("pid", "circle"), "unknown controller"),
     "variant-name": (lambda: train.TrainConfig(variant="rnn"), "variant"),
-    "estimator-kind": (lambda: estimator.make("kalman"), "kind"),
-    "estimator-gain": (lambda: estimator.make("dob", gain=[1.0, 2.0]), "gain"),
-    "estimator-window": (lambda: estimator.make("dob", n_t=0), "positive integers"),
+    "estimator-kind": (lambda: disturbance.make("kalman"), "kind"),
+    "estimator-gain": (lambda: disturbance.make("dob", gain=[1.0, 2.0]), "gain"),
+    "estimator-window": (lambda: disturbance.make("dob", n_t=0), "positive integers"),
     "model-seed": (lambda: closed_loop.make_estimator("pi-wan", seed=99), "seed must be"),
     "wind-type": (lambda: closed_loop.track("nom", "circle", "fast"), "wind must"),
     "wind-range": (lambda: pw.wind.constant(40.0, 0.0), "within"),

@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from piwan_jax import defaults, nominal
+from piwan_jax import defaults, nominal, pytrees
 from piwan_jax import wind as wind_lib
 from piwan_jax.plant import mjcf, physics
 from piwan_jax.plant.params import QuadParams
@@ -96,6 +96,39 @@ class Plant:
     params: QuadParams = struct.field(pytree_node=False)
     backend: str = struct.field(pytree_node=False, default="mjx")
 
+    @property
+    def samples_per_step(self) -> int:
+        """Substeps ``step`` samples per control step (``StepOutput.samples``' leading axis):
+        the physics substeps, one for the nominal backend (the whole control period)."""
+        return 1 if self.backend == "nominal" else self.params.substeps
+
+
+@struct.dataclass
+class Truth:
+    """The plant's own disturbance parameters now: what only a privileged controller (the
+    ``oracle``) is told."""
+
+    wind: jax.Array  # (3,) m/s, the wind the plant holds over the coming step
+    mass_scale: jax.Array  # ()
+    drag_scale: jax.Array  # ()
+
+
+# The privileged data a controller may ask for by name (its ``extra_fields``).
+PRIVILEGED = ("truth",)
+
+
+def privileged(fields, ps: PlantState, wind: wind_lib.Wind, mass_scale, drag_scale) -> dict:
+    """``{name: value}`` of the privileged ``fields`` (names of ``PRIVILEGED``) at plant
+    state ``ps``: ``"truth"`` is the ``Truth`` the next ``step`` flies with."""
+    out = {}
+    if "truth" in fields:
+        out["truth"] = Truth(
+            wind=wind_lib.velocity(wind, ps.wind, ps.time),
+            mass_scale=mass_scale,
+            drag_scale=drag_scale,
+        )
+    return out
+
 
 @functools.lru_cache(maxsize=8)
 def mj_model(params: QuadParams) -> mujoco.MjModel:
@@ -121,8 +154,10 @@ def state_of(ps: PlantState) -> jax.Array:
 def check_scale(name: str, value) -> None:
     # Only concrete values can be checked; traced ones pass through (checked by the caller).
     try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, jax.errors.TracerArrayConversionError):
+        v = pytrees.concrete(value)
+    except TypeError:
+        return
+    if v is None:
         return
     lo, hi = SCALE_RANGE
     if not np.all(np.isfinite(v)) or np.any(v < lo) or np.any(v > hi):
@@ -132,13 +167,13 @@ def check_scale(name: str, value) -> None:
 def check_state(x0) -> jax.Array:
     """Validate a 10-state at the API boundary and return it as an array."""
     try:
-        arr = np.asarray(x0, dtype=float)
-    except jax.errors.TracerArrayConversionError:
-        return x0
+        arr = pytrees.concrete(x0)
     except (TypeError, ValueError):
         raise ValueError(
             f"state must be 10 numbers [p(3), q(4), v(3)], got {type(x0).__name__}"
         ) from None
+    if arr is None:
+        return x0
     if arr.shape != (nominal.STATE_DIM,):
         raise ValueError(f"state must have shape (10,) = [p(3), q(4), v(3)], got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -166,13 +201,7 @@ def init(plant: Plant, x0: jax.Array, wind: wind_lib.Wind, omega=None) -> PlantS
 
 def _quat_integrate(q: jax.Array, omega: jax.Array, dt: float) -> jax.Array:
     """MuJoCo's quaternion update: rotate by ``|w| dt`` about ``w`` (body frame), renormalise."""
-    half = 0.5 * dt * omega
-    n2 = jnp.sum(half**2)
-    small = n2 < 1e-12
-    n = jnp.sqrt(jnp.where(small, 1.0, n2))
-    sinc = jnp.where(small, 1.0 - n2 / 6.0, jnp.sin(n) / n)
-    dq = jnp.concatenate([jnp.cos(jnp.where(small, 0.0, n))[None], sinc * half])
-    return nominal.quat_normalize(nominal.quat_mul(q, dq))
+    return nominal.quat_normalize(nominal.quat_mul(q, nominal.quat_exp(dt * omega)))
 
 
 def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from piwan_jax import defaults
 from piwan_jax.nominal import GRAVITY
 
 
@@ -21,7 +22,7 @@ class QuadParams:
     mass: float = 0.98  # kg
     inertia: tuple[float, float, float] = (0.0055, 0.0055, 0.0095)  # kg m^2, body principal
     arm: float = 0.11  # m, rotor offset along body x and y (X configuration)
-    thrust_to_weight: float = 4.5
+    thrust_to_weight: float = defaults.THRUST_TO_WEIGHT
     motor_tau: float = 0.03  # s, first-order rotor thrust lag
     yaw_coeff: float = 0.0135  # m, reaction torque per newton of rotor thrust
     rate_gain: tuple[float, float, float] = (20.0, 20.0, 8.0)  # 1/s, inner body-rate loop
@@ -30,8 +31,8 @@ class QuadParams:
     # Parasitic drag: F = -0.5 rho CdA |v_air| v_air per body axis.
     cda: tuple[float, float, float] = (0.015, 0.015, 0.03)  # m^2
     air_density: float = 1.225  # kg/m^3
-    physics_dt: float = 0.002  # s (500 Hz)
-    substeps: int = 10  # physics steps per control step
+    physics_dt: float = defaults.PHYSICS_DT  # s (500 Hz)
+    substeps: int = defaults.SUBSTEPS  # physics steps per control step
 
     @property
     def control_dt(self) -> float:

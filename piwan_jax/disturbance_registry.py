@@ -1,0 +1,185 @@
+"""Controller names and model directories, turned into disturbance estimators.
+
+A named controller (``nom``, ``dob`` or a trained variant) or a model directory written by
+``piwan train`` becomes the ``estimator.Estimator`` that the MPC of the closed loop reads.
+Named variants are looked up by one rule, the same for every command and API call:
+
+1. ``models_dir`` (``--models DIR`` on the command line) when given;
+2. else ``$PIWAN_CHECKPOINTS`` when set;
+3. else the shipped models (the repository's ``checkpoints/``; ``./checkpoints`` when the
+   package was installed without them).
+
+The library reads ``$PIWAN_CHECKPOINTS`` but never writes it: a directory is passed, not set.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from piwan_jax import checkpoint, defaults
+from piwan_jax import disturbance as disturbance_lib
+
+NAMES = defaults.CONTROLLERS
+LEARNED = defaults.VARIANTS
+
+
+def shipped_root() -> Path:
+    """The shipped models: the repository's ``checkpoints/``, else ``./checkpoints``."""
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints"
+    return shipped if shipped.is_dir() else Path.cwd() / "checkpoints"
+
+
+def checkpoint_root(models_dir=None) -> Path:
+    """Where named variants are loaded from (see the module's rule)."""
+    if models_dir is not None and str(models_dir) != "":
+        return Path(models_dir)
+    env = os.environ.get(defaults.CHECKPOINTS_ENV)
+    if env:
+        return Path(env)
+    return shipped_root()
+
+
+def check(controller: str) -> str:
+    """``controller`` if it names a controller or an existing directory, else ``ValueError``."""
+    if not isinstance(controller, str) or (
+        controller not in NAMES and not Path(controller).is_dir()
+    ):
+        raise ValueError(
+            f"unknown controller {controller!r}: choose one of {', '.join(NAMES)} or "
+            "give a model directory written by `piwan train`"
+        )
+    return controller
+
+
+def is_learned(controller: str) -> bool:
+    """True for a trained variant's name or a model directory."""
+    return controller not in defaults.UNLEARNED_CONTROLLERS
+
+
+_NOTICED: set = set()
+
+
+def model_directory(controller: str, models_dir=None, profile: str = "ideal") -> Path:
+    """The directory of a learned controller's model: for a sensing ``profile`` other than
+    ``ideal``, ``<root>/<profile>/<variant>`` when it exists (a model trained on the data
+    that profile records), else ``<root>/<variant>`` with a one-line notice on stderr."""
+    check(controller)
+    controller = defaults.DERIVED.get(controller, controller)
+    if controller not in LEARNED:
+        return Path(controller)
+    root = checkpoint_root(models_dir)
+    if profile != defaults.DEFAULT_SENSING:
+        own = root / profile / controller
+        if own.is_dir():
+            return own
+        if (profile, controller, str(root)) not in _NOTICED:
+            _NOTICED.add((profile, controller, str(root)))
+            print(
+                f"notice: no {profile} model of {controller} in {root}; using {root / controller}",
+                file=sys.stderr,
+            )
+    return root / controller
+
+
+def load_model(controller: str, models_dir=None, profile: str = "ideal") -> checkpoint.TrainedModel:
+    """The trained model behind a learned controller name or a model directory."""
+    if not is_learned(check(controller)):
+        raise ValueError(f"controller {controller!r} has no trained model")
+    return checkpoint.load_model(model_directory(controller, models_dir, profile))
+
+
+def make_estimator(
+    controller: str,
+    *,
+    seed: int = 0,
+    gain=defaults.ESTIMATOR_GAIN,
+    n_t: int = defaults.ESTIMATOR_N_T,
+    every: int = defaults.ESTIMATOR_EVERY,
+    model: checkpoint.TrainedModel | None = None,
+    models_dir=None,
+    profile: str = "ideal",
+    tuned: dict | None = None,
+) -> disturbance_lib.Estimator:
+    """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
+    is in its prediction model), ``dob`` the observer, a variant name its model (training
+    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile``, see
+    ``model_directory``), or any model directory; ``model`` reuses one already loaded.
+    ``pi-wan-horizon`` and ``pi-wan-adaptive`` are PI-WAN's model with the residual along
+    the horizon (and online adaptation); their tuned parameters come from the model
+    directory's ``adaptation.json`` (the DOB's from the shipped ``checkpoints/dob.json``),
+    else the defaults; ``tuned`` (``{}``: the defaults) overrides the file."""
+    check(controller)
+    if controller in ("nom", "oracle"):
+        return disturbance_lib.make("none", n_t=n_t, every=every)
+    if controller == "dob":
+        tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
+        # its window is chosen with the rest (a grid on the training trajectories)
+        est = disturbance_lib.make("dob", gain=gain, n_t=int(tuned.get("n_t", n_t)), every=every)
+        return _with_tuned(est, tuned)
+    if model is None:
+        model = load_model(controller, models_dir, profile)
+    if controller not in defaults.DERIVED:
+        return disturbance_lib.make(
+            "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every
+        )
+    if tuned is None:
+        tuned = _tuned(adaptation_file(controller, models_dir), controller)
+    settings = dict(horizon_points=defaults.HORIZON_POINTS, horizon_gain=defaults.HORIZON_GAIN)
+    if controller == "pi-wan-adaptive":
+        settings.update(adaptation="lowpass", adapt={"bandwidth": defaults.ADAPT_BANDWIDTH})
+        n_t = defaults.ADAPTIVE_N_T
+    est = disturbance_lib.make(
+        "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every, **settings
+    )
+    return _with_tuned(est, tuned)
+
+
+def adaptation_file(controller: str, models_dir=None) -> Path:
+    """Where a derived controller's tuned parameters live: ``adaptation.json`` in its
+    model's directory of ``checkpoint_root(models_dir)``, one file for every sensing profile
+    (the parameters are learned under ``mocap``; see experiments/tune_adaptation.py); the
+    observer's in the shipped ``checkpoints/dob.json``."""
+    if controller == "dob":
+        return shipped_root() / "dob.json"
+    return checkpoint_root(models_dir) / defaults.DERIVED[controller] / defaults.ADAPTATION_FILE
+
+
+def _tuned(path: Path, controller: str) -> dict:
+    """The tuned parameters of ``controller`` in a sidecar JSON file (``{}`` when absent)."""
+    if not path.is_file():
+        return {}
+    import json
+
+    try:
+        entry = json.loads(path.read_text()).get("controllers", {}).get(controller, {})
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read tuned parameters from {path}: {err}") from err
+    return entry.get("params", {})
+
+
+def _with_tuned(est: disturbance_lib.Estimator, tuned: dict) -> disturbance_lib.Estimator:
+    """``est`` with the traced parameters a tuning run learned (``tuning.describe``'s keys:
+    ``gain``, ``window_weights``, ``horizon_gain``, ``bandwidth``)."""
+    if not tuned:
+        return est
+    import jax.numpy as jnp
+    import numpy as np
+
+    out = est
+    if "gain" in tuned:
+        out = out.replace(gain=jnp.asarray(tuned["gain"], jnp.float32).reshape(3))
+    if "window_weights" in tuned:
+        w = np.asarray(tuned["window_weights"], dtype=float)
+        if w.shape != (est.n_t,) or not np.all(w > 0):
+            raise ValueError(f"tuned window_weights must be {est.n_t} positive numbers, got {w}")
+        out = out.replace(log_weights=jnp.asarray(np.log(w), jnp.float32))
+    if "horizon_gain" in tuned and est.horizon_points:
+        out = out.replace(horizon_gain=jnp.asarray(tuned["horizon_gain"], jnp.float32).reshape(3))
+    if "bandwidth" in tuned and est.adaptation != "none":
+        adapt = est.adapt.replace(
+            log_bandwidth=jnp.asarray(np.log(float(tuned["bandwidth"])), jnp.float32)
+        )
+        out = out.replace(adapt=adapt)
+    return out
