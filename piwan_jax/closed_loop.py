@@ -82,6 +82,7 @@ from piwan_jax.scenarios import (  # noqa: F401  (re-exported)
     start_state,
 )
 
+
 @dataclasses.dataclass(frozen=True)
 class FlightSettings:
     """How a set of evaluation flights is flown: the one bundle that the sweeps of

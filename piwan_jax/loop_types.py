@@ -105,6 +105,12 @@ class Onboard:
         """Seconds between an observation and the instant its command lands."""
         return self.delay * self.physics_dt
 
+    @property
+    def trivial(self) -> bool:
+        """True when nothing here changes a controller: no delay, every period solved, the
+        estimator's own refresh period."""
+        return self.delay == 0 and self.solve_every == 1 and self.estimator_every is None
+
 
 class Controller(Protocol):
     """A controller of the closed loop: a pytree with two methods, like an optax
@@ -177,6 +183,8 @@ def with_onboard(controller, onboard: Onboard | None):
     if onboard is None:
         return controller
     apply = getattr(controller, "with_onboard", None)
+    if apply is None and onboard.trivial:
+        return controller
     if apply is None:
         raise ValueError(
             f"{type(controller).__name__} has no with_onboard(): fly it under a sensing profile "

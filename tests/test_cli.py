@@ -60,6 +60,11 @@ def test_track_under_a_sensing_profile_records_it_and_refuses_bad_values(capsys)
     for bad in ("pos_sigma=-1", "nope=1", "mpc_every=0"):
         assert cli.main([*argv[:-4], "--sensing-set", bad]) == 2
         assert "sensing" in capsys.readouterr().err
+    # The nominal plant has no physics substeps for the sensors: one line, exit 2.
+    nominal = [a if a != "jax" else "nominal" for a in argv[:-4]]
+    assert cli.main(nominal) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nominal plant flies only ideal sensing" in err
 
 
 def test_console_script_is_installed():

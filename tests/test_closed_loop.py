@@ -271,3 +271,49 @@ def test_the_batch_minor_step_flies_the_vmapped_one(twin_plant):
     np.testing.assert_allclose(minor.positions, vmapped.positions, atol=2e-5)
     np.testing.assert_allclose(minor.inputs, vmapped.inputs, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(minor.disturbance, vmapped.disturbance, atol=1e-4)
+
+
+def test_a_controller_with_only_init_and_step_flies(twin_plant):
+    """The ``Controller`` protocol's two required methods are all the episode needs: the
+    horizon, preview step, lead, privileged fields and cost weights take their defaults,
+    and the step is mapped over the batch. A hover-thrust controller falls short of the
+    flatness baseline's tracking but flies, and is recorded as commanded."""
+    import jax.numpy as jnp
+    from flax import struct
+
+    @struct.dataclass
+    class Hover:  # a pytree (no fields): the controller is an argument of the jitted episode
+        def init(self, x0, reference):
+            return jnp.zeros((), x0.dtype)
+
+        def step(self, state, obs, reference):
+            u = reference.inputs[0]  # the flatness feed-forward, no feedback
+            return u, state + 1, pw.loop_types.ControlInfo.none(u.dtype)
+
+    sc = [cl.scenario("circle", (1.0, 0.0)), cl.scenario("spiral")]
+    res = cl.run(twin_plant, Hover(), sc, seconds=0.5)
+    flat = cl.run(twin_plant, cl.flatness_controller(twin_plant), sc, seconds=0.5)
+    assert res.states.shape == flat.states.shape == (2, 25, 10)
+    assert np.all(np.isfinite(np.asarray(res.states)))
+    traits = pw.loop_types.controller_traits(Hover(), 0.02)
+    assert (traits.horizon, traits.preview_dt, traits.lead, traits.extra_fields) == (
+        0,
+        0.02,
+        0.0,
+        (),
+    )
+    # Without with_onboard it flies only profiles with no onboard settings.
+    cl.run(twin_plant, Hover(), sc[:1], seconds=0.1, sensing="mocap")  # 0 delay: it flies
+    with pytest.raises(ValueError, match="has no with_onboard"):
+        cl.run(twin_plant, Hover(), sc[:1], seconds=0.1, sensing="onboard")
+    # The flatness baseline says in one line that it does not compensate a delay.
+    with pytest.raises(ValueError, match="does not compensate an actuation delay"):
+        cl.run(twin_plant, cl.flatness_controller(twin_plant), sc[:1], sensing="onboard")
+
+
+def test_old_module_names_forward_with_a_deprecation_warning():
+    with pytest.warns(DeprecationWarning, match="piwan_jax.disturbance instead"):
+        make = pw.estimator.make
+    assert make is pw.disturbance.make
+    with pytest.warns(DeprecationWarning, match="disturbance_registry instead"):
+        assert pw.controllers.make_estimator is pw.disturbance_registry.make_estimator

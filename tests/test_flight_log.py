@@ -160,7 +160,10 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     table = json.loads(capsys.readouterr().out)
     assert set(table["rows_by_flight"]["tcn"]) == set(held_out.names)
     assert table["overall"]["tcn"]["mean"] < 0.8 * table["overall"]["nom"]["mean"]
-    assert not any(table["rows"].values())
+    # only what applies to a user's flights: no paper rows, split or paper wind
+    for key in ("rows", "rows_wind_average", "winds_averaged", "split", "wind"):
+        assert key not in table, key
+    assert table["source"] == "imported flight logs" and table["episodes"] == len(held_out.names)
     assert cli.main(argv[:-1]) == 0
     text = capsys.readouterr().out
     assert "per flight" in text and "| tcn |" in text and held_out.names[0] in text
