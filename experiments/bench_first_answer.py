@@ -58,7 +58,9 @@ def _child(controller, backend, seconds):
 
 
 def _command(controller, backend, seconds):
-    argv = ["piwan", "track", "--controller", controller, "--trajectory", "circle"]
+    # the command's own entry point, through this interpreter (no PATH lookup)
+    argv = [sys.executable, "-m", "piwan_jax.cli", "track", "--controller", controller]
+    argv += ["--trajectory", "circle"]
     argv += ["--wind", "3,1", "--backend", backend, "--seconds", str(seconds), "--json"]
     start = time.perf_counter()
     subprocess.run(argv, capture_output=True, text=True, check=True)

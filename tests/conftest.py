@@ -1,7 +1,12 @@
-"""Test configuration: strict JAX and a persistent compilation cache.
+"""Test configuration: strict JAX, a persistent compilation cache, the suite's shape
+vocabulary and the graph count.
 
 MJX graphs take seconds to compile on a 2-core CPU; the cache (outside the repository, so a
-fresh clone on the same machine reuses it) keeps reruns of the suite fast.
+fresh clone on the same machine reuses it) keeps reruns of the suite fast. Most of a cold
+run is XLA compiling, so tests share graphs: the episode lengths, batch sizes and observer
+setting below are the suite's vocabulary, and a test flies something else only where that
+is its subject. The count of XLA compiles (summed over the xdist workers) is printed at the
+end of every run: ``XLA graphs: N compiled, M loaded from the persistent cache``.
 """
 
 import os
@@ -19,6 +24,52 @@ import pytest  # noqa: E402
 from piwan_jax import io
 
 io.enable_compilation_cache()
+
+# --- the shape vocabulary -----------------------------------------------------------------
+SHORT_S = 0.5  # s, the short episode (25 control steps)
+LONG_S = 1.0  # s, the long one (50 control steps)
+BATCHES = (1, 2)  # episodes per batch
+
+# --- the graph count ----------------------------------------------------------------------
+_BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # jax's dispatch event
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_COUNTS = {"compiles": 0, "cache_hits": 0}  # this process's
+_TOTALS = {"compiles": 0, "cache_hits": 0}  # the workers', on the xdist controller
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if event == _BACKEND_COMPILE:  # one XLA graph compiled, or loaded from the cache
+        _COUNTS["compiles"] += 1
+
+
+def _on_event(event: str, **_) -> None:
+    if event == _CACHE_HIT:
+        _COUNTS["cache_hits"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+jax.monitoring.register_event_listener(_on_event)
+
+
+def pytest_sessionfinish(session):
+    out = getattr(session.config, "workeroutput", None)
+    if out is not None:  # an xdist worker: its counts travel to the controller
+        out["xla_graphs"] = dict(_COUNTS)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    for key, value in getattr(node, "workeroutput", {}).get("xla_graphs", {}).items():
+        _TOTALS[key] += value
+
+
+def pytest_terminal_summary(terminalreporter):
+    workers = hasattr(terminalreporter.config, "workerinput") is False and any(_TOTALS.values())
+    counts = _TOTALS if workers else _COUNTS
+    graphs = counts["compiles"] - counts["cache_hits"]
+    terminalreporter.write_line(
+        f"XLA graphs: {graphs} compiled, {counts['cache_hits']} loaded from the persistent cache"
+    )
 
 
 @pytest.fixture(autouse=True)

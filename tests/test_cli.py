@@ -67,11 +67,34 @@ def test_track_under_a_sensing_profile_records_it_and_refuses_bad_values(capsys)
     assert len(err.splitlines()) == 1 and "nominal plant flies only ideal sensing" in err
 
 
+@pytest.mark.slow
 def test_console_script_is_installed():
     proc = subprocess.run(
         [sys.executable, "-m", "piwan_jax.cli", "fly", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0 and "--trajectory" in proc.stdout
+
+
+@pytest.mark.slow
+def test_the_cli_tests_pass_from_an_unactivated_interpreter(tmp_path):
+    """Nothing assumes ``PATH``: the suite's fast CLI tests, run by this interpreter with its
+    own bin directory (where ``piwan`` lives) off ``PATH``, as ``venv/bin/python -m pytest``
+    runs them from a venv that is not activated."""
+    import os
+
+    bindir = os.path.dirname(sys.executable)
+    path = os.pathsep.join(p for p in os.environ.get("PATH", "").split(os.pathsep) if p != bindir)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("VIRTUAL_ENV", "PYTEST_"))}
+    env["PATH"] = path
+    here = os.path.dirname(os.path.abspath(__file__))
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", os.path.join(here, "test_cli.py"), "-p", "no:xdist",
+         "-o", "addopts=", "-q", "-k", "help or contract or sensing_profile",
+         "-p", "no:cacheprovider"],
+        env=env, capture_output=True, text=True, timeout=900, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "5 passed" in proc.stdout
 
 
 def test_demo_runs_from_the_shipped_checkpoints(tmp_path, capsys):
@@ -115,6 +138,7 @@ def test_sweep_writes_heat_maps_and_json(tmp_path, capsys):
     assert cli.main(["sweep", "--controllers", "nope", "--out", str(tmp_path)]) == 2
 
 
+@pytest.mark.slow
 def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--profile", "tiny", "--out", str(out), "--backend", "jax"]) == 0

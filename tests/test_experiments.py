@@ -9,6 +9,8 @@ import pytest
 
 from experiments import bench_mpc, bench_plant
 
+pytestmark = pytest.mark.slow  # experiment smokes: the slow tier (`pytest -m slow`)
+
 
 @pytest.mark.usefixtures("mjx_plant")  # MJX inside: default rank promotion
 def test_bench_plant_prints_its_keys(capsys):

@@ -40,7 +40,7 @@ LAYERS = (
     ("trajectories", "wind"),
     ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
     ("loop_types",),  # the loop's interface types: a leaf above the plant
-    ("sensing", "mpc", "models"),
+    ("state_estimator", "sensing", "mpc", "models"),
     ("disturbance", "checkpoint"),  # disturbance estimators, model files
     ("disturbance_registry",),  # names and model directories -> disturbance estimators
     ("scenarios", "flatness", "mpc_controller"),  # what an episode is; the controllers
@@ -48,7 +48,7 @@ LAYERS = (
     ("closed_loop",),  # run / fly / track / track_many
     ("dataset", "flight_log"),
     ("collect",),
-    ("train", "tuning"),
+    ("train", "tuning", "prediction"),
     ("evaluate", "plots"),
     ("reproduce",),
     ("__init__", "estimator", "controllers"),  # the package root; deprecated names
@@ -301,6 +301,7 @@ def test_a_model_swap_in_progress_leaves_a_readable_model(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
 
 
+@pytest.mark.slow
 def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
     """With a warm cache, XLA logs its +prefer-no-gather/-scatter feature mismatch on every
     load (see io.py); the filter drops exactly those lines, the cache still hits, and other
@@ -340,6 +341,7 @@ def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
     assert all("+prefer-no-gather is not" in line or "-scatter" in line for line in logged)
 
 
+@pytest.mark.slow
 def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_after():
     """``io.low_latency_cpu`` in a fresh process: XLA's sequential scheduling flag and
     synchronous dispatch are set and a jitted solve still gives the same answer; once the

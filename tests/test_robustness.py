@@ -71,6 +71,7 @@ def _run_until(cmd, workdir, epochs: int, sig) -> int:
     return proc.returncode, err.decode()
 
 
+@pytest.mark.slow
 def test_training_killed_by_sigterm_resumes_bit_identically(tiny_dataset, tmp_path):
     """A scheduler's kill mid-run (SIGTERM; Ctrl-C takes the same path as KeyboardInterrupt,
     tested in-process in test_learning), then the same command again."""
