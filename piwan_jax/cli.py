@@ -265,6 +265,7 @@ def _cmd_demo(args) -> int:
     rmse = {c: float(r.rmse) for c, r in results.items()}
     out = {
         "trajectory": traj.name,
+        "backend": args.backend,
         "wind": [5.0, 0.0, 0.0],
         "rmse": rmse,
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
@@ -294,13 +295,18 @@ def _cmd_demo(args) -> int:
             caption=caption,
         )
         out["figure"] = str(args.out)
-    lines = [
-        f"{traj.name} (unseen trajectory) in 5 m/s x-wind, on the {args.backend} plant, "
-        f"{args.reference} references, {args.sensing} sensing:",
+    return _emit(args, out, demo_lines(out))
+
+
+def demo_lines(out: dict) -> list[str]:
+    """What ``piwan demo`` prints, from its JSON object."""
+    rmse = out["rmse"]
+    return [
+        f"{out['trajectory']} (unseen trajectory) in 5 m/s x-wind, on the {out['backend']} "
+        f"plant, {out['reference']} references, {out['sensing']['profile']} sensing:",
         f"  Nom-MPC     RMSE {rmse['nom']:.3f} m",
         f"  PI-WAN-MPC  RMSE {rmse['pi-wan']:.3f} m  ({out['reduction_percent']:.0f} % lower)",
     ]
-    return _emit(args, out, lines)
 
 
 def _setup_fly(sub) -> None:

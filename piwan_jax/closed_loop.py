@@ -29,6 +29,7 @@ import numpy as np
 from piwan_jax import defaults, graphs, pytrees, sharding
 from piwan_jax import disturbance as disturbance_lib
 from piwan_jax import disturbance_registry as registry
+from piwan_jax import episode as episode_lib
 from piwan_jax import mpc as mpc_lib
 from piwan_jax import plant as plant_lib
 from piwan_jax import sensing as sensing_lib
@@ -126,6 +127,8 @@ class FlightSettings:
 # What tests and users take from here by these names.
 checkpoint_root = registry.checkpoint_root
 make_estimator = registry.make_estimator
+_episode_jit = episode_jit  # the previous round's private names of the jitted episode
+_episode_typed_jit = episode_lib._episode_typed_jit
 
 
 def episode_steps(duration: float, control_dt: float, seconds: float | None = None) -> int:

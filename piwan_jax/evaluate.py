@@ -15,6 +15,8 @@ flying a list of cells (trajectory, wind, mass and drag scale) in one batched ep
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from piwan_jax import defaults, trajectories
@@ -550,13 +552,21 @@ def matrix_markdown(table: dict) -> str:
                 ]
                 lines.append(f"| {d} | {t} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines) + "\n")
+    parts += [line + "\n" for line in matrix_check_lines(table)]
+    return "\n".join(parts)
+
+
+def matrix_check_lines(table: dict) -> list[str]:
+    """One sentence per profile of the matrix's ``checks`` (a bound is rounded down, so
+    "at least" never claims more than was measured)."""
+    lines = []
     for profile, check in table.get("checks", {}).items():
-        parts.append(
-            f"{check.get('controller', 'pi-wan-adaptive')} under {profile}: worst ratio to DOB-MPC "
-            f"{check['worst_ratio_to_dob']:.2f}, mean ratio on the changing cells "
+        least = math.floor(10.0 * check["reduction_vs_nom_min_percent"]) / 10.0
+        lines.append(
+            f"{check.get('controller', 'pi-wan-adaptive')} under {profile}: worst ratio to "
+            f"DOB-MPC {check['worst_ratio_to_dob']:.2f}, mean ratio on the changing cells "
             f"{check['mean_ratio_changing']:.2f} (oracle "
             f"{check.get('oracle_mean_ratio_changing', float('nan')):.2f}), at least "
-            f"{check['reduction_vs_nom_min_percent']:.0f} % below Nom-MPC, "
-            f"{check['diverged']} diverged\n"
+            f"{least:.1f} % below Nom-MPC, {check['diverged']} diverged"
         )
-    return "\n".join(parts)
+    return lines

@@ -4,11 +4,19 @@ only its object-oriented API is used, so no GUI backend is ever touched."""
 from __future__ import annotations
 
 import os
+import textwrap
 from pathlib import Path
 
 import numpy as np
 
 from piwan_jax.io import atomic_path
+
+
+def _caption(fig, caption: str) -> None:
+    """``caption`` under the figure, wrapped to its width (a long line was cut at both
+    edges): at 7 pt about 17 characters fit per inch of figure width."""
+    width = max(40, int(fig.get_figwidth() * 17))
+    fig.supxlabel(textwrap.fill(caption, width), fontsize=7, color="0.3")
 
 
 def _save(fig, path, dpi: int) -> Path:
@@ -39,7 +47,7 @@ def flight_figure(path: str | os.PathLike, reference, runs: dict, title: str, ca
     top.legend(fontsize=8)
     err.legend(fontsize=8)
     fig.suptitle(title)
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=120)
 
 
@@ -78,7 +86,7 @@ def heatmap_figure(
                 ax.set_xlabel("wind x [m/s]", fontsize=8)
             ax.tick_params(labelsize=7)
         fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="RMSE [m]")
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=110)
 
 
@@ -110,7 +118,7 @@ def tracks_figure(path: str | os.PathLike, tracks: dict, title: str, caption: st
         top.set(xlabel="x [m]", ylabel="y [m]", title=f"{name}: top (x-y)", aspect="equal")
         side.set(xlabel="x [m]", ylabel="z [m]", title=f"{name}: side (x-z)")
     fig.suptitle(title)
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=110)
 
 
@@ -136,7 +144,7 @@ def prediction_figure(
     axes[0].legend(fontsize=7, ncol=3)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title)
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=110)
 
 
@@ -163,7 +171,7 @@ def rmse_bars_figure(path: str | os.PathLike, table: dict, caption: str) -> Path
     ax.set(ylabel=f"prediction RMSE [{table.get('unit', 'm/s^2')}]", yscale="log")
     ax.set_title(f"Table I: prediction RMSE of v', wind {table['wind']} m/s (unseen shaded)")
     ax.legend(fontsize=8, ncol=len(models))
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=110)
 
 
@@ -190,5 +198,5 @@ def matrix_figure(path: str | os.PathLike, table: dict, caption: str) -> Path:
         ax.set_yticks(range(len(cells)), [f"{d} / {t}" for d, t in cells], fontsize=7)
         ax.set_title(f"{profile}: RMSE / DOB-MPC's", fontsize=9)
     fig.colorbar(im, ax=axes.tolist(), shrink=0.8, label="RMSE ratio to DOB-MPC")
-    fig.supxlabel(caption, fontsize=7, color="0.3")
+    _caption(fig, caption)
     return _save(fig, path, dpi=110)

@@ -24,6 +24,9 @@ import pytest  # noqa: E402
 from piwan_jax import io
 
 io.enable_compilation_cache()
+# The library caches graphs that took 0.5 s or more to compile; the suite keeps smaller ones
+# too, so the two workers and the slow tier after the default one share them.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 # --- the shape vocabulary -----------------------------------------------------------------
 SHORT_S = 0.5  # s, the short episode (25 control steps)
@@ -37,9 +40,25 @@ _COUNTS = {"compiles": 0, "cache_hits": 0}  # this process's
 _TOTALS = {"compiles": 0, "cache_hits": 0}  # the workers', on the xdist controller
 
 
+_PER_TEST: dict = {}  # test id -> [compiles, seconds], with PIWAN_GRAPH_REPORT set
+_CURRENT = {"test": "(collection)"}
+
+
 def _on_duration(event: str, duration: float, **_) -> None:
     if event == _BACKEND_COMPILE:  # one XLA graph compiled, or loaded from the cache
         _COUNTS["compiles"] += 1
+        entry = _PER_TEST.setdefault(_CURRENT["test"], [0, 0.0])
+        entry[0] += 1
+        entry[1] += duration
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _CURRENT["test"] = item.nodeid
+    try:
+        return (yield)
+    finally:
+        _CURRENT["test"] = "(between tests)"
 
 
 def _on_event(event: str, **_) -> None:
@@ -55,6 +74,13 @@ def pytest_sessionfinish(session):
     out = getattr(session.config, "workeroutput", None)
     if out is not None:  # an xdist worker: its counts travel to the controller
         out["xla_graphs"] = dict(_COUNTS)
+    report = os.environ.get("PIWAN_GRAPH_REPORT")
+    if report:  # per test: XLA compiles and their seconds, one JSON file per process
+        import json
+
+        name = f"{report}.{os.getpid()}.json"
+        with open(name, "w") as f:
+            json.dump(_PER_TEST, f)
 
 
 @pytest.hookimpl(optionalhook=True)

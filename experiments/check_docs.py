@@ -1,0 +1,258 @@
+"""Check the README and the pages under docs/: every table that comes from a JSON record equals
+what the record gives, and every relative link resolves.
+
+A table taken from a record is written between two markers, the opening one naming the
+record and how the table is made of it::
+
+    <!-- table: docs/table2_adaptive.json kind=paper rows=nom,pi-wan,dob,oracle -->
+    | model | circle | ...
+    <!-- /table -->
+
+``kind`` picks the renderer (the ones the ``piwan`` command prints with where there is one):
+
+* ``paper``: Table I or II in the paper's layout (``evaluate.markdown``), ``rows=`` the
+  models shown (default all), ``key=`` the rows object (default ``rows``);
+* ``matrix``: one sensing profile of the disturbance matrix, ``profile=``, ``rows=``;
+  ``checks``: its summary sentences (``evaluate.matrix_check_lines``);
+* ``sweep``: the mean RMSE over a wind sweep's cells, one row per record (records joined
+  by ``+``), ``label=`` the rows' labels (``;`` between them, ``_`` for a space);
+* ``solvers``: the single-solve comparison of ``bench_mpc``; ``loops``: its batched loops on
+  all cores; ``train``: ``bench_train``'s training throughput;
+* ``demo``: what ``piwan demo`` printed, from its ``--json`` object.
+
+``python experiments/check_docs.py`` prints one JSON object (pages, tables, the tables that
+differ, the links that do not resolve) and exits 1 when anything is off; ``--write``
+rewrites every marked table from its record instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MARK = re.compile(
+    r"<!-- table: (?P<src>\S+)(?P<opts>[^>]*)-->\n(?P<body>.*?)<!-- /table -->\n", re.S
+)
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def pages(root: Path = ROOT) -> list[Path]:
+    """The README and every markdown page under docs/."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def _options(text: str) -> dict:
+    return dict(item.split("=", 1) for item in text.split())
+
+
+def _names(opts: dict, key: str, default):
+    return tuple(opts[key].split(",")) if key in opts else tuple(default)
+
+
+def _paper(record: dict, opts: dict) -> str:
+    from piwan_jax import evaluate
+
+    key = opts.get("key", "rows")
+    names = _names(opts, "rows", record[key])
+    table = dict(record)
+    table[key] = {n: record[key][n] for n in names}
+    if "change_vs_nom_percent" in record:
+        table["change_vs_nom_percent"] = {
+            n: v for n, v in record["change_vs_nom_percent"].items() if n in names
+        }
+    return evaluate.markdown(table, key)
+
+
+def _matrix(record: dict, opts: dict) -> str:
+    rows = record["rows"][opts["profile"]]
+    names = _names(opts, "rows", record["controllers"])
+    lines = [
+        "| disturbance | trajectory | " + " | ".join(names) + " |",
+        "|" + " --- |" * (len(names) + 2),
+    ]
+    for d in record["disturbances"]:
+        for t in record["trajectories"]:
+            cells = []
+            for n in names:
+                cell = rows[n][d][t]
+                text = f"{cell['mean']:.3f} ± {cell['std']:.3f}"
+                cells.append(text + (f" ({cell['diverged']} div.)" if cell["diverged"] else ""))
+            lines.append(f"| {d} | {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _checks(record: dict, opts: dict) -> str:
+    from piwan_jax import evaluate
+
+    return "\n\n".join(evaluate.matrix_check_lines(record))
+
+
+def _sweep(records: list[dict], opts: dict) -> str:
+    names = _names(opts, "rows", records[0]["rmse"])
+    labels = opts.get("label", "").split(";")
+    lines = ["| references, sensing | " + " | ".join(names) + " |"]
+    lines.append("|" + " --- |" * (len(names) + 1))
+    for i, record in enumerate(records):
+        label = labels[i] if i < len(labels) and labels[i] else record["reference"]
+        label = label.replace("_", " ")
+        means = []
+        for n in names:
+            values = [v for plane in record["rmse"][n] for row in plane for v in row]
+            means.append(f"{sum(values) / len(values):.3f}")
+        lines.append(f"| {label} | " + " | ".join(means) + " |")
+    return "\n".join(lines)
+
+
+def _solvers(record: dict, opts: dict) -> str:
+    paper, tight = record["cases"]["paper"], record["cases"]["tight"]
+    cols = [
+        ("jax", "JAX iLQR (1 Gauss-Newton iteration / step)"),
+        ("acados_rti", "acados SQP-RTI"),
+        ("acados_sqp", "acados SQP"),
+        ("casadi_sqp", "CasADi SQP + qrqp"),
+        ("casadi_ipopt", "CasADi IPOPT"),
+    ]
+    cols = [(k, label) for k, label in cols if k in paper]
+
+    def gap(case, k):
+        return "0" if k == "casadi_ipopt" else f"{100 * case[k]['cost_gap_vs_ipopt']:+.4g} %"
+
+    lines = ["| | " + " | ".join(label for _, label in cols) + " |"]
+    lines.append("|" + " --- |" * (len(cols) + 1))
+    rounds = record.get("setup", {}).get("interleaved_rounds_single_solve", 1)
+    lines.append(
+        f"| median solve [ms], `paper` case, median of {rounds} interleaved runs | "
+        + " | ".join(f"{paper[k]['solve_ms']:.3f}" for k, _ in cols)
+        + " |"
+    )
+    runs = [", ".join(f"{v:.3f}" for v in paper[k].get("solve_ms_runs", [])) for k, _ in cols]
+    lines.append("| the runs [ms] | " + " | ".join(runs) + " |")
+    lines.append(
+        "| closed-loop cost gap vs IPOPT, `paper` | "
+        + " | ".join(gap(paper, k) for k, _ in cols)
+        + " |"
+    )
+    lines.append(
+        "| closed-loop cost gap vs IPOPT, `tight` | "
+        + " | ".join(gap(tight, k) for k, _ in cols)
+        + " |"
+    )
+    return "\n".join(lines)
+
+
+def _loops(record: dict, opts: dict) -> str:
+    loops = record["closed_loop_steps_per_s_all_cores"]
+    batches = list(next(iter(next(iter(loops["steps_per_s"].values())).values())))
+    lines = [f"| control steps/s, {loops['devices']} devices | " + " | ".join(batches) + " |"]
+    lines.append("|" + " --- |" * (len(batches) + 1))
+    for name, solvers in loops["steps_per_s"].items():
+        for solver, rates in solvers.items():
+            cells = [f"{rates[b] / 1000:.1f}k" for b in batches]
+            lines.append(f"| {name}, {solver} solver | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _train(record: dict, opts: dict) -> str:
+    lines = ["| | samples/s | XLA's FLOP per step |", "| --- | --- | --- |"]
+    lines.append(
+        f"| JAX, the library's TCN | {record['jax_samples_per_s'] / 1000:.1f}k | "
+        f"{record['flops_per_step'] / 1e6:.0f} M |"
+    )
+    lines.append(
+        f"| JAX, the textbook TCN | {record['jax_full_sequence_samples_per_s'] / 1000:.1f}k | "
+        f"{record['full_sequence_flops_per_step'] / 1e6:.0f} M |"
+    )
+    for setting, rate in record.get("torch_by_setting", {}).items():
+        lines.append(f"| PyTorch, {setting} | {rate / 1000:.1f}k | |")
+    return "\n".join(lines)
+
+
+def _demo(record: dict, opts: dict) -> str:
+    from piwan_jax import cli
+
+    return "```\n" + "\n".join(cli.demo_lines(record)) + "\n```"
+
+
+RENDERERS = {
+    "demo": _demo,
+    "checks": _checks,
+    "paper": _paper,
+    "matrix": _matrix,
+    "solvers": _solvers,
+    "loops": _loops,
+    "train": _train,
+}
+
+
+def render(src: str, opts: dict, root: Path = ROOT) -> str:
+    """The table ``src`` (one record, or several joined by ``+`` for ``kind=sweep``) gives."""
+    records = [json.loads((root / part).read_text()) for part in src.split("+")]
+    kind = opts.get("kind", "paper")
+    if kind == "sweep":
+        return _sweep(records, opts)
+    if kind not in RENDERERS:
+        raise ValueError(f"unknown table kind {kind!r}: choose sweep or {', '.join(RENDERERS)}")
+    return RENDERERS[kind](records[0], opts)
+
+
+def check_tables(page: Path, root: Path = ROOT, write: bool = False) -> tuple[int, list[str]]:
+    """``(tables, differing)`` of one page; with ``write`` the page is rewritten."""
+    text = page.read_text()
+    differing, count = [], 0
+
+    def one(m):
+        nonlocal count
+        count += 1
+        missing = [part for part in m["src"].split("+") if not (root / part).is_file()]
+        if missing:
+            differing.append(f"{page.relative_to(root)}: {m['src']}: no record {missing}")
+            return m.group(0)
+        want = render(m["src"], _options(m["opts"]), root).strip() + "\n"
+        if m["body"] != want:
+            differing.append(f"{page.relative_to(root)}: {m['src']}{m['opts'].rstrip()}")
+        return f"<!-- table: {m['src']}{m['opts']}-->\n{want}<!-- /table -->\n"
+
+    new = MARK.sub(one, text)
+    if write and new != text:
+        page.write_text(new)
+    return count, differing
+
+
+def broken_links(page: Path, root: Path = ROOT) -> list[str]:
+    """Relative links of ``page`` whose target does not exist (web links and anchors are not
+    checked)."""
+    out = []
+    for target in LINK.findall(page.read_text()):
+        if re.match(r"^[a-z]+:", target) or target.startswith("#"):
+            continue
+        path = target.split("#", 1)[0]
+        if path and not (page.parent / path).exists():
+            out.append(f"{page.relative_to(root)}: {target}")
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    parser.add_argument("--write", action="store_true", help="rewrite the marked tables")
+    parser.add_argument("--root", default=str(ROOT), help="the repository to check")
+    args = parser.parse_args(argv)
+    root = Path(args.root)
+    result = {"pages": [], "tables": 0, "differing": [], "broken_links": []}
+    for page in pages(root):
+        count, differing = check_tables(page, root, write=args.write)
+        result["pages"].append(str(page.relative_to(root)))
+        result["tables"] += count
+        result["differing"] += [] if args.write else differing
+        result["broken_links"] += broken_links(page, root)
+    result["ok"] = not result["differing"] and not result["broken_links"]
+    print(json.dumps(result))
+    return 0 if result["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""The front door: the README and the pages under docs/ link to what exists, their generated
+tables equal the JSON records they name, and the README stays short."""
+
+import json
+import shutil
+from pathlib import Path
+
+from experiments import check_docs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_relative_link_in_the_readme_and_docs_resolves():
+    pages = check_docs.pages(ROOT)
+    assert ROOT / "README.md" in pages and len(pages) >= 6  # README + the five pages at least
+    broken = [link for page in pages for link in check_docs.broken_links(page, ROOT)]
+    assert broken == []
+
+
+def test_the_readme_is_short_and_points_to_every_page():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 300
+    for page in ("architecture", "sensing", "results", "benchmarks", "development"):
+        assert f"](docs/{page}.md)" in text, page
+
+
+def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp_path, capsys):
+    assert check_docs.main(["--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["ok"] and result["tables"] >= 15 and result["differing"] == []
+    # A copy of the repository's pages with one number changed and one link broken.
+    root = tmp_path / "repo"
+    shutil.copytree(ROOT / "docs", root / "docs")
+    readme = (ROOT / "README.md").read_text()
+    tampered = readme.replace("| pi-wan | 0.135", "| pi-wan | 0.136", 1)
+    assert tampered != readme  # the README's table holds that cell
+    (root / "README.md").write_text(tampered + "\n[gone](docs/no-such-page.md)\n")
+    assert check_docs.main(["--json", "--root", str(root)]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["differing"] == [
+        "README.md: docs/table2_adaptive.json kind=paper rows=nom,pi-wan,pi-wan-adaptive,dob,oracle"
+    ]
+    assert result["broken_links"] == ["README.md: docs/no-such-page.md"]
+    # --write puts the record's numbers back.
+    assert check_docs.main(["--json", "--root", str(root), "--write"]) == 1  # the link stays
+    capsys.readouterr()
+    assert "| pi-wan | 0.135" in (root / "README.md").read_text()
