@@ -6,7 +6,8 @@ fresh clone on the same machine reuses it) keeps reruns of the suite fast. Most 
 run is XLA compiling, so tests share graphs: the episode lengths, batch sizes and observer
 setting below are the suite's vocabulary, and a test flies something else only where that
 is its subject. The count of XLA compiles (summed over the xdist workers) is printed at the
-end of every run: ``XLA graphs: N compiled, M loaded from the persistent cache``.
+end of every run: the graphs that took 0.5 s or more to compile (what the persistent cache
+keeps), every compile (each eager operation is one) and the graphs read from the cache.
 """
 
 import os
@@ -36,20 +37,33 @@ BATCHES = (1, 2)  # episodes per batch
 # --- the graph count ----------------------------------------------------------------------
 _BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # jax's dispatch event
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"
-_COUNTS = {"compiles": 0, "cache_hits": 0}  # this process's
-_TOTALS = {"compiles": 0, "cache_hits": 0}  # the workers', on the xdist controller
-
-
+_LARGE_S = 0.5  # s: a graph the library's persistent cache keeps (io.enable_compilation_cache)
+# this process's counts: every backend compile (eager primitives too), the graphs that took
+# at least _LARGE_S to compile, and the graphs loaded from the persistent cache instead
+_COUNTS = {"compiles": 0, "large": 0, "cache_hits": 0}
+_TOTALS = dict.fromkeys(_COUNTS, 0)  # the workers', on the xdist controller
+_HIT = {"pending": False}  # a cache hit is reported inside the compile it replaces
 _PER_TEST: dict = {}  # test id -> [compiles, seconds], with PIWAN_GRAPH_REPORT set
 _CURRENT = {"test": "(collection)"}
 
 
 def _on_duration(event: str, duration: float, **_) -> None:
-    if event == _BACKEND_COMPILE:  # one XLA graph compiled, or loaded from the cache
-        _COUNTS["compiles"] += 1
-        entry = _PER_TEST.setdefault(_CURRENT["test"], [0, 0.0])
-        entry[0] += 1
-        entry[1] += duration
+    if event != _BACKEND_COMPILE:
+        return
+    hit, _HIT["pending"] = _HIT["pending"], False
+    if hit:
+        return
+    _COUNTS["compiles"] += 1
+    _COUNTS["large"] += duration >= _LARGE_S
+    entry = _PER_TEST.setdefault(_CURRENT["test"], [0, 0.0])
+    entry[0] += 1
+    entry[1] += duration
+
+
+def _on_event(event: str, **_) -> None:
+    if event == _CACHE_HIT:
+        _COUNTS["cache_hits"] += 1
+        _HIT["pending"] = True
 
 
 @pytest.hookimpl(wrapper=True)
@@ -59,11 +73,6 @@ def pytest_runtest_protocol(item, nextitem):
         return (yield)
     finally:
         _CURRENT["test"] = "(between tests)"
-
-
-def _on_event(event: str, **_) -> None:
-    if event == _CACHE_HIT:
-        _COUNTS["cache_hits"] += 1
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
@@ -90,11 +99,12 @@ def pytest_testnodedown(node, error):
 
 
 def pytest_terminal_summary(terminalreporter):
-    workers = hasattr(terminalreporter.config, "workerinput") is False and any(_TOTALS.values())
-    counts = _TOTALS if workers else _COUNTS
-    graphs = counts["compiles"] - counts["cache_hits"]
+    controller = not hasattr(terminalreporter.config, "workerinput")
+    counts = _TOTALS if controller and any(_TOTALS.values()) else _COUNTS
     terminalreporter.write_line(
-        f"XLA graphs: {graphs} compiled, {counts['cache_hits']} loaded from the persistent cache"
+        f"XLA graphs: {counts['large']} compiled in {_LARGE_S} s or more, "
+        f"{counts['compiles']} compiles in all (eager operations included), "
+        f"{counts['cache_hits']} loaded from the persistent cache"
     )
 
 

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import LONG_S
 
 import piwan_jax as pw
 from piwan_jax import checkpoint, closed_loop, models, nominal, tuning
@@ -191,7 +192,7 @@ def test_adaptive_controller_flies_and_a_staged_estimator_needs_the_staged_model
     )  # fmt: skip
     mpc = closed_loop.default_mpc(plant, horizon=10)
     res = closed_loop.track("pi-wan-adaptive", "circle", (3.0, 0.0), plant=plant, mpc=mpc,
-                            estimator=est, seconds=1.0)  # fmt: skip
+                            estimator=est, seconds=LONG_S)  # fmt: skip
     assert np.all(np.isfinite(np.asarray(res.states))) and float(res.rmse) < 0.5
     bare = closed_loop.MPCController(mpc=mpc, estimator=est, correction=jnp.zeros(3))
     with pytest.raises(ValueError, match="HorizonDynamics"):

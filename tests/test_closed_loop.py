@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import LONG_S, SHORT_S
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -47,16 +48,16 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
     trajs = [pw.trajectories.get("circle"), pw.trajectories.get("lemniscate_e")]
     winds = [pw.wind.dryden((3.0, -1.0, 0.0), 0.8, seed=3), pw.wind.constant(0.0, 4.0)]
     batch = cl.track_many(
-        "nom", trajs, winds, plant=twin_plant, mass_scales=[1.0, 1.2], seconds=1.0
+        "nom", trajs, winds, plant=twin_plant, mass_scales=[1.0, 1.2], seconds=LONG_S
     )
     for i, (traj, wind, mass) in enumerate(zip(trajs, winds, [1.0, 1.2], strict=True)):
-        one = cl.track("nom", traj, wind, plant=twin_plant, mass_scale=mass, seconds=1.0)
+        one = cl.track("nom", traj, wind, plant=twin_plant, mass_scale=mass, seconds=LONG_S)
         np.testing.assert_allclose(batch.states[i], one.states, atol=1e-5)
         np.testing.assert_allclose(batch.rmse[i], one.rmse, rtol=1e-5)
 
 
 def test_second_call_with_new_data_does_not_recompile(twin_plant):
-    kw = dict(plant=twin_plant, seconds=0.5)
+    kw = dict(plant=twin_plant, seconds=SHORT_S)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
     size = pw.episode._episode_typed_jit._cache_size()
     cl.track(
@@ -124,11 +125,11 @@ def test_a_scenario_starts_late_and_off_its_reference(twin_plant):
     traj = pw.trajectories.get("lemniscate")
     offset = np.zeros(10)
     offset[:3] = (0.3, -0.2, 0.1)
-    result = cl.track("nom", traj, plant=twin_plant, t0=4.0, x0_offset=offset, seconds=1.0)
+    result = cl.track("nom", traj, plant=twin_plant, t0=4.0, x0_offset=offset, seconds=LONG_S)
     x_ref0 = np.asarray(traj.reference(4.0)[0])
     np.testing.assert_allclose(result.references[0], x_ref0[:3], atol=1e-6)
     np.testing.assert_allclose(result.positions[0] - x_ref0[:3], offset[:3], atol=1e-6)
-    on_ref = cl.track("nom", traj, plant=twin_plant, t0=4.0, seconds=1.0)
+    on_ref = cl.track("nom", traj, plant=twin_plant, t0=4.0, seconds=LONG_S)
     gap = np.linalg.norm(np.asarray(result.positions - on_ref.positions), axis=1)
     assert gap[0] == pytest.approx(np.linalg.norm(offset[:3]), rel=1e-5)
     assert gap[-1] < 0.5 * gap[0]  # the MPC flies the offset out
@@ -146,7 +147,7 @@ def test_cost_uses_the_weights_of_the_mpc_that_flew(twin_plant):
     paper = pw.mpc.Weights.paper()
     heavy = pw.mpc.Weights(q=3.0 * paper.q, r=0.5 * paper.r, qf=3.0 * paper.q)
     m = cl.default_mpc(twin_plant, weights=heavy)
-    result = cl.track("nom", traj, (3.0, 0.0), plant=twin_plant, mpc=m, seconds=1.0)
+    result = cl.track("nom", traj, (3.0, 0.0), plant=twin_plant, mpc=m, seconds=LONG_S)
     x_ref, u_ref = jax.vmap(traj.reference)(result.times)
     e = np.asarray(result.states) - np.asarray(x_ref)
     du = np.asarray(result.inputs) - np.asarray(u_ref)
@@ -251,8 +252,8 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
     base = cl.mpc_controller("dob", twin_plant)
     mine = Batched(**{f: getattr(base, f) for f in base.__dataclass_fields__})
     scenarios = [cl.scenario("circle", (4.0, 0.0)), cl.scenario("spiral", (0.0, 3.0))]
-    plain = cl.run(twin_plant, base, scenarios, seconds=0.5)
-    batched = cl.run(twin_plant, mine, scenarios, seconds=0.5)
+    plain = cl.run(twin_plant, base, scenarios, seconds=SHORT_S)
+    batched = cl.run(twin_plant, mine, scenarios, seconds=SHORT_S)
     assert called == [2]  # traced once, on the whole batch
     np.testing.assert_allclose(batched.positions, plain.positions, atol=1e-6)
 
@@ -291,8 +292,8 @@ def test_a_controller_with_only_init_and_step_flies(twin_plant):
             return u, state + 1, pw.loop_types.ControlInfo.none(u.dtype)
 
     sc = [cl.scenario("circle", (1.0, 0.0)), cl.scenario("spiral")]
-    res = cl.run(twin_plant, Hover(), sc, seconds=0.5)
-    flat = cl.run(twin_plant, cl.flatness_controller(twin_plant), sc, seconds=0.5)
+    res = cl.run(twin_plant, Hover(), sc, seconds=SHORT_S)
+    flat = cl.run(twin_plant, cl.flatness_controller(twin_plant), sc, seconds=SHORT_S)
     assert res.states.shape == flat.states.shape == (2, 25, 10)
     assert np.all(np.isfinite(np.asarray(res.states)))
     traits = pw.loop_types.controller_traits(Hover(), 0.02)

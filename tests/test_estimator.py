@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import LONG_S
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -62,7 +63,7 @@ def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
         pw.trajectories.get("circle"),
         pw.wind.constant(3.0, 0.0),
         plant=twin_plant,
-        seconds=1.0,
+        seconds=LONG_S,
     )
     assert np.isfinite(float(result.rmse))
     assert float(jnp.abs(result.disturbance).max()) > 0.0  # the model's residual is used

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import LONG_S
 
 from piwan_jax import checkpoint, cli, collect, flight_log, nominal, train
 from piwan_jax import dataset as data_lib
@@ -27,7 +28,7 @@ def _synthetic_log(rate=200.0, seconds=3.0, flights=2):
 def test_resampled_labels_are_the_mean_acceleration_of_each_step(tmp_path):
     times, states, inputs, episode = _synthetic_log()
     path = flight_log.write_csv(tmp_path / "log.csv", times, states, inputs, episode=episode)
-    ds = flight_log.read_csv(path, segment_seconds=1.0, smooth_window=5)
+    ds = flight_log.read_csv(path, segment_seconds=LONG_S, smooth_window=5)
     # 3 s at 200 Hz -> 2.995 s on the 50 Hz grid: two whole 1 s segments per flight.
     assert ds.states.shape == (4, 50, 10) and ds.names == ("log:0", "log:0", "log:1", "log:1")
     dt = 0.02
@@ -48,7 +49,7 @@ def test_measured_acceleration_is_used_when_logged(tmp_path):
     times, states, inputs, _ = _synthetic_log(rate=50.0, flights=1)
     accel = np.tile([[0.5, -1.0, 2.0]], (len(times), 1))
     path = flight_log.write_csv(tmp_path / "a.csv", times, states, inputs, accel=accel)
-    ds = flight_log.read_csv(path, segment_seconds=1.0)
+    ds = flight_log.read_csv(path, segment_seconds=LONG_S)
     np.testing.assert_allclose(ds.accel, np.broadcast_to([0.5, -1.0, 2.0], ds.accel.shape))
     assert json.loads(ds.meta)["config"]["labels"] == "measured"
 
@@ -85,7 +86,7 @@ def test_bad_logs_are_refused_with_the_fix(tmp_path, edit, match):
     header, rows = edit(header, rows)
     path.write_text("\n".join([header, *rows]) + "\n")
     with pytest.raises(ValueError, match=match):
-        flight_log.read_csv(path, segment_seconds=1.0)
+        flight_log.read_csv(path, segment_seconds=LONG_S)
 
 
 def test_a_quaternion_far_from_unit_norm_is_refused(tmp_path):

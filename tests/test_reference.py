@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import LONG_S
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -58,7 +59,7 @@ def test_aware_body_rates_are_the_derivative_of_its_attitude():
 
 def test_nom_mpc_flies_the_same_under_both_references(twin_plant):
     """Nom-MPC is given no disturbance, so both references are the same reference."""
-    kw = dict(plant=twin_plant, seconds=1.0)
+    kw = dict(plant=twin_plant, seconds=LONG_S)
     aware = cl.track("nom", "circle", (5.0, 0.0), reference="aware", **kw)
     paper = cl.track("nom", "circle", (5.0, 0.0), reference="paper", **kw)
     np.testing.assert_allclose(aware.positions, paper.positions, atol=1e-5)

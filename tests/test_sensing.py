@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import LONG_S, SHORT_S
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -114,7 +115,9 @@ def test_latencies_are_exactly_the_set_number_of_steps(twin_plant):
     ctrl = cl.mpc_controller("nom", twin_plant).with_onboard(onboard)
     assert ctrl.onboard.delay == 5 and ctrl.lead == pytest.approx(0.01)
     hooks = sensing.hooks(sensing.resolve("ideal", {"actuation_delay": 0.01}), twin_plant.params)
-    res = cl.run(twin_plant, ctrl, [cl.scenario("circle", (2.0, 0.0))], seconds=0.5, hooks=hooks)
+    res = cl.run(
+        twin_plant, ctrl, [cl.scenario("circle", (2.0, 0.0))], seconds=SHORT_S, hooks=hooks
+    )
     u = np.asarray(res.inputs[0])
     assert np.isfinite(u).all() and np.abs(np.diff(u[:, 0])).max() > 0
 
@@ -146,10 +149,10 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     est = pw.disturbance.make("dob")
     ctrl = cl.mpc_controller("dob", twin_plant, estimator=est)
     sc = [cl.scenario("warped_ellipse", (5.0, 0.0))]
-    plain = cl.run(twin_plant, ctrl, sc, seconds=1.0)
-    ideal = cl.run(twin_plant, ctrl, sc, seconds=1.0, sensing="ideal")
+    plain = cl.run(twin_plant, ctrl, sc, seconds=LONG_S)
+    ideal = cl.run(twin_plant, ctrl, sc, seconds=LONG_S, sensing="ideal")
     via_track = cl.track(
-        "dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, seconds=1.0, estimator=est
+        "dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, seconds=LONG_S, estimator=est
     )
     np.testing.assert_array_equal(np.asarray(plain.states), np.asarray(ideal.states))
     np.testing.assert_array_equal(np.asarray(plain.states[0]), np.asarray(via_track.states))
@@ -164,7 +167,7 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
 
 
 def test_sensing_seeds_reproduce_differ_and_vmap_like_winds(twin_plant):
-    kw = dict(plant=twin_plant, sensing="mocap", seconds=1.0)
+    kw = dict(plant=twin_plant, sensing="mocap", seconds=LONG_S)
     a = cl.track("dob", "circle", (3.0, 1.0), sensing_seed=0, **kw)
     again = cl.track("dob", "circle", (3.0, 1.0), sensing_seed=0, **kw)
     other = cl.track("dob", "circle", (3.0, 1.0), sensing_seed=1, **kw)
@@ -256,7 +259,7 @@ def test_collect_records_estimates_and_keeps_the_truth_apart(tmp_path):
     from piwan_jax import collect, dataset
 
     cfg = collect.CollectConfig(
-        wind_x=(4.0,), wind_y=(0.0,), trajectories=("circle",), seconds=1.0, backend="jax",
+        wind_x=(4.0,), wind_y=(0.0,), trajectories=("circle",), seconds=LONG_S, backend="jax",
         sensing="mocap", chunk=1,
     )  # fmt: skip
     data = collect.collect(cfg, progress=False)
