@@ -12,12 +12,13 @@ keeps), every compile (each eager operation is one) and the graphs read from the
 
 import os
 
-# Most of the suite's time is XLA compiling short closed loops; LLVM's optimisation level 0
-# compiles them about a fifth faster and runs them slower, a good trade for short episodes.
-# Set before JAX creates its CPU backend (it reads XLA_FLAGS then); tests only.
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-).strip()
+# Most of the suite's time is XLA compiling short closed loops. LLVM's optimisation level 0
+# and XLA's older (non-MLIR) fusion emitters compile a closed loop in about 0.4x the time
+# (5.9 -> 2.1 s for a 0.5 s twin episode, 8.6 -> 3.4 s for a 10 s MJX one, 2-core CPU) and run
+# it no slower. Set before JAX creates its CPU backend (it reads XLA_FLAGS then); tests only:
+# the library and the piwan command keep XLA's defaults.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -216,17 +216,29 @@ def _batch_of_problems(m, n: int, seed: int = 0):
 
 
 def _closed_around(m, update, x0, x_ref, u_ref, p, steps=4):
-    """A few control steps of ``update`` (vmapped or batch-minor) around the model."""
+    """A few control steps of ``update`` around the model: ``(inputs (B, steps, 4), state)``."""
+    ((u, state),) = _step_by_step(m, (update,), x0, x_ref, u_ref, p, steps)
+    return u, state
+
+
+def _step_by_step(m, updates, x0, x_ref, u_ref, p, steps=4):
+    """A few control steps around the model, flown by the first of ``updates`` (vmapped or
+    batch-minor); every update solves each step from the same warm start and state, so the
+    layouts are compared step by step: ``[(inputs (B, steps, 4), last state)]`` per update.
+    (Chained separately, two float32 roundings of one problem may take an active-set near-tie
+    apart a few steps on; a legacy-emitter build of XLA did so at 6e-8 of state difference.)"""
     state = jax.vmap(lambda x, u, pk: mpc_lib.init(m, x, u, pk))(x0, u_ref, p)
-    x, us = x0, []
+    x, us, last = x0, [[] for _ in updates], [None] * len(updates)
     staged = mpc_lib.is_staged(m)
     for _ in range(steps):
-        u, state = update(m, state, x, x_ref, u_ref, p)
+        for i, update in enumerate(updates):
+            u, last[i] = update(m, state, x, x_ref, u_ref, p)
+            us[i].append(u)
+        state = last[0]
         x = jax.vmap(
             lambda x, u, pk: m.dynamics(x, u, jax.tree.map(lambda a: a[0], pk) if staged else pk)
-        )(x, u, p)
-        us.append(u)
-    return jnp.stack(us, axis=1), state
+        )(x, us[0][-1], p)
+    return [(jnp.stack(u, axis=1), s) for u, s in zip(us, last, strict=True)]
 
 
 def _vmapped(m, state, x, x_ref, u_ref, p):
@@ -263,8 +275,9 @@ def test_batch_minor_solver_equals_the_vmapped_one_with_active_bounds(model):
         m = mpc_lib.make(dyn, horizon=8, thrust_max=12.0, rate_max=1.0, iterations=2)
         p = jnp.asarray(rng.uniform(-2, 2, (n, 3)), jnp.float32)
     x0, x_ref, u_ref = _batch_of_problems(m, n)
-    u_v, s_v = _closed_around(m, jax.jit(_vmapped), x0, x_ref, u_ref, p)
-    u_b, s_b = _closed_around(m, jax.jit(mpc_lib.update_batch), x0, x_ref, u_ref, p)
+    (u_v, s_v), (u_b, s_b) = _step_by_step(
+        m, (jax.jit(_vmapped), jax.jit(mpc_lib.update_batch)), x0, x_ref, u_ref, p
+    )
     # The bounds bite in this batch: thrust and body rates saturate.
     u = np.asarray(u_v)
     assert np.isclose(u[..., 0].max(), 12.0) and np.isclose(np.abs(u[..., 1:]).max(), 1.0)
