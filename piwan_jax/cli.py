@@ -79,6 +79,21 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
         help="the MPC's reference: aware (flies the trajectory in the disturbance the MPC is "
         "given; default) or paper (the wind-free flatness reference)",
     )
+    _add_actuator_arg(p)
+
+
+def _actuator_flag(args) -> str:
+    """`` --actuator-model`` when it was given (for the commands a caption repeats)."""
+    return " --actuator-model" if args.actuator_model else ""
+
+
+def _add_actuator_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--actuator-model",
+        action="store_true",
+        help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
+        "the body-rate loop; piwan_jax.mpc.ActuatedDynamics); off by default",
+    )
 
 
 def _seed(text: str) -> int:
@@ -138,7 +153,8 @@ def _flights(args, plant, *, seconds, models_dir):
     seeds = getattr(args, "sensing_seeds", None) or (getattr(args, "sensing_seed", 0),)
     return closed_loop.FlightSettings(
         plant=plant, seconds=seconds, models_dir=models_dir, progress=not args.json,
-        reference=args.reference, sensing=_sensing(args), sensing_seeds=tuple(seeds),
+        reference=args.reference, actuator_model=args.actuator_model, sensing=_sensing(args),
+        sensing_seeds=tuple(seeds),
     )  # fmt: skip
 
 
@@ -257,6 +273,7 @@ def _cmd_demo(args) -> int:
             seconds=args.seconds,
             models_dir=args.models,
             reference=args.reference,
+            actuator_model=args.actuator_model,
             sensing=sensing,
             sensing_seed=args.sensing_seed,
         )  # fmt: skip
@@ -270,6 +287,7 @@ def _cmd_demo(args) -> int:
         "rmse": rmse,
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
         "reference": args.reference,
+        "actuator_model": args.actuator_model,
         "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
         "checkpoints": str(pw.disturbance_registry.checkpoint_root(args.models)),
@@ -278,7 +296,8 @@ def _cmd_demo(args) -> int:
         caption = (
             f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
             f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
-            f"5 m/s x-wind, {args.reference} references, {args.sensing} sensing "
+            f"5 m/s x-wind, {args.reference} references{_actuator_flag(args)}, {args.sensing} "
+            f"sensing "
             f"(seed {args.sensing_seed}); piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
@@ -410,7 +429,8 @@ def _cmd_track(args) -> int:
     result = pw.closed_loop.track(
         args.controller, traj, wind, plant=plant, mass_scale=args.mass_scale,
         drag_scale=args.drag_scale, seconds=args.seconds, models_dir=args.models,
-        reference=args.reference, sensing=sensing, sensing_seed=args.sensing_seed,
+        reference=args.reference, actuator_model=args.actuator_model, sensing=sensing,
+        sensing_seed=args.sensing_seed,
     )  # fmt: skip
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
@@ -424,6 +444,7 @@ def _cmd_track(args) -> int:
         "drag_scale": args.drag_scale,
         "backend": args.backend,
         "reference": args.reference,
+        "actuator_model": args.actuator_model,
         "sensing": _sensing_json(args, plant),
         "rmse": rmse,
         "max_error": float(result.max_error),
@@ -436,8 +457,9 @@ def _cmd_track(args) -> int:
         caption = (
             f"piwan track --controller {args.controller} --trajectory {args.trajectory} "
             f"--wind {','.join(map(str, args.wind))} --gust {args.gust} --seed {args.seed} "
-            f"--backend {args.backend} --reference {args.reference} --sensing {args.sensing} "
-            f"--sensing-seed {args.sensing_seed}; piwan_jax {pw.__version__}"
+            f"--backend {args.backend} --reference {args.reference}{_actuator_flag(args)} "
+            f"--sensing {args.sensing} --sensing-seed {args.sensing_seed}; "
+            f"piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
             args.out,
@@ -711,7 +733,8 @@ def _cmd_sweep(args) -> int:
     caption = (
         f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
         f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
-        f"controllers from their seed-0 checkpoint, {args.reference} references, "
+        f"controllers from their seed-0 checkpoint, {args.reference} references"
+        f"{', the actuator model' if args.actuator_model else ''}, "
         f"{args.sensing} sensing (seed {args.sensing_seed}); "
         f"piwan_jax {pw.__version__}"
     )
@@ -730,6 +753,7 @@ def _cmd_sweep(args) -> int:
         "mean_rmse": {c: float(np.mean(sweep["rmse"][c])) for c in args.controllers},
         "episodes": int(rmse.size),
         "reference": args.reference,
+        "actuator_model": args.actuator_model,
         "sensing": sweep["sensing"],
         "wall_s": sweep["wall_s"],
     }
@@ -830,7 +854,8 @@ def _evaluate_matrix(args, root: Path) -> None:
     table = evaluate.disturbance_matrix(
         names, sensings=sensings, trajectory_names=trajs, plant=plant_lib.make(args.backend),
         seconds=args.track_seconds, models_dir=root, progress=not args.json,
-        reference=args.reference, sensing_seeds=args.sensing_seeds,
+        reference=args.reference, actuator_model=args.actuator_model,
+        sensing_seeds=args.sensing_seeds,
     )  # fmt: skip
     how = (
         f"piwan evaluate --matrix --backend {args.backend} --sensing-seeds "

@@ -94,6 +94,7 @@ class FlightSettings:
     models_dir: Any = None  # where named variants load from (disturbance_registry)
     progress: bool = True  # a progress bar per controller
     reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
+    actuator_model: bool = False  # the MPC predicts through the actuators (mpc.ActuatedDynamics)
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     sensing_seeds: tuple[int, ...] = (0,)  # every cell flies once per seed
 
@@ -225,6 +226,7 @@ def track(
     t0=0.0,
     x0_offset=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
 ) -> FlightResult:
@@ -249,6 +251,8 @@ def track(
       t0: ``()`` s, the start time on the trajectory.
       x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
+      actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
+        the body-rate loop (``mpc.ActuatedDynamics``); off by default.
       sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
         of its parameters.
       sensing_seed: draws the profile's noise.
@@ -262,6 +266,7 @@ def track(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
         models_dir=models_dir, reference=reference, profile=profile.profile,
+        actuator_model=actuator_model,
     )  # fmt: skip
     sc = scenario(
         trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
@@ -293,6 +298,7 @@ def track_many(
     devices=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
 ) -> FlightResult:
@@ -302,7 +308,8 @@ def track_many(
       controller: a name of ``defaults.CONTROLLERS`` or a model directory.
       trajectories: ``B`` trajectories (objects, names or ``"module:function"``).
       winds: ``B`` winds (``Wind`` or ``(vx, vy[, vz])`` m/s).
-      plant, mpc, seconds, estimator, models_dir, reference, sensing: as for ``track``.
+      plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing: as for
+        ``track``.
       mass_scales, drag_scales: ``(B,)`` (ones by default).
       devices: split the batch over these (default all, see ``run``).
       sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
@@ -333,6 +340,6 @@ def track_many(
     plant = plant or plant_lib.make()
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
-        reference=reference, profile=profile.profile,
+        reference=reference, profile=profile.profile, actuator_model=actuator_model,
     )  # fmt: skip
     return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)

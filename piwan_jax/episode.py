@@ -195,7 +195,12 @@ def episode(
         obs, obs_carry = hooks.observation(ls.observation, ls.plant, ls.last, key)
         if traits.extra_fields:  # the plant's privileged data, asked for by name
             extra = plant_lib.privileged(
-                traits.extra_fields, ls.plant, sc.wind, sc.mass_scale, sc.drag_scale
+                traits.extra_fields,
+                ls.plant,
+                sc.wind,
+                sc.mass_scale,
+                sc.drag_scale,
+                params=plant.params,
             )
             obs = obs.replace(**extra)
         return obs, obs_carry, reference(sc, table, k)

@@ -105,8 +105,9 @@ def fly_cells(
                 name, seed=s, model=model, models_dir=settings.models_dir, profile=profile.profile
             )
             ctrl = closed_loop.mpc_controller(
-                name, plant, estimator=est, reference=settings.reference
-            )
+                name, plant, estimator=est, reference=settings.reference,
+                actuator_model=settings.actuator_model,
+            )  # fmt: skip
             result = closed_loop.run(
                 plant, ctrl, scenarios, seconds=settings.seconds, sensing=profile
             )
@@ -156,6 +157,7 @@ def tracking_table(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=(0,),
     settings=None,
@@ -174,12 +176,14 @@ def tracking_table(
       models_dir: where named variants load from (``disturbance_registry``).
       progress: show a progress bar.
       reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      actuator_model: every MPC predicts through the actuators (``mpc.ActuatedDynamics``).
       sensing: a sensing profile (``sensing.resolve``).
       settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
     """
     settings = _settings(
         settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, sensing=sensing, sensing_seeds=tuple(sensing_seeds),
+        reference=reference, actuator_model=actuator_model, sensing=sensing,
+        sensing_seeds=tuple(sensing_seeds),
     )  # fmt: skip
     names = trajectories.names()
     vx, vy = float(wind[0]), float(wind[1])
@@ -203,6 +207,7 @@ def tracking_table(
         "table": "tracking_rmse",
         "unit": "m",
         "reference": settings.reference,
+        "actuator_model": settings.actuator_model,
         "sensing": _record(settings),
         "wind": [vx, vy, 0.0],
         "seeds": max(res["rmse"].shape[0] for res in flown.values()),
@@ -223,6 +228,7 @@ def wind_sweep(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     settings=None,
@@ -241,6 +247,7 @@ def wind_sweep(
       models_dir: where named variants load from (``disturbance_registry``).
       progress: show a progress bar.
       reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      actuator_model: every MPC predicts through the actuators (``mpc.ActuatedDynamics``).
       sensing: a sensing profile (``sensing.resolve``).
       settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
 
@@ -252,7 +259,8 @@ def wind_sweep(
         trajectory_names = trajectories_
     settings = _settings(
         settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, sensing=sensing, sensing_seeds=(sensing_seed,),
+        reference=reference, actuator_model=actuator_model, sensing=sensing,
+        sensing_seeds=(sensing_seed,),
     )  # fmt: skip
     cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectory_names for vy in wind_y for vx in wind_x]
     flown = fly_cells(controller_names, cells, settings=settings, all_seeds=False, desc="sweep")
@@ -261,6 +269,7 @@ def wind_sweep(
         "table": "wind_sweep_rmse",
         "unit": "m",
         "reference": settings.reference,
+        "actuator_model": settings.actuator_model,
         "sensing": _record(settings),
         "trajectories": list(trajectory_names),
         "wind_x": list(wind_x),
@@ -289,6 +298,7 @@ def stress_sweep(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     settings=None,
@@ -313,6 +323,7 @@ def stress_sweep(
       models_dir: where named variants load from (``disturbance_registry``).
       progress: show a progress bar.
       reference: the MPC's reference, ``"aware"`` or ``"paper"``.
+      actuator_model: every MPC predicts through the actuators (``mpc.ActuatedDynamics``).
       sensing: a sensing profile (``sensing.resolve``).
       settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
     """
@@ -322,7 +333,8 @@ def stress_sweep(
         trajectory_names = trajectories_
     settings = _settings(
         settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, sensing=sensing, sensing_seeds=(sensing_seed,),
+        reference=reference, actuator_model=actuator_model, sensing=sensing,
+        sensing_seeds=(sensing_seed,),
     )  # fmt: skip
     grid = [
         (n, v, m, d)
@@ -343,6 +355,7 @@ def stress_sweep(
     out = {
         "table": "stress_diverged_fraction",
         "reference": settings.reference,
+        "actuator_model": settings.actuator_model,
         "sensing": _record(settings),
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
         "trajectories": list(trajectory_names),
@@ -415,6 +428,7 @@ def disturbance_matrix(
     models_dir=None,
     progress: bool = True,
     reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
     sensing_seeds=(0, 1, 2),
     checked: str = "pi-wan-adaptive",
 ) -> dict:
@@ -429,7 +443,8 @@ def disturbance_matrix(
       controller_names: the columns (names of ``defaults.CONTROLLERS``).
       sensings: the sensing profiles, one table each.
       trajectory_names: the trajectories (``trajectories.get`` names).
-      plant, seconds, models_dir, progress, reference: as for ``tracking_table``.
+      plant, seconds, models_dir, progress, reference, actuator_model: as for
+        ``tracking_table``.
       sensing_seeds: every non-ideal cell flies once per seed.
       checked: the controller the ``checks`` describe.
     """
@@ -447,7 +462,8 @@ def disturbance_matrix(
         seeds = (sensing_seeds[0],) if profile == "ideal" else tuple(sensing_seeds)
         settings = _settings(
             None, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-            reference=reference, sensing=profile, sensing_seeds=seeds,
+            reference=reference, actuator_model=actuator_model, sensing=profile,
+            sensing_seeds=seeds,
         )  # fmt: skip
         flown = fly_cells(controller_names, cells, settings=settings, desc=f"matrix {profile}")
         records[profile] = _record(settings)
@@ -470,6 +486,7 @@ def disturbance_matrix(
         "table": "disturbance_matrix",
         "unit": "m",
         "reference": reference,
+        "actuator_model": actuator_model,
         "controllers": list(controller_names),
         "trajectories": list(trajectory_names),
         "peak_speed": {t: trajectories.describe(t)["peak_speed"] for t in trajectory_names},

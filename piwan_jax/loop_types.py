@@ -28,6 +28,7 @@ from piwan_jax import defaults
 from piwan_jax import plant as plant_lib
 
 Truth = plant_lib.Truth  # the privileged data a controller may ask for (``extra_fields``)
+Actuators = plant_lib.Actuators
 
 
 @struct.dataclass
@@ -59,6 +60,7 @@ class Observation:
     x: jax.Array  # (10,) state [p, q, v] (estimated under a sensing profile)
     accel: jax.Array  # (3,) m/s^2, measured mean acceleration of the step just flown (0 first)
     truth: Truth | None = None  # filled only for a controller whose extra_fields ask for it
+    actuators: Actuators | None = None  # likewise (``"actuators"``)
 
 
 @struct.dataclass

@@ -41,6 +41,7 @@ vmapped solver (``tuning`` relies on it), and the two agree to float32 rounding.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -193,6 +194,192 @@ class HorizonDynamics:
         return jx, ju.at[:, 0].multiply(1.0 + p.thrust_gain.astype(u.dtype)[None])
 
 
+# The actuator states of ``ActuatedDynamics`` after the plant's state ``[p, q, v]``: the
+# applied thrust, the body rates and their rates of change (the rotors' torque over inertia).
+ACTUATOR_DIM = 7
+ACTUATOR = slice(nominal.STATE_DIM, nominal.STATE_DIM + ACTUATOR_DIM)
+APPLIED = slice(0, nominal.INPUT_DIM)  # of the actuator states: what the vehicle flies with
+
+
+@functools.lru_cache(maxsize=32)
+def actuator_matrices(
+    motor_tau: float, rate_gain: tuple[float, ...], dt: float, loop_dt: float | None = None
+):
+    """The actuators over ``dt`` seconds of a held command, exactly: ``a' = Ad a + Bd u``
+    ``(7, 7)``, ``(7, 4)``, and the mean applied input over the step ``Cm a + Dm u``
+    ``(4, 7)``, ``(4, 4)``, numpy float64.
+
+    The thrust is a first-order lag (``motor_tau``). Each body rate ``w`` follows a
+    proportional rate loop through the same rotors: the torque over inertia ``s`` lags
+    ``k (w_cmd - w)`` by ``motor_tau`` and ``w' = s`` (the loop's gyroscopic feed-forward
+    cancels the gyroscopic term), a second order with ``k = rate_gain``.
+
+    ``loop_dt``: the period of a discrete rate loop, as the plant's, which reads ``w`` and
+    sets the rotors once per physics step and integrates semi-implicitly (the thrust and
+    torque of a step's start act over it, the new rates turn the vehicle): ``dt`` is then a
+    whole number of loop periods. ``None``: the continuous loop (zero-order hold)."""
+    tau = float(motor_tau)
+    n, m = ACTUATOR_DIM, nominal.INPUT_DIM
+    pick = np.eye(n)[:m]  # the applied inputs among the actuator states
+    if loop_dt is None:
+        from scipy.linalg import expm
+
+        a = np.zeros((n, n))
+        b = np.zeros((n, m))
+        a[0, 0], b[0, 0] = -1.0 / tau, 1.0 / tau
+        for i, k in enumerate(rate_gain):
+            w, sw = 1 + i, 4 + i
+            a[w, sw] = 1.0
+            a[sw, w], a[sw, sw], b[sw, 1 + i] = -k / tau, -1.0 / tau, k / tau
+        # Van Loan: one exponential gives the transition and its integral over the step.
+        big = np.zeros((2 * n + m, 2 * n + m))
+        big[:n, :n], big[:n, n : n + m] = a, b
+        big[n + m :, :n] = np.eye(n)
+        e = expm(big * dt)
+        ad, bd = e[:n, :n], e[:n, n : n + m]
+        cm, dm = pick @ e[n + m :, :n] / dt, pick @ e[n + m :, n : n + m] / dt
+        return ad, bd, cm, dm
+    steps = int(round(dt / loop_dt))
+    if steps < 1 or abs(steps * loop_dt - dt) > 1e-9:
+        raise ValueError(f"dt = {dt} s is not a whole number of rate-loop periods {loop_dt} s")
+    lag = -np.expm1(-loop_dt / tau)  # of the rotors over one loop period
+    f, g = np.eye(n), np.zeros((n, m))
+    f[0, 0], g[0, 0] = 1.0 - lag, lag
+    for i, k in enumerate(rate_gain):
+        w, sw = 1 + i, 4 + i
+        f[w, sw] = loop_dt
+        f[sw, w], f[sw, sw], g[sw, 1 + i] = -lag * k, 1.0 - lag, lag * k
+    # z_j = F^j z_0 + (sum_{i<j} F^i) G u; the thrust of periods 0..S-1 acts, the rates of
+    # 1..S turn the vehicle
+    powers = [np.eye(n)]
+    sums = [np.zeros((n, n))]
+    for _ in range(steps):
+        sums.append(sums[-1] + powers[-1])
+        powers.append(f @ powers[-1])
+    thrust_rows = slice(0, 1)
+    rate_rows = slice(1, m)
+    cm, dm = np.zeros((m, n)), np.zeros((m, m))
+    for j in range(steps):
+        cm[thrust_rows] += powers[j][thrust_rows] / steps
+        dm[thrust_rows] += (sums[j] @ g)[thrust_rows] / steps
+        cm[rate_rows] += powers[j + 1][rate_rows] / steps
+        dm[rate_rows] += (sums[j + 1] @ g)[rate_rows] / steps
+    return powers[steps], sums[steps] @ g, cm, dm
+
+
+@dataclasses.dataclass(frozen=True)
+class ActuatedDynamics:
+    """A prediction model ``inner`` (any 10-state model of this module's signature) that
+    flies what the actuators apply rather than what is commanded. The state grows by seven,
+    ``x = [p, q, v, a] (17,)``, ``a = [T, w (3), s (3)]``: the applied mass-normalised
+    thrust, the body rates and their rates of change, driven by the command ``u`` through
+    the plant's rotor lag and rate loop (``actuator_matrices``).
+
+    Over one step of ``dt`` with ``u`` held the actuators are propagated exactly (the
+    continuous loop, or the plant's discrete one at ``loop_dt``) and
+    ``inner`` is flown with the applied input's mean over the step (exact for what enters
+    linearly, as the thrust's impulse does), so the Jacobians follow from ``inner``'s by
+    the chain rule in closed form. Very fast actuators give ``inner`` back. Not modelled:
+    rotor saturation (the MPC's box keeps the commands inside what the rotors give)."""
+
+    inner: Any  # the 10-state model flown on the applied inputs
+    motor_tau: float  # s, the rotors' first-order lag
+    rate_gain: tuple[float, float, float]  # 1/s, the body-rate loop's proportional gains
+    loop_dt: float | None = None  # s, a discrete rate loop's period (``actuator_matrices``)
+
+    @property
+    def dt(self) -> float:
+        return self.inner.dt
+
+    @property
+    def staged(self) -> bool:
+        return bool(getattr(self.inner, "staged", False))
+
+    @property
+    def batch_minor(self) -> bool:
+        return bool(getattr(self.inner, "batch_minor", False))
+
+    def with_dt(self, dt: float) -> ActuatedDynamics:
+        """The same model over a step of ``dt`` (the delay compensation's substeps)."""
+        return dataclasses.replace(self, inner=dataclasses.replace(self.inner, dt=dt))
+
+    def _matrices(self, dt: float, like: jax.Array):
+        """``actuator_matrices`` over ``dt`` as arrays of ``like``'s dtype, with a unit
+        axis per trailing batch axis of ``like`` (``(4, *batch)``)."""
+        nb = like.ndim - 1
+        mats = actuator_matrices(self.motor_tau, self.rate_gain, float(dt), self.loop_dt)
+        return tuple(_lanes(jnp.asarray(mat, like.dtype), nb) for mat in mats)
+
+    def lag(self, a: jax.Array, u: jax.Array, length: float) -> tuple[jax.Array, jax.Array]:
+        """``(a after length s (7,), the applied input's mean over them (4,))``: the
+        actuators ``a`` driven by the command ``u`` ``(4,)`` held for ``length`` seconds."""
+        if length <= 0:
+            return a, a[APPLIED]
+        ad, bd, cm, dm = self._matrices(length, u)
+        return _mv(ad, a) + _mv(bd, u), _mv(cm, a) + _mv(dm, u)
+
+    def __call__(self, x: jax.Array, u: jax.Array, p=None) -> jax.Array:
+        a_next, applied = self.lag(x[ACTUATOR], u, self.dt)
+        return jnp.concatenate([self.inner(x[: nominal.STATE_DIM], applied, p), a_next])
+
+    @property
+    def jacobian_pattern(self) -> linalg.BlockPattern | None:
+        """``inner``'s pattern with the actuator block appended: nothing depends on the
+        actuators but through dense columns, and the actuators on nothing but themselves."""
+        inner = getattr(self.inner, "jacobian_pattern", None)
+        if inner is None:
+            return None
+        sizes, blocks = inner
+        rows = tuple(row + (None,) for row in blocks)
+        return sizes + (ACTUATOR_DIM,), rows + ((0.0,) * len(sizes) + (None,),)
+
+    @property
+    def jacobians(self):
+        """Exact ``(d x'/d x (17, 17), d x'/d u (17, 4))`` from ``inner``'s own Jacobians by
+        the chain rule; ``None`` when ``inner`` has none (the solver then uses ``jacfwd``)."""
+        own = getattr(self.inner, "jacobians", None)
+        if own is None:
+            return None
+
+        def jacobians(x: jax.Array, u: jax.Array, p=None):
+            ad, bd, cm, dm = self._matrices(self.dt, u)
+            applied = _mv(cm, x[ACTUATOR]) + _mv(dm, u)
+            jx, ju = own(x[: nominal.STATE_DIM], applied, p)
+            batch = u.shape[1:]
+            zeros = jnp.zeros((ACTUATOR_DIM, nominal.STATE_DIM) + batch, u.dtype)
+            ad = jnp.broadcast_to(ad, (ACTUATOR_DIM, ACTUATOR_DIM) + batch)
+            jx_full = jnp.concatenate(
+                [jnp.concatenate([jx, _mm(ju, cm)], axis=1), jnp.concatenate([zeros, ad], 1)]
+            )
+            bd = jnp.broadcast_to(bd, (ACTUATOR_DIM, nominal.INPUT_DIM) + batch)
+            return jx_full, jnp.concatenate([_mm(ju, dm), bd])
+
+        return jacobians
+
+
+def actuated(dynamics, motor_tau: float, rate_gain, loop_dt: float | None = None):
+    """``dynamics`` flown through the actuators of a plant with rotor lag ``motor_tau`` (s),
+    body-rate loop gains ``rate_gain`` ``(3,)`` (1/s) and a rate loop running every
+    ``loop_dt`` s (``None``: continuous); an ``ActuatedDynamics`` is returned as it is."""
+    if isinstance(dynamics, ActuatedDynamics):
+        return dynamics
+    gains = tuple(float(g) for g in np.broadcast_to(rate_gain, (3,)))
+    if not motor_tau > 0 or not all(g > 0 for g in gains):
+        raise ValueError(
+            f"the actuator model needs motor_tau > 0 s and rate gains > 0 1/s, got "
+            f"{motor_tau!r} and {rate_gain!r}"
+        )
+    if loop_dt is not None and not loop_dt > 0:
+        raise ValueError(f"loop_dt must be a positive period in seconds or None, got {loop_dt!r}")
+    loop = None if loop_dt is None else float(loop_dt)
+    return ActuatedDynamics(dynamics, float(motor_tau), gains, loop)
+
+
+def is_actuated(mpc: MPC) -> bool:
+    """True when the MPC's model carries the actuator states (``ActuatedDynamics``)."""
+    return isinstance(mpc.dynamics, ActuatedDynamics)
+
+
 def is_staged(mpc: MPC) -> bool:
     """True when the MPC's model reads its ``p`` per stage (a leading horizon axis)."""
     return bool(getattr(mpc.dynamics, "staged", False))
@@ -296,11 +483,21 @@ def cost(mpc: MPC, states, inputs, x_ref, u_ref) -> jax.Array:
     for a batch-minor batch."""
     w = mpc.weights
     nb = inputs.ndim - 2
+    q, qf = _state_weights(w, states.shape[1])
     e = states - x_ref
     du = inputs - u_ref
-    stage = jnp.sum(e[:-1] ** 2 * _lanes(w.q, nb, 1), axis=(0, 1))
+    stage = jnp.sum(e[:-1] ** 2 * _lanes(q, nb, 1), axis=(0, 1))
     stage = stage + jnp.sum(du**2 * _lanes(w.r, nb, 1), axis=(0, 1))
-    return stage + jnp.sum(e[-1] ** 2 * _lanes(w.qf, nb), axis=0)
+    return stage + jnp.sum(e[-1] ** 2 * _lanes(qf, nb), axis=0)
+
+
+def _state_weights(w: Weights, n: int) -> tuple[jax.Array, jax.Array]:
+    """``(q, qf)`` for ``n`` states: the weights of ``[p, q, v]``, zero for the states a model
+    adds after them (``ActuatedDynamics``' actuators, free in the cost)."""
+    pad = n - w.q.shape[0]
+    if pad <= 0:
+        return w.q, w.qf
+    return (jnp.concatenate([v, jnp.zeros(pad, v.dtype)]) for v in (w.q, w.qf))
 
 
 _mm = linalg.small_matmul
@@ -337,8 +534,9 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
     m = inputs.shape[1]
     eye = _lanes(jnp.eye(m, dtype=dtype), nb)
     mu = mpc.regularization.astype(dtype)
-    q2, r2 = _lanes(2.0 * w.q, nb), _lanes(2.0 * w.r, nb)
-    q_hess = _lanes(jnp.diag(2.0 * w.q), nb)
+    wq, wqf = _state_weights(w, states.shape[1])
+    q2, r2 = _lanes(2.0 * wq, nb), _lanes(2.0 * w.r, nb)
+    q_hess = _lanes(jnp.diag(2.0 * wq), nb)
     r_hess = _lanes(jnp.diag(2.0 * w.r) + mu * jnp.eye(m, dtype=dtype), nb)
 
     pattern = getattr(mpc.dynamics, "jacobian_pattern", None) or linalg.dense_pattern(
@@ -370,8 +568,8 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
         return _Backward(vx=vx, vxx=0.5 * (vxx + _t(vxx))), (k, gain)
 
     e_h = states[-1] - x_ref[-1]
-    vxx_h = jnp.broadcast_to(_lanes(jnp.diag(2.0 * w.qf), nb), (e_h.shape[0],) + e_h.shape)
-    terminal = _Backward(vx=_lanes(2.0 * w.qf, nb) * e_h, vxx=vxx_h.astype(states.dtype))
+    vxx_h = jnp.broadcast_to(_lanes(jnp.diag(2.0 * wqf), nb), (e_h.shape[0],) + e_h.shape)
+    terminal = _Backward(vx=_lanes(2.0 * wqf, nb) * e_h, vxx=vxx_h.astype(states.dtype))
     stages = (states[:-1], inputs, x_ref[:-1], u_ref, jac_x, jac_u)
     _, (k, gain) = jax.lax.scan(body, terminal, stages, reverse=True)
     return k, gain

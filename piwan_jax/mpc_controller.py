@@ -117,19 +117,24 @@ class MPCControllerState:
     # what a horizon estimator last handed the MPC (held between its refreshes); None for
     # an estimate held over the horizon
     horizon: mpc_lib.HorizonInput | None = None
+    # (7,) with the actuator model: the actuators' state at the last observation (thrust,
+    # body rates and their rates of change), as the controller's own commands drove them
+    applied: jax.Array | None = None
 
 
 @struct.dataclass
 class SolveInput:
     """What one MPC step hands its solver, and keeps for after it."""
 
-    x: jax.Array  # (10,) the state the solve starts from (past the actuation delay)
-    x_ref: jax.Array  # (H + 1, 10) the reference it tracks
+    x: jax.Array  # (n,) the state the solve starts from (past the actuation delay); n = 17
+    # with the actuator model (the applied thrust and rates after [p, q, v]), else 10
+    x_ref: jax.Array  # (H + 1, n) the reference it tracks (the actuators': u_ref)
     u_ref: jax.Array  # (H, 4)
     p_model: Any  # the prediction model's input (per stage for a horizon estimator)
     disturbance: jax.Array  # (3,) the acceleration added to f_nom now, for the record
     estimator: disturbance_lib.EstimatorState
     horizon: mpc_lib.HorizonInput | None
+    applied: jax.Array | None  # (7,) the actuators at the observation (actuator model)
 
 
 @struct.dataclass
@@ -146,7 +151,13 @@ class MPCController:
     forward through the commands still in the pipe and previews the reference that much
     later, so it solves for the instant its command lands; with ``onboard.solve_every > 1``
     it re-solves every that many control periods and plays the last solution out in
-    between."""
+    between.
+
+    With the actuator model (``mpc.ActuatedDynamics``, ``actuator_model=True`` of
+    ``mpc_controller``) the solve starts from the observed state and the thrust and body
+    rates the actuators apply: propagated from its own commands through the lag (the oracle
+    reads the plant's), and the estimator is shown the applied input of the step just flown,
+    so its disturbance is what remains beyond the actuators."""
 
     mpc: mpc_lib.MPC
     estimator: disturbance_lib.Estimator
@@ -177,7 +188,14 @@ class MPCController:
 
     @property
     def extra_fields(self) -> tuple[str, ...]:
-        return ("truth",) if self.oracle else ()
+        if not self.oracle:
+            return ()
+        return ("truth", "actuators") if self.actuated else ("truth",)
+
+    @property
+    def actuated(self) -> bool:
+        """True when the prediction model carries the actuators (``mpc.ActuatedDynamics``)."""
+        return mpc_lib.is_actuated(self.mpc)
 
     def cost_weights(self) -> mpc_lib.Weights:
         return self.mpc.weights
@@ -219,18 +237,26 @@ class MPCController:
             )
             p0 = horizon
         m, _ = self.onboard.split
+        applied = None
+        if self.actuated:  # at the first reference input, the rates steady
+            u0 = reference.inputs[0].astype(x0.dtype)
+            applied = jnp.concatenate([u0, jnp.zeros(mpc_lib.ACTUATOR_DIM - u0.shape[0], u0.dtype)])
+        x_model = x0 if applied is None else jnp.concatenate([x0, applied])
         return MPCControllerState(
-            mpc=mpc_lib.init(self.mpc, x0, reference.inputs[:-1], p0),
+            mpc=mpc_lib.init(self.mpc, x_model, reference.inputs[:-1], p0),
             estimator=disturbance_lib.init(self.estimator, x0, reference.inputs[0]),
             last_x=x0,
             started=jnp.zeros((), bool),
             pipe=jnp.tile(reference.inputs[0][None], (m + 2, 1)),
             age=jnp.zeros((), jnp.int32),
             horizon=horizon,
+            applied=applied,
         )
 
     def _dynamics_for(self, dt: float):
         dyn = self.mpc.dynamics
+        if isinstance(dyn, mpc_lib.ActuatedDynamics):
+            return dyn.with_dt(dt)
         if dataclasses.is_dataclass(dyn) and hasattr(dyn, "dt"):
             return dataclasses.replace(dyn, dt=dt)
         return mpc_lib.nominal_dynamics(dt)
@@ -246,13 +272,38 @@ class MPCController:
             x = step(x, pipe[-(m - j)], p)
         return x.at[nominal.QUAT].set(nominal.quat_normalize(x[nominal.QUAT]))
 
+    def _received(self, pipe) -> list[tuple[float, jax.Array]]:
+        """The commands the plant received over the step just flown, with how long each
+        (s): the actuation delay splits the period between two of the pipe's."""
+        m, r = self.onboard.split
+        head = r * self.onboard.physics_dt
+        pieces = [(head, pipe[-(m + 2)])] if r else []
+        return pieces + [(self.onboard.control_dt - head, pipe[-(m + 1)])]
+
     def _applied(self, pipe):
         """The mean input the plant received over the step just flown (known delay)."""
         if self.onboard.delay == 0:
             return pipe[-1]
-        m, r = self.onboard.split
-        frac = r * self.onboard.physics_dt / self.onboard.control_dt
-        return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
+        total = self.onboard.control_dt
+        return sum((length / total) * u for length, u in self._received(pipe))
+
+    def _actuators(self, state: MPCControllerState, obs: Observation):
+        """``(now (7,), mean (4,))``: the actuators' state at this observation and the mean
+        input they applied over the step just flown, driven by the commands the plant
+        received from the last estimate on (the oracle's now: the plant's own)."""
+        lag = self.mpc.dynamics
+        a, mean, total = state.applied, 0.0, self.onboard.control_dt
+        before = state.applied[mpc_lib.APPLIED]
+        for length, u in self._received(state.pipe):
+            end, avg = lag.lag(a, u, length)
+            a, mean = end, mean + (length / total) * avg
+        now = jnp.where(state.started, a, state.applied)
+        mean = jnp.where(state.started, mean, before)
+        if self.oracle and obs.actuators is not None:
+            truth = obs.actuators
+            now = jnp.concatenate([truth.thrust[None], truth.rates, truth.rate_accel])
+            now = now.astype(mean.dtype)
+        return now, mean
 
     def _along_horizon(self, state, est_state, x, reference: Reference, now):
         """The estimator's disturbance at each stage of the horizon (along the reference or
@@ -268,6 +319,7 @@ class MPCController:
         else:
             rows_u = mpc_lib.shift(state.mpc.inputs, shift)
             rows_x = mpc_lib.shift(state.mpc.states, shift).at[0].set(x)
+        rows_x = rows_x[:, : nominal.STATE_DIM]  # the actuators' states are the model's own
         new = disturbance_lib.along_horizon(self.estimator, est_state, rows_x, rows_u)
         new = new.replace(offsets=new.offsets + self.correction.astype(x.dtype)[None])
         if self.estimator.every == 1:
@@ -293,17 +345,29 @@ class MPCController:
         if self.oracle:
             p_model = _oracle_input(obs.truth, p, obs.x.dtype)
             # Its aware reference and its record: the plant's residual at the observed state.
-            p = self.mpc.dynamics.residual(obs.x, last_u, p_model)
+            p = self._model_of_the_plant.residual(obs.x, last_u, p_model)
         if self.staged:
             gain = disturbance_lib.thrust_gain(self.estimator, est_state)
             p_model = mpc_lib.HorizonInput(offsets=p, thrust_gain=gain)
         return est_state, p, p_model
 
+    @property
+    def _model_of_the_plant(self):
+        """The 10-state prediction model (inside the actuator model when there is one)."""
+        dyn = self.mpc.dynamics
+        return dyn.inner if isinstance(dyn, mpc_lib.ActuatedDynamics) else dyn
+
     def _prepare(self, state: MPCControllerState, obs: Observation, reference: Reference):
         """Everything of a step before the solve: the estimate, the state the solve starts
         from (past the delay) and the reference it tracks."""
-        est_state, p, p_model = self._estimate(state, obs, self._applied(state.pipe))
-        x = obs.x if self.onboard.delay == 0 else self._predict(obs.x, state.pipe, p_model)
+        applied, x = None, obs.x
+        if self.actuated:
+            applied, shown = self._actuators(state, obs)
+            x = jnp.concatenate([obs.x, applied])
+        else:
+            shown = self._applied(state.pipe)
+        est_state, p, p_model = self._estimate(state, obs, shown)
+        x = x if self.onboard.delay == 0 else self._predict(x, state.pipe, p_model)
         horizon = state.horizon
         if self.staged:
             horizon = self._along_horizon(state, est_state, x, reference, p_model)
@@ -318,9 +382,14 @@ class MPCController:
                 )
             else:
                 reference = disturbance_aware(reference, p)
+        x_ref = reference.states
+        if self.actuated:  # the actuators' reference: the reference inputs (zero weight)
+            u = reference.inputs.astype(x_ref.dtype)
+            rest = jnp.zeros((u.shape[0], mpc_lib.ACTUATOR_DIM - u.shape[1]), u.dtype)
+            x_ref = jnp.concatenate([x_ref, u, rest], axis=1)
         return SolveInput(
-            x=x, x_ref=reference.states, u_ref=reference.inputs[:-1], p_model=p_model,
-            disturbance=p, estimator=est_state, horizon=horizon,
+            x=x, x_ref=x_ref, u_ref=reference.inputs[:-1], p_model=p_model,
+            disturbance=p, estimator=est_state, horizon=horizon, applied=applied,
         )  # fmt: skip
 
     def _finish(self, state: MPCControllerState, obs: Observation, prep: SolveInput, u, solved):
@@ -343,6 +412,7 @@ class MPCController:
             pipe=jnp.concatenate([state.pipe[1:], u[None]]),
             age=age,
             horizon=prep.horizon,
+            applied=prep.applied,
         )
         info = ControlInfo(
             disturbance=prep.disturbance, fallback=solved.fallbacks - state.mpc.fallbacks
@@ -423,6 +493,7 @@ def mpc_controller(
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
     profile: str = defaults.DEFAULT_SENSING,
+    actuator_model: bool = False,
 ) -> MPCController:
     """The MPC controller named ``controller`` (or a model directory) on ``plant``.
 
@@ -439,6 +510,9 @@ def mpc_controller(
       reference: ``"aware"`` or ``"paper"`` (see ``MPCController``).
       profile: the sensing profile whose model a learned name loads
         (``disturbance_registry.model_directory``).
+      actuator_model: predict through the plant's actuators (``mpc.ActuatedDynamics``: the
+        rotors' lag and the body-rate loop as first-order lags) rather than taking the
+        commands as applied.
     """
     check_reference(reference)
     plant = plant or plant_lib.make("jax")
@@ -451,6 +525,11 @@ def mpc_controller(
     mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
     if oracle:
         mpc = mpc.replace(dynamics=OracleDynamics(mpc.dt, plant.params))
+    if actuator_model:
+        prm = plant.params
+        # the plant's rate loop runs once per physics step (``mpc.actuator_matrices``)
+        dyn = mpc_lib.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
+        mpc = mpc.replace(dynamics=dyn)
     return MPCController(
         mpc=mpc,
         estimator=est,

@@ -23,7 +23,7 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from piwan_jax import io
+from piwan_jax import io  # noqa: E402
 
 io.enable_compilation_cache()
 # The library caches graphs that took 0.5 s or more to compile; the suite keeps smaller ones

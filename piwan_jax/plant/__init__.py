@@ -9,6 +9,7 @@ from piwan_jax.plant.core import (
     BACKENDS,
     PRIVILEGED,
     SCALE_RANGE,
+    Actuators,
     Plant,
     PlantState,
     Rollout,
@@ -31,6 +32,7 @@ from piwan_jax.plant.params import QuadParams
 __all__ = [
     "BACKENDS",
     "PRIVILEGED",
+    "Actuators",
     "SCALE_RANGE",
     "Plant",
     "PlantState",

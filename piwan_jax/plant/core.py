@@ -113,19 +113,43 @@ class Truth:
     drag_scale: jax.Array  # ()
 
 
+@struct.dataclass
+class Actuators:
+    """What the plant's actuators apply now: privileged too (no sensor on the vehicle
+    measures the rotor thrusts; the oracle's actuator model starts from them)."""
+
+    thrust: jax.Array  # () m/s^2, the rotors' collective thrust over the nominal mass
+    rates: jax.Array  # (3,) rad/s, the body rates the rate loop has reached
+    rate_accel: jax.Array  # (3,) rad/s^2, their rate of change under the rotors' torque
+
+
 # The privileged data a controller may ask for by name (its ``extra_fields``).
-PRIVILEGED = ("truth",)
+PRIVILEGED = ("truth", "actuators")
 
 
-def privileged(fields, ps: PlantState, wind: wind_lib.Wind, mass_scale, drag_scale) -> dict:
+def privileged(
+    fields, ps: PlantState, wind: wind_lib.Wind, mass_scale, drag_scale, params=None
+) -> dict:
     """``{name: value}`` of the privileged ``fields`` (names of ``PRIVILEGED``) at plant
-    state ``ps``: ``"truth"`` is the ``Truth`` the next ``step`` flies with."""
+    state ``ps``: ``"truth"`` is the ``Truth`` the next ``step`` flies with, ``"actuators"``
+    the ``Actuators`` (needs the plant's ``params``)."""
     out = {}
     if "truth" in fields:
         out["truth"] = Truth(
             wind=wind_lib.velocity(wind, ps.wind, ps.time),
             mass_scale=mass_scale,
             drag_scale=drag_scale,
+        )
+    if "actuators" in fields:
+        if params is None:
+            raise ValueError("the actuators field needs the plant's params")
+        dtype = ps.rotor.dtype
+        wrench = jnp.asarray(physics.mixer(params), dtype) @ ps.rotor
+        omega = ps.qvel[3:]
+        inertia = jnp.asarray(params.inertia, dtype) * mass_scale
+        spin = (wrench[1:] - jnp.cross(omega, inertia * omega)) / inertia
+        out["actuators"] = Actuators(
+            thrust=wrench[0] / params.mass, rates=omega, rate_accel=spin.astype(dtype)
         )
     return out
 
