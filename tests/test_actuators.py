@@ -1,0 +1,274 @@
+"""The MPC's actuator model: the plant's rotor lag and rate loop in the prediction
+(``mpc.ActuatedDynamics``), its Jacobians, its limit and what the controller does with it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SHORT_S
+
+import piwan_jax as pw
+from piwan_jax import closed_loop as cl
+from piwan_jax import mpc as mpc_lib
+from piwan_jax import mpc_controller as mc
+from piwan_jax import nominal
+
+N_ACT = mpc_lib.ACTUATOR_DIM
+
+
+def _actuated(plant, inner=None, loop_dt="plant"):
+    prm = plant.params
+    inner = mpc_lib.NominalDynamics(prm.control_dt) if inner is None else inner
+    loop = prm.physics_dt if loop_dt == "plant" else loop_dt
+    return mpc_lib.actuated(inner, prm.motor_tau, prm.rate_gain, loop)
+
+
+def _state(rng, n: int = 1):
+    """``n`` scattered 17-states ``(17, n)``: attitudes, velocities, actuators off hover."""
+    x = np.tile(np.asarray(nominal.hover_state(jnp.zeros(3))), (n, 1))
+    x[:, :3] += rng.uniform(-1, 1, (n, 3))
+    q = np.array([1.0, 0.0, 0.0, 0.0]) + rng.uniform(-0.2, 0.2, (n, 4))
+    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x[:, 7:] += rng.uniform(-2, 2, (n, 3))
+    a = np.concatenate([rng.uniform(8, 11, (n, 1)), rng.uniform(-1, 1, (n, 6))], axis=1)
+    u = np.concatenate([rng.uniform(8, 11, (n, 1)), rng.uniform(-1, 1, (n, 3))], axis=1)
+    return jnp.asarray(np.concatenate([x, a], 1).T, jnp.float32), jnp.asarray(u.T, jnp.float32)
+
+
+def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_plant):
+    """1 s of random unsaturated commands, one per control period: the model's applied
+    thrust, body rates and their rates of change against the twin's own (its rotors'
+    collective thrust, its body rates), error within 2 % of each one's range."""
+    prm = twin_plant.params
+    dyn = _actuated(twin_plant)
+    steps = int(round(1.0 / prm.control_dt))
+    rng = np.random.default_rng(0)
+    cmds = jnp.asarray(rng.uniform([8.0, -1, -1, -0.5], [11.5, 1, 1, 0.5], (steps, 4)), jnp.float32)
+    wind = pw.wind.still()
+    x0 = nominal.hover_state(jnp.zeros(3))
+    a0 = jnp.concatenate([nominal.hover_input(), jnp.zeros(3)])
+
+    @jax.jit
+    def fly(cmds):
+        def body(carry, u):
+            ps, a = carry
+            ps, _ = pw.plant.step(twin_plant, ps, u, wind)
+            a, _ = dyn.lag(a, u, prm.control_dt)
+            act = pw.plant.privileged(("actuators",), ps, wind, 1.0, 1.0, params=prm)["actuators"]
+            true = jnp.concatenate([act.thrust[None], act.rates, act.rate_accel])
+            return (ps, a), (a, true)
+
+        _, out = jax.lax.scan(body, (pw.plant.init(twin_plant, x0, wind), a0), cmds)
+        return out
+
+    pred, true = (np.asarray(v) for v in fly(cmds))
+    span = true.max(0) - true.min(0)
+    assert np.all(span > 0.05 * np.abs(true).max(0))  # every channel moved
+    np.testing.assert_array_less(np.abs(pred - true).max(0), 0.02 * span)
+
+
+@pytest.mark.parametrize("inner", ["nominal", "horizon"])
+def test_jacobians_equal_jacfwd_one_problem_and_batch_minor(twin_plant, inner):
+    dt = twin_plant.params.control_dt
+    rng = np.random.default_rng(1)
+    x, u = _state(rng, 3)
+    if inner == "horizon":
+        model = mpc_lib.HorizonDynamics(dt)
+        p = mpc_lib.HorizonInput(
+            offsets=jnp.asarray(rng.uniform(-2, 2, (3, 3)), jnp.float32),
+            thrust_gain=jnp.asarray(rng.uniform(-0.2, 0.2, 3), jnp.float32),
+        )
+    else:
+        model = mpc_lib.NominalDynamics(dt)
+        p = jnp.asarray(rng.uniform(-2, 2, (3, 3)), jnp.float32)
+    dyn = _actuated(twin_plant, model)
+    jx, ju = jax.jit(dyn.jacobians)(x, u, p)  # batch-minor: (17, 17, 3), (17, 4, 3)
+    assert jx.shape == (17, 17, 3) and ju.shape == (17, 4, 3)
+    for b in range(3):
+        pb = jax.tree.map(lambda a, b=b: a[..., b], p)
+        ax, au = jax.jacfwd(dyn, argnums=(0, 1))(x[:, b], u[:, b], pb)
+        one_x, one_u = dyn.jacobians(x[:, b], u[:, b], pb)
+        for got in ((jx[..., b], ju[..., b]), (one_x, one_u)):
+            np.testing.assert_allclose(got[0], ax, atol=2e-5)
+            np.testing.assert_allclose(got[1], au, atol=2e-5)
+    # the declared pattern holds: the blocks it calls known are what the Jacobian holds
+    sizes, blocks = dyn.jacobian_pattern
+    edges = np.cumsum((0,) + sizes)
+    for i, row in enumerate(blocks):
+        for j, c in enumerate(row):
+            if c is not None:
+                block = np.asarray(jx[edges[i] : edges[i + 1], edges[j] : edges[j + 1], 0])
+                np.testing.assert_allclose(block, c * np.eye(*block.shape), atol=1e-6)
+
+
+def test_very_fast_actuators_give_the_nominal_model_back():
+    """Time constants of 1e-6 s (the continuous loop): the [p, q, v] the model predicts
+    over a 20-step rollout equal the nominal model's to 1e-5 m, 1e-5 and 1e-5 m/s, and the
+    actuators equal the commands."""
+    dt = pw.plant.QuadParams().control_dt
+    fast = mpc_lib.actuated(mpc_lib.NominalDynamics(dt), 1e-6, (1e6, 1e6, 1e6), None)
+    m_fast = mpc_lib.make(fast)
+    m_nom = mpc_lib.make()
+    rng = np.random.default_rng(2)
+    x, _ = _state(rng, 1)
+    u = jnp.asarray(
+        rng.uniform([8.0, -1, -1, -0.5], [11.0, 1, 1, 0.5], (m_nom.horizon, 4)), jnp.float32
+    )
+    xs_fast = mpc_lib.rollout(m_fast, x[:, 0], u)
+    xs_nom = mpc_lib.rollout(m_nom, x[:10, 0], u)
+    np.testing.assert_allclose(xs_fast[:, :10], xs_nom, atol=1e-5)
+    np.testing.assert_allclose(xs_fast[1:, 10:14], u, atol=1e-5)  # the actuators: the commands
+
+
+def test_solver_with_the_model_keeps_its_cost_weights_and_solves_as_dense():
+    """The actuator states carry no cost: the cost of a trajectory is the 10-state cost of
+    its [p, q, v] part; and the block pattern changes no solution."""
+    import dataclasses
+
+    plant = pw.plant.make("jax")
+    dyn = _actuated(plant)
+
+    @dataclasses.dataclass(frozen=True)
+    class Dense:
+        inner: object
+        dt: float = plant.params.control_dt
+        batch_minor = True
+
+        def __call__(self, x, u, p=None):
+            return self.inner(x, u, p)
+
+        @property
+        def jacobians(self):
+            return self.inner.jacobians
+
+    m, dense, m10 = mpc_lib.make(dyn), mpc_lib.make(Dense(dyn)), mpc_lib.make()
+    x0 = jnp.concatenate([nominal.hover_state(jnp.array([0.3, -0.2, 0.1])), jnp.zeros(7)])
+    x0 = x0.at[10].set(9.0)
+    x_ref = jnp.tile(jnp.concatenate([nominal.hover_state(jnp.zeros(3)), jnp.zeros(7)]), (21, 1))
+    u_ref = jnp.tile(nominal.hover_input(), (20, 1))
+    a, b = mpc_lib.solve(m, x0, x_ref, u_ref, u_ref), mpc_lib.solve(dense, x0, x_ref, u_ref, u_ref)
+    np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-5)
+    c10 = mpc_lib.cost(m10, a.states[:, :10], a.inputs, x_ref[:, :10], u_ref)
+    np.testing.assert_allclose(a.cost, c10, rtol=1e-6)
+    assert float(a.cost) < float(
+        mpc_lib.cost(m, mpc_lib.rollout(m, x0, u_ref), u_ref, x_ref, u_ref)
+    )
+
+
+def test_closed_loop_gradients_through_the_model_match_finite_differences():
+    """d(tracking cost of 8 steps of MPC + actuated plant model)/d(Q, R), float64, against
+    central differences: the solver's Riccati pass, its line search and the actuators'
+    propagation are all differentiated."""
+    with jax.enable_x64(True):
+        prm = pw.plant.QuadParams()
+        dyn = mpc_lib.actuated(
+            mpc_lib.NominalDynamics(prm.control_dt), prm.motor_tau, prm.rate_gain, prm.physics_dt
+        )
+        base = mpc_lib.make(dyn, horizon=8, step_lengths=(1.0,))
+        x_ref = jnp.tile(
+            jnp.concatenate([nominal.hover_state(jnp.zeros(3)), jnp.zeros(7)]), (9, 1)
+        ).astype(jnp.float64)
+        u_ref = jnp.tile(nominal.hover_input(), (8, 1)).astype(jnp.float64)
+        x0 = jnp.concatenate(
+            [nominal.hover_state(jnp.array([0.4, -0.3, 0.2])), nominal.hover_input(), jnp.zeros(3)]
+        ).astype(jnp.float64)
+
+        def loss(log_w):
+            w = mpc_lib.Weights(
+                q=jnp.exp(log_w[:10]), r=jnp.exp(log_w[10:]), qf=jnp.exp(log_w[:10])
+            )
+            m = base.replace(weights=w)
+            state = mpc_lib.init(m, x0, u_ref)
+
+            def body(carry, _):
+                x, s = carry
+                u, s = mpc_lib.update(m, s, x, x_ref, u_ref)
+                x = dyn(x, u)  # the plant: the model itself, actuators included
+                return (x, s), jnp.sum((x[:3] - x_ref[0, :3]) ** 2)
+
+            _, errs = jax.lax.scan(body, (x0, state), None, length=8)
+            return jnp.sum(errs)
+
+        rng = np.random.default_rng(3)
+        log_w = jnp.log(
+            jnp.concatenate([jnp.asarray(mpc_lib.PAPER_Q), jnp.asarray(mpc_lib.PAPER_R)])
+        )
+        log_w = log_w + 0.2 * jnp.asarray(rng.standard_normal(14))
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        _, grad = value_and_grad(log_w)
+        eps = 1e-6
+        for i in (0, 2, 4, 7, 10, 11, 12):
+            e = jnp.zeros(14).at[i].set(eps)
+            up, down = (float(value_and_grad(log_w + s * e)[0]) for s in (1.0, -1.0))
+            fd = (up - down) / (2 * eps)
+            assert abs(float(grad[i])) > 1e-9, i
+            np.testing.assert_allclose(grad[i], fd, rtol=1e-3, atol=1e-4 * np.abs(grad).max())
+
+
+def test_dob_flies_with_it_and_the_batch_minor_solve_agrees(twin_plant):
+    """DOB-MPC with the model on flies SHORT_S of fast_circle in two winds without a
+    fallback, and the batch solved batch-minor flies as the vmapped one."""
+    traj = pw.trajectories.get("fast_circle")
+    scs = [cl.scenario(traj, w) for w in (pw.wind.constant(4.0, 0.0), pw.wind.constant(0, 3))]
+    dob = mc.mpc_controller("dob", twin_plant, actuator_model=True)
+    vmapped = cl.run(twin_plant, dob, scs, seconds=SHORT_S)
+    minor = cl.run(twin_plant, dob.replace(batch_minor_from=1), scs, seconds=SHORT_S)
+    assert np.all(np.isfinite(np.asarray(vmapped.states))) and int(np.sum(vmapped.fallbacks)) == 0
+    assert float(np.max(vmapped.rmse)) < 0.2
+    np.testing.assert_allclose(minor.positions, vmapped.positions, atol=1e-4)
+
+
+def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_reads_them(
+    twin_plant,
+):
+    """Under an actuation delay of 13 physics steps (one control period and 3 steps) the
+    actuators are driven by the commands the plant received over the step just flown, and
+    the state the solve starts from is carried over the delay through the full model; the
+    oracle takes the plant's actuators instead of its own propagation."""
+    prm = twin_plant.params
+    onboard = cl.Onboard(control_dt=prm.control_dt, physics_dt=prm.physics_dt, delay=13)
+    dob = mc.mpc_controller("dob", twin_plant, actuator_model=True).with_onboard(onboard)
+    dyn = dob.mpc.dynamics
+    rng = np.random.default_rng(4)
+    x, _ = _state(rng, 1)
+    x = x[:, 0]
+    ref = pw.trajectories.get("circle")
+    reference = cl.reference_points(ref, jnp.arange(dob.horizon + 1) * dob.preview_dt)
+    state = dob.init(x[:10], reference)
+    pipe = jnp.asarray(rng.uniform([8, -1, -1, -0.5], [11, 1, 1, 0.5], (3, 4)), jnp.float32)
+    state = state.replace(pipe=pipe, applied=x[10:], started=jnp.ones((), bool))
+    obs = cl.Observation(x=x[:10], accel=jnp.zeros(3))
+    now, mean = dob._actuators(state, obs)
+    head = 3 * prm.physics_dt
+    a1, m1 = dyn.lag(x[10:], pipe[-3], head)
+    a2, m2 = dyn.lag(a1, pipe[-2], prm.control_dt - head)
+    np.testing.assert_allclose(now, a2, atol=1e-6)
+    np.testing.assert_allclose(
+        mean, (head * m1 + (prm.control_dt - head) * m2) / prm.control_dt, atol=1e-5
+    )
+    full = jnp.concatenate([x[:10], now])
+    ahead = dob._predict(full, pipe, jnp.zeros(3))
+    manual = dyn(dyn.with_dt(head)(full, pipe[-2], jnp.zeros(3)), pipe[-1], jnp.zeros(3))
+    np.testing.assert_allclose(ahead[10:], manual[10:], atol=1e-5)
+    np.testing.assert_allclose(ahead[:3], manual[:3], atol=1e-5)
+    oracle = mc.mpc_controller("oracle", twin_plant, actuator_model=True)
+    assert oracle.extra_fields == ("truth", "actuators") and oracle.actuated
+    assert mc.mpc_controller("oracle", twin_plant).extra_fields == ("truth",)
+    truth = pw.plant.Actuators(
+        thrust=jnp.asarray(9.0), rates=jnp.array([0.1, -0.2, 0.3]), rate_accel=jnp.ones(3)
+    )
+    o_state = oracle.init(x[:10], reference).replace(started=jnp.ones((), bool))
+    o_now, _ = oracle._actuators(o_state, obs.replace(actuators=truth))
+    np.testing.assert_allclose(o_now, [9.0, 0.1, -0.2, 0.3, 1.0, 1.0, 1.0], atol=1e-6)
+
+
+def test_bad_actuator_parameters_are_refused():
+    inner = mpc_lib.NominalDynamics(0.02)
+    with pytest.raises(ValueError, match="motor_tau > 0"):
+        mpc_lib.actuated(inner, 0.0, (20.0, 20.0, 8.0))
+    with pytest.raises(ValueError, match="loop_dt"):
+        mpc_lib.actuated(inner, 0.03, (20.0, 20.0, 8.0), -1.0)
+    with pytest.raises(ValueError, match="whole number"):
+        mpc_lib.actuator_matrices(0.03, (20.0, 20.0, 8.0), 0.02, 0.003)
+    dyn = mpc_lib.actuated(inner, 0.03, (20.0, 20.0, 8.0))
+    assert mpc_lib.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7
