@@ -342,7 +342,7 @@ SOLVERS = ("vmapped", "batch-minor")
 
 def _throughput(
     plant, batch: int, seconds: float, repeats: int, controller: str = "nom",
-    solver: str = "batch-minor",
+    solver: str = "batch-minor", actuator_model: bool = False,
 ) -> tuple[float, float]:  # fmt: skip
     """Closed-loop control steps per second of ``batch`` episodes (``closed_loop.run``, the
     batch sharded over every device), the fixed workload of issue 16: the paper's
@@ -352,7 +352,7 @@ def _throughput(
     scenarios = [
         cl.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0)) for i in range(batch)
     ]
-    ctrl = cl.mpc_controller(controller, plant, reference="paper")
+    ctrl = cl.mpc_controller(controller, plant, reference="paper", actuator_model=actuator_model)
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
 
     def fly():
@@ -368,6 +368,60 @@ def _throughput(
         best = min(best, time.perf_counter() - start)
     steps = batch * int(round(seconds / plant.params.control_dt))
     return steps / best, compile_s - best
+
+
+def _in_graph_ms(mpc, x0, x_ref, u_ref, solves: int) -> float:
+    """One solve's time inside a graph: ``solves`` warm-started solves in one ``lax.scan``."""
+    state = mpc_lib.init(mpc, x0, u_ref)
+
+    def body(s, _):
+        u, s = mpc_lib.update(mpc, s, x0, x_ref, u_ref)
+        return s, u
+
+    run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=solves)[1])
+    jax.block_until_ready(run(state))
+    start = time.perf_counter()
+    jax.block_until_ready(run(state))
+    return 1e3 * (time.perf_counter() - start) / solves
+
+
+def actuator_cost(batch: int, seconds: float, repeats: int, rounds: int, solves: int = 300):
+    """The actuator model's cost (issue 25), off and on interleaved ``rounds`` times in one
+    process: the single solve of the common problem (the paper case, in the graph) and the
+    batched Nom-MPC loop on the twin (control steps per second); medians and on/off."""
+    trajectory, mpc, x0 = _case("paper")
+    x_ref, u_ref = (jnp.asarray(a[: n], jnp.float32) for a, n in zip(
+        _references(trajectory, 1), (H + 1, H), strict=True))  # fmt: skip
+    prm = pw.plant.QuadParams()
+    on = mpc.replace(
+        dynamics=mpc_lib.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
+    )
+    hover = jnp.concatenate([u_ref[0], jnp.zeros(mpc_lib.ACTUATOR_DIM - 4)])
+    x0_on = jnp.concatenate([x0, hover])
+    xr_on = jnp.concatenate(
+        [x_ref, jnp.concatenate([u_ref, u_ref[-1:]]), jnp.zeros((H + 1, 3))], axis=1
+    )
+    plant = pw.plant.make("jax")
+    single, loop = {"off": [], "on": []}, {"off": [], "on": []}
+    for _ in range(rounds):
+        single["off"].append(_in_graph_ms(mpc, x0, x_ref, u_ref, solves))
+        single["on"].append(_in_graph_ms(on, x0_on, xr_on, u_ref, solves))
+        for key, flag in (("off", False), ("on", True)):
+            loop[key].append(_throughput(plant, batch, seconds, repeats, actuator_model=flag)[0])
+    med = {
+        k: {s: float(np.median(v[s])) for s in v} for k, v in (("single", single), ("loop", loop))
+    }
+    return {
+        "single_solve_ms": {**{k: round(v, 4) for k, v in med["single"].items()},
+                            "ratio_on_off": round(med["single"]["on"] / med["single"]["off"], 3),
+                            "runs": {k: [round(x, 4) for x in v] for k, v in single.items()}},
+        "batched_loop_steps_per_s": {
+            **{k: round(v) for k, v in med["loop"].items()},
+            "time_ratio_on_off": round(med["loop"]["off"] / med["loop"]["on"], 3),
+            "runs": {k: [round(x) for x in v] for k, v in loop.items()}, "batch": batch,
+            "seconds": seconds, "plant": "jax", "controller": "nom",
+        },
+    }  # fmt: skip
 
 
 def _plant_rate(plant, batch: int, seconds: float, repeats: int) -> float:
@@ -534,6 +588,12 @@ def main(argv=None) -> int:
         "--controllers", default="nom,pi-wan", help="controllers of the all-cores loops"
     )
     parser.add_argument("--throughput-child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--actuator-model",
+        action="store_true",
+        help="only the actuator model's cost: the single solve and the batched loop (first "
+        "batch of --batches), off and on, --rounds interleaved runs",
+    )
     args = parser.parse_args(argv)
     if args.pin is not None:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
@@ -552,6 +612,10 @@ def main(argv=None) -> int:
         print(json.dumps(single(args.steps, peers, args.acados_python, args.rounds)))
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
+    if args.actuator_model:
+        cost = actuator_cost(batches[0], args.seconds, args.repeats, args.rounds)
+        print(json.dumps({"actuator_model": cost}))
+        return 0
     if args.throughput_child:
         controllers = tuple(args.controllers.split(","))
         print(json.dumps(_throughput_child(batches, args.seconds, args.repeats, controllers)))

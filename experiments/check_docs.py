@@ -188,14 +188,35 @@ RENDERERS = {
 }
 
 
+def _pair(records: list[dict], opts: dict) -> str:
+    """Two disturbance matrices cell by cell, ``first -> second`` (means), for the
+    controllers both flew, and the cells where the oracle is not the lowest of either."""
+    first, second = (r["rows"][opts["profile"]] for r in records)
+    names = [n for n in _names(opts, "rows", records[0]["controllers"]) if n in second]
+    lines = [
+        "| disturbance | trajectory | " + " | ".join(names) + " |",
+        "|" + " --- |" * (len(names) + 2),
+    ]
+    for d in records[0]["disturbances"]:
+        for t in records[0]["trajectories"]:
+            cells = [f"{first[n][d][t]['mean']:.3f} → {second[n][d][t]['mean']:.3f}" for n in names]
+            lines.append(f"| {d} | {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def render(src: str, opts: dict, root: Path = ROOT) -> str:
-    """The table ``src`` (one record, or several joined by ``+`` for ``kind=sweep``) gives."""
+    """The table ``src`` (one record, or several joined by ``+`` for ``kind=sweep`` and
+    ``kind=pair``) gives."""
     records = [json.loads((root / part).read_text()) for part in src.split("+")]
     kind = opts.get("kind", "paper")
     if kind == "sweep":
         return _sweep(records, opts)
+    if kind == "pair":
+        return _pair(records, opts)
     if kind not in RENDERERS:
-        raise ValueError(f"unknown table kind {kind!r}: choose sweep or {', '.join(RENDERERS)}")
+        raise ValueError(
+            f"unknown table kind {kind!r}: choose sweep, pair or {', '.join(RENDERERS)}"
+        )
     return RENDERERS[kind](records[0], opts)
 
 

@@ -857,9 +857,14 @@ def _evaluate_matrix(args, root: Path) -> None:
         reference=args.reference, actuator_model=args.actuator_model,
         sensing_seeds=args.sensing_seeds,
     )  # fmt: skip
+    chosen = ""
+    if args.matrix_sensing:
+        chosen += f" --matrix-sensing {','.join(sensings)}"
+    if args.controllers:
+        chosen += f" --controllers {','.join(names)}"
     how = (
-        f"piwan evaluate --matrix --backend {args.backend} --sensing-seeds "
-        f"{','.join(map(str, args.sensing_seeds))} (models: {root})"
+        f"piwan evaluate --matrix{chosen} --backend {args.backend}{_actuator_flag(args)} "
+        f"--sensing-seeds {','.join(map(str, args.sensing_seeds))} (models: {root})"
     )
     table["command"] = how
     if args.figure:
