@@ -667,6 +667,7 @@ def _setup_reproduce(sub) -> None:
         default=None,
         help="the MPC's reference (default: the profile's; paper for --profile paper, else aware)",
     )
+    _add_actuator_arg(rep)
     _add_sensing_args(rep, many=True)
     rep.set_defaults(func=_cmd_reproduce)
 
@@ -677,6 +678,7 @@ def _cmd_reproduce(args) -> int:
     report = reproduce.run(
         args.profile, args.out, backend=args.backend, reference=args.reference,
         sensing=_sensing(args), sensing_seeds=args.sensing_seeds,
+        actuator_model=args.actuator_model,
     )  # fmt: skip
     print(f"report: {report}")
     return 0

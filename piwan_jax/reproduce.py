@@ -85,6 +85,7 @@ def figures(
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing=defaults.DEFAULT_SENSING,
+    actuator_model: bool = False,
 ):
     """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
     Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
@@ -104,6 +105,7 @@ def figures(
             seconds=seconds,
             models_dir=models_dir,
             reference=reference,
+            actuator_model=actuator_model,
             sensing=sensing,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
@@ -167,6 +169,7 @@ class _Run:
     sensing: sensing_lib.Sensing = sensing_lib.PROFILES[defaults.DEFAULT_SENSING]
     sensing_seeds: tuple[int, ...] = (0,)
     stages: list = dataclasses.field(default_factory=list)
+    actuator_model: bool = False  # every MPC predicts through the actuators
 
     @property
     def ckpt(self) -> Path:
@@ -195,7 +198,9 @@ class _Run:
     def how(self) -> str:
         return (
             f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
-            f" --reference {self.reference} --sensing {self.sensing.profile}"
+            f" --reference {self.reference}"
+            + (" --actuator-model" if self.actuator_model else "")
+            + f" --sensing {self.sensing.profile}"
             + (f" --sensing-set {self.sensing_set}" if self.sensing_set else "")
             + f" --sensing-seeds {','.join(map(str, self.sensing_seeds))}"
         )
@@ -301,7 +306,8 @@ def _table2_stage(run: _Run) -> dict:
     def fn():
         table = evaluate.tracking_table(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference, sensing=run.sensing, sensing_seeds=run.sensing_seeds,
+            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            sensing_seeds=run.sensing_seeds,
         )  # fmt: skip
         io_lib.write_text(run.out / "table2.json", json.dumps(table))
         return table
@@ -309,6 +315,7 @@ def _table2_stage(run: _Run) -> dict:
     config = {
         "wind": defaults.PAPER_WIND, "backend": run.backend, "seconds": seconds or 20.0,
         "reference": run.reference,
+        "actuator_model": run.actuator_model,
     }  # fmt: skip
     return run.stage("table II", fn, config)
 
@@ -323,7 +330,8 @@ def _heatmap_stage(run: _Run) -> dict:
     def fn():
         sweep = evaluate.wind_sweep(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference, sensing=run.sensing, sensing_seed=run.sensing_seeds[0],
+            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            sensing_seed=run.sensing_seeds[0],
             **grid,
         )  # fmt: skip
         io_lib.write_text(run.out / "sweep.json", json.dumps(sweep))
@@ -343,6 +351,7 @@ def _heatmap_stage(run: _Run) -> dict:
     config = {
         "trajectories": defaults.HEATMAP_TRAJECTORIES, **grid, "seconds": seconds or 20.0,
         "reference": run.reference,
+        "actuator_model": run.actuator_model,
     }  # fmt: skip
     return run.stage("heat maps", fn, config)
 
@@ -354,10 +363,14 @@ def _figures_stage(run: _Run) -> None:
         return figures(
             run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
             seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
-            reference=run.reference, sensing=run.sensing,
+            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
         )  # fmt: skip
 
-    run.stage("figures", fn, {"trajectories": FIGURE_TRAJECTORIES, "seconds": seconds or 20.0})
+    config = {
+        "trajectories": FIGURE_TRAJECTORIES, "seconds": seconds or 20.0,
+        "reference": run.reference, "actuator_model": run.actuator_model,
+    }  # fmt: skip
+    run.stage("figures", fn, config)
 
 
 def _report(run: _Run, t1: dict, t2: dict) -> Path:
@@ -418,10 +431,12 @@ def run(
     reference: str | None = None,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=(0,),
+    actuator_model: bool = False,
 ):
     """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
     MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper
-    profile, else ``aware``)."""
+    profile, else ``aware``); ``actuator_model``: every MPC predicts through the actuators
+    (``mpc.ActuatedDynamics``)."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
     out = Path(out)
@@ -433,7 +448,7 @@ def run(
     sensing_seeds = tuple(closed_loop.check_seed(s) for s in sensing_seeds)
     job = _Run(
         profile, prof, out, backend, plant_lib.make(backend), log, reference, sensing,
-        sensing_seeds,
+        sensing_seeds, actuator_model=bool(actuator_model),
     )  # fmt: skip
     dataset = _collect_stage(job)
     for variant in job.variants:
