@@ -284,8 +284,9 @@ class MPCController:
         """The mean input the plant received over the step just flown (known delay)."""
         if self.onboard.delay == 0:
             return pipe[-1]
-        total = self.onboard.control_dt
-        return sum((length / total) * u for length, u in self._received(pipe))
+        m, r = self.onboard.split
+        frac = r * self.onboard.physics_dt / self.onboard.control_dt
+        return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
     def _actuators(self, state: MPCControllerState, obs: Observation):
         """``(now (7,), mean (4,))``: the actuators' state at this observation and the mean
