@@ -282,6 +282,8 @@ class MPCController:
 
     def _applied(self, pipe):
         """The mean input the plant received over the step just flown (known delay)."""
+        # ``_received``'s split, written as it always was: the estimators' input stays
+        # bit-identical to the flights recorded before the actuator model.
         if self.onboard.delay == 0:
             return pipe[-1]
         m, r = self.onboard.split
@@ -512,8 +514,8 @@ def mpc_controller(
       profile: the sensing profile whose model a learned name loads
         (``disturbance_registry.model_directory``).
       actuator_model: predict through the plant's actuators (``mpc.ActuatedDynamics``: the
-        rotors' lag and the body-rate loop as first-order lags) rather than taking the
-        commands as applied.
+        rotors' lag on the thrust, the body-rate loop through the same rotors, once per
+        physics step) rather than taking the commands as applied.
     """
     check_reference(reference)
     plant = plant or plant_lib.make("jax")
