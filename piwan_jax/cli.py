@@ -87,6 +87,11 @@ def _actuator_flag(args) -> str:
     return " --actuator-model" if args.actuator_model else ""
 
 
+def _actuator_words(args) -> str:
+    """``, the actuator model`` when it was given (for the captions that describe a run)."""
+    return ", the actuator model" if args.actuator_model else ""
+
+
 def _add_actuator_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--actuator-model",
@@ -296,9 +301,8 @@ def _cmd_demo(args) -> int:
         caption = (
             f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
             f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
-            f"5 m/s x-wind, {args.reference} references{_actuator_flag(args)}, {args.sensing} "
-            f"sensing "
-            f"(seed {args.sensing_seed}); piwan_jax {pw.__version__}"
+            f"5 m/s x-wind, {args.reference} references{_actuator_words(args)}, "
+            f"{args.sensing} sensing (seed {args.sensing_seed}); piwan_jax {pw.__version__}"
         )
         plots.flight_figure(
             args.out,
@@ -736,7 +740,7 @@ def _cmd_sweep(args) -> int:
         f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
         f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
         f"controllers from their seed-0 checkpoint, {args.reference} references"
-        f"{', the actuator model' if args.actuator_model else ''}, "
+        f"{_actuator_words(args)}, "
         f"{args.sensing} sensing (seed {args.sensing_seed}); "
         f"piwan_jax {pw.__version__}"
     )

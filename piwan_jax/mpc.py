@@ -497,7 +497,8 @@ def _state_weights(w: Weights, n: int) -> tuple[jax.Array, jax.Array]:
     pad = n - w.q.shape[0]
     if pad <= 0:
         return w.q, w.qf
-    return (jnp.concatenate([v, jnp.zeros(pad, v.dtype)]) for v in (w.q, w.qf))
+    zeros = jnp.zeros(pad, w.q.dtype)
+    return jnp.concatenate([w.q, zeros]), jnp.concatenate([w.qf, zeros.astype(w.qf.dtype)])
 
 
 _mm = linalg.small_matmul
