@@ -37,32 +37,31 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
         starts = (3.0, 7.5)
         flat, unravel = ravel_pytree(params)
 
-        def loss(v, wind, t0):
-            return tuning.episode_loss(unravel(v), plant, mpc, est, traj, wind, t0, **kw)
+        def pair(first, second):
+            return closed_loop.stack_scenarios(
+                closed_loop.scenario(traj, winds[i], t0=starts[i]) for i in (first, second)
+            )
 
-        # One compiled graph for the gradients and the finite differences' values.
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
-        grads = [
-            np.asarray(value_and_grad(flat, w, t0)[1]) for w, t0 in zip(winds, starts, strict=True)
-        ]
+        # One compiled graph (a batch of two) for everything: an episode's own gradient is the
+        # batch loss's over a batch holding that episode twice, the finite differences' values
+        # come from the same graph, and the mixed batch is checked against the two.
+        value_and_grad = jax.jit(
+            jax.value_and_grad(lambda v, b: tuning.batch_loss(unravel(v), plant, mpc, est, b, **kw))
+        )
+        grads = [np.asarray(value_and_grad(flat, pair(i, i))[1]) for i in (0, 1)]
         eps = 1e-6
         # Position weights, a velocity weight, thrust and rate weights, each Λ, a window weight.
         for i in (0, 1, 7, 10, 11, 14, 15, 16, 18):
             e = jnp.zeros_like(flat).at[i].set(eps)
-            up, down = (float(value_and_grad(v, winds[0], 3.0)[0]) for v in (flat + e, flat - e))
+            up, down = (float(value_and_grad(v, pair(0, 0))[0]) for v in (flat + e, flat - e))
             fd = (up - down) / (2 * eps)
             assert abs(grads[0][i]) > 1e-9, i
             np.testing.assert_allclose(
                 grads[0][i], fd, rtol=1e-3, atol=1e-3 * np.abs(grads[0]).max()
             )
 
-        batch = closed_loop.stack_scenarios(
-            closed_loop.scenario(traj, w, t0=t0) for w, t0 in zip(winds, starts, strict=True)
-        )
-        batched = jax.jit(
-            jax.grad(lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw))
-        )
-        np.testing.assert_allclose(batched(flat), (grads[0] + grads[1]) / 2, rtol=1e-9, atol=1e-14)
+        mixed = np.asarray(value_and_grad(flat, pair(0, 1))[1])
+        np.testing.assert_allclose(mixed, (grads[0] + grads[1]) / 2, rtol=1e-9, atol=1e-14)
 
 
 def test_tuning_learns_the_gain_a_weak_observer_needs():
