@@ -4,7 +4,8 @@ Import as ``import piwan_jax as pw``; the stages are submodules: ``pw.defaults``
 ``pw.nominal``, ``pw.trajectories``, ``pw.wind``, ``pw.plant``, ``pw.mpc``, ``pw.models``,
 ``pw.disturbance`` (the disturbance estimators), ``pw.checkpoint``,
 ``pw.disturbance_registry`` (controller names -> disturbance estimators), ``pw.loop_types``,
-``pw.flatness``, ``pw.mpc_controller``, ``pw.episode``, ``pw.closed_loop``, ``pw.sensing``.
+``pw.flatness``, ``pw.mpc_controller``, ``pw.episode``, ``pw.closed_loop``, ``pw.sensing``,
+``pw.hosts`` (runs over several processes).
 ``pw.estimator`` and ``pw.controllers`` are the old names of two of them (deprecated).
 The others are imported where used: ``piwan_jax.dataset`` and ``.collect`` (data),
 ``.train`` (optax), ``.tuning`` (optax), ``.flight_log``, ``.evaluate``, ``.reproduce``, ``.plots``
@@ -21,6 +22,7 @@ from piwan_jax import (
     episode,
     estimator,  # deprecated name of disturbance
     flatness,
+    hosts,
     loop_types,
     models,
     mpc,
@@ -44,6 +46,7 @@ __all__ = [
     "episode",
     "estimator",
     "flatness",
+    "hosts",
     "loop_types",
     "models",
     "mpc",

@@ -16,13 +16,15 @@ copy, so it always sees the old model or the new one, never nothing.
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
 from flax import struct
 
+from piwan_jax import hosts, models, pytrees
 from piwan_jax import io as io_lib
-from piwan_jax import models, pytrees
 
 MODEL_FORMAT = 1
 
@@ -53,41 +55,54 @@ def _aside(directory: Path) -> Path:
     return directory.with_name(f".{directory.name}.old")
 
 
+def _swap_in(tmp: Path, directory: Path, old: Path) -> None:
+    for path in (tmp, *tmp.rglob("*")):
+        path.chmod(io_lib.usual_mode(directory=path.is_dir()))
+    if old.exists():
+        if directory.exists():
+            shutil.rmtree(old)  # a leftover of an interrupted swap; the name is intact
+        else:
+            old.rename(directory)  # an interrupted swap left only the aside copy
+    if directory.exists():
+        directory.rename(old)
+        tmp.rename(directory)
+        shutil.rmtree(old)
+    else:
+        tmp.rename(directory)
+
+
 def save_model(directory, spec: models.ModelSpec, params, norm, meta: dict) -> Path:
     """Write ``directory`` (orbax arrays + ``model.json``; ``meta`` must say ``seeds``,
     the size of the parameters' leading axis), swapped in as the module notes describe;
-    files and folders get the usual permissions (the umask's)."""
-    import shutil
-    import tempfile
-
+    files and folders get the usual permissions (the umask's). Over several processes every
+    process calls it: orbax writes the arrays collectively, process 0 the sidecar and the
+    swap, and every process returns once the new model is in place."""
     import orbax.checkpoint as ocp
 
     directory = Path(directory).resolve()
     directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    main = hosts.is_main()
+    if hosts.count() == 1:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    else:
+        # orbax saves collectively: every process names the same temporary directory.
+        tmp = directory.with_name(f".{directory.name}.{hosts.shared_token():08x}")
+        if main:
+            tmp.mkdir()
+        hosts.barrier(f"save_model:{tmp.name}:made")
     old = _aside(directory)
     try:
         with ocp.StandardCheckpointer() as ckpt:
-            ckpt.save(tmp / "arrays", {"params": params, "norm": norm})
+            ckpt.save(tmp / "arrays", hosts.replicated({"params": params, "norm": norm}))
         sidecar = dict(meta)
         sidecar.update(format=MODEL_FORMAT, spec=spec.to_dict())
         io_lib.write_text(tmp / "model.json", json.dumps(sidecar, indent=1, sort_keys=True))
-        for path in (tmp, *tmp.rglob("*")):
-            path.chmod(io_lib.usual_mode(directory=path.is_dir()))
-        if old.exists():
-            if directory.exists():
-                shutil.rmtree(old)  # a leftover of an interrupted swap; the name is intact
-            else:
-                old.rename(directory)  # an interrupted swap left only the aside copy
-        if directory.exists():
-            directory.rename(old)
-            tmp.rename(directory)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(directory)
+        if main:  # the swap is process 0's; the others wait for it below
+            _swap_in(tmp, directory, old)
     finally:
-        if tmp.exists():
+        if main and tmp.exists():
             shutil.rmtree(tmp)
+    hosts.barrier(f"save_model:{tmp.name}:done")
     return directory
 
 

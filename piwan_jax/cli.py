@@ -22,10 +22,13 @@ class _Parser(argparse.ArgumentParser):
 def _emit(args, out: dict, text) -> int:
     """Print ``out`` as one JSON object with ``--json``, else the human-readable ``text`` (a
     string or a list of lines), followed by the figure written, if any."""
+    from piwan_jax import hosts
+
     lines = [text] if isinstance(text, str) else list(text)
     if "figure" in out:
         lines.append(f"  figure: {out['figure']}")
-    print(json.dumps(out) if getattr(args, "json", False) else "\n".join(lines))
+    if hosts.is_main():  # over several processes, one copy of the answer
+        print(json.dumps(out) if getattr(args, "json", False) else "\n".join(lines))
     return 0
 
 
@@ -929,11 +932,53 @@ def _evaluate_prediction(args, root: Path) -> None:
     _emit(args, table, text)
 
 
+_SEVERAL_PROCESSES = """\
+several processes:
+  Start the same command in every process, each with its own --process-id, e.g. two on
+  this machine:
+    piwan --coordinator 127.0.0.1:4321 --processes 2 --process-id 0 sweep --out runs/s &
+    piwan --coordinator 127.0.0.1:4321 --processes 2 --process-id 1 sweep --out runs/s
+  Sweeps and training split their batch over every process's devices; orbax checkpoints
+  are saved collectively (a folder every process can reach); every other file (datasets,
+  JSON, figures, reports), the printed answer and the progress bars come from process 0
+  only. Processes that disagree about --processes or --process-id, or that do not all join
+  within --join-timeout seconds, end with one error line."""
+
+
+def _env_int(name: str, default: int) -> int:
+    text = os.environ.get(name)
+    try:
+        return default if text in (None, "") else int(text)
+    except ValueError:
+        raise SystemExit(f"piwan: error: {name} must be a whole number, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="piwan",
         description="PI-WAN in JAX: learned quadrotor dynamics under wind.",
+        epilog=_SEVERAL_PROCESSES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    hosts_group = parser.add_argument_group(
+        "several processes", "join a run over several processes before COMMAND (see below)"
+    )
+    hosts_group.add_argument(
+        "--coordinator", metavar="HOST:PORT", default=os.environ.get("PIWAN_COORDINATOR"),
+        help="process 0's address, reachable from every process (env PIWAN_COORDINATOR)",
+    )  # fmt: skip
+    hosts_group.add_argument(
+        "--processes", type=int, metavar="N", default=_env_int("PIWAN_PROCESSES", 1),
+        help="how many processes the run has (env PIWAN_PROCESSES; default 1)",
+    )  # fmt: skip
+    hosts_group.add_argument(
+        "--process-id", type=int, metavar="I", default=_env_int("PIWAN_PROCESS_ID", 0),
+        help="this process's id, 0 to N-1; 0 is the coordinator (env PIWAN_PROCESS_ID)",
+    )  # fmt: skip
+    hosts_group.add_argument(
+        "--join-timeout", type=_positive, metavar="S", default=60.0,
+        help="seconds for every process to join before the run is refused (default 60)",
+    )  # fmt: skip
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for setup in (
         _setup_demo,
@@ -966,11 +1011,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train" and args.out is None:
         args.out = f"checkpoints/{args.variant}"
-    from piwan_jax import graphs, io
+    from piwan_jax import graphs, hosts, io
 
+    if args.processes != 1 or args.coordinator is not None:
+        try:
+            if args.processes > 1 and args.coordinator is None:
+                raise hosts.SetupError("--processes above 1 needs --coordinator HOST:PORT")
+            hosts.join(
+                args.coordinator, args.processes, args.process_id, timeout_s=args.join_timeout
+            )
+        except hosts.SetupError as err:
+            print(f"piwan: error: {err}", file=sys.stderr)
+            return 2
     cache = io.enable_compilation_cache()  # here, not on import: no side effects there
     previous_graphs = graphs.directory()
-    if cache is not None and os.environ.get("PIWAN_EXPORTED", "1") != "0":
+    # Stored graphs are one process's: over several, every process traces its own.
+    several = hosts.count() > 1
+    if cache is not None and os.environ.get("PIWAN_EXPORTED", "1") != "0" and not several:
         graphs.enable(cache.parent / "exported")  # traced episode graphs, beside the cache
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:

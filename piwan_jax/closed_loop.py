@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from piwan_jax import defaults, graphs, pytrees, sharding
+from piwan_jax import defaults, graphs, hosts, pytrees, sharding
 from piwan_jax import disturbance as disturbance_lib
 from piwan_jax import disturbance_registry as registry
 from piwan_jax import episode as episode_lib
@@ -159,11 +159,12 @@ def run(
       sensing: a profile name, ``sensing.Sensing`` or dict instead of ``hooks``: its hooks
         and its onboard settings applied by the controller (``episode.with_sensing``);
         each scenario's seed draws its noise.
-      devices: split the batch over these along a ``"batch"`` mesh (default all; padded to
-        a multiple of the device count by repeating the last scenario, the padding dropped).
+      devices: split the batch over these along a ``"batch"`` mesh (default all, every
+        process's when several joined (``piwan_jax.hosts``); padded to a multiple of the
+        device count by repeating the last scenario, the padding dropped).
 
     Returns:
-      A ``FlightResult`` with a leading batch axis ``(B, ...)``.
+      A ``FlightResult`` with a leading batch axis ``(B, ...)``, whole on every process.
     """
     scenarios = list(scenarios)
     if not scenarios:
@@ -187,6 +188,7 @@ def run(
         result = graphs.call("episode", fn, (plant, controller, batch), static=static)
     else:
         result = episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
+    result = hosts.gather(result)  # over several processes: every one gets the whole batch
     return jax.tree.map(lambda a: a[:n], result) if pad else result
 
 
@@ -207,7 +209,7 @@ def fly(
     plant = plant or plant_lib.make()
     sc = scenario(trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale)
     ctrl = flatness_controller(plant, gains)
-    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.devices()[:1]))
+    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.local_devices()[:1]))
 
 
 def track(
@@ -273,7 +275,7 @@ def track(
         x0_offset=x0_offset, seed=check_seed(sensing_seed),
     )  # fmt: skip
     return _first(
-        run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.devices()[:1])
+        run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.local_devices()[:1])
     )
 
 

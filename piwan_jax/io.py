@@ -12,6 +12,8 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from piwan_jax import hosts
+
 
 def _umask() -> int:
     # os.umask can only be read by setting it; put it straight back.
@@ -32,7 +34,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     The rename is atomic on POSIX, so readers see the old file or the new one, never a torn
     one; on any error the temporary file is removed and ``path`` is left as it was. The file
-    gets the usual permissions (0666 less the umask), not ``mkstemp``'s 0600.
+    gets the usual permissions (0666 less the umask), not ``mkstemp``'s 0600. In a run over
+    several processes only process 0 writes: elsewhere the temporary file is dropped.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -41,8 +44,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        os.chmod(tmp_path, usual_mode())
-        os.replace(tmp_path, path)
+        if hosts.is_main():
+            os.chmod(tmp_path, usual_mode())
+            os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -72,8 +76,8 @@ class _Silent:
 
 def progress_bar(total: int, desc: str, enabled: bool, unit: str = "episode"):
     """A tqdm bar over ``total`` units, or an object with the same two methods that prints
-    nothing when ``enabled`` is false."""
-    if enabled:
+    nothing when ``enabled`` is false (or on any process but 0 of a multi-process run)."""
+    if enabled and hosts.is_main():
         try:
             from tqdm.auto import tqdm
 

@@ -35,7 +35,7 @@ def _imports(path: Path) -> set[str]:
 # The package's layers, lowest first: a module imports only modules of its own layer or
 # of a layer below (only the command sits above the package root).
 LAYERS = (
-    ("defaults", "io", "pytrees", "linalg", "_compat"),  # constants, files, pytrees, algebra
+    ("defaults", "hosts", "io", "pytrees", "linalg", "_compat"),  # constants, processes, files
     ("nominal", "sharding", "graphs"),
     ("trajectories", "wind"),
     ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
