@@ -27,6 +27,8 @@ def _emit(args, out: dict, text) -> int:
     lines = [text] if isinstance(text, str) else list(text)
     if "figure" in out:
         lines.append(f"  figure: {out['figure']}")
+    if getattr(args, "aero", None) is not None:
+        out.setdefault("aero", args.aero)  # every answer says which plant flew
     if hosts.is_main():  # over several processes, one copy of the answer
         print(json.dumps(out) if getattr(args, "json", False) else "\n".join(lines))
     return 0
@@ -166,6 +168,34 @@ def _flights(args, plant, *, seconds, models_dir):
     )  # fmt: skip
 
 
+def _plant(args):
+    """The plant a command flies: ``--backend`` with ``--aero``."""
+    from piwan_jax import plant
+
+    return plant.make(args.backend, aero=getattr(args, "aero", None))
+
+
+def _aero_flag(args) -> str:
+    """`` --aero full`` for a caption when the plant is not the default one."""
+    aero = getattr(args, "aero", "basic")
+    return "" if aero == "basic" else f" --aero {aero}"
+
+
+def _add_aero_args(sub) -> None:
+    """``--aero`` beside ``--backend`` on every command that flies (``sub``: the parser's
+    subcommands)."""
+    from piwan_jax.plant.params import AERO
+
+    for p in sub.choices.values():
+        if p.get_default("backend") is not None:
+            p.add_argument(
+                "--aero", choices=AERO, default="basic",
+                help="the plant's aerodynamics: basic (rotor and parasitic drag; the shipped "
+                "models' plant) or full (adds translational lift, induced inflow and the "
+                "rotors' moments, per rotor; see docs/architecture.md)",
+            )  # fmt: skip
+
+
 def _sensing_json(args, plant=None) -> dict:
     from piwan_jax import evaluate
 
@@ -269,7 +299,7 @@ def _cmd_demo(args) -> int:
 
     traj = pw.trajectories.get(args.trajectory)
     wind = pw.wind.constant(5.0, 0.0)
-    plant = pw.plant.make(args.backend)
+    plant = _plant(args)
     sensing = _sensing(args)
     start = time.perf_counter()
     results = {
@@ -302,7 +332,8 @@ def _cmd_demo(args) -> int:
     }
     if args.out:
         caption = (
-            f"piwan demo --trajectory {args.trajectory} --backend {args.backend}: Nom-MPC and "
+            f"piwan demo --trajectory {args.trajectory} --backend {args.backend}"
+            f"{_aero_flag(args)}: Nom-MPC and "
             f"PI-WAN-MPC (shipped checkpoint, seed 0) on the {args.backend.upper()} plant in "
             f"5 m/s x-wind, {args.reference} references{_actuator_words(args)}, "
             f"{args.sensing} sensing (seed {args.sensing_seed}); piwan_jax {pw.__version__}"
@@ -354,7 +385,7 @@ def _cmd_fly(args) -> int:
 
     traj = pw.trajectories.resolve(args.trajectory)
     wind = _make_wind(args)
-    plant = pw.plant.make(args.backend)
+    plant = _plant(args)
     kw = dict(
         plant=plant, mass_scale=args.mass_scale, drag_scale=args.drag_scale, seconds=args.seconds
     )
@@ -378,7 +409,8 @@ def _cmd_fly(args) -> int:
     if args.out:
         caption = (
             f"piwan fly --trajectory {args.trajectory} --wind {','.join(map(str, args.wind))}"
-            f" --gust {args.gust} --backend {args.backend}; flatness feed-forward + PD "
+            f" --gust {args.gust} --backend {args.backend}{_aero_flag(args)}; flatness "
+            "feed-forward + PD "
             f"position feedback on the plant; piwan_jax {pw.__version__}"
         )
         times = windy.times
@@ -430,7 +462,7 @@ def _cmd_track(args) -> int:
     traj = pw.trajectories.resolve(args.trajectory)
     pw.disturbance_registry.check(args.controller)
     wind = _make_wind(args)
-    plant = pw.plant.make(args.backend)
+    plant = _plant(args)
     sensing = _sensing(args)
     start = time.perf_counter()
     result = pw.closed_loop.track(
@@ -464,7 +496,8 @@ def _cmd_track(args) -> int:
         caption = (
             f"piwan track --controller {args.controller} --trajectory {args.trajectory} "
             f"--wind {','.join(map(str, args.wind))} --gust {args.gust} --seed {args.seed} "
-            f"--backend {args.backend} --reference {args.reference}{_actuator_flag(args)} "
+            f"--backend {args.backend}{_aero_flag(args)} --reference {args.reference}"
+            f"{_actuator_flag(args)} "
             f"--sensing {args.sensing} --sensing-seed {args.sensing_seed}; "
             f"piwan_jax {pw.__version__}"
         )
@@ -520,6 +553,7 @@ def _cmd_collect(args) -> int:
         gust=args.gust,
         seconds=args.seconds,
         backend=args.backend,
+        aero=args.aero,
         seed=args.seed,
         sensing=args.sensing,
         sensing_set=args.sensing_set,
@@ -639,6 +673,7 @@ def _cmd_train(args) -> int:
         "seed_values": list(args.seeds),
         "dataset": str(args.data),
         "dataset_sha256": data.digest(dataset),
+        "aero": dataset.aero,  # the plant the data came from
         "version": pw.__version__,
         "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
         "best_val_rmse": [float(v) for v in state.best_val],
@@ -685,9 +720,12 @@ def _cmd_reproduce(args) -> int:
     report = reproduce.run(
         args.profile, args.out, backend=args.backend, reference=args.reference,
         sensing=_sensing(args), sensing_seeds=args.sensing_seeds,
-        actuator_model=args.actuator_model,
+        actuator_model=args.actuator_model, aero=args.aero,
     )  # fmt: skip
-    print(f"report: {report}")
+    from piwan_jax import hosts
+
+    if hosts.is_main():
+        print(f"report: {report}")
     return 0
 
 
@@ -725,9 +763,7 @@ def _cmd_sweep(args) -> int:
     for controller in args.controllers:
         pw.disturbance_registry.check(controller)
     start = time.perf_counter()
-    flights = _flights(
-        args, pw.plant.make(args.backend), seconds=args.seconds, models_dir=args.models
-    )
+    flights = _flights(args, _plant(args), seconds=args.seconds, models_dir=args.models)
     sweep = evaluate.wind_sweep(
         args.controllers,
         trajectory_names=args.trajectories,
@@ -737,10 +773,12 @@ def _cmd_sweep(args) -> int:
     )
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
     sweep["backend"] = args.backend
+    sweep["aero"] = args.aero
     out_dir = Path(args.out)
     io.write_text(out_dir / "sweep.json", json.dumps(sweep))
     caption = (
-        f"piwan sweep --backend {args.backend} --controllers {','.join(args.controllers)}: "
+        f"piwan sweep --backend {args.backend}{_aero_flag(args)} "
+        f"--controllers {','.join(args.controllers)}: "
         f"RMSE of one {args.seconds or 20.0:g} s episode per cell, constant wind, learned "
         f"controllers from their seed-0 checkpoint, {args.reference} references"
         f"{_actuator_words(args)}, "
@@ -829,11 +867,8 @@ def _cmd_evaluate(args) -> int:
 
 def _evaluate_tracking(args, root: Path) -> None:
     from piwan_jax import evaluate
-    from piwan_jax import plant as plant_lib
 
-    flights = _flights(
-        args, plant_lib.make(args.backend), seconds=args.track_seconds, models_dir=root
-    )
+    flights = _flights(args, _plant(args), seconds=args.track_seconds, models_dir=root)
     table = evaluate.tracking_table(settings=flights)
     text = (
         f"Table II: tracking RMSE [m], wind {table['wind']} m/s, mean ± std over "
@@ -847,7 +882,6 @@ def _evaluate_tracking(args, root: Path) -> None:
 def _evaluate_matrix(args, root: Path) -> None:
     from piwan_jax import disturbance_registry as registry
     from piwan_jax import evaluate, plots
-    from piwan_jax import plant as plant_lib
 
     names = tuple(args.controllers or evaluate.MATRIX_CONTROLLERS)
     for name in names:
@@ -861,7 +895,7 @@ def _evaluate_matrix(args, root: Path) -> None:
             )
     trajs = tuple(args.matrix_trajectories or evaluate.MATRIX_TRAJECTORIES)
     table = evaluate.disturbance_matrix(
-        names, sensings=sensings, trajectory_names=trajs, plant=plant_lib.make(args.backend),
+        names, sensings=sensings, trajectory_names=trajs, plant=_plant(args),
         seconds=args.track_seconds, models_dir=root, progress=not args.json,
         reference=args.reference, actuator_model=args.actuator_model,
         sensing_seeds=args.sensing_seeds,
@@ -872,7 +906,8 @@ def _evaluate_matrix(args, root: Path) -> None:
     if args.controllers:
         chosen += f" --controllers {','.join(names)}"
     how = (
-        f"piwan evaluate --matrix{chosen} --backend {args.backend}{_actuator_flag(args)} "
+        f"piwan evaluate --matrix{chosen} --backend {args.backend}{_aero_flag(args)}"
+        f"{_actuator_flag(args)} "
         f"--sensing-seeds {','.join(map(str, args.sensing_seeds))} (models: {root})"
     )
     table["command"] = how
@@ -992,6 +1027,7 @@ def build_parser() -> argparse.ArgumentParser:
         _setup_evaluate,
     ):
         setup(sub)
+    _add_aero_args(sub)
     return parser
 
 

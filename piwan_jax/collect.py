@@ -31,6 +31,7 @@ class CollectConfig:
     gust: float = 0.0  # Dryden sigma in m/s (0: steady wind)
     seconds: float = defaults.EPISODE_SECONDS
     backend: str = defaults.DEFAULT_BACKEND
+    aero: str = "basic"  # the plant's aerodynamics (``plant.QuadParams.aero``)
     seed: int = 0
     chunk: int = 12  # episodes per compiled batch (one progress-bar tick each)
     # Sensing (piwan_jax.sensing): the profile, single-parameter overrides "k=v,...", and
@@ -53,6 +54,8 @@ class CollectConfig:
             raise ValueError(
                 f"backend must be one of {', '.join(defaults.PLANT_BACKENDS)}, got {self.backend!r}"
             )
+        if self.aero not in plant_lib.AERO:
+            raise ValueError(f"aero must be one of {', '.join(plant_lib.AERO)}, got {self.aero!r}")
         if not self.gust >= 0 or not self.seconds > 0 or self.chunk < 1:
             raise ValueError("gust must be >= 0, seconds > 0 and chunk >= 1")
         self.profile()  # raises a ValueError naming what is wrong
@@ -74,7 +77,10 @@ class CollectConfig:
         ]
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["aero"] == "basic":  # a sidecar without the key reads as basic: keep old ones equal
+            del d["aero"]
+        return d
 
 
 @jax.jit
@@ -106,7 +112,7 @@ def collect(
 ) -> dataset_lib.Dataset:
     """Fly Nom-MPC over the grid of ``config`` on the plant; one vmapped sweep per chunk."""
     config = CollectConfig() if config is None else config
-    plant = plant or plant_lib.make(config.backend)
+    plant = plant or plant_lib.make(config.backend, aero=config.aero)
     mpc = mpc or closed_loop.default_mpc(plant)
     plan = config.episodes()
     profile = config.profile()
@@ -143,6 +149,7 @@ def collect(
         "kind": "collect",
         "config": config.to_dict(),
         "plant": dataclasses.asdict(plant.params),
+        "aero": plant.params.aero,
         "mpc": {"horizon": mpc.horizon, "dt": mpc.dt, "iterations": mpc.iterations},
         "version": dataset_lib.version(),
     }
@@ -176,6 +183,7 @@ def test_configs(
     sensing: str = defaults.DEFAULT_SENSING,
     sensing_set: str = "",
     sensing_seed: int = 1,
+    aero: str = "basic",
 ) -> list[CollectConfig]:
     """One ``CollectConfig`` per test wind, each flying all seven trajectories."""
     return [
@@ -185,6 +193,7 @@ def test_configs(
             trajectories=trajectories.names(),
             seconds=seconds,
             backend=backend,
+            aero=aero,
             seed=seed,
             chunk=len(trajectories.names()),
             sensing=sensing,
@@ -204,8 +213,11 @@ def collect_test(
     progress=True,
     sensing: str = defaults.DEFAULT_SENSING,
     sensing_set: str = "",
+    aero: str = "basic",
 ) -> dataset_lib.Dataset:
     """The test dataset: every trajectory at every wind of ``winds`` (under ``sensing``,
     the recorded states and labels are estimates and the truth is kept beside them)."""
-    configs = test_configs(winds, seconds, backend, sensing=sensing, sensing_set=sensing_set)
+    configs = test_configs(
+        winds, seconds, backend, sensing=sensing, sensing_set=sensing_set, aero=aero
+    )
     return dataset_lib.concatenate(collect(c, plant=plant, progress=progress) for c in configs)

@@ -60,6 +60,12 @@ class Dataset:
         return self.accel if self.true_accel is None else self.true_accel
 
     @property
+    def aero(self) -> str:
+        """The plant aerodynamics the data was flown under (``"basic"`` where the sidecar
+        does not say: every dataset before ``aero`` existed, and imported flight logs)."""
+        return str(json.loads(self.meta or "{}").get("aero", "basic"))
+
+    @property
     def num_episodes(self) -> int:
         return self.states.shape[0]
 

@@ -73,7 +73,11 @@ class OracleDynamics:
         q, v = x[nominal.QUAT], x[nominal.VEL]
         thrust = jnp.clip(u[0], 0.0, prm.thrust_max)
         rotor = jnp.full(4, prm.mass * thrust / 4.0, x.dtype)
-        f_aero = physics.aero_force(prm, q, v, truth.wind.astype(x.dtype), rotor, truth.drag_scale)
+        # The commanded rates stand in for the body rates (the rate loop tracks them); the
+        # torque of the ``full`` law moves the rates, which are this model's inputs.
+        f_aero, _ = physics.aero_wrench(
+            prm, q, v, u[1:], truth.wind.astype(x.dtype), rotor, truth.drag_scale
+        )
         z = nominal.rotate(q, jnp.array([0.0, 0.0, 1.0], x.dtype))
         gain = 1.0 / truth.mass_scale - 1.0
         return z * u[0] * gain + f_aero / (prm.mass * truth.mass_scale) + p.correction

@@ -200,10 +200,15 @@ class _Run:
             f"piwan reproduce --profile {self.profile} --out {self.out} --backend {self.backend}"
             f" --reference {self.reference}"
             + (" --actuator-model" if self.actuator_model else "")
+            + (f" --aero {self.aero}" if self.aero != "basic" else "")
             + f" --sensing {self.sensing.profile}"
             + (f" --sensing-set {self.sensing_set}" if self.sensing_set else "")
             + f" --sensing-seeds {','.join(map(str, self.sensing_seeds))}"
         )
+
+    @property
+    def aero(self) -> str:
+        return self.plant.params.aero
 
     @property
     def sensing_set(self) -> str:
@@ -226,7 +231,7 @@ class _Run:
 
 def _collect_stage(run: _Run) -> data_lib.Dataset:
     cfg = collect.CollectConfig(
-        backend=run.backend, **run.prof.get("collect", {}), **run.sensing_kw
+        backend=run.backend, aero=run.aero, **run.prof.get("collect", {}), **run.sensing_kw
     )
     path = run.out / "data" / "train.npz"
 
@@ -261,6 +266,7 @@ def _train_stage(run: _Run, dataset: data_lib.Dataset, variant: str) -> None:
             "seed_values": list(prof["seeds"]),
             "dataset": str(run.out / "data" / "train.npz"),
             "dataset_sha256": data_lib.digest(dataset),
+            "aero": dataset.aero,
             "version": VERSION,
             "command": f"piwan reproduce --profile {run.profile} --out {run.out}",
             "best_val_rmse": [float(v) for v in state.best_val],
@@ -277,7 +283,7 @@ def _test_data(run: _Run) -> data_lib.Dataset:
         return data_lib.load(path)
     test = collect.collect_test(
         plant=run.plant, backend=run.backend, seconds=run.prof.get("test_seconds", 20.0),
-        **run.sensing_kw,
+        aero=run.aero, **run.sensing_kw,
     )  # fmt: skip
     data_lib.save(test, path)
     return test
@@ -432,11 +438,12 @@ def run(
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=(0,),
     actuator_model: bool = False,
+    aero: str = "basic",
 ):
     """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
     MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper
     profile, else ``aware``); ``actuator_model``: every MPC predicts through the actuators
-    (``mpc.ActuatedDynamics``)."""
+    (``mpc.ActuatedDynamics``); ``aero``: the plant's aerodynamics (``plant.make``)."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
     out = Path(out)
@@ -447,7 +454,7 @@ def run(
     sensing = sensing_lib.resolve(sensing)
     sensing_seeds = tuple(closed_loop.check_seed(s) for s in sensing_seeds)
     job = _Run(
-        profile, prof, out, backend, plant_lib.make(backend), log, reference, sensing,
+        profile, prof, out, backend, plant_lib.make(backend, aero=aero), log, reference, sensing,
         sensing_seeds, actuator_model=bool(actuator_model),
     )  # fmt: skip
     dataset = _collect_stage(job)

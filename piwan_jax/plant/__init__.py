@@ -27,9 +27,10 @@ from piwan_jax.plant.core import (
     step,
 )
 from piwan_jax.plant.mjcf import to_xml
-from piwan_jax.plant.params import QuadParams
+from piwan_jax.plant.params import AERO, QuadParams
 
 __all__ = [
+    "AERO",
     "BACKENDS",
     "PRIVILEGED",
     "Actuators",

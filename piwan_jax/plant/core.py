@@ -28,6 +28,7 @@ step, ``(v_{k+1} - v_k) / dt``, exactly what a discrete-time model of the vehicl
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
 from typing import Any
@@ -41,7 +42,7 @@ from flax import struct
 from piwan_jax import defaults, nominal, pytrees
 from piwan_jax import wind as wind_lib
 from piwan_jax.plant import mjcf, physics
-from piwan_jax.plant.params import QuadParams
+from piwan_jax.plant.params import AERO, QuadParams
 
 BACKENDS = defaults.PLANT_BACKENDS
 SCALE_RANGE = (0.3, 3.0)  # accepted range of mass_scale and drag_scale
@@ -160,12 +161,25 @@ def mj_model(params: QuadParams) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf.to_xml(params))
 
 
-def make(backend: str = "mjx", params: QuadParams | None = None) -> Plant:
+def make(
+    backend: str = "mjx", params: QuadParams | None = None, *, aero: str | None = None
+) -> Plant:
     """Build the plant. ``backend="mjx"`` (default), ``"jax"`` (the twin) or ``"nominal"``
-    (the nominal model, no mismatch)."""
+    (the nominal model, no mismatch); ``aero`` ``"basic"`` (default) or ``"full"`` sets
+    ``params.aero`` (``plant.physics.aero_wrench``)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
-    params = (params or QuadParams()).validate()
+    params = params or QuadParams()
+    if aero is not None:
+        if aero not in AERO:
+            raise ValueError(f"unknown aerodynamics {aero!r}: choose one of {AERO}")
+        params = dataclasses.replace(params, aero=aero)
+    if backend == "nominal" and params.aero != "basic":
+        raise ValueError(
+            f"the nominal backend has no aerodynamics: aero={params.aero!r} needs the mjx or "
+            "jax plant"
+        )
+    params = params.validate()
     model = _mjx().put_model(mj_model(params)) if backend == "mjx" else None
     return Plant(model=model, params=params, backend=backend)
 
@@ -228,8 +242,9 @@ def _quat_integrate(q: jax.Array, omega: jax.Array, dt: float) -> jax.Array:
     return nominal.quat_normalize(nominal.quat_mul(q, nominal.quat_exp(dt * omega)))
 
 
-def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale):
-    """One semi-implicit Euler step of the free body, in MuJoCo's order of operations."""
+def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale, t_ext=None):
+    """One semi-implicit Euler step of the free body, in MuJoCo's order of operations;
+    ``f_ext`` and ``t_ext`` (or ``None``) are external force and torque in the world frame."""
     dt = params.physics_dt
     dtype = qvel.dtype
     quat, omega = qpos[nominal.QUAT], qvel[3:]
@@ -239,7 +254,8 @@ def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale
     wrench = jnp.asarray(physics.mixer(params), dtype) @ rotor
     force = nominal.rotate(quat, jnp.zeros(3, dtype).at[2].set(wrench[0])) + f_ext
     lin_acc = force / mass + nominal.gravity().astype(dtype)
-    ang_acc = (wrench[1:] - jnp.cross(omega, inertia * omega)) / inertia
+    torque = wrench[1:] if t_ext is None else wrench[1:] + nominal.rotate_inv(quat, t_ext)
+    ang_acc = (torque - jnp.cross(omega, inertia * omega)) / inertia
     rotor_next = rotor + (ctrl - rotor) * (1.0 - np.exp(-dt / params.motor_tau))
     vel = qvel[:3] + dt * lin_acc
     omega = omega + dt * ang_acc
@@ -281,10 +297,15 @@ def step(
 
     def forces(qpos, qvel, rotor, u):
         ctrl = physics.rate_controller(params, u[0], u[1:], qvel[3:])
-        f_aero = physics.aero_force(
-            params, qpos[nominal.QUAT], qvel[:3], wind_vel, rotor, drag_scale
+        if params.aero == "basic":  # no aerodynamic torque: the shipped plant, bit for bit
+            f_aero = physics.aero_force(
+                params, qpos[nominal.QUAT], qvel[:3], wind_vel, rotor, drag_scale
+            )
+            return ctrl, f_aero, None
+        f_aero, t_aero = physics.aero_wrench(
+            params, qpos[nominal.QUAT], qvel[:3], qvel[3:], wind_vel, rotor, drag_scale
         )
-        return ctrl, f_aero
+        return ctrl, f_aero, t_aero
 
     def record(qpos, qvel, qvel_before, dt):
         if sample is None:
@@ -307,8 +328,10 @@ def step(
         data = mjx.make_data(model).replace(qpos=ps.qpos, qvel=ps.qvel, act=ps.rotor)
 
         def substep(d, u_i):
-            ctrl, f_aero = forces(d.qpos, d.qvel, d.act, u_i)
+            ctrl, f_aero, t_aero = forces(d.qpos, d.qvel, d.act, u_i)
             xfrc = jnp.zeros_like(d.xfrc_applied).at[_BODY, :3].set(f_aero)
+            if t_aero is not None:  # MuJoCo's applied torque is in the world frame too
+                xfrc = xfrc.at[_BODY, 3:].set(t_aero)
             new = mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
             return new, record(new.qpos, new.qvel, d.qvel, params.physics_dt)
 
@@ -318,8 +341,8 @@ def step(
 
         def substep(carry, u_i):
             qpos, qvel, rotor = carry
-            ctrl, f_aero = forces(qpos, qvel, rotor, u_i)
-            new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale)
+            ctrl, f_aero, t_aero = forces(qpos, qvel, rotor, u_i)
+            new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale, t_aero)
             return new, record(new[0], new[1], qvel, params.physics_dt)
 
         (qpos, qvel, rotor), samples = jax.lax.scan(substep, (ps.qpos, ps.qvel, ps.rotor), u_sub)

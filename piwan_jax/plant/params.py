@@ -8,6 +8,10 @@ import math
 from piwan_jax import defaults
 from piwan_jax.nominal import GRAVITY
 
+AERO = ("basic", "full")  # the plant's aerodynamic laws (``QuadParams.aero``)
+_HUMMINGBIRD_LIFT = 3.39e-3  # N/(m/s)^2, RotorPy's k_h of the AscTec Hummingbird
+_HUMMINGBIRD_RADIUS = 0.10  # m, its rotor radius
+
 
 @dataclasses.dataclass(frozen=True)
 class QuadParams:
@@ -31,6 +35,20 @@ class QuadParams:
     # Parasitic drag: F = -0.5 rho CdA |v_air| v_air per body axis.
     cda: tuple[float, float, float] = (0.015, 0.015, 0.03)  # m^2
     air_density: float = 1.225  # kg/m^3
+    # The aerodynamic law (``plant.physics``): "basic" (rotor and parasitic drag, the shipped
+    # models' plant) or "full" (adds the terms below, per rotor at its own airspeed).
+    aero: str = "basic"
+    # ``full`` only, each scaled from RotorPy's AscTec Hummingbird (0.5 kg, 0.10 m rotors;
+    # rotorpy/vehicles/hummingbird_params.py, commit 9b760b8) to this vehicle as noted:
+    rotor_radius: float = 0.0762  # m, 6 in propellers (a 0.98 kg, 250-330 mm frame)
+    # induced inflow: the rotors' axial drag over their planar drag, k_z / k_d = 2.32e-4 /
+    # 1.19e-4 (Hummingbird); a dimensionless ratio, so it carries over unscaled
+    inflow_ratio: float = 1.95
+    # m, the rotor plane above the centre of mass: the moment arm of the rotors' drag force,
+    # which is the blade-flapping moment's lumped form (Mahony, Kumar, Corke, IEEE RAM 2012,
+    # sec. "blade flapping": the flapping force acts at the rotor hub); RotorPy's shipped
+    # vehicles set their explicit k_flap to 0
+    hub_height: float = 0.02
     physics_dt: float = defaults.PHYSICS_DT  # s (500 Hz)
     substeps: int = defaults.SUBSTEPS  # physics steps per control step
 
@@ -53,6 +71,13 @@ class QuadParams:
     def thrust_max(self) -> float:
         """Largest mass-normalised collective thrust the rotors deliver, m/s^2."""
         return 4.0 * self.rotor_max / self.mass
+
+    @property
+    def lift_coeff(self) -> float:
+        """Translational lift of one rotor in N/(m/s)^2 of planar airspeed (``full``): the
+        Hummingbird's k_h = 3.39e-3 times the disk-area ratio (rotor_radius / 0.10 m)^2
+        (momentum theory: the lift a rotor gains in forward flight grows with its disk)."""
+        return _HUMMINGBIRD_LIFT * (self.rotor_radius / _HUMMINGBIRD_RADIUS) ** 2
 
     @property
     def rotor_positions(self) -> tuple[tuple[float, float], ...]:
@@ -85,4 +110,11 @@ class QuadParams:
             raise ValueError(f"QuadParams.inertia must be positive, got {self.inertia}")
         if self.rotor_drag < 0 or any(c < 0 for c in self.cda):
             raise ValueError("QuadParams drag coefficients must be non-negative")
+        if self.aero not in AERO:
+            raise ValueError(f"unknown aerodynamics {self.aero!r}: choose one of {AERO}")
+        full = {"rotor_radius": self.rotor_radius, "inflow_ratio": self.inflow_ratio,
+                "hub_height": self.hub_height}  # fmt: skip
+        for name, value in full.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"QuadParams.{name} must be non-negative, got {value}")
         return self
