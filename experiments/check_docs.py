@@ -177,7 +177,15 @@ def _demo(record: dict, opts: dict) -> str:
     return "```\n" + "\n".join(cli.demo_lines(record)) + "\n```"
 
 
+def _rows(record: dict, opts: dict) -> str:
+    """A record that carries its own table: ``columns`` and ``rows`` of formatted cells."""
+    lines = ["| " + " | ".join(record["columns"]) + " |", "|" + " --- |" * len(record["columns"])]
+    lines += ["| " + " | ".join(row) + " |" for row in record["rows"]]
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "rows": _rows,
     "demo": _demo,
     "checks": _checks,
     "paper": _paper,
