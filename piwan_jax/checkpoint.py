@@ -39,6 +39,12 @@ class TrainedModel:
     meta: str = struct.field(pytree_node=False, default="{}")  # the JSON sidecar
 
     @property
+    def aero(self) -> str:
+        """The plant aerodynamics of the data it was trained on (``"basic"`` where the
+        sidecar does not say: every model before ``aero`` existed)."""
+        return str(json.loads(self.meta or "{}").get("aero", "basic"))
+
+    @property
     def seeds(self) -> int:
         return int(jax.tree.leaves(self.params)[0].shape[0])
 

@@ -261,6 +261,19 @@ def barrier(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
+def from_main(value: int | None) -> int | None:
+    """Process 0's ``value`` (a whole number or ``None``) on every process: for a decision
+    read from the file system (the latest checkpoint step), which another process may see a
+    moment earlier or later, and which must be the same everywhere."""
+    if count() == 1:
+        return value
+    from jax.experimental import multihost_utils
+
+    sent = np.int64(-1 if value is None else value)
+    got = int(multihost_utils.broadcast_one_to_all(sent))
+    return None if got < 0 else got
+
+
 def shared_token() -> int:
     """A random number, the same on every process (process 0's draw)."""
     token = np.random.default_rng().integers(0, 2**31 - 1, dtype=np.int64)

@@ -41,7 +41,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import checkpoint, defaults, models, nominal, sharding
+from piwan_jax import checkpoint, defaults, hosts, models, nominal, sharding
 from piwan_jax import dataset as data_lib
 from piwan_jax import io as io_lib
 
@@ -414,7 +414,9 @@ def fit(
 
         workdir = Path(workdir)
         manager = _manager(workdir / "state")
-        latest = manager.latest_step()
+        # Every process must resume from the same epoch (or all collectives would diverge):
+        # process 0's reading of the directory decides.
+        latest = hosts.from_main(manager.latest_step())
         if latest is not None:
             abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
             state = manager.restore(latest, args=ocp.args.StandardRestore(abstract))
@@ -449,6 +451,7 @@ def fit(
             manager.save(e + 1, args=ocp.args.StandardSave(state))
             manager.wait_until_finished()
             io_lib.write_text(workdir / "history.json", json.dumps(history))
+            hosts.barrier(f"piwan_jax.train.fit:epoch:{e + 1}")  # every process sees both
         bar.update(1)
     bar.close()
     if manager is not None:

@@ -123,6 +123,11 @@ def test_datasets_without_an_aero_key_read_as_basic():
         nominal=jnp.zeros((1, 2, 3)), wind=jnp.zeros((1, 2, 3)), episode_wind=jnp.zeros((1, 3)),
     )  # fmt: skip
     assert old.aero == "basic"
+    from piwan_jax import checkpoint
+
+    assert checkpoint.TrainedModel(params={}, norm=None, spec=None, meta="{}").aero == "basic"
+    made = checkpoint.TrainedModel(params={}, norm=None, spec=None, meta='{"aero": "full"}')
+    assert made.aero == "full"
     assert "aero" not in collect.CollectConfig().to_dict()  # old sidecars stay as they were
     assert collect.CollectConfig(aero="full", backend="jax").to_dict()["aero"] == "full"
     with pytest.raises(ValueError, match="aero must be one of"):

@@ -75,8 +75,8 @@ def test_two_processes_on_localhost_match_one_process(tmp_path):
         str(tmp_path / "two"),
     ]
     pair = _together([[sys.executable, str(SCRIPT), *args, "--process-id", str(i)] for i in (0, 1)])
-    for rc, _, err in alone + pair:
-        assert rc == 0, err[-3000:]
+    codes = [rc for rc, _, _ in alone + pair]
+    assert codes == [0, 0, 0], "\n---\n".join(err[-2500:] for _, _, err in alone + pair)
     one = _last_json(alone[0][1])
     assert one["processes"] == 1 and one["devices"] == 1
     for i, (_, out, _) in enumerate(pair):
