@@ -10,6 +10,20 @@ import piwan_jax as pw
 from piwan_jax import collect, io, sharding, train
 
 
+def tiny_training():
+    """A small dataset and a few training steps' configuration (shared with
+    ``_two_process_run.py``)."""
+    cfg = collect.CollectConfig(
+        wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
+        seconds=1.0, backend="jax", chunk=4,
+    )  # fmt: skip
+    tcfg = train.TrainConfig(
+        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
+        val_windows=64,
+    )  # fmt: skip
+    return collect.collect(cfg, progress=False), tcfg
+
+
 def main():
     io.enable_compilation_cache()  # the suite's cache, shared with this process
     devices = jax.devices()
@@ -23,15 +37,7 @@ def main():
         )
         sweeps[label] = np.asarray(result.positions).tolist()
         placed[f"sweep_{label}"] = len(result.positions.sharding.device_set)
-    cfg = collect.CollectConfig(
-        wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
-        seconds=1.0, backend="jax", chunk=4,
-    )  # fmt: skip
-    dataset = collect.collect(cfg, progress=False)
-    tcfg = train.TrainConfig(
-        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
-        val_windows=64,
-    )  # fmt: skip
+    dataset, tcfg = tiny_training()
     params = {}
     for label, devs in (("all", devices), ("one", devices[:1])):
         state, _, _ = train.fit(tcfg, dataset, seeds=(0,), progress=False, devices=devs)

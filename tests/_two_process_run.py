@@ -8,9 +8,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from _sharded_run import tiny_training
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, collect, hosts, io, train
+from piwan_jax import checkpoint, hosts, io, train
 
 
 def main():
@@ -29,15 +30,7 @@ def main():
     sweep = pw.closed_loop.track_many(
         "nom", names, winds, plant=pw.plant.make("jax"), seconds=0.5, devices=devices
     )
-    cfg = collect.CollectConfig(
-        wind_x=(0.0, 4.0), wind_y=(0.0,), trajectories=("circle", "lemniscate"),
-        seconds=1.0, backend="jax", chunk=4,
-    )  # fmt: skip
-    dataset = collect.collect(cfg, progress=False)
-    tcfg = train.TrainConfig(
-        variant="tcn", epochs=1, steps_per_epoch=5, batch_size=32, window=8, channels=8,
-        val_windows=64,
-    )  # fmt: skip
+    dataset, tcfg = tiny_training()  # the 4-device test's
     work = args.out / "work"  # the resumable state: saved collectively after the epoch
     state, history, norm = train.fit(
         tcfg, dataset, seeds=(0,), progress=True, devices=devices, workdir=work
