@@ -113,9 +113,13 @@ def _host(port: int, processes: int, deadline: float, timeout_s: float) -> None:
             server.settimeout(remaining)
             try:
                 conn, _ = server.accept()
+            except (TimeoutError, OSError):
+                continue  # the deadline is checked above
+            try:
                 hello = _receive(conn, min(deadline, time.monotonic() + 5.0))
             except (TimeoutError, ConnectionError, OSError):
-                continue  # a stray connection; keep waiting for the real ones
+                conn.close()  # a stray connection; keep waiting for the real ones
+                continue
             n, i = hello.get("processes"), hello.get("process_id")
             if n != processes:
                 problem = (
