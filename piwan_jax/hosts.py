@@ -81,9 +81,12 @@ def _receive(conn: socket.socket, deadline: float) -> dict:
             raise ConnectionError("closed")
         data += chunk
     try:
-        return json.loads(data)
+        message = json.loads(data)
     except ValueError as err:
         raise ConnectionError("not a piwan process") from err
+    if not isinstance(message, dict):
+        raise ConnectionError("not a piwan process")
+    return message
 
 
 def _host(port: int, processes: int, deadline: float, timeout_s: float) -> None:

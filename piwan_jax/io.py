@@ -35,16 +35,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     The rename is atomic on POSIX, so readers see the old file or the new one, never a torn
     one; on any error the temporary file is removed and ``path`` is left as it was. The file
     gets the usual permissions (0666 less the umask), not ``mkstemp``'s 0600. In a run over
-    several processes only process 0 writes: elsewhere the temporary file is dropped.
+    several processes only process 0 writes: elsewhere the temporary file lives in the
+    system's temporary folder and is dropped, and nothing touches ``path``'s folder (which
+    process 0 may be renaming).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    main = hosts.is_main()
+    if main:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    folder = path.parent if main else None
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=folder)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        if hosts.is_main():
+        if main:
             os.chmod(tmp_path, usual_mode())
             os.replace(tmp_path, path)
     finally:

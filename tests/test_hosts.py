@@ -160,7 +160,7 @@ def test_one_process_is_the_default_and_bad_joins_are_refused(tmp_path, monkeypa
             hosts.join(*args)
     with pytest.raises(ValueError, match="timeout must be positive"):
         hosts.join("127.0.0.1:1", 2, 1, timeout_s=0)
-    # a process other than 0 writes nothing, and leaves no temporary file behind
+    # a process other than 0 writes nothing, makes no folder and leaves no temporary file
     monkeypatch.setattr(hosts, "is_main", lambda: False)
-    io.write_text(tmp_path / "x.json", "{}")
+    io.write_text(tmp_path / "new" / "x.json", "{}")
     assert list(tmp_path.iterdir()) == []
