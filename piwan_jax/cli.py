@@ -1011,8 +1011,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="this process's id, 0 to N-1; 0 is the coordinator (env PIWAN_PROCESS_ID)",
     )  # fmt: skip
     hosts_group.add_argument(
-        "--join-timeout", type=_positive, metavar="S", default=60.0,
-        help="seconds for every process to join before the run is refused (default 60)",
+        "--join-timeout", type=_positive, metavar="S", default=defaults.JOIN_TIMEOUT_S,
+        help="seconds for every process to join before the run is refused (default "
+        f"{defaults.JOIN_TIMEOUT_S:g})",
     )  # fmt: skip
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for setup in (

@@ -80,3 +80,5 @@ CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
 # (experiments/bench_mpc.py, twin plant, both cores: batch-minor over vmapped 0.8-1.0x at 1
 # episode, 0.9-1.2x at 64, 1.7x at 1024).
 BATCH_MINOR_FROM = 64
+
+JOIN_TIMEOUT_S = 60.0  # s, for the processes of a multi-process run to meet (piwan_jax.hosts)

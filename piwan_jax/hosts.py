@@ -32,7 +32,9 @@ import time
 import jax
 import numpy as np
 
-DEFAULT_TIMEOUT_S = 60.0  # s, for the processes to meet and the runtime to start
+from piwan_jax import defaults
+
+DEFAULT_TIMEOUT_S = defaults.JOIN_TIMEOUT_S  # s, for the processes to meet and JAX to start
 _POLL_S = 0.2  # s between attempts to reach a coordinator that is not listening yet
 
 

@@ -42,7 +42,7 @@ from flax import struct
 from piwan_jax import defaults, nominal, pytrees
 from piwan_jax import wind as wind_lib
 from piwan_jax.plant import mjcf, physics
-from piwan_jax.plant.params import AERO, QuadParams
+from piwan_jax.plant.params import QuadParams
 
 BACKENDS = defaults.PLANT_BACKENDS
 SCALE_RANGE = (0.3, 3.0)  # accepted range of mass_scale and drag_scale
@@ -171,15 +171,13 @@ def make(
         raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
     params = params or QuadParams()
     if aero is not None:
-        if aero not in AERO:
-            raise ValueError(f"unknown aerodynamics {aero!r}: choose one of {AERO}")
         params = dataclasses.replace(params, aero=aero)
+    params = params.validate()  # an unknown aero is refused there
     if backend == "nominal" and params.aero != "basic":
         raise ValueError(
             f"the nominal backend has no aerodynamics: aero={params.aero!r} needs the mjx or "
             "jax plant"
         )
-    params = params.validate()
     model = _mjx().put_model(mj_model(params)) if backend == "mjx" else None
     return Plant(model=model, params=params, backend=backend)
 
