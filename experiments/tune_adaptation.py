@@ -8,10 +8,13 @@ weights of its window) runs ``piwan_jax.tuning.tune`` from the untuned defaults 
 sensing profile (``mocap``) on windows of the five training trajectories in the training
 winds only, on the same batches for every controller, then flies full episodes of the
 training trajectories in three training-grid winds before and after (the same sensing
-seeds). The MPC weights are the paper's for all. ``--write`` stores the learned values with
+seeds). ``physics-dob`` (Λ and its filter's noises) first gets the observer's window by
+the grid the DOB's was chosen by (N_T 1, 2, 3, 5, 10 on the same cells), and is tuned per
+sensing profile (``--sensing``). The MPC weights are the paper's for all. ``--write`` stores the learned values with
 this command in the PI-WAN model directory's ``adaptation.json`` (the derived controllers;
 one file for every sensing profile, learned with the model the profile flies) and in
-``checkpoints/dob.json`` (the observer), which ``registry.make_estimator`` reads.
+``checkpoints/dob.json`` (the observer), and physics-dob's under its profile in
+``checkpoints/physics-dob.json``, which ``registry.make_estimator`` reads.
 Prints one JSON object per run (``--json``).
 """
 
@@ -28,16 +31,20 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import defaults, io, trajectories, tuning
+from piwan_jax import defaults, identify, io, trajectories, tuning
 from piwan_jax import disturbance_registry as registry
 
 LEARN = {"pi-wan-adaptive": ("gain", "adapt"), "pi-wan-horizon": ("gain", "adapt"),
-         "dob": ("gain", "window")}  # fmt: skip
-KEYS = {"gain", "window_weights", "horizon_gain", "bandwidth"}  # what make_estimator reads
+         "dob": ("gain", "window"), "physics-dob": ("gain", "adapt")}  # fmt: skip
+# what make_estimator reads ("filter": physics-dob's noises)
+KEYS = {"gain", "window_weights", "horizon_gain", "bandwidth", "filter"}
+WINDOW_GRID = (1, 2, 3, 5, 10)  # the observer's N_T, as the DOB's was chosen
 EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # on the training grid
 
 
 def _sidecar(name: str, models_dir) -> str:
+    if name == "physics-dob":
+        return str(registry.physics_file(models_dir))
     return str(registry.adaptation_file(name, models_dir))
 
 
@@ -99,6 +106,20 @@ def main(argv=None) -> int:
         )  # fmt: skip
         # the model this sensing profile flies (checkpoints/<profile>/ where trained there)
         window = {"n_t": args.dob_window} if name == "dob" else {}
+        grid = {}
+        if name == "physics-dob":  # its observer's window: the DOB's grid, under this profile
+            for n_t in WINDOW_GRID:
+                trial = registry.make_estimator(
+                    name, models_dir=args.models, profile=args.sensing, tuned={"n_t": n_t}
+                )
+                grid[n_t] = float(
+                    tuning.flown_rmse(
+                        name, None, cells, plant=plant, mpc=mpc, estimator=trial,
+                        seconds=args.eval_seconds, sensing=args.sensing,
+                        sensing_seeds=[0] * len(cells),
+                    ).mean()
+                )  # fmt: skip
+            window = {"n_t": min(grid, key=grid.get)}
         est = registry.make_estimator(
             name, models_dir=args.models, profile=args.sensing, tuned=dict(window)
         )
@@ -132,6 +153,7 @@ def main(argv=None) -> int:
             if history
             else [],
             "tune_wall_s": round(tune_s, 1),
+            **({"window_grid_rmse": grid} if grid else {}),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",
         }
         if args.write:
@@ -142,7 +164,12 @@ def main(argv=None) -> int:
                 "rmse_training_before_after": [before, after],
                 "config": cfg.to_dict(),
             }
-            _write(_sidecar(name, args.models), name, entry)
+            if grid:
+                entry["window_grid_rmse"] = {str(k): v for k, v in grid.items()}
+            if name == "physics-dob":  # one entry per sensing profile, beside the coefficients
+                identify.write(_sidecar(name, args.models), profile=args.sensing, entry=entry)
+            else:
+                _write(_sidecar(name, args.models), name, entry)
             out["written"] = _sidecar(name, args.models)
         results[name] = out
         if args.json:

@@ -691,6 +691,44 @@ def _cmd_train(args) -> int:
     return _emit(args, out, f"wrote {path}: {out}")
 
 
+def _setup_identify(sub) -> None:
+    ident = sub.add_parser(
+        "identify",
+        help="fit physics-dob's drag coefficients to a dataset -> DIR/physics-dob.json",
+        description="Least squares of the basic drag law (rotor drag and three parasitic "
+        "areas, one unknown constant wind per episode) on a dataset's acceleration residuals; "
+        "writes the coefficients, the command and the dataset's checksum into "
+        "DIR/physics-dob.json (tuned filter settings already there are kept). Fly them with "
+        "`--controller physics-dob --models DIR`.",
+    )
+    ident.add_argument("--data", default="data/train.npz", help="dataset (.npz)")
+    ident.add_argument("--out", default="checkpoints", help="checkpoint root to write into")
+    ident.add_argument("--iterations", type=int, default=30, help="Gauss-Newton steps")
+    ident.add_argument("--json", action="store_true")
+    ident.set_defaults(func=_cmd_identify)
+
+
+def _cmd_identify(args) -> int:
+    import shlex
+
+    from piwan_jax import dataset as data
+    from piwan_jax import identify
+
+    dataset = data.load(args.data)
+    start = time.perf_counter()
+    found = identify.identify(dataset, iterations=args.iterations)
+    entry = identify.report(found, dataset)
+    entry.update(
+        command="piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        dataset=str(args.data),
+        dataset_sha256=data.digest(dataset),
+        wall_s=round(time.perf_counter() - start, 1),
+    )
+    path = identify.write(Path(args.out) / identify.FILE, identified=entry)
+    out = {"file": str(path), **entry}
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
 def _setup_reproduce(sub) -> None:
     rep = sub.add_parser(
         "reproduce",
@@ -1023,6 +1061,7 @@ def build_parser() -> argparse.ArgumentParser:
         _setup_collect,
         _setup_import_csv,
         _setup_train,
+        _setup_identify,
         _setup_reproduce,
         _setup_sweep,
         _setup_evaluate,

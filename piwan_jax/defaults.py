@@ -39,9 +39,11 @@ VARIANTS = ("tcn", "pi-mlp", "pi-tcn", "pi-wan")  # trained models
 DERIVED = {"pi-wan-horizon": "pi-wan", "pi-wan-adaptive": "pi-wan"}  # name -> its model
 # named controllers of the closed loop; "oracle" is the floor: the MPC's model holds the
 # plant's own aerodynamic law, mass and drag scales and the wind of the current instant
-CONTROLLERS = ("nom", *VARIANTS, *DERIVED, "dob", "oracle")
+# "physics-dob": the basic drag law along the horizon, its wind, bias and coefficients from
+# an online filter, and the observer on what it leaves (piwan_jax.aero_filter)
+CONTROLLERS = ("nom", *VARIANTS, *DERIVED, "dob", "physics-dob", "oracle")
 PAPER_CONTROLLERS = ("nom", *VARIANTS, "dob")  # the paper's six (Table II, heat maps)
-UNLEARNED_CONTROLLERS = ("nom", "dob", "oracle")  # no training seeds
+UNLEARNED_CONTROLLERS = ("nom", "dob", "physics-dob", "oracle")  # no training seeds
 
 # Sensing profiles (piwan_jax.sensing): "ideal" is the paper's simulation (true state).
 SENSING_PROFILES = ("ideal", "mocap", "onboard", "outdoor")

@@ -11,7 +11,11 @@ Kinds:
 * ``"model"``: a learned model (TCN or MLP) reads the history window ``(T, 11)`` of
   ``[q, v, u]`` and predicts ``v'``; its residual against the nominal model is averaged;
 * ``"dob"``: a disturbance observer without learning: the *measured* acceleration residual
-  ``a_meas - f_nom`` of the past steps, averaged over the same window.
+  ``a_meas - f_nom`` of the past steps, averaged over the same window;
+* ``"physics"`` (``physics-dob``): the ``basic`` drag law with its wind, a bias and its
+  coefficients estimated online (``aero_filter``), which the MPC evaluates at every predicted
+  state (``mpc_controller.PhysicsDynamics``), and the same observer on what that law leaves,
+  ``a_meas - f_nom - h``. With no drag law (``h = 0``) it is ``"dob"``.
 
 The estimator is streaming: each control step evaluates the model once, on the window that
 ends at the newest step, and pushes the residual into a ring buffer of ``N_T`` entries, so
@@ -45,9 +49,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import defaults, models, nominal, pytrees
+from piwan_jax import aero_filter, defaults, models, nominal, pytrees
 
-KINDS = ("none", "model", "dob")
+KINDS = ("none", "model", "dob", "physics")
 ADAPTATIONS = ("none", "lowpass", "rls")
 BASIS = ("bias", "model", "thrust")
 # RLS coefficients stay within these (a diverging regressor must not fly the vehicle away)
@@ -98,6 +102,7 @@ class Estimator:
     # (3,) β: the horizon disturbance is the estimate of now plus β times the model's
     # change along the horizon, ``f_w + β (r_k - r_0)`` (traced: ``tuning`` learns it)
     horizon_gain: jax.Array | None = None
+    physics: aero_filter.AeroFilter | None = None  # kind "physics": the drag law's filter
     kind: str = struct.field(pytree_node=False, default="none")
     spec: models.ModelSpec | None = struct.field(pytree_node=False, default=None)
     n_t: int = struct.field(pytree_node=False, default=10)  # N_T, steps averaged
@@ -141,6 +146,9 @@ class EstimatorState:
     # what the adaptation hands the MPC, held between refreshes like ``estimate``
     held_correction: jax.Array  # (3,)
     held_theta: jax.Array  # (n_theta,)
+    # kind "physics": the filter's estimate after the step just observed (not held: the
+    # drag law it parametrises is evaluated at every predicted state)
+    physics: aero_filter.FilterState | None = None
 
 
 def make(
@@ -158,10 +166,12 @@ def make(
     horizon_gain=1.0,
     horizon_source: str = "reference",
     dt: float = defaults.CONTROL_DT,
+    physics: aero_filter.AeroFilter | None = None,
 ) -> Estimator:
     """An estimator; ``model`` is a ``checkpoint.TrainedModel`` (its training seed ``seed``)
     for kind ``"model"``; ``horizon_points``, ``adaptation``, ``basis`` and ``adapt`` (an
-    ``Adaptation`` or the keywords of ``Adaptation.of``) as in the module's notes."""
+    ``Adaptation`` or the keywords of ``Adaptation.of``) as in the module's notes;
+    ``physics`` the ``aero_filter.AeroFilter`` of kind ``"physics"``."""
     if kind not in KINDS:
         raise ValueError(f"unknown estimator kind {kind!r}: choose one of {', '.join(KINDS)}")
     if int(n_t) != n_t or n_t < 1 or int(every) != every or every < 1:
@@ -214,7 +224,13 @@ def make(
             every=int(every),
             **extra,
         )
-    return Estimator(gain=gain, kind=kind, n_t=int(n_t), every=int(every), dt=float(dt))
+    if (kind == "physics") != (physics is not None):
+        raise ValueError("kind 'physics' needs an aero_filter.AeroFilter, and only it takes one")
+    if physics is not None and abs(physics.dt - float(dt)) > 1e-12:
+        raise ValueError(f"the filter's period {physics.dt} s differs from the estimator's {dt} s")
+    return Estimator(
+        gain=gain, kind=kind, n_t=int(n_t), every=int(every), dt=float(dt), physics=physics
+    )
 
 
 def init(est: Estimator, x0: jax.Array, u0: jax.Array) -> EstimatorState:
@@ -230,6 +246,7 @@ def init(est: Estimator, x0: jax.Array, u0: jax.Array) -> EstimatorState:
         cov=_prior(est, x0.dtype),
         held_correction=jnp.zeros(3, x0.dtype),
         held_theta=jnp.zeros(est.n_theta, x0.dtype),
+        physics=None if est.physics is None else aero_filter.init(est.physics, x0.dtype),
     )
 
 
@@ -386,6 +403,9 @@ def observe(est: Estimator, state: EstimatorState, x, u, accel_meas) -> Estimato
         residual = f_model - f_nom
     elif est.kind == "dob":
         residual = accel_meas - f_nom
+    elif est.kind == "physics":
+        filt = aero_filter.update(est.physics, state.physics, x, u, accel_meas)
+        residual = accel_meas - f_nom - aero_filter.accel(est.physics, filt.mean, x, u)
     else:
         residual = jnp.zeros(3, x.dtype)
     residuals = jnp.concatenate([state.residuals[1:], residual[None]])
@@ -409,7 +429,16 @@ def observe(est: Estimator, state: EstimatorState, x, u, accel_meas) -> Estimato
         cov=cov,
         held_correction=jnp.where(refresh, correction, state.held_correction),
         held_theta=jnp.where(refresh, theta, state.held_theta),
+        physics=filt if est.kind == "physics" else state.physics,
     )
+
+
+def law_accel(est: Estimator, state: EstimatorState, x, u) -> jax.Array:
+    """``(3,)``: what kind ``"physics"``'s drag law (and bias) adds to ``f_nom`` at ``(x, u)``
+    at the filter's estimate; zeros for the other kinds."""
+    if est.kind != "physics":
+        return jnp.zeros(3, x.dtype)
+    return aero_filter.accel(est.physics, state.physics.mean, x, u)
 
 
 def refreshed(est: Estimator, state: EstimatorState) -> jax.Array:
@@ -428,6 +457,7 @@ def one_step_predictions(est: Estimator, states, inputs, accel_meas) -> jax.Arra
         x, u, a = row
         g = thrust_gain(est, st)
         pred = nominal.accel(x, u.at[0].multiply(1.0 + g)) + disturbance(est, st)
+        pred = pred + law_accel(est, st, x, u)
         return observe(est, st, x, u, a), pred
 
     _, preds = jax.lax.scan(body, init(est, states[0], inputs[0]), (states, inputs, accel_meas))

@@ -113,6 +113,9 @@ def make_estimator(
     check(controller)
     if controller in ("nom", "oracle"):
         return disturbance_lib.make("none", n_t=n_t, every=every)
+    if controller == "physics-dob":
+        return physics_estimator(models_dir=models_dir, profile=profile, gain=gain, every=every,
+                                 tuned=tuned)  # fmt: skip
     if controller == "dob":
         tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
         # its window is chosen with the rest (a grid on the training trajectories)
@@ -134,6 +137,65 @@ def make_estimator(
         "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every, **settings
     )
     return _with_tuned(est, tuned)
+
+
+def physics_file(models_dir=None) -> Path:
+    """``physics-dob``'s file in a checkpoint root: the coefficients ``piwan identify``
+    wrote and the filter settings tuned per sensing profile (``piwan_jax.identify``)."""
+    from piwan_jax import identify
+
+    return checkpoint_root(models_dir) / identify.FILE
+
+
+def physics_estimator(
+    *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
+    every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None,
+) -> disturbance_lib.Estimator:  # fmt: skip
+    """``physics-dob``'s estimator from ``physics_file(models_dir)`` (the shipped one, with a
+    notice, when that root has none): the identified coefficients and the settings tuned
+    under ``profile`` (else ``ideal``'s, else the untuned defaults, with a notice); ``tuned``
+    (``{}``: the defaults) overrides the file's settings."""
+    from piwan_jax import aero_filter, identify
+
+    path = physics_file(models_dir)
+    if not path.is_file() and path != shipped_root() / identify.FILE:
+        _notice(("physics", str(path)), f"notice: no {path}; using {shipped_root() / identify.FILE}")
+        path = shipped_root() / identify.FILE
+    record = identify.read(path)
+    found = record.get("identified")
+    if not found:
+        raise ValueError(
+            f"physics-dob needs the drag coefficients in {path}: run `piwan identify --data "
+            "DATASET --out DIR` on a dataset of your vehicle and pass --models DIR"
+        )
+    prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    if tuned is None:
+        profiles = record.get("profiles", {})
+        chosen = profile if profile in profiles else "ideal"
+        if chosen not in profiles:
+            _notice(("physics-tuned", str(path)), f"notice: {path} has no tuned settings; "
+                    "physics-dob flies the untuned defaults")  # fmt: skip
+        elif chosen != profile:
+            _notice(("physics-tuned", profile, str(path)), f"notice: {path} has no {profile} "
+                    "settings of physics-dob; using the ideal ones")  # fmt: skip
+        tuned = profiles.get(chosen, {}).get("params", {})
+    filt = dict(tuned.get("filter", {}))
+    est = disturbance_lib.make(
+        "physics", gain=gain, n_t=int(tuned.get("n_t", _dob_window())), every=every,
+        physics=aero_filter.make(prior, filt),
+    )  # fmt: skip
+    return _with_tuned(est, {k: v for k, v in tuned.items() if k not in ("filter", "n_t")})
+
+
+def _dob_window() -> int:
+    """The observer's shipped window (``checkpoints/dob.json``): physics-dob's untuned one."""
+    return int(_tuned(adaptation_file("dob"), "dob").get("n_t", defaults.ESTIMATOR_N_T))
+
+
+def _notice(key, text: str) -> None:
+    if key not in _NOTICED:
+        _NOTICED.add(key)
+        print(text, file=sys.stderr)
 
 
 def adaptation_file(controller: str, models_dir=None) -> Path:

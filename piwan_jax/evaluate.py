@@ -430,14 +430,14 @@ def disturbance_matrix(
     reference: str = defaults.DEFAULT_REFERENCE,
     actuator_model: bool = False,
     sensing_seeds=(0, 1, 2),
-    checked: str = "pi-wan-adaptive",
+    checked=None,
 ) -> dict:
     """Tracking RMSE (m) of every controller in every disturbance case on every trajectory
     under every sensing profile: mean and std over model seeds x sensing seeds (x gust seeds
     for Dryden). Under ``ideal`` the sensing seeds change nothing and only the first flies.
     ``ratio_to_dob`` divides each controller's mean by DOB-MPC's in the same cell; the
-    ``checks`` summarise ``checked`` against the observer, Nom-MPC and the oracle under
-    each non-ideal profile (``matrix_checks``).
+    ``checks`` summarise each controller of ``checked`` against the observer, Nom-MPC and
+    the oracle under each non-ideal profile (``matrix_checks``).
 
     Args:
       controller_names: the columns (names of ``defaults.CONTROLLERS``).
@@ -446,7 +446,8 @@ def disturbance_matrix(
       plant, seconds, models_dir, progress, reference, actuator_model: as for
         ``tracking_table``.
       sensing_seeds: every non-ideal cell flies once per seed.
-      checked: the controller the ``checks`` describe.
+      checked: the controllers the ``checks`` describe (default: every one of
+        ``controller_names`` but ``nom``, ``dob`` and ``oracle``).
     """
     for t in trajectory_names:
         trajectories.get(t)
@@ -495,7 +496,14 @@ def disturbance_matrix(
         "rows": rows,
     }
     out["ratio_to_dob"] = _ratios(out)
-    out["checks"] = matrix_checks(out, checked)
+    if checked is None:
+        checked = [c for c in controller_names if c not in ("nom", "dob", "oracle")]
+    elif isinstance(checked, str):
+        checked = [checked]
+    out["checks"] = {}
+    for name in checked:
+        for profile, entry in matrix_checks(out, name).items():
+            out["checks"].setdefault(profile, {})[name] = entry
     return out
 
 
@@ -573,11 +581,21 @@ def matrix_markdown(table: dict) -> str:
     return "\n".join(parts)
 
 
+def _check_entries(table: dict):
+    """``(profile, entry)`` of every check: ``checks`` maps a profile to one entry (records
+    written before the checks covered every controller) or to one entry per controller."""
+    for profile, value in table.get("checks", {}).items():
+        if "controller" in value:
+            yield profile, value
+        else:
+            yield from ((profile, entry) for entry in value.values())
+
+
 def matrix_check_lines(table: dict) -> list[str]:
-    """One sentence per profile of the matrix's ``checks`` (a bound is rounded down, so
-    "at least" never claims more than was measured)."""
+    """One sentence per profile and checked controller of the matrix's ``checks`` (a bound
+    is rounded down, so "at least" never claims more than was measured)."""
     lines = []
-    for profile, check in table.get("checks", {}).items():
+    for profile, check in _check_entries(table):
         least = math.floor(10.0 * check["reduction_vs_nom_min_percent"]) / 10.0
         lines.append(
             f"{check.get('controller', 'pi-wan-adaptive')} under {profile}: worst ratio to "

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax import defaults, nominal, pytrees, trajectories
+from piwan_jax import aero_filter, defaults, nominal, pytrees, trajectories
 from piwan_jax import disturbance as disturbance_lib
 from piwan_jax import disturbance_registry as registry
 from piwan_jax import mpc as mpc_lib
@@ -83,12 +83,64 @@ class OracleDynamics:
         return z * u[0] * gain + f_aero / (prm.mass * truth.mass_scale) + p.correction
 
     def __call__(self, x, u, p: OracleInput):
-        def xdot(x, u):
-            dx = nominal.xdot(x, u)
-            dv = dx[nominal.VEL] + self.residual(x, u, p)
-            return jnp.concatenate([dx[: nominal.VEL.start], dv])
+        return _with_residual(self, x, u, p)
 
-        return nominal.rk4(xdot, self.dt)(x, u)
+
+def _with_residual(model, x, u, p):
+    """RK4 over ``model.dt`` of the nominal model plus ``model.residual`` on ``v'``."""
+
+    def xdot(x, u):
+        dx = nominal.xdot(x, u)
+        dv = dx[nominal.VEL] + model.residual(x, u, p)
+        return jnp.concatenate([dx[: nominal.VEL.start], dv])
+
+    return nominal.rk4(xdot, model.dt)(x, u)
+
+
+# --- physics-dob's prediction model -----------------------------------------------------------
+
+
+@struct.dataclass
+class PhysicsInput:
+    """``PhysicsDynamics``' input: the filter's estimate, held over the horizon."""
+
+    wind: jax.Array  # (3,) m/s
+    rotor_coeff: jax.Array  # () N/(m/s), mass times the rotor-drag coefficient
+    cda: jax.Array  # (3,) m^2
+    offset: jax.Array  # (3,) m/s^2: the bias, the observer's Λ f_w and the correction
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsDynamics:
+    """``physics-dob``'s model: the nominal model plus the ``basic`` drag law at the estimated
+    wind and coefficients, evaluated at every state RK4 visits along the horizon, plus a held
+    offset; ``mass`` and ``air_density`` are the vehicle's nominal values."""
+
+    dt: float
+    mass: float
+    air_density: float
+
+    def residual(self, x, u, p: PhysicsInput) -> jax.Array:
+        """The acceleration ``(3,)`` the model adds to the nominal one at ``(x, u)``."""
+        dtype = x.dtype
+        law = aero_filter.drag_accel(
+            x, u, p.wind.astype(dtype), p.rotor_coeff.astype(dtype), p.cda.astype(dtype),
+            self.mass, self.air_density,
+        )  # fmt: skip
+        return law + p.offset.astype(dtype)
+
+    def __call__(self, x, u, p: PhysicsInput):
+        return _with_residual(self, x, u, p)
+
+
+def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> PhysicsInput:
+    filt = est.physics
+    mean = est_state.physics.mean.astype(offset.dtype)
+    rotor, cda = aero_filter.coefficients(filt, mean)
+    return PhysicsInput(
+        wind=mean[aero_filter.WIND], rotor_coeff=rotor, cda=cda,
+        offset=offset + mean[aero_filter.BIAS],
+    )  # fmt: skip
 
 
 def _oracle_input(truth: Truth | None, correction, dtype) -> OracleInput:
@@ -201,6 +253,11 @@ class MPCController:
         """True when the prediction model carries the actuators (``mpc.ActuatedDynamics``)."""
         return mpc_lib.is_actuated(self.mpc)
 
+    @property
+    def physics(self) -> bool:
+        """True for ``physics-dob``: the model holds the drag law its filter parametrises."""
+        return self.estimator.kind == "physics"
+
     def cost_weights(self) -> mpc_lib.Weights:
         return self.mpc.weights
 
@@ -233,6 +290,11 @@ class MPCController:
             )
         correction = self.correction.astype(x0.dtype)
         p0 = _oracle_input(None, correction, x0.dtype) if self.oracle else correction
+        if self.physics:
+            p0 = _physics_input(
+                self.estimator, disturbance_lib.init(self.estimator, x0, reference.inputs[0]),
+                correction,
+            )  # fmt: skip
         horizon = None
         if self.staged:
             h = self.mpc.horizon
@@ -349,9 +411,12 @@ class MPCController:
             self.estimator, est_state
         )
         p_model = p
-        if self.oracle:
-            p_model = _oracle_input(obs.truth, p, obs.x.dtype)
-            # Its aware reference and its record: the plant's residual at the observed state.
+        if self.oracle or self.physics:
+            if self.oracle:
+                p_model = _oracle_input(obs.truth, p, obs.x.dtype)
+            else:
+                p_model = _physics_input(self.estimator, est_state, p)
+            # Its aware reference and its record: the model's residual at the observed state.
             p = self._model_of_the_plant.residual(obs.x, last_u, p_model)
         if self.staged:
             gain = disturbance_lib.thrust_gain(self.estimator, est_state)
@@ -532,6 +597,9 @@ def mpc_controller(
     mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
     if oracle:
         mpc = mpc.replace(dynamics=OracleDynamics(mpc.dt, plant.params))
+    elif est.kind == "physics":
+        vehicle = est.physics
+        mpc = mpc.replace(dynamics=PhysicsDynamics(mpc.dt, vehicle.mass, vehicle.air_density))
     if actuator_model:
         prm = plant.params
         # the plant's rate loop runs once per physics step (``mpc.actuator_matrices``)

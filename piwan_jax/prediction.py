@@ -39,7 +39,10 @@ ONLINE_ROW = "pi-wan + online correction"  # Table I's row for what pi-wan-adapt
 def online_estimators(trained: dict, models_dir=None) -> dict:
     """The one-step rows of Table I beyond the models: ``pi-wan + online correction`` (the
     ``pi-wan-adaptive`` estimator on PI-WAN's model, one per seed) when PI-WAN is among
-    ``trained``, and the observer ``dob``: ``{row: [estimator per seed]}``."""
+    ``trained``, the observer ``dob`` and ``physics-dob`` (its drag law at the step's state
+    plus its observer, from the steps before only; its coefficients and settings from
+    ``models_dir``'s ``physics-dob.json``, else the shipped ones): ``{row: [estimator per
+    seed]}``."""
     out = {}
     if "pi-wan" in trained:
         model = trained["pi-wan"]
@@ -48,12 +51,16 @@ def online_estimators(trained: dict, models_dir=None) -> dict:
             for s in range(model.seeds)
         ]
     out["dob"] = [registry.make_estimator("dob")]
+    out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir)]
     return out
 
 
 def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
     """``(M,)``-ordered one-step predictions of an estimator over every episode, at the
     steps ``all_windows`` scores (``window - 1`` on), from the recorded measurements."""
+    dt = float(test.control_dt)
+    if est.physics is not None and est.physics.dt != dt:  # a filter runs at the rows' period
+        est = est.replace(physics=est.physics.replace(dt=dt), dt=dt)
     preds = np.asarray(_replay()(est, test.states, test.inputs, test.accel))  # (E, N, 3)
     return preds[:, window - 1 :].reshape(-1, 3)
 

@@ -60,6 +60,8 @@ class LoopParams:
     # the estimator's horizon and adaptation parameters (None where it has none)
     horizon_gain: jax.Array | None = None  # (3,) β
     adapt: disturbance_lib.Adaptation | None = None
+    # physics-dob's filter noises (``aero_filter.FilterSettings``; None for the others)
+    physics: Any = None
 
 
 def hand_set(est: disturbance_lib.Estimator) -> LoopParams:
@@ -73,6 +75,7 @@ def hand_set(est: disturbance_lib.Estimator) -> LoopParams:
         log_window=jnp.asarray(log_window, jnp.float32),
         horizon_gain=est.horizon_gain,
         adapt=est.adapt,
+        physics=None if est.physics is None else est.physics.settings,
     )
 
 
@@ -89,6 +92,8 @@ def apply(params: LoopParams, mpc: mpc_lib.MPC, est: disturbance_lib.Estimator):
         horizon_gain=params.horizon_gain,
         adapt=params.adapt,
     )
+    if params.physics is not None:
+        est = est.replace(physics=est.physics.replace(settings=params.physics))
     return mpc.replace(weights=weights), est
 
 
@@ -106,7 +111,9 @@ class TuneConfig:
     learn_weights: bool = True
     learn_gain: bool = True
     learn_window: bool = False
-    learn_adapt: bool = False  # β and the adaptation's parameters, where the estimator has them
+    # β, the adaptation's parameters and physics-dob's filter noises, where the estimator
+    # has them
+    learn_adapt: bool = False
     trajectories: tuple[str, ...] = trajectories.TRAINING
     winds: tuple[tuple[float, float], ...] = TUNE_WINDS
     seed: int = 0
@@ -183,6 +190,7 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
         log_window=on(cfg.learn_window, params.log_window),
         horizon_gain=jax.tree.map(lambda a: on(cfg.learn_adapt, a), params.horizon_gain),
         adapt=jax.tree.map(lambda a: on(cfg.learn_adapt, a), params.adapt),
+        physics=jax.tree.map(lambda a: on(cfg.learn_adapt, a), params.physics),
     )
 
 
@@ -385,4 +393,6 @@ def describe(params: LoopParams) -> dict:
         out["horizon_gain"] = np.asarray(params.horizon_gain).round(4).tolist()
     if params.adapt is not None:
         out.update({k: round(v, 6) for k, v in params.adapt.describe().items()})
+    if params.physics is not None:
+        out["filter"] = {k: round(v, 6) for k, v in params.physics.describe().items()}
     return out

@@ -229,3 +229,15 @@ def test_aero_residual_prints_both_laws_beside_the_logs(capsys):
     assert full[1]["wind"] == 8.5 and result["rows"][1][-1] == "-3.3"
     # the wind along -x drags the vehicle along -x under both laws, more under full
     assert basic[1]["mean_x"] < -1.0 and full[1]["mean_x"] < basic[1]["mean_x"]
+
+
+def test_check_physics_dob_flies_both_on_training_cells(capsys):
+    from experiments import check_physics_dob
+
+    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--trajectories", "circle"]
+    code = check_physics_dob.main(argv)
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["sensing"] == "ideal" and result["cells"] == 3
+    assert result["dob"] > 0 and result["physics-dob"] > 0
+    assert code == (0 if result["no_worse"] else 1)
+    assert result["ratio"] == result["physics-dob"] / result["dob"]

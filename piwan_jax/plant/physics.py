@@ -59,16 +59,28 @@ def aero_force(
     plane and grows with rotor speed, taken as ``sqrt(thrust)``; parasitic drag is quadratic
     in the airspeed with a per-axis area. Both are scaled by ``drag_scale``.
     """
-    dtype = vel.dtype
-    v_air = nominal.rotate_inv(quat, vel - wind_vel)  # body frame
     # sqrt has an infinite slope at 0; a rotor at zero thrust happens under saturation.
     speed_ratio = jnp.mean(jnp.sqrt(jnp.maximum(rotor, 1e-9) / params.rotor_hover))
+    rotor_coeff = params.mass * params.rotor_drag
+    return drag_scale * basic_drag(
+        quat, vel - wind_vel, speed_ratio, rotor_coeff, params.cda, params.air_density
+    )
+
+
+def basic_drag(quat, air_vel, speed_ratio, rotor_coeff, cda, air_density) -> jax.Array:
+    """``basic``'s law as a function of its coefficients: the world-frame force ``(3,)`` in N
+    at the world-frame airspeed ``air_vel`` (``vel - wind``), the rotor-speed ratio
+    ``speed_ratio`` (``()``), the rotor drag ``rotor_coeff`` (N/(m/s): mass times
+    ``rotor_drag``) and the parasitic areas ``cda`` ``(3,)`` m^2. The coefficients may be
+    traced (``piwan_jax.aero_filter`` identifies them)."""
+    dtype = air_vel.dtype
+    v_air = nominal.rotate_inv(quat, air_vel)  # body frame
     planar = v_air * jnp.array([1.0, 1.0, 0.0], dtype)
-    f_rotor = -params.mass * params.rotor_drag * speed_ratio * planar
+    f_rotor = -rotor_coeff * speed_ratio * planar
     # |v| v with a smooth norm, so gradients stay finite at zero airspeed.
     speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
-    f_parasitic = -0.5 * params.air_density * jnp.asarray(params.cda, dtype) * speed * v_air
-    return drag_scale * nominal.rotate(quat, f_rotor + f_parasitic)
+    f_parasitic = -0.5 * air_density * jnp.asarray(cda, dtype) * speed * v_air
+    return nominal.rotate(quat, f_rotor + f_parasitic)
 
 
 def aero_wrench(

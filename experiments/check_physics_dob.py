@@ -1,0 +1,69 @@
+"""Is physics-dob no worse than the observer it contains, on the training cells, under each
+sensing profile? (The gate before any of its ratios is reported.)
+
+    python experiments/check_physics_dob.py --json
+
+Flies DOB-MPC (``checkpoints/dob.json``, unchanged) and physics-dob (the coefficients and the
+per-profile settings of ``checkpoints/physics-dob.json``) on the cells the tuning scored:
+the five training trajectories in three winds of the training grid, 20 s, twin plant, the
+same sensing seeds for both. Prints one JSON object per profile; exits 1 where physics-dob's
+mean RMSE exceeds DOB-MPC's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import piwan_jax as pw
+from piwan_jax import defaults, trajectories, tuning
+
+EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # as experiments/tune_adaptation.py
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sensing", default="ideal,mocap,onboard")
+    parser.add_argument("--seconds", type=float, default=None, help="default: 20 s")
+    parser.add_argument("--trajectories", default=",".join(trajectories.TRAINING))
+    parser.add_argument("--models", default=None, help="checkpoint root")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    profiles = [p for p in args.sensing.split(",") if p]
+    bad = [p for p in profiles if p not in defaults.SENSING_PROFILES]
+    if bad:
+        parser.error(f"--sensing takes {', '.join(defaults.SENSING_PROFILES)}; got {bad}")
+    trajs = [t for t in args.trajectories.split(",") if t]
+    if not set(trajs) <= set(trajectories.TRAINING):
+        parser.error("--trajectories must be training trajectories (the rest are for reporting)")
+    plant = pw.plant.make("jax")
+    cells = [(n, w) for n in trajs for w in EVAL_WINDS]
+    failed = False
+    for profile in profiles:
+        out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
+        for name in ("dob", "physics-dob"):
+            est = pw.disturbance_registry.make_estimator(
+                name, models_dir=args.models, profile=profile
+            )
+            rmse = tuning.flown_rmse(
+                name, None, cells, plant=plant, estimator=est, seconds=args.seconds,
+                sensing=profile, sensing_seeds=[0] * len(cells),
+            )  # fmt: skip
+            out[name] = float(rmse.mean())
+            out[f"{name}_worst"] = float(rmse.max())
+        out["ratio"] = out["physics-dob"] / out["dob"]
+        out["no_worse"] = out["physics-dob"] <= out["dob"]
+        failed |= not out["no_worse"]
+        if args.json:
+            print(json.dumps(out), flush=True)
+        else:
+            print(
+                f"{profile}: DOB-MPC {out['dob']:.4f} m, physics-dob {out['physics-dob']:.4f} m "
+                f"({out['ratio']:.2f}x)"
+            )
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

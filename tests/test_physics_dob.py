@@ -1,0 +1,211 @@
+"""physics-dob: the drag law along the horizon, its identification, its filter, and the
+observer it contains."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SHORT_S
+from jax.flatten_util import ravel_pytree
+
+import piwan_jax as pw
+from piwan_jax import aero_filter, cli, closed_loop, collect, identify, mpc_controller, tuning
+from piwan_jax import dataset as data_lib
+from piwan_jax import disturbance_registry as registry
+from piwan_jax.plant import physics
+
+PARAMS = pw.plant.QuadParams()
+HOVER = jnp.zeros(10).at[3].set(1.0)  # at the origin, level, at rest
+HOVER_U = jnp.array([pw.nominal.GRAVITY, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def grid_data():
+    """Nom-MPC on the twin in winds of the training grid (the shapes of test_learning's
+    dataset: 8 episodes of 3 s, one batch)."""
+    cfg = collect.CollectConfig(
+        wind_x=(2.0, 6.0), wind_y=(-3.0, 3.0), trajectories=("circle", "spiral"),
+        seconds=3.0, backend="jax", chunk=8,
+    )  # fmt: skip
+    return collect.collect(cfg, progress=False)
+
+
+def _plant_input(wind, offset=jnp.zeros(3)) -> mpc_controller.PhysicsInput:
+    return mpc_controller.PhysicsInput(
+        wind=jnp.asarray(wind, jnp.float32),
+        rotor_coeff=jnp.asarray(PARAMS.mass * PARAMS.rotor_drag, jnp.float32),
+        cda=jnp.asarray(PARAMS.cda, jnp.float32),
+        offset=offset,
+    )
+
+
+def test_the_law_along_the_horizon_is_the_plants_basic_law_at_those_states():
+    """With the plant's coefficients and wind, the model's residual at any state is the
+    plant's basic law there (rotors at the commanded thrust), and a rollout over the horizon
+    equals the oracle's, which holds the plant's own law."""
+    rng = np.random.default_rng(0)
+    wind = jnp.array([4.0, -2.0, 0.5])
+    model = mpc_controller.PhysicsDynamics(0.02, PARAMS.mass, PARAMS.air_density)
+    for _ in range(5):
+        q = rng.standard_normal(4)
+        x = jnp.concatenate([jnp.asarray(rng.standard_normal(3)), q / np.linalg.norm(q),
+                             jnp.asarray(3.0 * rng.standard_normal(3))]).astype(jnp.float32)  # fmt: skip
+        u = jnp.array([rng.uniform(5.0, 15.0), *rng.standard_normal(3)], jnp.float32)
+        rotor = jnp.full(4, PARAMS.mass * u[0] / 4.0)
+        truth = physics.aero_force(PARAMS, x[3:7], x[7:], wind, rotor, 1.0) / PARAMS.mass
+        np.testing.assert_allclose(model.residual(x, u, _plant_input(wind)), truth, rtol=2e-3,
+                                   atol=1e-5)  # fmt: skip
+    mpc = closed_loop.default_mpc(pw.plant.make("jax"), horizon=10)
+    x0 = HOVER.at[7:].set(jnp.array([3.0, -1.0, 0.2]))
+    inputs = jnp.tile(HOVER_U, (10, 1)).at[:, 1].set(0.3)
+    truth = pw.loop_types.Truth(wind=wind, mass_scale=jnp.ones(()), drag_scale=jnp.ones(()))
+    oracle = mpc.replace(dynamics=mpc_controller.OracleDynamics(mpc.dt, PARAMS))
+    ours = mpc.replace(dynamics=model)
+    np.testing.assert_allclose(
+        pw.mpc.rollout(ours, x0, inputs, _plant_input(wind)),
+        pw.mpc.rollout(oracle, x0, inputs, mpc_controller.OracleInput(truth, jnp.zeros(3))),
+        rtol=1e-4, atol=1e-5,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("guess", [0.5, 2.0])
+def test_identification_recovers_the_plants_coefficients_within_5_percent(grid_data, guess):
+    """From a guess half or twice the plant's coefficients, in unknown winds."""
+    start = aero_filter.Coefficients.of(guess * PARAMS.rotor_drag, guess * np.array(PARAMS.cda))
+    found = identify.identify(grid_data, start=start)
+    got = found.coefficients.describe()
+    np.testing.assert_allclose(got["rotor_drag"], PARAMS.rotor_drag, rtol=0.05)
+    np.testing.assert_allclose(got["cda"], PARAMS.cda, rtol=0.05)
+    # the nuisance winds come out too, and the law explains the residual
+    flown = np.asarray(grid_data.episode_wind)[:, :2]
+    np.testing.assert_allclose(np.asarray(found.winds)[:, :2], flown, atol=0.3)
+    assert float(found.rmse_after) < 0.05 * float(found.rmse_before)
+
+
+def test_identify_command_writes_beside_the_models_and_keeps_the_tuned_settings(
+    grid_data, tmp_path, capsys
+):
+    path = data_lib.save(grid_data, tmp_path / "mine.npz")
+    identify.write(tmp_path / identify.FILE, profile="mocap", entry={"params": {"n_t": 3}})
+    assert cli.main(["identify", "--data", str(path), "--out", str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    record = json.loads((tmp_path / identify.FILE).read_text())
+    assert record["profiles"]["mocap"] == {"params": {"n_t": 3}}  # kept
+    assert record["identified"]["dataset_sha256"] == data_lib.digest(grid_data)
+    assert record["identified"]["rotor_drag"] == pytest.approx(out["rotor_drag"])
+    est = registry.make_estimator("physics-dob", models_dir=tmp_path, profile="mocap")
+    assert est.kind == "physics" and est.n_t == 3
+    np.testing.assert_allclose(float(est.physics.prior.rotor_drag), out["rotor_drag"], rtol=1e-6)
+    # a dataset that is not there: one line, exit 2
+    assert cli.main(["identify", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    with pytest.raises(ValueError, match="non-negative"):
+        aero_filter.Coefficients.of(-0.1, (0.01, 0.01, 0.01))
+
+
+@jax.jit
+def _filtered(filt, winds):
+    """The filter fed, noise-free, the residual of the plant's law at hover in ``winds
+    (T, 3)``: its mean and its covariance's extreme eigenvalues at every step."""
+
+    def body(state, wind):
+        law = aero_filter.drag_accel(
+            HOVER, HOVER_U, wind, PARAMS.mass * PARAMS.rotor_drag, jnp.asarray(PARAMS.cda),
+            PARAMS.mass, PARAMS.air_density,
+        )  # fmt: skip
+        measured = aero_filter.nominal_step_mean(HOVER, HOVER_U, filt.dt) + law
+        state = aero_filter.update(filt, state, HOVER, HOVER_U, measured)
+        eig = jnp.linalg.eigvalsh(state.cov)
+        return state, (state.mean, eig[0], eig[-1], jnp.abs(state.cov - state.cov.T).max())
+
+    return jax.lax.scan(body, aero_filter.init(filt), winds)[1]
+
+
+def test_the_filter_reaches_a_wind_follows_a_step_and_its_covariance_stays_bounded():
+    """Noise-free, with the untuned defaults and the plant's coefficients: 5 m/s within 5 %
+    in 2 s, a 2 m/s step within 10 % of it in 1 s, and over 60 s of hover in still air (no
+    excitation) a covariance that stays symmetric, positive and below its stationary bound."""
+    filt = aero_filter.make(aero_filter.Coefficients.of_plant(PARAMS))
+    steps = int(round(60.0 / filt.dt))
+    per_s = int(round(1.0 / filt.dt))
+    winds = jnp.zeros((steps, 3)).at[:, 0].set(5.0).at[30 * per_s :, 0].set(7.0)
+    mean, _, _, _ = (np.asarray(a) for a in _filtered(filt, winds))
+    assert np.all(np.abs(mean[2 * per_s : 30 * per_s, 0] - 5.0) < 0.05 * 5.0)
+    assert np.all(np.abs(mean[31 * per_s :, 0] - 7.0) < 0.1 * 2.0)
+    np.testing.assert_allclose(mean[2 * per_s :, 1:3], 0.0, atol=0.05)
+
+    mean, low, high, asym = (np.asarray(a) for a in _filtered(filt, jnp.zeros((steps, 3))))
+    bound = max(v**2 for k, v in filt.settings.describe().items() if k.endswith("sigma"))
+    assert np.all(np.isfinite(high)) and high.max() <= bound * (1 + 1e-4)
+    assert low.min() > -1e-6 * bound and asym.max() <= 1e-6 * bound
+    np.testing.assert_allclose(mean[:, :3], 0.0, atol=1e-3)  # no wind made up
+
+
+def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
+    """Coefficients zero and the bias held at zero: the law adds nothing, the observer sees
+    the plain residual, and the closed loop flies DOB-MPC's (same window and gain)."""
+    dob = registry.make_estimator("dob")
+    filt = aero_filter.make(aero_filter.Coefficients.of(0.0, (0.0, 0.0, 0.0)),
+                            {"bias_sigma": 1e-6})  # fmt: skip
+    ours = pw.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
+    runs = {
+        name: closed_loop.track(name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S,
+                                estimator=est)  # fmt: skip
+        for name, est in (("dob", dob), ("physics-dob", ours))
+    }
+    np.testing.assert_allclose(runs["physics-dob"].positions, runs["dob"].positions, atol=1e-5)
+    np.testing.assert_allclose(runs["physics-dob"].disturbance, runs["dob"].disturbance,
+                               atol=1e-4)  # fmt: skip
+
+
+def test_one_step_predictions_use_only_the_steps_before(grid_data):
+    est = registry.make_estimator("physics-dob")
+    states, inputs, accel = grid_data.states[0], grid_data.inputs[0], grid_data.accel[0]
+    preds = pw.disturbance.one_step_predictions(est, states, inputs, accel)
+    k = 60
+    later = pw.disturbance.one_step_predictions(est, states, inputs, accel.at[k:].add(3.0))
+    np.testing.assert_array_equal(np.asarray(preds[: k + 1]), np.asarray(later[: k + 1]))
+    assert np.abs(np.asarray(later[k + 1] - preds[k + 1])).max() > 0.1
+    # it predicts the label better than the observer's held residual
+    dob = registry.make_estimator("dob")
+    rmse = lambda e: float(jnp.sqrt(jnp.mean((e - accel[1:]) ** 2)))  # noqa: E731
+    ours = rmse(preds[1:])
+    theirs = rmse(pw.disturbance.one_step_predictions(dob, states, inputs, accel)[1:])
+    assert ours < theirs
+
+
+def test_gradients_through_the_physics_dob_loop_match_finite_differences():
+    """d(tracking error)/d(Λ, the filter's noises) through the plant, the filter, the drag
+    law along the horizon and the MPC, against central differences in float64."""
+    with jax.enable_x64(True):
+        plant = pw.plant.make("jax")
+        # a short horizon and window, one episode: float64 gradients of the loop compile
+        # for minutes on 2 cores at the closed loop's full size
+        mpc = closed_loop.default_mpc(plant, horizon=6, step_lengths=(1.0,))
+        est = registry.make_estimator("physics-dob", tuned={"n_t": 4})
+        traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.hand_set(est))
+        flat, unravel = ravel_pytree(params)
+        batch = closed_loop.stack_scenarios(
+            [closed_loop.scenario(traj, pw.wind.constant(4.0, 1.0), t0=3.0)]
+        )
+        kw = dict(steps=10, burn_in=2)
+        value_and_grad = jax.jit(
+            jax.value_and_grad(lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw))
+        )
+        grad = np.asarray(value_and_grad(flat)[1])
+        names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(params)]
+        sizes = [int(np.size(leaf)) for leaf in jax.tree.leaves(params)]
+        start = dict(zip(names, np.cumsum([0, *sizes[:-1]]), strict=True))
+        eps = 1e-6
+        for name in (".gain", ".physics.log_wind_sigma", ".physics.log_meas_sigma",
+                     ".physics.log_bias_sigma"):  # fmt: skip
+            i = int(start[name])
+            e = jnp.zeros_like(flat).at[i].set(eps)
+            fd = (float(value_and_grad(flat + e)[0]) - float(value_and_grad(flat - e)[0])) / (
+                2 * eps
+            )
+            assert abs(grad[i]) > 1e-9, name
+            np.testing.assert_allclose(grad[i], fd, rtol=1e-3, atol=1e-3 * np.abs(grad).max())
