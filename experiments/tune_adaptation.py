@@ -10,9 +10,10 @@ winds only, on the same batches for every controller, then flies full episodes o
 training trajectories in three training-grid winds before and after (the same sensing
 seeds). ``physics-dob`` (Λ and its filter's noises) first gets the observer's window by
 the grid the DOB's was chosen by (N_T 1, 2, 3, 5, 10 on the same cells), and is tuned per
-sensing profile (``--sensing``). The MPC weights are the paper's for all. ``--write`` stores the learned values with
-this command in the PI-WAN model directory's ``adaptation.json`` (the derived controllers;
-one file for every sensing profile, learned with the model the profile flies) and in
+sensing profile (``--sensing``). The MPC weights are the paper's for all. ``--write``
+stores the learned values with this command in the PI-WAN model directory's
+``adaptation.json`` (the derived controllers; one file for every sensing profile, learned
+with the model the profile flies) and in
 ``checkpoints/dob.json`` (the observer), and physics-dob's under its profile in
 ``checkpoints/physics-dob.json``, which ``registry.make_estimator`` reads.
 Prints one JSON object per run (``--json``).

@@ -23,8 +23,9 @@ a stationary standard deviation ``sigma`` and a correlation time ``tau``:
 Gauss-Markov rather than random walks, so the covariance of a direction the flight does
 not excite stays below its stationary value instead of growing without bound (in hover the
 wind and the bias are nearly collinear). The measurement is the acceleration residual
-``a_meas`` minus the nominal model's mean ``v'`` over the step just flown, with noise ``meas_sigma``; the update is
-the Joseph form, which keeps the covariance symmetric and positive in float32.
+``a_meas`` minus the nominal model's mean ``v'`` over the step just flown, with noise
+``meas_sigma``; the update is the Joseph form, which keeps the covariance symmetric and
+positive in float32.
 """
 
 from __future__ import annotations
@@ -35,8 +36,7 @@ import numpy as np
 from flax import struct
 
 from piwan_jax import defaults, nominal
-from piwan_jax.plant import QuadParams
-from piwan_jax.plant import physics
+from piwan_jax.plant import QuadParams, physics
 
 STATE_DIM = 10
 WIND = slice(0, 3)  # m/s, world frame

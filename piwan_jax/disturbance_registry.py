@@ -159,8 +159,9 @@ def physics_estimator(
 
     path = physics_file(models_dir)
     if not path.is_file() and path != shipped_root() / identify.FILE:
-        _notice(("physics", str(path)), f"notice: no {path}; using {shipped_root() / identify.FILE}")
-        path = shipped_root() / identify.FILE
+        shipped = shipped_root() / identify.FILE
+        _notice(("physics", str(path)), f"notice: no {path}; using {shipped}")
+        path = shipped
     record = identify.read(path)
     found = record.get("identified")
     if not found:

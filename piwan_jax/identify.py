@@ -68,9 +68,7 @@ def _nominal_step_means(states, inputs, dt: float):
     """``(E, N, 3)``: the nominal model's mean ``v'`` over each row's step (RK4 over
     ``dt``), the quantity an acceleration label is (``nominal`` holds ``v'`` at the row's
     start, which misses the thrust turning with the body over the step)."""
-    return jax.vmap(jax.vmap(lambda x, u: aero_filter.nominal_step_mean(x, u, dt)))(
-        states, inputs
-    )
+    return jax.vmap(jax.vmap(lambda x, u: aero_filter.nominal_step_mean(x, u, dt)))(states, inputs)
 
 
 @functools.partial(jax.jit, static_argnames="winds_only")

@@ -32,12 +32,12 @@ def grid_data():
     return collect.collect(cfg, progress=False)
 
 
-def _plant_input(wind, offset=jnp.zeros(3)) -> mpc_controller.PhysicsInput:
+def _plant_input(wind, offset=(0.0, 0.0, 0.0)) -> mpc_controller.PhysicsInput:
     return mpc_controller.PhysicsInput(
         wind=jnp.asarray(wind, jnp.float32),
         rotor_coeff=jnp.asarray(PARAMS.mass * PARAMS.rotor_drag, jnp.float32),
         cda=jnp.asarray(PARAMS.cda, jnp.float32),
-        offset=offset,
+        offset=jnp.asarray(offset, jnp.float32),
     )
 
 
@@ -50,8 +50,9 @@ def test_the_law_along_the_horizon_is_the_plants_basic_law_at_those_states():
     model = mpc_controller.PhysicsDynamics(0.02, PARAMS.mass, PARAMS.air_density)
     for _ in range(5):
         q = rng.standard_normal(4)
-        x = jnp.concatenate([jnp.asarray(rng.standard_normal(3)), q / np.linalg.norm(q),
-                             jnp.asarray(3.0 * rng.standard_normal(3))]).astype(jnp.float32)  # fmt: skip
+        x = np.concatenate([rng.standard_normal(3), q / np.linalg.norm(q),
+                            3.0 * rng.standard_normal(3)])  # fmt: skip
+        x = jnp.asarray(x, jnp.float32)
         u = jnp.array([rng.uniform(5.0, 15.0), *rng.standard_normal(3)], jnp.float32)
         rotor = jnp.full(4, PARAMS.mass * u[0] / 4.0)
         truth = physics.aero_force(PARAMS, x[3:7], x[7:], wind, rotor, 1.0) / PARAMS.mass
@@ -151,8 +152,9 @@ def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
                             {"bias_sigma": 1e-6})  # fmt: skip
     ours = pw.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
     runs = {
-        name: closed_loop.track(name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S,
-                                estimator=est)  # fmt: skip
+        name: closed_loop.track(
+            name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, estimator=est
+        )  # fmt: skip
         for name, est in (("dob", dob), ("physics-dob", ours))
     }
     np.testing.assert_allclose(runs["physics-dob"].positions, runs["dob"].positions, atol=1e-5)
@@ -192,9 +194,8 @@ def test_gradients_through_the_physics_dob_loop_match_finite_differences():
             [closed_loop.scenario(traj, pw.wind.constant(4.0, 1.0), t0=3.0)]
         )
         kw = dict(steps=10, burn_in=2)
-        value_and_grad = jax.jit(
-            jax.value_and_grad(lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw))
-        )
+        loss = lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw)  # noqa: E731
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
         grad = np.asarray(value_and_grad(flat)[1])
         names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(params)]
         sizes = [int(np.size(leaf)) for leaf in jax.tree.leaves(params)]
