@@ -6,14 +6,15 @@ sensing profile? (The gate before any of its ratios is reported.)
 Flies DOB-MPC (``checkpoints/dob.json``, unchanged) and physics-dob (the coefficients and the
 per-profile settings of ``checkpoints/physics-dob.json``) on the cells the tuning scored:
 the five training trajectories in three winds of the training grid, 20 s, twin plant, the
-same sensing seeds for both. Prints one JSON object per profile; exits 1 where physics-dob's
-mean RMSE exceeds DOB-MPC's.
+same sensing seeds for both. Prints one JSON object (``--json``); exits 1 where
+physics-dob's mean RMSE exceeds DOB-MPC's under any profile.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 
 import piwan_jax as pw
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
         parser.error("--trajectories must be training trajectories (the rest are for reporting)")
     plant = pw.plant.make("jax")
     cells = [(n, w) for n in trajs for w in EVAL_WINDS]
-    failed = False
+    results = []
     for profile in profiles:
         out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
         for name in ("dob", "physics-dob"):
@@ -54,15 +55,35 @@ def main(argv=None) -> int:
             out[f"{name}_worst"] = float(rmse.max())
         out["ratio"] = out["physics-dob"] / out["dob"]
         out["no_worse"] = out["physics-dob"] <= out["dob"]
-        failed |= not out["no_worse"]
-        if args.json:
-            print(json.dumps(out), flush=True)
-        else:
+        results.append(out)
+        if not args.json:
             print(
                 f"{profile}: DOB-MPC {out['dob']:.4f} m, physics-dob {out['physics-dob']:.4f} m "
                 f"({out['ratio']:.2f}x)"
             )
-    return 1 if failed else 0
+    ok = all(r["no_worse"] for r in results)
+    if args.json:
+        record = {
+            "command": "python experiments/check_physics_dob.py "
+            + shlex.join(sys.argv[1:] if argv is None else list(argv)),
+            "cells": [[n, list(w)] for n, w in cells],
+            "profiles": results,
+            "ok": ok,
+            # the table of docs/results.md (experiments/check_docs.py, kind=rows)
+            "columns": ["sensing", "DOB-MPC [m]", "physics-dob [m]", "ratio", "worst cell [m]"],
+            "rows": [
+                [
+                    r["sensing"],
+                    f"{r['dob']:.4f}",
+                    f"{r['physics-dob']:.4f}",
+                    f"{r['ratio']:.2f}",
+                    f"{r['dob_worst']:.4f} / {r['physics-dob_worst']:.4f}",
+                ]
+                for r in results
+            ],  # fmt: skip
+        }
+        print(json.dumps(record))
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

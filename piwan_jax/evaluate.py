@@ -585,7 +585,7 @@ def _check_entries(table: dict):
     """``(profile, entry)`` of every check: ``checks`` maps a profile to one entry (records
     written before the checks covered every controller) or to one entry per controller."""
     for profile, value in table.get("checks", {}).items():
-        if "controller" in value:
+        if "worst_ratio_to_dob" in value:
             yield profile, value
         else:
             yield from ((profile, entry) for entry in value.values())

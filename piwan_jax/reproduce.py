@@ -192,7 +192,7 @@ class _Run:
         derived = ()
         if self.prof.get("derived", True):
             derived = tuple(d for d, base in defaults.DERIVED.items() if base in self.variants)
-        return ("nom", *self.variants, *derived, "dob", "oracle")
+        return ("nom", *self.variants, *derived, "dob", "physics-dob", "oracle")
 
     @property
     def how(self) -> str:
@@ -275,6 +275,32 @@ def _train_stage(run: _Run, dataset: data_lib.Dataset, variant: str) -> None:
         train.save_model(target, cfg, state.best_params, norm, meta)
 
     run.stage(f"train {variant}", fn, {**cfg.to_dict(), "seeds": list(prof["seeds"])})
+
+
+def _identify_stage(run: _Run, dataset: data_lib.Dataset) -> None:
+    """physics-dob's coefficients fitted to this run's training data, into the run's
+    checkpoint root; the filter settings tuned per sensing profile are the shipped ones (as
+    DOB-MPC flies the shipped ``dob.json``)."""
+    from piwan_jax import disturbance_registry as registry
+    from piwan_jax import identify
+
+    target = run.ckpt / identify.FILE
+
+    def fn():
+        if target.is_file() and identify.read(target).get("identified"):
+            return
+        entry = identify.report(identify.identify(dataset), dataset)
+        entry.update(
+            command=f"piwan reproduce --profile {run.profile} --out {run.out}",
+            dataset=str(run.out / "data" / "train.npz"),
+            dataset_sha256=data_lib.digest(dataset),
+        )
+        shipped = identify.read(registry.shipped_root() / identify.FILE)
+        for profile, tuned in shipped.get("profiles", {}).items():
+            identify.write(target, profile=profile, entry=tuned)
+        identify.write(target, identified=entry)
+
+    run.stage("identify physics-dob", fn, {"dataset": str(run.out / "data" / "train.npz")})
 
 
 def _test_data(run: _Run) -> data_lib.Dataset:
@@ -460,6 +486,7 @@ def run(
     dataset = _collect_stage(job)
     for variant in job.variants:
         _train_stage(job, dataset, variant)
+    _identify_stage(job, dataset)
     t1 = _table1_stage(job)
     t2 = _table2_stage(job)
     _heatmap_stage(job)

@@ -236,8 +236,10 @@ def test_check_physics_dob_flies_both_on_training_cells(capsys):
 
     argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--trajectories", "circle"]
     code = check_physics_dob.main(argv)
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert result["sensing"] == "ideal" and result["cells"] == 3
+    record = json.loads(capsys.readouterr().out)
+    (result,) = record["profiles"]
+    assert result["sensing"] == "ideal" and len(record["cells"]) == 3
     assert result["dob"] > 0 and result["physics-dob"] > 0
-    assert code == (0 if result["no_worse"] else 1)
+    assert code == (0 if record["ok"] else 1) and record["ok"] == result["no_worse"]
     assert result["ratio"] == result["physics-dob"] / result["dob"]
+    assert len(record["rows"]) == 1 and len(record["rows"][0]) == len(record["columns"])

@@ -40,8 +40,9 @@ LAYERS = (
     ("trajectories", "wind"),
     ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
     ("loop_types",),  # the loop's interface types: a leaf above the plant
-    ("state_estimator", "sensing", "mpc", "models"),
-    ("disturbance", "checkpoint"),  # disturbance estimators, model files
+    ("state_estimator", "sensing", "mpc", "models", "aero_filter"),
+    # disturbance estimators, model files, physics-dob's coefficients
+    ("disturbance", "checkpoint", "identify"),
     ("disturbance_registry",),  # names and model directories -> disturbance estimators
     ("scenarios", "flatness", "mpc_controller"),  # what an episode is; the controllers
     ("episode",),  # one batched episode scan
