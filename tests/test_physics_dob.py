@@ -178,6 +178,10 @@ def test_one_step_predictions_use_only_the_steps_before(grid_data):
     assert ours < theirs
 
 
+# The slow tier: 57 s of tracing and compiling on 2 cores (the drag law's Jacobians in the
+# MPC are jacfwd's, so the gradient is of second order through them; 32 s with written-out
+# ones, 20 s for DOB-MPC's loop).
+@pytest.mark.slow
 def test_gradients_through_the_physics_dob_loop_match_finite_differences():
     """d(tracking error)/d(Λ, the filter's noises) through the plant, the filter, the drag
     law along the horizon and the MPC, against central differences in float64."""
