@@ -1,7 +1,9 @@
 """The MPC controller: the shooting MPC of ``piwan_jax.mpc`` on ``f_nom + correction + Λ f_w``,
 ``f_w`` from a disturbance estimator (``piwan_jax.disturbance``): Nom-, TCN-, PI-MLP-,
-PI-TCN-, PI-WAN-, DOB-MPC and the derived controllers; and the ``oracle``, whose
-prediction model holds the plant's own aerodynamic law at the true wind (the floor).
+PI-TCN-, PI-WAN-, DOB-MPC and the derived controllers; ``physics-dob``, whose prediction
+model holds the ``basic`` drag law at its filter's wind and coefficients
+(``PhysicsDynamics``); and the ``oracle``, whose prediction model holds the plant's own
+aerodynamic law at the true wind (the floor).
 
 Also here: the disturbance-aware reference (what the MPC tracks with ``reference="aware"``)
 and ``mpc_controller``, the one constructor of every named controller (the closed loop's
