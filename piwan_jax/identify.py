@@ -133,8 +133,11 @@ def identify(
     targets = jnp.asarray(data.accel, jnp.float32) - _nominal_step_means(
         states, inputs, float(data.control_dt)
     )
-    if not bool(jnp.all(jnp.isfinite(targets)) & jnp.all(jnp.isfinite(states))):
-        raise ValueError("the dataset has non-finite states or labels: clean it before fitting")
+    finite = [bool(jnp.all(jnp.isfinite(a))) for a in (targets, states, inputs)]
+    if not all(finite):
+        raise ValueError(
+            "the dataset has non-finite states, inputs or labels: clean it before fitting"
+        )
     theta = jnp.asarray(
         np.array([float(start.rotor_drag), *np.asarray(start.cda, dtype=float)]) / _SCALE,
         jnp.float32,
