@@ -851,7 +851,7 @@ def _setup_evaluate(sub) -> None:
         help="Table I (prediction RMSE), Table II (tracking RMSE), the disturbance matrix",
         description="Table I: prediction RMSE of v' for Nom and every variant found under "
         "--models on all seven trajectories, at 5 m/s x-wind and averaged over unseen winds, "
-        "with one-step rows for PI-WAN + online correction and the observer. "
+        "with one-step rows for PI-WAN + online correction, the observer and physics-dob. "
         "Table II: tracking RMSE of every controller at 5 m/s x-wind. "
         "--matrix: disturbances x sensing profiles x controllers.",
     )
