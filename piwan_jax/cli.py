@@ -575,15 +575,19 @@ def _cmd_collect(args) -> int:
 
 def _setup_import_csv(sub) -> None:
     imp = sub.add_parser(
-        "import-csv",
-        help="turn a flight-log CSV into a training dataset (same format as collect)",
-        description="Read a flight log with columns t, px, py, pz, qw, qx, qy, qz, vx, vy, vz, "
-        "thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az (measured "
-        "acceleration), wind_x, wind_y, wind_z and episode; resample to the control period, "
-        "derive acceleration labels by Savitzky-Golay differentiation when absent, cut into "
-        "equal episodes and write DATASET.npz + .json like `piwan collect`.",
+        "import",
+        aliases=["import-csv"],
+        help="turn a flight log (CSV, PX4 ULog) into a training dataset (same format as collect)",
+        description="Read a flight log: a CSV with columns t, px, py, pz, qw, qx, qy, qz, vx, "
+        "vy, vz, thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az "
+        "(measured acceleration), wind_x, wind_y, wind_z and episode; or a PX4 ULog (.ulg, "
+        "needs pyulog: pip install 'piwan_jax[logs]'), its estimate, rate set-points and "
+        "acceleration turned from NED/FRD into ENU/FLU, armed and airborne rows only. "
+        "Resample to the control period, derive acceleration labels by Savitzky-Golay "
+        "differentiation when absent, cut into equal episodes and write DATASET.npz + .json "
+        "like `piwan collect`. import-csv is the same command.",
     )
-    imp.add_argument("file", help="the CSV flight log")
+    imp.add_argument("file", help="the flight log (.csv, or .ulg)")
     imp.add_argument("--out", required=True, help="dataset path (.npz)")
     imp.add_argument(
         "--dt", type=_positive, default=defaults.CONTROL_DT, help="control period to resample to"
@@ -600,6 +604,15 @@ def _setup_import_csv(sub) -> None:
         default=9,
         help="samples of the Savitzky-Golay fit for derived labels (1: none)",
     )
+    imp.add_argument(
+        "--hover-thrust", type=_positive, default=None,
+        help="ULog: the normalised thrust that hovers the vehicle, where the log has neither "
+        "hover_thrust_estimate nor MPC_THR_HOVER",
+    )  # fmt: skip
+    imp.add_argument(
+        "--topic", action="append", default=[], metavar="KEY=NAME",
+        help="ULog: read KEY (position, attitude, rates, hover, landed, status) from topic NAME",
+    )  # fmt: skip
     imp.add_argument("--json", action="store_true")
     imp.set_defaults(func=_cmd_import_csv)
 
@@ -608,12 +621,28 @@ def _cmd_import_csv(args) -> int:
     from piwan_jax import dataset as dataset_lib
     from piwan_jax import flight_log
 
-    dataset = flight_log.read_csv(
-        args.file,
-        dt=args.dt,
-        segment_seconds=args.segment_seconds,
-        smooth_window=args.smooth_window,
-    )
+    if str(args.file).lower().endswith(".ulg"):
+        from piwan_jax import ulog
+
+        topics = {}
+        for item in args.topic:
+            key, sep, name = item.partition("=")
+            if not sep or not name:
+                raise ValueError(f"--topic takes KEY=NAME, got {item!r}")
+            topics[key] = name
+        dataset = ulog.read_ulog(
+            args.file, dt=args.dt, segment_seconds=args.segment_seconds,
+            smooth_window=args.smooth_window, hover_thrust=args.hover_thrust, topics=topics,
+        )  # fmt: skip
+    else:
+        if args.topic or args.hover_thrust is not None:
+            raise ValueError("--topic and --hover-thrust are for ULog files (.ulg)")
+        dataset = flight_log.read_csv(
+            args.file,
+            dt=args.dt,
+            segment_seconds=args.segment_seconds,
+            smooth_window=args.smooth_window,
+        )
     path = dataset_lib.save(dataset, args.out)
     meta = json.loads(dataset.meta)
     out = {
@@ -624,6 +653,8 @@ def _cmd_import_csv(args) -> int:
         "labels": meta["config"]["labels"],
         "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
     }
+    if "log" in meta:  # a ULog: what was read and how (the CSV's answer stays as it was)
+        out["log"] = {k: v for k, v in meta["log"].items() if k != "sha256"}
     return _emit(args, out, f"wrote {path}: {out}")
 
 

@@ -233,6 +233,26 @@ def read_csv(
     if int(smooth_window) != smooth_window or smooth_window < 1:
         raise ValueError(f"smooth_window must be a positive integer, got {smooth_window}")
     header, table = _read_table(path)
+    return from_table(
+        path, header, table, dt=dt, segment_seconds=segment_seconds,
+        smooth_window=smooth_window, name=name, kind="import-csv",
+    )  # fmt: skip
+
+
+def from_table(
+    path, header, table, *, dt, segment_seconds, smooth_window, name=None, kind="import-csv",
+    extra: dict | None = None,
+):  # fmt: skip
+    """The dataset of a log already read into ``table (M, C)`` with the CSV's column names
+    ``header`` (what ``read_csv`` and the ULog reader share): flights by the ``episode``
+    column, resampled, cut into equal segments; ``extra`` is added to the metadata."""
+    path = Path(path)
+    if not (np.isfinite(dt) and 0 < dt <= 1.0):
+        raise ValueError(f"dt must be a control period in (0, 1] s, got {dt}")
+    if not (np.isfinite(segment_seconds) and segment_seconds >= 2 * dt):
+        raise ValueError(
+            f"segment_seconds must be at least two control periods, got {segment_seconds}"
+        )
     col = {h: i for i, h in enumerate(header)}
     has_accel = all(c in col for c in ACCEL)
     episode_ids = table[:, col[EPISODE]] if EPISODE in col else np.zeros(len(table))
@@ -256,7 +276,7 @@ def read_csv(
     nom = jax.jit(jax.vmap(jax.vmap(nominal.accel)))(jnp.asarray(states), jnp.asarray(inputs))
     meta = {
         "format": dataset_lib.FORMAT,
-        "kind": "import-csv",
+        "kind": kind,
         "source": str(path),
         "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "config": {
@@ -267,6 +287,7 @@ def read_csv(
         },
         "flights": int(len(np.unique(episode_ids))),
         "version": dataset_lib.version(),
+        **(extra or {}),
     }
     return dataset_lib.Dataset(
         states=jnp.asarray(states),

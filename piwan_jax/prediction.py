@@ -163,12 +163,12 @@ def prediction_table(test: data_lib.Dataset, trained: dict, window: int = 20, on
 
 
 def is_imported(test: data_lib.Dataset) -> bool:
-    """True for a dataset written by ``piwan import-csv`` (a user's flight logs)."""
+    """True for a dataset written by ``piwan import`` (a user's flight logs)."""
     try:
         meta = json.loads(test.meta)
     except (TypeError, ValueError):
         return False
-    return isinstance(meta, dict) and meta.get("kind") == "import-csv"
+    return isinstance(meta, dict) and meta.get("kind") in ("import-csv", "import-ulog")
 
 
 def has_paper_rows(table: dict) -> bool:

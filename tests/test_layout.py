@@ -48,6 +48,7 @@ LAYERS = (
     ("episode",),  # one batched episode scan
     ("closed_loop",),  # run / fly / track / track_many
     ("dataset", "flight_log"),
+    ("ulog",),  # PX4 logs, through flight_log's table
     ("collect",),
     ("train", "tuning", "prediction"),
     ("evaluate", "plots"),

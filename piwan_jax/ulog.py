@@ -1,0 +1,238 @@
+"""PX4 ULog flight logs (``.ulg``) as datasets (``piwan import LOG.ulg``), read with pyulog.
+
+Topics (``--topic key=name`` overrides each; PX4's names of 2016 and of 2024 alike):
+
+=============  ================================  ==============================================
+key            default topic                     what is read
+=============  ================================  ==============================================
+``position``   ``vehicle_local_position``        ``x, y, z``, ``vx, vy, vz`` (NED); ``ax, ay,
+                                                 az`` when logged (PX4 >= 1.13): the label
+``attitude``   ``vehicle_attitude``              ``q[0..3]`` (w first, FRD body to NED)
+``rates``      ``vehicle_rates_setpoint``        ``roll, pitch, yaw`` (FRD, rad/s) and the
+                                                 collective thrust: ``thrust`` (2016, 0..1) or
+                                                 ``-thrust_body[2]`` (2024)
+``hover``      ``hover_thrust_estimate``         ``hover_thrust`` where ``valid`` (optional)
+``landed``     ``vehicle_land_detected``         ``landed`` (optional)
+``status``     ``vehicle_status``                ``arming_state`` (2: armed)
+=============  ================================  ==============================================
+
+Frames: PX4 logs NED (world) and FRD (body); the dataset is ENU (x east, y north, z up) and
+FLU: positions, velocities and accelerations ``(y, x, -z)``, body rates ``(p, -q, -r)``,
+attitude ``q_ENU<-NED * q * q_FRD<-FLU``. The thrust is mapped to m/s^2 as ``g * thrust /
+hover thrust`` (a linear thrust curve), the hover thrust from ``hover_thrust_estimate``
+(interpolated in time), else the ``MPC_THR_HOVER`` parameter, else ``hover_thrust``; the
+label is ``vehicle_local_position``'s acceleration (NED kinematic acceleration, i.e. ``v'``
+rotated to ENU) where logged, else the Savitzky-Golay derivative of velocity, as for a CSV.
+Rows are kept where the vehicle is armed and not landed, on the rate set-points' time
+stamps; a gap of more than ``GAP_S`` between them, or a landing, starts a new flight; each
+flight is resampled to the control period and cut into equal segments like a CSV's
+(``flight_log.from_table``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from piwan_jax import defaults
+from piwan_jax import flight_log as flight_log_lib
+
+TOPICS = {
+    "position": "vehicle_local_position",
+    "attitude": "vehicle_attitude",
+    "rates": "vehicle_rates_setpoint",
+    "hover": "hover_thrust_estimate",
+    "landed": "vehicle_land_detected",
+    "status": "vehicle_status",
+}
+OPTIONAL = ("hover", "landed")
+ARMED = 2  # vehicle_status.arming_state: ARMING_STATE_ARMED, in both generations
+GAP_S = 0.5  # s between two rate set-points that splits a flight
+_Q_ENU_NED = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])  # w, x, y, z
+_Q_FRD_FLU = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of ``(..., 4)`` quaternions, w first."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)  # fmt: skip
+
+
+def ned_to_enu(v: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` NED vectors in ENU."""
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def attitude_to_enu_flu(q_ned_frd: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` PX4 attitudes (FRD body to NED) as FLU body to ENU, w first."""
+    return _quat_mul(_quat_mul(_Q_ENU_NED, q_ned_frd), _Q_FRD_FLU)
+
+
+def _topic(log, key: str, names: dict, available: list[str]):
+    name = names[key]
+    found = [d for d in log.data_list if d.name == name]
+    if not found:
+        if key in OPTIONAL:
+            return None
+        raise ValueError(
+            f"the log has no {name} topic (for {key}); it has: {', '.join(available)}; "
+            f"choose one with --topic {key}=NAME"
+        )
+    return found[0].data
+
+
+def _fields(data: dict, names, topic: str) -> np.ndarray:
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ValueError(
+            f"topic {topic} lacks {', '.join(missing)}: not the message type expected "
+            f"(it has {', '.join(sorted(data))})"
+        )
+    return np.stack([np.asarray(data[n], dtype=float) for n in names], axis=-1)
+
+
+def _at(t_from, values, t_to):
+    return np.stack([np.interp(t_to, t_from, values[:, j]) for j in range(values.shape[1])], 1)
+
+
+def _held(t_from, values, t_to):
+    """The last value at or before each of ``t_to`` (the first one before it)."""
+    idx = np.clip(np.searchsorted(t_from, t_to, side="right") - 1, 0, len(t_from) - 1)
+    return np.asarray(values)[idx]
+
+
+def read_ulog(
+    path, *, dt: float = defaults.CONTROL_DT, segment_seconds: float = 5.0,
+    smooth_window: int = 9, hover_thrust: float | None = None, topics: dict | None = None,
+    name: str | None = None,
+):  # fmt: skip
+    """A PX4 ULog file (see the module's notes) as a ``dataset.Dataset``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no flight log at {path}: give the path of a .ulg file")
+    try:
+        from pyulog import ULog
+    except ImportError:
+        raise ValueError("reading a ULog needs pyulog: pip install 'piwan_jax[logs]'") from None
+    names = {**TOPICS, **(topics or {})}
+    unknown = sorted(set(names) - set(TOPICS))
+    if unknown:
+        raise ValueError(f"unknown --topic keys {unknown}: choose of {', '.join(TOPICS)}")
+    try:
+        log = ULog(str(path))
+    except Exception as err:  # pyulog raises whatever its parser met
+        raise ValueError(
+            f"{path} is not a readable ULog file ({type(err).__name__}: {err})"
+        ) from None
+    return from_ulog(
+        log, path, dt=dt, segment_seconds=segment_seconds, smooth_window=smooth_window,
+        hover_thrust=hover_thrust, names=names, name=name,
+    )  # fmt: skip
+
+
+def from_ulog(
+    log, path, *, dt, segment_seconds, smooth_window, hover_thrust, names, name=None
+):  # fmt: skip
+    """``read_ulog`` of a log pyulog has already read (``pyulog.ULog``), ``names`` every
+    key's topic."""
+    path = Path(path)
+    available = sorted({d.name for d in log.data_list})
+    pos = _topic(log, "position", names, available)
+    att = _topic(log, "attitude", names, available)
+    rates = _topic(log, "rates", names, available)
+    status = _topic(log, "status", names, available)
+    hover = _topic(log, "hover", names, available)
+    landed = _topic(log, "landed", names, available)
+
+    t = np.asarray(rates["timestamp"], dtype=float) * 1e-6  # s, the rows' time stamps
+    t_pos = np.asarray(pos["timestamp"], dtype=float) * 1e-6
+    t_att = np.asarray(att["timestamp"], dtype=float) * 1e-6
+    inside = (t >= max(t_pos[0], t_att[0])) & (t <= min(t_pos[-1], t_att[-1]))
+    t = t[inside]
+    if len(t) < 2:
+        raise ValueError(f"{path}: position, attitude and rate set-points never overlap in time")
+    p = ned_to_enu(_at(t_pos, _fields(pos, ("x", "y", "z"), names["position"]), t))
+    v = ned_to_enu(_at(t_pos, _fields(pos, ("vx", "vy", "vz"), names["position"]), t))
+    q_log = _fields(att, ("q[0]", "q[1]", "q[2]", "q[3]"), names["attitude"])
+    flips = np.sign(np.sum(q_log[1:] * q_log[:-1], axis=1))  # no interpolation through 0
+    q_log = q_log * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
+    q = _at(t_att, q_log, t)
+    q = attitude_to_enu_flu(q / np.linalg.norm(q, axis=1, keepdims=True))
+    body = _fields(rates, ("roll", "pitch", "yaw"), names["rates"])[inside]
+    w = body * np.array([1.0, -1.0, -1.0])
+    if "thrust_body[2]" in rates:
+        thrust, thrust_field = -np.asarray(rates["thrust_body[2]"], dtype=float), "thrust_body[2]"
+    else:
+        thrust, thrust_field = _fields(rates, ("thrust",), names["rates"])[:, 0], "thrust"
+    thrust = thrust[inside]
+
+    hover_values, hover_source = None, None
+    if hover is not None and "hover_thrust" in hover:
+        ok = np.asarray(hover.get("valid", np.ones(len(hover["timestamp"]))), bool)
+        ok &= np.isfinite(np.asarray(hover["hover_thrust"], dtype=float))
+        if ok.any():
+            t_h = np.asarray(hover["timestamp"], dtype=float)[ok] * 1e-6
+            hover_values = np.interp(t, t_h, np.asarray(hover["hover_thrust"], float)[ok])
+            hover_source = f"{names['hover']}.hover_thrust"
+    if hover_values is None and "MPC_THR_HOVER" in log.initial_parameters:
+        hover_values = np.full_like(t, float(log.initial_parameters["MPC_THR_HOVER"]))
+        hover_source = "parameter MPC_THR_HOVER"
+    if hover_values is None and hover_thrust is not None:
+        hover_values, hover_source = np.full_like(t, float(hover_thrust)), "--hover-thrust"
+    if hover_values is None:
+        raise ValueError(
+            f"{path} has no hover thrust (no {names['hover']} topic, no MPC_THR_HOVER "
+            "parameter): give --hover-thrust, the normalised thrust that hovers the vehicle"
+        )
+    if not np.all((hover_values > 0) & (hover_values <= 1)):
+        raise ValueError(f"{path}: hover thrust outside (0, 1]: {hover_values.min():.3f}")
+    collective = defaults.GRAVITY * thrust / hover_values
+
+    t_st = np.asarray(status["timestamp"], dtype=float) * 1e-6
+    airborne = _held(t_st, _fields(status, ("arming_state",), names["status"])[:, 0], t) == ARMED
+    if landed is not None:
+        t_ld = np.asarray(landed["timestamp"], dtype=float) * 1e-6
+        airborne &= _held(t_ld, np.asarray(landed["landed"], dtype=float), t) == 0
+    # a flight: a run of airborne rows with no gap between consecutive set-points
+    new = np.concatenate([[True], (np.diff(t) > GAP_S) | (airborne[1:] & ~airborne[:-1])])
+    episode = np.cumsum(new) - 1
+    keep = airborne
+    columns = [*flight_log_lib.POSITION, *flight_log_lib.QUATERNION, *flight_log_lib.VELOCITY,
+               *flight_log_lib.INPUT]  # fmt: skip
+    blocks = [t[:, None], p, q, v, collective[:, None], w]
+    labels = "savitzky-golay"
+    if all(k in pos for k in ("ax", "ay", "az")):
+        a = ned_to_enu(_at(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t))
+        if np.all(np.isfinite(a[keep])):
+            columns += list(flight_log_lib.ACCEL)
+            blocks.append(a)
+            labels = f"{names['position']}.ax/ay/az"
+    table = np.concatenate([*blocks, episode[:, None].astype(float)], axis=1)[keep]
+    if not len(table):
+        raise ValueError(f"{path}: the vehicle is never armed and airborne in this log")
+    if not np.all(np.isfinite(table)):
+        raise ValueError(f"{path}: NaN or infinite values in the airborne rows")
+    header = ["t", *columns, flight_log_lib.EPISODE]
+    extra = {
+        "log": {
+            "format": "ulog",
+            "topics": names,
+            "frames": {"world": "NED -> ENU", "body": "FRD -> FLU"},
+            "thrust": f"{names['rates']}.{thrust_field}, m/s^2 = g * thrust / hover thrust",
+            "hover_thrust": hover_source,
+            "labels": labels,
+            "airborne": f"{names['status']}.arming_state == {ARMED}"
+            + (f" and {names['landed']}.landed == 0" if landed is not None else ""),
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        }
+    }
+    return flight_log_lib.from_table(
+        path, header, table, dt=dt, segment_seconds=segment_seconds,
+        smooth_window=smooth_window, name=name, kind="import-ulog", extra=extra,
+    )  # fmt: skip
