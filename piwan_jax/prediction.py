@@ -214,7 +214,9 @@ def markdown_by_flight(table: dict) -> str:
     for model, row in by_flight.items():
         cells = [row[f] for f in flights] + [table["overall"][model]]
         text = [
-            f"{c['mean']:.3f}" if model == "nom" else f"{c['mean']:.3f} ± {c['std']:.3f}"
+            f"{c['mean']:.3f}"
+            if model in defaults.UNLEARNED_CONTROLLERS
+            else f"{c['mean']:.3f} ± {c['std']:.3f}"
             for c in cells
         ]
         lines.append(f"| {model} | " + " | ".join(text) + " |")
