@@ -74,12 +74,10 @@ def model_directory(controller: str, models_dir=None, profile: str = "ideal") ->
         own = root / profile / controller
         if own.is_dir():
             return own
-        if (profile, controller, str(root)) not in _NOTICED:
-            _NOTICED.add((profile, controller, str(root)))
-            print(
-                f"notice: no {profile} model of {controller} in {root}; using {root / controller}",
-                file=sys.stderr,
-            )
+        _notice(
+            (profile, controller, str(root)),
+            f"notice: no {profile} model of {controller} in {root}; using {root / controller}",
+        )
     return root / controller
 
 

@@ -152,7 +152,8 @@ def _savgol_smooth(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def _resample(times: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def resample(times: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """``values (M, C)`` at ``times (M,)`` linearly interpolated to ``grid (K,)``."""
     return np.stack([np.interp(grid, times, values[:, j]) for j in range(values.shape[1])], 1)
 
 
@@ -178,23 +179,21 @@ def resample_flight(rows: np.ndarray, col: dict, dt: float, smooth_window: int):
     ``(K, 3)`` (zeros when not logged)."""
     t = rows[:, col["t"]]
     q = rows[:, [col[c] for c in QUATERNION]]
-    # Interpolating q and -q would pass through zero: keep consecutive signs consistent.
-    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
-    q = q * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
+    q = continuous_signs(q)
     grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
-    p = _resample(t, rows[:, [col[c] for c in POSITION]], grid)
-    q = _resample(t, q, grid)
+    p = resample(t, rows[:, [col[c] for c in POSITION]], grid)
+    q = resample(t, q, grid)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    v = _resample(t, rows[:, [col[c] for c in VELOCITY]], grid)
-    u = _resample(t, rows[:, [col[c] for c in INPUT]], grid)
+    v = resample(t, rows[:, [col[c] for c in VELOCITY]], grid)
+    u = resample(t, rows[:, [col[c] for c in INPUT]], grid)
     if all(c in col for c in ACCEL):
-        a = _resample(t, rows[:, [col[c] for c in ACCEL]], grid)
+        a = resample(t, rows[:, [col[c] for c in ACCEL]], grid)
         # Mean over each step of the logged acceleration (trapezoid): the collect label.
         a = 0.5 * (a[:-1] + a[1:])
     else:
         a = np.diff(_savgol_smooth(v, int(smooth_window)), axis=0) / dt
     has_wind = all(c in col for c in WIND)
-    w = _resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
+    w = resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
     return np.concatenate([p, q, v], axis=1), u, a, w
 
 
@@ -205,6 +204,25 @@ def segments(x, u, a, w, length: int):
         (x[s : s + length], u[s : s + length], a[s : s + length], w[s : s + length])
         for s in range(0, len(a) - length + 1, length)
     ]
+
+
+def check_settings(dt, segment_seconds, smooth_window) -> None:
+    """``ValueError`` unless the import settings make sense (every log reader's boundary)."""
+    if not (np.isfinite(dt) and 0 < dt <= 1.0):
+        raise ValueError(f"dt must be a control period in (0, 1] s, got {dt}")
+    if not (np.isfinite(segment_seconds) and segment_seconds >= 2 * dt):
+        raise ValueError(
+            f"segment_seconds must be at least two control periods, got {segment_seconds}"
+        )
+    if int(smooth_window) != smooth_window or smooth_window < 1:
+        raise ValueError(f"smooth_window must be a positive integer, got {smooth_window}")
+
+
+def continuous_signs(q: np.ndarray) -> np.ndarray:
+    """``(M, 4)`` quaternions with consecutive signs made consistent: interpolating between
+    ``q`` and ``-q`` (the same attitude) would pass through zero."""
+    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+    return q * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
 
 
 def read_csv(
@@ -224,14 +242,7 @@ def read_csv(
     smoothing off).
     """
     path = Path(path)
-    if not (np.isfinite(dt) and 0 < dt <= 1.0):
-        raise ValueError(f"dt must be a control period in (0, 1] s, got {dt}")
-    if not (np.isfinite(segment_seconds) and segment_seconds >= 2 * dt):
-        raise ValueError(
-            f"segment_seconds must be at least two control periods, got {segment_seconds}"
-        )
-    if int(smooth_window) != smooth_window or smooth_window < 1:
-        raise ValueError(f"smooth_window must be a positive integer, got {smooth_window}")
+    check_settings(dt, segment_seconds, smooth_window)  # before the file is read
     header, table = _read_table(path)
     return from_table(
         path, header, table, dt=dt, segment_seconds=segment_seconds,
@@ -247,12 +258,7 @@ def from_table(
     ``header`` (what ``read_csv`` and the ULog reader share): flights by the ``episode``
     column, resampled, cut into equal segments; ``extra`` is added to the metadata."""
     path = Path(path)
-    if not (np.isfinite(dt) and 0 < dt <= 1.0):
-        raise ValueError(f"dt must be a control period in (0, 1] s, got {dt}")
-    if not (np.isfinite(segment_seconds) and segment_seconds >= 2 * dt):
-        raise ValueError(
-            f"segment_seconds must be at least two control periods, got {segment_seconds}"
-        )
+    check_settings(dt, segment_seconds, smooth_window)
     col = {h: i for i, h in enumerate(header)}
     has_accel = all(c in col for c in ACCEL)
     episode_ids = table[:, col[EPISODE]] if EPISODE in col else np.zeros(len(table))

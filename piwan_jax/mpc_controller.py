@@ -291,12 +291,10 @@ class MPCController:
                 "with mpc_controller.mpc_controller or mpc_controller.prediction_mpc"
             )
         correction = self.correction.astype(x0.dtype)
+        est0 = disturbance_lib.init(self.estimator, x0, reference.inputs[0])
         p0 = _oracle_input(None, correction, x0.dtype) if self.oracle else correction
         if self.physics:
-            p0 = _physics_input(
-                self.estimator, disturbance_lib.init(self.estimator, x0, reference.inputs[0]),
-                correction,
-            )  # fmt: skip
+            p0 = _physics_input(self.estimator, est0, correction)
         horizon = None
         if self.staged:
             h = self.mpc.horizon
@@ -312,7 +310,7 @@ class MPCController:
         x_model = x0 if applied is None else jnp.concatenate([x0, applied])
         return MPCControllerState(
             mpc=mpc_lib.init(self.mpc, x_model, reference.inputs[:-1], p0),
-            estimator=disturbance_lib.init(self.estimator, x0, reference.inputs[0]),
+            estimator=est0,
             last_x=x0,
             started=jnp.zeros((), bool),
             pipe=jnp.tile(reference.inputs[0][None], (m + 2, 1)),

@@ -49,6 +49,7 @@ TOPICS = {
 }
 OPTIONAL = ("hover", "landed")
 ARMED = 2  # vehicle_status.arming_state: ARMING_STATE_ARMED, in both generations
+_resample = flight_log_lib.resample  # linear interpolation, per column
 GAP_S = 0.5  # s between two rate set-points that splits a flight
 _Q_ENU_NED = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])  # w, x, y, z
 _Q_FRD_FLU = np.array([0.0, 1.0, 0.0, 0.0])
@@ -97,10 +98,6 @@ def _fields(data: dict, names, topic: str) -> np.ndarray:
     return np.stack([np.asarray(data[n], dtype=float) for n in names], axis=-1)
 
 
-def _at(t_from, values, t_to):
-    return np.stack([np.interp(t_to, t_from, values[:, j]) for j in range(values.shape[1])], 1)
-
-
 def _held(t_from, values, t_to):
     """The last value at or before each of ``t_to`` (the first one before it)."""
     idx = np.clip(np.searchsorted(t_from, t_to, side="right") - 1, 0, len(t_from) - 1)
@@ -114,6 +111,7 @@ def read_ulog(
 ):  # fmt: skip
     """A PX4 ULog file (see the module's notes) as a ``dataset.Dataset``."""
     path = Path(path)
+    flight_log_lib.check_settings(dt, segment_seconds, smooth_window)
     if not path.is_file():
         raise ValueError(f"no flight log at {path}: give the path of a .ulg file")
     try:
@@ -157,12 +155,12 @@ def from_ulog(
     t = t[inside]
     if len(t) < 2:
         raise ValueError(f"{path}: position, attitude and rate set-points never overlap in time")
-    p = ned_to_enu(_at(t_pos, _fields(pos, ("x", "y", "z"), names["position"]), t))
-    v = ned_to_enu(_at(t_pos, _fields(pos, ("vx", "vy", "vz"), names["position"]), t))
-    q_log = _fields(att, ("q[0]", "q[1]", "q[2]", "q[3]"), names["attitude"])
-    flips = np.sign(np.sum(q_log[1:] * q_log[:-1], axis=1))  # no interpolation through 0
-    q_log = q_log * np.concatenate([[1.0], np.cumprod(np.where(flips == 0, 1.0, flips))])[:, None]
-    q = _at(t_att, q_log, t)
+    p = ned_to_enu(_resample(t_pos, _fields(pos, ("x", "y", "z"), names["position"]), t))
+    v = ned_to_enu(_resample(t_pos, _fields(pos, ("vx", "vy", "vz"), names["position"]), t))
+    q_log = flight_log_lib.continuous_signs(
+        _fields(att, ("q[0]", "q[1]", "q[2]", "q[3]"), names["attitude"])
+    )
+    q = _resample(t_att, q_log, t)
     q = attitude_to_enu_flu(q / np.linalg.norm(q, axis=1, keepdims=True))
     body = _fields(rates, ("roll", "pitch", "yaw"), names["rates"])[inside]
     w = body * np.array([1.0, -1.0, -1.0])
@@ -208,7 +206,7 @@ def from_ulog(
     blocks = [t[:, None], p, q, v, collective[:, None], w]
     labels = "savitzky-golay"
     if all(k in pos for k in ("ax", "ay", "az")):
-        a = ned_to_enu(_at(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t))
+        a = ned_to_enu(_resample(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t))
         if np.all(np.isfinite(a[keep])):
             columns += list(flight_log_lib.ACCEL)
             blocks.append(a)
