@@ -573,30 +573,46 @@ def _cmd_collect(args) -> int:
     return _emit(args, out, f"wrote {path}: {out}")
 
 
+def _add_log_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--segment-seconds",
+        type=_positive,
+        default=5.0,
+        help="length of the equal episodes a log's flights are cut into",
+    )
+    p.add_argument(
+        "--hover-thrust", type=_positive, default=None,
+        help="ULog, ROS bag: the normalised thrust (0..1) that hovers the vehicle; a ULog "
+        "without hover_thrust_estimate or MPC_THR_HOVER, and every bag, needs it",
+    )  # fmt: skip
+    p.add_argument(
+        "--topic", action="append", default=[], metavar="KEY=NAME",
+        help="ULog: read KEY (position, attitude, rates, hover, landed, status, reference) "
+        "from topic NAME; ROS bag: KEY (odometry, pose, twist, command, state, "
+        "extended_state, accel, reference) from topic NAME",
+    )  # fmt: skip
+
+
 def _setup_import_csv(sub) -> None:
     imp = sub.add_parser(
         "import",
         aliases=["import-csv"],
-        help="turn a flight log (CSV, PX4 ULog) into a training dataset (same format as collect)",
+        help="turn a flight log (CSV, PX4 ULog, ROS bag) into a training dataset",
         description="Read a flight log: a CSV with columns t, px, py, pz, qw, qx, qy, qz, vx, "
         "vy, vz, thrust (m/s^2, mass-normalised), wx, wy, wz (rad/s), optionally ax, ay, az "
-        "(measured acceleration), wind_x, wind_y, wind_z and episode; or a PX4 ULog (.ulg, "
-        "needs pyulog: pip install 'piwan_jax[logs]'), its estimate, rate set-points and "
-        "acceleration turned from NED/FRD into ENU/FLU, armed and airborne rows only. "
+        "(measured acceleration), wind_x, wind_y, wind_z, px_d, py_d, pz_d (the logged "
+        "position set-point) and episode; a PX4 ULog (.ulg); or a ROS 1 / ROS 2 bag (.bag, "
+        ".db3, .mcap or a bag directory: nav_msgs/Odometry and mavros_msgs/AttitudeTarget). "
+        "ULog and bags need pip install 'piwan_jax[logs]'; their estimate, commanded rates "
+        "and thrust are turned into ENU/FLU, armed and airborne rows only. "
         "Resample to the control period, derive acceleration labels by Savitzky-Golay "
         "differentiation when absent, cut into equal episodes and write DATASET.npz + .json "
         "like `piwan collect`. import-csv is the same command.",
     )
-    imp.add_argument("file", help="the flight log (.csv, or .ulg)")
+    imp.add_argument("file", help="the flight log (.csv, .ulg, .bag, .db3, .mcap, bag folder)")
     imp.add_argument("--out", required=True, help="dataset path (.npz)")
     imp.add_argument(
         "--dt", type=_positive, default=defaults.CONTROL_DT, help="control period to resample to"
-    )
-    imp.add_argument(
-        "--segment-seconds",
-        type=_positive,
-        default=5.0,
-        help="length of the equal episodes flights are cut into",
     )
     imp.add_argument(
         "--smooth-window",
@@ -604,45 +620,19 @@ def _setup_import_csv(sub) -> None:
         default=9,
         help="samples of the Savitzky-Golay fit for derived labels (1: none)",
     )
-    imp.add_argument(
-        "--hover-thrust", type=_positive, default=None,
-        help="ULog: the normalised thrust that hovers the vehicle, where the log has neither "
-        "hover_thrust_estimate nor MPC_THR_HOVER",
-    )  # fmt: skip
-    imp.add_argument(
-        "--topic", action="append", default=[], metavar="KEY=NAME",
-        help="ULog: read KEY (position, attitude, rates, hover, landed, status) from topic NAME",
-    )  # fmt: skip
+    _add_log_args(imp)
     imp.add_argument("--json", action="store_true")
     imp.set_defaults(func=_cmd_import_csv)
 
 
 def _cmd_import_csv(args) -> int:
     from piwan_jax import dataset as dataset_lib
-    from piwan_jax import flight_log
+    from piwan_jax import logs
 
-    if str(args.file).lower().endswith(".ulg"):
-        from piwan_jax import ulog
-
-        topics = {}
-        for item in args.topic:
-            key, sep, name = item.partition("=")
-            if not sep or not name:
-                raise ValueError(f"--topic takes KEY=NAME, got {item!r}")
-            topics[key] = name
-        dataset = ulog.read_ulog(
-            args.file, dt=args.dt, segment_seconds=args.segment_seconds,
-            smooth_window=args.smooth_window, hover_thrust=args.hover_thrust, topics=topics,
-        )  # fmt: skip
-    else:
-        if args.topic or args.hover_thrust is not None:
-            raise ValueError("--topic and --hover-thrust are for ULog files (.ulg)")
-        dataset = flight_log.read_csv(
-            args.file,
-            dt=args.dt,
-            segment_seconds=args.segment_seconds,
-            smooth_window=args.smooth_window,
-        )
+    dataset = logs.read_log(
+        args.file, dt=args.dt, segment_seconds=args.segment_seconds,
+        smooth_window=args.smooth_window, hover_thrust=args.hover_thrust, topics=args.topic,
+    )  # fmt: skip
     path = dataset_lib.save(dataset, args.out)
     meta = json.loads(dataset.meta)
     out = {
@@ -653,7 +643,7 @@ def _cmd_import_csv(args) -> int:
         "labels": meta["config"]["labels"],
         "nominal_rmse": float(((dataset.accel - dataset.nominal) ** 2).sum(-1).mean() ** 0.5),
     }
-    if "log" in meta:  # a ULog: what was read and how (the CSV's answer stays as it was)
+    if "log" in meta:  # a ULog or a bag: what was read and how (a CSV's answer as it was)
         out["log"] = {k: v for k, v in meta["log"].items() if k != "sha256"}
     return _emit(args, out, f"wrote {path}: {out}")
 
@@ -910,6 +900,13 @@ def _setup_evaluate(sub) -> None:
     ev.add_argument("--track-seconds", type=_positive, default=None, help="episode, Table II")
     ev.add_argument("--models", default=None, help=_MODELS_HELP)
     ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
+    ev.add_argument(
+        "--flight", default=None, metavar="LOG_OR_DATASET",
+        help="the logged controller's tracking RMSE against the log's position set-point, "
+        "per segment: a dataset `piwan import` wrote (.npz) or a log (imported as `piwan "
+        "import` does, with --hover-thrust and --topic)",
+    )  # fmt: skip
+    _add_log_args(ev)
     ev.add_argument("--seconds", type=_positive, default=defaults.EPISODE_SECONDS)
     ev.add_argument("--json", action="store_true")
     _add_reference_arg(ev)
@@ -920,10 +917,15 @@ def _setup_evaluate(sub) -> None:
 def _cmd_evaluate(args) -> int:
     from piwan_jax import disturbance_registry as registry
 
-    if not args.prediction and not args.tracking and not args.matrix:
+    if not (args.prediction or args.tracking or args.matrix or args.flight):
         raise ValueError(
-            "choose what to evaluate: --prediction (Table I), --tracking (II) or --matrix"
+            "choose what to evaluate: --prediction (Table I), --tracking (II), --matrix or "
+            "--flight LOG"
         )
+    if args.flight:  # no model needed: scored first, so a missing model cannot hide it
+        _evaluate_flight(args)
+        if not (args.prediction or args.tracking or args.matrix):
+            return 0
     root = registry.checkpoint_root(args.models)
     if args.matrix:
         _evaluate_matrix(args, root)
@@ -932,6 +934,28 @@ def _cmd_evaluate(args) -> int:
     if args.prediction:
         _evaluate_prediction(args, root)
     return 0
+
+
+def _evaluate_flight(args) -> None:
+    from piwan_jax import dataset, flight_log, logs
+
+    path = Path(args.flight)
+    if path.suffix == ".npz":
+        if args.topic or args.hover_thrust is not None:
+            raise ValueError("--topic and --hover-thrust are for a log, not a dataset (.npz)")
+        data = dataset.load(path)
+    else:
+        data = logs.read_log(
+            path, segment_seconds=args.segment_seconds, hover_thrust=args.hover_thrust,
+            topics=args.topic,
+        )  # fmt: skip
+    table = flight_log.logged_tracking(data)
+    table["flight"] = str(path)
+    text = (
+        f"The logged controller's tracking error against its position set-point, per "
+        f"segment of {path} [m]\n" + flight_log.tracking_markdown(table)
+    )
+    _emit(args, table, text)
 
 
 def _evaluate_tracking(args, root: Path) -> None:

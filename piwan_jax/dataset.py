@@ -36,6 +36,8 @@ ARRAYS = ("states", "inputs", "accel", "nominal", "wind", "episode_wind")
 # Present when the data were flown under a sensing profile: the plant's true values, for
 # evaluation only (training reads ``states`` and ``accel``, what a user would have).
 TRUTH_ARRAYS = ("true_states", "true_accel")
+# Present in imported flight logs that carry the logged controller's position set-point.
+OPTIONAL_ARRAYS = (*TRUTH_ARRAYS, "setpoint")
 
 
 @struct.dataclass
@@ -53,6 +55,7 @@ class Dataset:
     control_dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)  # s/row
     true_states: jax.Array | None = None  # (E, N, 10) the plant's state, when states are estimates
     true_accel: jax.Array | None = None  # (E, N, 3) the plant's mean v', when accel is measured
+    setpoint: jax.Array | None = None  # (E, N, 3) a log's position set-point, NaN where none
 
     @property
     def label_truth(self) -> jax.Array:
@@ -96,7 +99,7 @@ def concatenate(parts) -> Dataset:
     if len({p.control_dt for p in parts}) != 1 or len({p.steps for p in parts}) != 1:
         raise ValueError("datasets to concatenate must share the control period and length")
     cat = {k: jnp.concatenate([getattr(p, k) for p in parts]) for k in ARRAYS}
-    for k in TRUTH_ARRAYS:
+    for k in OPTIONAL_ARRAYS:
         present = [getattr(p, k) is not None for p in parts]
         if any(present) and not all(present):
             raise ValueError(f"datasets to concatenate must all have {k} or none")
@@ -125,7 +128,7 @@ def save(dataset: Dataset, path) -> Path:
     )
     buf = _io.BytesIO()
     arrays = {k: np.asarray(getattr(dataset, k)) for k in ARRAYS}
-    for k in TRUTH_ARRAYS:
+    for k in OPTIONAL_ARRAYS:
         if getattr(dataset, k) is not None:
             arrays[k] = np.asarray(getattr(dataset, k))
     np.savez_compressed(
@@ -148,7 +151,7 @@ def load(path) -> Dataset:
     try:
         with np.load(_io.BytesIO(blob)) as z:
             arrays = {k: pytrees.array(z[k]) for k in ARRAYS}
-            arrays.update({k: pytrees.array(z[k]) for k in TRUTH_ARRAYS if k in z.files})
+            arrays.update({k: pytrees.array(z[k]) for k in OPTIONAL_ARRAYS if k in z.files})
             names = tuple(str(n) for n in z["names"])
             embedded = json.loads(str(z["meta"])) if "meta" in z.files else None
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:

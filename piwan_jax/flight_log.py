@@ -14,6 +14,8 @@ column              unit      meaning
 ``wx, wy, wz``      rad/s     commanded body rates
 ``ax, ay, az``      m/s^2     optional: measured linear acceleration ``v'`` (gravity in)
 ``wind_x, ...``     m/s       optional: wind velocity (kept for evaluation only)
+``px_d, py_d, pz_d``  m       optional: the logged controller's position set-point (empty or
+                              ``nan`` where it had none); ``piwan evaluate --flight`` scores it
 ``episode``         -         optional: integer flight id (default: one flight)
 ==================  ========  ===========================================================
 
@@ -50,20 +52,26 @@ INPUT = ("thrust", "wx", "wy", "wz")
 REQUIRED = ("t", *POSITION, *QUATERNION, *VELOCITY, *INPUT)
 ACCEL = ("ax", "ay", "az")
 WIND = ("wind_x", "wind_y", "wind_z")
+SETPOINT = ("px_d", "py_d", "pz_d")
 EPISODE = "episode"
+GAP_S = 0.5  # s between two rows of a log (ULog, bag) that splits a flight
 # A logged quaternion whose norm is this far from 1 is a units or column-order mistake, not
 # rounding: refuse it rather than silently normalising.
 QUAT_TOLERANCE = 0.05
 
 
-def write_csv(path, times, states, inputs, *, accel=None, wind=None, episode=None) -> Path:
+def write_csv(
+    path, times, states, inputs, *, accel=None, wind=None, episode=None, setpoint=None
+) -> Path:
     """Write a log with the documented columns atomically: ``times (M,)`` s, ``states (M, 10)``,
-    ``inputs (M, 4)``, optional ``accel (M, 3)``, ``wind (M, 3)`` and ``episode (M,)``."""
+    ``inputs (M, 4)``, optional ``accel (M, 3)``, ``wind (M, 3)``, ``setpoint (M, 3)`` and
+    ``episode (M,)``."""
     times = np.asarray(times, dtype=float)
     m = times.shape[0]
     header = ["t", *POSITION, *QUATERNION, *VELOCITY, *INPUT]
     blocks = [times.reshape(m, 1)]
-    named = [("states", states, 10), ("inputs", inputs, 4), ("accel", accel, 3), ("wind", wind, 3)]
+    named = [("states", states, 10), ("inputs", inputs, 4), ("accel", accel, 3),
+             ("wind", wind, 3), ("setpoint", setpoint, 3)]  # fmt: skip
     for label, values, width in named:
         if values is None:
             continue
@@ -73,7 +81,9 @@ def write_csv(path, times, states, inputs, *, accel=None, wind=None, episode=Non
                 f"{label} must have shape ({m}, {width}) to match times, got {values.shape}"
             )
         blocks.append(values)
-        header += {"accel": list(ACCEL), "wind": list(WIND)}.get(label, [])
+        header += {"accel": list(ACCEL), "wind": list(WIND), "setpoint": list(SETPOINT)}.get(
+            label, []
+        )
     if episode is not None:
         header.append(EPISODE)
         blocks.append(np.asarray(episode, dtype=float).reshape(m, 1))
@@ -81,12 +91,12 @@ def write_csv(path, times, states, inputs, *, accel=None, wind=None, episode=Non
     with io_lib.atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(header)
+        # time stamps in full (an epoch time needs 16 digits for microseconds); the rest
+        # at 9 significant digits, more than float32 holds
+        formats = {"t": "{:.17g}", EPISODE: "{:.0f}"}
         for row in table:
             writer.writerow(
-                [
-                    f"{v:.9g}" if h != EPISODE else str(int(v))
-                    for h, v in zip(header, row, strict=True)
-                ]
+                [formats.get(h, "{:.9g}").format(v) for h, v in zip(header, row, strict=True)]
             )
     return Path(path)
 
@@ -108,14 +118,19 @@ def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
                 f"{path} lacks the columns {', '.join(missing)}; the log needs "
                 f"{', '.join(REQUIRED)} (see `piwan import-csv --help`)"
             )
-        wanted = [h for h in header if h in (*REQUIRED, *ACCEL, *WIND, EPISODE)]
+        wanted = [h for h in header if h in (*REQUIRED, *ACCEL, *WIND, *SETPOINT, EPISODE)]
         index = [header.index(h) for h in wanted]
+        # a set-point may be missing where the logged controller had none (not position mode)
+        blank_ok = [h in SETPOINT for h in wanted]
         rows = []
         for line, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
             try:
-                rows.append([float(row[i]) for i in index])
+                rows.append([
+                    float("nan") if ok and not row[i].strip() else float(row[i])
+                    for i, ok in zip(index, blank_ok, strict=True)
+                ])  # fmt: skip
             except (ValueError, IndexError):
                 raise ValueError(
                     f"{path}, line {line}: every value of {', '.join(wanted)} must be a number"
@@ -123,8 +138,9 @@ def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
     if not rows:
         raise ValueError(f"{path} has a header but no data rows")
     table = np.asarray(rows, dtype=float)
-    if not np.all(np.isfinite(table)):
-        bad = int(np.argwhere(~np.isfinite(table))[0, 0]) + 2
+    checked = table[:, [not ok for ok in blank_ok]]
+    if not np.all(np.isfinite(checked)):
+        bad = int(np.argwhere(~np.isfinite(checked))[0, 0]) + 2
         raise ValueError(f"{path}, line {bad}: NaN or infinite value; drop or fill that sample")
     return wanted, table
 
@@ -175,8 +191,9 @@ def _check_flight(path, eid, t, q) -> None:
 def resample_flight(rows: np.ndarray, col: dict, dt: float, smooth_window: int):
     """One flight's rows on the control grid of period ``dt``: states ``(K, 10)``, inputs
     ``(K, 4)``, labels ``(K - 1, 3)`` (the mean acceleration of each step: the logged one
-    averaged over the step, else the Savitzky-Golay derivative of velocity) and wind
-    ``(K, 3)`` (zeros when not logged)."""
+    averaged over the step, else the Savitzky-Golay derivative of velocity), wind
+    ``(K, 3)`` (zeros when not logged) and the position set-point ``(K, 3)`` (NaN where the
+    log has none)."""
     t = rows[:, col["t"]]
     q = rows[:, [col[c] for c in QUATERNION]]
     q = continuous_signs(q)
@@ -194,16 +211,19 @@ def resample_flight(rows: np.ndarray, col: dict, dt: float, smooth_window: int):
         a = np.diff(_savgol_smooth(v, int(smooth_window)), axis=0) / dt
     has_wind = all(c in col for c in WIND)
     w = resample(t, rows[:, [col[c] for c in WIND]], grid) if has_wind else np.zeros_like(p)
-    return np.concatenate([p, q, v], axis=1), u, a, w
+    if all(c in col for c in SETPOINT):
+        sp = resample(t, rows[:, [col[c] for c in SETPOINT]], grid)
+    else:
+        sp = np.full_like(p, np.nan)
+    return np.concatenate([p, q, v], axis=1), u, a, w, sp
 
 
-def segments(x, u, a, w, length: int):
-    """Cut one resampled flight into whole episodes of ``length`` steps (the remainder is
-    dropped): a list of ``(states, inputs, labels, wind)``, each ``(length, ...)``."""
-    return [
-        (x[s : s + length], u[s : s + length], a[s : s + length], w[s : s + length])
-        for s in range(0, len(a) - length + 1, length)
-    ]
+def segments(arrays, length: int):
+    """Cut one resampled flight's ``arrays`` (e.g. states, inputs, labels, wind) into whole
+    episodes of ``length`` steps, as many as the shortest array holds (the remainder is
+    dropped): a list of tuples of ``(length, ...)`` arrays."""
+    n = min(len(a) for a in arrays)
+    return [tuple(a[s : s + length] for a in arrays) for s in range(0, n - length + 1, length)]
 
 
 def check_settings(dt, segment_seconds, smooth_window) -> None:
@@ -268,7 +288,7 @@ def from_table(
     for eid in np.unique(episode_ids):
         rows = table[episode_ids == eid]
         _check_flight(path, eid, rows[:, col["t"]], rows[:, [col[c] for c in QUATERNION]])
-        cut = segments(*resample_flight(rows, col, dt, smooth_window), length)
+        cut = segments(resample_flight(rows, col, dt, smooth_window), length)
         pieces += cut
         names += [f"{stem}:{int(eid)}"] * len(cut)
     if not pieces:
@@ -276,15 +296,16 @@ def from_table(
             f"{path}: no flight is longer than segment_seconds={segment_seconds} s; "
             "lower --segment-seconds"
         )
-    states, inputs, accels, winds = (
+    states, inputs, accels, winds, setpoints = (
         np.stack(part).astype(np.float32) for part in zip(*pieces, strict=True)
     )
+    has_setpoint = bool(np.isfinite(setpoints).any())
     nom = jax.jit(jax.vmap(jax.vmap(nominal.accel)))(jnp.asarray(states), jnp.asarray(inputs))
     meta = {
         "format": dataset_lib.FORMAT,
         "kind": kind,
         "source": str(path),
-        "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "source_sha256": file_digest(path),
         "config": {
             "dt": dt,
             "segment_seconds": segment_seconds,
@@ -292,6 +313,7 @@ def from_table(
             "labels": "measured" if has_accel else "savitzky-golay",
         },
         "flights": int(len(np.unique(episode_ids))),
+        "setpoint": has_setpoint,
         "version": dataset_lib.version(),
         **(extra or {}),
     }
@@ -305,4 +327,102 @@ def from_table(
         names=tuple(names),
         meta=json.dumps(meta, sort_keys=True),
         control_dt=float(dt),
+        setpoint=jnp.asarray(setpoints) if has_setpoint else None,
     )
+
+
+def logged_tracking(data) -> dict:
+    """The logged controller's tracking error of a dataset with a position set-point
+    (``Dataset.setpoint``): per segment and overall, the RMSE and the largest error of the
+    position against the set-point, in m, over the steps that had one."""
+    if data.setpoint is None:
+        source = json.loads(data.meta or "{}").get("source", "this dataset")
+        raise ValueError(
+            f"{source} has no position set-point to score the logged controller against: "
+            "import a log that has one (PX4 trajectory_setpoint, a ROS bag with --topic "
+            "reference=TOPIC, or a CSV with px_d, py_d, pz_d columns)"
+        )
+    err = np.linalg.norm(np.asarray(data.states)[..., :3] - np.asarray(data.setpoint), axis=-1)
+    scored = np.isfinite(err)  # (E, N)
+    rows, seen = [], {}
+    for i, name in enumerate(data.names or [f"episode:{i}" for i in range(len(err))]):
+        seen[name] = seen.get(name, -1) + 1
+        e = err[i][scored[i]]
+        rows.append({
+            "segment": f"{name}#{seen[name]}",
+            "steps": int(scored[i].sum()),
+            "rmse": float(np.sqrt(np.mean(e**2))) if len(e) else None,
+            "max": float(e.max()) if len(e) else None,
+        })  # fmt: skip
+    every = err[scored]
+    return {
+        "metric": "position error |p - p_setpoint| [m] of the logged controller, per step "
+        "with a set-point",
+        "source": json.loads(data.meta or "{}").get("source"),
+        "segments": rows,
+        "overall": {
+            "steps": int(scored.sum()),
+            "rmse": float(np.sqrt(np.mean(every**2))) if len(every) else None,
+            "max": float(every.max()) if len(every) else None,
+        },
+    }
+
+
+def tracking_markdown(table: dict) -> str:
+    """``logged_tracking``'s table: a row per segment and the overall row."""
+
+    def cell(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = ["| segment | steps scored | RMSE [m] | max [m] |", "| --- | --- | --- | --- |"]
+    for r in [*table["segments"], {"segment": "overall", **table["overall"]}]:
+        lines.append(f"| {r['segment']} | {r['steps']} | {cell(r['rmse'])} | {cell(r['max'])} |")
+    return "\n".join(lines)
+
+
+def held(t_from: np.ndarray, values: np.ndarray, t_to: np.ndarray) -> np.ndarray:
+    """The last of ``values`` at or before each of ``t_to`` (zero-order hold; the first
+    value before ``t_from[0]``)."""
+    idx = np.clip(np.searchsorted(t_from, t_to, side="right") - 1, 0, len(t_from) - 1)
+    return np.asarray(values)[idx]
+
+
+def from_rows(
+    path, t, p, q, v, u, airborne, *, accel=None, setpoint=None, dt, segment_seconds,
+    smooth_window, name=None, kind, extra=None,
+):  # fmt: skip
+    """The dataset of a log's rows already in this package's frames (what the ULog and bag
+    readers share): time stamps ``t (M,)`` s, position ``p``, attitude ``q``, velocity
+    ``v``, input ``u (M, 4)``, ``airborne (M,)`` bool, optional ``accel (M, 3)`` (the
+    label) and ``setpoint (M, 3)``. A flight is a run of airborne rows with no gap over
+    ``GAP_S``; only airborne rows are kept."""
+    new = np.concatenate([[True], (np.diff(t) > GAP_S) | (airborne[1:] & ~airborne[:-1])])
+    episode = np.cumsum(new) - 1
+    columns = [*POSITION, *QUATERNION, *VELOCITY, *INPUT]
+    blocks = [t[:, None], p, q, v, u]
+    if accel is not None:
+        columns += list(ACCEL)
+        blocks.append(accel)
+    checked = np.concatenate(blocks, axis=1)[airborne]
+    if not len(checked):
+        raise ValueError(f"{path}: the vehicle is never armed and airborne in this log")
+    if not np.all(np.isfinite(checked)):
+        raise ValueError(f"{path}: NaN or infinite values in the airborne rows")
+    if setpoint is not None:  # NaN allowed: where the logged controller had none
+        columns += list(SETPOINT)
+        blocks.append(setpoint)
+    table = np.concatenate([*blocks, episode[:, None].astype(float)], axis=1)[airborne]
+    return from_table(
+        path, ["t", *columns, EPISODE], table, dt=dt, segment_seconds=segment_seconds,
+        smooth_window=smooth_window, name=name, kind=kind, extra=extra,
+    )  # fmt: skip
+
+
+def file_digest(path) -> str:
+    """SHA-256 of a log file, or of a log directory's files (a ROS 2 bag) in name order."""
+    path = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(path.rglob("*")) if path.is_dir() else [path]:
+        if f.is_file():
+            h.update(f.read_bytes())
+    return h.hexdigest()

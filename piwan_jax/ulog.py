@@ -14,6 +14,9 @@ key            default topic                     what is read
 ``hover``      ``hover_thrust_estimate``         ``hover_thrust`` where ``valid`` (optional)
 ``landed``     ``vehicle_land_detected``         ``landed`` (optional)
 ``status``     ``vehicle_status``                ``arming_state`` (2: armed)
+``reference``  ``trajectory_setpoint``           ``position[0..2]`` (NED; 2016:
+               (2016: ``vehicle_local_position_   ``x, y, z``): the logged controller's position
+               setpoint``)                       set-point, NaN where it had none (optional)
 =============  ================================  ==============================================
 
 Frames: PX4 logs NED (world) and FRD (body); the dataset is ENU (x east, y north, z up) and
@@ -24,9 +27,9 @@ hover thrust`` (a linear thrust curve), the hover thrust from ``hover_thrust_est
 label is ``vehicle_local_position``'s acceleration (NED kinematic acceleration, i.e. ``v'``
 rotated to ENU) where logged, else the Savitzky-Golay derivative of velocity, as for a CSV.
 Rows are kept where the vehicle is armed and not landed, on the rate set-points' time
-stamps; a gap of more than ``GAP_S`` between them, or a landing, starts a new flight; each
-flight is resampled to the control period and cut into equal segments like a CSV's
-(``flight_log.from_table``).
+stamps; a gap of more than ``flight_log.GAP_S`` between them, or a landing, starts a new
+flight; each flight is resampled to the control period and cut into equal segments like a
+CSV's (``flight_log.from_rows``).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piwan_jax import defaults
+from piwan_jax import defaults, frames
 from piwan_jax import flight_log as flight_log_lib
 
 TOPICS = {
@@ -46,33 +49,20 @@ TOPICS = {
     "hover": "hover_thrust_estimate",
     "landed": "vehicle_land_detected",
     "status": "vehicle_status",
+    "reference": "trajectory_setpoint",
 }
-OPTIONAL = ("hover", "landed")
+OPTIONAL = ("hover", "landed", "reference")
+# PX4 before trajectory_setpoint (2016): the position controller's set-point topic
+REFERENCE_2016 = "vehicle_local_position_setpoint"
 ARMED = 2  # vehicle_status.arming_state: ARMING_STATE_ARMED, in both generations
 _resample = flight_log_lib.resample  # linear interpolation, per column
-GAP_S = 0.5  # s between two rate set-points that splits a flight
-_Q_ENU_NED = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])  # w, x, y, z
-_Q_FRD_FLU = np.array([0.0, 1.0, 0.0, 0.0])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of ``(..., 4)`` quaternions, w first."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)  # fmt: skip
-
-
-def ned_to_enu(v: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` NED vectors in ENU."""
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+_held = flight_log_lib.held  # zero-order hold
+ned_to_enu = frames.ned_to_enu  # (re-exported: the ULog's world frame)
 
 
 def attitude_to_enu_flu(q_ned_frd: np.ndarray) -> np.ndarray:
     """``(..., 4)`` PX4 attitudes (FRD body to NED) as FLU body to ENU, w first."""
-    return _quat_mul(_quat_mul(_Q_ENU_NED, q_ned_frd), _Q_FRD_FLU)
+    return frames.attitude_to_enu_flu(q_ned_frd, world_ned=True, body_frd=True)
 
 
 def _topic(log, key: str, names: dict, available: list[str]):
@@ -96,12 +86,6 @@ def _fields(data: dict, names, topic: str) -> np.ndarray:
             f"(it has {', '.join(sorted(data))})"
         )
     return np.stack([np.asarray(data[n], dtype=float) for n in names], axis=-1)
-
-
-def _held(t_from, values, t_to):
-    """The last value at or before each of ``t_to`` (the first one before it)."""
-    idx = np.clip(np.searchsorted(t_from, t_to, side="right") - 1, 0, len(t_from) - 1)
-    return np.asarray(values)[idx]
 
 
 def read_ulog(
@@ -147,6 +131,10 @@ def from_ulog(
     status = _topic(log, "status", names, available)
     hover = _topic(log, "hover", names, available)
     landed = _topic(log, "landed", names, available)
+    reference, reference_name = _topic(log, "reference", names, available), names["reference"]
+    if reference is None and reference_name == TOPICS["reference"]:
+        reference_name = REFERENCE_2016
+        reference = _topic(log, "reference", {"reference": reference_name}, available)
 
     t = np.asarray(rates["timestamp"], dtype=float) * 1e-6  # s, the rows' time stamps
     t_pos = np.asarray(pos["timestamp"], dtype=float) * 1e-6
@@ -163,7 +151,7 @@ def from_ulog(
     q = _resample(t_att, q_log, t)
     q = attitude_to_enu_flu(q / np.linalg.norm(q, axis=1, keepdims=True))
     body = _fields(rates, ("roll", "pitch", "yaw"), names["rates"])[inside]
-    w = body * np.array([1.0, -1.0, -1.0])
+    w = frames.frd_to_flu(body)
     if "thrust_body[2]" in rates:
         thrust, thrust_field = -np.asarray(rates["thrust_body[2]"], dtype=float), "thrust_body[2]"
     else:
@@ -197,26 +185,24 @@ def from_ulog(
     if landed is not None:
         t_ld = np.asarray(landed["timestamp"], dtype=float) * 1e-6
         airborne &= _held(t_ld, np.asarray(landed["landed"], dtype=float), t) == 0
-    # a flight: a run of airborne rows with no gap between consecutive set-points
-    new = np.concatenate([[True], (np.diff(t) > GAP_S) | (airborne[1:] & ~airborne[:-1])])
-    episode = np.cumsum(new) - 1
-    keep = airborne
-    columns = [*flight_log_lib.POSITION, *flight_log_lib.QUATERNION, *flight_log_lib.VELOCITY,
-               *flight_log_lib.INPUT]  # fmt: skip
-    blocks = [t[:, None], p, q, v, collective[:, None], w]
-    labels = "savitzky-golay"
+    a, labels = None, "savitzky-golay"
     if all(k in pos for k in ("ax", "ay", "az")):
         a = ned_to_enu(_resample(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t))
-        if np.all(np.isfinite(a[keep])):
-            columns += list(flight_log_lib.ACCEL)
-            blocks.append(a)
+        if np.all(np.isfinite(a[airborne])):
             labels = f"{names['position']}.ax/ay/az"
-    table = np.concatenate([*blocks, episode[:, None].astype(float)], axis=1)[keep]
-    if not len(table):
-        raise ValueError(f"{path}: the vehicle is never armed and airborne in this log")
-    if not np.all(np.isfinite(table)):
-        raise ValueError(f"{path}: NaN or infinite values in the airborne rows")
-    header = ["t", *columns, flight_log_lib.EPISODE]
+        else:
+            a = None
+    sp, setpoint_source = None, None
+    if reference is not None:
+        fields = ("position[0]", "position[1]", "position[2]")
+        if not all(f in reference for f in fields):
+            fields = ("x", "y", "z")
+        t_sp = np.asarray(reference["timestamp"], dtype=float) * 1e-6
+        # a set-point holds until the next (a step, not a ramp); NaN where PX4 controlled
+        # velocity or attitude instead of position
+        sp = ned_to_enu(_held(t_sp, _fields(reference, fields, reference_name), t))
+        sp[t < t_sp[0]] = np.nan
+        setpoint_source = f"{reference_name}.{'/'.join(fields)}, held"
     extra = {
         "log": {
             "format": "ulog",
@@ -225,12 +211,14 @@ def from_ulog(
             "thrust": f"{names['rates']}.{thrust_field}, m/s^2 = g * thrust / hover thrust",
             "hover_thrust": hover_source,
             "labels": labels,
+            "setpoint": setpoint_source,
             "airborne": f"{names['status']}.arming_state == {ARMED}"
             + (f" and {names['landed']}.landed == 0" if landed is not None else ""),
             "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         }
     }
-    return flight_log_lib.from_table(
-        path, header, table, dt=dt, segment_seconds=segment_seconds,
+    return flight_log_lib.from_rows(
+        path, t, p, q, v, np.concatenate([collective[:, None], w], axis=1), airborne,
+        accel=a, setpoint=sp, dt=dt, segment_seconds=segment_seconds,
         smooth_window=smooth_window, name=name, kind="import-ulog", extra=extra,
     )  # fmt: skip

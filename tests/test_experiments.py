@@ -243,3 +243,20 @@ def test_check_physics_dob_flies_both_on_training_cells(capsys):
     assert code == (0 if record["ok"] else 1) and record["ok"] == result["no_worse"]
     assert result["ratio"] == result["physics-dob"] / result["dob"]
     assert len(record["rows"]) == 1 and len(record["rows"][0]) == len(record["columns"])
+
+
+def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from experiments import write_sample_bag
+    from piwan_jax import rosbag
+
+    out = tmp_path / "bag"
+    argv = ["--out", str(out), "--trajectory", "circle", "--wind", "3,1", "--seconds", "1.0"]
+    assert write_sample_bag.main([*argv, "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["flight"]["steps"] == 50 and record["flight"]["rmse"] > 0
+    data = rosbag.read_bag(
+        out, hover_thrust=record["hover_thrust"], segment_seconds=0.48,
+        topics={"reference": "/reference"},
+    )  # fmt: skip
+    assert data.num_episodes == 2 and data.setpoint is not None

@@ -176,3 +176,33 @@ def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_pa
     argv_short = ["evaluate", "--prediction", "--test-data", str(short)]
     assert cli.main([*argv_short, "--models", str(tmp_path / "models")]) == 2
     assert "nothing to score" in capsys.readouterr().err
+
+
+def test_a_csv_setpoint_may_be_blank_and_is_scored_where_given(tmp_path):
+    """``px_d, py_d, pz_d``: kept as the dataset's set-point, blank where the logged
+    controller had none; ``logged_tracking`` scores only the rows that have one."""
+    times, states, inputs, _ = _synthetic_log(rate=50.0, flights=1)
+    setpoint = states[:, :3] + np.array([0.3, 0.0, -0.4])  # 0.5 m off everywhere
+    path = flight_log.write_csv(tmp_path / "sp.csv", times, states, inputs, setpoint=setpoint)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cols = [header.index(c) for c in flight_log.SETPOINT]
+    for i, line in enumerate(lines[1:76], start=1):  # the first 1.5 s: no set-point
+        cells = line.split(",")
+        for c in cols:
+            cells[c] = ""
+        lines[i] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    ds = flight_log.read_csv(path, segment_seconds=LONG_S)
+    assert ds.setpoint.shape == ds.states.shape[:2] + (3,)
+    table = flight_log.logged_tracking(ds)
+    first, second = table["segments"][:2]
+    assert first["steps"] == 0 and first["rmse"] is None
+    np.testing.assert_allclose(second["rmse"], 0.5, rtol=1e-5)
+    assert 0 < second["steps"] < 50 and table["overall"]["steps"] == second["steps"]
+    saved = data_lib.load(data_lib.save(ds, tmp_path / "sp.npz"))
+    np.testing.assert_array_equal(np.asarray(saved.setpoint), np.asarray(ds.setpoint))
+    assert (
+        data_lib.load(data_lib.save(ds.replace(setpoint=None), tmp_path / "no.npz")).setpoint
+        is None
+    )

@@ -35,7 +35,7 @@ def _imports(path: Path) -> set[str]:
 # The package's layers, lowest first: a module imports only modules of its own layer or
 # of a layer below (only the command sits above the package root).
 LAYERS = (
-    ("defaults", "hosts", "io", "pytrees", "linalg", "_compat"),  # constants, processes, files
+    ("defaults", "hosts", "io", "pytrees", "linalg", "_compat", "frames"),  # constants, files
     ("nominal", "sharding", "graphs"),
     ("trajectories", "wind"),
     ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
@@ -48,7 +48,8 @@ LAYERS = (
     ("episode",),  # one batched episode scan
     ("closed_loop",),  # run / fly / track / track_many
     ("dataset", "flight_log"),
-    ("ulog",),  # PX4 logs, through flight_log's table
+    ("ulog", "rosbag"),  # PX4 logs and ROS bags, through flight_log's rows
+    ("logs",),  # any log by its kind
     ("collect",),
     ("train", "tuning", "prediction"),
     ("evaluate", "plots"),

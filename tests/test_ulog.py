@@ -67,17 +67,25 @@ def test_the_2016_topic_names_read_alike():
     new = pyulog.ULog(str(SAMPLE))
     old = pyulog.ULog(str(SAMPLE))
     for d in old.data_list:
+        if d.name == "vehicle_local_position_setpoint":
+            d.name = "unused"  # its place is taken by the set-point below
         if d.name == "vehicle_rates_setpoint":
             d.data["thrust"] = -d.data.pop("thrust_body[2]")
         if d.name == "vehicle_local_position":
             for k in ("ax", "ay", "az"):
                 d.data.pop(k)
+        if d.name == "trajectory_setpoint":  # 2016: the set-point's topic and fields
+            d.name = "vehicle_local_position_setpoint"
+            for i, k in enumerate("xyz"):
+                d.data[k] = d.data.pop(f"position[{i}]")
     kw = dict(dt=0.02, segment_seconds=5.0, smooth_window=9, hover_thrust=None,
               names=ulog.TOPICS)  # fmt: skip
     a, b = ulog.from_ulog(new, SAMPLE, **kw), ulog.from_ulog(old, SAMPLE, **kw)
     np.testing.assert_allclose(np.asarray(b.inputs), np.asarray(a.inputs), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(b.states), np.asarray(a.states), rtol=1e-6)
     assert json.loads(b.meta)["log"]["labels"] == "savitzky-golay"
+    np.testing.assert_allclose(np.asarray(b.setpoint), np.asarray(a.setpoint), rtol=1e-6)
+    assert json.loads(b.meta)["log"]["setpoint"].startswith("vehicle_local_position_setpoint.x")
     assert json.loads(b.meta)["log"]["thrust"].startswith("vehicle_rates_setpoint.thrust,")
 
 
@@ -125,3 +133,24 @@ def test_thrust_without_a_hover_thrust_is_refused():
     with pytest.raises(ValueError, match="--hover-thrust"):
         ulog.from_ulog(log, SAMPLE, hover_thrust=None, **kw)
     assert ulog.from_ulog(log, SAMPLE, hover_thrust=0.48, **kw).num_episodes == 2
+
+
+def test_the_logged_controller_is_scored_against_trajectory_setpoint(capsys):
+    """``evaluate --flight`` on the sample: its set-point from pyulog's own arrays (the last
+    ``trajectory_setpoint`` before a step, NED to ENU) and the RMSE from them."""
+    log = pyulog.ULog(str(SAMPLE))
+    data = ulog.read_ulog(SAMPLE, segment_seconds=5.0)
+    sp = next(d.data for d in log.data_list if d.name == "trajectory_setpoint")
+    # nearly every imported set-point is one pyulog holds, NED z turned up (the rest lie
+    # on a resampling step between two), and the climb's 2.19 m is there
+    held = {round(float(v), 3) for v in -np.asarray(sp["position[2]"], float) if np.isfinite(v)}
+    z = np.asarray(data.setpoint)[..., 2].ravel()
+    assert np.isfinite(z).all()
+    assert np.mean([round(float(v), 3) in held for v in z]) > 0.95
+    np.testing.assert_allclose(z.max(), max(held), atol=2e-3)
+    assert cli.main(["evaluate", "--flight", str(SAMPLE), "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    err = np.linalg.norm(np.asarray(data.states)[..., :3] - np.asarray(data.setpoint), axis=-1)
+    np.testing.assert_allclose(table["overall"]["rmse"], np.sqrt(np.mean(err**2)), rtol=1e-5)
+    assert table["overall"]["steps"] == err.size and len(table["segments"]) == 2
+    assert 0.01 < table["overall"]["rmse"] < 0.5  # a SITL hover-and-climb tracks to cm
