@@ -105,6 +105,7 @@ def _ned_bag(path, *, climb_rate=1.0, ros1=False):
     with Writer(path, version=9) as w:
         odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=store)
         cmd = w.add_connection("/cmd", "mavros_msgs/msg/AttitudeTarget", typestore=store)
+        imu = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=store)
         for k in range(101):
             t = 10.0 + 0.02 * k
             pose = T["geometry_msgs/msg/Pose"](
@@ -127,6 +128,15 @@ def _ned_bag(path, *, climb_rate=1.0, ros1=False):
                 body_rate=vec("Vector3", 0.1, 0.0, 0.2), thrust=np.float32(HOVER),
             )  # fmt: skip
             w.write(cmd, int(t * 1e9), store.serialize_cdr(target, target.__msgtype__))
+            # level, pushed forward at 1 m/s^2: the specific force in FRD is (1, 0, -g)
+            reading = T["sensor_msgs/msg/Imu"](
+                header=header(t, "imu_frd"), orientation=q_east,
+                orientation_covariance=np.zeros(9), angular_velocity=vec("Vector3", 0, 0, 0),
+                angular_velocity_covariance=np.zeros(9),
+                linear_acceleration=vec("Vector3", 1.0, 0.0, -9.81),
+                linear_acceleration_covariance=np.zeros(9),
+            )  # fmt: skip
+            w.write(imu, int(t * 1e9), store.serialize_cdr(reading, reading.__msgtype__))
     return path
 
 
@@ -149,7 +159,14 @@ def test_frames_a_known_climb_and_a_known_yaw(tmp_path):
     log = json.loads(data.meta)["log"]
     assert log["frames"]["world"] == "odom_ned: NED -> ENU"
     assert log["frames"]["body"] == "base_link_frd: FRD -> FLU"
-    assert log["airborne"].startswith("every row")
+    assert log["airborne"].startswith("every row") and log["labels"] == "savitzky-golay"
+    # the IMU as the label: forward (east) 1 m/s^2, gravity taken out
+    imu = rosbag.read_bag(
+        tmp_path / "ned", segment_seconds=1.0, hover_thrust=HOVER, topics={"accel": "/imu"}
+    )
+    np.testing.assert_allclose(imu.accel, np.broadcast_to([1.0, 0.0, 0.0], imu.accel.shape),
+                               atol=1e-5)  # fmt: skip
+    assert json.loads(imu.meta)["log"]["labels"].startswith("/imu.linear_acceleration")
 
 
 def test_malformed_bags_are_refused_with_one_line(flight, tmp_path, capsys):
