@@ -1016,28 +1016,32 @@ def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax import dataset, evaluate, train
     from piwan_jax import disturbance_registry as registry
 
-    # The models of the profile the test data are sensed with (the one lookup rule).
-    dirs = {v: registry.model_directory(v, root, args.sensing) for v in defaults.VARIANTS}
-    trained = {v: train.load_model(d) for v, d in dirs.items() if d.is_dir()}
-    if not trained:
-        raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
     test_path = Path(args.test_data)
     if test_path.is_file():
         test = dataset.load(test_path)
     else:
         test = evaluate.collect_test(
             seconds=args.seconds, progress=not args.json, sensing=args.sensing,
-            sensing_set=args.sensing_set,
+            sensing_set=args.sensing_set, aero=getattr(args, "aero", "basic"),
         )  # fmt: skip
         dataset.save(test, test_path)
+    # The models of the profile the test data are sensed with and of the aerodynamics they
+    # were flown under (the one lookup rule).
+    dirs = {
+        v: registry.model_directory(v, root, args.sensing, test.aero) for v in defaults.VARIANTS
+    }
+    trained = {v: train.load_model(d) for v, d in dirs.items() if d.is_dir()}
+    if not trained:
+        raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
     window = max(m.spec.window for m in trained.values())
     if test.steps < window:
         raise ValueError(
             f"{test_path} has episodes of {test.steps} steps, shorter than the models' window "
             f"of {window}: nothing to score (import with a longer --segment-seconds)"
         )
-    online = evaluate.online_estimators(trained, models_dir=root)
+    online = evaluate.online_estimators(trained, models_dir=root, aero=test.aero)
     table = evaluate.prediction_table(test, trained, window, online)
+    table["aero"] = test.aero
     table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
     head = (
         f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "

@@ -10,6 +10,20 @@ Named variants are looked up by one rule, the same for every command and API cal
    package was installed without them).
 
 The library reads ``$PIWAN_CHECKPOINTS`` but never writes it: a directory is passed, not set.
+
+Within a root, a model is found by the plant's aerodynamics and the sensing profile together
+(``model_directory``): ``<root>/<aero>/<profile>/<variant>``, the first that exists of
+
+1. the model of both (``full/mocap/pi-wan``; the ``basic`` and ``ideal`` levels are not
+   written: ``mocap/pi-wan``, ``full/pi-wan``, ``pi-wan``);
+2. the aerodynamics' ideal-sensing model (``full/pi-wan``);
+3. the profile's model of the basic plant (``mocap/pi-wan``);
+4. the root's model (``pi-wan``),
+
+with a one-line notice on stderr whenever it is not the first. physics-dob's file follows
+the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's). The tuned
+estimator settings (``dob.json``, ``pi-wan/adaptation.json``, physics-dob's ``profiles``)
+are the root's under every aerodynamics: they were tuned once, on the basic plant.
 """
 
 from __future__ import annotations
@@ -61,31 +75,47 @@ def is_learned(controller: str) -> bool:
 _NOTICED: set = set()
 
 
-def model_directory(controller: str, models_dir=None, profile: str = "ideal") -> Path:
-    """The directory of a learned controller's model: for a sensing ``profile`` other than
-    ``ideal``, ``<root>/<profile>/<variant>`` when it exists (a model trained on the data
-    that profile records), else ``<root>/<variant>`` with a one-line notice on stderr."""
+def model_directory(
+    controller: str, models_dir=None, profile: str = "ideal", aero: str = "basic"
+) -> Path:
+    """The directory of a learned controller's model for a sensing ``profile`` and the
+    plant's aerodynamics ``aero``, by the module's rule (a notice on stderr when it falls
+    back)."""
     check(controller)
     controller = defaults.DERIVED.get(controller, controller)
     if controller not in LEARNED:
         return Path(controller)
     root = checkpoint_root(models_dir)
-    if profile != defaults.DEFAULT_SENSING:
-        own = root / profile / controller
-        if own.is_dir():
-            return own
+    levels = [
+        (a, p) for a in dict.fromkeys((aero, "basic")) for p in dict.fromkeys((profile, "ideal"))
+    ]
+    found = [root.joinpath(*_levels(a, p), controller) for a, p in levels]
+    chosen = next((d for d in found if d.is_dir()), found[-1])
+    if chosen != found[0]:
+        wanted = " ".join(w for w in (profile, f"{aero}-aero") if w not in ("ideal", "basic-aero"))
         _notice(
-            (profile, controller, str(root)),
-            f"notice: no {profile} model of {controller} in {root}; using {root / controller}",
+            (profile, aero, controller, str(root)),
+            f"notice: no {wanted} model of {controller} in {root}; using {chosen}",
         )
-    return root / controller
+    return chosen
 
 
-def load_model(controller: str, models_dir=None, profile: str = "ideal") -> checkpoint.TrainedModel:
+def _levels(aero: str, profile: str) -> tuple[str, ...]:
+    """The sub-directories of a root for ``aero`` and ``profile`` (none for the defaults)."""
+    return tuple(
+        level
+        for level, default in ((aero, "basic"), (profile, defaults.DEFAULT_SENSING))
+        if level != default
+    )
+
+
+def load_model(
+    controller: str, models_dir=None, profile: str = "ideal", aero: str = "basic"
+) -> checkpoint.TrainedModel:
     """The trained model behind a learned controller name or a model directory."""
     if not is_learned(check(controller)):
         raise ValueError(f"controller {controller!r} has no trained model")
-    return checkpoint.load_model(model_directory(controller, models_dir, profile))
+    return checkpoint.load_model(model_directory(controller, models_dir, profile, aero))
 
 
 def make_estimator(
@@ -99,11 +129,13 @@ def make_estimator(
     models_dir=None,
     profile: str = "ideal",
     tuned: dict | None = None,
+    aero: str = "basic",
 ) -> disturbance_lib.Estimator:
     """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
     is in its prediction model), ``dob`` the observer, a variant name its model (training
-    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile``, see
-    ``model_directory``), or any model directory; ``model`` reuses one already loaded.
+    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile`` and plant
+    aerodynamics ``aero``, see ``model_directory``), or any model directory; ``model``
+    reuses one already loaded.
     ``pi-wan-horizon`` and ``pi-wan-adaptive`` are PI-WAN's model with the residual along
     the horizon (and online adaptation); their tuned parameters come from the model
     directory's ``adaptation.json`` (the DOB's from the shipped ``checkpoints/dob.json``),
@@ -113,14 +145,14 @@ def make_estimator(
         return disturbance_lib.make("none", n_t=n_t, every=every)
     if controller == "physics-dob":
         return physics_estimator(models_dir=models_dir, profile=profile, gain=gain, every=every,
-                                 tuned=tuned)  # fmt: skip
+                                 tuned=tuned, aero=aero)  # fmt: skip
     if controller == "dob":
         tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
         # its window is chosen with the rest (a grid on the training trajectories)
         est = disturbance_lib.make("dob", gain=gain, n_t=int(tuned.get("n_t", n_t)), every=every)
         return _with_tuned(est, tuned)
     if model is None:
-        model = load_model(controller, models_dir, profile)
+        model = load_model(controller, models_dir, profile, aero)
     if controller not in defaults.DERIVED:
         return disturbance_lib.make(
             "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every
@@ -137,17 +169,25 @@ def make_estimator(
     return _with_tuned(est, tuned)
 
 
-def physics_file(models_dir=None) -> Path:
+def physics_file(models_dir=None, aero: str = "basic") -> Path:
     """``physics-dob``'s file in a checkpoint root: the coefficients ``piwan identify``
-    wrote and the filter settings tuned per sensing profile (``piwan_jax.identify``)."""
+    wrote and the filter settings tuned per sensing profile (``piwan_jax.identify``);
+    ``<root>/<aero>/`` holds the file of a plant other than ``basic`` (the root's, with a
+    notice, where it has none)."""
     from piwan_jax import identify
 
-    return checkpoint_root(models_dir) / identify.FILE
+    root = checkpoint_root(models_dir)
+    if aero != "basic":
+        own = root / aero / identify.FILE
+        if own.is_file():
+            return own
+        _notice(("physics", aero, str(root)), f"notice: no {own}; using {root / identify.FILE}")
+    return root / identify.FILE
 
 
 def physics_estimator(
     *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
-    every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None,
+    every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None, aero: str = "basic",
 ) -> disturbance_lib.Estimator:  # fmt: skip
     """``physics-dob``'s estimator from ``physics_file(models_dir)`` (the shipped one, with a
     notice, when that root has none): the identified coefficients and the settings tuned
@@ -155,7 +195,7 @@ def physics_estimator(
     (``{}``: the defaults) overrides the file's settings."""
     from piwan_jax import aero_filter, identify
 
-    path = physics_file(models_dir)
+    path = physics_file(models_dir, aero)
     if not path.is_file() and path != shipped_root() / identify.FILE:
         shipped = shipped_root() / identify.FILE
         _notice(("physics", str(path)), f"notice: no {path}; using {shipped}")
@@ -170,6 +210,10 @@ def physics_estimator(
     prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
     if tuned is None:
         profiles = record.get("profiles", {})
+        base = checkpoint_root(models_dir) / identify.FILE
+        if not profiles and path != base and base.is_file():
+            # another plant's coefficients, the settings tuned once on the basic plant
+            profiles, path = identify.read(base).get("profiles", {}), base
         chosen = profile if profile in profiles else "ideal"
         if chosen not in profiles:
             _notice(("physics-tuned", str(path)), f"notice: {path} has no tuned settings; "

@@ -97,13 +97,16 @@ def fly_cells(
         model = None
         if registry.is_learned(name):
             # once, for every seed; per profile where a model was trained on its data
-            model = registry.load_model(name, settings.models_dir, profile.profile)
+            model = registry.load_model(
+                name, settings.models_dir, profile.profile, plant.params.aero
+            )
         seeds = 1 if model is None or not all_seeds else model.seeds
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
             est = registry.make_estimator(
-                name, seed=s, model=model, models_dir=settings.models_dir, profile=profile.profile
-            )
+                name, seed=s, model=model, models_dir=settings.models_dir,
+                profile=profile.profile, aero=plant.params.aero,
+            )  # fmt: skip
             ctrl = closed_loop.mpc_controller(
                 name, plant, estimator=est, reference=settings.reference,
                 actuator_model=settings.actuator_model,

@@ -580,8 +580,8 @@ def mpc_controller(
       correction: ``(3,)`` m/s^2, a constant acceleration added to the prediction model.
       models_dir: where named variants are loaded from (``disturbance_registry``).
       reference: ``"aware"`` or ``"paper"`` (see ``MPCController``).
-      profile: the sensing profile whose model a learned name loads
-        (``disturbance_registry.model_directory``).
+      profile: the sensing profile whose model a learned name loads (with the plant's
+        aerodynamics: ``disturbance_registry.model_directory``).
       actuator_model: predict through the plant's actuators (``mpc.ActuatedDynamics``: the
         rotors' lag on the thrust, the body-rate loop through the same rotors, once per
         physics step) rather than taking the commands as applied.
@@ -589,7 +589,9 @@ def mpc_controller(
     check_reference(reference)
     plant = plant or plant_lib.make("jax")
     est = (
-        registry.make_estimator(controller, models_dir=models_dir, profile=profile)
+        registry.make_estimator(
+            controller, models_dir=models_dir, profile=profile, aero=plant.params.aero
+        )
         if estimator is None
         else estimator
     )

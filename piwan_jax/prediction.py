@@ -36,13 +36,13 @@ def _episode_rmse(pred, true) -> float:
 ONLINE_ROW = "pi-wan + online correction"  # Table I's row for what pi-wan-adaptive hands over
 
 
-def online_estimators(trained: dict, models_dir=None) -> dict:
+def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> dict:
     """The one-step rows of Table I beyond the models: ``pi-wan + online correction`` (the
     ``pi-wan-adaptive`` estimator on PI-WAN's model, one per seed) when PI-WAN is among
     ``trained``, the observer ``dob`` and ``physics-dob`` (its drag law at the step's state
     plus its observer, from the steps before only; its coefficients and settings from
-    ``models_dir``'s ``physics-dob.json``, else the shipped ones): ``{row: [estimator per
-    seed]}``."""
+    ``models_dir``'s ``physics-dob.json`` of the plant's aerodynamics ``aero``, else the
+    shipped ones): ``{row: [estimator per seed]}``."""
     out = {}
     if "pi-wan" in trained:
         model = trained["pi-wan"]
@@ -51,7 +51,7 @@ def online_estimators(trained: dict, models_dir=None) -> dict:
             for s in range(model.seeds)
         ]
     out["dob"] = [registry.make_estimator("dob")]
-    out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir)]
+    out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir, aero=aero)]
     return out
 
 

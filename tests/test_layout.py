@@ -226,6 +226,33 @@ def test_one_rule_finds_the_models(tmp_path, monkeypatch):
         registry.load_model("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
 
 
+def test_one_rule_covers_aerodynamics_and_sensing_together(tmp_path, capsys):
+    """``<root>[/<aero>][/<profile>]/<variant>``: both, else the aerodynamics' ideal model,
+    else the profile's basic one, else the root's; a notice whenever it falls back."""
+    registry._NOTICED.clear()
+    for level in ("pi-wan", "mocap/pi-wan", "full/pi-wan", "full/onboard/pi-wan"):
+        (tmp_path / level).mkdir(parents=True)
+    look = lambda profile, aero: registry.model_directory("pi-wan", tmp_path, profile, aero)  # noqa: E731
+    assert look("ideal", "basic") == tmp_path / "pi-wan"
+    assert look("onboard", "full") == tmp_path / "full/onboard/pi-wan"
+    assert capsys.readouterr().err == ""
+    assert look("mocap", "full") == tmp_path / "full/pi-wan"
+    assert "no mocap full-aero model of pi-wan" in capsys.readouterr().err
+    assert look("mocap", "basic") == tmp_path / "mocap/pi-wan"
+    assert look("onboard", "basic") == tmp_path / "pi-wan"
+    assert "no onboard model of pi-wan" in capsys.readouterr().err
+    # derived controllers read their variant's model, their tuned file stays the root's
+    assert registry.model_directory("pi-wan-adaptive", tmp_path, "ideal", "full") == (
+        tmp_path / "full/pi-wan"
+    )
+    assert registry.adaptation_file("pi-wan-adaptive", tmp_path).parent == tmp_path / "pi-wan"
+    # physics-dob's file: the aerodynamics' own where there is one
+    assert registry.physics_file(tmp_path, "full") == tmp_path / "physics-dob.json"
+    assert "no " in capsys.readouterr().err
+    (tmp_path / "full" / "physics-dob.json").write_text("{}")
+    assert registry.physics_file(tmp_path, "full") == tmp_path / "full" / "physics-dob.json"
+
+
 def test_written_files_get_the_usual_permissions(tmp_path):
     old = os.umask(0o022)
     try:
@@ -376,3 +403,18 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
     out = subprocess.run([sys.executable, "-c", late], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "refused: low_latency_cpu() must run before" in out.stdout
+
+
+def test_physics_dob_under_full_flies_its_own_coefficients_and_the_tuned_settings():
+    """The shipped ``full/physics-dob.json`` holds coefficients identified on the full
+    plant's training data and no settings: those are the root's, tuned on the basic plant."""
+    root = registry.shipped_root()
+    own = json.loads((root / "full" / "physics-dob.json").read_text())
+    base = json.loads((root / "physics-dob.json").read_text())
+    assert own["identified"]["aero"] == "full" and not own.get("profiles")
+    for profile in ("ideal", "mocap"):
+        full = registry.make_estimator("physics-dob", profile=profile, aero="full")
+        basic = registry.make_estimator("physics-dob", profile=profile)
+        np.testing.assert_allclose(full.physics.prior.rotor_drag, own["identified"]["rotor_drag"])
+        np.testing.assert_allclose(basic.physics.prior.cda, base["identified"]["cda"])
+        assert full.n_t == basic.n_t == base["profiles"][profile]["params"]["n_t"]
