@@ -12,7 +12,9 @@ key                 message type                            read
                                                             as the message defines it)
 ``pose``, ``twist`` ``geometry_msgs/PoseStamped``,          instead of ``odometry``, given
                     ``geometry_msgs/TwistStamped``          both; a twist in the pose's frame
-                    (or their ``WithCovariance`` forms)     is world velocity, else body
+                    (or their ``WithCovariance`` forms)     is world velocity, else body; the
+                                                            body frame's convention is read
+                                                            from the command's ``frame_id``
 ``command``         ``mavros_msgs/AttitudeTarget``          ``body_rate`` (rad/s) and
                                                             ``thrust`` (0..1): the commanded
                                                             inputs; rows on its stamps
@@ -287,7 +289,7 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
         vel, t_vel, vel_in_body = np.array([_xyz(_twist_of(m).linear) for m in msgs]), t_pose, True
     else:
         t_pose, msgs, world = got["pose"]
-        body = cmd_frame
+        body = cmd_frame  # a PoseStamped names no body frame: the commands' is the hint
         pos = np.array([_xyz(_pose_of(m).position) for m in msgs])
         quat = np.array([_wxyz(_pose_of(m).orientation) for m in msgs])
         t_vel, tw, twist_frame = got["twist"]
@@ -295,8 +297,8 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
         vel_in_body = twist_frame != world
     ned, frd = frames.is_ned(world), frames.is_frd(body)
 
-    t = t_cmd[(t_cmd >= max(t_pose[0], t_vel[0])) & (t_cmd <= min(t_pose[-1], t_vel[-1]))]
-    inside = np.isin(t_cmd, t)
+    inside = (t_cmd >= max(t_pose[0], t_vel[0])) & (t_cmd <= min(t_pose[-1], t_vel[-1]))
+    t = t_cmd[inside]
     if len(t) < 2:
         raise ValueError(f"{path}: the pose and the commands never overlap in time")
     p = flight_log_lib.resample(t_pose, pos, t)
@@ -315,17 +317,17 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
     thrust = np.array([m.thrust for m in cmds], dtype=float)[inside]
     u = np.concatenate([defaults.GRAVITY * thrust[:, None] / hover_thrust, rates], axis=1)
 
-    airborne = np.ones(len(t), bool)
-    airborne_rule = "every row (no mavros_msgs/State topic)"
+    airborne, rules = np.ones(len(t), bool), []
     if "state" in got:
         t_st, st, _ = got["state"]
         airborne &= flight_log_lib.held(t_st, np.array([m.armed for m in st]), t)
-        airborne_rule = f"{chosen['state']}.armed"
+        rules.append(f"{chosen['state']}.armed")
     if "extended_state" in got:
         t_ex, ex, _ = got["extended_state"]
         landed = np.array([m.landed_state for m in ex])
         airborne &= flight_log_lib.held(t_ex, landed, t) != ON_GROUND
-        airborne_rule += f" and {chosen['extended_state']}.landed_state != {ON_GROUND}"
+        rules.append(f"{chosen['extended_state']}.landed_state != {ON_GROUND}")
+    airborne_rule = " and ".join(rules) or "every row (no State or ExtendedState topic)"
 
     accel, labels = None, "savitzky-golay"
     if "accel" in got:

@@ -106,6 +106,8 @@ def _ned_bag(path, *, climb_rate=1.0, ros1=False):
         odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=store)
         cmd = w.add_connection("/cmd", "mavros_msgs/msg/AttitudeTarget", typestore=store)
         imu = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=store)
+        pose_c = w.add_connection("/pose", "geometry_msgs/msg/PoseStamped", typestore=store)
+        vel_c = w.add_connection("/vel", "geometry_msgs/msg/TwistStamped", typestore=store)
         for k in range(101):
             t = 10.0 + 0.02 * k
             pose = T["geometry_msgs/msg/Pose"](
@@ -123,6 +125,16 @@ def _ned_bag(path, *, climb_rate=1.0, ros1=False):
                     twist=twist, covariance=np.zeros(36)),
             )  # fmt: skip
             w.write(odom, int(t * 1e9), store.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+            # the same pose, and the velocity in the world frame (NED): north 0, east 2, up 1
+            stamped = T["geometry_msgs/msg/PoseStamped"](header=header(t, "odom_ned"), pose=pose)
+            w.write(pose_c, int(t * 1e9), store.serialize_cdr(stamped, stamped.__msgtype__))
+            vel = T["geometry_msgs/msg/TwistStamped"](
+                header=header(t, "odom_ned"),
+                twist=T["geometry_msgs/msg/Twist"](
+                    linear=vec("Vector3", 0.0, 2.0, -climb_rate), angular=vec("Vector3", 0, 0, 0)
+                ),
+            )
+            w.write(vel_c, int(t * 1e9), store.serialize_cdr(vel, vel.__msgtype__))
             target = T["mavros_msgs/msg/AttitudeTarget"](
                 header=header(t, "base_link_frd"), type_mask=128, orientation=q_east,
                 body_rate=vec("Vector3", 0.1, 0.0, 0.2), thrust=np.float32(HOVER),
@@ -167,6 +179,13 @@ def test_frames_a_known_climb_and_a_known_yaw(tmp_path):
     np.testing.assert_allclose(imu.accel, np.broadcast_to([1.0, 0.0, 0.0], imu.accel.shape),
                                atol=1e-5)  # fmt: skip
     assert json.loads(imu.meta)["log"]["labels"].startswith("/imu.linear_acceleration")
+    # pose + twist instead of odometry: the twist in the pose's frame is world velocity
+    split = rosbag.read_bag(
+        tmp_path / "ned", segment_seconds=1.0, hover_thrust=HOVER,
+        topics={"pose": "/pose", "twist": "/vel"},
+    )  # fmt: skip
+    np.testing.assert_allclose(split.states, data.states, atol=1e-6)
+    assert json.loads(split.meta)["log"]["frames"]["velocity"] == "world"
 
 
 def test_malformed_bags_are_refused_with_one_line(flight, tmp_path, capsys):
