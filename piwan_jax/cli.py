@@ -874,7 +874,8 @@ def _setup_evaluate(sub) -> None:
         "--models on all seven trajectories, at 5 m/s x-wind and averaged over unseen winds, "
         "with one-step rows for PI-WAN + online correction, the observer and physics-dob. "
         "Table II: tracking RMSE of every controller at 5 m/s x-wind. "
-        "--matrix: disturbances x sensing profiles x controllers.",
+        "--matrix: disturbances x sensing profiles x controllers. "
+        "--flight LOG: the controller that flew a log, against the log's set-point.",
     )
     ev.add_argument("--prediction", action="store_true", help="Table I")
     ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
@@ -1017,22 +1018,20 @@ def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax import disturbance_registry as registry
 
     test_path = Path(args.test_data)
-    if test_path.is_file():
-        test = dataset.load(test_path)
-    else:
-        test = evaluate.collect_test(
-            seconds=args.seconds, progress=not args.json, sensing=args.sensing,
-            sensing_set=args.sensing_set, aero=getattr(args, "aero", "basic"),
-        )  # fmt: skip
-        dataset.save(test, test_path)
+    test = dataset.load(test_path) if test_path.is_file() else None
+    aero = test.aero if test is not None else getattr(args, "aero", "basic")
     # The models of the profile the test data are sensed with and of the aerodynamics they
-    # were flown under (the one lookup rule).
-    dirs = {
-        v: registry.model_directory(v, root, args.sensing, test.aero) for v in defaults.VARIANTS
-    }
+    # were flown under (the one lookup rule), found before any test data is collected.
+    dirs = {v: registry.model_directory(v, root, args.sensing, aero) for v in defaults.VARIANTS}
     trained = {v: train.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
         raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
+    if test is None:
+        test = evaluate.collect_test(
+            seconds=args.seconds, progress=not args.json, sensing=args.sensing,
+            sensing_set=args.sensing_set, aero=aero,
+        )  # fmt: skip
+        dataset.save(test, test_path)
     window = max(m.spec.window for m in trained.values())
     if test.steps < window:
         raise ValueError(
