@@ -29,6 +29,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=None, help="default: 20 s")
     parser.add_argument("--trajectories", default=",".join(trajectories.TRAINING))
     parser.add_argument("--models", default=None, help="checkpoint root")
+    parser.add_argument(
+        "--aero", default="basic", choices=("basic", "full"),
+        help="the plant's aerodynamics (and the coefficients the lookup rule picks for it)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     profiles = [p for p in args.sensing.split(",") if p]
@@ -38,14 +42,14 @@ def main(argv=None) -> int:
     trajs = [t for t in args.trajectories.split(",") if t]
     if not set(trajs) <= set(trajectories.TRAINING):
         parser.error("--trajectories must be training trajectories (the rest are for reporting)")
-    plant = pw.plant.make("jax")
+    plant = pw.plant.make("jax", aero=args.aero)
     cells = [(n, w) for n in trajs for w in EVAL_WINDS]
     results = []
     for profile in profiles:
         out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
         for name in ("dob", "physics-dob"):
             est = pw.disturbance_registry.make_estimator(
-                name, models_dir=args.models, profile=profile
+                name, models_dir=args.models, profile=profile, aero=args.aero
             )
             rmse = tuning.flown_rmse(
                 name, None, cells, plant=plant, estimator=est, seconds=args.seconds,
@@ -67,6 +71,8 @@ def main(argv=None) -> int:
             "command": "python experiments/check_physics_dob.py "
             + shlex.join(sys.argv[1:] if argv is None else list(argv)),
             "cells": [[n, list(w)] for n, w in cells],
+            "aero": args.aero,
+            "coefficients": str(pw.disturbance_registry.physics_file(args.models, args.aero)),
             "profiles": results,
             "ok": ok,
             # the table of docs/results.md (experiments/check_docs.py, kind=rows)

@@ -21,7 +21,9 @@ Within a root, a model is found by the plant's aerodynamics and the sensing prof
 4. the root's model (``pi-wan``),
 
 with a one-line notice on stderr whenever it is not the first. physics-dob's file follows
-the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's). The tuned
+the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's; none ships for
+``full``: the coefficients identified on its data flew worse on the training cells than the
+basic plant's, docs/results.md). The tuned
 estimator settings (``dob.json``, ``pi-wan/adaptation.json``, physics-dob's ``profiles``)
 are the root's under every aerodynamics: they were tuned once, on the basic plant.
 """
@@ -181,7 +183,10 @@ def physics_file(models_dir=None, aero: str = "basic") -> Path:
         own = root / aero / identify.FILE
         if own.is_file():
             return own
-        _notice(("physics", aero, str(root)), f"notice: no {own}; using {root / identify.FILE}")
+        _notice(
+            ("physics", aero, str(root)),
+            f"notice: no {own}; physics-dob flies the coefficients of {root / identify.FILE}",
+        )
     return root / identify.FILE
 
 

@@ -600,11 +600,17 @@ def matrix_check_lines(table: dict) -> list[str]:
     lines = []
     for profile, check in _check_entries(table):
         least = math.floor(10.0 * check["reduction_vs_nom_min_percent"]) / 10.0
+        # a controller above Nom-MPC somewhere is said so, not "at least -x % below"
+        vs_nom = (
+            f"at least {least:.1f} % below Nom-MPC"
+            if least >= 0
+            else f"{-least:.1f} % above Nom-MPC in its worst cell"
+        )
         lines.append(
             f"{check.get('controller', 'pi-wan-adaptive')} under {profile}: worst ratio to "
             f"DOB-MPC {check['worst_ratio_to_dob']:.2f}, mean ratio on the changing cells "
             f"{check['mean_ratio_changing']:.2f} (oracle "
-            f"{check.get('oracle_mean_ratio_changing', float('nan')):.2f}), at least "
-            f"{least:.1f} % below Nom-MPC, {check['diverged']} diverged"
+            f"{check.get('oracle_mean_ratio_changing', float('nan')):.2f}), {vs_nom}, "
+            f"{check['diverged']} diverged"
         )
     return lines

@@ -405,16 +405,24 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
     assert "refused: low_latency_cpu() must run before" in out.stdout
 
 
-def test_physics_dob_under_full_flies_its_own_coefficients_and_the_tuned_settings():
-    """The shipped ``full/physics-dob.json`` holds coefficients identified on the full
-    plant's training data and no settings: those are the root's, tuned on the basic plant."""
-    root = registry.shipped_root()
-    own = json.loads((root / "full" / "physics-dob.json").read_text())
-    base = json.loads((root / "physics-dob.json").read_text())
-    assert own["identified"]["aero"] == "full" and not own.get("profiles")
+def test_physics_dob_under_full_reads_its_own_coefficients_and_the_tuned_settings(tmp_path):
+    """A root's ``full/physics-dob.json`` (what ``piwan identify --out ROOT/full`` writes: no
+    settings) gives the coefficients under ``full``; the settings stay the root's, tuned on the
+    basic plant. Without one (as shipped) ``full`` flies the root's coefficients."""
+    shipped = registry.shipped_root()
+    base = json.loads((shipped / "physics-dob.json").read_text())
+    (tmp_path / "physics-dob.json").write_text(json.dumps(base))
+    own = {"format": 1, "identified": dict(base["identified"], rotor_drag=0.2, aero="full")}
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "physics-dob.json").write_text(json.dumps(own))
     for profile in ("ideal", "mocap"):
-        full = registry.make_estimator("physics-dob", profile=profile, aero="full")
-        basic = registry.make_estimator("physics-dob", profile=profile)
-        np.testing.assert_allclose(full.physics.prior.rotor_drag, own["identified"]["rotor_drag"])
+        full = registry.make_estimator("physics-dob", profile=profile, aero="full",
+                                       models_dir=tmp_path)  # fmt: skip
+        basic = registry.make_estimator("physics-dob", profile=profile, models_dir=tmp_path)
+        np.testing.assert_allclose(full.physics.prior.rotor_drag, 0.2)
         np.testing.assert_allclose(basic.physics.prior.cda, base["identified"]["cda"])
         assert full.n_t == basic.n_t == base["profiles"][profile]["params"]["n_t"]
+        as_shipped = registry.make_estimator("physics-dob", profile=profile, aero="full")
+        np.testing.assert_allclose(
+            as_shipped.physics.prior.rotor_drag, base["identified"]["rotor_drag"]
+        )
