@@ -183,25 +183,21 @@ def _choose(key: str, given: dict, topics: dict, path) -> str | None:
     return found[0]
 
 
-def _read_messages(path: Path, chosen: dict):
-    """``{key: (times (M,), messages, frame_id)}`` of the chosen topics, sorted by stamp."""
-    from rosbags.highlevel import AnyReader
-
-    paths = [path]
-    ros1 = path.suffix.lower() == ".bag"
+def _read_messages(reader, path: Path, chosen: dict):
+    """``{key: (times (M,), messages, frame_id)}`` of the chosen topics of an open
+    ``AnyReader``, sorted by stamp."""
     out = {}
-    with AnyReader(paths, default_typestore=typestore(ros1)) as reader:
-        by_topic = {v: k for k, v in chosen.items() if v is not None}
-        conns = [c for c in reader.connections if c.topic in by_topic]
-        collected = {k: [] for k in by_topic.values()}
-        try:
-            for conn, log_time, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
-                collected[by_topic[conn.topic]].append((_stamp(msg, log_time), msg))
-        except Exception as err:  # a torn or foreign record, as rosbags met it
-            raise ValueError(
-                f"{path}: a message could not be read ({type(err).__name__}: {err})"
-            ) from None
+    by_topic = {v: k for k, v in chosen.items() if v is not None}
+    conns = [c for c in reader.connections if c.topic in by_topic]
+    collected = {k: [] for k in by_topic.values()}
+    try:
+        for conn, log_time, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            collected[by_topic[conn.topic]].append((_stamp(msg, log_time), msg))
+    except Exception as err:  # a torn or foreign record, as rosbags met it
+        raise ValueError(
+            f"{path}: a message could not be read ({type(err).__name__}: {err})"
+        ) from None
     for key, items in collected.items():
         if not items:
             raise ValueError(f"{path}: topic {chosen[key]} (for {key}) has no messages")
@@ -257,19 +253,23 @@ def read_bag(
         from rosbags.highlevel import AnyReader
     except ImportError:
         raise ValueError("reading a ROS bag needs rosbags: pip install 'piwan_jax[logs]'") from None
-    try:
-        with AnyReader([path], default_typestore=typestore(path.suffix.lower() == ".bag")) as r:
-            available = {c.topic: c.msgtype for c in r.connections}
-    except Exception as err:  # rosbags raises whatever its storage layer met
-        raise ValueError(
-            f"{path} is not a readable ROS bag ({type(err).__name__}: {err})"
-        ) from None
     split = "pose" in given or "twist" in given
     if split and not ("pose" in given and "twist" in given):
         raise ValueError("--topic pose=... and --topic twist=... go together (or odometry=...)")
     keys = ["command", *OPTIONAL, *BY_NAME_ONLY, *([] if split else ["odometry"])]
-    chosen = {k: _choose(k, given, available, path) for k in keys}
-    got = _read_messages(path, chosen)
+    try:
+        reader = AnyReader([path], default_typestore=typestore(path.suffix.lower() == ".bag"))
+        reader.open()
+    except Exception as err:  # rosbags raises whatever its storage layer met
+        raise ValueError(
+            f"{path} is not a readable ROS bag ({type(err).__name__}: {err})"
+        ) from None
+    try:  # one pass over the bag: its topics, then the chosen topics' messages
+        available = {c.topic: c.msgtype for c in reader.connections}
+        chosen = {k: _choose(k, given, available, path) for k in keys}
+        got = _read_messages(reader, path, chosen)
+    finally:
+        reader.close()
     return _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window, name)
 
 
