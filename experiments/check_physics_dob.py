@@ -2,6 +2,10 @@
 sensing profile? (The gate before any of its ratios is reported.)
 
     python experiments/check_physics_dob.py --json
+    python experiments/check_physics_dob.py --controllers physics-dob,pi-wan-physics --json
+
+The second flies pi-wan-physics (its learned remainder, ``--bound`` to override the
+model's) beside physics-dob: where its choices were made, on the training cells only.
 
 Flies DOB-MPC (``checkpoints/dob.json``, unchanged) and physics-dob (the coefficients and the
 per-profile settings of ``checkpoints/physics-dob.json``) on the cells the tuning scored:
@@ -33,8 +37,22 @@ def main(argv=None) -> int:
         "--aero", default="basic", choices=("basic", "full"),
         help="the plant's aerodynamics (and the coefficients the lookup rule picks for it)",
     )  # fmt: skip
+    parser.add_argument(
+        "--controllers", default="physics-dob",
+        help="the controllers flown beside DOB-MPC (physics-dob, pi-wan-physics)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--bound", default=None, choices=("clip", "none"),
+        help="pi-wan-physics' bound, overriding its model's (none: the network unbounded)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--actuator-model", action="store_true", help="every MPC predicts through the actuators"
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    names = [n for n in args.controllers.split(",") if n]
+    if not names or not set(names) <= {"physics-dob", defaults.PHYSICS_VARIANT}:
+        parser.error(f"--controllers takes physics-dob and {defaults.PHYSICS_VARIANT}")
     profiles = [p for p in args.sensing.split(",") if p]
     bad = [p for p in profiles if p not in defaults.SENSING_PROFILES]
     if bad:
@@ -47,24 +65,31 @@ def main(argv=None) -> int:
     results = []
     for profile in profiles:
         out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
-        for name in ("dob", "physics-dob"):
-            est = pw.disturbance_registry.make_estimator(
-                name, models_dir=args.models, profile=profile, aero=args.aero
-            )
+        for name in ("dob", *names):
+            if name == defaults.PHYSICS_VARIANT:
+                est = pw.disturbance_registry.physics_estimator(
+                    models_dir=args.models, profile=profile, aero=args.aero, learned=True,
+                    bound=args.bound,
+                )  # fmt: skip
+            else:
+                est = pw.disturbance_registry.make_estimator(
+                    name, models_dir=args.models, profile=profile, aero=args.aero
+                )
             rmse = tuning.flown_rmse(
                 name, None, cells, plant=plant, estimator=est, seconds=args.seconds,
                 sensing=profile, sensing_seeds=[0] * len(cells),
+                actuator_model=args.actuator_model,
             )  # fmt: skip
             out[name] = float(rmse.mean())
             out[f"{name}_worst"] = float(rmse.max())
-        out["ratio"] = out["physics-dob"] / out["dob"]
-        out["no_worse"] = out["physics-dob"] <= out["dob"]
+        for name in names:
+            out[f"{name}_ratio"] = out[name] / out["dob"]
+        out["ratio"] = out[f"{names[0]}_ratio"]
+        out["no_worse"] = all(out[n] <= out["dob"] for n in names)
         results.append(out)
         if not args.json:
-            print(
-                f"{profile}: DOB-MPC {out['dob']:.4f} m, physics-dob {out['physics-dob']:.4f} m "
-                f"({out['ratio']:.2f}x)"
-            )
+            flown = ", ".join(f"{n} {out[n]:.4f} m ({out[f'{n}_ratio']:.2f}x)" for n in names)
+            print(f"{profile}: DOB-MPC {out['dob']:.4f} m, {flown}")
     ok = all(r["no_worse"] for r in results)
     if args.json:
         record = {
@@ -72,18 +97,27 @@ def main(argv=None) -> int:
             + shlex.join(sys.argv[1:] if argv is None else list(argv)),
             "cells": [[n, list(w)] for n, w in cells],
             "aero": args.aero,
+            "actuator_model": args.actuator_model,
             "coefficients": str(pw.disturbance_registry.physics_file(args.models, args.aero)),
+            "controllers": names,
+            "bound": args.bound,
             "profiles": results,
             "ok": ok,
             # the table of docs/results.md (experiments/check_docs.py, kind=rows)
-            "columns": ["sensing", "DOB-MPC [m]", "physics-dob [m]", "ratio", "worst cell [m]"],
+            "columns": [
+                "sensing",
+                "DOB-MPC [m]",
+                *(f"{n} [m]" for n in names),
+                *(f"ratio {n}" if len(names) > 1 else "ratio" for n in names),
+                "worst cell [m]",
+            ],  # fmt: skip
             "rows": [
                 [
                     r["sensing"],
                     f"{r['dob']:.4f}",
-                    f"{r['physics-dob']:.4f}",
-                    f"{r['ratio']:.2f}",
-                    f"{r['dob_worst']:.4f} / {r['physics-dob_worst']:.4f}",
+                    *(f"{r[n]:.4f}" for n in names),
+                    *(f"{r[f'{n}_ratio']:.2f}" for n in names),
+                    " / ".join(f"{r[f'{n}_worst']:.4f}" for n in ("dob", *names)),
                 ]
                 for r in results
             ],  # fmt: skip

@@ -30,6 +30,8 @@ positive in float32.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -132,6 +134,9 @@ class AeroFilter:
 
     settings: FilterSettings
     prior: Coefficients
+    # ``pi-wan-physics``: a ``remainder.Remainder``, the learned term added to the law at the
+    # filter's wind (None: physics-dob's law alone)
+    remainder: Any = None
     mass: float = struct.field(pytree_node=False, default=QuadParams.mass)  # kg
     air_density: float = struct.field(pytree_node=False, default=QuadParams.air_density)
     dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)  # s
@@ -145,13 +150,17 @@ class FilterState:
     cov: jax.Array  # (10, 10)
 
 
-def make(prior: Coefficients, settings: FilterSettings | dict | None = None, *, dt=None):
+def make(
+    prior: Coefficients, settings: FilterSettings | dict | None = None, *, dt=None,
+    remainder=None,
+) -> AeroFilter:  # fmt: skip
     """A filter starting from the coefficients ``prior``; ``settings`` a ``FilterSettings``
-    or the keywords of ``FilterSettings.of`` (``None``: the untuned defaults)."""
+    or the keywords of ``FilterSettings.of`` (``None``: the untuned defaults); ``remainder``
+    a ``remainder.Remainder`` learned against ``prior`` (``pi-wan-physics``)."""
     if settings is None or isinstance(settings, dict):
         settings = FilterSettings.of(**(settings or {}))
     dt = defaults.CONTROL_DT if dt is None else float(dt)
-    return AeroFilter(settings=settings, prior=prior, dt=dt)
+    return AeroFilter(settings=settings, prior=prior, dt=dt, remainder=remainder)
 
 
 def _sigmas_taus(filt: AeroFilter, dtype):
@@ -204,9 +213,13 @@ def nominal_step_mean(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
 
 
 def accel(filt: AeroFilter, mean: jax.Array, x: jax.Array, u: jax.Array) -> jax.Array:
-    """``h(x, u; z)`` ``(3,)``: the drag law plus the bias at the filter state ``mean``."""
+    """``h(x, u; z)`` ``(3,)``: the drag law plus the bias at the filter state ``mean`` (and
+    the learned remainder at the same wind, where the filter has one)."""
     rotor, cda = coefficients(filt, mean)
-    return drag_accel(x, u, mean[WIND], rotor, cda, filt.mass, filt.air_density) + mean[BIAS]
+    law = drag_accel(x, u, mean[WIND], rotor, cda, filt.mass, filt.air_density) + mean[BIAS]
+    if filt.remainder is not None:
+        law = law + filt.remainder.accel(x, u, mean[WIND])
+    return law
 
 
 def update(filt: AeroFilter, state: FilterState, x, u, accel_meas) -> FilterState:

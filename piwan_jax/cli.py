@@ -651,11 +651,15 @@ def _cmd_import_csv(args) -> int:
 def _setup_train(sub) -> None:
     train = sub.add_parser(
         "train",
-        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan) on a dataset",
+        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan, pi-wan-physics) on a dataset",
         description="Train a variant for several seeds at once; checkpoints every epoch in "
-        "--workdir (a rerun resumes) and writes the best-validation model to --out.",
+        "--workdir (a rerun resumes) and writes the best-validation model to --out. "
+        "pi-wan-physics trains one remainder model (the first of --seeds; seconds, so no "
+        "workdir) against the coefficients of --prior.",
     )
-    train.add_argument("--variant", required=True, choices=defaults.VARIANTS)
+    train.add_argument(
+        "--variant", required=True, choices=(*defaults.VARIANTS, defaults.PHYSICS_VARIANT)
+    )
     train.add_argument("--data", default="data/train.npz")
     train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
     train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
@@ -666,8 +670,77 @@ def _setup_train(sub) -> None:
     train.add_argument("--lam", type=float, default=None, help="λ, the weight of L_PI")
     train.add_argument("--channels", type=int, default=None)
     train.add_argument("--window", type=int, default=None)
+    train.add_argument(
+        "--prior", default=None,
+        help="pi-wan-physics: the physics-dob.json whose coefficients the remainder is "
+        "learned against (default: the shipped checkpoints/physics-dob.json)",
+    )  # fmt: skip
+    train.add_argument(
+        "--bound", default=None, choices=("clip", "none"),
+        help="pi-wan-physics: clip to the training envelope (default) or not",
+    )  # fmt: skip
+    train.add_argument(
+        "--inputs", action="store_true", default=None,
+        help="pi-wan-physics: the remainder reads the rotor-speed ratio and the commanded "
+        "rates besides the airspeed",
+    )  # fmt: skip
+    train.add_argument(
+        "--no-rates", dest="rates", action="store_false", default=None,
+        help="pi-wan-physics: learn the acceleration only, not the body-rate offset",
+    )  # fmt: skip
     train.add_argument("--json", action="store_true")
     train.set_defaults(func=_cmd_train)
+
+
+def _cmd_train_remainder(args) -> int:
+    import shlex
+
+    import piwan_jax as pw
+    from piwan_jax import aero_filter, identify, remainder
+    from piwan_jax import dataset as data
+    from piwan_jax import disturbance_registry as registry
+
+    unused = [f"--{k}" for k in ("channels", "window") if getattr(args, k) is not None]
+    if unused:
+        raise ValueError(
+            f"{', '.join(unused)} do not apply to pi-wan-physics (an MLP of the state)"
+        )
+    prior_file = Path(args.prior) if args.prior else registry.shipped_root() / identify.FILE
+    found = identify.read(prior_file).get("identified")
+    if not found:
+        raise ValueError(
+            f"{prior_file} holds no identified coefficients: run `piwan identify --data "
+            "DATASET --out DIR` and pass --prior DIR/physics-dob.json"
+        )
+    prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    overrides = {"seed": int(args.seeds[0])}
+    for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "bound", "inputs", "rates"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    cfg = remainder.RemainderConfig(**overrides)
+    dataset = data.load(args.data)
+    start = time.perf_counter()
+    model, report = remainder.fit(dataset, prior, cfg)
+    meta = {
+        "dataset": str(args.data),
+        "dataset_sha256": data.digest(dataset),
+        "aero": dataset.aero,
+        "prior_file": str(args.prior or "checkpoints/physics-dob.json (the shipped one)"),
+        "version": pw.__version__,
+        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "report": report,
+        "train_wall_s": round(time.perf_counter() - start, 1),
+    }
+    path = remainder.save(args.out, model, prior, meta)
+    out = {
+        "variant": defaults.PHYSICS_VARIANT,
+        "model": str(path),
+        "val_rmse_law": report["val_rmse_law"],
+        "val_rmse_with_remainder": report["val_rmse_with_remainder"],
+        "wall_s": meta["train_wall_s"],
+    }
+    return _emit(args, out, f"wrote {path}: {out}")
 
 
 def _cmd_train(args) -> int:
@@ -677,6 +750,12 @@ def _cmd_train(args) -> int:
     from piwan_jax import dataset as data
     from piwan_jax import train
 
+    if args.variant == defaults.PHYSICS_VARIANT:
+        return _cmd_train_remainder(args)
+    only = ("prior", "bound", "inputs", "rates")
+    unused = [f"--{k}" for k in only if getattr(args, k) is not None]
+    if unused:
+        raise ValueError(f"{', '.join(unused)} apply to pi-wan-physics only")
     overrides = {}
     for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "channels", "window"):
         value = getattr(args, name)

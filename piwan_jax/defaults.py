@@ -41,9 +41,13 @@ DERIVED = {"pi-wan-horizon": "pi-wan", "pi-wan-adaptive": "pi-wan"}  # name -> i
 # plant's own aerodynamic law, mass and drag scales and the wind of the current instant
 # "physics-dob": the basic drag law along the horizon, its wind, bias and coefficients from
 # an online filter, and the observer on what it leaves (piwan_jax.aero_filter)
-CONTROLLERS = ("nom", *VARIANTS, *DERIVED, "dob", "physics-dob", "oracle")
+# "pi-wan-physics": physics-dob with a learned model of what its law leaves, evaluated
+# along the horizon too (piwan_jax.remainder)
+PHYSICS_VARIANT = "pi-wan-physics"
+CONTROLLERS = ("nom", *VARIANTS, *DERIVED, "dob", "physics-dob", PHYSICS_VARIANT, "oracle")
 PAPER_CONTROLLERS = ("nom", *VARIANTS, "dob")  # the paper's six (Table II, heat maps)
-UNLEARNED_CONTROLLERS = ("nom", "dob", "physics-dob", "oracle")  # no training seeds
+# no training seeds (pi-wan-physics: one remainder model, no TCN checkpoint)
+UNLEARNED_CONTROLLERS = ("nom", "dob", "physics-dob", PHYSICS_VARIANT, "oracle")
 
 # Sensing profiles (piwan_jax.sensing): "ideal" is the paper's simulation (true state).
 SENSING_PROFILES = ("ideal", "mocap", "onboard", "outdoor")

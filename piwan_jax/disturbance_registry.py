@@ -85,7 +85,7 @@ def model_directory(
     back)."""
     check(controller)
     controller = defaults.DERIVED.get(controller, controller)
-    if controller not in LEARNED:
+    if controller not in (*LEARNED, defaults.PHYSICS_VARIANT):
         return Path(controller)
     root = checkpoint_root(models_dir)
     levels = [
@@ -145,9 +145,10 @@ def make_estimator(
     check(controller)
     if controller in ("nom", "oracle"):
         return disturbance_lib.make("none", n_t=n_t, every=every)
-    if controller == "physics-dob":
+    if controller in ("physics-dob", defaults.PHYSICS_VARIANT):
         return physics_estimator(models_dir=models_dir, profile=profile, gain=gain, every=every,
-                                 tuned=tuned, aero=aero)  # fmt: skip
+                                 tuned=tuned, aero=aero,
+                                 learned=controller == defaults.PHYSICS_VARIANT)  # fmt: skip
     if controller == "dob":
         tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
         # its window is chosen with the rest (a grid on the training trajectories)
@@ -193,12 +194,19 @@ def physics_file(models_dir=None, aero: str = "basic") -> Path:
 def physics_estimator(
     *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
     every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None, aero: str = "basic",
+    learned: bool = False, bound: str | None = None,
 ) -> disturbance_lib.Estimator:  # fmt: skip
     """``physics-dob``'s estimator from ``physics_file(models_dir)`` (the shipped one, with a
     notice, when that root has none): the identified coefficients and the settings tuned
     under ``profile`` (else ``ideal``'s, else the untuned defaults, with a notice); ``tuned``
-    (``{}``: the defaults) overrides the file's settings."""
+    (``{}``: the defaults) overrides the file's settings.
+    ``learned``: ``pi-wan-physics``, the same filter with the learned remainder of
+    ``model_directory("pi-wan-physics", ...)`` and the coefficients it was trained against
+    (``bound`` overrides the model's stored bound: ``"none"`` measures it unbounded); its
+    filter settings are the model file's own ``profiles`` where it has them, else
+    physics-dob's."""
     from piwan_jax import aero_filter, identify
+    from piwan_jax import remainder as remainder_lib
 
     path = physics_file(models_dir, aero)
     if not path.is_file() and path != shipped_root() / identify.FILE:
@@ -206,13 +214,21 @@ def physics_estimator(
         _notice(("physics", str(path)), f"notice: no {path}; using {shipped}")
         path = shipped
     record = identify.read(path)
-    found = record.get("identified")
-    if not found:
-        raise ValueError(
-            f"physics-dob needs the drag coefficients in {path}: run `piwan identify --data "
-            "DATASET --out DIR` on a dataset of your vehicle and pass --models DIR"
-        )
-    prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    learned_term, own_profiles = None, {}
+    if learned:
+        where = model_directory(defaults.PHYSICS_VARIANT, models_dir, profile, aero)
+        learned_term, prior, rem_record = remainder_lib.load(where, bound=bound)
+        own_profiles = rem_record.get("profiles", {})
+    else:
+        found = record.get("identified")
+        if not found:
+            raise ValueError(
+                f"physics-dob needs the drag coefficients in {path}: run `piwan identify "
+                "--data DATASET --out DIR` on a dataset of your vehicle and pass --models DIR"
+            )
+        prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    if tuned is None and profile in own_profiles:
+        tuned = own_profiles[profile].get("params", {})
     if tuned is None:
         profiles = record.get("profiles", {})
         base = checkpoint_root(models_dir) / identify.FILE
@@ -230,7 +246,7 @@ def physics_estimator(
     filt = dict(tuned.get("filter", {}))
     est = disturbance_lib.make(
         "physics", gain=gain, n_t=int(tuned.get("n_t", _dob_window())), every=every,
-        physics=aero_filter.make(prior, filt),
+        physics=aero_filter.make(prior, filt, remainder=learned_term),
     )  # fmt: skip
     return _with_tuned(est, {k: v for k, v in tuned.items() if k not in ("filter", "n_t")})
 

@@ -110,6 +110,46 @@ def _gauss_newton_step(
     return new_th, new_w, jnp.mean(r**2), jnp.mean(f(new_th, new_w) ** 2)
 
 
+def residual_targets(data):
+    """``(states (E, N, 10), inputs (E, N, 4), targets (E, N, 3))`` of a dataset, float32:
+    the targets are what the nominal model misses, ``accel`` minus its mean ``v'`` over
+    each row's step; ``ValueError`` on too little or non-finite data."""
+    if data.num_episodes < 1 or data.steps < 2:
+        raise ValueError("identification needs at least one episode of two or more rows")
+    states = jnp.asarray(data.states, jnp.float32)
+    inputs = jnp.asarray(data.inputs, jnp.float32)
+    targets = jnp.asarray(data.accel, jnp.float32) - _nominal_step_means(
+        states, inputs, float(data.control_dt)
+    )
+    finite = [bool(jnp.all(jnp.isfinite(a))) for a in (targets, states, inputs)]
+    if not all(finite):
+        raise ValueError(
+            "the dataset has non-finite states, inputs or labels: clean it before fitting"
+        )
+    return states, inputs, targets
+
+
+def _scaled(coeffs: aero_filter.Coefficients) -> jax.Array:
+    values = np.array([float(coeffs.rotor_drag), *np.asarray(coeffs.cda, dtype=float)])
+    return jnp.asarray(values / _SCALE, jnp.float32)
+
+
+def episode_winds(
+    states, inputs, targets, coefficients: aero_filter.Coefficients, *, steps: int = 10,
+    vehicle: QuadParams | None = None,
+) -> jax.Array:  # fmt: skip
+    """``(E, 3)`` m/s: each episode's constant wind that best explains its ``targets``
+    (``residual_targets``) under the law at fixed ``coefficients`` (Gauss-Newton on the
+    winds alone, from still air)."""
+    vehicle = QuadParams() if vehicle is None else vehicle
+    theta = _scaled(coefficients)
+    winds = jnp.zeros((states.shape[0], 3), jnp.float32)
+    args = (states, inputs, targets, vehicle.mass, vehicle.air_density)
+    for _ in range(int(steps)):
+        _, winds, _, _ = _gauss_newton_step(theta, winds, 1e-6, *args, winds_only=True)
+    return winds
+
+
 def identify(
     dataset, *, iterations: int = 30, vehicle: QuadParams | None = None, episodes=None,
     start: aero_filter.Coefficients | None = None,
@@ -126,22 +166,8 @@ def identify(
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
     data = dataset if episodes is None else dataset.select(episodes)
-    if data.num_episodes < 1 or data.steps < 2:
-        raise ValueError("identification needs at least one episode of two or more rows")
-    states = jnp.asarray(data.states, jnp.float32)
-    inputs = jnp.asarray(data.inputs, jnp.float32)
-    targets = jnp.asarray(data.accel, jnp.float32) - _nominal_step_means(
-        states, inputs, float(data.control_dt)
-    )
-    finite = [bool(jnp.all(jnp.isfinite(a))) for a in (targets, states, inputs)]
-    if not all(finite):
-        raise ValueError(
-            "the dataset has non-finite states, inputs or labels: clean it before fitting"
-        )
-    theta = jnp.asarray(
-        np.array([float(start.rotor_drag), *np.asarray(start.cda, dtype=float)]) / _SCALE,
-        jnp.float32,
-    )
+    states, inputs, targets = residual_targets(data)
+    theta = _scaled(start)
     winds = jnp.zeros((data.num_episodes, 3), jnp.float32)
     damping, cost = 1e-3, None
     before = float(jnp.mean(targets**2))  # what the nominal model leaves

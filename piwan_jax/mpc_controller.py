@@ -110,6 +110,7 @@ class PhysicsInput:
     rotor_coeff: jax.Array  # () N/(m/s), mass times the rotor-drag coefficient
     cda: jax.Array  # (3,) m^2
     offset: jax.Array  # (3,) m/s^2: the bias, the observer's Λ f_w and the correction
+    remainder: Any = None  # pi-wan-physics: the learned remainder (``remainder.Remainder``)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,10 +130,23 @@ class PhysicsDynamics:
             x, u, p.wind.astype(dtype), p.rotor_coeff.astype(dtype), p.cda.astype(dtype),
             self.mass, self.air_density,
         )  # fmt: skip
+        if p.remainder is not None:
+            law = law + p.remainder.accel(x, u, p.wind.astype(dtype))
         return law + p.offset.astype(dtype)
 
     def __call__(self, x, u, p: PhysicsInput):
-        return _with_residual(self, x, u, p)
+        if p.remainder is None or not p.remainder.rates:
+            return _with_residual(self, x, u, p)
+
+        # pi-wan-physics: the body turns at the commanded rates plus the learned offset (what
+        # the aerodynamic moments leave against the rate loop), at every RK4 stage's state
+        def xdot(x, u):
+            turned = u.at[1:4].add(p.remainder.rate_offset(x, u, p.wind.astype(x.dtype)))
+            dx = nominal.xdot(x, turned)
+            dv = dx[nominal.VEL] + self.residual(x, u, p)
+            return jnp.concatenate([dx[: nominal.VEL.start], dv])
+
+        return nominal.rk4(xdot, self.dt)(x, u)
 
 
 def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> PhysicsInput:
@@ -141,7 +155,7 @@ def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> Physics
     rotor, cda = aero_filter.coefficients(filt, mean)
     return PhysicsInput(
         wind=mean[aero_filter.WIND], rotor_coeff=rotor, cda=cda,
-        offset=offset + mean[aero_filter.BIAS],
+        offset=offset + mean[aero_filter.BIAS], remainder=filt.remainder,
     )  # fmt: skip
 
 

@@ -42,7 +42,9 @@ def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> di
     ``trained``, the observer ``dob`` and ``physics-dob`` (its drag law at the step's state
     plus its observer, from the steps before only; its coefficients and settings from
     ``models_dir``'s ``physics-dob.json`` of the plant's aerodynamics ``aero``, else the
-    shipped ones): ``{row: [estimator per seed]}``."""
+    shipped ones) and ``pi-wan-physics`` (the same with its learned remainder, from
+    ``models_dir``'s model of ``aero``, else the shipped one): ``{row: [estimator per
+    seed]}``."""
     out = {}
     if "pi-wan" in trained:
         model = trained["pi-wan"]
@@ -52,6 +54,9 @@ def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> di
         ]
     out["dob"] = [registry.make_estimator("dob")]
     out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir, aero=aero)]
+    out[defaults.PHYSICS_VARIANT] = [
+        registry.make_estimator(defaults.PHYSICS_VARIANT, models_dir=models_dir, aero=aero)
+    ]
     return out
 
 

@@ -192,7 +192,8 @@ class _Run:
         derived = ()
         if self.prof.get("derived", True):
             derived = tuple(d for d, base in defaults.DERIVED.items() if base in self.variants)
-        return ("nom", *self.variants, *derived, "dob", "physics-dob", "oracle")
+        physics = ("physics-dob", defaults.PHYSICS_VARIANT) if derived else ("physics-dob",)
+        return ("nom", *self.variants, *derived, "dob", *physics, "oracle")
 
     @property
     def how(self) -> str:
@@ -301,6 +302,40 @@ def _identify_stage(run: _Run, dataset: data_lib.Dataset) -> None:
         identify.write(target, identified=entry)
 
     run.stage("identify physics-dob", fn, {"dataset": str(run.out / "data" / "train.npz")})
+
+
+def _remainder_stage(run: _Run, dataset: data_lib.Dataset) -> None:
+    """pi-wan-physics' remainder, learned on this run's training data against the
+    coefficients the identify stage fitted to it (the paper profile: the shipped model's
+    protocol; the others: their epochs)."""
+    from piwan_jax import aero_filter, identify
+    from piwan_jax import remainder as remainder_lib
+
+    target = run.model_dir(defaults.PHYSICS_VARIANT)
+    if run.profile == "paper":
+        cfg = remainder_lib.RemainderConfig()
+    else:
+        cfg = remainder_lib.RemainderConfig(
+            epochs=run.prof["epochs"], steps_per_epoch=run.prof["steps_per_epoch"]
+        )
+
+    def fn():
+        if (target / remainder_lib.FILE).is_file():
+            return
+        found = identify.read(run.ckpt / identify.FILE)["identified"]
+        prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+        model, report = remainder_lib.fit(dataset, prior, cfg)
+        meta = {
+            "dataset": str(run.out / "data" / "train.npz"),
+            "dataset_sha256": data_lib.digest(dataset),
+            "aero": dataset.aero,
+            "prior_file": str(run.ckpt / identify.FILE),
+            "command": f"piwan reproduce --profile {run.profile} --out {run.out}",
+            "report": report,
+        }
+        remainder_lib.save(target, model, prior, meta)
+
+    run.stage(f"train {defaults.PHYSICS_VARIANT}", fn, cfg.describe())
 
 
 def _test_data(run: _Run) -> data_lib.Dataset:
@@ -487,6 +522,7 @@ def run(
     for variant in job.variants:
         _train_stage(job, dataset, variant)
     _identify_stage(job, dataset)
+    _remainder_stage(job, dataset)
     t1 = _table1_stage(job)
     t2 = _table2_stage(job)
     _heatmap_stage(job)

@@ -356,9 +356,11 @@ def flown_rmse(
     reference: str = defaults_lib.DEFAULT_REFERENCE,
     sensing=defaults_lib.DEFAULT_SENSING,
     sensing_seeds=None,
+    actuator_model: bool = False,
 ) -> np.ndarray:
     """Tracking RMSE (m) of full episodes, one per ``(trajectory name, (vx, vy))`` of
-    ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch."""
+    ``cells``, flown with ``params`` (``None``: the hand-set defaults), in one batch
+    (``actuator_model``: the MPC predicts through the actuators)."""
     plant = plant or plant_lib.make("jax")
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
     est = registry.make_estimator(controller) if estimator is None else estimator
@@ -375,6 +377,7 @@ def flown_rmse(
         reference=reference,
         sensing=sensing,
         sensing_seeds=sensing_seeds,
+        actuator_model=actuator_model,
     )
     return np.asarray(result.rmse)
 

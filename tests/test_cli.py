@@ -189,7 +189,7 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
     assert cli.main(argv) == 0
     table = json.loads(capsys.readouterr().out)
     # the models, and the one-step rows of the adaptive estimator and the observers
-    online = {"pi-wan + online correction", "dob", "physics-dob"}
+    online = {"pi-wan + online correction", "dob", "physics-dob", "pi-wan-physics"}
     assert set(table["rows"]) == {"nom", *defaults.VARIANTS, *online}
     assert set(table["rows"]["pi-wan"]) == {"circle", "lemniscate_e"}
     assert not (tmp_path / "checkpoints").exists()

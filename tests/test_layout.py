@@ -41,8 +41,8 @@ LAYERS = (
     ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
     ("loop_types",),  # the loop's interface types: a leaf above the plant
     ("state_estimator", "sensing", "mpc", "models", "aero_filter"),
-    # disturbance estimators, model files, physics-dob's coefficients
-    ("disturbance", "checkpoint", "identify"),
+    # disturbance estimators, model files, physics-dob's coefficients, pi-wan-physics' model
+    ("disturbance", "checkpoint", "identify", "remainder"),
     ("disturbance_registry",),  # names and model directories -> disturbance estimators
     ("scenarios", "flatness", "mpc_controller"),  # what an episode is; the controllers
     ("episode",),  # one batched episode scan
@@ -195,7 +195,10 @@ def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
     assert default("sweep", "wind_y").default == defaults.HEATMAP_WIND_Y
     assert default("sweep", "controllers").default == defaults.CONTROLLERS
     assert default("sweep", "trajectories").default == defaults.HEATMAP_TRAJECTORIES
-    assert tuple(default("train", "variant").choices) == defaults.VARIANTS
+    assert tuple(default("train", "variant").choices) == (
+        *defaults.VARIANTS,
+        defaults.PHYSICS_VARIANT,
+    )
     assert default("import-csv", "dt").default == defaults.CONTROL_DT
     for command in ("fly", "track", "collect", "sweep", "evaluate", "demo", "reproduce"):
         assert tuple(default(command, "backend").choices) == defaults.PLANT_BACKENDS, command

@@ -11,9 +11,19 @@ from conftest import SHORT_S
 from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
-from piwan_jax import aero_filter, cli, closed_loop, collect, identify, mpc_controller, tuning
+from piwan_jax import (
+    aero_filter,
+    cli,
+    closed_loop,
+    collect,
+    identify,
+    mpc_controller,
+    nominal,
+    tuning,
+)
 from piwan_jax import dataset as data_lib
 from piwan_jax import disturbance_registry as registry
+from piwan_jax import remainder as remainder_lib
 from piwan_jax.plant import physics
 
 PARAMS = pw.plant.QuadParams()
@@ -28,6 +38,16 @@ def grid_data():
     cfg = collect.CollectConfig(
         wind_x=(2.0, 6.0), wind_y=(-3.0, 3.0), trajectories=("circle", "spiral"),
         seconds=3.0, backend="jax", chunk=8,
+    )  # fmt: skip
+    return collect.collect(cfg, progress=False)
+
+
+@pytest.fixture(scope="module")
+def full_grid_data():
+    """The same flights on the twin under the ``full`` law (what pi-wan-physics learns)."""
+    cfg = collect.CollectConfig(
+        wind_x=(2.0, 6.0), wind_y=(-3.0, 3.0), trajectories=("circle", "spiral"),
+        seconds=3.0, backend="jax", chunk=8, aero="full",
     )  # fmt: skip
     return collect.collect(cfg, progress=False)
 
@@ -106,6 +126,115 @@ def test_identify_command_writes_beside_the_models_and_keeps_the_tuned_settings(
         aero_filter.Coefficients.of(-0.1, (0.01, 0.01, 0.01))
 
 
+# --- pi-wan-physics: the learned remainder on top of the law -------------------------------
+
+
+def _directions(n: int, seed: int = 0) -> np.ndarray:
+    d = np.random.default_rng(seed).standard_normal((n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _largest_at(model, speed: float, n: int = 64):
+    """``(n, 3)``: the body-frame remainder at airspeeds of ``speed`` in ``n`` directions,
+    the other features at the envelope's middle."""
+    mid = 0.5 * (np.asarray(model.lo) + np.asarray(model.hi))
+    feats = np.tile(mid, (n, 1))
+    feats[:, :3] = speed * _directions(n)
+    return np.asarray(jax.vmap(model.body)(jnp.asarray(feats, jnp.float32)))
+
+
+def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
+    full_grid_data, tmp_path, capsys
+):
+    """``piwan train --variant pi-wan-physics`` learns what the law leaves on the training
+    rows; at three times the training envelope's largest airspeed its output is no larger
+    than its largest on the training data, per axis (and the shipped models' alike)."""
+    path = data_lib.save(full_grid_data, tmp_path / "mine.npz")
+    out_dir = tmp_path / "root" / "pi-wan-physics"
+    argv = ["train", "--variant", "pi-wan-physics", "--data", str(path), "--out", str(out_dir),
+            "--epochs", "4", "--steps-per-epoch", "50", "--json"]  # fmt: skip
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    model, prior, record = remainder_lib.load(out_dir)
+    # the prior is the shipped (basic) law: on held-out episodes of the full plant the model
+    # takes a fifth off the acceleration it leaves and half off the roll and pitch rate
+    # offsets (the rotors' moments against the rate loop)
+    law = np.asarray(record["report"]["val_rmse_law_per_output"])
+    left = np.asarray(record["report"]["val_rmse_with_remainder_per_output"])
+    assert out["val_rmse_with_remainder"] < 0.8 * out["val_rmse_law"]
+    assert np.all(left[3:5] < 0.5 * law[3:5]), (law, left)
+    assert record["dataset_sha256"] == data_lib.digest(full_grid_data)
+    train_set, _ = data_lib.split(full_grid_data, 0.2, 0)  # the rule remainder.fit splits by
+    ours, _ = remainder_lib.split(full_grid_data, remainder_lib.RemainderConfig())
+    np.testing.assert_array_equal(ours.episode_wind, train_set.episode_wind)
+    feats, _, _ = remainder_lib.training_rows(train_set, prior)
+    feats = feats.reshape(-1, feats.shape[-1])
+    on_train = np.abs(np.asarray(jax.vmap(model.body)(feats))).max(axis=0)
+    fastest = float(np.linalg.norm(np.asarray(feats)[:, :3], axis=1).max())
+    assert fastest == pytest.approx(record["report"]["largest_airspeed"], rel=1e-5)
+    far = np.abs(_largest_at(model, 3.0 * fastest)).max(axis=0)
+    assert np.all(far <= on_train + 1e-6), (far, on_train)
+    # unbounded, the same network leaves what it learned out there (what the bound is for)
+    loose = np.abs(_largest_at(model.replace(bound="none"), 3.0 * fastest)).max(axis=0)
+    assert np.any(loose > on_train)
+    for aero in ("basic", "full"):
+        shipped, _, rec = remainder_lib.load(registry.model_directory("pi-wan-physics", aero=aero))
+        assert rec["aero"] == aero
+        far = np.abs(_largest_at(shipped, 3.0 * rec["report"]["largest_airspeed"])).max(axis=0)
+        assert np.all(far <= np.asarray(rec["report"]["limit"]) + 1e-6)
+    est = registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
+    assert est.kind == "physics" and est.physics.remainder is not None
+    np.testing.assert_allclose(float(est.physics.prior.rotor_drag), prior.rotor_drag)
+    # bad input: one line, exit 2
+    assert cli.main([*argv[:-1], "--channels", "8"]) == 2
+    assert "do not apply to pi-wan-physics" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no remainder.json"):
+        registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "empty")
+
+
+def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
+    """The prediction model of pi-wan-physics (the shipped full-plant model, wired through
+    the estimator as the controller wires it) rolls out exactly the nominal model plus the
+    law plus the remainder (its acceleration and its rate offset) evaluated directly at
+    every state RK4 visits; without the remainder the rollout differs, so the term is
+    there."""
+    est = registry.make_estimator("pi-wan-physics", aero="full")
+    x0 = HOVER.at[7:].set(jnp.array([4.0, -1.5, 0.8]))
+    st = pw.disturbance.init(est, x0, HOVER_U)
+    st = st.replace(
+        physics=st.physics.replace(mean=st.physics.mean.at[:3].set(jnp.array([3.0, 1.0, 0.0])))
+    )
+    p = mpc_controller._physics_input(est, st, jnp.zeros(3))
+    assert p.remainder is est.physics.remainder
+    mpc = closed_loop.default_mpc(pw.plant.make("jax", aero="full"), horizon=10)
+    model = mpc_controller.PhysicsDynamics(mpc.dt, PARAMS.mass, PARAMS.air_density)
+    inputs = jnp.tile(HOVER_U, (10, 1)).at[:, 0].add(2.0).at[:, 1].set(0.4)
+    ours = pw.mpc.rollout(mpc.replace(dynamics=model), x0, inputs, p)
+    rem = est.physics.remainder
+
+    assert rem.rates  # the shipped models learn the rate offset too
+
+    def xdot(x, u):
+        # the remainder straight from its features at this state: the airspeed at the
+        # filter's wind, in the body frame
+        v_air = nominal.rotate_inv(x[3:7], x[7:] - p.wind)
+        out = rem.body(v_air)  # (6,): acceleration (body), rate offset (body)
+        dx = nominal.xdot(x, u.at[1:].add(out[3:]))
+        law = aero_filter.drag_accel(x, u, p.wind, p.rotor_coeff, p.cda, PARAMS.mass,
+                                     PARAMS.air_density)  # fmt: skip
+        dv = dx[7:] + law + nominal.rotate(x[3:7], out[:3]) + p.offset
+        return jnp.concatenate([dx[:7], dv])
+
+    step = nominal.rk4(xdot, mpc.dt)
+    direct = [x0]
+    for u in inputs:
+        direct.append(step(direct[-1], u))
+    np.testing.assert_allclose(ours, jnp.stack(direct), rtol=1e-5, atol=1e-5)
+    without = pw.mpc.rollout(mpc.replace(dynamics=model), x0, inputs, p.replace(remainder=None))
+    assert float(jnp.abs(ours - without)[:, 7:].max()) > 0.01  # m/s
+    assert float(jnp.abs(ours - without)[:, 3:7].max()) > 1e-3  # the attitude turned
+
+
 @jax.jit
 def _filtered(filt, winds):
     """The filter fed, noise-free, the residual of the plant's law at hover in ``winds
@@ -181,16 +310,20 @@ def test_one_step_predictions_use_only_the_steps_before(grid_data):
 # The slow tier: 57 s of tracing and compiling on 2 cores (the drag law's Jacobians in the
 # MPC are jacfwd's, so the gradient is of second order through them; 32 s with written-out
 # ones, 20 s for DOB-MPC's loop).
+# pi-wan-physics on the full plant (its learned remainder in the filter's Jacobians and at
+# every predicted state): the same check, slow tier as well.
 @pytest.mark.slow
-def test_gradients_through_the_physics_dob_loop_match_finite_differences():
+@pytest.mark.parametrize("name, aero", [("physics-dob", "basic"), ("pi-wan-physics", "full")])
+def test_gradients_through_the_physics_dob_loop_match_finite_differences(name, aero):
     """d(tracking error)/d(Λ, the filter's noises) through the plant, the filter, the drag
-    law along the horizon and the MPC, against central differences in float64."""
+    law (and pi-wan-physics' remainder) along the horizon and the MPC, against central
+    differences in float64."""
     with jax.enable_x64(True):
-        plant = pw.plant.make("jax")
+        plant = pw.plant.make("jax", aero=aero)
         # a short horizon and window, one episode: float64 gradients of the loop compile
         # for minutes on 2 cores at the closed loop's full size
         mpc = closed_loop.default_mpc(plant, horizon=6, step_lengths=(1.0,))
-        est = registry.make_estimator("physics-dob", tuned={"n_t": 4})
+        est = registry.make_estimator(name, tuned={"n_t": 4}, aero=aero)
         traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.hand_set(est))
         flat, unravel = ravel_pytree(params)
