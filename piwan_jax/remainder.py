@@ -356,6 +356,28 @@ def fit(dataset, prior: aero_filter.Coefficients, cfg: RemainderConfig | None = 
     return model, report
 
 
+def beyond_envelope(model: Remainder, speed: float, multiples=(1.0, 2.0, 3.0), n: int = 256):
+    """What the bound does out there: ``{multiple: {"clip": (O,), "none": (O,)}}``, the
+    largest ``|g|`` per output over ``n`` airspeed directions at ``multiple x speed`` m/s
+    (the other features at the envelope's middle), bounded and unbounded."""
+    d = np.random.default_rng(0).standard_normal((n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    mid = 0.5 * (np.asarray(model.lo) + np.asarray(model.hi))
+    out = {}
+    for k in multiples:
+        feats = np.tile(mid, (n, 1))
+        feats[:, :AIRSPEED] = k * speed * d
+        f = jnp.asarray(feats, jnp.float32)
+        out[f"{k:g}"] = {
+            bound: np.abs(np.asarray(jax.vmap(model.replace(bound=bound).body)(f)))
+            .max(axis=0)
+            .round(4)
+            .tolist()
+            for bound in BOUNDS
+        }
+    return out
+
+
 def describe(model: Remainder) -> dict:
     """JSON-ready parameters, normalisation and bound."""
     arrays = lambda a: np.asarray(a, dtype=float).tolist()  # noqa: E731

@@ -234,15 +234,42 @@ def test_aero_residual_prints_both_laws_beside_the_logs(capsys):
 def test_check_physics_dob_flies_both_on_training_cells(capsys):
     from experiments import check_physics_dob
 
-    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--trajectories", "circle"]
+    argv = ["--json", "--seconds", "0.2", "--sensing", "ideal", "--trajectories", "circle",
+            "--controllers", "physics-dob,pi-wan-physics"]  # fmt: skip
     code = check_physics_dob.main(argv)
     record = json.loads(capsys.readouterr().out)
     (result,) = record["profiles"]
     assert result["sensing"] == "ideal" and len(record["cells"]) == 3
-    assert result["dob"] > 0 and result["physics-dob"] > 0
+    assert result["dob"] > 0 and result["physics-dob"] > 0 and result["pi-wan-physics"] > 0
     assert code == (0 if record["ok"] else 1) and record["ok"] == result["no_worse"]
     assert result["ratio"] == result["physics-dob"] / result["dob"]
+    assert result["pi-wan-physics_ratio"] == result["pi-wan-physics"] / result["dob"]
     assert len(record["rows"]) == 1 and len(record["rows"][0]) == len(record["columns"])
+
+
+def test_choose_remainder_and_bench_step_cost_print_their_keys(capsys, tmp_path):
+    from experiments import bench_step_cost, choose_remainder
+    from piwan_jax import collect
+    from piwan_jax import dataset as data_lib
+
+    cfg = collect.CollectConfig(
+        wind_x=(2.0, 6.0), wind_y=(0.0,), trajectories=("circle",), seconds=1.0,
+        backend="jax", chunk=2,
+    )  # fmt: skip
+    path = data_lib.save(collect.collect(cfg, progress=False), tmp_path / "d.npz")
+    argv = ["--data", str(path), "--sizes", "8x8", "--lams", "0,0.1", "--epochs", "2",
+            "--steps-per-epoch", "5", "--json"]  # fmt: skip
+    assert choose_remainder.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["lam"] for r in out["results"]] == [0.0, 0.1]
+    assert all(len(r["val_rmse_per_output"]) == 6 for r in out["results"])
+    assert len(out["rows"][0]) == len(out["columns"])
+    argv = ["--controllers", "pi-wan,pi-wan-physics", "--batches", "1", "--seconds", "0.5",
+            "--repeats", "1", "--json"]  # fmt: skip
+    assert bench_step_cost.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    row = out["batches"]["1"]
+    assert row["pi-wan"]["cost_vs_pi_wan"] == 1.0 and row["pi-wan-physics"]["steps_per_s"] > 0
 
 
 def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):
