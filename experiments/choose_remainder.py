@@ -18,7 +18,7 @@ import shlex
 import sys
 import time
 
-from piwan_jax import aero_filter, identify, remainder
+from piwan_jax import aero_filter, defaults, identify, remainder
 from piwan_jax import dataset as data_lib
 from piwan_jax import disturbance_registry as registry
 
