@@ -141,9 +141,15 @@ class PhysicsDynamics:
         # pi-wan-physics: the body turns at the commanded rates plus the learned offset (what
         # the aerodynamic moments leave against the rate loop), at every RK4 stage's state
         def xdot(x, u):
-            turned = u.at[1:4].add(p.remainder.rate_offset(x, u, p.wind.astype(x.dtype)))
-            dx = nominal.xdot(x, turned)
-            dv = dx[nominal.VEL] + self.residual(x, u, p)
+            dtype = x.dtype
+            wind = p.wind.astype(dtype)
+            accel, rate = p.remainder.evaluate(x, u, wind)  # one network evaluation
+            dx = nominal.xdot(x, u.at[1:4].add(rate))
+            law = aero_filter.drag_accel(
+                x, u, wind, p.rotor_coeff.astype(dtype), p.cda.astype(dtype), self.mass,
+                self.air_density,
+            )  # fmt: skip
+            dv = dx[nominal.VEL] + law + accel + p.offset.astype(dtype)
             return jnp.concatenate([dx[: nominal.VEL.start], dv])
 
         return nominal.rk4(xdot, self.dt)(x, u)

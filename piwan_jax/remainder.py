@@ -52,6 +52,8 @@ from flax import serialization, struct
 
 from piwan_jax import aero_filter, identify, nominal
 from piwan_jax import io as io_lib
+from piwan_jax import mpc as mpc_lib
+from piwan_jax.plant import QuadParams
 
 FORMAT = 1
 FILE = "remainder.json"
@@ -69,7 +71,9 @@ class RemainderConfig:
     # then optimises through the learned input sensitivity (measured: docs/results.md)
     inputs: bool = False
     # learn the body-rate offset too: the measured rate (from consecutive attitudes) minus
-    # the commanded one, what the aerodynamic moments leave against the rate loop
+    # the rate the actuator model (``mpc.ActuatedDynamics``: the rotors' lag and the rate
+    # loop, the vehicle's nominal gains) applies for the commands: what the aerodynamic
+    # moments leave against the rate loop, with the lag, which is physics, taken out
     rates: bool = True
     epochs: int = 30
     steps_per_epoch: int = 200
@@ -169,6 +173,13 @@ class Remainder:
         y = self.body(features(x, u, wind, self.inputs))
         return nominal.rotate(x[nominal.QUAT], y[:3])
 
+    def evaluate(self, x: jax.Array, u: jax.Array, wind: jax.Array):
+        """``(acceleration (3,) world frame, rate offset (3,) body frame)`` from one
+        evaluation of the network (the rate offset zeros where it is not learned)."""
+        y = self.body(features(x, u, wind, self.inputs))
+        rate = y[3:] if self.rates else jnp.zeros(3, x.dtype)
+        return nominal.rotate(x[nominal.QUAT], y[:3]), rate
+
     def rate_offset(self, x: jax.Array, u: jax.Array, wind: jax.Array) -> jax.Array:
         """``(3,)`` rad/s, body frame: the rate the vehicle turns at beyond the commanded
         one (what the MPC adds to the rates it integrates); zeros where not learned."""
@@ -200,8 +211,35 @@ def training_rows(
     states, controls, targets = identify.residual_targets(dataset)
     winds = identify.episode_winds(states, controls, targets, prior, steps=wind_steps)
     dt = float(dataset.control_dt if control_dt is None else control_dt)
-    feats, body = _rows(states, controls, targets, winds, prior, inputs, rates, dt)
+    applied = applied_rates(controls, dt) if rates else controls[..., 1:4]
+    feats, body = _rows(states, controls, targets, winds, prior, applied, inputs, rates, dt)
     return feats, body, winds
+
+
+def applied_rates(controls: jax.Array, dt: float, vehicle: QuadParams | None = None):
+    """``(E, N, 3)`` rad/s: the mean body rate over each step that the actuator model
+    (``mpc.ActuatedDynamics``, ``vehicle``'s lag and rate-loop gains) gives for the
+    recorded commands ``controls (E, N, 4)``, from actuators settled on the first command."""
+    vehicle = QuadParams() if vehicle is None else vehicle
+    model = mpc_lib.ActuatedDynamics(
+        inner=None, motor_tau=vehicle.motor_tau, rate_gain=tuple(vehicle.rate_gain),
+        loop_dt=vehicle.physics_dt,
+    )  # fmt: skip
+    return _applied(model, controls, float(dt))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _applied(model, controls, dt: float):
+    def episode(u_seq):
+        a0 = jnp.concatenate([u_seq[0], jnp.zeros(3, u_seq.dtype)])
+
+        def body(a, u):
+            a_next, applied = model.lag(a, u, dt)
+            return a_next, applied[1:4]
+
+        return jax.lax.scan(body, a0, u_seq)[1]
+
+    return jax.vmap(episode)(controls)
 
 
 def step_rates(q0: jax.Array, q1: jax.Array, dt: float) -> jax.Array:
@@ -214,22 +252,23 @@ def step_rates(q0: jax.Array, q1: jax.Array, dt: float) -> jax.Array:
     return 2.0 * scale * dq[1:] / dt
 
 
-@functools.partial(jax.jit, static_argnums=(5, 6, 7))
-def _rows(states, controls, targets, winds, prior, inputs: bool, rates: bool, dt: float):
+@functools.partial(jax.jit, static_argnums=(6, 7, 8))
+def _rows(states, controls, targets, winds, prior, applied, inputs: bool, rates: bool, dt: float):
     filt = aero_filter.make(prior)
 
-    def one(x, x_next, u, t, w):
+    def one(x, x_next, u, t, w, rate):
         mean = jnp.zeros(aero_filter.STATE_DIM, x.dtype).at[aero_filter.WIND].set(w)
         left = nominal.rotate_inv(x[nominal.QUAT], t - aero_filter.accel(filt, mean, x, u))
         if rates:
-            turned = step_rates(x[nominal.QUAT], x_next[nominal.QUAT], dt) - u[1:4]
+            turned = step_rates(x[nominal.QUAT], x_next[nominal.QUAT], dt) - rate
             left = jnp.concatenate([left, turned])
         return features(x, u, w, inputs), left
 
-    per_episode = jax.vmap(one, in_axes=(0, 0, 0, 0, None))
+    per_episode = jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0))
     return jax.vmap(per_episode)(
-        states[:, :-1], states[:, 1:], controls[:, :-1], targets[:, :-1], winds
-    )
+        states[:, :-1], states[:, 1:], controls[:, :-1], targets[:, :-1], winds,
+        applied[:, :-1],
+    )  # fmt: skip
 
 
 def _train(cfg: RemainderConfig, key, f_train, t_train, f_val, t_val, box):

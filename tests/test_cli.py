@@ -153,8 +153,14 @@ def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
     report = (out / "report.md").read_text()
     for needle in ("Table I", "Table II", "heatmap.png", "tracks.png", "prediction.png"):
         assert needle in report, needle
-    for stage in ("collect", "train pi-wan", "table II", "heat maps", "figures"):
+    for stage in ("collect", "train pi-wan", "train pi-wan-physics", "table II", "heat maps",
+                  "figures"):  # fmt: skip
         assert f"| {stage} |" in report, stage
+    # pi-wan-physics learned on this run's data, against the coefficients it identified
+    record = json.loads((out / "checkpoints" / "pi-wan-physics" / "remainder.json").read_text())
+    assert (
+        record["prior_file"].endswith("physics-dob.json") and "--profile tiny" in record["command"]
+    )
     for name in ("tracks.png", "prediction.png", "prediction_rmse.png", "heatmap.png"):
         assert (out / name).stat().st_size > 10_000, name
     table2 = json.loads((out / "table2.json").read_text())
