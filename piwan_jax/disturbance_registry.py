@@ -26,6 +26,9 @@ the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's; none 
 basic plant's, docs/results.md). The tuned
 estimator settings (``dob.json``, ``pi-wan/adaptation.json``, physics-dob's ``profiles``)
 are the root's under every aerodynamics: they were tuned once, on the basic plant.
+``pi-wan-physics`` is physics-dob's filter with a learned remainder (``piwan_jax.remainder``):
+its ``remainder.json`` is found by the variants' rule (``full/pi-wan-physics``, else
+``pi-wan-physics``) and flies the coefficients it was trained against.
 """
 
 from __future__ import annotations

@@ -2,8 +2,10 @@
 ``f_w`` from a disturbance estimator (``piwan_jax.disturbance``): Nom-, TCN-, PI-MLP-,
 PI-TCN-, PI-WAN-, DOB-MPC and the derived controllers; ``physics-dob``, whose prediction
 model holds the ``basic`` drag law at its filter's wind and coefficients
-(``PhysicsDynamics``); and the ``oracle``, whose prediction model holds the plant's own
-aerodynamic law at the true wind (the floor).
+(``PhysicsDynamics``), and ``pi-wan-physics``, the same with its learned remainder (an
+acceleration and a body-rate offset) at every predicted state; and the ``oracle``, whose
+prediction model holds the plant's own aerodynamic law at the true wind (the floor of the
+force models: it takes the commanded rates as flown).
 
 Also here: the disturbance-aware reference (what the MPC tracks with ``reference="aware"``)
 and ``mpc_controller``, the one constructor of every named controller (the closed loop's
@@ -117,7 +119,9 @@ class PhysicsInput:
 class PhysicsDynamics:
     """``physics-dob``'s model: the nominal model plus the ``basic`` drag law at the estimated
     wind and coefficients, evaluated at every state RK4 visits along the horizon, plus a held
-    offset; ``mass`` and ``air_density`` are the vehicle's nominal values."""
+    offset; ``mass`` and ``air_density`` are the vehicle's nominal values. With a learned
+    remainder in its input (``pi-wan-physics``) the remainder's acceleration is added to the
+    law's and its rate offset to the rates the body turns at, at every one of those states."""
 
     dt: float
     mass: float

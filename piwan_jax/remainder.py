@@ -180,13 +180,6 @@ class Remainder:
         rate = y[3:] if self.rates else jnp.zeros(3, x.dtype)
         return nominal.rotate(x[nominal.QUAT], y[:3]), rate
 
-    def rate_offset(self, x: jax.Array, u: jax.Array, wind: jax.Array) -> jax.Array:
-        """``(3,)`` rad/s, body frame: the rate the vehicle turns at beyond the commanded
-        one (what the MPC adds to the rates it integrates); zeros where not learned."""
-        if not self.rates:
-            return jnp.zeros(3, x.dtype)
-        return self.body(features(x, u, wind, self.inputs))[3:]
-
 
 @struct.dataclass
 class _Carry:
