@@ -220,6 +220,12 @@ def physics_estimator(
     learned_term, own_profiles = None, {}
     if learned:
         where = model_directory(defaults.PHYSICS_VARIANT, models_dir, profile, aero)
+        shipped = model_directory(defaults.PHYSICS_VARIANT, shipped_root(), profile, aero)
+        if not (where / remainder_lib.FILE).is_file() and (shipped / remainder_lib.FILE).is_file():
+            # as physics-dob flies the shipped coefficients where a root has none
+            _notice(("remainder", str(where)), f"notice: no {where / remainder_lib.FILE}; "
+                    f"pi-wan-physics flies {shipped}")  # fmt: skip
+            where = shipped
         learned_term, prior, rem_record = remainder_lib.load(where, bound=bound)
         own_profiles = rem_record.get("profiles", {})
     else:

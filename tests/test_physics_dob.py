@@ -188,8 +188,13 @@ def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
     # bad input: one line, exit 2
     assert cli.main([*argv[:-1], "--channels", "8"]) == 2
     assert "do not apply to pi-wan-physics" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="no remainder.json"):
-        registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "empty")
+    # a root without a model flies the shipped one and says so; a broken file is refused
+    as_shipped = registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "empty")
+    assert "pi-wan-physics flies" in capsys.readouterr().err
+    assert as_shipped.physics.remainder is not None
+    (out_dir / "remainder.json").write_text("{")
+    with pytest.raises(ValueError, match="cannot read the remainder model"):
+        registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
 
 
 def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
