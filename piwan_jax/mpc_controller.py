@@ -142,8 +142,9 @@ class PhysicsDynamics:
         if p.remainder is None or not p.remainder.rates:
             return _with_residual(self, x, u, p)
 
-        # pi-wan-physics: the body turns at the commanded rates plus the learned offset (what
-        # the aerodynamic moments leave against the rate loop), at every RK4 stage's state
+        # pi-wan-physics: the body turns at the rates it is given (the commands, or under
+        # the actuator model the applied ones) plus the learned offset (what the aerodynamic
+        # moments leave against the rate loop), at every RK4 stage's state
         def xdot(x, u):
             dtype = x.dtype
             wind = p.wind.astype(dtype)

@@ -9,10 +9,11 @@ here). On each training row the remainder has two parts:
   the row's state, input and its episode's constant wind (fitted at the fixed coefficients:
   the wind a log was flown in is not known), in the body frame;
 * the **rate offset**: the mean body rate over the step (from the attitudes at its two
-  ends) minus the commanded one. No drag law carries it: it is what the aerodynamic moments
-  (the rotors' drag at the hub height, translational lift per rotor, under ``full``) leave
-  against the vehicle's rate loop, and every other prediction model here, the oracle's
-  too, takes the commanded rates as flown.
+  ends) minus the one the actuator model (``mpc.ActuatedDynamics``: the rotors' lag behind
+  the rate loop, which is physics) gives for the recorded commands. No drag law carries it:
+  it is what the aerodynamic moments (the rotors' drag at the hub height, translational
+  lift per rotor, under ``full``) leave against the vehicle's rate loop, and every other
+  prediction model here, the oracle's too, lacks it.
 
 A small MLP ``g`` maps the body-frame airspeed at the wind (3 features; the airspeed is taken
 at the filter's wind, as the law's is, so ``aero_filter``'s Jacobians see the remainder too)
@@ -199,8 +200,8 @@ def training_rows(
     """``(features (E, N - 1, F), remainder (E, N - 1, O) body frame, winds (E, 3) m/s)``
     of a dataset under the law at ``prior``: the acceleration the law leaves (m/s^2) and,
     with ``rates``, the mean body rate over each step (from the attitudes at its two ends)
-    minus the commanded one (rad/s). The last row of each episode has no next attitude
-    and is dropped."""
+    minus the actuator model's for the recorded commands (``applied_rates``; rad/s). The
+    last row of each episode has no next attitude and is dropped."""
     states, controls, targets = identify.residual_targets(dataset)
     winds = identify.episode_winds(states, controls, targets, prior, steps=wind_steps)
     dt = float(dataset.control_dt if control_dt is None else control_dt)
