@@ -13,7 +13,8 @@ record and how the table is made of it::
 * ``paper``: Table I or II in the paper's layout (``evaluate.markdown``), ``rows=`` the
   models shown (default all), ``key=`` the rows object (default ``rows``);
 * ``matrix``: one sensing profile of the disturbance matrix, ``profile=``, ``rows=``;
-  ``checks``: its summary sentences (``evaluate.matrix_check_lines``);
+  ``checks``: its summary sentences (``evaluate.matrix_check_lines``), ``profiles=`` to
+  recompute them from the rows for the profiles named (``ideal`` has none recorded);
 * ``sweep``: the mean RMSE over a wind sweep's cells, one row per record (records joined
   by ``+``), ``label=`` the rows' labels (``;`` between them, ``_`` for a space);
 * ``solvers``: the single-solve comparison of ``bench_mpc``; ``loops``: its batched loops on
@@ -88,6 +89,14 @@ def _matrix(record: dict, opts: dict) -> str:
 def _checks(record: dict, opts: dict) -> str:
     from piwan_jax import evaluate
 
+    if "profiles" in opts:  # recomputed from the rows, e.g. for ideal, which none records
+        wanted = opts["profiles"].split(",")
+        checked = sorted({e["controller"] for _, e in evaluate._check_entries(record)})
+        checks: dict = {}
+        for name in checked:
+            for profile, entry in evaluate.matrix_checks(record, name, wanted).items():
+                checks.setdefault(profile, {})[name] = entry
+        record = {**record, "checks": checks}
     return "\n\n".join(evaluate.matrix_check_lines(record))
 
 

@@ -528,15 +528,17 @@ def _changing(dist: str, trajectory: str) -> bool:
     return dist in CHANGING or trajectory in CHANGING_TRAJECTORIES
 
 
-def matrix_checks(table: dict, name: str) -> dict:
-    """The summary of controller ``name`` in a disturbance matrix, per non-ideal profile:
-    the worst ratio to DOB-MPC, the mean ratio over the cells whose disturbance changes
-    along the horizon (with the oracle's beside it), the smallest reduction against
-    Nom-MPC and the diverged episodes."""
+def matrix_checks(table: dict, name: str, profiles=None) -> dict:
+    """The summary of controller ``name`` in a disturbance matrix, per profile of
+    ``profiles`` (default: every profile but ``ideal``, the ones the issues pin): the worst
+    ratio to DOB-MPC, the mean ratio over the cells whose disturbance changes along the
+    horizon (with the oracle's beside it), the smallest reduction against Nom-MPC and the
+    diverged episodes."""
     out = {}
     for profile, ratios in table.get("ratio_to_dob", {}).items():
         rows = table["rows"][profile]
-        if profile == "ideal" or name not in ratios or "nom" not in rows:
+        wanted = profile != "ideal" if profiles is None else profile in profiles
+        if not wanted or name not in ratios or "nom" not in rows:
             continue
         cells = [(d, t) for d in ratios[name] for t in ratios[name][d]]
         changing = [c for c in cells if _changing(*c)]

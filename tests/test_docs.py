@@ -46,3 +46,14 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     assert check_docs.main(["--json", "--root", str(root), "--write"]) == 1  # the link stays
     capsys.readouterr()
     assert "| pi-wan | 0.135" in (root / "README.md").read_text()
+
+
+def test_checks_recomputed_for_a_profile_equal_the_recorded_ones():
+    """``kind=checks profiles=...`` recomputes the summary from the rows: for a profile the
+    matrix recorded it equals the record's, and ``ideal`` (never recorded) gets its own."""
+    src = "docs/matrix_pi_wan_physics_full_actuator.json"
+    recorded = check_docs.render(src, {"kind": "checks"}).split("\n\n")
+    mocap = check_docs.render(src, {"kind": "checks", "profiles": "mocap"}).split("\n\n")
+    assert mocap == [line for line in recorded if " under mocap:" in line] and len(mocap) == 2
+    ideal = check_docs.render(src, {"kind": "checks", "profiles": "ideal"}).split("\n\n")
+    assert len(ideal) == 2 and all(" under ideal: worst ratio" in line for line in ideal)
