@@ -21,7 +21,11 @@ import sys
 import jax
 
 import piwan_jax as pw
-from experiments import bench_mpc
+
+try:  # imported as experiments.bench_step_cost (tests) or run as a script
+    from experiments import bench_mpc
+except ImportError:
+    import bench_mpc
 
 
 def main(argv=None) -> int:

@@ -287,3 +287,42 @@ def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):
         topics={"reference": "/reference"},
     )  # fmt: skip
     assert data.num_episodes == 2 and data.setpoint is not None
+
+
+_AS_SCRIPT = """
+import runpy, sys
+from pathlib import Path
+here = Path(sys.argv[1])
+# as `python experiments/X.py` runs it: its own folder first, the repository root not on the path
+sys.path[:] = [str(here)] + [p for p in sys.path if p not in ("", str(here.parent))]
+failed = []
+for script in sys.argv[2:]:
+    sys.argv = [str(here / script), "--help"]
+    try:
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    except SystemExit as e:
+        if e.code not in (0, None):
+            failed.append(script)
+    except Exception as e:
+        failed.append(f"{script}: {type(e).__name__}: {e}")
+print(failed)
+"""
+
+
+def test_every_experiment_starts_as_a_script(tmp_path):
+    """``python experiments/X.py --help`` for every script, from outside the repository (the
+    tests import them as ``experiments.X``, which hides an import that works only so)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1] / "experiments"
+    scripts = sorted(
+        p.name for p in here.glob("*.py") if 'if __name__ == "__main__"' in p.read_text()
+    )
+    assert len(scripts) >= 20
+    out = subprocess.run(
+        [sys.executable, "-c", _AS_SCRIPT, str(here), *scripts],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600, check=True,
+    )  # fmt: skip
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-2000:] + out.stderr[-2000:]
