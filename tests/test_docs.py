@@ -38,8 +38,8 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     assert check_docs.main(["--json", "--root", str(root)]) == 1
     result = json.loads(capsys.readouterr().out)
     assert result["differing"] == [
-        "README.md: docs/table2_physics.json kind=paper "
-        "rows=nom,pi-wan,pi-wan-adaptive,dob,physics-dob,oracle"
+        "README.md: docs/table2_pi_wan_physics.json kind=paper "
+        "rows=nom,pi-wan,pi-wan-adaptive,dob,physics-dob,pi-wan-physics,oracle"
     ]
     assert result["broken_links"] == ["README.md: docs/no-such-page.md"]
     # --write puts the record's numbers back.
