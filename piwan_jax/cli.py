@@ -979,7 +979,10 @@ def _setup_evaluate(sub) -> None:
     )
     ev.add_argument("--track-seconds", type=_positive, default=None, help="episode, Table II")
     ev.add_argument("--models", default=None, help=_MODELS_HELP)
-    ev.add_argument("--test-data", default="data/test.npz", help="collected when missing")
+    ev.add_argument(
+        "--test-data", default=None,
+        help="collected when missing (default data/test.npz, under --aero full data/full/test.npz)",
+    )  # fmt: skip
     ev.add_argument(
         "--flight", default=None, metavar="LOG_OR_DATASET",
         help="the logged controller's tracking RMSE against the log's position set-point, "
@@ -1096,9 +1099,17 @@ def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax import dataset, evaluate, train
     from piwan_jax import disturbance_registry as registry
 
-    test_path = Path(args.test_data)
+    asked = getattr(args, "aero", "basic")
+    default = "data/full/test.npz" if asked == "full" else "data/test.npz"
+    test_path = Path(args.test_data or default)
     test = dataset.load(test_path) if test_path.is_file() else None
-    aero = test.aero if test is not None else getattr(args, "aero", "basic")
+    if test is not None and asked == "full" and test.aero != "full":
+        raise ValueError(
+            f"{test_path} was flown under {test.aero} aerodynamics, not the --aero full asked "
+            "for: give --test-data a dataset flown under full (collected when missing, e.g. "
+            "--test-data data/full/test.npz)"
+        )
+    aero = test.aero if test is not None else asked
     # The models of the profile the test data are sensed with and of the aerodynamics they
     # were flown under (the one lookup rule), found before any test data is collected.
     dirs = {v: registry.model_directory(v, root, args.sensing, aero) for v in defaults.VARIANTS}

@@ -198,3 +198,19 @@ def test_cli_bad_input_exits_2_with_one_line(case, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err, err
     assert err.startswith(f"piwan {argv[0]}: error:")
+
+
+def test_prediction_under_full_refuses_test_data_flown_under_basic(tmp_path, capsys):
+    """`--aero full` with a basic test set is refused: it used to score the basic flights
+    silently and label them basic."""
+    ds = data_lib.Dataset(
+        states=jnp.zeros((1, 4, 10)), inputs=jnp.zeros((1, 4, 4)), accel=jnp.zeros((1, 4, 3)),
+        nominal=jnp.zeros((1, 4, 3)), wind=jnp.zeros((1, 4, 3)), episode_wind=jnp.zeros((1, 3)),
+        names=("x",), meta=json.dumps({}),
+    )  # fmt: skip
+    path = data_lib.save(ds, tmp_path / "basic.npz")
+    assert data_lib.load(path).aero == "basic"
+    argv = ["evaluate", "--prediction", "--aero", "full", "--test-data", str(path)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "flown under basic" in err and "--test-data" in err, err
