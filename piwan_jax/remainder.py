@@ -267,7 +267,8 @@ def _rows(states, controls, targets, winds, prior, applied, inputs: bool, rates:
 
 def _train(cfg: RemainderConfig, key, f_train, t_train, f_val, t_val, box):
     """The best parameters by validation loss and the per-epoch ``(sl, pi, val)`` losses,
-    all in normalised units (features ``(n, 7)``, targets ``(n, 3)``)."""
+    all in normalised units (features ``(n, F)``, F 3 or 7 with ``inputs``; targets
+    ``(n, O)``, O 6 with ``rates``, else 3)."""
     net = _Net(cfg.hidden, 6 if cfg.rates else 3)
     total = cfg.epochs * cfg.steps_per_epoch
     schedule = optax.warmup_cosine_decay_schedule(
@@ -323,7 +324,9 @@ _train_jit = jax.jit(_train, static_argnums=0)
 
 def split(dataset, cfg: RemainderConfig):
     """``(training, validation)`` episodes, by ``dataset.split``'s rule (a seeded
-    permutation, ``val_fraction`` of the episodes held out, at least one)."""
+    permutation, ``val_fraction`` of the episodes held out, at least one). Written again
+    here because ``dataset`` sits layers above this module; ``tests/test_physics_dob.py``
+    holds the two to the same episodes."""
     e = dataset.num_episodes
     order = np.random.default_rng(cfg.split_seed).permutation(e)
     n_val = max(1, int(round(cfg.val_fraction * e)))
