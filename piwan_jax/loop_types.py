@@ -45,10 +45,8 @@ def reference_points(trajectory, times) -> Reference:
     """The flatness reference and the trajectory's acceleration and jerk at ``times (P,)``."""
 
     def one(t):
-        x, u = trajectory.reference(t)
-        return Reference(
-            states=x, inputs=u, accel=trajectory.acceleration(t), jerk=trajectory.jerk(t)
-        )
+        x, u, accel, jerk = trajectory.flat(t)
+        return Reference(states=x, inputs=u, accel=accel, jerk=jerk)
 
     return jax.vmap(one)(times)
 

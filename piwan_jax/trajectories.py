@@ -40,44 +40,82 @@ def _ramped_phase(t: jax.Array, ramp: jax.Array) -> jax.Array:
     return jnp.where(t <= 0.0, 0.0, jnp.where(t < ramp, poly, linear))
 
 
+def _ramped_phase_derivatives(t: jax.Array, ramp: jax.Array):
+    """``phi`` of ``_ramped_phase`` and its first three derivatives at ``t``, in closed form."""
+    tau = t / ramp
+    on_ramp = (
+        ramp * tau**5 * (7.0 - 14.0 * tau + 10.0 * tau**2 - 2.5 * tau**3),
+        tau**4 * (35.0 - 84.0 * tau + 70.0 * tau**2 - 20.0 * tau**3),
+        tau**3 * (140.0 - 420.0 * tau + 420.0 * tau**2 - 140.0 * tau**3) / ramp,
+        tau**2 * (420.0 - 1680.0 * tau + 2100.0 * tau**2 - 840.0 * tau**3) / ramp**2,
+    )
+    after = (0.5 * ramp + (t - ramp), jnp.ones_like(t), jnp.zeros_like(t), jnp.zeros_like(t))
+    return tuple(
+        jnp.where(t <= 0.0, 0.0, jnp.where(t < ramp, r, a))
+        for r, a in zip(on_ramp, after, strict=True)
+    )
+
+
 class _Reference:
-    """Derivatives and flatness, shared by every trajectory type (needs ``position``)."""
+    """Derivatives and flatness, shared by every trajectory type (needs ``position``).
+
+    Everything derives from ``derivatives`` (position and its first three derivatives in
+    one pass), which a trajectory type that knows them in closed form overrides: separate
+    nested ``jvp`` chains for the velocity, acceleration, jerk and the attitude's rate
+    traced the position function 27 times per reference point, two fifths of a DOB-MPC
+    episode's graph; one chain traces it 8 times, ``Harmonic``'s closed form once.
+    """
 
     def position(self, t) -> jax.Array:  # pragma: no cover - overridden
         raise NotImplementedError
 
+    def derivatives(self, t) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Position, velocity, acceleration and jerk at ``t``, each ``(3,)``: one nested
+        ``jvp`` chain through ``position``."""
+        t = jnp.asarray(t, dtype=float)
+
+        def up_to_velocity(s):
+            return jax.jvp(self.position, (s,), (jnp.ones_like(s),))
+
+        def up_to_acceleration(s):
+            (p, v), (_, a) = jax.jvp(up_to_velocity, (s,), (jnp.ones_like(s),))
+            return p, v, a
+
+        (p, v, a), (_, _, j) = jax.jvp(up_to_acceleration, (t,), (jnp.ones_like(t),))
+        return p, v, a, j
+
     def velocity(self, t) -> jax.Array:
         """``p'(t)`` ``(3,)``."""
-        t = jnp.asarray(t, dtype=float)
-        return jax.jvp(self.position, (t,), (jnp.ones_like(t),))[1]
+        return self.derivatives(t)[1]
 
     def acceleration(self, t) -> jax.Array:
         """``p''(t)`` ``(3,)``."""
-        t = jnp.asarray(t, dtype=float)
-        return jax.jvp(self.velocity, (t,), (jnp.ones_like(t),))[1]
+        return self.derivatives(t)[2]
 
     def jerk(self, t) -> jax.Array:
         """``p'''(t)`` ``(3,)``."""
-        t = jnp.asarray(t, dtype=float)
-        return jax.jvp(self.acceleration, (t,), (jnp.ones_like(t),))[1]
+        return self.derivatives(t)[3]
 
     def attitude(self, t) -> jax.Array:
         """Flatness attitude ``(4,)``: body z along the thrust vector, yaw zero."""
         return thrust_attitude(self.acceleration(t) - nominal.gravity())
 
+    def flat(self, t) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """``reference(t)`` and the acceleration and jerk it was built from: ``x_ref (10,)``,
+        ``u_ref (4,)``, ``p'' (3,)``, ``p''' (3,)``."""
+        p, v, a, j = self.derivatives(t)
+        q, u_ref = flat_attitude_and_input(a - nominal.gravity(), j)
+        return jnp.concatenate([p, q, v]), u_ref, a, j
+
     def reference(self, t) -> tuple[jax.Array, jax.Array]:
         """Reference state ``x_ref (10,)`` and input ``u_ref (4,)`` at time ``t``.
 
         Thrust is the norm of ``p'' - g``; body rates come from the exact derivative of the
-        flatness attitude, ``w = 2 vec(q* ⊗ q')``, so they are consistent with the nominal
-        model's quaternion kinematics by construction.
+        flatness attitude, ``w = 2 vec(q* ⊗ q')`` with ``q'`` the attitude's derivative along
+        the jerk, so they are consistent with the nominal model's quaternion kinematics by
+        construction.
         """
-        t = jnp.asarray(t, dtype=float)
-        q, qdot = jax.jvp(self.attitude, (t,), (jnp.ones_like(t),))
-        omega = 2.0 * nominal.quat_mul(nominal.quat_conj(q), qdot)[1:]
-        thrust = jnp.linalg.norm(self.acceleration(t) - nominal.gravity())
-        x_ref = jnp.concatenate([self.position(t), q, self.velocity(t)])
-        u_ref = jnp.concatenate([thrust[None], omega])
+        x_ref, u_ref, _, _ = self.flat(t)
         return x_ref, u_ref
 
     def references(self, times) -> tuple[jax.Array, jax.Array]:
@@ -134,6 +172,23 @@ class Harmonic(_Reference):
             + self.sin @ jnp.sin(k * theta)
             + self.drift * theta
         )
+
+    def derivatives(self, t) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Position, velocity, acceleration and jerk ``(3,)`` each, in closed form: the
+        chain rule through the phase (``test_trajectories`` holds it to ``jvp``)."""
+        t = jnp.asarray(t, dtype=float)
+        th0, th1, th2, th3 = (self.omega * d for d in _ramped_phase_derivatives(t, self.ramp))
+        k = jnp.array([1.0, 2.0])
+        c, s = jnp.cos(k * th0), jnp.sin(k * th0)
+        # d^n p / dθ^n for n = 1, 2, 3 (the drift enters the first only)
+        g1 = self.sin @ (k * c) - self.cos @ (k * s) + self.drift
+        g2 = -(self.cos @ (k**2 * c) + self.sin @ (k**2 * s))
+        g3 = self.cos @ (k**3 * s) - self.sin @ (k**3 * c)
+        p = self.center + self.cos @ c + self.sin @ s + self.drift * th0
+        v = g1 * th1
+        a = g2 * th1**2 + g1 * th2
+        j = g3 * th1**3 + 3.0 * g2 * th1 * th2 + g1 * th3
+        return p, v, a, j
 
 
 @struct.dataclass

@@ -155,3 +155,18 @@ def test_resolve_calls_a_zero_argument_factory(tmp_path, monkeypatch):
     assert trajectories.resolve("myfactories:named").name == "spiral"
     with pytest.raises(ValueError, match="must return a trajectory"):
         trajectories.resolve("myfactories:wrong")
+
+
+def test_closed_form_derivatives_equal_the_jvp_chain():
+    """``Harmonic``'s closed-form derivatives (and the reference built on them) equal those of
+    the generic ``jvp`` chain through its own position function, on and after the ramp."""
+    times = jnp.linspace(-0.5, 8.0, 171)
+    with jax.enable_x64(True):
+        for name in ("lemniscate", "spiral"):  # sine and cosine terms, the drift
+            closed = trajectories.get(name)
+            generic = trajectories.custom(closed.position)
+            for fn in ("derivatives", "flat"):
+                want = jax.vmap(getattr(generic, fn))(times)
+                got = jax.vmap(getattr(closed, fn))(times)
+                for g, w in zip(got, want, strict=True):
+                    np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10)
