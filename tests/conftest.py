@@ -10,7 +10,9 @@ end of every run: the graphs that took 0.5 s or more to compile (what the persis
 keeps), every compile (each eager operation is one) and the graphs read from the cache.
 """
 
+import json
 import os
+from pathlib import Path
 
 # Most of the suite's time is XLA compiling short closed loops. LLVM's optimisation level 0
 # and XLA's older (non-MLIR) fusion emitters compile a closed loop in about 0.4x the time
@@ -107,6 +109,47 @@ def pytest_terminal_summary(terminalreporter):
         f"{counts['compiles']} compiles in all (eager operations included), "
         f"{counts['cache_hits']} loaded from the persistent cache"
     )
+
+
+# --- the order the files run in ---------------------------------------------------------
+# In the default tier xdist hands a worker a whole file at a time (``--dist loadfile``: the
+# tests of a file share their traced graphs in one process), in collection order
+# (``--no-loadscope-reorder``). The longest files go first (in the slow tier, the longest
+# tests), so that the two workers finish together instead of one running a long file alone
+# at the end (longest processing time first). Seconds per test from one cold run of each
+# tier (``tests/durations.json``, refreshed by ``tests/_durations.py``); a test it does not
+# know weighs one second.
+_DURATIONS = json.loads((Path(__file__).parent / "durations.json").read_text())
+
+
+def _by_test(config) -> bool:
+    """The slow tier shares few graphs between its tests (most run subprocesses): its tests,
+    not its files, are spread over the workers (its longest file, the experiment smokes,
+    would otherwise be most of the tier on one worker)."""
+    return config.getoption("markexpr") == "slow"
+
+
+@pytest.hookimpl(trylast=True)  # after ``-m`` deselected: weigh only the tests that run
+def pytest_collection_modifyitems(config, items):
+    if _by_test(config):
+        # work stealing gives each worker a contiguous half to start with: deal the tests
+        # out longest first, alternately, so that both halves start with their longest
+        ranked = sorted(items, key=lambda item: -_DURATIONS.get(item.nodeid, 1.0))
+        items[:] = ranked[0::2] + ranked[1::2]
+        return
+    weight: dict = {}
+    for item in items:
+        weight[item.path] = weight.get(item.path, 0.0) + _DURATIONS.get(item.nodeid, 1.0)
+    items.sort(key=lambda item: -weight[item.path])  # stable: a file keeps its own order
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """Work stealing, test by test, in the slow tier (``_by_test``); xdist's own otherwise."""
+    if _by_test(config):
+        from xdist.scheduler import WorkStealingScheduling
+
+        return WorkStealingScheduling(config, log)
+    return None
 
 
 @pytest.fixture(autouse=True)
