@@ -85,7 +85,8 @@ def run(
                 "table2_s": round(mid - start, 2),
                 "heatmaps_s": round(end - mid, 2),
                 "episodes_per_s": round(episodes / (end - start), 2),
-                "steps_per_s": round(episodes * steps_per_episode / (end - start)),
+                # a decimal kept: a slow machine flies a tiny sweep at tens of steps/s
+                "steps_per_s": round(episodes * steps_per_episode / (end - start), 1),
             }
         )
     costs = step_costs(plant, cost_of, seconds) if cost_of else {}

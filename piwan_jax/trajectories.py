@@ -1,7 +1,8 @@
 """Reference trajectories: the paper's seven, user position functions, and flatness references.
 
 A trajectory is a position function of time ``p(t) -> (3,)``. Velocity, acceleration and jerk
-are its JAX derivatives; the reference state ``x_ref (10,)`` and input ``u_ref (4,)`` follow by
+are its derivatives (in closed form for the named ones, by ``jax.jvp`` for a user's); the
+reference state ``x_ref (10,)`` and input ``u_ref (4,)`` follow by
 differential flatness with yaw held at zero. Every trajectory starts from rest: its phase runs
 through a septic ramp whose first four derivatives vanish at ``t = 0``, so velocity,
 acceleration and jerk are zero there and the reference starts in hover.

@@ -143,6 +143,7 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -weight[item.path])  # stable: a file keeps its own order
 
 
+@pytest.hookimpl(optionalhook=True)  # the CLI tests also run with ``-p no:xdist``
 def pytest_xdist_make_scheduler(config, log):
     """Work stealing, test by test, in the slow tier (``_by_test``); xdist's own otherwise."""
     if _by_test(config):
