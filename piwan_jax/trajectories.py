@@ -35,10 +35,7 @@ def _ramped_phase(t: jax.Array, ramp: jax.Array) -> jax.Array:
 
     ``phi'`` is the septic smoothstep, so derivatives 1 to 4 of ``phi`` vanish at ``t = 0``.
     """
-    tau = t / ramp
-    poly = ramp * tau**5 * (7.0 - 14.0 * tau + 10.0 * tau**2 - 2.5 * tau**3)
-    linear = 0.5 * ramp + (t - ramp)
-    return jnp.where(t <= 0.0, 0.0, jnp.where(t < ramp, poly, linear))
+    return _ramped_phase_derivatives(t, ramp)[0]  # one place for the polynomial
 
 
 def _ramped_phase_derivatives(t: jax.Array, ramp: jax.Array):
