@@ -2,7 +2,8 @@
 
 ``episode(plant, controller, scenarios, steps=N)`` is one ``lax.scan`` over time of a
 *batched* step: the observation, the controller, the actuation and the plant are each
-mapped over the batch inside the step (a single episode is a batch of one); a controller
+mapped over the batch inside the step (a single episode is a batch of one, flown unmapped:
+``pytrees.map_batch``); a controller
 that brings a ``step_batch`` is called on the whole batch instead (where a batch-minor
 solver plugs in). The step sees the controller only through ``loop_types.Controller`` and
 the plant only through ``plant.init`` / ``plant.step`` / ``plant.privileged``: there is no
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from piwan_jax import mpc as mpc_lib
-from piwan_jax import nominal
+from piwan_jax import nominal, pytrees
 from piwan_jax import plant as plant_lib
 from piwan_jax import sensing as sensing_lib
 from piwan_jax.loop_types import (
@@ -233,23 +234,25 @@ def episode(
         return new, record
 
     control = batched_step(controller)
-    tables = jax.vmap(table_of)(scenarios)
-    carry = jax.vmap(init_one)(scenarios, tables)
+    sense_all = pytrees.map_batch(sense, in_axes=(0, 0, 0, None))
+    actuate_all = pytrees.map_batch(actuate, in_axes=(0, 0, 0, 0, None))
+    tables = pytrees.map_batch(table_of)(scenarios)
+    carry = pytrees.map_batch(init_one)(scenarios, tables)
 
     def body(carry: LoopState, k):
-        obs, obs_carry, ref = jax.vmap(sense, in_axes=(0, 0, 0, None))(carry, scenarios, tables, k)
+        obs, obs_carry, ref = sense_all(carry, scenarios, tables, k)
         u, ctrl, info = control(carry.controller, obs, ref)
         decided = _Decision(
             u=u, controller=ctrl, info=info, observation=obs, observation_carry=obs_carry
         )
-        return jax.vmap(actuate, in_axes=(0, 0, 0, 0, None))(carry, scenarios, ref, decided, k)
+        return actuate_all(carry, scenarios, ref, decided, k)
 
     _, records = jax.lax.scan(body, carry, jnp.arange(steps))
     records = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), records)  # (B, N, ...)
     weights_of = getattr(controller, "cost_weights", None)
     weights = mpc_lib.Weights.paper() if weights_of is None else weights_of()
     times = jnp.broadcast_to(dt * jnp.arange(steps), (batch, steps))
-    return jax.vmap(lambda r, t: _result(r, t, weights))(records, times)
+    return pytrees.map_batch(lambda r, t: _result(r, t, weights))(records, times)
 
 
 def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:

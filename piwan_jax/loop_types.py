@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from piwan_jax import defaults
+from piwan_jax import defaults, pytrees
 from piwan_jax import plant as plant_lib
 
 Truth = plant_lib.Truth  # the privileged data a controller may ask for (``extra_fields``)
@@ -174,7 +174,7 @@ def controller_traits(controller, control_dt: float) -> ControllerTraits:
 
 def batched_step(controller):
     """``step_batch`` where the controller brings one, else its ``step`` mapped over the batch."""
-    return getattr(controller, "step_batch", None) or jax.vmap(controller.step)
+    return getattr(controller, "step_batch", None) or pytrees.map_batch(controller.step)
 
 
 def with_onboard(controller, onboard: Onboard | None):

@@ -527,7 +527,7 @@ class MPCController:
         """``jax.vmap(step)`` over a batch-major batch, with the solve laid out batch-minor
         (``mpc.update_batch``) from ``batch_minor_from`` episodes on."""
         if states.started.shape[0] < self.batch_minor_from:
-            return jax.vmap(self.step)(states, obs, references)
+            return pytrees.map_batch(self.step)(states, obs, references)
         prep = jax.vmap(self._prepare)(states, obs, references)
         u, solved = mpc_lib.update_batch(
             self.mpc, states.mpc, prep.x, prep.x_ref, prep.u_ref, prep.p_model, steps=self._shift

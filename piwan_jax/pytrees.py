@@ -82,3 +82,29 @@ def prng_key(seed: int) -> jax.Array:
     seed = int(seed) % 2**64
     high = seed >> 32 if jax.config.jax_enable_x64 else 0  # a 32-bit seed without x64
     return jax.device_put(np.array([high, seed & 0xFFFFFFFF], dtype=np.uint32))
+
+
+def map_batch(f, in_axes=0):
+    """``jax.vmap(f, in_axes)`` over a leading batch axis, except that a batch of one calls
+    ``f`` on its one element and puts the axis back: the same values without the batching
+    interpreter, which traces every ``lax.scan`` inside ``f`` twice (once as written, once
+    batched); for a closed-loop step that is about half of an episode's trace time."""
+    vmapped = jax.vmap(f, in_axes=in_axes)
+
+    def mapped(*args):
+        axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
+        sizes = {
+            jnp.shape(leaf)[0]
+            for arg, ax in zip(args, axes, strict=True)
+            if ax is not None
+            for leaf in jax.tree.leaves(arg)
+        }
+        if sizes != {1}:
+            return vmapped(*args)
+        one = [
+            a if ax is None else jax.tree.map(lambda v: v[0], a)
+            for a, ax in zip(args, axes, strict=True)
+        ]
+        return jax.tree.map(lambda v: jnp.expand_dims(v, 0), f(*one))
+
+    return mapped

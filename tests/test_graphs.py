@@ -92,3 +92,28 @@ def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
     finally:
         jax._src.interpreters.pxla._cached_compilation = real
     assert not compiled
+
+
+def test_map_batch_is_vmap_and_a_batch_of_one_skips_the_batching_trace():
+    """``pytrees.map_batch`` gives ``jax.vmap``'s values (unmapped arguments too) at every
+    batch size; a batch of one traces ``f``'s scan once, unbatched."""
+    import jax
+    import jax.numpy as jnp
+
+    from piwan_jax import pytrees
+
+    def f(x, c):  # a scan inside, as in a closed-loop step
+        y, ys = jax.lax.scan(lambda s, a: (s * c + a, s), x["a"], x["b"])
+        return {"y": y, "ys": ys}, jnp.sum(ys)
+
+    for batch in (1, 3):
+        x = {"a": jnp.arange(batch, dtype=float), "b": jnp.ones((batch, 4))}
+        ours = pytrees.map_batch(f, in_axes=(0, None))(x, 0.5)
+        theirs = jax.vmap(f, in_axes=(0, None))(x, 0.5)
+        for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
+            assert a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+    one = {"a": jnp.zeros(1), "b": jnp.ones((1, 4))}
+    jaxpr = jax.make_jaxpr(lambda x: pytrees.map_batch(f, in_axes=(0, None))(x, 0.5))(one)
+    (scan,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    assert scan.params["jaxpr"].in_avals[0].shape == ()  # the carry of one episode, unbatched
