@@ -6,9 +6,14 @@ ran 46 of them, stacking its scenario and slicing one seed's parameters and its 
 episode out of a batch. On concrete arrays these helpers do the same on the host with
 numpy and hand back device arrays (``jax.device_put``: ``jnp.asarray`` of a numpy array
 compiles a staging program of its own); under a trace they are the ``jnp`` operations.
+
+``map_batch`` is ``jax.vmap`` for the closed loop's batches, which traces a batch of one
+without the batching interpreter.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -91,6 +96,7 @@ def map_batch(f, in_axes=0):
     batched); for a closed-loop step that is about half of an episode's trace time."""
     vmapped = jax.vmap(f, in_axes=in_axes)
 
+    @functools.wraps(f)  # keeps f's name on the jitted graph (compile logs, profiles)
     def mapped(*args):
         axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
         sizes = {

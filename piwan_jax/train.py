@@ -41,7 +41,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import checkpoint, defaults, hosts, models, nominal, sharding
+from piwan_jax import checkpoint, defaults, hosts, models, nominal, pytrees, sharding
 from piwan_jax import dataset as data_lib
 from piwan_jax import io as io_lib
 
@@ -403,8 +403,9 @@ def fit(
     init, epoch, _ = make_train(cfg, mesh if mesh.size > 1 else None, dt=float(dataset.control_dt))
     # Raw uint32 keys (not typed keys): the state stays a pytree of plain arrays for orbax.
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    init_v = jax.jit(jax.vmap(init, in_axes=(0, None)))
-    epoch_v = jax.jit(jax.vmap(epoch, in_axes=(0, None)))
+    # one seed trains unmapped: the batching interpreter would trace the epoch's scan twice
+    init_v = jax.jit(pytrees.map_batch(init, in_axes=(0, None)))
+    epoch_v = jax.jit(pytrees.map_batch(epoch, in_axes=(0, None)))
     state = init_v(keys, data)
     history: list[dict] = []
     start_epoch = 0
