@@ -28,9 +28,11 @@ import pytest  # noqa: E402
 from piwan_jax import io  # noqa: E402
 
 io.enable_compilation_cache()
-# The library caches graphs that took 0.5 s or more to compile; the suite keeps smaller ones
-# too, so the two workers and the slow tier after the default one share them.
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+# The library caches graphs that took 0.5 s or more to compile; the suite keeps every one, so
+# that the two workers and the slow tier after the default one share them, eager operations
+# too: a suite compiles about 5000 of them (each ~20-40 ms here), and one read from the cache
+# costs about half of one compiled.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 # --- the shape vocabulary -----------------------------------------------------------------
 SHORT_S = 0.5  # s, the short episode (25 control steps)
