@@ -14,6 +14,7 @@ physical units. Models are Flax ``linen`` modules, so parameters are a plain pyt
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -222,17 +223,24 @@ class Normalizer:
         )
 
 
+# The three entry points are jitted (``spec`` static): called eagerly (a fresh model, a
+# prediction over a batch of windows under ``vmap``) each layer's operations would otherwise
+# compile one by one (about 100 XLA programs per model size); inside a traced graph they
+# inline, and a repeated call with equal shapes reuses its traced form.
+@functools.partial(jax.jit, static_argnums=0)
 def init(spec: ModelSpec, key: jax.Array):
     """Fresh parameters of ``spec``."""
     return spec.module().init(key, jnp.zeros((spec.window, FEATURES)))
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def predict_normalized(spec: ModelSpec, params, norm: Normalizer, window: jax.Array):
     """The network's output in normalised units ``(3,)`` for one window ``(T, 11)``."""
     x = (window - norm.x_mean[None]) / norm.x_std[None]
     return spec.module().apply(params, x)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def predict(spec: ModelSpec, params, norm: Normalizer, window: jax.Array) -> jax.Array:
     """Predicted ``v'`` ``(3,)`` m/s^2 for one window ``(T, 11)`` in physical units."""
     return predict_normalized(spec, params, norm, window) * norm.y_std + norm.y_mean

@@ -118,15 +118,14 @@ def test_pruned_tcn_equals_the_full_sequence_one(window, dilations):
     params = net.init(jax.random.PRNGKey(1), x[0])
     assert jax.tree.structure(params) == jax.tree.structure(full.init(jax.random.PRNGKey(1), x[0]))
 
-    def loss(p, m):
-        return jnp.sum(jax.vmap(lambda w: m.apply(p, w))(x) ** 2)
+    # jitted: eager, each layer's operations would compile one by one (hundreds of programs)
+    def outputs(p, m):
+        return jax.vmap(lambda w: m.apply(p, w))(x)
 
-    np.testing.assert_allclose(
-        jax.vmap(lambda w: net.apply(params, w))(x),
-        jax.vmap(lambda w: full.apply(params, w))(x),
-        rtol=1e-5, atol=1e-6,
-    )  # fmt: skip
-    g, g_full = jax.grad(loss)(params, net), jax.grad(loss)(params, full)
+    apply = jax.jit(outputs, static_argnums=1)
+    np.testing.assert_allclose(apply(params, net), apply(params, full), rtol=1e-5, atol=1e-6)
+    grad = jax.jit(jax.grad(lambda p, m: jnp.sum(outputs(p, m) ** 2)), static_argnums=1)
+    g, g_full = grad(params, net), grad(params, full)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_full), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     rows = sum(len(mid) + len(want) for _, mid, want in net.plan(window))
