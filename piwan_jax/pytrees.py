@@ -99,6 +99,8 @@ def map_batch(f, in_axes=0):
     @functools.wraps(f)  # keeps f's name on the jitted graph (compile logs, profiles)
     def mapped(*args):
         axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
+        if any(ax not in (0, None) for ax in axes):  # a batch on another axis: vmap's own
+            return vmapped(*args)
         sizes = {
             jnp.shape(leaf)[0]
             for arg, ax in zip(args, axes, strict=True)
