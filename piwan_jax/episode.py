@@ -4,9 +4,10 @@
 *batched* step: the observation, the controller, the actuation and the plant are each
 mapped over the batch inside the step (a single episode is a batch of one, flown unmapped:
 ``pytrees.map_batch``); a controller that brings a ``step_batch`` is called on the whole
-batch instead (where a batch-minor solver plugs in). The step sees the controller only through ``loop_types.Controller`` and
-the plant only through ``plant.init`` / ``plant.step`` / ``plant.privileged``: there is no
-branch on the controller's kind or the plant's backend here.
+batch instead (where a batch-minor solver plugs in). The step sees the controller only
+through ``loop_types.Controller`` and the plant only through ``plant.init`` /
+``plant.step`` / ``plant.privileged``: there is no branch on the controller's kind or the
+plant's backend here.
 
 ``with_sensing`` is the one place a sensing profile is wired into a loop: its hooks, and
 its onboard settings applied by the controller to itself.
