@@ -25,9 +25,14 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from piwan_jax import io  # noqa: E402
+from piwan_jax import graphs, io  # noqa: E402
 
-io.enable_compilation_cache()
+_CACHE = io.enable_compilation_cache()
+# Stored episode graphs beside the cache, as the piwan command keeps them: a rerun of the
+# suite reads each closed loop's traced and lowered graph back instead of tracing it again
+# (seconds of Python per episode; the persistent cache skips only XLA's compile).
+if _CACHE is not None:
+    graphs.enable(_CACHE.parent / "exported")
 # The library caches graphs that took 0.5 s or more to compile; the suite keeps every one, so
 # that the two workers and the slow tier after the default one share them, eager operations
 # too: a suite compiles about 5000 of them (each ~20-40 ms here), and one read from the cache
@@ -192,3 +197,12 @@ def fresh_model(cfg, seeds: int = 1, windows=None, labels=None):
         models.Normalizer.identity() if windows is None else models.Normalizer.fit(windows, labels)
     )
     return params, norm
+
+
+@pytest.fixture
+def traced_episodes():
+    """The closed loop through ``episode_jit`` (no stored graph), for a test of its cache."""
+    previous = graphs.directory()
+    graphs.enable(None)
+    yield
+    graphs.enable(previous)

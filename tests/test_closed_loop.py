@@ -56,7 +56,7 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
         np.testing.assert_allclose(batch.rmse[i], one.rmse, rtol=1e-5)
 
 
-def test_second_call_with_new_data_does_not_recompile(twin_plant):
+def test_second_call_with_new_data_does_not_recompile(twin_plant, traced_episodes):
     kw = dict(plant=twin_plant, seconds=SHORT_S)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
     size = pw.episode._episode_typed_jit._cache_size()

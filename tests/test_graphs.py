@@ -11,10 +11,11 @@ from piwan_jax import graphs
 
 @pytest.fixture
 def graph_dir(tmp_path):
+    previous = graphs.directory()  # the suite's own (tests/conftest.py)
     graphs._CALLABLES.clear()
     graphs.enable(tmp_path / "exported")
     yield tmp_path / "exported"
-    graphs.enable(None)
+    graphs.enable(previous)
     graphs._CALLABLES.clear()
 
 
