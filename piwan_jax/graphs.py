@@ -114,6 +114,16 @@ def _load_or_export(path: Path, fn, leaves, in_tree):
     return exported, box["out_tree"]
 
 
+def _committed(leaf):
+    """``leaf`` committed to its device (the default one for a host value): the jitted
+    ``Exported.call`` compiles again for a committed argument where it was first called with
+    an uncommitted one, as a loop that feeds a graph its own outputs does (``tuning.tune``)."""
+    if not isinstance(leaf, jax.Array):
+        return jax.device_put(leaf, jax.devices()[0])
+    devices = leaf.devices()
+    return jax.device_put(leaf, next(iter(devices))) if len(devices) == 1 else leaf
+
+
 def call(name: str, fn, args, *, static=()):
     """``fn(*args)`` (``fn`` jitted), through a stored graph when enabled (module notes)."""
     folder = directory()
@@ -129,7 +139,7 @@ def call(name: str, fn, args, *, static=()):
             entry = (jax.jit(exported.call), out_tree)
             _CALLABLES[k] = entry
         runner, out_tree = entry
-        return jax.tree.unflatten(out_tree, runner(*leaves))
+        return jax.tree.unflatten(out_tree, runner(*map(_committed, leaves)))
     except Exception:  # noqa: BLE001 - export is an optimisation: never its failure
         _CALLABLES.pop(k, None)
         return fn(*args)

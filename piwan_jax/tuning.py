@@ -34,7 +34,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import closed_loop, io, trajectories
+from piwan_jax import closed_loop, graphs, io, trajectories
 from piwan_jax import defaults as defaults_lib
 from piwan_jax import disturbance as disturbance_lib
 from piwan_jax import disturbance_registry as registry
@@ -321,20 +321,14 @@ def tune(
     params, opt_state = start, _optimizer(step_cfg).init(start)
     history = []
     bar = io.progress_bar(cfg.steps, "tune", progress, unit="step")
+    # Through a stored graph where enabled (the piwan command, the suite): a rerun reads the
+    # traced gradient step back instead of tracing it again (~20 s of Python on 2 cores).
+    update = functools.partial(_update, cfg=step_cfg, steps=steps, burn_in=burn_in)
+    static = (repr(step_cfg), steps, burn_in)
     for k in range(cfg.steps):
         batch = _draw_batch(rng, cfg, duration)
-        params, opt_state, loss, gnorm = _update(
-            params,
-            opt_state,
-            start,
-            plant,
-            mpc,
-            est,
-            batch,
-            cfg=step_cfg,
-            steps=steps,
-            burn_in=burn_in,
-        )
+        args = (params, opt_state, start, plant, mpc, est, batch)
+        params, opt_state, loss, gnorm = graphs.call("tune-update", update, args, static=static)
         row = {"step": k + 1, "loss_m2": float(loss), "grad_norm": float(gnorm)}
         history.append(row)
         if log is not None:

@@ -43,6 +43,23 @@ def test_a_stored_graph_flies_the_traced_numbers(graph_dir, twin_plant):
     assert files[0].stat().st_size > 1000
 
 
+def test_a_graph_fed_its_own_outputs_compiles_once(graph_dir):
+    """A loop that hands a stored graph its outputs (committed arrays, where the first call
+    had uncommitted ones, as ``tuning.tune``'s optimiser steps do) reuses the one compile."""
+    import jax
+    import jax.numpy as jnp
+
+    step = jax.jit(lambda a, n: (a * 0.5 + 1.0, n + 1))
+    state = (jnp.ones(3), jnp.zeros((), jnp.int32))
+    for _ in range(3):
+        state = graphs.call("halve", step, state)
+    np.testing.assert_allclose(np.asarray(state[0]), 1.875)
+    assert int(state[1]) == 3
+    ((runner, _),) = graphs._CALLABLES.values()
+    assert runner._cache_size() == 1
+    assert len(list(graph_dir.iterdir())) == 1
+
+
 def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
     ctrl = cl.mpc_controller("nom", twin_plant)
     batch = cl.stack_scenarios([cl.scenario("circle")])
