@@ -74,6 +74,10 @@ def key(name: str, args, static) -> str | None:
     leaves, tree = jax.tree.flatten(args)
     try:
         structure = pickle.dumps(tree)
+        # ``static`` is keyed by its repr; a local class (a hook written inside a function)
+        # or a lambda could change its code and keep its repr, so such settings, which do not
+        # pickle, get no stored graph either.
+        pickle.dumps(static)
     except Exception:  # noqa: BLE001 - an unpicklable static field: no stored graph
         return None
     h = hashlib.sha256()

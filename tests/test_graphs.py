@@ -73,6 +73,10 @@ def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
     assert graphs.key("episode", args, (10, sensed)) != base
     two = cl.stack_scenarios([cl.scenario("circle")] * 2)
     assert graphs.key("episode", (twin_plant, ctrl, two), (10, cl.Hooks())) != base
+    # a setting whose code its repr does not show (a local class, a lambda): no key
+    local = type("Local", (), {"__repr__": lambda self: "Local()"})()
+    assert graphs.key("episode", args, (10, cl.Hooks(sample=lambda sub: sub.accel))) is None
+    assert graphs.key("episode", args, (10, local)) is None
 
 
 def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
