@@ -324,7 +324,7 @@ def tune(
     # Through a stored graph where enabled (the piwan command, the suite): a rerun reads the
     # traced gradient step back instead of tracing it again (~20 s of Python on 2 cores).
     update = functools.partial(_update, cfg=step_cfg, steps=steps, burn_in=burn_in)
-    static = (repr(step_cfg), steps, burn_in)
+    static = (step_cfg, steps, burn_in)
     for k in range(cfg.steps):
         batch = _draw_batch(rng, cfg, duration)
         args = (params, opt_state, start, plant, mpc, est, batch)
