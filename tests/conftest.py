@@ -10,8 +10,12 @@ end of every run: the graphs that took 0.5 s or more to compile (what the persis
 keeps), every compile (each eager operation is one) and the graphs read from the cache.
 """
 
+import functools
+import hashlib
 import json
 import os
+import pickle
+import types
 from pathlib import Path
 
 # Most of the suite's time is XLA compiling short closed loops. LLVM's optimisation level 0
@@ -23,6 +27,7 @@ _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitter
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from piwan_jax import graphs, io  # noqa: E402
@@ -197,6 +202,108 @@ def fresh_model(cfg, seeds: int = 1, windows=None, labels=None):
         models.Normalizer.identity() if windows is None else models.Normalizer.fit(windows, labels)
     )
     return params, norm
+
+
+# --- a test's own graphs, stored --------------------------------------------------------
+# The float64 gradient tests differentiate a closed loop through closures of their own, so the
+# library's stored episodes do not cover them, and their tracing (linearising nested scans,
+# 15-25 s each here) is most of what they cost on a rerun. ``stored_jit`` stores them beside
+# the library's graphs, keyed by what the closure holds.
+
+
+class _Unkeyable(Exception):
+    """A closure holds something ``_digest`` cannot key by value: no stored graph."""
+
+
+def _digest(obj, h, seen: set) -> None:
+    """Feed ``h`` everything ``obj`` computes with: for a function its code, the bytes of
+    the file it is written in (the helpers it calls), its defaults and its closure's values,
+    recursively; arrays by value; pytrees by structure and leaves."""
+    if id(obj) in seen:
+        h.update(b"<seen>")
+        return
+    if isinstance(obj, (types.FunctionType, functools.partial)):
+        seen.add(id(obj))
+    if isinstance(obj, functools.partial):
+        for part in (obj.func, obj.args, obj.keywords):
+            _digest(part, h, seen)
+    elif isinstance(obj, types.FunctionType):
+        _code(obj.__code__, h)
+        h.update(_file_digest(obj.__code__.co_filename).encode())
+        for part in (obj.__defaults__, obj.__kwdefaults__, getattr(obj, "__wrapped__", None)):
+            _digest(part, h, seen)
+        for cell in obj.__closure__ or ():
+            _digest(cell.cell_contents, h, seen)
+    elif isinstance(obj, types.ModuleType):
+        h.update(obj.__name__.encode())  # the library's sources are in graphs.key already
+    elif obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
+        h.update(repr(obj).encode())
+    elif isinstance(obj, (tuple, list)) and not hasattr(obj, "_fields"):
+        h.update(f"{type(obj).__name__}{len(obj)}(".encode())
+        for part in obj:
+            _digest(part, h, seen)
+    elif isinstance(obj, dict):
+        for k in sorted(obj, key=repr):
+            h.update(repr(k).encode())
+            _digest(obj[k], h, seen)
+    else:
+        leaves, tree = jax.tree.flatten(obj)
+        if len(leaves) == 1 and leaves[0] is obj:  # not a pytree node: an array or a value
+            if hasattr(obj, "shape") and hasattr(obj, "dtype"):
+                value = np.asarray(obj)
+                h.update(f"{value.dtype}{value.shape}".encode() + value.tobytes())
+                return
+            try:
+                h.update(pickle.dumps(obj))
+            except Exception as err:  # noqa: BLE001 - anything else: no stored graph
+                raise _Unkeyable(repr(obj)) from err
+            return
+        try:
+            h.update(pickle.dumps(tree))
+        except Exception as err:  # noqa: BLE001
+            raise _Unkeyable(repr(tree)) from err
+        for leaf in leaves:
+            _digest(leaf, h, seen)
+
+
+def _code(code: types.CodeType, h) -> None:
+    h.update(code.co_filename.encode() + code.co_code + repr(code.co_names).encode())
+    for const in code.co_consts:  # literals, and the code of the functions written inside
+        if isinstance(const, types.CodeType):
+            _code(const, h)
+        else:
+            h.update(repr(const).encode())
+
+
+@functools.cache
+def _file_digest(path: str) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return path
+
+
+def stored_jit(fn, name: str):
+    """``jax.jit(fn)``, called through ``graphs.call`` (stored and read back on a rerun, where
+    a graph directory is enabled) when ``fn``'s closure can be keyed by value: the key is
+    ``graphs.key``'s (the library's sources, the arguments' structure and shapes) plus a
+    digest of ``fn`` (``_digest``), computed on the first call."""
+    jitted = jax.jit(fn)
+    box: dict = {}
+
+    def call(*args):
+        if "static" not in box:
+            h = hashlib.sha256(np.__version__.encode())
+            try:
+                _digest(fn, h, set())
+                box["static"] = (h.hexdigest(),)
+            except _Unkeyable:
+                box["static"] = None
+        if box["static"] is None:
+            return jitted(*args)
+        return graphs.call(name, jitted, args, static=box["static"])
+
+    return call
 
 
 @pytest.fixture

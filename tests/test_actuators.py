@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SHORT_S
+from conftest import SHORT_S, stored_jit
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -194,7 +194,7 @@ def test_closed_loop_gradients_through_the_model_match_finite_differences():
             jnp.concatenate([jnp.asarray(mpc_lib.PAPER_Q), jnp.asarray(mpc_lib.PAPER_R)])
         )
         log_w = log_w + 0.2 * jnp.asarray(rng.standard_normal(14))
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        value_and_grad = stored_jit(jax.value_and_grad(loss), "test-actuators-grad")
         _, grad = value_and_grad(log_w)
         eps = 1e-6
         for i in (0, 2, 4, 7, 10, 11, 12):

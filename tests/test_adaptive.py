@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import LONG_S
+from conftest import LONG_S, stored_jit
 
 import piwan_jax as pw
 from piwan_jax import checkpoint, closed_loop, models, nominal, tuning
@@ -260,7 +260,7 @@ def test_gradients_through_the_adaptive_loop_match_finite_differences():
                 steps=8, burn_in=2,
             )  # fmt: skip
 
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        value_and_grad = stored_jit(jax.value_and_grad(loss), "test-adaptive-grad")
         grad = np.asarray(value_and_grad(flat)[1])
         names = ravel_pytree(jax.tree.map(lambda a: np.full(a.shape, 0), start))[0]
         # indices: adapt (3: bandwidth, forgetting, prior), gain (3), horizon_gain (3), ...

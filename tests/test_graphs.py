@@ -79,6 +79,52 @@ def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
     assert graphs.key("episode", args, (10, local)) is None
 
 
+def test_a_tests_own_graph_is_keyed_by_what_its_closure_holds(graph_dir):
+    """``conftest.stored_jit`` (the gradient tests' graphs): a closure over other values,
+    or other code, is another graph; the same closure is read back; a closure it cannot key
+    by value is jitted as usual and stores nothing."""
+    import hashlib
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+    from conftest import _digest, _Unkeyable, stored_jit
+
+    def scaled_by(scale, power=2):
+        return lambda v: jnp.sum(scale * v**power)
+
+    def digest(fn):
+        h = hashlib.sha256()
+        _digest(fn, h, set())
+        return h.hexdigest()
+
+    one, two = jnp.ones(3), 2.0 * jnp.ones(3)
+    base = digest(jax.grad(scaled_by(one)))
+    assert base == digest(jax.grad(scaled_by(jnp.ones(3))))
+    assert base != digest(jax.grad(scaled_by(two)))
+    assert base != digest(jax.grad(scaled_by(one, power=3)))
+    assert base != digest(jax.grad(lambda v: jnp.sum(one * v**2)))  # other code
+
+    x = jnp.arange(3.0)
+    for _ in range(2):  # exported, then read back as a new process would
+        graphs._CALLABLES.clear()
+        np.testing.assert_allclose(stored_jit(jax.grad(scaled_by(two)), "g")(x), 4.0 * x)
+    assert len(list(graph_dir.iterdir())) == 1
+    np.testing.assert_allclose(stored_jit(jax.grad(scaled_by(one)), "g")(x), 2.0 * x)
+    assert len(list(graph_dir.iterdir())) == 2
+
+    lock = threading.Lock()  # pickles to nothing: no key
+
+    def locked(v):
+        with lock:
+            return jnp.sum(v)
+
+    with pytest.raises(_Unkeyable):
+        digest(locked)
+    np.testing.assert_allclose(stored_jit(locked, "g")(x), 3.0)
+    assert len(list(graph_dir.iterdir())) == 2
+
+
 def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
     """``pytrees.array`` / ``prng_key`` (what the constructors of trajectories, winds,
     scenarios and the MPC use) give what ``jnp.asarray`` / ``jax.random.PRNGKey`` give, and

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import stored_jit
 
 import piwan_jax as pw
 from piwan_jax import mpc as mpc_lib
@@ -302,8 +303,12 @@ def test_batch_minor_gradients_equal_the_vmapped_ones():
         return jnp.sum(state.cost) + jnp.sum(u**2)
 
     args = (m.weights.q, x0, p)
-    g_v = jax.jit(jax.grad(lambda *a: loss(*a, _vmapped), argnums=(0, 1, 2)))(*args)
-    g_b = jax.jit(jax.grad(lambda *a: loss(*a, mpc_lib.update_batch), argnums=(0, 1, 2)))(*args)
+    g_v = stored_jit(jax.grad(lambda *a: loss(*a, _vmapped), argnums=(0, 1, 2)), "test-mpc-grad")(
+        *args
+    )
+    g_b = stored_jit(
+        jax.grad(lambda *a: loss(*a, mpc_lib.update_batch), argnums=(0, 1, 2)), "test-mpc-grad"
+    )(*args)
     for a, b in zip(g_b, g_v, strict=True):
         assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
         np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(jnp.max(jnp.abs(b))))

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SHORT_S
+from conftest import SHORT_S, stored_jit
 from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
@@ -337,7 +337,7 @@ def test_gradients_through_the_physics_dob_loop_match_finite_differences(name, a
         )
         kw = dict(steps=10, burn_in=2)
         loss = lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw)  # noqa: E731
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        value_and_grad = stored_jit(jax.value_and_grad(loss), "test-physics-dob-grad")
         grad = np.asarray(value_and_grad(flat)[1])
         names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(params)]
         sizes = [int(np.size(leaf)) for leaf in jax.tree.leaves(params)]

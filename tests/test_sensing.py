@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import LONG_S, SHORT_S
+from conftest import LONG_S, SHORT_S, stored_jit
 
 import piwan_jax as pw
 from piwan_jax import closed_loop as cl
@@ -299,7 +299,7 @@ def test_closed_loop_gradients_with_sensing_match_finite_differences():
                 burn_in=2, sensing=prof, sensing_seed=3,
             )  # fmt: skip
 
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        value_and_grad = stored_jit(jax.value_and_grad(loss), "test-sensing-grad")
         grad = np.asarray(value_and_grad(flat)[1])
         eps = 1e-6
         for i in (0, 1, 7, 10, 13):  # Q and R (the 5 Hz estimator refreshes after the window)

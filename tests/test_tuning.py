@@ -4,6 +4,7 @@ tuning run that learns."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import stored_jit
 from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
@@ -45,9 +46,10 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
         # One compiled graph (a batch of two) for everything: an episode's own gradient is the
         # batch loss's over a batch holding that episode twice, the finite differences' values
         # come from the same graph, and the mixed batch is checked against the two.
-        value_and_grad = jax.jit(
-            jax.value_and_grad(lambda v, b: tuning.batch_loss(unravel(v), plant, mpc, est, b, **kw))
-        )
+        def loss(v, b):
+            return tuning.batch_loss(unravel(v), plant, mpc, est, b, **kw)
+
+        value_and_grad = stored_jit(jax.value_and_grad(loss), "test-tuning-grad")
         grads = [np.asarray(value_and_grad(flat, pair(i, i))[1]) for i in (0, 1)]
         eps = 1e-6
         # Position weights, a velocity weight, thrust and rate weights, each Λ, a window weight.
