@@ -41,7 +41,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from piwan_jax import checkpoint, defaults, hosts, models, nominal, pytrees, sharding
+from piwan_jax import checkpoint, defaults, graphs, hosts, models, nominal, pytrees, sharding
 from piwan_jax import dataset as data_lib
 from piwan_jax import io as io_lib
 
@@ -406,7 +406,14 @@ def fit(
     # one seed trains unmapped: the batching interpreter would trace the epoch's scan twice
     init_v = jax.jit(pytrees.map_batch(init, in_axes=(0, None)))
     epoch_v = jax.jit(pytrees.map_batch(epoch, in_axes=(0, None)))
-    state = init_v(keys, data)
+    # On one device through stored graphs where enabled (the piwan command, the suite): a
+    # rerun reads the traced epoch back instead of tracing it again (seconds of Python).
+    static = (cfg, float(dataset.control_dt))
+
+    def stored(name, fn, *args):
+        return fn(*args) if mesh.size > 1 else graphs.call(name, fn, args, static=static)
+
+    state = stored("train-init", init_v, keys, data)
     history: list[dict] = []
     start_epoch = 0
     manager = None
@@ -428,7 +435,7 @@ def fit(
     bar = io_lib.progress_bar(cfg.epochs, f"train {cfg.variant}", progress, unit="epoch")
     bar.update(start_epoch)
     for e in range(start_epoch, cfg.epochs):
-        state, metrics = epoch_v(state, data)
+        state, metrics = stored("train-epoch", epoch_v, state, data)
         row = {
             "epoch": e + 1,
             "train/loss": np.asarray(metrics.loss).tolist(),
