@@ -228,12 +228,26 @@ def _digest(obj, h, seen: set) -> None:
         for part in (obj.func, obj.args, obj.keywords):
             _digest(part, h, seen)
     elif isinstance(obj, types.FunctionType):
-        _code(obj.__code__, h)
-        h.update(_file_digest(obj.__code__.co_filename).encode())
+        # the code of the library's functions is in graphs.key's source digest, an installed
+        # package's in its version: their names; a test's code and the file it is in
+        versioned = _versioned(obj.__code__.co_filename)
+        if versioned:
+            h.update(f"{obj.__module__}.{obj.__qualname__}".encode())
+        else:
+            _code(obj.__code__, h)
+            h.update(_file_digest(obj.__code__.co_filename).encode())
         for part in (obj.__defaults__, obj.__kwdefaults__, getattr(obj, "__wrapped__", None)):
             _digest(part, h, seen)
-        for cell in obj.__closure__ or ():
+        for cell in obj.__closure__ or ():  # jax.grad's closure holds the test's function
             _digest(cell.cell_contents, h, seen)
+        # the module-level values a test's function reads (a constant of conftest's)
+        for name in sorted(_names(obj.__code__) & obj.__globals__.keys() if not versioned else ()):
+            h.update(name.encode())
+            value = obj.__globals__[name]
+            if isinstance(value, type):
+                h.update(f"{value.__module__}.{value.__qualname__}".encode())
+            else:
+                _digest(value, h, seen)
     elif isinstance(obj, types.ModuleType):
         h.update(obj.__name__.encode())  # the library's sources are in graphs.key already
     elif obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
@@ -273,6 +287,22 @@ def _code(code: types.CodeType, h) -> None:
             _code(const, h)
         else:
             h.update(repr(const).encode())
+
+
+def _names(code: types.CodeType) -> set:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _names(const)
+    return names
+
+
+_LIBRARY = Path(graphs.__file__).resolve().parent
+
+
+def _versioned(filename: str) -> bool:
+    path = Path(filename).resolve()
+    return path.is_relative_to(_LIBRARY) or "site-packages" in path.parts
 
 
 @functools.cache

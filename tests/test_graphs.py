@@ -8,6 +8,8 @@ import piwan_jax as pw
 from piwan_jax import closed_loop as cl
 from piwan_jax import graphs
 
+_OFFSET = 1.0  # read by a closure in test_a_tests_own_graph_is_keyed_by_what_its_closure_holds
+
 
 @pytest.fixture
 def graph_dir(tmp_path):
@@ -79,11 +81,12 @@ def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
     assert graphs.key("episode", args, (10, local)) is None
 
 
-def test_a_tests_own_graph_is_keyed_by_what_its_closure_holds(graph_dir):
+def test_a_tests_own_graph_is_keyed_by_what_its_closure_holds(graph_dir, monkeypatch):
     """``conftest.stored_jit`` (the gradient tests' graphs): a closure over other values,
     or other code, is another graph; the same closure is read back; a closure it cannot key
     by value is jitted as usual and stores nothing."""
     import hashlib
+    import sys
     import threading
 
     import jax
@@ -104,6 +107,11 @@ def test_a_tests_own_graph_is_keyed_by_what_its_closure_holds(graph_dir):
     assert base != digest(jax.grad(scaled_by(two)))
     assert base != digest(jax.grad(scaled_by(one, power=3)))
     assert base != digest(jax.grad(lambda v: jnp.sum(one * v**2)))  # other code
+
+    # a module-level value it reads (here this file's _OFFSET) is keyed by value too
+    shifted = digest(jax.grad(lambda v: jnp.sum((v - _OFFSET) ** 2)))
+    monkeypatch.setattr(sys.modules[__name__], "_OFFSET", 2.0)
+    assert shifted != digest(jax.grad(lambda v: jnp.sum((v - _OFFSET) ** 2)))
 
     x = jnp.arange(3.0)
     for _ in range(2):  # exported, then read back as a new process would
