@@ -327,7 +327,7 @@ def stored_jit(fn, name: str):
             try:
                 _digest(fn, h, set())
                 box["static"] = (h.hexdigest(),)
-            except _Unkeyable:
+            except (_Unkeyable, RecursionError):  # what it cannot key: jitted as usual
                 box["static"] = None
         if box["static"] is None:
             return jitted(*args)
