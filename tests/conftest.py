@@ -241,7 +241,8 @@ def _digest(obj, h, seen: set) -> None:
         for cell in obj.__closure__ or ():  # jax.grad's closure holds the test's function
             _digest(cell.cell_contents, h, seen)
         # the module-level values a test's function reads (a constant of conftest's)
-        for name in sorted(_names(obj.__code__) & obj.__globals__.keys() if not versioned else ()):
+        read = set() if versioned else _names(obj.__code__) & obj.__globals__.keys()
+        for name in sorted(read):
             h.update(name.encode())
             value = obj.__globals__[name]
             if isinstance(value, type):
