@@ -36,7 +36,9 @@ _CACHE = io.enable_compilation_cache()
 # Stored episode graphs beside the cache, as the piwan command keeps them: a rerun of the
 # suite reads each closed loop's traced and lowered graph back instead of tracing it again
 # (seconds of Python per episode; the persistent cache skips only XLA's compile).
-if _CACHE is not None:
+# ``PIWAN_EXPORTED=0`` turns them off, as it does for the command: a graph read back is not
+# traced, so a coverage run on a warm store (.ci/run) would miss the lines only tracing runs.
+if _CACHE is not None and os.environ.get("PIWAN_EXPORTED", "1") != "0":
     graphs.enable(_CACHE.parent / "exported")
 # The library caches graphs that took 0.5 s or more to compile; the suite keeps every one, so
 # that the two workers and the slow tier after the default one share them, eager operations

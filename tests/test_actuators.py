@@ -155,6 +155,7 @@ def test_solver_with_the_model_keeps_its_cost_weights_and_solves_as_dense():
     )
 
 
+@pytest.mark.slow  # float64 finite differences: the slow tier
 def test_closed_loop_gradients_through_the_model_match_finite_differences():
     """d(tracking cost of 8 steps of MPC + actuated plant model)/d(Q, R), float64, against
     central differences: the solver's Riccati pass, its line search and the actuators'

@@ -232,6 +232,7 @@ def test_derived_controllers_read_their_sidecar(tmp_path):
         E.make("dob", adaptation="lowpass")
 
 
+@pytest.mark.slow  # float64 finite differences: the slow tier
 def test_gradients_through_the_adaptive_loop_match_finite_differences():
     """d(tracking error)/d(Λ, β, bandwidth) through the horizon residual, the low-pass
     adaptation, the staged MPC and the plant, against central differences (float64)."""

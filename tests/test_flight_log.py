@@ -103,6 +103,7 @@ def test_a_quaternion_far_from_unit_norm_is_refused(tmp_path):
         flight_log.read_csv(good, segment_seconds=30.0)
 
 
+@pytest.mark.slow  # training to convergence: the slow tier
 def test_a_model_trained_on_a_noisy_log_beats_nominal_on_held_out_flights(tmp_path, capsys):
     """The issue's end-to-end check: plant flights written as a CSV with sensor noise,
     imported by the CLI, trained with `piwan train`, evaluated on held-out episodes against

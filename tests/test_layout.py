@@ -145,6 +145,23 @@ def test_imports_run_one_way_function_local_ones_included():
     assert layering_violations(upward) == ["sensing (layer 5) imports closed_loop (10)"]
 
 
+def test_every_module_of_the_package_imports_in_the_default_tier():
+    """The default tier imports every module (coverage of a module no test imports would
+    read as 0 %, and an import error would hide until the slow tier), and none of them
+    changes JAX's configuration on import."""
+    import importlib
+
+    import jax
+
+    before = dict(jax.config.values)
+    names = sorted(import_graph())
+    assert len(names) >= 40 and "plant.core" in names and "cli" in names
+    for name in names:
+        module = "piwan_jax" if name == "__init__" else f"piwan_jax.{name}"
+        assert importlib.import_module(module).__name__ == module
+    assert dict(jax.config.values) == before
+
+
 def test_no_library_module_imports_the_package_root_or_the_cli():
     for path in PACKAGE.rglob("*.py"):
         if path.name in ("__init__.py", "cli.py"):

@@ -178,6 +178,7 @@ def test_pi_pool_is_redrawn_on_device_only_for_pi_wan(dataset, variant, draws):
     assert same == (draws == 1)
 
 
+@pytest.mark.slow  # training to convergence: the slow tier
 def test_training_beats_the_nominal_model_on_validation_episodes(dataset):
     cfg = train.TrainConfig(variant="pi-wan", **{**SMALL, "epochs": 4, "steps_per_epoch": 60})
     state, history, norm = train.fit(cfg, dataset, seeds=(0,), progress=False)

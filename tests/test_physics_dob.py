@@ -143,6 +143,7 @@ def _largest_at(model, speed: float, n: int = 64):
     return np.asarray(jax.vmap(model.body)(jnp.asarray(feats, jnp.float32)))
 
 
+@pytest.mark.slow  # training to convergence: the slow tier
 def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
     full_grid_data, tmp_path, capsys
 ):

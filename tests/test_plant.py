@@ -119,6 +119,7 @@ def test_rotor_saturation_and_rate_loop_bounds():
     np.testing.assert_allclose(hover, params.rotor_hover, rtol=1e-5)
 
 
+@pytest.mark.slow  # float64 finite differences: the slow tier
 def test_grad_of_twin_rollout_wrt_wind_matches_finite_differences():
     with jax.enable_x64(True):
         plant = pw.plant.make("jax")

@@ -277,6 +277,7 @@ def test_collect_records_estimates_and_keeps_the_truth_apart(tmp_path):
     np.testing.assert_array_equal(measured, back.accel[0, 4:])
 
 
+@pytest.mark.slow  # float64 finite differences: the slow tier
 def test_closed_loop_gradients_with_sensing_match_finite_differences():
     """d(loss)/d(correction) through the sensed loop (IMU, estimator, delays) in float64."""
     from piwan_jax import tuning

@@ -4,6 +4,7 @@ tuning run that learns."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import stored_jit
 from jax.flatten_util import ravel_pytree
 
@@ -27,6 +28,7 @@ def _problem(dtype):
     return plant, mpc, est, traj, params
 
 
+@pytest.mark.slow  # float64 finite differences: the slow tier
 def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
     """d(tracking error)/d(Q, R, Λ, window weights) through the plant, the DOB estimator,
     the MPC iteration and the scan, against central differences in float64; and the
@@ -66,6 +68,7 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
         np.testing.assert_allclose(mixed, (grads[0] + grads[1]) / 2, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow  # tuning to convergence: the slow tier
 def test_tuning_learns_the_gain_a_weak_observer_needs():
     """DOB-MPC with Λ = 0.2 in steady 6 m/s wind under-corrects; tuning Λ alone raises it and
     lowers the closed-loop error on the training windows."""
