@@ -1237,6 +1237,11 @@ def main(argv: list[str] | None = None) -> int:
         args.out = f"checkpoints/{args.variant}"
     from piwan_jax import graphs, hosts, io
 
+    if os.environ.get("PIWAN_XLA_DEFAULTS", "0") != "1":
+        try:
+            io.fast_compile_cpu()  # the closed loops compile in about 0.6x the time
+        except ValueError:
+            pass  # main() called in a process whose JAX backend runs already: its flags stay
     if args.processes != 1 or args.coordinator is not None:
         try:
             if args.processes > 1 and args.coordinator is None:

@@ -173,6 +173,41 @@ def enable_compilation_cache(*, quiet: bool = True) -> Path | None:
     return Path(directory)
 
 
+# XLA:CPU's older (non-MLIR) fusion emitters: the closed loops compile in about 0.6x the time
+# and run as fast (fast_compile_cpu; measured in docs/development.md).
+FAST_COMPILE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _add_xla_flags(flags: list[str]) -> None:
+    """Append ``flags`` to ``XLA_FLAGS`` (the library's one write of the environment, made
+    when a user or the command asks for a CPU setting)."""
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
+
+
+def _backend_started() -> bool:
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def fast_compile_cpu() -> None:
+    """Set XLA:CPU up to compile fast (``FAST_COMPILE_XLA_FLAG``): what a command that
+    compiles its closed loops and flies them for seconds wants. The ``piwan`` command and the
+    test suite call it; the library never does on import, and ``PIWAN_XLA_DEFAULTS=1`` keeps
+    the command on XLA's defaults. Must be called before JAX's CPU backend starts (XLA reads
+    its flags then): a later call raises a ``ValueError``, unless the flag is set already. A
+    value the user gave the flag in ``XLA_FLAGS`` wins."""
+    if FAST_COMPILE_XLA_FLAG.split("=")[0] in os.environ.get("XLA_FLAGS", ""):
+        return
+    if _backend_started():
+        raise ValueError(
+            "fast_compile_cpu() must run before JAX's backend starts (before the first jax "
+            f"array or jit call); call it first thing, or set XLA_FLAGS={FAST_COMPILE_XLA_FLAG!r}"
+            " yourself"
+        )
+    _add_xla_flags([FAST_COMPILE_XLA_FLAG])
+
+
 LOW_LATENCY_XLA_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
@@ -186,9 +221,8 @@ def low_latency_cpu() -> None:
     Must be called before JAX's CPU backend starts (before the first array is made): XLA
     reads its flags then, so a later call raises a ``ValueError`` that says so."""
     import jax
-    from jax._src import xla_bridge
 
-    if xla_bridge.backends_are_initialized():
+    if _backend_started():
         flags = os.environ.get("XLA_FLAGS", "")
         if LOW_LATENCY_XLA_FLAG in flags and not jax.config.values["jax_cpu_enable_async_dispatch"]:
             return  # already set up before the backend started
@@ -197,7 +231,6 @@ def low_latency_cpu() -> None:
             "array or jit call); call it first thing, or set XLA_FLAGS="
             f"{LOW_LATENCY_XLA_FLAG!r} and jax_cpu_enable_async_dispatch=False yourself"
         )
-    flags = os.environ.get("XLA_FLAGS", "")
-    if LOW_LATENCY_XLA_FLAG not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {LOW_LATENCY_XLA_FLAG}".strip()
+    if LOW_LATENCY_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+        _add_xla_flags([LOW_LATENCY_XLA_FLAG])
     jax.config.update("jax_cpu_enable_async_dispatch", False)

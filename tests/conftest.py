@@ -18,19 +18,23 @@ import pickle
 import types
 from pathlib import Path
 
-# Most of the suite's time is XLA compiling short closed loops. LLVM's optimisation level 0
-# and XLA's older (non-MLIR) fusion emitters compile a closed loop in about 0.4x the time
-# (5.9 -> 2.1 s for a 0.5 s twin episode, 8.6 -> 3.4 s for a 10 s MJX one, 2-core CPU) and run
-# it no slower. Set before JAX creates its CPU backend (it reads XLA_FLAGS then); tests only:
-# the library and the piwan command keep XLA's defaults.
-_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+# Most of the suite's time is XLA compiling short closed loops. XLA's older (non-MLIR) CPU
+# fusion emitters (io.fast_compile_cpu, what the piwan command sets too) and, in the tests
+# only, LLVM's optimisation level 0 compile a closed loop in about 0.4x the time (5.9 -> 2.1 s
+# for a 0.5 s twin episode, 8.6 -> 3.4 s for a 10 s MJX one, 2-core CPU). The command keeps
+# LLVM's default: at -O0 the batched loop at 1024 runs 13x slower (docs/development.md), which
+# the suite's short episodes do not feel. Set before JAX creates its CPU backend (it reads
+# XLA_FLAGS then).
+_TESTS_ONLY_XLA_FLAG = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _TESTS_ONLY_XLA_FLAG).strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from piwan_jax import graphs, io  # noqa: E402
+
+io.fast_compile_cpu()  # before the first array: the backend reads XLA_FLAGS when it starts
 
 _CACHE = io.enable_compilation_cache()
 # Stored episode graphs beside the cache, as the piwan command keeps them: a rerun of the

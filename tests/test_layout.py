@@ -396,13 +396,17 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
     """``io.low_latency_cpu`` in a fresh process: XLA's sequential scheduling flag and
     synchronous dispatch are set and a jitted solve still gives the same answer; once the
     backend has started, it raises a ValueError that says so (and is a no-op when it was
-    already set up)."""
+    already set up). ``io.fast_compile_cpu`` the same way, in the same processes, started
+    without the suite's XLA flags."""
+    env = dict(os.environ, XLA_FLAGS="")
     code = textwrap.dedent(
         """
         import os, jax, jax.numpy as jnp
         from piwan_jax import io, mpc, nominal
         io.low_latency_cpu()
+        io.fast_compile_cpu()
         assert io.LOW_LATENCY_XLA_FLAG in os.environ["XLA_FLAGS"]
+        assert io.FAST_COMPILE_XLA_FLAG in os.environ["XLA_FLAGS"]
         assert not jax.config.values["jax_cpu_enable_async_dispatch"]
         m = mpc.make(horizon=5)
         x0 = nominal.hover_state((0.1, 0.0, 1.0))
@@ -412,17 +416,20 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
         u, _ = solve(mpc.init(m, x0), x0)
         print(float(u[0]))
         io.low_latency_cpu()  # already set up: fine
+        io.fast_compile_cpu()
         """
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     assert 5.0 < float(out.stdout.strip().splitlines()[-1]) < 15.0  # a thrust near hover
     late = "import jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
     late += "from piwan_jax import io\ntry:\n    io.low_latency_cpu()\nexcept ValueError as e:\n"
     late += "    print('refused:', e)\n"
-    out = subprocess.run([sys.executable, "-c", late], capture_output=True, text=True)
+    late += "try:\n    io.fast_compile_cpu()\nexcept ValueError as e:\n    print('refused:', e)\n"
+    out = subprocess.run([sys.executable, "-c", late], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     assert "refused: low_latency_cpu() must run before" in out.stdout
+    assert "refused: fast_compile_cpu() must run before" in out.stdout
 
 
 def test_physics_dob_under_full_reads_its_own_coefficients_and_the_tuned_settings(tmp_path):
