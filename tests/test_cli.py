@@ -75,8 +75,8 @@ def test_track_under_a_sensing_profile_records_it_and_refuses_bad_values(capsys)
     assert len(err.splitlines()) == 1 and "nominal plant flies only ideal sensing" in err
 
 
-@pytest.mark.slow
 def test_console_script_is_installed():
+    """The default tier's one subprocess run of the command (its coverage counts too)."""
     proc = subprocess.run(
         [sys.executable, "-m", "piwan_jax.cli", "fly", "--help"], capture_output=True, text=True
     )
