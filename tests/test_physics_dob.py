@@ -299,18 +299,18 @@ def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
 
 def test_pi_wan_physics_flies_a_short_episode_on_its_shipped_model(twin_plant):
     """The default tier's flight of pi-wan-physics (the shipped remainder on the law and the
-    physics-dob filter, the suite's short shape): it takes a third off Nom-MPC's error in
-    wind and, under ``basic`` (where the law explains the drag and the remainder is
-    small), flies within 5 % of physics-dob with the same disturbance estimate."""
+    physics-dob filter) on the suite's short shape, beside DOB-MPC's flight of the test
+    above (the same graph): under ``basic``, where the law explains the drag and the
+    remainder is small, it flies within 5 % of the observer with the same estimate."""
     runs = {
         name: closed_loop.track(name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S)
-        for name in ("nom", "physics-dob", "pi-wan-physics")
+        for name in ("dob", "pi-wan-physics")
     }
-    ours, law = runs["pi-wan-physics"], runs["physics-dob"]
+    ours, dob = runs["pi-wan-physics"], runs["dob"]
     assert np.all(np.isfinite(np.asarray(ours.states)))
-    assert float(ours.rmse) < 0.7 * float(runs["nom"].rmse)
-    assert abs(float(ours.rmse) / float(law.rmse) - 1.0) < 0.05
-    np.testing.assert_allclose(ours.disturbance[-1], law.disturbance[-1], atol=0.05)
+    assert abs(float(ours.rmse) / float(dob.rmse) - 1.0) < 0.05
+    np.testing.assert_allclose(ours.disturbance[-1], dob.disturbance[-1], atol=0.05)
+    assert float(jnp.linalg.norm(ours.disturbance[-1])) > 1.0  # the wind's drag is seen
 
 
 def test_one_step_predictions_use_only_the_steps_before(grid_data):

@@ -96,6 +96,7 @@ def test_training_killed_by_sigterm_resumes_bit_identically(tiny_dataset, tmp_pa
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # the pipeline twice (collect, train two seeds, Table I): the slow tier
 def test_same_seed_gives_bit_identical_data_parameters_and_tables(tiny_dataset):
     """A small pipeline twice: collect (closed-loop flights in gusts), train PI-WAN (PI
     samples redrawn on device) for two seeds, Table I."""
