@@ -157,6 +157,7 @@ def test_cost_uses_the_weights_of_the_mpc_that_flew(twin_plant):
     assert abs(float(result.cost) - with_paper) > 0.1 * with_paper
 
 
+@pytest.mark.slow  # four hooked loops of 1.5 s, four graphs: the slow tier
 def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_plant):
     """The step's three hooks: a per-substep sample (its mean acceleration over the control
     step equals the step's label), an actuation path (a one-step delay shifts the applied

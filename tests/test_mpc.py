@@ -288,6 +288,7 @@ def test_batch_minor_solver_equals_the_vmapped_one_with_active_bounds(model):
     assert s_b.fallbacks.shape == (n,) and int(jnp.sum(s_b.fallbacks)) == 0
 
 
+@pytest.mark.slow  # reverse-mode gradients through the solver, two graphs: the slow tier
 def test_batch_minor_gradients_equal_the_vmapped_ones():
     """Reverse mode through the batch-minor solver (plain JAX, no custom batching rule):
     d(total cost)/d(weights, starts, disturbance) equal the vmapped solver's."""
