@@ -81,6 +81,8 @@ def one_round(setting: str, args, work: Path) -> dict:
     loop = _LOOP.format(here=str(HERE), batch=args.batch, seconds=args.loop_seconds)
     _, text = _run([sys.executable, "-c", loop], env, str(work))
     out["loop"] = _last_json(text)
+    if not args.sweep:
+        return out
     sweep = [sys.executable, str(HERE / "bench_sweep.py"), "--json", "--controllers", "nom"]
     sweep += ["--step-costs", "", "--seconds", str(args.sweep_seconds), "--repeats", "2"]
     _, text = _run(sweep, env, str(work))
@@ -122,7 +124,7 @@ def run(args) -> dict:
             "track_seconds": args.track_seconds,
             "loop_batch": args.batch,
             "loop_seconds": args.loop_seconds,
-            "sweep_seconds": args.sweep_seconds,
+            "sweep_seconds": args.sweep_seconds if args.sweep else None,
         },
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.machine()},
     }
@@ -138,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--track-seconds", type=float, default=20.0)
     parser.add_argument("--batch", type=int, default=1024, help="episodes of the batched loop")
     parser.add_argument("--loop-seconds", type=float, default=2.0)
+    parser.add_argument("--sweep", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--sweep-seconds", type=float, default=10.0)
     args = parser.parse_args(argv)
     if args.rounds < 1:

@@ -290,21 +290,22 @@ def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):
 
 
 def test_bench_cpu_flags_prints_every_setting_and_the_flags_change_no_result(capsys):
-    """Two settings, one round, tiny episodes: every figure of each, the setting's flags
-    recorded, and the same tracking RMSE under both (the flags change how XLA compiles, not
-    what the loop computes, beyond float32 rounding)."""
+    """Two settings, one round, tiny episodes, no demo or sweep (each compiles its graphs
+    from an empty cache, by design): every figure of each, the setting's flags recorded,
+    and the same tracking RMSE under both (the flags change how XLA compiles, not what the
+    loop computes, beyond float32 rounding)."""
     from experiments import bench_cpu_flags
 
     argv = ["--json", "--settings", "default,emitters", "--rounds", "1", "--no-demo"]
     argv += ["--track-seconds", "0.2", "--batch", "2", "--loop-seconds", "0.1"]
-    assert bench_cpu_flags.main([*argv, "--sweep-seconds", "0.1"]) == 0
+    assert bench_cpu_flags.main([*argv, "--no-sweep"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert [r["setting"] for r in result["rounds"]] == ["default", "emitters"]
     assert result["flags"]["emitters"] == ["--xla_cpu_use_fusion_emitters=false"]
     for setting in ("default", "emitters"):
         median = result["median"][setting]
         assert median["track_warm_s"] > 0 and median["loop_steps_per_s"] > 0
-        assert median["sweep_warm_steps_per_s"] > 0
+        assert "sweep_warm_steps_per_s" not in median
     default, emitters = (r["track_rmse"] for r in result["rounds"])
     assert emitters == pytest.approx(default, rel=1e-4)
     with pytest.raises(ValueError, match="unknown setting"):
