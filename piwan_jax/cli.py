@@ -1239,7 +1239,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if os.environ.get("PIWAN_XLA_DEFAULTS", "0") != "1":
         try:
-            io.fast_compile_cpu()  # the closed loops compile in about 0.6x the time
+            io.fast_compile_cpu()  # compiles in 0.8-0.9x the time, runs as fast
         except ValueError:
             pass  # main() called in a process whose JAX backend runs already: its flags stay
     if args.processes != 1 or args.coordinator is not None:

@@ -173,8 +173,8 @@ def enable_compilation_cache(*, quiet: bool = True) -> Path | None:
     return Path(directory)
 
 
-# XLA:CPU's older (non-MLIR) fusion emitters: the closed loops compile in about 0.6x the time
-# and run as fast (fast_compile_cpu; measured in docs/development.md).
+# XLA:CPU's older (non-MLIR) fusion emitters: the command's closed loops compile in about
+# 0.8-0.9x the time and run as fast or faster (fast_compile_cpu; docs/benchmarks.md).
 FAST_COMPILE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
