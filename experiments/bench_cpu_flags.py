@@ -27,12 +27,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from piwan_jax import io
+
 HERE = Path(__file__).resolve().parent
+_O0 = "--xla_backend_optimization_level=0"  # what the test suite adds (tests/conftest.py)
 SETTINGS = {
     "default": (),
-    "o0": ("--xla_backend_optimization_level=0",),
-    "emitters": ("--xla_cpu_use_fusion_emitters=false",),
-    "both": ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"),
+    "o0": (_O0,),
+    "emitters": (io.FAST_COMPILE_XLA_FLAG,),  # what the command sets (io.fast_compile_cpu)
+    "both": (_O0, io.FAST_COMPILE_XLA_FLAG),
 }
 _LOOP = """
 import json, sys

@@ -22,7 +22,7 @@ from pathlib import Path
 # fusion emitters (io.fast_compile_cpu, what the piwan command sets too) and, in the tests
 # only, LLVM's optimisation level 0 compile a closed loop in about 0.4x the time (5.9 -> 2.1 s
 # for a 0.5 s twin episode, 8.6 -> 3.4 s for a 10 s MJX one, 2-core CPU). The command keeps
-# LLVM's default: at -O0 the batched loop at 1024 runs 13x slower (docs/development.md), which
+# LLVM's default: at -O0 the batched loop at 1024 runs 13x slower (docs/benchmarks.md), which
 # the suite's short episodes do not feel. Set before JAX creates its CPU backend (it reads
 # XLA_FLAGS then).
 _TESTS_ONLY_XLA_FLAG = "--xla_backend_optimization_level=0"
