@@ -4,7 +4,7 @@
 
 Flies Nom-MPC on the lemniscate (a figure-8, as the public fan-wind logs fly) in steady
 wind of each speed blowing along -x (so the drag's sign is the logs') on the chosen plant
-(twin by default), under ``basic`` and under ``full`` (``plant.QuadParams.aero``), and
+(twin by default), under ``basic`` and under ``full`` (``vehicle.QuadParams.aero``), and
 reports per wind the mean residual
 ``v' - f_nominal(x, u)`` along x and z and its RMS norm, beside the mean x residual of public
 50 Hz figure-8 logs of a quadrotor in 0-12 m/s fan wind (-1.2 m/s^2 at 4.2 m/s, -3.3 at 8.5,
@@ -21,7 +21,8 @@ import time
 
 import numpy as np
 
-from piwan_jax import collect, defaults
+from piwan_jax.base import defaults
+from piwan_jax.learn import collect
 
 REAL_LOG_X = {4.2: -1.2, 8.5: -3.3, 12.1: -5.9}  # wind speed, m/s -> mean x residual, m/s^2
 

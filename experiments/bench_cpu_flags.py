@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from piwan_jax import io
+from piwan_jax.base import io
 
 HERE = Path(__file__).resolve().parent
 _O0 = "--xla_backend_optimization_level=0"  # what the test suite adds (tests/conftest.py)

@@ -11,7 +11,7 @@ on the reference) and ``tight`` (the lemniscate 1.5x faster, 5.2 m/s, thrust <= 
 <= 2 rad/s, a 0.77 m start offset), where the bounds are active and a clamped iLQR is only
 approximate. The single-instance part runs in a subprocess pinned to one core, as acados and
 CasADi run single-threaded (on two cores XLA's thread hand-offs cost more than the solve), set
-up as a one-vehicle control loop would be (``piwan_jax.io.low_latency_cpu``;
+up as a one-vehicle control loop would be (``piwan_jax.base.io.low_latency_cpu``;
 ``--no-low-latency`` measures JAX's defaults).
 The batched part runs Nom-MPC with the plant in the loop on all cores.
 """
@@ -32,9 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import mpc as mpc_lib
-from piwan_jax import nominal
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.control import mpc_controller
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop import scenarios as scenarios_lib
+from piwan_jax.model import dynamics, nominal
 
 try:  # imported as experiments.bench_mpc (tests) or run as a script
     from experiments import bench_plant, peer_model
@@ -49,7 +51,7 @@ def _case(name: str):
     """(trajectory, MPC, x0) of a benchmark case."""
     lem = pw.trajectories.get("lemniscate")
     if name == "paper":
-        mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=pw.plant.QuadParams().thrust_max)
+        mpc = mpc_lib.make(horizon=H, dt=DT, thrust_max=pw.model.vehicle.QuadParams().thrust_max)
         return pw.trajectories.anonymous(lem), mpc, _start(lem)
     if name == "tight":
         fast = pw.trajectories.custom(lambda t: lem.position(1.5 * t), duration=20.0 / 1.5)
@@ -350,9 +352,12 @@ def _throughput(
     forces the vmapped or the batch-minor MPC."""
     names = pw.trajectories.TRAINING
     scenarios = [
-        cl.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0)) for i in range(batch)
+        scenarios_lib.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0))
+        for i in range(batch)
     ]
-    ctrl = cl.mpc_controller(controller, plant, reference="paper", actuator_model=actuator_model)
+    ctrl = mpc_controller.mpc_controller(
+        controller, plant, reference="paper", actuator_model=actuator_model
+    )
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
 
     def fly():
@@ -392,11 +397,11 @@ def actuator_cost(batch: int, seconds: float, repeats: int, rounds: int, solves:
     trajectory, mpc, x0 = _case("paper")
     x_ref, u_ref = (jnp.asarray(a[: n], jnp.float32) for a, n in zip(
         _references(trajectory, 1), (H + 1, H), strict=True))  # fmt: skip
-    prm = pw.plant.QuadParams()
+    prm = pw.model.vehicle.QuadParams()
     on = mpc.replace(
-        dynamics=mpc_lib.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
+        dynamics=dynamics.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
     )
-    hover = jnp.concatenate([u_ref[0], jnp.zeros(mpc_lib.ACTUATOR_DIM - 4)])
+    hover = jnp.concatenate([u_ref[0], jnp.zeros(dynamics.ACTUATOR_DIM - 4)])
     x0_on = jnp.concatenate([x0, hover])
     xr_on = jnp.concatenate(
         [x_ref, jnp.concatenate([u_ref, u_ref[-1:]]), jnp.zeros((H + 1, 3))], axis=1
@@ -573,7 +578,7 @@ def main(argv=None) -> int:
         "--low-latency",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="run the single-solve comparison with piwan_jax.io.low_latency_cpu() (XLA:CPU's "
+        help="run the single-solve comparison with piwan_jax.base.io.low_latency_cpu() (XLA:CPU's "
         "kernels in sequence, calls on the calling thread), as a one-vehicle control loop "
         "would; --no-low-latency measures JAX's defaults",
     )
@@ -599,12 +604,12 @@ def main(argv=None) -> int:
         # Before the first JAX computation creates XLA's threads, so all of them inherit it.
         os.sched_setaffinity(0, {args.pin})
     if args.single and args.low_latency:
-        from piwan_jax import io as io_lib
+        from piwan_jax.base import io as io_lib
 
         io_lib.low_latency_cpu()  # before the backend starts
     # The persistent cache, as the `piwan` command uses it: compile time is not what this
     # benchmark measures (it reports compile_s from the first call separately).
-    from piwan_jax import io
+    from piwan_jax.base import io
 
     io.enable_compilation_cache()
     peers = tuple(p for p in args.peers.split(",") if p and p != "none")

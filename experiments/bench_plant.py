@@ -24,7 +24,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 import piwan_jax as pw
-from piwan_jax.plant import core
+from piwan_jax.sim import plant as core
 
 
 def _jax_throughput(plant, batch: int, control_steps: int, repeats: int) -> tuple[float, float]:
@@ -80,7 +80,7 @@ def _mujoco_rollout(params, batch: int, steps: int, threads: int) -> float:
 
 def run(batches=(1, 16, 256, 1024), control_steps: int = 50, repeats: int = 3) -> dict:
     """Measure everything; returns the JSON object."""
-    params = pw.plant.QuadParams()
+    params = pw.model.vehicle.QuadParams()
     mjx_plant = pw.plant.make("mjx", params)
     twin = pw.plant.make("jax", params)
     threads = os.cpu_count() or 1

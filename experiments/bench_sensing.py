@@ -22,8 +22,10 @@ import jax
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import sensing as sensing_lib
+from piwan_jax.control import mpc_controller, types
+from piwan_jax.loop import episode
+from piwan_jax.loop import scenarios as scenarios_lib
+from piwan_jax.sim import sensing as sensing_lib
 
 
 def _timed(fn, repeats):
@@ -38,19 +40,19 @@ def _timed(fn, repeats):
 
 def run(batch=256, seconds=2.0, profiles=("mocap",), repeats=3, backend="jax"):
     plant = pw.plant.make(backend)
-    ctrl = cl.mpc_controller("nom", plant)
+    ctrl = mpc_controller.mpc_controller("nom", plant)
     names = pw.trajectories.names()
     scenarios = [
-        cl.scenario(names[i % len(names)], (3.0 + (i % 5), -1.0 + (i % 3)), seed=i)
+        scenarios_lib.scenario(names[i % len(names)], (3.0 + (i % 5), -1.0 + (i % 3)), seed=i)
         for i in range(batch)
     ]
-    batch_sc = cl.stack_scenarios(scenarios)
+    batch_sc = scenarios_lib.stack_scenarios(scenarios)
     steps = int(round(seconds / plant.params.control_dt))
 
     def loop(hooks):
-        return lambda: cl.episode_jit(plant, ctrl, batch_sc, steps=steps, hooks=hooks).rmse
+        return lambda: episode.episode_jit(plant, ctrl, batch_sc, steps=steps, hooks=hooks).rmse
 
-    ideal = _timed(loop(cl.Hooks()), repeats)
+    ideal = _timed(loop(types.Hooks()), repeats)
     out = {
         "backend": backend,
         "batch": batch,

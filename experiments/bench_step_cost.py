@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     names = [n for n in args.controllers.split(",") if n]
     for n in names:
-        pw.disturbance_registry.check(n)
+        pw.control.registry.check(n)
     if "pi-wan" not in names:
         parser.error("--controllers must include pi-wan (the costs are relative to it)")
     plant = pw.plant.make("jax", aero=args.aero)

@@ -3,8 +3,8 @@
     python experiments/bench_sweep.py --json
 
 Prints one JSON object: wall time, episodes per second and closed-loop control steps per
-second of ``evaluate.tracking_table`` (six controllers, seven trajectories, every training
-seed of the learned ones, 5 m/s) followed by ``evaluate.wind_sweep`` (six controllers, three
+second of ``tracking.tracking_table`` (six controllers, seven trajectories, every training
+seed of the learned ones, 5 m/s) followed by ``tracking.wind_sweep`` (six controllers, three
 trajectories, 5 x 5 winds), with the shipped checkpoints. The first pass includes XLA
 compilation; with ``--repeats 2`` the second, warm pass is reported too. ``step_cost_us``:
 the warm cost of one control step of PI-WAN-MPC and the controllers beyond the paper
@@ -22,8 +22,10 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import defaults, evaluate
-from piwan_jax import disturbance_registry as registry
+from piwan_jax.base import defaults
+from piwan_jax.control import mpc_controller, registry
+from piwan_jax.evaluation import tracking as evaluate
+from piwan_jax.loop import scenarios as scenarios_lib
 
 
 def _episodes(controllers, seconds: float) -> tuple[int, int]:
@@ -41,13 +43,13 @@ def _episodes(controllers, seconds: float) -> tuple[int, int]:
 def step_costs(plant, names, seconds: float, repeats: int = 2) -> dict:
     """Warm cost of one closed-loop control step of each controller, in microseconds per
     episode-step: a batch of the seven trajectories at 5 m/s, the best of ``repeats``."""
-    from piwan_jax import closed_loop
+    from piwan_jax.loop import closed_loop
 
-    scenarios = [closed_loop.scenario(t, defaults.PAPER_WIND) for t in pw.trajectories.names()]
+    scenarios = [scenarios_lib.scenario(t, defaults.PAPER_WIND) for t in pw.trajectories.names()]
     steps = int(round(seconds / plant.params.control_dt))
     out = {}
     for name in names:
-        ctrl = closed_loop.mpc_controller(name, plant)
+        ctrl = mpc_controller.mpc_controller(name, plant)
         jax.block_until_ready(closed_loop.run(plant, ctrl, scenarios, seconds=seconds).states)
         best = float("inf")
         for _ in range(repeats):

@@ -29,7 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piwan_jax import dataset, models, nominal, train
+from piwan_jax.learn import dataset, train
+from piwan_jax.model import networks as models
+from piwan_jax.model import nominal
 
 
 def _synthetic(episodes: int = 40, steps: int = 1000) -> dataset.Dataset:

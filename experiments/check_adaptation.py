@@ -2,7 +2,7 @@
 
     python experiments/check_adaptation.py --json
 
-Re-flies cells of the disturbance matrix (``piwan_jax.evaluate.disturbance_matrix``; by
+Re-flies cells of the disturbance matrix (``piwan_jax.evaluation.tracking.disturbance_matrix``; by
 default ``pi-wan-adaptive`` and ``dob`` under ``mocap``, every disturbance and trajectory,
 3 sensing seeds, the MJX plant, 20 s) with the parameters shipped in ``checkpoints/`` and
 compares each cell's mean RMSE with the record the README quotes (``docs/matrix.json``,
@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 
 import piwan_jax as pw
-from piwan_jax import defaults, evaluate, io
+from piwan_jax.base import defaults, io
+from piwan_jax.evaluation import tracking as evaluate
 
 DEFAULT_RECORD = Path(__file__).resolve().parents[1] / "docs" / "matrix.json"
 

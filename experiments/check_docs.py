@@ -10,10 +10,10 @@ record and how the table is made of it::
 
 ``kind`` picks the renderer (the ones the ``piwan`` command prints with where there is one):
 
-* ``paper``: Table I or II in the paper's layout (``evaluate.markdown``), ``rows=`` the
+* ``paper``: Table I or II in the paper's layout (``prediction.markdown``), ``rows=`` the
   models shown (default all), ``key=`` the rows object (default ``rows``);
 * ``matrix``: one sensing profile of the disturbance matrix, ``profile=``, ``rows=``;
-  ``checks``: its summary sentences (``evaluate.matrix_check_lines``), ``profiles=`` to
+  ``checks``: its summary sentences (``tracking.matrix_check_lines``), ``profiles=`` to
   recompute them from the rows for the profiles named (``ideal`` has none recorded);
 * ``sweep``: the mean RMSE over a wind sweep's cells, one row per record (records joined
   by ``+``), ``label=`` the rows' labels (``;`` between them, ``_`` for a space);
@@ -55,7 +55,7 @@ def _names(opts: dict, key: str, default):
 
 
 def _paper(record: dict, opts: dict) -> str:
-    from piwan_jax import evaluate
+    from piwan_jax.evaluation import prediction
 
     key = opts.get("key", "rows")
     names = _names(opts, "rows", record[key])
@@ -65,7 +65,7 @@ def _paper(record: dict, opts: dict) -> str:
         table["change_vs_nom_percent"] = {
             n: v for n, v in record["change_vs_nom_percent"].items() if n in names
         }
-    return evaluate.markdown(table, key)
+    return prediction.markdown(table, key)
 
 
 def _matrix(record: dict, opts: dict) -> str:
@@ -87,7 +87,7 @@ def _matrix(record: dict, opts: dict) -> str:
 
 
 def _checks(record: dict, opts: dict) -> str:
-    from piwan_jax import evaluate
+    from piwan_jax.evaluation import tracking as evaluate
 
     if "profiles" in opts:  # recomputed from the rows, e.g. for ideal, which none records
         wanted = opts["profiles"].split(",")
@@ -181,9 +181,9 @@ def _train(record: dict, opts: dict) -> str:
 
 
 def _demo(record: dict, opts: dict) -> str:
-    from piwan_jax import cli
+    from piwan_jax.cli import fly
 
-    return "```\n" + "\n".join(cli.demo_lines(record)) + "\n```"
+    return "```\n" + "\n".join(fly.demo_lines(record)) + "\n```"
 
 
 def _rows(record: dict, opts: dict) -> str:

@@ -22,7 +22,9 @@ import shlex
 import sys
 
 import piwan_jax as pw
-from piwan_jax import defaults, trajectories, tuning
+from piwan_jax.base import defaults
+from piwan_jax.learn import tuning
+from piwan_jax.model import trajectories
 
 EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # as experiments/tune_adaptation.py
 
@@ -67,12 +69,12 @@ def main(argv=None) -> int:
         out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
         for name in ("dob", *names):
             if name == defaults.PHYSICS_VARIANT:
-                est = pw.disturbance_registry.physics_estimator(
+                est = pw.control.registry.physics_estimator(
                     models_dir=args.models, profile=profile, aero=args.aero, learned=True,
                     bound=args.bound,
                 )  # fmt: skip
             else:
-                est = pw.disturbance_registry.make_estimator(
+                est = pw.control.registry.make_estimator(
                     name, models_dir=args.models, profile=profile, aero=args.aero
                 )
             rmse = tuning.flown_rmse(
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
             "cells": [[n, list(w)] for n, w in cells],
             "aero": args.aero,
             "actuator_model": args.actuator_model,
-            "coefficients": str(pw.disturbance_registry.physics_file(args.models, args.aero)),
+            "coefficients": str(pw.control.registry.physics_file(args.models, args.aero)),
             "controllers": names,
             "bound": args.bound,
             "profiles": results,

@@ -2,8 +2,9 @@
 
     python experiments/choose_remainder.py --data data/full/train.npz --json
 
-Trains the remainder (``piwan_jax.remainder.fit``) against the shipped coefficients for each
-hidden size x λ of the grid, on the training episodes of the dataset, and reports what each
+Trains the remainder (``piwan_jax.estimators.remainder.fit``) against the shipped coefficients
+for each hidden size x λ of the grid, on the training episodes of the dataset, and reports what
+each
 leaves on the held-out ones (the acceleration in m/s^2, the roll/pitch/yaw rate offsets in
 rad/s) and the epoch of its best validation loss. The test trajectories and winds are never
 read. Also the shipped models' largest output per component at 1-3x their envelope's
@@ -18,9 +19,10 @@ import shlex
 import sys
 import time
 
-from piwan_jax import aero_filter, defaults, identify, remainder
-from piwan_jax import dataset as data_lib
-from piwan_jax import disturbance_registry as registry
+from piwan_jax.base import defaults
+from piwan_jax.control import registry
+from piwan_jax.estimators import aero_filter, identify, remainder
+from piwan_jax.learn import dataset as data_lib
 
 
 def _sizes(text: str) -> list[tuple[int, ...]]:

@@ -3,7 +3,7 @@
     python experiments/learn_through_loop.py --json
 
 Tunes ``controller`` (PI-WAN-MPC by default, its shipped seed-0 model) with
-``piwan_jax.tuning.tune`` on windows of the five training trajectories in the training winds,
+``piwan_jax.learn.tuning.tune`` on windows of the five training trajectories in the training winds,
 then flies full 20 s episodes with the hand-set defaults and with the learned parameters:
 the two unseen trajectories at 5 m/s x-wind, and the training trajectories in held-out winds
 (``tuning.HELDOUT_WINDS``, none on the training grid). Prints one JSON object with the mean
@@ -21,7 +21,8 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import trajectories, tuning
+from piwan_jax.learn import tuning
+from piwan_jax.model import trajectories
 
 
 def main(argv=None) -> int:
@@ -32,11 +33,13 @@ def main(argv=None) -> int:
     parser.add_argument("--window-seconds", type=float, default=3.0)
     parser.add_argument("--learning-rate", type=float, default=0.05)
     parser.add_argument("--learn", default="weights,gain", help="of weights, gain, window")
-    parser.add_argument("--backend", choices=pw.defaults.PLANT_BACKENDS, default="jax")
+    parser.add_argument("--backend", choices=pw.base.defaults.PLANT_BACKENDS, default="jax")
     parser.add_argument("--eval-seconds", type=float, default=None, help="default: 20 s")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--reference", choices=pw.defaults.REFERENCES, default=pw.defaults.DEFAULT_REFERENCE
+        "--reference",
+        choices=pw.base.defaults.REFERENCES,
+        default=pw.base.defaults.DEFAULT_REFERENCE,
     )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -55,8 +58,8 @@ def main(argv=None) -> int:
         reference=args.reference,
     )
     plant = pw.plant.make(args.backend)
-    mpc = pw.closed_loop.default_mpc(plant)
-    est = pw.disturbance_registry.make_estimator(args.controller)
+    mpc = pw.control.mpc_controller.default_mpc(plant)
+    est = pw.control.registry.make_estimator(args.controller)
     start = time.perf_counter()
     params, history = tuning.tune(
         args.controller, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json

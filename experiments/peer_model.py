@@ -1,7 +1,7 @@
 """The nominal quadrotor model in CasADi, for the MPC peers of ``bench_mpc.py``.
 
 Imports only CasADi (no JAX), because ``acados_peer.py`` runs it in acados' own virtual
-environment. It is the same model as ``piwan_jax.nominal.step``: RK4 over one step with the
+environment. It is the same model as ``piwan_jax.model.nominal.step``: RK4 over one step with the
 quaternion renormalised after it; ``bench_mpc.py`` checks the two agree to float precision
 before it times anything.
 """

@@ -3,7 +3,7 @@ and drag; the fraction of episodes that diverged (position error > 2 m or non-fi
 
     python experiments/stress_sweep.py --json
 
-Prints one JSON object (``evaluate.stress_sweep``) plus the wall time and the machine.
+Prints one JSON object (``tracking.stress_sweep``) plus the wall time and the machine.
 """
 
 from __future__ import annotations
@@ -17,7 +17,9 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import defaults, evaluate, sensing
+from piwan_jax.base import defaults
+from piwan_jax.evaluation import tracking as evaluate
+from piwan_jax.sim import sensing
 
 
 def main(argv=None) -> int:
@@ -42,7 +44,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     out = evaluate.stress_sweep(
         tuple(args.controllers.split(",")),
-        trajectories_=tuple(args.trajectories.split(",")),
+        trajectory_names=tuple(args.trajectories.split(",")),
         speeds=tuple(float(v) for v in args.speeds.split(",")),
         gust=args.gust,
         mass_scales=scales,

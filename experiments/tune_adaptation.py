@@ -4,7 +4,7 @@
 
 For each controller (``pi-wan-adaptive``: Λ, β on the model's change along the horizon and
 the low-pass bandwidth of its adaptation; ``pi-wan-horizon``: Λ and β; ``dob``: Λ and the
-weights of its window) runs ``piwan_jax.tuning.tune`` from the untuned defaults under the
+weights of its window) runs ``piwan_jax.learn.tuning.tune`` from the untuned defaults under the
 sensing profile (``mocap``) on windows of the five training trajectories in the training
 winds only, on the same batches for every controller, then flies full episodes of the
 training trajectories in three training-grid winds before and after (the same sensing
@@ -32,8 +32,11 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax import defaults, identify, io, trajectories, tuning
-from piwan_jax import disturbance_registry as registry
+from piwan_jax.base import defaults, io
+from piwan_jax.control import registry
+from piwan_jax.estimators import identify
+from piwan_jax.learn import tuning
+from piwan_jax.model import trajectories
 
 LEARN = {"pi-wan-adaptive": ("gain", "adapt"), "pi-wan-horizon": ("gain", "adapt"),
          "dob": ("gain", "window"), "physics-dob": ("gain", "adapt")}  # fmt: skip
@@ -90,7 +93,7 @@ def main(argv=None) -> int:
     if not set(trajs) <= set(trajectories.TRAINING):
         parser.error("--trajectories must be training trajectories (the rest are for reporting)")
     plant = pw.plant.make(args.backend)
-    mpc = pw.closed_loop.default_mpc(plant)
+    mpc = pw.control.mpc_controller.default_mpc(plant)
     cells = [(n, w) for n in trajs for w in EVAL_WINDS]
     command = "python experiments/tune_adaptation.py " + shlex.join(
         sys.argv[1:] if argv is None else list(argv)

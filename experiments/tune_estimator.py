@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
+from piwan_jax.control import registry
+from piwan_jax.loop import closed_loop as cl
 
 WINDS = ((4.0, 0.0), (2.0, -3.0), (6.0, 3.0))  # on the training grid
 
@@ -28,7 +29,7 @@ def run(
     gains=(0.5, 0.75, 1.0),
     seconds=10.0,
     backend="jax",
-    reference=pw.defaults.DEFAULT_REFERENCE,
+    reference=pw.base.defaults.DEFAULT_REFERENCE,
 ):
     plant = pw.plant.make(backend)
     names = pw.trajectories.TRAINING
@@ -41,7 +42,7 @@ def run(
         grid = {}
         for n_t in windows:
             for gain in gains:
-                est = cl.make_estimator(controller, n_t=n_t, gain=gain)
+                est = registry.make_estimator(controller, n_t=n_t, gain=gain)
                 r = cl.track_many(
                     controller, trajs, winds, plant=plant, seconds=seconds, estimator=est,
                     reference=reference,
@@ -61,7 +62,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--backend", default="jax", choices=("jax", "mjx"))
     parser.add_argument(
-        "--reference", choices=pw.defaults.REFERENCES, default=pw.defaults.DEFAULT_REFERENCE
+        "--reference",
+        choices=pw.base.defaults.REFERENCES,
+        default=pw.base.defaults.DEFAULT_REFERENCE,
     )
     args = parser.parse_args(argv)
     windows = tuple(int(v) for v in args.windows.split(","))

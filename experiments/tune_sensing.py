@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import sensing as sensing_lib
+from piwan_jax.sim import sensing as sensing_lib
 
 WINDS = ((4.0, 0.0), (2.0, -3.0), (6.0, 3.0))  # on the training grid
 
@@ -62,8 +62,8 @@ def main(argv=None) -> int:
     parser.add_argument("--cutoffs", default="0,5,10,20,40", help="Hz, 0 for no filter")
     parser.add_argument("--seeds", default="0,1", help="sensing seeds")
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--backend", default="jax", choices=pw.defaults.PLANT_BACKENDS)
-    parser.add_argument("--sensing", default="mocap", choices=pw.defaults.SENSING_PROFILES)
+    parser.add_argument("--backend", default="jax", choices=pw.base.defaults.PLANT_BACKENDS)
+    parser.add_argument("--sensing", default="mocap", choices=pw.base.defaults.SENSING_PROFILES)
     args = parser.parse_args(argv)
     cutoffs = tuple(float(v) for v in args.cutoffs.split(","))
     seeds = tuple(int(v) for v in args.seeds.split(","))

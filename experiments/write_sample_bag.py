@@ -17,7 +17,7 @@ import json
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import rosbag
+from piwan_jax.logs import rosbag
 
 T0 = 1.7e9  # s: a ROS-like epoch stamp for the first message
 

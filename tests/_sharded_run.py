@@ -7,7 +7,8 @@ import jax
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import collect, io, sharding, train
+from piwan_jax.base import io, sharding
+from piwan_jax.learn import collect, train
 
 
 def tiny_training():

@@ -11,7 +11,9 @@ import numpy as np
 from _sharded_run import tiny_training
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, hosts, io, train
+from piwan_jax.base import hosts, io
+from piwan_jax.learn import train
+from piwan_jax.model import checkpoint
 
 
 def main():

@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from piwan_jax import graphs, io  # noqa: E402
+from piwan_jax.base import graphs, io  # noqa: E402
 
 io.fast_compile_cpu()  # before the first array: the backend reads XLA_FLAGS when it starts
 
@@ -200,7 +200,7 @@ def fresh_model(cfg, seeds: int = 1, windows=None, labels=None):
     """Freshly initialised parameters of ``cfg.spec`` for ``seeds`` seeds (leading axis) and
     a normaliser (fitted on ``windows``/``labels`` when given): what layout and file-handling
     tests need of a model, without training one."""
-    from piwan_jax import models
+    from piwan_jax.model import networks as models
 
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     params = jax.vmap(lambda k: models.init(cfg.spec, k))(keys)

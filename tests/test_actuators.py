@@ -1,5 +1,5 @@
 """The MPC's actuator model: the plant's rotor lag and rate loop in the prediction
-(``mpc.ActuatedDynamics``), its Jacobians, its limit and what the controller does with it."""
+(``dynamics.ActuatedDynamics``), its Jacobians, its limit and what the controller does with it."""
 
 import jax
 import jax.numpy as jnp
@@ -8,19 +8,21 @@ import pytest
 from conftest import SHORT_S, stored_jit
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import mpc as mpc_lib
-from piwan_jax import mpc_controller as mc
-from piwan_jax import nominal
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.control import mpc_controller as mc
+from piwan_jax.control import types
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop import scenarios
+from piwan_jax.model import dynamics, nominal
 
-N_ACT = mpc_lib.ACTUATOR_DIM
+N_ACT = dynamics.ACTUATOR_DIM
 
 
 def _actuated(plant, inner=None, loop_dt="plant"):
     prm = plant.params
-    inner = mpc_lib.NominalDynamics(prm.control_dt) if inner is None else inner
+    inner = dynamics.NominalDynamics(prm.control_dt) if inner is None else inner
     loop = prm.physics_dt if loop_dt == "plant" else loop_dt
-    return mpc_lib.actuated(inner, prm.motor_tau, prm.rate_gain, loop)
+    return dynamics.actuated(inner, prm.motor_tau, prm.rate_gain, loop)
 
 
 def _state(rng, n: int = 1):
@@ -73,13 +75,13 @@ def test_jacobians_equal_jacfwd_one_problem_and_batch_minor(twin_plant, inner):
     rng = np.random.default_rng(1)
     x, u = _state(rng, 3)
     if inner == "horizon":
-        model = mpc_lib.HorizonDynamics(dt)
-        p = mpc_lib.HorizonInput(
+        model = dynamics.HorizonDynamics(dt)
+        p = dynamics.HorizonInput(
             offsets=jnp.asarray(rng.uniform(-2, 2, (3, 3)), jnp.float32),
             thrust_gain=jnp.asarray(rng.uniform(-0.2, 0.2, 3), jnp.float32),
         )
     else:
-        model = mpc_lib.NominalDynamics(dt)
+        model = dynamics.NominalDynamics(dt)
         p = jnp.asarray(rng.uniform(-2, 2, (3, 3)), jnp.float32)
     dyn = _actuated(twin_plant, model)
     jx, ju = jax.jit(dyn.jacobians)(x, u, p)  # batch-minor: (17, 17, 3), (17, 4, 3)
@@ -105,8 +107,8 @@ def test_very_fast_actuators_give_the_nominal_model_back():
     """Time constants of 1e-6 s (the continuous loop): the [p, q, v] the model predicts
     over a 20-step rollout equal the nominal model's to 1e-5 m, 1e-5 and 1e-5 m/s, and the
     actuators equal the commands."""
-    dt = pw.plant.QuadParams().control_dt
-    fast = mpc_lib.actuated(mpc_lib.NominalDynamics(dt), 1e-6, (1e6, 1e6, 1e6), None)
+    dt = pw.model.vehicle.QuadParams().control_dt
+    fast = dynamics.actuated(dynamics.NominalDynamics(dt), 1e-6, (1e6, 1e6, 1e6), None)
     m_fast = mpc_lib.make(fast)
     m_nom = mpc_lib.make()
     rng = np.random.default_rng(2)
@@ -161,9 +163,9 @@ def test_closed_loop_gradients_through_the_model_match_finite_differences():
     central differences: the solver's Riccati pass, its line search and the actuators'
     propagation are all differentiated."""
     with jax.enable_x64(True):
-        prm = pw.plant.QuadParams()
-        dyn = mpc_lib.actuated(
-            mpc_lib.NominalDynamics(prm.control_dt), prm.motor_tau, prm.rate_gain, prm.physics_dt
+        prm = pw.model.vehicle.QuadParams()
+        dyn = dynamics.actuated(
+            dynamics.NominalDynamics(prm.control_dt), prm.motor_tau, prm.rate_gain, prm.physics_dt
         )
         base = mpc_lib.make(dyn, horizon=8, step_lengths=(1.0,))
         x_ref = jnp.tile(
@@ -210,7 +212,9 @@ def test_dob_flies_with_it_and_the_batch_minor_solve_agrees(twin_plant):
     """DOB-MPC with the model on flies SHORT_S of fast_circle in two winds without a
     fallback, and the batch solved batch-minor flies as the vmapped one."""
     traj = pw.trajectories.get("fast_circle")
-    scs = [cl.scenario(traj, w) for w in (pw.wind.constant(4.0, 0.0), pw.wind.constant(0, 3))]
+    scs = [
+        scenarios.scenario(traj, w) for w in (pw.wind.constant(4.0, 0.0), pw.wind.constant(0, 3))
+    ]
     dob = mc.mpc_controller("dob", twin_plant, actuator_model=True)
     vmapped = cl.run(twin_plant, dob, scs, seconds=SHORT_S)
     minor = cl.run(twin_plant, dob.replace(batch_minor_from=1), scs, seconds=SHORT_S)
@@ -227,18 +231,18 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     the state the solve starts from is carried over the delay through the full model; the
     oracle takes the plant's actuators instead of its own propagation."""
     prm = twin_plant.params
-    onboard = cl.Onboard(control_dt=prm.control_dt, physics_dt=prm.physics_dt, delay=13)
+    onboard = types.Onboard(control_dt=prm.control_dt, physics_dt=prm.physics_dt, delay=13)
     dob = mc.mpc_controller("dob", twin_plant, actuator_model=True).with_onboard(onboard)
     dyn = dob.mpc.dynamics
     rng = np.random.default_rng(4)
     x, _ = _state(rng, 1)
     x = x[:, 0]
     ref = pw.trajectories.get("circle")
-    reference = cl.reference_points(ref, jnp.arange(dob.horizon + 1) * dob.preview_dt)
+    reference = types.reference_points(ref, jnp.arange(dob.horizon + 1) * dob.preview_dt)
     state = dob.init(x[:10], reference)
     pipe = jnp.asarray(rng.uniform([8, -1, -1, -0.5], [11, 1, 1, 0.5], (3, 4)), jnp.float32)
     state = state.replace(pipe=pipe, applied=x[10:], started=jnp.ones((), bool))
-    obs = cl.Observation(x=x[:10], accel=jnp.zeros(3))
+    obs = types.Observation(x=x[:10], accel=jnp.zeros(3))
     now, mean = dob._actuators(state, obs)
     head = 3 * prm.physics_dt
     a1, m1 = dyn.lag(x[10:], pipe[-3], head)
@@ -255,7 +259,7 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     oracle = mc.mpc_controller("oracle", twin_plant, actuator_model=True)
     assert oracle.extra_fields == ("truth", "actuators") and oracle.actuated
     assert mc.mpc_controller("oracle", twin_plant).extra_fields == ("truth",)
-    truth = pw.plant.Actuators(
+    truth = pw.model.vehicle.Actuators(
         thrust=jnp.asarray(9.0), rates=jnp.array([0.1, -0.2, 0.3]), rate_accel=jnp.ones(3)
     )
     o_state = oracle.init(x[:10], reference).replace(started=jnp.ones((), bool))
@@ -264,12 +268,12 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
 
 
 def test_bad_actuator_parameters_are_refused():
-    inner = mpc_lib.NominalDynamics(0.02)
+    inner = dynamics.NominalDynamics(0.02)
     with pytest.raises(ValueError, match="motor_tau > 0"):
-        mpc_lib.actuated(inner, 0.0, (20.0, 20.0, 8.0))
+        dynamics.actuated(inner, 0.0, (20.0, 20.0, 8.0))
     with pytest.raises(ValueError, match="loop_dt"):
-        mpc_lib.actuated(inner, 0.03, (20.0, 20.0, 8.0), -1.0)
+        dynamics.actuated(inner, 0.03, (20.0, 20.0, 8.0), -1.0)
     with pytest.raises(ValueError, match="whole number"):
-        mpc_lib.actuator_matrices(0.03, (20.0, 20.0, 8.0), 0.02, 0.003)
-    dyn = mpc_lib.actuated(inner, 0.03, (20.0, 20.0, 8.0))
-    assert mpc_lib.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7
+        dynamics.actuator_matrices(0.03, (20.0, 20.0, 8.0), 0.02, 0.003)
+    dyn = dynamics.actuated(inner, 0.03, (20.0, 20.0, 8.0))
+    assert dynamics.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7

@@ -9,10 +9,13 @@ import pytest
 from conftest import LONG_S, stored_jit
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, closed_loop, models, nominal, tuning
-from piwan_jax import disturbance as E
-from piwan_jax import disturbance_registry as registry
-from piwan_jax import mpc as mpc_lib
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.control import mpc_controller, registry
+from piwan_jax.estimators import disturbance as E
+from piwan_jax.learn import tuning
+from piwan_jax.loop import closed_loop
+from piwan_jax.model import checkpoint, dynamics, nominal
+from piwan_jax.model import networks as models
 
 SPEC = models.ModelSpec(kind="tcn", window=6, channels=8, dilations=(1, 2), head=(16,))
 
@@ -161,18 +164,18 @@ def test_horizon_dynamics_is_the_nominal_model_per_stage_with_exact_jacobians():
         .set(nominal.quat_normalize(jnp.array([0.95, 0.1, -0.2, 0.05])))
     )
     d, g = jnp.array([0.3, -0.2, 0.5]), -0.15
-    dyn = mpc_lib.HorizonDynamics(0.02)
-    p = mpc_lib.HorizonInput(offsets=d, thrust_gain=jnp.asarray(g))
-    want = mpc_lib.NominalDynamics(0.02)(x, u.at[0].multiply(1 + g), d)
+    dyn = dynamics.HorizonDynamics(0.02)
+    p = dynamics.HorizonInput(offsets=d, thrust_gain=jnp.asarray(g))
+    want = dynamics.NominalDynamics(0.02)(x, u.at[0].multiply(1 + g), d)
     np.testing.assert_allclose(dyn(x, u, p), want, atol=1e-6)
     jx, ju = dyn.jacobians(x, u, p)
     fx, fu = jax.jacfwd(lambda x, u: dyn(x, u, p), argnums=(0, 1))(x, u)
     np.testing.assert_allclose(jx, fx, atol=2e-5)
     np.testing.assert_allclose(ju, fu, atol=2e-5)
     # A rollout reads stage k's row; constant rows are the held model.
-    mpc = mpc_lib.make(mpc_lib.HorizonDynamics(0.02), horizon=5)
+    mpc = mpc_lib.make(dynamics.HorizonDynamics(0.02), horizon=5)
     inputs = jnp.tile(u, (5, 1))
-    staged = mpc_lib.HorizonInput(offsets=jnp.tile(d, (5, 1)), thrust_gain=jnp.zeros(5))
+    staged = dynamics.HorizonInput(offsets=jnp.tile(d, (5, 1)), thrust_gain=jnp.zeros(5))
     np.testing.assert_allclose(
         mpc_lib.rollout(mpc, x, inputs, staged),
         mpc_lib.rollout(mpc_lib.make(horizon=5), x, inputs, d),
@@ -190,11 +193,11 @@ def test_adaptive_controller_flies_and_a_staged_estimator_needs_the_staged_model
         "model", model=_model(), horizon_points=(0, 4, 9), adaptation="lowpass",
         adapt={"bandwidth": 10.0},
     )  # fmt: skip
-    mpc = closed_loop.default_mpc(plant, horizon=10)
+    mpc = mpc_controller.default_mpc(plant, horizon=10)
     res = closed_loop.track("pi-wan-adaptive", "circle", (3.0, 0.0), plant=plant, mpc=mpc,
                             estimator=est, seconds=LONG_S)  # fmt: skip
     assert np.all(np.isfinite(np.asarray(res.states))) and float(res.rmse) < 0.5
-    bare = closed_loop.MPCController(mpc=mpc, estimator=est, correction=jnp.zeros(3))
+    bare = mpc_controller.MPCController(mpc=mpc, estimator=est, correction=jnp.zeros(3))
     with pytest.raises(ValueError, match="HorizonDynamics"):
         bare.init(_hover()[0], None)  # refused before the reference is read
 
@@ -238,7 +241,7 @@ def test_gradients_through_the_adaptive_loop_match_finite_differences():
     adaptation, the staged MPC and the plant, against central differences (float64)."""
     with jax.enable_x64(True):
         plant = pw.plant.make("jax")
-        mpc = closed_loop.default_mpc(plant, horizon=4, step_lengths=(1.0,))
+        mpc = mpc_controller.default_mpc(plant, horizon=4, step_lengths=(1.0,))
         small = models.ModelSpec(kind="tcn", window=3, channels=4, dilations=(1,), head=(8,))
         est = E.make(
             "model", model=_model(jnp.float64, small), horizon_points=(0, 3), adaptation="lowpass",

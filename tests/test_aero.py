@@ -8,10 +8,10 @@ import pytest
 
 import piwan_jax as pw
 from piwan_jax import cli
-from piwan_jax.plant import physics
+from piwan_jax.model import physics
 
-BASIC = pw.plant.QuadParams()
-FULL = pw.plant.QuadParams(aero="full")
+BASIC = pw.model.vehicle.QuadParams()
+FULL = pw.model.vehicle.QuadParams(aero="full")
 LEVEL = jnp.array([1.0, 0.0, 0.0, 0.0])
 HOVER = jnp.full(4, BASIC.rotor_hover)
 
@@ -105,7 +105,7 @@ def test_bad_aerodynamics_are_refused_with_one_line(capsys):
     with pytest.raises(ValueError, match="nominal backend has no aerodynamics"):
         pw.plant.make("nominal", aero="full")
     with pytest.raises(ValueError, match="hub_height must be non-negative"):
-        pw.plant.QuadParams(aero="full", hub_height=-1.0).validate()
+        pw.model.vehicle.QuadParams(aero="full", hub_height=-1.0).validate()
     assert cli.main(["track", "--backend", "nominal", "--aero", "full"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "needs the mjx or jax plant" in err[0]
@@ -115,15 +115,15 @@ def test_bad_aerodynamics_are_refused_with_one_line(capsys):
 
 
 def test_datasets_without_an_aero_key_read_as_basic():
-    from piwan_jax import collect
-    from piwan_jax import dataset as data
+    from piwan_jax.learn import collect
+    from piwan_jax.learn import dataset as data
 
     old = data.Dataset(
         states=jnp.zeros((1, 2, 10)), inputs=jnp.zeros((1, 2, 4)), accel=jnp.zeros((1, 2, 3)),
         nominal=jnp.zeros((1, 2, 3)), wind=jnp.zeros((1, 2, 3)), episode_wind=jnp.zeros((1, 3)),
     )  # fmt: skip
     assert old.aero == "basic"
-    from piwan_jax import checkpoint
+    from piwan_jax.model import checkpoint
 
     assert checkpoint.TrainedModel(params={}, norm=None, spec=None, meta="{}").aero == "basic"
     made = checkpoint.TrainedModel(params={}, norm=None, spec=None, meta='{"aero": "full"}')

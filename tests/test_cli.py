@@ -173,7 +173,8 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
     shipped models as `track` and `demo` do (it used to look for ./checkpoints)."""
     import jax.numpy as jnp
 
-    from piwan_jax import dataset, defaults
+    from piwan_jax.base import defaults
+    from piwan_jax.learn import dataset
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv(defaults.CHECKPOINTS_ENV, raising=False)

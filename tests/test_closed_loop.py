@@ -5,7 +5,10 @@ import pytest
 from conftest import LONG_S, SHORT_S
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
+from piwan_jax.control import flatness as flatness_lib
+from piwan_jax.control import mpc_controller, types
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop import scenarios as scenarios_lib
 
 
 @pytest.mark.usefixtures("mjx_plant")
@@ -20,7 +23,7 @@ def test_nom_mpc_tracks_all_seven_in_still_air_and_wind_pushes_it_off(mjx_plant)
     # Still air: what is left is the rotor and parasitic drag the nominal model omits.
     assert np.all(still < 0.15), dict(zip(names, still.round(3), strict=True))
     assert np.all(windy > 2.0 * still)  # the paper's Nom-MPC row: wind pushes it off
-    m = cl.default_mpc(mjx_plant)
+    m = mpc_controller.default_mpc(mjx_plant)
     u = np.asarray(result.inputs)
     assert np.all(u >= np.asarray(m.bounds.lower)) and np.all(u <= np.asarray(m.bounds.upper))
     assert int(np.asarray(result.fallbacks).sum()) == 0
@@ -33,7 +36,7 @@ def test_nom_mpc_meets_five_cm_in_still_air_without_the_unmodelled_drag():
     twin stands in for MJX here (they agree to 2e-7 m; see test_plant)."""
     import dataclasses
 
-    params = dataclasses.replace(pw.plant.QuadParams(), rotor_drag=0.0, cda=(0.0, 0.0, 0.0))
+    params = dataclasses.replace(pw.model.vehicle.QuadParams(), rotor_drag=0.0, cda=(0.0, 0.0, 0.0))
     plant = pw.plant.make("jax", params)
     names = pw.trajectories.names()
     result = cl.track_many(
@@ -59,17 +62,17 @@ def test_vmapped_closed_loops_equal_individual_runs(twin_plant):
 def test_second_call_with_new_data_does_not_recompile(twin_plant, traced_episodes):
     kw = dict(plant=twin_plant, seconds=SHORT_S)
     cl.track("nom", pw.trajectories.get("circle"), pw.wind.constant(1.0, 0.0), **kw)
-    size = pw.episode._episode_typed_jit._cache_size()
+    size = pw.loop.episode._episode_typed_jit._cache_size()
     cl.track(
         "nom",
         pw.trajectories.get("spiral"),
         pw.wind.dryden((2.0, 1.0, 0.0), 0.5, 7),
         mass_scale=1.1,
         drag_scale=0.8,
-        mpc=cl.default_mpc(twin_plant),
+        mpc=mpc_controller.default_mpc(twin_plant),
         **kw,
     )
-    assert pw.episode._episode_typed_jit._cache_size() == size
+    assert pw.loop.episode._episode_typed_jit._cache_size() == size
 
 
 # The closed-loop gradient against finite differences (MPC weights, Λ, window weights)
@@ -94,7 +97,7 @@ def test_the_episodes_reference_equals_the_horizon_reference(mpc_dt):
     import jax
     import jax.numpy as jnp
 
-    from piwan_jax import episode as episode_lib
+    from piwan_jax.loop import episode as episode_lib
 
     traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate_t"))
     h, dt, t0, steps = 8, 0.02, 1.5, 40
@@ -144,9 +147,9 @@ def test_cost_uses_the_weights_of_the_mpc_that_flew(twin_plant):
     import jax
 
     traj = pw.trajectories.get("circle")
-    paper = pw.mpc.Weights.paper()
-    heavy = pw.mpc.Weights(q=3.0 * paper.q, r=0.5 * paper.r, qf=3.0 * paper.q)
-    m = cl.default_mpc(twin_plant, weights=heavy)
+    paper = pw.control.mpc.Weights.paper()
+    heavy = pw.control.mpc.Weights(q=3.0 * paper.q, r=0.5 * paper.r, qf=3.0 * paper.q)
+    m = mpc_controller.default_mpc(twin_plant, weights=heavy)
     result = cl.track("nom", traj, (3.0, 0.0), plant=twin_plant, mpc=m, seconds=LONG_S)
     x_ref, u_ref = jax.vmap(traj.reference)(result.times)
     e = np.asarray(result.states) - np.asarray(x_ref)
@@ -168,8 +171,8 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
     import jax.numpy as jnp
 
     traj = pw.trajectories.get("spiral")
-    ctrl = cl.mpc_controller("nom", twin_plant)
-    sc = [cl.scenario(traj, (4.0, 1.0))]
+    ctrl = mpc_controller.mpc_controller("nom", twin_plant)
+    sc = [scenarios_lib.scenario(traj, (4.0, 1.0))]
     ideal = cl.run(twin_plant, ctrl, sc, seconds=1.5)
 
     @dataclasses.dataclass(frozen=True)
@@ -180,7 +183,7 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
         def __call__(self, carry, u):
             return carry, u
 
-    delayed = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=cl.Hooks(actuation=OneStepDelay()))
+    delayed = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=types.Hooks(actuation=OneStepDelay()))
     assert not np.allclose(delayed.inputs, ideal.inputs)
     # The plant received the command of the step before (the first: the reference input).
     flatness = jnp.asarray(traj.reference(0.0)[1])
@@ -195,9 +198,9 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
 
         def __call__(self, carry, ps, last, key):
             x = pw.plant.state_of(ps).at[:3].add(jnp.asarray(self.bias))
-            return cl.Observation(x=x, accel=last.accel), carry
+            return types.Observation(x=x, accel=last.accel), carry
 
-    biased = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=cl.Hooks(observation=Biased()))
+    biased = cl.run(twin_plant, ctrl, sc, seconds=1.5, hooks=types.Hooks(observation=Biased()))
     shift = np.asarray(biased.positions[0, -10:] - ideal.positions[0, -10:])
     assert -0.25 < np.mean(shift[:, 1]) < -0.12  # on its way to -0.2 after 1.5 s
     np.testing.assert_allclose(np.mean(shift[:, [0, 2]], axis=0), 0.0, atol=0.02)
@@ -210,10 +213,10 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
             return ()
 
         def __call__(self, carry, ps, last, key):
-            return cl.Observation(x=pw.plant.state_of(ps), accel=last.samples.mean(0)), carry
+            return types.Observation(x=pw.plant.state_of(ps), accel=last.samples.mean(0)), carry
 
-    dob = cl.mpc_controller("dob", twin_plant)
-    hooks = cl.Hooks(observation=FromSamples(), sample=lambda sub: sub.accel)
+    dob = mpc_controller.mpc_controller("dob", twin_plant)
+    hooks = types.Hooks(observation=FromSamples(), sample=lambda sub: sub.accel)
     from_samples = cl.run(twin_plant, dob, sc, seconds=1.5, hooks=hooks)
     plain = cl.run(twin_plant, dob, sc, seconds=1.5)
     np.testing.assert_allclose(from_samples.disturbance, plain.disturbance, atol=2e-3)
@@ -245,14 +248,17 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
     called = []
 
     @struct.dataclass
-    class Batched(cl.MPCController):
+    class Batched(mpc_controller.MPCController):
         def step_batch(self, states, observations, references):
             called.append(jax.tree.leaves(observations)[0].shape[0])
             return jax.vmap(self.step)(states, observations, references)
 
-    base = cl.mpc_controller("dob", twin_plant)
+    base = mpc_controller.mpc_controller("dob", twin_plant)
     mine = Batched(**{f: getattr(base, f) for f in base.__dataclass_fields__})
-    scenarios = [cl.scenario("circle", (4.0, 0.0)), cl.scenario("spiral", (0.0, 3.0))]
+    scenarios = [
+        scenarios_lib.scenario("circle", (4.0, 0.0)),
+        scenarios_lib.scenario("spiral", (0.0, 3.0)),
+    ]
     plain = cl.run(twin_plant, base, scenarios, seconds=SHORT_S)
     batched = cl.run(twin_plant, mine, scenarios, seconds=SHORT_S)
     assert called == [2]  # traced once, on the whole batch
@@ -262,11 +268,13 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
 def test_the_batch_minor_step_flies_the_vmapped_one(twin_plant):
     """``MPCController.step_batch`` solves batch-minor from ``batch_minor_from`` episodes on
     (here: always); the episodes equal the vmapped solver's."""
-    base = cl.mpc_controller("dob", twin_plant)
+    base = mpc_controller.mpc_controller("dob", twin_plant)
     scenarios = [
-        cl.scenario("circle", (4.0, 0.0)),
-        cl.scenario("spiral", (0.0, 3.0), mass_scale=1.2),
-        cl.scenario("lemniscate", (6.0, -2.0), x0_offset=[0.3, 0, 0, 0, 0, 0, 0, 0, 0, 0]),
+        scenarios_lib.scenario("circle", (4.0, 0.0)),
+        scenarios_lib.scenario("spiral", (0.0, 3.0), mass_scale=1.2),
+        scenarios_lib.scenario(
+            "lemniscate", (6.0, -2.0), x0_offset=[0.3, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+        ),
     ]
     vmapped = cl.run(twin_plant, base.replace(batch_minor_from=10**9), scenarios, seconds=0.4)
     minor = cl.run(twin_plant, base.replace(batch_minor_from=1), scenarios, seconds=0.4)
@@ -290,14 +298,14 @@ def test_a_controller_with_only_init_and_step_flies(twin_plant):
 
         def step(self, state, obs, reference):
             u = reference.inputs[0]  # the flatness feed-forward, no feedback
-            return u, state + 1, pw.loop_types.ControlInfo.none(u.dtype)
+            return u, state + 1, pw.control.types.ControlInfo.none(u.dtype)
 
-    sc = [cl.scenario("circle", (1.0, 0.0)), cl.scenario("spiral")]
+    sc = [scenarios_lib.scenario("circle", (1.0, 0.0)), scenarios_lib.scenario("spiral")]
     res = cl.run(twin_plant, Hover(), sc, seconds=SHORT_S)
-    flat = cl.run(twin_plant, cl.flatness_controller(twin_plant), sc, seconds=SHORT_S)
+    flat = cl.run(twin_plant, flatness_lib.flatness_controller(twin_plant), sc, seconds=SHORT_S)
     assert res.states.shape == flat.states.shape == (2, 25, 10)
     assert np.all(np.isfinite(np.asarray(res.states)))
-    traits = pw.loop_types.controller_traits(Hover(), 0.02)
+    traits = pw.control.types.controller_traits(Hover(), 0.02)
     assert (traits.horizon, traits.preview_dt, traits.lead, traits.extra_fields) == (
         0,
         0.02,
@@ -310,12 +318,4 @@ def test_a_controller_with_only_init_and_step_flies(twin_plant):
         cl.run(twin_plant, Hover(), sc[:1], seconds=0.1, sensing="onboard")
     # The flatness baseline says in one line that it does not compensate a delay.
     with pytest.raises(ValueError, match="does not compensate an actuation delay"):
-        cl.run(twin_plant, cl.flatness_controller(twin_plant), sc[:1], sensing="onboard")
-
-
-def test_old_module_names_forward_with_a_deprecation_warning():
-    with pytest.warns(DeprecationWarning, match="piwan_jax.disturbance instead"):
-        make = pw.estimator.make
-    assert make is pw.disturbance.make
-    with pytest.warns(DeprecationWarning, match="disturbance_registry instead"):
-        assert pw.controllers.make_estimator is pw.disturbance_registry.make_estimator
+        cl.run(twin_plant, flatness_lib.flatness_controller(twin_plant), sc[:1], sensing="onboard")

@@ -6,8 +6,10 @@ import pytest
 from conftest import LONG_S
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import disturbance, nominal
+from piwan_jax.control import registry
+from piwan_jax.estimators import disturbance
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.model import nominal
 
 
 def test_window_average_and_refresh_period():
@@ -35,7 +37,7 @@ def test_bad_estimator_settings_are_refused():
     with pytest.raises(ValueError, match="trained model"):
         disturbance.make("model")
     with pytest.raises(ValueError, match="unknown controller"):
-        cl.make_estimator("no-such-controller")
+        registry.make_estimator("no-such-controller")
 
 
 def test_dob_cancels_a_steady_wind(twin_plant):
@@ -53,7 +55,7 @@ def test_dob_cancels_a_steady_wind(twin_plant):
 def test_a_trained_model_directory_is_a_controller(tmp_path, twin_plant):
     from conftest import fresh_model
 
-    from piwan_jax import train
+    from piwan_jax.learn import train
 
     tc = train.TrainConfig(variant="tcn", window=8, channels=8)
     params, norm = fresh_model(tc)

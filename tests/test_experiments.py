@@ -249,8 +249,8 @@ def test_check_physics_dob_flies_both_on_training_cells(capsys):
 
 def test_choose_remainder_and_bench_step_cost_print_their_keys(capsys, tmp_path):
     from experiments import bench_step_cost, choose_remainder
-    from piwan_jax import collect
-    from piwan_jax import dataset as data_lib
+    from piwan_jax.learn import collect
+    from piwan_jax.learn import dataset as data_lib
 
     cfg = collect.CollectConfig(
         wind_x=(2.0, 6.0), wind_y=(0.0,), trajectories=("circle",), seconds=1.0,
@@ -275,7 +275,7 @@ def test_choose_remainder_and_bench_step_cost_print_their_keys(capsys, tmp_path)
 def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):
     pytest.importorskip("rosbags")
     from experiments import write_sample_bag
-    from piwan_jax import rosbag
+    from piwan_jax.logs import rosbag
 
     out = tmp_path / "bag"
     argv = ["--out", str(out), "--trajectory", "circle", "--wind", "3,1", "--seconds", "1.0"]

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 from conftest import LONG_S
 
-from piwan_jax import checkpoint, cli, collect, flight_log, nominal, train
-from piwan_jax import dataset as data_lib
+from piwan_jax import cli
+from piwan_jax.learn import collect, train
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.logs import rows as flight_log
+from piwan_jax.model import checkpoint, nominal
 
 
 def _synthetic_log(rate=200.0, seconds=3.0, flights=2):

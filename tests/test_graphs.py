@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import graphs
+from piwan_jax.base import graphs
+from piwan_jax.control import mpc_controller, types
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop import scenarios
 
 _OFFSET = 1.0  # read by a closure in test_a_tests_own_graph_is_keyed_by_what_its_closure_holds
 
@@ -22,8 +24,8 @@ def graph_dir(tmp_path):
 
 
 def test_a_stored_graph_flies_the_traced_numbers(graph_dir, twin_plant):
-    ctrl = cl.mpc_controller("dob", twin_plant)
-    sc = [cl.scenario("circle", (3.0, 1.0))]
+    ctrl = mpc_controller.mpc_controller("dob", twin_plant)
+    sc = [scenarios.scenario("circle", (3.0, 1.0))]
     graphs.enable(None)
     plain = cl.run(twin_plant, ctrl, sc, seconds=0.3)
     graphs.enable(graph_dir)
@@ -63,21 +65,21 @@ def test_a_graph_fed_its_own_outputs_compiles_once(graph_dir):
 
 
 def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
-    ctrl = cl.mpc_controller("nom", twin_plant)
-    batch = cl.stack_scenarios([cl.scenario("circle")])
+    ctrl = mpc_controller.mpc_controller("nom", twin_plant)
+    batch = scenarios.stack_scenarios([scenarios.scenario("circle")])
     args = (twin_plant, ctrl, batch)
-    base = graphs.key("episode", args, (10, cl.Hooks()))
-    assert base == graphs.key("episode", args, (10, cl.Hooks()))
+    base = graphs.key("episode", args, (10, types.Hooks()))
+    assert base == graphs.key("episode", args, (10, types.Hooks()))
     shorter = ctrl.replace(mpc=ctrl.mpc.replace(horizon=19))
-    assert graphs.key("episode", (twin_plant, shorter, batch), (10, cl.Hooks())) != base
-    assert graphs.key("episode", args, (11, cl.Hooks())) != base
-    sensed = pw.sensing.hooks(pw.sensing.resolve("mocap"), twin_plant.params)
+    assert graphs.key("episode", (twin_plant, shorter, batch), (10, types.Hooks())) != base
+    assert graphs.key("episode", args, (11, types.Hooks())) != base
+    sensed = pw.sim.sensing.hooks(pw.sim.sensing.resolve("mocap"), twin_plant.params)
     assert graphs.key("episode", args, (10, sensed)) != base
-    two = cl.stack_scenarios([cl.scenario("circle")] * 2)
-    assert graphs.key("episode", (twin_plant, ctrl, two), (10, cl.Hooks())) != base
+    two = scenarios.stack_scenarios([scenarios.scenario("circle")] * 2)
+    assert graphs.key("episode", (twin_plant, ctrl, two), (10, types.Hooks())) != base
     # a setting whose code its repr does not show (a local class, a lambda): no key
     local = type("Local", (), {"__repr__": lambda self: "Local()"})()
-    assert graphs.key("episode", args, (10, cl.Hooks(sample=lambda sub: sub.accel))) is None
+    assert graphs.key("episode", args, (10, types.Hooks(sample=lambda sub: sub.accel))) is None
     assert graphs.key("episode", args, (10, local)) is None
 
 
@@ -140,8 +142,8 @@ def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
     import jax
     import jax.numpy as jnp
 
-    from piwan_jax import mpc as mpc_lib
-    from piwan_jax import pytrees
+    from piwan_jax.base import pytrees
+    from piwan_jax.control import mpc as mpc_lib
 
     for value, dtype in [((1.0, 2.0), None), (3, None), (0.5, float), (np.zeros((2, 3)), None)]:
         mine, theirs = pytrees.array(value, dtype), jnp.asarray(value, dtype)
@@ -162,9 +164,9 @@ def test_host_built_arrays_equal_jax_ones_and_compile_nothing():
 
     jax._src.interpreters.pxla._cached_compilation = counting
     try:
-        cl.scenario("circle", (3.0, 1.0), seed=4)
+        scenarios.scenario("circle", (3.0, 1.0), seed=4)
         mpc_lib.make()
-        pw.disturbance.make("dob", gain=(1.0, 1.0, 1.0))
+        pw.estimators.disturbance.make("dob", gain=(1.0, 1.0, 1.0))
     finally:
         jax._src.interpreters.pxla._cached_compilation = real
     assert not compiled
@@ -176,7 +178,7 @@ def test_map_batch_is_vmap_and_a_batch_of_one_skips_the_batching_trace():
     import jax
     import jax.numpy as jnp
 
-    from piwan_jax import pytrees
+    from piwan_jax.base import pytrees
 
     def f(x, c):  # a scan inside, as in a closed-loop step
         y, ys = jax.lax.scan(lambda s, a: (s * c + a, s), x["a"], x["b"])

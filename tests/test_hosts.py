@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piwan_jax import hosts, io
+from piwan_jax.base import hosts, io
 
 SCRIPT = Path(__file__).with_name("_two_process_run.py")
 PIWAN = [sys.executable, "-m", "piwan_jax.cli"]

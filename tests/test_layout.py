@@ -14,9 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piwan_jax import checkpoint, cli, defaults, io, models
-from piwan_jax import dataset as data_lib
-from piwan_jax import disturbance_registry as registry
+from piwan_jax import cli
+from piwan_jax.base import defaults, io
+from piwan_jax.control import registry
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.model import checkpoint
+from piwan_jax.model import networks as models
 
 PACKAGE = Path(__file__).resolve().parents[1] / "piwan_jax"
 
@@ -32,31 +35,29 @@ def _imports(path: Path) -> set[str]:
     return found
 
 
-# The package's layers, lowest first: a module imports only modules of its own layer or
-# of a layer below (only the command sits above the package root).
+# The package's layers, lowest first: its subpackages by concept. A module imports only
+# modules of its own subpackage (the graph among them acyclic) or of a subpackage below; the
+# package root sits above the library and only the command above the root.
 LAYERS = (
-    ("defaults", "hosts", "io", "pytrees", "linalg", "_compat", "frames"),  # constants, files
-    ("nominal", "sharding", "graphs"),
-    ("trajectories", "wind"),
-    ("plant", "plant.params", "plant.mjcf", "plant.physics", "plant.core"),  # the truth
-    ("loop_types",),  # the loop's interface types: a leaf above the plant
-    ("state_estimator", "sensing", "mpc", "models", "aero_filter"),
-    # disturbance estimators, model files, physics-dob's coefficients, pi-wan-physics' model
-    ("disturbance", "checkpoint", "identify", "remainder"),
-    ("disturbance_registry",),  # names and model directories -> disturbance estimators
-    ("scenarios", "flatness", "mpc_controller"),  # what an episode is; the controllers
-    ("episode",),  # one batched episode scan
-    ("closed_loop",),  # run / fly / track / track_many
-    ("dataset", "flight_log"),
-    ("ulog", "rosbag"),  # PX4 logs and ROS bags, through flight_log's rows
-    ("logs",),  # any log by its kind
-    ("collect",),
-    ("train", "tuning", "prediction"),
-    ("evaluate", "plots"),
-    ("reproduce",),
-    ("__init__", "estimator", "controllers"),  # the package root; deprecated names
+    ("base",),  # constants, pytrees, algebra, atomic files, hosts, devices, stored graphs
+    ("model",),  # nominal model, vehicle, aerodynamic laws, prediction models, nets, world
+    ("estimators",),  # the observer, PI-WAN's f_w, physics-dob's filter, the remainder
+    ("control",),  # the loop's interface types, the MPC, the controllers, the registry
+    ("sim",),  # the truth: the plant, sensing, the state estimator
+    ("loop",),  # scenarios, one batched episode scan, run / fly / track
+    ("learn",),  # datasets, collection, training, tuning through the loop
+    ("logs",),  # CSV, ULog, ROS bags, frames, the rows-to-dataset step
+    ("evaluation",),  # Tables I and II, sweeps, the matrix, figures, the report
+    ("__init__",),  # the package root
     ("cli",),  # the piwan command reads everything; nothing imports it
 )
+SUBPACKAGES = tuple(names[0] for names in LAYERS if names[0] != "__init__")
+# What may not see the simulator: the MPC and the estimators run on the vehicle.
+SIMULATOR_FREE = ("base", "model", "estimators", "control")
+
+
+def _layer_of(module: str) -> str:
+    return module.split(".")[0]
 
 
 def _module_name(path: Path) -> str:
@@ -67,7 +68,7 @@ def _module_name(path: Path) -> str:
 
 def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
     """``{module: modules of the package it imports}``, every import statement counted
-    (function-local ones too), module names relative to the package (``plant.core``)."""
+    (function-local ones too), module names relative to the package (``plant``)."""
     modules = {_module_name(p): p for p in package.rglob("*.py")}
     graph = {}
     for name, path in modules.items():
@@ -126,11 +127,12 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def layering_violations(graph: dict[str, set[str]]) -> list[str]:
     """Every import of a higher layer, and every module no layer lists."""
     layer = {m: i for i, names in enumerate(LAYERS) for m in names}
-    bad = [f"{m} is in no layer of LAYERS" for m in graph if m not in layer]
+    bad = [f"{m} is in no layer of LAYERS" for m in graph if _layer_of(m) not in layer]
     for module, targets in graph.items():
         for target in targets:
-            if module in layer and target in layer and layer[target] > layer[module]:
-                bad.append(f"{module} (layer {layer[module]}) imports {target} ({layer[target]})")
+            mine, theirs = layer.get(_layer_of(module)), layer.get(_layer_of(target))
+            if mine is not None and theirs is not None and theirs > mine:
+                bad.append(f"{module} (layer {mine}) imports {target} ({theirs})")
     return sorted(bad)
 
 
@@ -139,10 +141,36 @@ def test_imports_run_one_way_function_local_ones_included():
     assert _cycles(graph) == []
     assert layering_violations(graph) == []
     # The pass sees function-local imports and would catch a cycle hidden by them.
-    assert "loop_types" in graph["sensing"] and "episode" in graph["tuning"]
+    assert "control.types" in graph["sim.sensing"] and "loop.episode" in graph["learn.tuning"]
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
-    upward = dict(graph, sensing=graph["sensing"] | {"closed_loop"})
-    assert layering_violations(upward) == ["sensing (layer 5) imports closed_loop (10)"]
+    upward = dict(graph, **{"sim.sensing": graph["sim.sensing"] | {"loop.closed_loop"}})
+    assert layering_violations(upward) == ["sim.sensing (layer 4) imports loop.closed_loop (5)"]
+    # Every subpackage is a layer, and every module sits in one: no module at the top level
+    # but the root (at most eight are allowed; there is one).
+    found = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").is_file()}
+    assert found == set(SUBPACKAGES)
+    assert [p.name for p in PACKAGE.glob("*.py")] == ["__init__.py"]
+
+
+def simulator_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of ``sim`` by a module of ``SIMULATOR_FREE``."""
+    return sorted(
+        f"{m} imports {t}"
+        for m, targets in graph.items()
+        if _layer_of(m) in SIMULATOR_FREE
+        for t in targets
+        if _layer_of(t) == "sim"
+    )
+
+
+def test_control_and_estimation_never_import_the_simulator():
+    """The vehicle's parameters and the drag laws live on the model side, which the plant
+    and the estimators both read: nothing the vehicle would run imports ``sim``."""
+    graph = import_graph()
+    assert simulator_imports(graph) == []
+    assert "model.vehicle" in graph["estimators.aero_filter"]  # the law's coefficients
+    bad = dict(graph, **{"estimators.aero_filter": graph["estimators.aero_filter"] | {"sim.plant"}})
+    assert simulator_imports(bad) == ["estimators.aero_filter imports sim.plant"]
 
 
 def test_every_module_of_the_package_imports_in_the_default_tier():
@@ -155,7 +183,7 @@ def test_every_module_of_the_package_imports_in_the_default_tier():
 
     before = dict(jax.config.values)
     names = sorted(import_graph())
-    assert len(names) >= 40 and "plant.core" in names and "cli" in names
+    assert len(names) >= 40 and "sim.plant" in names and "cli" in names
     for name in names:
         module = "piwan_jax" if name == "__init__" else f"piwan_jax.{name}"
         assert importlib.import_module(module).__name__ == module
@@ -164,7 +192,7 @@ def test_every_module_of_the_package_imports_in_the_default_tier():
 
 def test_no_library_module_imports_the_package_root_or_the_cli():
     for path in PACKAGE.rglob("*.py"):
-        if path.name in ("__init__.py", "cli.py"):
+        if path.parent == PACKAGE or path.parent.name == "cli":
             continue
         names = _imports(path)
         assert "piwan_jax" not in names, path  # `import piwan_jax` reads the root
@@ -177,15 +205,14 @@ def test_no_library_module_imports_the_package_root_or_the_cli():
 
 def test_the_closed_loop_does_not_load_checkpoints_itself():
     for stage in (
-        "loop_types",
-        "scenarios",
-        "flatness",
-        "mpc_controller",
-        "episode",
-        "closed_loop",
+        "control/types",
+        "loop/scenarios",
+        "control/flatness",
+        "control/mpc_controller",
+        "loop/episode",
+        "loop/closed_loop",
     ):
         names = _imports(PACKAGE / f"{stage}.py")
-        assert "piwan_jax.checkpoint" not in names, stage
         assert not any(n.endswith(".checkpoint") for n in names), stage
         assert "os.environ" not in (PACKAGE / f"{stage}.py").read_text(), stage
     for path in PACKAGE.rglob("*.py"):  # the library reads the variable, never writes it
@@ -197,7 +224,7 @@ def test_the_closed_loop_does_not_load_checkpoints_itself():
 
 
 def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
-    src = (PACKAGE / "defaults.py").read_text()
+    src = (PACKAGE / "base" / "defaults.py").read_text()
     assert "import jax" not in src and "import numpy" not in src
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices
@@ -223,9 +250,10 @@ def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
         assert default(command, "models").default is None, command
     # ... and the library agrees with it.
     import piwan_jax as pw
-    from piwan_jax import collect, evaluate, train, tuning
+    from piwan_jax.evaluation import tracking as evaluate
+    from piwan_jax.learn import collect, train, tuning
 
-    assert pw.plant.QuadParams().control_dt == pytest.approx(defaults.CONTROL_DT)
+    assert pw.model.vehicle.QuadParams().control_dt == pytest.approx(defaults.CONTROL_DT)
     assert collect.CollectConfig().wind_x == defaults.TRAIN_WIND_X
     assert tuning.TUNE_WINDS == defaults.TRAIN_WINDS and evaluate.TEST_WINDS == defaults.TEST_WINDS
     assert train.VARIANTS == defaults.VARIANTS and registry.NAMES == defaults.CONTROLLERS
@@ -453,3 +481,51 @@ def test_physics_dob_under_full_reads_its_own_coefficients_and_the_tuned_setting
         np.testing.assert_allclose(
             as_shipped.physics.prior.rotor_drag, base["identified"]["rotor_drag"]
         )
+
+
+def _python_blocks(path: Path) -> list[str]:
+    text = path.read_text()
+    return [b.split("```", 1)[0] for b in text.split("```python\n")[1:]]
+
+
+def test_the_public_contract_and_the_readme_names_are_importable_as_written():
+    """``../shared/design.md``'s contract (``pw.nominal``, ``pw.trajectories``, ``pw.wind``,
+    ``pw.plant``, ``pw.closed_loop``) and every ``piwan_jax`` name the README's and the
+    architecture page's examples use resolve, with no forwarding module in between."""
+    import importlib
+
+    import piwan_jax as pw
+    from piwan_jax.cli import build_parser
+
+    for chain in (
+        "nominal.xdot", "nominal.step", "trajectories.names", "trajectories.get",
+        "trajectories.custom", "wind.constant", "wind.sinusoid", "wind.dryden",
+        "closed_loop.track", "closed_loop.track_many", "closed_loop.run", "closed_loop.fly",
+        "plant.make",
+    ):  # fmt: skip
+        obj = pw
+        for part in chain.split("."):
+            obj = getattr(obj, part)
+        assert callable(obj), chain
+    assert pw.plant.__name__ == "piwan_jax.sim.plant"
+    assert pw.closed_loop.__name__ == "piwan_jax.loop.closed_loop"
+    # `piwan import-csv` stays an alias of `piwan import`
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert sub.choices["import-csv"] is sub.choices["import"]
+    root = PACKAGE.parent
+    seen = 0
+    for page in (root / "README.md", root / "docs" / "architecture.md"):
+        for block in _python_blocks(page):
+            tree = ast.parse(block)
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and node.module.startswith("piwan_jax"):
+                    module = importlib.import_module(node.module)
+                    for alias in node.names:
+                        assert hasattr(module, alias.name), (page.name, node.module, alias.name)
+                        seen += 1
+                elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute):
+                    inner = node.value
+                    if isinstance(inner.value, ast.Name) and inner.value.id == "pw":
+                        assert hasattr(getattr(pw, inner.attr), node.attr), (page.name, node.attr)
+                        seen += 1
+    assert seen >= 8

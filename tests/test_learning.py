@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from conftest import fresh_model
 
-from piwan_jax import collect, evaluate, models, nominal, train
-from piwan_jax import dataset as data_lib
+from piwan_jax.evaluation import prediction
+from piwan_jax.learn import collect, train
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.model import checkpoint, nominal
+from piwan_jax.model import networks as models
 
 SMALL = dict(
     epochs=3,
@@ -233,20 +236,20 @@ def test_model_checkpoint_roundtrip_and_bad_directories(dataset, tmp_path):
     wins, labels, _, _ = data_lib.all_windows(dataset.select([0]), cfg.window)
     best, norm = fresh_model(cfg, seeds=2, windows=wins, labels=labels)
     path = train.save_model(tmp_path / "tcn", cfg, best, norm, {"seeds": 2})
-    model = train.load_model(path)
+    model = checkpoint.load_model(path)
     assert model.seeds == 2 and model.spec == cfg.spec
     params = jax.tree.map(lambda a: a[1], best)
     expect = jax.vmap(lambda w: models.predict(cfg.spec, params, norm, w))(wins[:5])
     np.testing.assert_allclose(model.predict(wins[:5], seed=1), expect, rtol=1e-6)
     assert not list(tmp_path.glob(".tcn.*"))  # the atomic write left nothing behind
     with pytest.raises(ValueError, match="no model directory"):
-        train.load_model(tmp_path / "nothing")
+        checkpoint.load_model(tmp_path / "nothing")
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="not a piwan_jax model"):
-        train.load_model(tmp_path / "empty")
+        checkpoint.load_model(tmp_path / "empty")
     (path / "model.json").write_text("{not json")
     with pytest.raises(ValueError, match="corrupt"):
-        train.load_model(path)
+        checkpoint.load_model(path)
 
 
 def test_table_one_layout(dataset, tmp_path):
@@ -255,14 +258,14 @@ def test_table_one_layout(dataset, tmp_path):
     params, norm = fresh_model(cfg, seeds=2, windows=wins, labels=labels)
     train.save_model(tmp_path / "tcn", cfg, params, norm, {"seeds": 2})
     test = dataset.replace(episode_wind=dataset.episode_wind.at[:].set(jnp.array([5.0, 0.0, 0.0])))
-    table = evaluate.prediction_table(test, {"tcn": train.load_model(tmp_path / "tcn")}, 12)
+    table = prediction.prediction_table(test, {"tcn": checkpoint.load_model(tmp_path / "tcn")}, 12)
     assert table["table"] == "prediction_rmse" and table["unit"] == "m/s^2"
     assert table["wind"] == [5.0, 0.0, 0.0] and table["seeds"] == 2
     assert set(table["rows"]) == {"nom", "tcn"}
     assert set(table["rows"]["tcn"]) == {"circle", "lemniscate"}
     cell = table["rows"]["tcn"]["circle"]
     assert cell["mean"] > 0 and cell["std"] >= 0
-    assert "| nom |" in evaluate.markdown(table)
+    assert "| nom |" in prediction.markdown(table)
     with pytest.raises(ValueError, match="variant"):
         train.TrainConfig(variant="lstm")
 

@@ -7,8 +7,8 @@ import pytest
 from conftest import stored_jit
 
 import piwan_jax as pw
-from piwan_jax import mpc as mpc_lib
-from piwan_jax import nominal
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.model import dynamics, nominal
 
 HOVER = (0.0, 0.0, 1.5)
 
@@ -266,8 +266,10 @@ def test_batch_minor_solver_equals_the_vmapped_one_with_active_bounds(model):
     n = 12
     rng = np.random.default_rng(1)
     if model == "horizon":
-        m = mpc_lib.make(mpc_lib.HorizonDynamics(0.02), thrust_max=12.0, rate_max=1.0, iterations=2)
-        p = mpc_lib.HorizonInput(
+        m = mpc_lib.make(
+            dynamics.HorizonDynamics(0.02), thrust_max=12.0, rate_max=1.0, iterations=2
+        )
+        p = dynamics.HorizonInput(
             offsets=jnp.asarray(rng.uniform(-2, 2, (n, m.horizon, 3)), jnp.float32),
             thrust_gain=jnp.asarray(rng.uniform(-0.2, 0.2, (n, m.horizon)), jnp.float32),
         )
@@ -327,10 +329,10 @@ def test_the_jacobian_pattern_changes_no_solution():
         batch_minor = True
 
         def __call__(self, x, u, p=None):
-            return mpc_lib.NominalDynamics(self.dt)(x, u, p)
+            return dynamics.NominalDynamics(self.dt)(x, u, p)
 
         def jacobians(self, x, u, p=None):
-            return mpc_lib.NominalDynamics(self.dt).jacobians(x, u, p)
+            return dynamics.NominalDynamics(self.dt).jacobians(x, u, p)
 
     n = 8
     kw = dict(horizon=8, thrust_max=12.0, rate_max=1.0, iterations=2)

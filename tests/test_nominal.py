@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax import nominal
+from piwan_jax.model import dynamics, nominal
 
 
 def test_hover_is_an_equilibrium():
@@ -77,7 +77,6 @@ def test_analytic_step_jacobians_equal_autodiff():
     """``step_jacobians`` (written out, what the MPC linearises with) equals ``jax.jacfwd`` of
     ``step`` to float64 round-off, at tilted, spinning, fast states and several step lengths,
     and the MPC's disturbance-shifted model has the same Jacobians."""
-    from piwan_jax import mpc as mpc_lib
 
     with jax.enable_x64(True):
         keys = jax.random.split(jax.random.PRNGKey(3), 8)
@@ -91,7 +90,7 @@ def test_analytic_step_jacobians_equal_autodiff():
             mine = jax.jit(nominal.step_jacobians, static_argnums=2)(x, u, dt)
             for a, b in zip(auto, mine, strict=True):
                 np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
-            model = mpc_lib.nominal_dynamics(dt)
+            model = dynamics.nominal_dynamics(dt)
             p = jax.random.normal(kp, (3,), jnp.float64)
             shifted = jax.jacfwd(lambda x, u, p=p, m=model: m(x, u, p), argnums=(0, 1))(x, u)
             for a, b in zip(shifted, model.jacobians(x, u, p), strict=True):
@@ -102,7 +101,7 @@ def test_step_jacobian_has_its_declared_block_pattern():
     """What the MPC's Riccati pass skips (``jacobian_pattern``: identity, ``dt I`` and zero
     blocks) is what ``step_jacobians`` returns there, at random tilted, spinning states, and
     the pattern's products equal dense ones on a matrix of that pattern."""
-    from piwan_jax import linalg
+    from piwan_jax.base import linalg
 
     dt = 0.05
     sizes, blocks = nominal.jacobian_pattern(dt)

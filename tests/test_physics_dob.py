@@ -11,22 +11,16 @@ from conftest import SHORT_S, stored_jit
 from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
-from piwan_jax import (
-    aero_filter,
-    cli,
-    closed_loop,
-    collect,
-    identify,
-    mpc_controller,
-    nominal,
-    tuning,
-)
-from piwan_jax import dataset as data_lib
-from piwan_jax import disturbance_registry as registry
-from piwan_jax import remainder as remainder_lib
-from piwan_jax.plant import physics
+from piwan_jax import cli
+from piwan_jax.control import mpc_controller, registry
+from piwan_jax.estimators import aero_filter, identify
+from piwan_jax.estimators import remainder as remainder_lib
+from piwan_jax.learn import collect, tuning
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.loop import closed_loop, scenarios
+from piwan_jax.model import nominal, physics
 
-PARAMS = pw.plant.QuadParams()
+PARAMS = pw.model.vehicle.QuadParams()
 HOVER = jnp.zeros(10).at[3].set(1.0)  # at the origin, level, at rest
 HOVER_U = jnp.array([pw.nominal.GRAVITY, 0.0, 0.0, 0.0])
 
@@ -78,15 +72,15 @@ def test_the_law_along_the_horizon_is_the_plants_basic_law_at_those_states():
         truth = physics.aero_force(PARAMS, x[3:7], x[7:], wind, rotor, 1.0) / PARAMS.mass
         np.testing.assert_allclose(model.residual(x, u, _plant_input(wind)), truth, rtol=2e-3,
                                    atol=1e-5)  # fmt: skip
-    mpc = closed_loop.default_mpc(pw.plant.make("jax"), horizon=10)
+    mpc = mpc_controller.default_mpc(pw.plant.make("jax"), horizon=10)
     x0 = HOVER.at[7:].set(jnp.array([3.0, -1.0, 0.2]))
     inputs = jnp.tile(HOVER_U, (10, 1)).at[:, 1].set(0.3)
-    truth = pw.loop_types.Truth(wind=wind, mass_scale=jnp.ones(()), drag_scale=jnp.ones(()))
+    truth = pw.model.vehicle.Truth(wind=wind, mass_scale=jnp.ones(()), drag_scale=jnp.ones(()))
     oracle = mpc.replace(dynamics=mpc_controller.OracleDynamics(mpc.dt, PARAMS))
     ours = mpc.replace(dynamics=model)
     np.testing.assert_allclose(
-        pw.mpc.rollout(ours, x0, inputs, _plant_input(wind)),
-        pw.mpc.rollout(oracle, x0, inputs, mpc_controller.OracleInput(truth, jnp.zeros(3))),
+        pw.control.mpc.rollout(ours, x0, inputs, _plant_input(wind)),
+        pw.control.mpc.rollout(oracle, x0, inputs, mpc_controller.OracleInput(truth, jnp.zeros(3))),
         rtol=1e-4, atol=1e-5,
     )  # fmt: skip
 
@@ -206,16 +200,16 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     there."""
     est = registry.make_estimator("pi-wan-physics", aero="full")
     x0 = HOVER.at[7:].set(jnp.array([4.0, -1.5, 0.8]))
-    st = pw.disturbance.init(est, x0, HOVER_U)
+    st = pw.estimators.disturbance.init(est, x0, HOVER_U)
     st = st.replace(
         physics=st.physics.replace(mean=st.physics.mean.at[:3].set(jnp.array([3.0, 1.0, 0.0])))
     )
     p = mpc_controller._physics_input(est, st, jnp.zeros(3))
     assert p.remainder is est.physics.remainder
-    mpc = closed_loop.default_mpc(pw.plant.make("jax", aero="full"), horizon=10)
+    mpc = mpc_controller.default_mpc(pw.plant.make("jax", aero="full"), horizon=10)
     model = mpc_controller.PhysicsDynamics(mpc.dt, PARAMS.mass, PARAMS.air_density)
     inputs = jnp.tile(HOVER_U, (10, 1)).at[:, 0].add(2.0).at[:, 1].set(0.4)
-    ours = pw.mpc.rollout(mpc.replace(dynamics=model), x0, inputs, p)
+    ours = pw.control.mpc.rollout(mpc.replace(dynamics=model), x0, inputs, p)
     rem = est.physics.remainder
 
     assert rem.rates  # the shipped models learn the rate offset too
@@ -236,7 +230,9 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     for u in inputs:
         direct.append(step(direct[-1], u))
     np.testing.assert_allclose(ours, jnp.stack(direct), rtol=1e-5, atol=1e-5)
-    without = pw.mpc.rollout(mpc.replace(dynamics=model), x0, inputs, p.replace(remainder=None))
+    without = pw.control.mpc.rollout(
+        mpc.replace(dynamics=model), x0, inputs, p.replace(remainder=None)
+    )
     assert float(jnp.abs(ours - without)[:, 7:].max()) > 0.01  # m/s
     assert float(jnp.abs(ours - without)[:, 3:7].max()) > 1e-3  # the attitude turned
 
@@ -285,7 +281,7 @@ def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
     dob = registry.make_estimator("dob")
     filt = aero_filter.make(aero_filter.Coefficients.of(0.0, (0.0, 0.0, 0.0)),
                             {"bias_sigma": 1e-6})  # fmt: skip
-    ours = pw.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
+    ours = pw.estimators.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
     runs = {
         name: closed_loop.track(
             name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, estimator=est
@@ -316,16 +312,18 @@ def test_pi_wan_physics_flies_a_short_episode_on_its_shipped_model(twin_plant):
 def test_one_step_predictions_use_only_the_steps_before(grid_data):
     est = registry.make_estimator("physics-dob")
     states, inputs, accel = grid_data.states[0], grid_data.inputs[0], grid_data.accel[0]
-    preds = pw.disturbance.one_step_predictions(est, states, inputs, accel)
+    preds = pw.estimators.disturbance.one_step_predictions(est, states, inputs, accel)
     k = 60
-    later = pw.disturbance.one_step_predictions(est, states, inputs, accel.at[k:].add(3.0))
+    later = pw.estimators.disturbance.one_step_predictions(
+        est, states, inputs, accel.at[k:].add(3.0)
+    )
     np.testing.assert_array_equal(np.asarray(preds[: k + 1]), np.asarray(later[: k + 1]))
     assert np.abs(np.asarray(later[k + 1] - preds[k + 1])).max() > 0.1
     # it predicts the label better than the observer's held residual
     dob = registry.make_estimator("dob")
     rmse = lambda e: float(jnp.sqrt(jnp.mean((e - accel[1:]) ** 2)))  # noqa: E731
     ours = rmse(preds[1:])
-    theirs = rmse(pw.disturbance.one_step_predictions(dob, states, inputs, accel)[1:])
+    theirs = rmse(pw.estimators.disturbance.one_step_predictions(dob, states, inputs, accel)[1:])
     assert ours < theirs
 
 
@@ -344,13 +342,13 @@ def test_gradients_through_the_physics_dob_loop_match_finite_differences(name, a
         plant = pw.plant.make("jax", aero=aero)
         # a short horizon and window, one episode: float64 gradients of the loop compile
         # for minutes on 2 cores at the closed loop's full size
-        mpc = closed_loop.default_mpc(plant, horizon=6, step_lengths=(1.0,))
+        mpc = mpc_controller.default_mpc(plant, horizon=6, step_lengths=(1.0,))
         est = registry.make_estimator(name, tuned={"n_t": 4}, aero=aero)
         traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.hand_set(est))
         flat, unravel = ravel_pytree(params)
-        batch = closed_loop.stack_scenarios(
-            [closed_loop.scenario(traj, pw.wind.constant(4.0, 1.0), t0=3.0)]
+        batch = scenarios.stack_scenarios(
+            [scenarios.scenario(traj, pw.wind.constant(4.0, 1.0), t0=3.0)]
         )
         kw = dict(steps=10, burn_in=2)
         loss = lambda v: tuning.batch_loss(unravel(v), plant, mpc, est, batch, **kw)  # noqa: E731

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import nominal
-from piwan_jax.plant import core, physics
+from piwan_jax.model import nominal, physics
+from piwan_jax.sim import plant as core
 
 X0 = nominal.hover_state((0.0, 0.0, 1.5))
 
@@ -108,7 +108,7 @@ def test_mjx_and_twin_agree_over_2s_in_turbulence(mjx_plant, twin_plant):
 
 
 def test_rotor_saturation_and_rate_loop_bounds():
-    params = pw.plant.QuadParams()
+    params = pw.model.vehicle.QuadParams()
     rotor = physics.rate_controller(
         params, jnp.array(60.0), jnp.array([20.0, -20.0, 5.0]), jnp.zeros(3)
     )
@@ -174,4 +174,4 @@ def test_bad_plant_arguments(twin_plant):
     with pytest.raises(ValueError, match="mass_scale"):
         pw.plant.rollout(twin_plant, X0, _hover_controls(3), pw.wind.still(), mass_scale=10.0)
     with pytest.raises(ValueError, match="thrust_to_weight"):
-        pw.plant.make("jax", pw.plant.QuadParams(thrust_to_weight=0.9))
+        pw.plant.make("jax", pw.model.vehicle.QuadParams(thrust_to_weight=0.9))

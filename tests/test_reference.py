@@ -8,13 +8,14 @@ import pytest
 from conftest import LONG_S
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import nominal
+from piwan_jax.control import mpc_controller, types
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.model import nominal
 
 
 def _points(name="lemniscate", t0=4.0, n=6, dt=0.02):
     traj = pw.trajectories.get(name)
-    return traj, cl.reference_points(traj, t0 + dt * jnp.arange(n))
+    return traj, types.reference_points(traj, t0 + dt * jnp.arange(n))
 
 
 def test_aware_equals_paper_without_a_disturbance_and_flies_a_ref_with_one():
@@ -22,12 +23,12 @@ def test_aware_equals_paper_without_a_disturbance_and_flies_a_ref_with_one():
     ``d`` reproduces the trajectory's acceleration exactly (float64)."""
     with jax.enable_x64(True):
         _, ref = _points()
-        same = cl.disturbance_aware(ref, jnp.zeros(3))
+        same = mpc_controller.disturbance_aware(ref, jnp.zeros(3))
         np.testing.assert_allclose(same.states, ref.states, atol=1e-12)
         np.testing.assert_allclose(same.inputs, ref.inputs, atol=1e-10)
         for d in ([1.8, 0.0, 0.0], [-0.7, 1.2, 0.4], [0.0, 0.0, -3.0]):
             d = jnp.asarray(d)
-            aware = cl.disturbance_aware(ref, d)
+            aware = mpc_controller.disturbance_aware(ref, d)
             flown = jax.vmap(nominal.accel)(aware.states, aware.inputs) + d[None]
             np.testing.assert_allclose(flown, ref.accel, atol=1e-10)
             # Positions and velocities stay the trajectory's; the attitude is a unit quaternion.
@@ -47,7 +48,7 @@ def test_aware_body_rates_are_the_derivative_of_its_attitude():
         h = 1e-5
 
         def aware_at(times):
-            return cl.disturbance_aware(cl.reference_points(traj, times), d)
+            return mpc_controller.disturbance_aware(types.reference_points(traj, times), d)
 
         times = jnp.array([3.5, 6.0, 11.2])
         mid, up, down = aware_at(times), aware_at(times + h), aware_at(times - h)

@@ -12,8 +12,11 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, collect, evaluate, train
-from piwan_jax import dataset as data_lib
+from piwan_jax.evaluation import prediction
+from piwan_jax.evaluation import tracking as evaluate
+from piwan_jax.learn import collect, train
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.model import checkpoint
 
 TINY_COLLECT = dict(
     wind_x=(0.0, 4.0),
@@ -111,7 +114,7 @@ def test_same_seed_gives_bit_identical_data_parameters_and_tables(tiny_dataset):
         model = checkpoint.TrainedModel(
             params=state.best_params, norm=norm, spec=tcfg.spec, meta="{}"
         )
-        table = evaluate.prediction_table(dataset, {"pi-wan": model}, window=tcfg.window)
+        table = prediction.prediction_table(dataset, {"pi-wan": model}, window=tcfg.window)
         return data_lib.digest(dataset), state.best_params, table
 
     first, second = pipeline(), pipeline()
@@ -127,7 +130,7 @@ def test_stress_sweep_flags_divergence_and_never_crashes():
     # raising; the same vehicle in still air holds.
     out = evaluate.stress_sweep(
         ("nom",),
-        trajectories_=("lemniscate_e",),
+        trajectory_names=("lemniscate_e",),
         speeds=(0.0, 29.0),
         gust=0.5,
         mass_scales=(1.3,),

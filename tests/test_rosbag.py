@@ -9,8 +9,10 @@ import pytest
 from conftest import LONG_S
 
 import piwan_jax as pw
-from piwan_jax import cli, flight_log, rosbag
-from piwan_jax import dataset as data_lib
+from piwan_jax import cli
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.logs import rosbag
+from piwan_jax.logs import rows as flight_log
 
 rosbags = pytest.importorskip("rosbags")
 HOVER = 0.45  # the normalised thrust that hovers the written vehicle

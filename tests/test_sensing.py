@@ -10,8 +10,11 @@ import pytest
 from conftest import LONG_S, SHORT_S, stored_jit
 
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl
-from piwan_jax import sensing
+from piwan_jax.control import mpc_controller, types
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop import scenarios
+from piwan_jax.model import vehicle
+from piwan_jax.sim import sensing, state_estimator
 
 DT = 0.002  # the plant's physics step
 
@@ -20,7 +23,7 @@ def _still_samples(n, dtype=jnp.float32):
     """``n`` substeps of a vehicle hovering at the origin."""
     q = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0], dtype), (n, 1))
     zeros = jnp.zeros((n, 3), dtype)
-    return sensing.ImuSample(
+    return state_estimator.ImuSample(
         pos=zeros, quat=q,
         specific_force=jnp.tile(jnp.array([0.0, 0.0, 9.81], dtype), (n, 1)),
         omega=zeros,
@@ -31,14 +34,14 @@ def test_noise_statistics_match_their_parameters():
     """White noise, turn-on biases and the bias wander each within 5 % of their parameters
     over long samples."""
     prof = sensing.resolve("mocap")
-    obs = sensing.SensedObservation(prof, DT, 10)
+    obs = state_estimator.SensedObservation(prof, DT, 10)
     n = 40_000
     x0 = jnp.concatenate([jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.zeros(3)])
     carry = obs.init(x0, jax.random.PRNGKey(0))
     carry = carry.replace(accel_bias=jnp.zeros(3), gyro_bias=jnp.zeros(3))
     # Without wander, for the white parts.
     white = sensing.Sensing(**{**prof.__dict__, "accel_bias_rw": 0.0, "gyro_bias_rw": 0.0})
-    imu, pose, _, _ = sensing.SensedObservation(white, DT, 10).measure(
+    imu, pose, _, _ = state_estimator.SensedObservation(white, DT, 10).measure(
         carry, _still_samples(n), jax.random.PRNGKey(1)
     )
     imu, pose = np.asarray(imu), np.asarray(pose)
@@ -102,8 +105,8 @@ def test_latencies_are_exactly_the_set_number_of_steps(twin_plant):
         due, buffer = full[:10], full[10:]
         np.testing.assert_array_equal(due[:, 0], np.maximum(0.0, tags[:, 0] - latency))
     # ...and the hook's buffers have that length.
-    obs = sensing.SensedObservation(prof, DT, 10)
-    x0 = cl.start_state(cl.scenario("circle"))
+    obs = state_estimator.SensedObservation(prof, DT, 10)
+    x0 = scenarios.start_state(scenarios.scenario("circle"))
     carry = obs.init(x0, jax.random.PRNGKey(0))
     assert carry.pose_buffer.shape == (latency, 8) and carry.imu_buffer.shape == (latency, 6)
 
@@ -112,11 +115,11 @@ def test_latencies_are_exactly_the_set_number_of_steps(twin_plant):
     delayed = sensing.resolve("mocap", {"actuation_delay": 0.01})
     onboard = sensing.onboard(delayed, twin_plant.params)
     assert onboard.delay == 5 and onboard.split == (0, 5) and onboard.lead == pytest.approx(0.01)
-    ctrl = cl.mpc_controller("nom", twin_plant).with_onboard(onboard)
+    ctrl = mpc_controller.mpc_controller("nom", twin_plant).with_onboard(onboard)
     assert ctrl.onboard.delay == 5 and ctrl.lead == pytest.approx(0.01)
     hooks = sensing.hooks(sensing.resolve("ideal", {"actuation_delay": 0.01}), twin_plant.params)
     res = cl.run(
-        twin_plant, ctrl, [cl.scenario("circle", (2.0, 0.0))], seconds=SHORT_S, hooks=hooks
+        twin_plant, ctrl, [scenarios.scenario("circle", (2.0, 0.0))], seconds=SHORT_S, hooks=hooks
     )
     u = np.asarray(res.inputs[0])
     assert np.isfinite(u).all() and np.abs(np.diff(u[:, 0])).max() > 0
@@ -146,9 +149,9 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     """``sensing="ideal"`` flies exactly the loop with the default hooks, and the numbers
     of the loop before sensing existed (golden values of ``track``, this machine's float32)."""
     # The hand-set observer (N_T = 10) the golden values were flown with, not the tuned one.
-    est = pw.disturbance.make("dob")
-    ctrl = cl.mpc_controller("dob", twin_plant, estimator=est)
-    sc = [cl.scenario("warped_ellipse", (5.0, 0.0))]
+    est = pw.estimators.disturbance.make("dob")
+    ctrl = mpc_controller.mpc_controller("dob", twin_plant, estimator=est)
+    sc = [scenarios.scenario("warped_ellipse", (5.0, 0.0))]
     plain = cl.run(twin_plant, ctrl, sc, seconds=LONG_S)
     ideal = cl.run(twin_plant, ctrl, sc, seconds=LONG_S, sensing="ideal")
     via_track = cl.track(
@@ -157,10 +160,10 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     np.testing.assert_array_equal(np.asarray(plain.states), np.asarray(ideal.states))
     np.testing.assert_array_equal(np.asarray(plain.states[0]), np.asarray(via_track.states))
     np.testing.assert_array_equal(np.asarray(ideal.observed_states), np.asarray(ideal.states))
-    assert sensing.hooks(sensing.resolve("ideal"), twin_plant.params) == cl.Hooks()
+    assert sensing.hooks(sensing.resolve("ideal"), twin_plant.params) == types.Hooks()
     assert sensing.onboard(sensing.resolve("ideal"), twin_plant.params) is None
-    wired, hooks = cl.with_sensing(twin_plant, ctrl, "ideal")
-    assert wired is ctrl and hooks == cl.Hooks()
+    wired, hooks = sensing.with_sensing(twin_plant, ctrl, "ideal")
+    assert wired is ctrl and hooks == types.Hooks()
     # Golden: the last state of this 1 s episode on the code before pw.sensing existed.
     golden = [0.043041, 0.047862, 1.540120]
     np.testing.assert_allclose(np.asarray(via_track.states[-1, :3]), golden, atol=2e-4)
@@ -206,15 +209,15 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
     """``mpc_every=3``: between solves the commands are the last solution's next inputs;
     ``estimator_period=0.2``: the disturbance handed to the MPC changes every 10 steps."""
     prof = sensing.resolve("ideal", {"mpc_every": 3, "estimator_period": 0.2})
-    ctrl = cl.mpc_controller("dob", twin_plant).with_onboard(
+    ctrl = mpc_controller.mpc_controller("dob", twin_plant).with_onboard(
         sensing.onboard(prof, twin_plant.params)
     )
     assert ctrl.onboard.solve_every == 3 and ctrl.estimator.every == 10
-    sc = cl.scenario("circle", (4.0, 0.0))
-    x0 = cl.start_state(sc)
-    ref = cl.reference_points(sc.trajectory, 0.02 * jnp.arange(ctrl.horizon + 1))
+    sc = scenarios.scenario("circle", (4.0, 0.0))
+    x0 = scenarios.start_state(sc)
+    ref = types.reference_points(sc.trajectory, 0.02 * jnp.arange(ctrl.horizon + 1))
     state = ctrl.init(x0, ref)
-    obs = cl.Observation(x=x0, accel=jnp.zeros(3))
+    obs = types.Observation(x=x0, accel=jnp.zeros(3))
     step = jax.jit(ctrl.step)  # one compile; run eagerly, the MPC step is thousands of ops
     u0, state, _ = step(state, obs, ref)
     plan = np.asarray(state.mpc.inputs)
@@ -233,13 +236,13 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
 def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
     """The oracle's model residual is the plant's own acceleration error (hover in wind,
     with a payload and extra drag), and it tracks better than the observer."""
-    ctrl = cl.mpc_controller("oracle", twin_plant)
+    ctrl = mpc_controller.mpc_controller("oracle", twin_plant)
     dyn = ctrl.mpc.dynamics
     x = pw.nominal.hover_state((0.0, 0.0, 1.0))
     for wind, mass, drag in (((5.0, 0.0, 0.0), 1.0, 1.0), ((2.0, -3.0, 0.0), 1.2, 1.3)):
         u = jnp.array([9.81 * mass, 0.0, 0.0, 0.0])
-        truth = cl.OracleInput(
-            truth=cl.Truth(
+        truth = mpc_controller.OracleInput(
+            truth=vehicle.Truth(
                 wind=jnp.asarray(wind), mass_scale=jnp.asarray(mass), drag_scale=jnp.asarray(drag)
             ),
             correction=jnp.zeros(3),
@@ -256,7 +259,7 @@ def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
 
 
 def test_collect_records_estimates_and_keeps_the_truth_apart(tmp_path):
-    from piwan_jax import collect, dataset
+    from piwan_jax.learn import collect, dataset
 
     cfg = collect.CollectConfig(
         wind_x=(4.0,), wind_y=(0.0,), trajectories=("circle",), seconds=LONG_S, backend="jax",
@@ -280,12 +283,12 @@ def test_collect_records_estimates_and_keeps_the_truth_apart(tmp_path):
 @pytest.mark.slow  # float64 finite differences: the slow tier
 def test_closed_loop_gradients_with_sensing_match_finite_differences():
     """d(loss)/d(correction) through the sensed loop (IMU, estimator, delays) in float64."""
-    from piwan_jax import tuning
+    from piwan_jax.learn import tuning
 
     with jax.enable_x64(True):
         plant = pw.plant.make("jax")
-        mpc = cl.default_mpc(plant, horizon=6, step_lengths=(1.0,))
-        est = pw.disturbance.make("dob", gain=0.8, n_t=3)
+        mpc = mpc_controller.default_mpc(plant, horizon=6, step_lengths=(1.0,))
+        est = pw.estimators.disturbance.make("dob", gain=0.8, n_t=3)
         prof = sensing.resolve("onboard")
         traj = pw.trajectories.anonymous(pw.trajectories.get("circle"))
         start = tuning.hand_set(est)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piwan_jax import sharding
+from piwan_jax.base import sharding
 
 
 @pytest.mark.slow

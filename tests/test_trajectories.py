@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import nominal, trajectories
+from piwan_jax.model import nominal, trajectories
 
 NAMES = trajectories.names()
 

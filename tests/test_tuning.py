@@ -9,15 +9,17 @@ from conftest import stored_jit
 from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
-from piwan_jax import closed_loop, tuning
+from piwan_jax.control import mpc_controller
+from piwan_jax.learn import tuning
+from piwan_jax.loop import scenarios
 
 
 def _problem(dtype):
     plant = pw.plant.make("jax")
     # One step length in the MPC's line search: the same solver, a third of the graph to
     # compile (gradients through three trial rollouts compile for minutes on 2 cores).
-    mpc = closed_loop.default_mpc(plant, horizon=10, step_lengths=(1.0,))
-    est = pw.disturbance.make("dob", gain=0.6, n_t=4)
+    mpc = mpc_controller.default_mpc(plant, horizon=10, step_lengths=(1.0,))
+    est = pw.estimators.disturbance.make("dob", gain=0.6, n_t=4)
     traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
     start = tuning.hand_set(est)
     rng = np.random.default_rng(0)
@@ -41,8 +43,8 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
         flat, unravel = ravel_pytree(params)
 
         def pair(first, second):
-            return closed_loop.stack_scenarios(
-                closed_loop.scenario(traj, winds[i], t0=starts[i]) for i in (first, second)
+            return scenarios.stack_scenarios(
+                scenarios.scenario(traj, winds[i], t0=starts[i]) for i in (first, second)
             )
 
         # One compiled graph (a batch of two) for everything: an episode's own gradient is the
@@ -72,7 +74,7 @@ def test_closed_loop_gradients_match_finite_differences_and_batch_by_vmap():
 def test_tuning_learns_the_gain_a_weak_observer_needs():
     """DOB-MPC with Λ = 0.2 in steady 6 m/s wind under-corrects; tuning Λ alone raises it and
     lowers the closed-loop error on the training windows."""
-    est = pw.disturbance.make("dob", gain=0.2)
+    est = pw.estimators.disturbance.make("dob", gain=0.2)
     cfg = tuning.TuneConfig(
         steps=6,
         batch=2,
@@ -84,7 +86,7 @@ def test_tuning_learns_the_gain_a_weak_observer_needs():
         winds=((6.0, 0.0),),
     )
     plant = pw.plant.make("jax")
-    mpc = closed_loop.default_mpc(plant, horizon=10, step_lengths=(1.0,))
+    mpc = mpc_controller.default_mpc(plant, horizon=10, step_lengths=(1.0,))
     params, history = tuning.tune("dob", cfg, plant=plant, mpc=mpc, estimator=est, progress=False)
     assert len(history) == 6 and all(np.isfinite(h["loss_m2"]) for h in history)
     assert float(params.gain[0]) > 0.3  # the wind is along x

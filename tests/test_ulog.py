@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piwan_jax import cli, ulog
-from piwan_jax import dataset as data_lib
+from piwan_jax import cli
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.logs import frames, ulog
 
 pyulog = pytest.importorskip("pyulog")
 SAMPLE = Path(__file__).parent / "data" / "sample_px4_events.ulg"
@@ -44,7 +45,7 @@ def test_the_sample_flight_imports_with_its_duration_segments_and_climb():
 
 
 def test_frames_a_known_climb_and_a_known_yaw():
-    np.testing.assert_array_equal(ulog.ned_to_enu(np.array([1.0, 2.0, -3.0])), [2.0, 1.0, 3.0])
+    np.testing.assert_array_equal(frames.ned_to_enu(np.array([1.0, 2.0, -3.0])), [2.0, 1.0, 3.0])
     # nose east in NED (yaw +90 deg about down): in ENU the body x is +x, its z is up
     yaw_east = np.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])
     q = ulog.attitude_to_enu_flu(yaw_east)

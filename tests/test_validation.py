@@ -10,11 +10,16 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import checkpoint, cli, closed_loop, collect, disturbance, mpc, nominal, train
-from piwan_jax import dataset as data_lib
+from piwan_jax import cli
+from piwan_jax.control import mpc, registry
+from piwan_jax.estimators import disturbance
+from piwan_jax.learn import collect, train
+from piwan_jax.learn import dataset as data_lib
+from piwan_jax.loop import closed_loop, scenarios
+from piwan_jax.model import checkpoint, nominal
 
 HOVER = np.asarray(nominal.hover_state())
-SHIPPED = closed_loop.checkpoint_root() / "pi-wan"
+SHIPPED = registry.checkpoint_root() / "pi-wan"
 
 
 def _state(**changes):
@@ -50,7 +55,7 @@ API_CASES = {
     "estimator-kind": (lambda: disturbance.make("kalman"), "kind"),
     "estimator-gain": (lambda: disturbance.make("dob", gain=[1.0, 2.0]), "gain"),
     "estimator-window": (lambda: disturbance.make("dob", n_t=0), "positive integers"),
-    "model-seed": (lambda: closed_loop.make_estimator("pi-wan", seed=99), "seed must be"),
+    "model-seed": (lambda: registry.make_estimator("pi-wan", seed=99), "seed must be"),
     "wind-type": (lambda: closed_loop.track("nom", "circle", "fast"), "wind must"),
     "wind-range": (lambda: pw.wind.constant(40.0, 0.0), "within"),
     "wind-nan": (lambda: pw.wind.constant(np.nan, 0.0), "finite"),
@@ -63,7 +68,7 @@ API_CASES = {
     "correction": (lambda: closed_loop.track("nom", "circle", correction=[1, 2]), "correction"),
     "reference": (lambda: closed_loop.track("nom", "circle", reference="x"), "unknown reference"),
     "t0": (lambda: closed_loop.track("nom", "circle", t0=-1.0), "t0 must be"),
-    "x0-offset": (lambda: closed_loop.scenario("circle", x0_offset=[0.0] * 9), "x0_offset"),
+    "x0-offset": (lambda: scenarios.scenario("circle", x0_offset=[0.0] * 9), "x0_offset"),
     "batch-lengths": (
         lambda: closed_loop.track_many("nom", ["circle"], [pw.wind.still()] * 2),
         "equally many",

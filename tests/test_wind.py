@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
-from piwan_jax import wind
+from piwan_jax.model import wind
 
 
 def test_constant_is_constant():

@@ -1,0 +1,184 @@
+"""``piwan train`` and ``piwan identify``: learned variants and physics-dob's coefficients."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from piwan_jax.base import defaults
+from piwan_jax.cli.common import _emit, _ints
+
+
+def _setup_train(sub) -> None:
+    train = sub.add_parser(
+        "train",
+        help="train one variant (tcn, pi-mlp, pi-tcn, pi-wan, pi-wan-physics) on a dataset",
+        description="Train a variant for several seeds at once; checkpoints every epoch in "
+        "--workdir (a rerun resumes) and writes the best-validation model to --out. "
+        "pi-wan-physics trains one remainder model (the first of --seeds; seconds, so no "
+        "workdir) against the coefficients of --prior.",
+    )
+    train.add_argument(
+        "--variant", required=True, choices=(*defaults.VARIANTS, defaults.PHYSICS_VARIANT)
+    )
+    train.add_argument("--data", default="data/train.npz")
+    train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
+    train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
+    train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
+    train.add_argument("--epochs", type=int, default=None)
+    train.add_argument("--steps-per-epoch", type=int, default=None)
+    train.add_argument("--batch-size", type=int, default=None)
+    train.add_argument("--lam", type=float, default=None, help="λ, the weight of L_PI")
+    train.add_argument("--channels", type=int, default=None)
+    train.add_argument("--window", type=int, default=None)
+    train.add_argument(
+        "--prior", default=None,
+        help="pi-wan-physics: the physics-dob.json whose coefficients the remainder is "
+        "learned against (default: the shipped checkpoints/physics-dob.json)",
+    )  # fmt: skip
+    train.add_argument(
+        "--bound", default=None, choices=("clip", "none"),
+        help="pi-wan-physics: clip to the training envelope (default) or not",
+    )  # fmt: skip
+    train.add_argument(
+        "--inputs", action="store_true", default=None,
+        help="pi-wan-physics: the remainder reads the rotor-speed ratio and the commanded "
+        "rates besides the airspeed",
+    )  # fmt: skip
+    train.add_argument(
+        "--no-rates", dest="rates", action="store_false", default=None,
+        help="pi-wan-physics: learn the acceleration only, not the body-rate offset",
+    )  # fmt: skip
+    train.add_argument("--json", action="store_true")
+    train.set_defaults(func=_cmd_train)
+
+
+def _cmd_train_remainder(args) -> int:
+    import shlex
+
+    import piwan_jax as pw
+    from piwan_jax.control import registry
+    from piwan_jax.estimators import remainder
+    from piwan_jax.learn import dataset as data
+
+    unused = [f"--{k}" for k in ("channels", "window") if getattr(args, k) is not None]
+    if unused:
+        raise ValueError(
+            f"{', '.join(unused)} do not apply to pi-wan-physics (an MLP of the state)"
+        )
+    prior, _ = registry.identified_prior(args.prior)
+    overrides = {"seed": int(args.seeds[0])}
+    for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "bound", "inputs", "rates"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    cfg = remainder.RemainderConfig(**overrides)
+    dataset = data.load(args.data)
+    start = time.perf_counter()
+    model, report = remainder.fit(dataset, prior, cfg)
+    meta = {
+        "dataset": str(args.data),
+        "dataset_sha256": data.digest(dataset),
+        "aero": dataset.aero,
+        "prior_file": str(args.prior or "checkpoints/physics-dob.json (the shipped one)"),
+        "version": pw.__version__,
+        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "report": report,
+        "train_wall_s": round(time.perf_counter() - start, 1),
+    }
+    path = remainder.save(args.out, model, prior, meta)
+    out = {
+        "variant": defaults.PHYSICS_VARIANT,
+        "model": str(path),
+        "val_rmse_law": report["val_rmse_law"],
+        "val_rmse_with_remainder": report["val_rmse_with_remainder"],
+        "wall_s": meta["train_wall_s"],
+    }
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
+def _cmd_train(args) -> int:
+    import shlex
+
+    import piwan_jax as pw
+    from piwan_jax.learn import dataset as data
+    from piwan_jax.learn import train
+
+    if args.variant == defaults.PHYSICS_VARIANT:
+        return _cmd_train_remainder(args)
+    only = ("prior", "bound", "inputs", "rates")
+    unused = [f"--{k}" for k in only if getattr(args, k) is not None]
+    if unused:
+        raise ValueError(f"{', '.join(unused)} apply to pi-wan-physics only")
+    overrides = {}
+    for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "channels", "window"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    cfg = train.TrainConfig(variant=args.variant, **overrides)
+    dataset = data.load(args.data)
+    workdir = args.workdir or f"{args.out}.work"
+    start = time.perf_counter()
+    state, history, norm = train.fit(
+        cfg, dataset, seeds=args.seeds, workdir=workdir, progress=not args.json
+    )
+    meta = {
+        "seeds": len(args.seeds),
+        "seed_values": list(args.seeds),
+        "dataset": str(args.data),
+        "dataset_sha256": data.digest(dataset),
+        "aero": dataset.aero,  # the plant the data came from
+        "version": pw.__version__,
+        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "best_val_rmse": [float(v) for v in state.best_val],
+        "history": history,
+        "train_wall_s": round(time.perf_counter() - start, 1),
+    }
+    path = train.save_model(args.out, cfg, state.best_params, norm, meta)
+    out = {
+        "variant": cfg.variant,
+        "model": str(path),
+        "seeds": len(args.seeds),
+        "best_val_rmse": meta["best_val_rmse"],
+        "wall_s": meta["train_wall_s"],
+    }
+    return _emit(args, out, f"wrote {path}: {out}")
+
+
+def _setup_identify(sub) -> None:
+    ident = sub.add_parser(
+        "identify",
+        help="fit physics-dob's drag coefficients to a dataset -> DIR/physics-dob.json",
+        description="Least squares of the basic drag law (rotor drag and three parasitic "
+        "areas, one unknown constant wind per episode) on a dataset's acceleration residuals; "
+        "writes the coefficients, the command and the dataset's checksum into "
+        "DIR/physics-dob.json (tuned filter settings already there are kept). Fly them with "
+        "`--controller physics-dob --models DIR`.",
+    )
+    ident.add_argument("--data", default="data/train.npz", help="dataset (.npz)")
+    ident.add_argument("--out", default="checkpoints", help="checkpoint root to write into")
+    ident.add_argument("--iterations", type=int, default=30, help="Gauss-Newton steps")
+    ident.add_argument("--json", action="store_true")
+    ident.set_defaults(func=_cmd_identify)
+
+
+def _cmd_identify(args) -> int:
+    import shlex
+
+    from piwan_jax.estimators import identify
+    from piwan_jax.learn import dataset as data
+
+    dataset = data.load(args.data)
+    start = time.perf_counter()
+    found = identify.identify(dataset, iterations=args.iterations)
+    entry = identify.report(found, dataset)
+    entry.update(
+        command="piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        dataset=str(args.data),
+        dataset_sha256=data.digest(dataset),
+        wall_s=round(time.perf_counter() - start, 1),
+    )
+    path = identify.write(Path(args.out) / identify.FILE, identified=entry)
+    out = {"file": str(path), **entry}
+    return _emit(args, out, f"wrote {path}: {out}")

@@ -1,0 +1,245 @@
+"""``physics-dob``'s online estimator: the wind, a bias and the ``basic`` drag law's vehicle
+coefficients as the states of one extended Kalman filter.
+
+The structure is the plant's ``basic`` law (``physics.basic_drag``): rotor drag linear
+in the rotor-plane airspeed times the rotor-speed ratio, parasitic drag quadratic in the
+airspeed per body axis. Evaluated at a state ``x`` and input ``u`` with the wind ``w``, the
+bias ``b`` and the coefficients ``c`` it predicts the acceleration the nominal model misses,
+
+    ``h(x, u; w, b, c) = basic_drag(q, v - w, s(u), c) / m + b``,
+
+``s(u) = sqrt(T / g)`` the rotor-speed ratio at the commanded thrust (the rotors' lag is
+faster than the horizon, as for the oracle). The MPC evaluates ``h`` at every predicted state
+along its horizon (``mpc_controller.PhysicsDynamics``), with the filter's estimate held.
+
+The filter's ten states are two timescales of first-order Gauss-Markov processes, each with
+a stationary standard deviation ``sigma`` and a correlation time ``tau``:
+
+* fast: the wind ``w`` (3, m/s; the vertical component with its own, narrow spread) and
+  the bias ``b`` (3, m/s^2), both reverting to zero;
+* slow: the coefficients' relative departures ``rho`` from the values identified offline
+  (``piwan_jax.estimators.identify``): rotor drag ``c_r (1 + rho_0)``, areas ``cda_i (1 + rho_i)``.
+
+Gauss-Markov rather than random walks, so the covariance of a direction the flight does
+not excite stays below its stationary value instead of growing without bound (in hover the
+wind and the bias are nearly collinear). The measurement is the acceleration residual
+``a_meas`` minus the nominal model's mean ``v'`` over the step just flown, with noise
+``meas_sigma``; the update is the Joseph form, which keeps the covariance symmetric and
+positive in float32.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from piwan_jax.base import defaults
+from piwan_jax.model import nominal, physics
+from piwan_jax.model.vehicle import QuadParams
+
+STATE_DIM = 10
+WIND = slice(0, 3)  # m/s, world frame
+BIAS = slice(3, 6)  # m/s^2, world frame
+COEFFS = slice(6, 10)  # relative departures of (rotor drag, cda_x, cda_y, cda_z)
+# Where the relative departures are kept (a coefficient never changes sign or grows 4x)
+RHO_LIMIT = (-0.9, 3.0)
+
+# The untuned settings (``FilterSettings.of()``); the shipped ones are chosen per sensing
+# profile on the training trajectories and winds (experiments/tune_adaptation.py).
+DEFAULTS = {
+    "wind_sigma": 20.0,  # m/s, horizontal: wide, so that the wind moves fast ...
+    "wind_tau": 20.0,  # s: ... and reverts slowly
+    # m/s, vertical: only the small parasitic area along body z sees it, so a wide prior
+    # would turn the thrust's noise into metres per second of vertical wind
+    "wind_z_sigma": 1.0,
+    "bias_sigma": 0.3,  # m/s^2
+    "bias_tau": 20.0,  # s
+    "coeff_sigma": 0.02,  # relative
+    "coeff_tau": 600.0,  # s: refined slowly
+    "meas_sigma": 1.0,  # m/s^2: the IMU's noise and what the law misses
+}
+
+
+@struct.dataclass
+class Coefficients:
+    """The ``basic`` law's vehicle coefficients (identified offline, or the plant's)."""
+
+    rotor_drag: jax.Array  # () 1/s at hover rotor speed, as ``QuadParams.rotor_drag``
+    cda: jax.Array  # (3,) m^2, parasitic areas per body axis
+
+    @classmethod
+    def of(cls, rotor_drag: float, cda) -> Coefficients:
+        cda = np.asarray(cda, dtype=float).reshape(-1)
+        if cda.shape != (3,) or not (np.all(np.isfinite(cda)) and np.isfinite(rotor_drag)):
+            raise ValueError(
+                f"coefficients need a finite rotor_drag and 3 finite cda, got {rotor_drag!r}, "
+                f"{cda.tolist()!r}"
+            )
+        if rotor_drag < 0 or np.any(cda < 0):
+            raise ValueError(
+                f"drag coefficients must be non-negative, got {rotor_drag!r}, {cda.tolist()!r}"
+            )
+        return cls(
+            rotor_drag=jnp.asarray(rotor_drag, jnp.float32), cda=jnp.asarray(cda, jnp.float32)
+        )
+
+    @classmethod
+    def of_plant(cls, params: QuadParams) -> Coefficients:
+        return cls.of(params.rotor_drag, params.cda)
+
+    def describe(self) -> dict:
+        return {
+            "rotor_drag": float(self.rotor_drag),
+            "cda": [float(c) for c in np.asarray(self.cda)],
+        }
+
+
+@struct.dataclass
+class FilterSettings:
+    """The filter's noises (all traced, log-parametrised: ``tuning`` learns them)."""
+
+    log_wind_sigma: jax.Array  # () log m/s
+    log_wind_tau: jax.Array  # () log s
+    log_wind_z_sigma: jax.Array  # () log m/s
+    log_bias_sigma: jax.Array  # () log m/s^2
+    log_bias_tau: jax.Array  # () log s
+    log_coeff_sigma: jax.Array  # () log of a relative departure
+    log_coeff_tau: jax.Array  # () log s
+    log_meas_sigma: jax.Array  # () log m/s^2
+
+    @classmethod
+    def of(cls, **values) -> FilterSettings:
+        unknown = sorted(set(values) - set(DEFAULTS))
+        if unknown:
+            raise ValueError(
+                f"unknown filter settings {unknown}: choose of {', '.join(sorted(DEFAULTS))}"
+            )
+        merged = {**DEFAULTS, **values}
+        bad = {k: v for k, v in merged.items() if not (np.isfinite(v) and v > 0)}
+        if bad:
+            raise ValueError(f"filter settings must be positive numbers, got {bad}")
+        return cls(**{f"log_{k}": jnp.asarray(np.log(v), jnp.float32) for k, v in merged.items()})
+
+    def describe(self) -> dict:
+        return {k: float(np.exp(float(getattr(self, f"log_{k}")))) for k in DEFAULTS}
+
+
+@struct.dataclass
+class AeroFilter:
+    """The filter: its settings, the identified coefficients it starts from, the vehicle's
+    nominal mass and air density (static) and the control period."""
+
+    settings: FilterSettings
+    prior: Coefficients
+    # ``pi-wan-physics``: a ``remainder.Remainder``, the learned term added to the law at the
+    # filter's wind (None: physics-dob's law alone)
+    remainder: Any = None
+    mass: float = struct.field(pytree_node=False, default=QuadParams.mass)  # kg
+    air_density: float = struct.field(pytree_node=False, default=QuadParams.air_density)
+    dt: float = struct.field(pytree_node=False, default=defaults.CONTROL_DT)  # s
+
+
+@struct.dataclass
+class FilterState:
+    """The filter's estimate and its covariance."""
+
+    mean: jax.Array  # (10,) [w, b, rho]
+    cov: jax.Array  # (10, 10)
+
+
+def make(
+    prior: Coefficients, settings: FilterSettings | dict | None = None, *, dt=None,
+    remainder=None,
+) -> AeroFilter:  # fmt: skip
+    """A filter starting from the coefficients ``prior``; ``settings`` a ``FilterSettings``
+    or the keywords of ``FilterSettings.of`` (``None``: the untuned defaults); ``remainder``
+    a ``remainder.Remainder`` learned against ``prior`` (``pi-wan-physics``)."""
+    if settings is None or isinstance(settings, dict):
+        settings = FilterSettings.of(**(settings or {}))
+    dt = defaults.CONTROL_DT if dt is None else float(dt)
+    return AeroFilter(settings=settings, prior=prior, dt=dt, remainder=remainder)
+
+
+def _sigmas_taus(filt: AeroFilter, dtype):
+    s = filt.settings
+    sigma = jnp.concatenate([
+        jnp.full(2, jnp.exp(s.log_wind_sigma)), jnp.exp(s.log_wind_z_sigma)[None],
+        jnp.full(3, jnp.exp(s.log_bias_sigma)),
+        jnp.full(4, jnp.exp(s.log_coeff_sigma)),
+    ]).astype(dtype)  # fmt: skip
+    tau = jnp.concatenate([
+        jnp.full(3, jnp.exp(s.log_wind_tau)), jnp.full(3, jnp.exp(s.log_bias_tau)),
+        jnp.full(4, jnp.exp(s.log_coeff_tau)),
+    ]).astype(dtype)  # fmt: skip
+    return sigma, tau
+
+
+def init(filt: AeroFilter, dtype=jnp.float32) -> FilterState:
+    """Still air, no bias, the identified coefficients, each at its stationary spread."""
+    sigma, _ = _sigmas_taus(filt, dtype)
+    return FilterState(mean=jnp.zeros(STATE_DIM, dtype), cov=jnp.diag(sigma**2))
+
+
+def coefficients(filt: AeroFilter, mean: jax.Array):
+    """``(rotor drag coefficient (), N/(m/s): mass times rotor_drag; cda (3,))`` at the
+    filter's ``mean``."""
+    rho = jnp.clip(mean[COEFFS], *RHO_LIMIT)
+    dtype = mean.dtype
+    rotor = filt.mass * filt.prior.rotor_drag.astype(dtype) * (1.0 + rho[0])
+    return rotor, filt.prior.cda.astype(dtype) * (1.0 + rho[1:])
+
+
+def speed_ratio(u: jax.Array) -> jax.Array:
+    """``()`` the rotor-speed ratio ``sqrt(T / g)`` at the commanded collective thrust (all
+    four rotors at the hover-normalised share of it), smooth through zero thrust."""
+    return jnp.sqrt(jnp.maximum(u[0], 0.0) / nominal.GRAVITY + 1e-6)
+
+
+def drag_accel(x, u, wind, rotor_coeff, cda, mass, air_density) -> jax.Array:
+    """``(3,)`` m/s^2: the ``basic`` law's acceleration at ``(x, u)`` in ``wind``."""
+    q, v = x[nominal.QUAT], x[nominal.VEL]
+    force = physics.basic_drag(q, v - wind, speed_ratio(u), rotor_coeff, cda, air_density)
+    return force / mass
+
+
+def nominal_step_mean(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
+    """``(3,)``: the nominal model's mean ``v'`` over a step of ``dt`` from ``x`` under ``u``
+    (RK4), what a measured mean acceleration is compared with: unlike ``nominal.accel`` at the
+    step's start it turns the thrust with the commanded rates (0.1 m/s^2 at 0.5 rad/s)."""
+    return (nominal.step(x, u, dt)[nominal.VEL] - x[nominal.VEL]) / dt
+
+
+def accel(filt: AeroFilter, mean: jax.Array, x: jax.Array, u: jax.Array) -> jax.Array:
+    """``h(x, u; z)`` ``(3,)``: the drag law plus the bias at the filter state ``mean`` (and
+    the learned remainder at the same wind, where the filter has one)."""
+    rotor, cda = coefficients(filt, mean)
+    law = drag_accel(x, u, mean[WIND], rotor, cda, filt.mass, filt.air_density) + mean[BIAS]
+    if filt.remainder is not None:
+        law = law + filt.remainder.accel(x, u, mean[WIND])
+    return law
+
+
+def update(filt: AeroFilter, state: FilterState, x, u, accel_meas) -> FilterState:
+    """One step: propagate the Gauss-Markov states over ``dt``, then correct with the
+    residual of the step just flown from ``x`` under ``u``: ``accel_meas`` minus the nominal
+    model's mean ``v'`` over it."""
+    dtype = x.dtype
+    sigma, tau = _sigmas_taus(filt, dtype)
+    phi = jnp.exp(-filt.dt / tau)  # (10,)
+    mean = phi * state.mean
+    cov = phi[:, None] * state.cov * phi[None, :] + jnp.diag(sigma**2 * (1.0 - phi**2))
+    meas_var = jnp.exp(2.0 * filt.settings.log_meas_sigma).astype(dtype)
+    y = accel_meas - nominal_step_mean(x, u, filt.dt)
+    h = accel(filt, mean, x, u)
+    jac = jax.jacfwd(lambda z: accel(filt, z, x, u))(mean)  # (3, 10)
+    s = jac @ cov @ jac.T + meas_var * jnp.eye(3, dtype=dtype)
+    gain = jnp.linalg.solve(s, jac @ cov).T  # (10, 3) = P H' S^-1 (S, P symmetric)
+    mean = mean + gain @ (y - h)
+    mean = mean.at[COEFFS].set(jnp.clip(mean[COEFFS], *RHO_LIMIT))
+    a = jnp.eye(STATE_DIM, dtype=dtype) - gain @ jac
+    cov = a @ cov @ a.T + meas_var * gain @ gain.T
+    return FilterState(mean=mean, cov=0.5 * (cov + cov.T))

@@ -1,0 +1,320 @@
+"""Closed loops: the entry points that fly controllers, and the names a user reaches for.
+
+Notation (``B`` episodes in a batch, ``P`` reference points a controller previews). The
+loop is cut into one file per stage, each importing only the stages below it:
+
+* ``piwan_jax.control.types``: the interface types (``Reference``, ``Observation``,
+  ``ControlInfo``, ``Hooks``, ``Onboard``) and the ``Controller`` protocol;
+* ``piwan_jax.loop.scenarios``: ``Scenario``, what one episode is, validated and stacked;
+* ``piwan_jax.control.flatness``: the flatness baseline (``Flatness``);
+* ``piwan_jax.control.mpc_controller``: ``MPCController`` (Nom-, learned, DOB- and oracle MPC),
+  the disturbance-aware reference and the one constructor ``mpc_controller``;
+* ``piwan_jax.loop.episode``: one batched ``lax.scan`` over an episode, and the sensing wiring.
+
+This module holds ``run`` (a batch of scenarios, sharded over devices), ``fly`` (the
+flatness baseline), ``track`` (one MPC episode) and ``track_many`` (a batch), and
+re-exports the names above so that ``closed_loop.X`` keeps working.
+``piwan_jax.learn.tuning`` differentiates through ``episode`` itself. The MPC benchmark closes the
+same loop around the nominal model: ``plant.make("nominal")``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import numpy as np
+
+from piwan_jax.base import defaults, graphs, hosts, pytrees, sharding
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.control import registry
+from piwan_jax.control.flatness import (
+    FeedbackGains,
+    flatness_controller,
+)
+from piwan_jax.control.mpc_controller import (
+    check_reference,
+    mpc_controller,
+)
+from piwan_jax.control.types import (
+    Hooks,
+)
+from piwan_jax.estimators import disturbance as disturbance_lib
+from piwan_jax.loop import episode as episode_lib
+from piwan_jax.loop.episode import (
+    FlightResult,
+    episode_fn,
+    episode_jit,
+)
+from piwan_jax.loop.scenarios import (
+    scenario,
+    stack_scenarios,
+)
+from piwan_jax.model import wind as wind_lib
+from piwan_jax.sim import plant as plant_lib
+from piwan_jax.sim import sensing as sensing_lib
+from piwan_jax.sim.sensing import with_sensing
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightSettings:
+    """How a set of evaluation flights is flown: the one bundle that the sweeps of
+    ``evaluate``, ``tuning.flown_rmse`` and the ``piwan`` command pass around."""
+
+    plant: Any = None  # a plant.Plant; None: plant.make() (MJX)
+    seconds: float | None = None  # episode length (None: each trajectory's duration)
+    models_dir: Any = None  # where named variants load from (disturbance_registry)
+    progress: bool = True  # a progress bar per controller
+    reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
+    actuator_model: bool = False  # the MPC predicts through the actuators (mpc.ActuatedDynamics)
+    sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
+    sensing_seeds: tuple[int, ...] = (0,)  # every cell flies once per seed
+
+    def __post_init__(self):
+        check_reference(self.reference)
+        seeds = tuple(check_seed(s) for s in self.sensing_seeds)
+        if not seeds:
+            raise ValueError("sensing_seeds needs at least one seed")
+        object.__setattr__(self, "sensing_seeds", seeds)
+
+    @property
+    def profile(self) -> sensing_lib.Sensing:
+        return sensing_lib.resolve(self.sensing)
+
+    def on_plant(self) -> plant_lib.Plant:
+        """The plant the flights fly on (MJX when none was given)."""
+        return self.plant or plant_lib.make()
+
+    @classmethod
+    def merge(cls, settings: FlightSettings | None, **keywords) -> FlightSettings:
+        """``settings`` when given (then every keyword must be at its default, so nothing
+        a caller passed is silently dropped), else the settings the keywords describe."""
+        if settings is None:
+            return cls(**keywords)
+        given = [k for k, v in keywords.items() if v != getattr(cls, k, None)]
+        if given:
+            raise ValueError(f"give settings= or {', '.join(given)}=, not both")
+        return settings
+
+
+# What tests and users take from here by these names.
+checkpoint_root = registry.checkpoint_root
+make_estimator = registry.make_estimator
+_episode_jit = episode_jit  # the previous round's private names of the jitted episode
+_episode_typed_jit = episode_lib._episode_typed_jit
+
+
+def episode_steps(duration: float, control_dt: float, seconds: float | None = None) -> int:
+    """Number of control steps of an episode (``seconds`` overrides the trajectory length)."""
+    length = duration if seconds is None else seconds
+    if not np.isfinite(length) or length <= 0:
+        raise ValueError(f"seconds must be a positive duration, got {seconds}")
+    return max(1, int(round(length / control_dt)))
+
+
+def _first(result: FlightResult) -> FlightResult:
+    return pytrees.index(result, 0)
+
+
+def run(
+    plant, controller, scenarios, *, seconds=None, hooks: Hooks | None = None, sensing=None,
+    devices=None,
+):  # fmt: skip
+    """Fly ``scenarios`` with ``controller`` in one jitted, batched episode.
+
+    Args:
+      plant: a ``plant.Plant``.
+      controller: any ``types.Controller`` (``Flatness``, ``MPCController``, yours).
+      scenarios: a list of ``B`` ``Scenario``; the episode lasts the longest trajectory's
+        duration, or ``seconds``.
+      hooks: the step's ``Hooks`` (the paper's setting by default).
+      sensing: a profile name, ``sensing.Sensing`` or dict instead of ``hooks``: its hooks
+        and its onboard settings applied by the controller (``sensing.with_sensing``);
+        each scenario's seed draws its noise.
+      devices: split the batch over these along a ``"batch"`` mesh (default all, every
+        process's when several joined (``piwan_jax.base.hosts``); padded to a multiple of the
+        device count by repeating the last scenario, the padding dropped).
+
+    Returns:
+      A ``FlightResult`` with a leading batch axis ``(B, ...)``, whole on every process.
+    """
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("run needs at least one scenario")
+    if sensing is not None:
+        if hooks is not None:
+            raise ValueError("give run either sensing= or hooks=, not both")
+        controller, hooks = with_sensing(plant, controller, sensing)
+    hooks = Hooks() if hooks is None else hooks
+    duration = max(float(s.trajectory.duration) for s in scenarios)
+    steps = episode_steps(duration, plant.params.control_dt, seconds)
+    n = len(scenarios)
+    mesh = sharding.batch_mesh(devices)
+    pad = sharding.padded(n, mesh) - n
+    batch = sharding.shard_leading(stack_scenarios(scenarios + scenarios[-1:] * pad), mesh)
+    plant, controller = sharding.replicate((plant, controller), mesh)
+    if graphs.directory() is not None and mesh.size == 1:
+        # A stored graph skips tracing on a second run (the piwan command enables it).
+        fn = episode_fn(steps, hooks, type(controller))
+        static = (steps, hooks, type(controller).__qualname__)
+        result = graphs.call("episode", fn, (plant, controller, batch), static=static)
+    else:
+        result = episode_jit(plant, controller, batch, steps=steps, hooks=hooks)
+    result = hosts.gather(result)  # over several processes: every one gets the whole batch
+    return jax.tree.map(lambda a: a[:n], result) if pad else result
+
+
+def fly(
+    trajectory,
+    wind: wind_lib.Wind | None = None,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mass_scale=1.0,
+    drag_scale=1.0,
+    seconds: float | None = None,
+    gains: FeedbackGains | None = None,
+) -> FlightResult:
+    """Fly ``trajectory`` in ``wind`` on ``plant`` (MJX by default) with the flatness
+    baseline (``flatness.Flatness``) for ``seconds``; ``mass_scale`` and ``drag_scale`` as
+    for ``track``. ``gains=FeedbackGains(0, 0, 0)`` gives pure feed-forward, which shows how
+    far wind pushes the vehicle off when nothing corrects it."""
+    plant = plant or plant_lib.make()
+    sc = scenario(trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale)
+    ctrl = flatness_controller(plant, gains)
+    return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.local_devices()[:1]))
+
+
+def track(
+    controller: str,
+    trajectory,
+    wind: wind_lib.Wind | None = None,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mpc: mpc_lib.MPC | None = None,
+    mass_scale=1.0,
+    drag_scale=1.0,
+    seconds: float | None = None,
+    correction=None,
+    estimator: disturbance_lib.Estimator | None = None,
+    models_dir=None,
+    t0=0.0,
+    x0_offset=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seed: int = 0,
+) -> FlightResult:
+    """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
+
+    One jitted ``lax.scan`` over the episode; a second call with other winds, trajectories of
+    the same kind or scales reuses the compiled graph.
+
+    Args:
+      controller: a name of ``defaults.CONTROLLERS`` or a model directory.
+      trajectory: a trajectory, a name or ``"module:function"``.
+      wind: a ``Wind``, ``None`` (still air) or ``(vx, vy[, vz])`` m/s.
+      plant: the plant (``plant.make()``, MJX, by default).
+      mpc: the optimiser (``default_mpc(plant)`` by default).
+      mass_scale, drag_scale: ``()`` the plant's mass and drag over the nominal.
+      seconds: the episode's length (the trajectory's duration by default).
+      correction: ``(3,)`` m/s^2, a constant acceleration added to the MPC's nominal model
+        (zero by default), e.g. to study a disturbance term or differentiate through it.
+      estimator: overrides the controller's disturbance estimator (``make_estimator``),
+        e.g. to change ``N_T`` or ``Λ``.
+      models_dir: where named variants are loaded from (``checkpoint_root``).
+      t0: ``()`` s, the start time on the trajectory.
+      x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
+      reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
+      actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
+        the body-rate loop (``dynamics.ActuatedDynamics``); off by default.
+      sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
+        of its parameters.
+      sensing_seed: draws the profile's noise.
+
+    Returns:
+      A ``FlightResult`` of one episode: ``rmse ()``, ``positions (N, 3)``, ...
+    """
+    registry.check(controller)
+    profile = sensing_lib.resolve(sensing)
+    plant = plant or plant_lib.make()
+    ctrl = mpc_controller(
+        controller, plant, mpc=mpc, estimator=estimator, correction=correction,
+        models_dir=models_dir, reference=reference, profile=profile.profile,
+        actuator_model=actuator_model,
+    )  # fmt: skip
+    sc = scenario(
+        trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
+        x0_offset=x0_offset, seed=check_seed(sensing_seed),
+    )  # fmt: skip
+    return _first(
+        run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.local_devices()[:1])
+    )
+
+
+def check_seed(seed) -> int:
+    """``seed`` as an int if it is a whole number >= 0 (a sensing seed), else ``ValueError``."""
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise ValueError(f"sensing seed must be a non-negative whole number, got {seed!r}")
+    return int(seed)
+
+
+def track_many(
+    controller: str,
+    trajectories,
+    winds,
+    *,
+    plant: plant_lib.Plant | None = None,
+    mpc: mpc_lib.MPC | None = None,
+    mass_scales=None,
+    drag_scales=None,
+    seconds: float | None = None,
+    estimator: disturbance_lib.Estimator | None = None,
+    devices=None,
+    models_dir=None,
+    reference: str = defaults.DEFAULT_REFERENCE,
+    actuator_model: bool = False,
+    sensing=defaults.DEFAULT_SENSING,
+    sensing_seeds=None,
+) -> FlightResult:
+    """``track`` over a batch of ``B`` episodes in one graph.
+
+    Args:
+      controller: a name of ``defaults.CONTROLLERS`` or a model directory.
+      trajectories: ``B`` trajectories (objects, names or ``"module:function"``).
+      winds: ``B`` winds (``Wind`` or ``(vx, vy[, vz])`` m/s).
+      plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing: as for
+        ``track``.
+      mass_scales, drag_scales: ``(B,)`` (ones by default).
+      devices: split the batch over these (default all, see ``run``).
+      sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
+
+    Returns:
+      A ``FlightResult`` whose every field has a leading batch axis ``(B, ...)``.
+    """
+    registry.check(controller)
+    profile = sensing_lib.resolve(sensing)
+    trajectories, winds = list(trajectories), list(winds)
+    n = len(trajectories)
+    if n == 0 or len(winds) != n:
+        raise ValueError(
+            f"track_many needs equally many trajectories and winds (>= 1), got {n} and {len(winds)}"
+        )
+    mass_scales = np.ones(n) if mass_scales is None else np.asarray(mass_scales, dtype=float)
+    drag_scales = np.ones(n) if drag_scales is None else np.asarray(drag_scales, dtype=float)
+    for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
+        if values.shape != (n,):
+            raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
+    seeds = [0] * n if sensing_seeds is None else [check_seed(s) for s in sensing_seeds]
+    if len(seeds) != n:
+        raise ValueError(f"sensing_seeds must have one seed per episode ({n}), got {len(seeds)}")
+    scenarios = [
+        scenario(t, w, mass_scale=m, drag_scale=d, seed=s)
+        for t, w, m, d, s in zip(trajectories, winds, mass_scales, drag_scales, seeds, strict=True)
+    ]
+    plant = plant or plant_lib.make()
+    ctrl = mpc_controller(
+        controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
+        reference=reference, profile=profile.profile, actuator_model=actuator_model,
+    )  # fmt: skip
+    return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)

@@ -1,0 +1,134 @@
+"""The parts of the plant computed in JAX for both backends: inner rate loop, mixer, aerodynamics.
+
+MJX integrates the rigid body and the rotor lag; what MuJoCo cannot express (rotor drag that
+scales with rotor speed, drag relative to the moving air, and under ``aero="full"`` the
+lift, inflow and moments of each rotor at its own airspeed) is computed here and applied
+through ``xfrc_applied``. The twin uses these same functions, so the two backends differ only in who
+integrates the rigid body.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piwan_jax.model import nominal
+from piwan_jax.model.vehicle import QuadParams
+
+
+def mixer(params: QuadParams) -> np.ndarray:
+    """``(4, 4)`` map from rotor thrusts (N) to ``[F, tau_x, tau_y, tau_z]`` in the body frame."""
+    rows = [[1.0] * 4, [], [], []]
+    for (x, y), spin in zip(params.rotor_positions, params.rotor_spin, strict=True):
+        rows[1].append(y)  # tau_x = y f
+        rows[2].append(-x)  # tau_y = -x f
+        rows[3].append(spin * params.yaw_coeff)
+    return np.array(rows)
+
+
+def rate_controller(
+    params: QuadParams, thrust_cmd: jax.Array, rate_cmd: jax.Array, omega: jax.Array
+) -> jax.Array:
+    """Rotor thrust set-points ``(4,)`` in N, clipped to what the rotors can give.
+
+    ``thrust_cmd`` is the mass-normalised collective thrust (m/s^2): the flight controller
+    maps it with the nominal mass, so a heavier payload shows up as a model error, as on a
+    real vehicle. A proportional body-rate loop with gyroscopic feed-forward gives the torque.
+    """
+    dtype = omega.dtype
+    inertia = jnp.asarray(params.inertia, dtype)
+    gain = jnp.asarray(params.rate_gain, dtype)
+    torque = inertia * gain * (rate_cmd - omega) + jnp.cross(omega, inertia * omega)
+    wrench = jnp.concatenate([(params.mass * thrust_cmd)[None], torque])
+    rotor = jnp.asarray(np.linalg.inv(mixer(params)), dtype) @ wrench
+    return jnp.clip(rotor, 0.0, params.rotor_max)
+
+
+def aero_force(
+    params: QuadParams,
+    quat: jax.Array,
+    vel: jax.Array,
+    wind_vel: jax.Array,
+    rotor: jax.Array,
+    drag_scale: jax.Array,
+) -> jax.Array:
+    """World-frame aerodynamic force ``(3,)`` in N from the airspeed ``vel - wind_vel``.
+
+    Rotor drag (blade flapping and induced drag) is linear in the airspeed in the rotor
+    plane and grows with rotor speed, taken as ``sqrt(thrust)``; parasitic drag is quadratic
+    in the airspeed with a per-axis area. Both are scaled by ``drag_scale``.
+    """
+    # sqrt has an infinite slope at 0; a rotor at zero thrust happens under saturation.
+    speed_ratio = jnp.mean(jnp.sqrt(jnp.maximum(rotor, 1e-9) / params.rotor_hover))
+    rotor_coeff = params.mass * params.rotor_drag
+    return drag_scale * basic_drag(
+        quat, vel - wind_vel, speed_ratio, rotor_coeff, params.cda, params.air_density
+    )
+
+
+def basic_drag(quat, air_vel, speed_ratio, rotor_coeff, cda, air_density) -> jax.Array:
+    """``basic``'s law as a function of its coefficients: the world-frame force ``(3,)`` in N
+    at the world-frame airspeed ``air_vel`` (``vel - wind``), the rotor-speed ratio
+    ``speed_ratio`` (``()``), the rotor drag ``rotor_coeff`` (N/(m/s): mass times
+    ``rotor_drag``) and the parasitic areas ``cda`` ``(3,)`` m^2. The coefficients may be
+    traced (``piwan_jax.estimators.aero_filter`` identifies them)."""
+    dtype = air_vel.dtype
+    v_air = nominal.rotate_inv(quat, air_vel)  # body frame
+    planar = v_air * jnp.array([1.0, 1.0, 0.0], dtype)
+    f_rotor = -rotor_coeff * speed_ratio * planar
+    # |v| v with a smooth norm, so gradients stay finite at zero airspeed.
+    speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
+    f_parasitic = -0.5 * air_density * jnp.asarray(cda, dtype) * speed * v_air
+    return nominal.rotate(quat, f_rotor + f_parasitic)
+
+
+def aero_wrench(
+    params: QuadParams,
+    quat: jax.Array,
+    vel: jax.Array,
+    omega: jax.Array,
+    wind_vel: jax.Array,
+    rotor: jax.Array,
+    drag_scale: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """The aerodynamic force ``(3,)`` (N, world frame) and torque ``(3,)`` (N m, world frame)
+    of ``params.aero``'s law; ``omega`` ``(3,)`` are the body rates.
+
+    ``basic`` is ``aero_force`` with no torque. ``full`` takes each rotor at its own
+    airspeed ``v_i = v_air + omega x r_i`` (its hub ``r_i`` at ``hub_height`` above the centre
+    of mass), as RotorPy's ``Multirotor.compute_body_wrench`` does, and adds to ``basic``'s
+    two drags:
+
+    * the rotors' drag per rotor, ``-s_i c (v_ix, v_iy, inflow_ratio v_iz)`` with ``s_i`` the
+      rotor-speed ratio and ``c`` ``basic``'s coefficient shared over the four rotors: the
+      same planar drag as ``basic`` in straight flight, plus the induced-inflow term (a
+      climbing rotor loses thrust, a descending one gains);
+    * translational lift, ``lift_coeff (v_ix^2 + v_iy^2)`` along body z per rotor (thrust:
+      not scaled by ``drag_scale``);
+    * the moments of these forces about the centre of mass, ``sum_i r_i x f_i``: the rotors'
+      drag acting at the hub height is the blade-flapping moment's lumped form.
+
+    Drag and moments scale with ``drag_scale``, the lift does not. Smooth at zero airspeed.
+    """
+    dtype = vel.dtype
+    if params.aero == "basic":
+        return aero_force(params, quat, vel, wind_vel, rotor, drag_scale), jnp.zeros(3, dtype)
+    v_air = nominal.rotate_inv(quat, vel - wind_vel)  # body frame
+    hubs = jnp.asarray(
+        [(x, y, params.hub_height) for x, y in params.rotor_positions], dtype
+    )  # (4, 3) m
+    spin = jnp.cross(jnp.broadcast_to(omega, hubs.shape), hubs)  # (4, 3) omega x r_i
+    v_rotor = v_air[None, :] + spin  # (4, 3) each rotor's airspeed, body frame
+    # sqrt(f + eps) rather than sqrt(max(f, eps)): smooth through a rotor at zero thrust
+    speed_ratio = jnp.sqrt(rotor / params.rotor_hover + 1e-6)  # (4,)
+    per_rotor = params.mass * params.rotor_drag / 4.0  # N/(m/s) at hover rotor speed
+    axes = jnp.array([1.0, 1.0, params.inflow_ratio], dtype)
+    f_drag = -per_rotor * speed_ratio[:, None] * axes[None, :] * v_rotor  # (4, 3) N
+    lift = params.lift_coeff * (v_rotor[:, 0] ** 2 + v_rotor[:, 1] ** 2)  # (4,) N
+    f_lift = jnp.zeros((4, 3), dtype).at[:, 2].set(lift)
+    speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
+    f_parasitic = -0.5 * params.air_density * jnp.asarray(params.cda, dtype) * speed * v_air
+    force = drag_scale * (jnp.sum(f_drag, axis=0) + f_parasitic) + jnp.sum(f_lift, axis=0)
+    torque = drag_scale * jnp.sum(jnp.cross(hubs, f_drag + f_lift), axis=0)
+    return nominal.rotate(quat, force), nominal.rotate(quat, torque)
