@@ -42,7 +42,7 @@ import json, sys
 sys.path.insert(0, {here!r})
 import bench_mpc
 import piwan_jax as pw
-from piwan_jax import io
+from piwan_jax.base import io
 io.enable_compilation_cache()
 rate, compile_s = bench_mpc._throughput(pw.plant.make("jax"), {batch}, {seconds}, 2)
 print(json.dumps({{"steps_per_s": rate, "compile_s": compile_s}}))

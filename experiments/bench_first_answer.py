@@ -24,19 +24,23 @@ t = {}
 t0 = time.perf_counter()
 import jax
 import piwan_jax as pw
-from piwan_jax import closed_loop as cl, io
+from piwan_jax.base import io
+from piwan_jax.control.mpc_controller import mpc_controller
+from piwan_jax.control.types import Hooks
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.loop.scenarios import scenario, stack_scenarios
 io.enable_compilation_cache()
 t["import_s"] = time.perf_counter() - t0
 controller, backend, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
 s = time.perf_counter(); plant = pw.plant.make(backend); t["plant_s"] = time.perf_counter() - s
 s = time.perf_counter()
-ctrl = cl.mpc_controller(controller, plant)
-sc = cl.stack_scenarios([cl.scenario("circle", (3.0, 1.0))])
+ctrl = mpc_controller(controller, plant)
+sc = stack_scenarios([scenario("circle", (3.0, 1.0))])
 t["controller_s"] = time.perf_counter() - s
 steps = cl.episode_steps(20.0, plant.params.control_dt, seconds)
 s = time.perf_counter()
-lowered = pw.episode._episode_typed_jit.lower(
-    plant, ctrl, sc, steps=steps, hooks=cl.Hooks(), controller_type=type(ctrl)
+lowered = pw.loop.episode._episode_typed_jit.lower(
+    plant, ctrl, sc, steps=steps, hooks=Hooks(), controller_type=type(ctrl)
 )
 t["trace_lower_s"] = time.perf_counter() - s
 s = time.perf_counter(); compiled = lowered.compile(); t["compile_s"] = time.perf_counter() - s

@@ -2,7 +2,7 @@
 
     python experiments/choose_remainder.py --data data/full/train.npz --json
 
-Trains the remainder (``piwan_jax.estimators.remainder.fit``) against the shipped coefficients
+Trains the remainder (``piwan_jax.learn.train_remainder.fit``) against the shipped coefficients
 for each hidden size x λ of the grid, on the training episodes of the dataset, and reports what
 each
 leaves on the held-out ones (the acceleration in m/s^2, the roll/pitch/yaw rate offsets in
@@ -23,6 +23,7 @@ from piwan_jax.base import defaults
 from piwan_jax.control import registry
 from piwan_jax.estimators import aero_filter, identify, remainder
 from piwan_jax.learn import dataset as data_lib
+from piwan_jax.learn import train_remainder
 
 
 def _sizes(text: str) -> list[tuple[int, ...]]:
@@ -44,11 +45,11 @@ def main(argv=None) -> int:
     rows, results = [], []
     for hidden in _sizes(args.sizes):
         for lam in (float(v) for v in args.lams.split(",") if v):
-            cfg = remainder.RemainderConfig(
+            cfg = train_remainder.RemainderConfig(
                 hidden=hidden, lam=lam, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch
             )
             start = time.perf_counter()
-            _, report = remainder.fit(dataset, prior, cfg)
+            _, report = train_remainder.fit(dataset, prior, cfg)
             val = report["history"]["val"]
             entry = {
                 "hidden": list(hidden),

@@ -256,7 +256,7 @@ def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
     assert pw.model.vehicle.QuadParams().control_dt == pytest.approx(defaults.CONTROL_DT)
     assert collect.CollectConfig().wind_x == defaults.TRAIN_WIND_X
     assert tuning.TUNE_WINDS == defaults.TRAIN_WINDS and evaluate.TEST_WINDS == defaults.TEST_WINDS
-    assert train.VARIANTS == defaults.VARIANTS and registry.NAMES == defaults.CONTROLLERS
+    assert train.VARIANTS == defaults.VARIANTS and registry.names() == defaults.CONTROLLERS
     assert pw.trajectories.names() == defaults.TRAJECTORIES
     assert pw.plant.BACKENDS == defaults.PLANT_BACKENDS
 
@@ -387,7 +387,7 @@ def test_spurious_cache_load_errors_are_dropped_and_nothing_else(tmp_path):
     script = textwrap.dedent(
         """
         import os, sys
-        from piwan_jax import io
+        from piwan_jax.base import io
         io.enable_compilation_cache()
         import jax, jax.numpy as jnp
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
@@ -430,7 +430,9 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
     code = textwrap.dedent(
         """
         import os, jax, jax.numpy as jnp
-        from piwan_jax import io, mpc, nominal
+        from piwan_jax.base import io
+        from piwan_jax.control import mpc
+        from piwan_jax.model import nominal
         io.low_latency_cpu()
         io.fast_compile_cpu()
         assert io.LOW_LATENCY_XLA_FLAG in os.environ["XLA_FLAGS"]
@@ -451,7 +453,8 @@ def test_low_latency_cpu_sets_the_runtime_up_before_the_backend_and_refuses_afte
     assert out.returncode == 0, out.stderr
     assert 5.0 < float(out.stdout.strip().splitlines()[-1]) < 15.0  # a thrust near hover
     late = "import jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
-    late += "from piwan_jax import io\ntry:\n    io.low_latency_cpu()\nexcept ValueError as e:\n"
+    late += "from piwan_jax.base import io\n"
+    late += "try:\n    io.low_latency_cpu()\nexcept ValueError as e:\n"
     late += "    print('refused:', e)\n"
     late += "try:\n    io.fast_compile_cpu()\nexcept ValueError as e:\n    print('refused:', e)\n"
     out = subprocess.run([sys.executable, "-c", late], capture_output=True, text=True, env=env)

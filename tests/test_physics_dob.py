@@ -15,7 +15,7 @@ from piwan_jax import cli
 from piwan_jax.control import mpc_controller, registry
 from piwan_jax.estimators import aero_filter, identify
 from piwan_jax.estimators import remainder as remainder_lib
-from piwan_jax.learn import collect, tuning
+from piwan_jax.learn import collect, train_remainder, tuning
 from piwan_jax.learn import dataset as data_lib
 from piwan_jax.loop import closed_loop, scenarios
 from piwan_jax.model import nominal, physics
@@ -160,9 +160,9 @@ def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
     assert np.all(left[3:5] < 0.5 * law[3:5]), (law, left)
     assert record["dataset_sha256"] == data_lib.digest(full_grid_data)
     train_set, _ = data_lib.split(full_grid_data, 0.2, 0)  # the rule remainder.fit splits by
-    ours, _ = remainder_lib.split(full_grid_data, remainder_lib.RemainderConfig())
+    ours, _ = train_remainder.split(full_grid_data, train_remainder.RemainderConfig())
     np.testing.assert_array_equal(ours.episode_wind, train_set.episode_wind)
-    feats, _, _ = remainder_lib.training_rows(train_set, prior)
+    feats, _, _ = train_remainder.training_rows(train_set, prior)
     feats = feats.reshape(-1, feats.shape[-1])
     on_train = np.abs(np.asarray(jax.vmap(model.body)(feats))).max(axis=0)
     fastest = float(np.linalg.norm(np.asarray(feats)[:, :3], axis=1).max())

@@ -164,7 +164,7 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
     assert sensing.onboard(sensing.resolve("ideal"), twin_plant.params) is None
     wired, hooks = sensing.with_sensing(twin_plant, ctrl, "ideal")
     assert wired is ctrl and hooks == types.Hooks()
-    # Golden: the last state of this 1 s episode on the code before pw.sensing existed.
+    # Golden: the last state of this 1 s episode on the code before pw.sim.sensing existed.
     golden = [0.043041, 0.047862, 1.540120]
     np.testing.assert_allclose(np.asarray(via_track.states[-1, :3]), golden, atol=2e-4)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from piwan_jax.base import defaults
 
@@ -265,3 +266,10 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _command_line() -> str:
+    """The command as typed, for the files it writes (their provenance)."""
+    import shlex
+
+    return "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 from piwan_jax.base import defaults
-from piwan_jax.cli.common import _emit, _ints
+from piwan_jax.cli.common import _command_line, _emit, _ints
 
 
 def _setup_train(sub) -> None:
@@ -55,12 +54,11 @@ def _setup_train(sub) -> None:
 
 
 def _cmd_train_remainder(args) -> int:
-    import shlex
 
-    import piwan_jax as pw
     from piwan_jax.control import registry
     from piwan_jax.estimators import remainder
     from piwan_jax.learn import dataset as data
+    from piwan_jax.learn import train_remainder
 
     unused = [f"--{k}" for k in ("channels", "window") if getattr(args, k) is not None]
     if unused:
@@ -73,17 +71,13 @@ def _cmd_train_remainder(args) -> int:
         value = getattr(args, name)
         if value is not None:
             overrides[name] = value
-    cfg = remainder.RemainderConfig(**overrides)
+    cfg = train_remainder.RemainderConfig(**overrides)
     dataset = data.load(args.data)
     start = time.perf_counter()
-    model, report = remainder.fit(dataset, prior, cfg)
+    model, report = train_remainder.fit(dataset, prior, cfg)
     meta = {
-        "dataset": str(args.data),
-        "dataset_sha256": data.digest(dataset),
-        "aero": dataset.aero,
+        **data.provenance(dataset, args.data, _command_line()),
         "prior_file": str(args.prior or "checkpoints/physics-dob.json (the shipped one)"),
-        "version": pw.__version__,
-        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
         "report": report,
         "train_wall_s": round(time.perf_counter() - start, 1),
     }
@@ -99,9 +93,7 @@ def _cmd_train_remainder(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    import shlex
 
-    import piwan_jax as pw
     from piwan_jax.learn import dataset as data
     from piwan_jax.learn import train
 
@@ -126,11 +118,7 @@ def _cmd_train(args) -> int:
     meta = {
         "seeds": len(args.seeds),
         "seed_values": list(args.seeds),
-        "dataset": str(args.data),
-        "dataset_sha256": data.digest(dataset),
-        "aero": dataset.aero,  # the plant the data came from
-        "version": pw.__version__,
-        "command": "piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        **data.provenance(dataset, args.data, _command_line()),
         "best_val_rmse": [float(v) for v in state.best_val],
         "history": history,
         "train_wall_s": round(time.perf_counter() - start, 1),
@@ -164,7 +152,6 @@ def _setup_identify(sub) -> None:
 
 
 def _cmd_identify(args) -> int:
-    import shlex
 
     from piwan_jax.estimators import identify
     from piwan_jax.learn import dataset as data
@@ -173,12 +160,8 @@ def _cmd_identify(args) -> int:
     start = time.perf_counter()
     found = identify.identify(dataset, iterations=args.iterations)
     entry = identify.report(found, dataset)
-    entry.update(
-        command="piwan " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-        dataset=str(args.data),
-        dataset_sha256=data.digest(dataset),
-        wall_s=round(time.perf_counter() - start, 1),
-    )
+    entry.update(identify.provenance(data.provenance(dataset, args.data, _command_line())))
+    entry["wall_s"] = round(time.perf_counter() - start, 1)
     path = identify.write(Path(args.out) / identify.FILE, identified=entry)
     out = {"file": str(path), **entry}
     return _emit(args, out, f"wrote {path}: {out}")

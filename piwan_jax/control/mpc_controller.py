@@ -184,6 +184,79 @@ def _oracle_input(truth: Truth | None, correction, dtype) -> OracleInput:
     return OracleInput(truth=held, correction=correction)
 
 
+# --- the prediction model's terms ----------------------------------------------------------
+# What the MPC adds to the nominal model, one small frozen class per kind: the model it
+# predicts with, the input that model reads, and what the controller may ask the plant for.
+# ``MPCController`` composes a term instead of branching on the controller's kind; a new
+# kind of prediction model is one more term (and one registry entry that names it).
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldTerm:
+    """``f_nom + p``: the estimator's disturbance (plus the correction) held over the
+    horizon, or handed over per stage by a horizon estimator (``dynamics.HorizonDynamics``,
+    set by ``prediction_mpc``)."""
+
+    privileged: tuple[str, ...] = ()
+
+    def dynamics(self, mpc: mpc_lib.MPC, est, params):
+        return mpc.dynamics
+
+    def initial_input(self, est, est0, correction, dtype):
+        return correction
+
+    def model_input(self, est, est_state, obs: Observation, p):
+        return p
+
+    @property
+    def has_residual(self) -> bool:
+        return False  # the disturbance it is handed is its whole residual
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsTerm(HeldTerm):
+    """``physics-dob`` and ``pi-wan-physics``: the drag law at the filter's wind and
+    coefficients at every state the horizon visits (``PhysicsDynamics``)."""
+
+    def dynamics(self, mpc, est, params):
+        vehicle = est.physics
+        return PhysicsDynamics(mpc.dt, vehicle.mass, vehicle.air_density)
+
+    def initial_input(self, est, est0, correction, dtype):
+        return _physics_input(est, est0, correction)
+
+    def model_input(self, est, est_state, obs, p):
+        return _physics_input(est, est_state, p)
+
+    @property
+    def has_residual(self) -> bool:
+        return True
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleTerm(HeldTerm):
+    """The ``oracle``: the plant's own law at the true wind and scales (``OracleDynamics``),
+    told by the plant (its privileged ``truth``; with the actuator model its ``actuators``)."""
+
+    privileged: tuple[str, ...] = ("truth",)
+
+    def dynamics(self, mpc, est, params):
+        return OracleDynamics(mpc.dt, params)
+
+    def initial_input(self, est, est0, correction, dtype):
+        return _oracle_input(None, correction, dtype)
+
+    def model_input(self, est, est_state, obs, p):
+        return _oracle_input(obs.truth, p, obs.x.dtype)
+
+    @property
+    def has_residual(self) -> bool:
+        return True
+
+
+TERMS = {"held": HeldTerm(), "physics": PhysicsTerm(), "oracle": OracleTerm()}
+
+
 # --- the controller -------------------------------------------------------------------------
 
 
@@ -250,9 +323,9 @@ class MPCController:
     onboard: Onboard = struct.field(pytree_node=False, default=Onboard())
     # "aware" or "paper" (see the class notes)
     reference: str = struct.field(pytree_node=False, default=defaults.DEFAULT_REFERENCE)
-    # The oracle: the model holds the plant's law (``OracleDynamics``) and asks for the
-    # truth (``extra_fields``); its estimator is "none".
-    oracle: bool = struct.field(pytree_node=False, default=False)
+    # What the MPC adds to the nominal model (``TERMS``): the held estimate, physics-dob's
+    # law, or the oracle's plant law and the privileged truth it asks for.
+    term: HeldTerm = struct.field(pytree_node=False, default=HeldTerm())
     # From this many episodes in a batch on, ``step_batch`` solves batch-minor (the vector
     # lanes across episodes); below it, the vmapped single-problem solver is faster.
     batch_minor_from: int = struct.field(pytree_node=False, default=defaults.BATCH_MINOR_FROM)
@@ -273,19 +346,14 @@ class MPCController:
 
     @property
     def extra_fields(self) -> tuple[str, ...]:
-        if not self.oracle:
-            return ()
-        return ("truth", "actuators") if self.actuated else ("truth",)
+        asked = self.term.privileged
+        # a controller told the truth starts its actuator model from the plant's actuators
+        return (*asked, "actuators") if asked and self.actuated else asked
 
     @property
     def actuated(self) -> bool:
         """True when the prediction model carries the actuators (``dynamics.ActuatedDynamics``)."""
         return mpc_lib.is_actuated(self.mpc)
-
-    @property
-    def physics(self) -> bool:
-        """True for ``physics-dob``: the model holds the drag law its filter parametrises."""
-        return self.estimator.kind == "physics"
 
     def cost_weights(self) -> mpc_lib.Weights:
         return self.mpc.weights
@@ -319,9 +387,7 @@ class MPCController:
             )
         correction = self.correction.astype(x0.dtype)
         est0 = disturbance_lib.init(self.estimator, x0, reference.inputs[0])
-        p0 = _oracle_input(None, correction, x0.dtype) if self.oracle else correction
-        if self.physics:
-            p0 = _physics_input(self.estimator, est0, correction)
+        p0 = self.term.initial_input(self.estimator, est0, correction, x0.dtype)
         horizon = None
         if self.staged:
             h = self.mpc.horizon
@@ -397,7 +463,7 @@ class MPCController:
             a, mean = end, mean + (length / total) * avg
         now = jnp.where(state.started, a, state.applied)
         mean = jnp.where(state.started, mean, before)
-        if self.oracle and obs.actuators is not None:
+        if "actuators" in self.extra_fields and obs.actuators is not None:
             truth = obs.actuators
             now = jnp.concatenate([truth.thrust[None], truth.rates, truth.rate_accel])
             now = now.astype(mean.dtype)
@@ -439,12 +505,8 @@ class MPCController:
         p = self.correction.astype(obs.x.dtype) + disturbance_lib.disturbance(
             self.estimator, est_state
         )
-        p_model = p
-        if self.oracle or self.physics:
-            if self.oracle:
-                p_model = _oracle_input(obs.truth, p, obs.x.dtype)
-            else:
-                p_model = _physics_input(self.estimator, est_state, p)
+        p_model = self.term.model_input(self.estimator, est_state, obs, p)
+        if self.term.has_residual:
             # Its aware reference and its record: the model's residual at the observed state.
             p = self._model_of_the_plant.residual(obs.x, last_u, p_model)
         if self.staged:
@@ -591,6 +653,15 @@ def check_correction(correction) -> jax.Array:
     return jnp.broadcast_to(jnp.asarray(correction, jnp.float32), (3,))
 
 
+def model_term(controller: str, est: disturbance_lib.Estimator) -> HeldTerm:
+    """The prediction model's term of ``controller`` (its registry entry's), physics-dob's
+    law for any estimator of kind ``physics``."""
+    term = registry.term_of(controller)
+    if term != "oracle" and est.kind == "physics":
+        return TERMS["physics"]
+    return TERMS[term]
+
+
 def mpc_controller(
     controller: str = "nom",
     plant=None,
@@ -631,13 +702,9 @@ def mpc_controller(
         if estimator is None
         else estimator
     )
-    oracle = controller == "oracle"
+    term = model_term(controller, est)
     mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
-    if oracle:
-        mpc = mpc.replace(dynamics=OracleDynamics(mpc.dt, params))
-    elif est.kind == "physics":
-        vehicle = est.physics
-        mpc = mpc.replace(dynamics=PhysicsDynamics(mpc.dt, vehicle.mass, vehicle.air_density))
+    mpc = mpc.replace(dynamics=term.dynamics(mpc, est, params))
     if actuator_model:
         prm = params
         # the plant's rate loop runs once per physics step (``dynamics.actuator_matrices``)
@@ -649,5 +716,5 @@ def mpc_controller(
         correction=check_correction(correction),
         onboard=Onboard(control_dt=params.control_dt, physics_dt=params.physics_dt),
         reference=reference,
-        oracle=oracle,
+        term=term,
     )

@@ -34,16 +34,100 @@ against.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from piwan_jax.base import defaults
 from piwan_jax.estimators import disturbance as disturbance_lib
 from piwan_jax.model import checkpoint
 
-NAMES = defaults.CONTROLLERS
-LEARNED = defaults.VARIANTS
+TERM_NAMES = ("held", "physics", "oracle")  # ``mpc_controller.TERMS``: what the MPC adds
+
+
+@dataclasses.dataclass(frozen=True)
+class Request:
+    """What building a controller's estimator reads (``make_estimator``'s keywords)."""
+
+    controller: str
+    seed: int = 0  # the training seed of a learned model
+    gain: Any = defaults.ESTIMATOR_GAIN
+    n_t: int = defaults.ESTIMATOR_N_T
+    every: int = defaults.ESTIMATOR_EVERY
+    model: Any = None  # a ``checkpoint.TrainedModel`` already loaded
+    models_dir: Any = None
+    profile: str = "ideal"
+    tuned: dict | None = None  # overrides the settings file (``{}``: the defaults)
+    aero: str = "basic"
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One named controller: everything the command, the sweeps, the matrix, tuning,
+    reproduce and the model lookup read of it.
+
+    * ``estimator(request) -> disturbance.Estimator``: its disturbance estimator;
+    * ``term``: what its MPC adds to the nominal model (a name of ``TERM_NAMES``: ``"held"``
+      the estimate held over the horizon or per stage, ``"physics"`` the drag law,
+      ``"oracle"`` the plant's law told the privileged truth);
+    * ``model``: the directory, under the lookup rule, of the model it flies (``None``:
+      none); ``network``: that directory holds a trained network (``load_model``);
+    * ``settings``: its tuned settings file, ``settings(models_dir) -> Path`` (``None``:
+      none).
+    """
+
+    name: str
+    estimator: Callable[[Request], Any]
+    term: str = "held"
+    model: str | None = None
+    network: bool = False
+    settings: Callable[[Any], Path] | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name or "/" in self.name:
+            raise ValueError(f"a controller's name is a non-empty word, got {self.name!r}")
+        if self.term not in TERM_NAMES:
+            raise ValueError(f"unknown term {self.term!r}: choose one of {', '.join(TERM_NAMES)}")
+        if not callable(self.estimator):
+            raise ValueError(f"{self.name}: estimator must build an Estimator from a Request")
+
+
+_ENTRIES: dict[str, Entry] = {}
+
+
+def register(entry: Entry) -> Entry:
+    """Add a named controller; a ``ValueError`` for a name already taken."""
+    if entry.name in _ENTRIES:
+        raise ValueError(f"a controller named {entry.name!r} is registered already")
+    _ENTRIES[entry.name] = entry
+    return entry
+
+
+def unregister(name: str) -> None:
+    """Remove a controller ``register`` added (the shipped ones stay)."""
+    if name in defaults.CONTROLLERS:
+        raise ValueError(f"{name!r} ships with the package and cannot be removed")
+    _ENTRIES.pop(name, None)
+
+
+def entry(name: str) -> Entry | None:
+    """The entry of a controller name, ``None`` for a model directory."""
+    return _ENTRIES.get(name)
+
+
+def names() -> tuple[str, ...]:
+    """Every controller name: the shipped ones (``defaults.CONTROLLERS``), then any
+    registered since."""
+    return tuple(_ENTRIES)
+
+
+def term_of(controller: str) -> str:
+    """What the MPC of ``controller`` adds to the nominal model (``Entry.term``)."""
+    found = _ENTRIES.get(controller)
+    return "held" if found is None else found.term
 
 
 def shipped_root() -> Path:
@@ -65,10 +149,10 @@ def checkpoint_root(models_dir=None) -> Path:
 def check(controller: str) -> str:
     """``controller`` if it names a controller or an existing directory, else ``ValueError``."""
     if not isinstance(controller, str) or (
-        controller not in NAMES and not Path(controller).is_dir()
+        controller not in _ENTRIES and not Path(controller).is_dir()
     ):
         raise ValueError(
-            f"unknown controller {controller!r}: choose one of {', '.join(NAMES)} or "
+            f"unknown controller {controller!r}: choose one of {', '.join(names())} or "
             "give a model directory written by `piwan train`"
         )
     return controller
@@ -76,7 +160,8 @@ def check(controller: str) -> str:
 
 def is_learned(controller: str) -> bool:
     """True for a trained variant's name or a model directory."""
-    return controller not in defaults.UNLEARNED_CONTROLLERS
+    found = _ENTRIES.get(controller)
+    return found is None or found.network
 
 
 _NOTICED: set = set()
@@ -89,14 +174,15 @@ def model_directory(
     plant's aerodynamics ``aero``, by the module's rule (a notice on stderr when it falls
     back)."""
     check(controller)
-    controller = defaults.DERIVED.get(controller, controller)
-    if controller not in (*LEARNED, defaults.PHYSICS_VARIANT):
+    found = _ENTRIES.get(controller)
+    if found is None or found.model is None:
         return Path(controller)
+    controller = found.model
     root = checkpoint_root(models_dir)
     levels = [
         (a, p) for a in dict.fromkeys((aero, "basic")) for p in dict.fromkeys((profile, "ideal"))
     ]
-    found = [root.joinpath(*_levels(a, p), controller) for a, p in levels]
+    found = [model_path(root, controller, p, a) for a, p in levels]
     chosen = next((d for d in found if d.is_dir()), found[-1])
     if chosen != found[0]:
         wanted = " ".join(w for w in (profile, f"{aero}-aero") if w not in ("ideal", "basic-aero"))
@@ -105,6 +191,12 @@ def model_directory(
             f"notice: no {wanted} model of {controller} in {root}; using {chosen}",
         )
     return chosen
+
+
+def model_path(root, model: str, profile: str = "ideal", aero: str = "basic") -> Path:
+    """Where ``model`` of ``profile`` and ``aero`` lives in a root, the first level of the
+    lookup rule (``<root>[/<aero>][/<profile>]/<model>``); where a trainer writes it."""
+    return Path(root).joinpath(*_levels(aero, profile), model)
 
 
 def _levels(aero: str, profile: str) -> tuple[str, ...]:
@@ -148,33 +240,88 @@ def make_estimator(
     directory's ``adaptation.json`` (the DOB's from the shipped ``checkpoints/dob.json``),
     else the defaults; ``tuned`` (``{}``: the defaults) overrides the file."""
     check(controller)
-    if controller in ("nom", "oracle"):
-        return disturbance_lib.make("none", n_t=n_t, every=every)
-    if controller in ("physics-dob", defaults.PHYSICS_VARIANT):
-        return physics_estimator(models_dir=models_dir, profile=profile, gain=gain, every=every,
-                                 tuned=tuned, aero=aero,
-                                 learned=controller == defaults.PHYSICS_VARIANT)  # fmt: skip
-    if controller == "dob":
-        tuned = _tuned(adaptation_file("dob"), "dob") if tuned is None else tuned
-        # its window is chosen with the rest (a grid on the training trajectories)
-        est = disturbance_lib.make("dob", gain=gain, n_t=int(tuned.get("n_t", n_t)), every=every)
-        return _with_tuned(est, tuned)
+    request = Request(controller, seed=seed, gain=gain, n_t=n_t, every=every, model=model,
+                      models_dir=models_dir, profile=profile, tuned=tuned, aero=aero)  # fmt: skip
+    found = _ENTRIES.get(controller)
+    return (found.estimator if found is not None else _learned)(request)
+
+
+# --- the shipped controllers' estimators ------------------------------------------------------
+
+
+def _none(req: Request) -> disturbance_lib.Estimator:
+    # nom and the oracle: the oracle's knowledge is in its prediction model
+    return disturbance_lib.make("none", n_t=req.n_t, every=req.every)
+
+
+def _observer(req: Request) -> disturbance_lib.Estimator:
+    tuned = _tuned(adaptation_file("dob"), "dob") if req.tuned is None else req.tuned
+    # its window is chosen with the rest (a grid on the training trajectories)
+    n_t = int(tuned.get("n_t", req.n_t))
+    est = disturbance_lib.make("dob", gain=req.gain, n_t=n_t, every=req.every)
+    return _with_tuned(est, tuned)
+
+
+def _learned(req: Request) -> disturbance_lib.Estimator:
+    # a trained variant or a model directory
+    model = req.model
     if model is None:
-        model = load_model(controller, models_dir, profile, aero)
-    if controller not in defaults.DERIVED:
-        return disturbance_lib.make(
-            "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every
-        )
+        model = load_model(req.controller, req.models_dir, req.profile, req.aero)
+    return disturbance_lib.make(
+        "model", model=model, seed=req.seed, gain=req.gain, n_t=req.n_t, every=req.every
+    )
+
+
+def _along_horizon(req: Request, adaptive: bool) -> disturbance_lib.Estimator:
+    # PI-WAN's model with its residual along the horizon (and online adaptation)
+    model = req.model
+    if model is None:
+        model = load_model(req.controller, req.models_dir, req.profile, req.aero)
+    tuned = req.tuned
     if tuned is None:
-        tuned = _tuned(adaptation_file(controller, models_dir), controller)
+        tuned = _tuned(adaptation_file(req.controller, req.models_dir), req.controller)
     settings = dict(horizon_points=defaults.HORIZON_POINTS, horizon_gain=defaults.HORIZON_GAIN)
-    if controller == "pi-wan-adaptive":
+    n_t = req.n_t
+    if adaptive:
         settings.update(adaptation="lowpass", adapt={"bandwidth": defaults.ADAPT_BANDWIDTH})
         n_t = defaults.ADAPTIVE_N_T
     est = disturbance_lib.make(
-        "model", model=model, seed=seed, gain=gain, n_t=n_t, every=every, **settings
+        "model", model=model, seed=req.seed, gain=req.gain, n_t=n_t, every=req.every, **settings
     )
     return _with_tuned(est, tuned)
+
+
+def _physics(req: Request, learned: bool) -> disturbance_lib.Estimator:
+    return physics_estimator(
+        models_dir=req.models_dir, profile=req.profile, gain=req.gain, every=req.every,
+        tuned=req.tuned, aero=req.aero, learned=learned,
+    )  # fmt: skip
+
+
+def _register_shipped() -> None:
+    def adaptation(name):
+        return lambda models_dir: adaptation_file(name, models_dir)
+
+    entries = [Entry("nom", _none)]
+    entries += [Entry(v, _learned, model=v, network=True) for v in defaults.VARIANTS]
+    entries += [
+        Entry(name, lambda req, a=name == "pi-wan-adaptive": _along_horizon(req, a),
+              model=model, network=True, settings=adaptation(name))
+        for name, model in defaults.DERIVED.items()
+    ]  # fmt: skip
+    entries += [
+        Entry("dob", _observer, settings=lambda models_dir: adaptation_file("dob")),
+        Entry("physics-dob", lambda req: _physics(req, False), term="physics",
+              settings=lambda models_dir: physics_file(models_dir)),
+        Entry(defaults.PHYSICS_VARIANT, lambda req: _physics(req, True), term="physics",
+              model=defaults.PHYSICS_VARIANT, settings=lambda models_dir: physics_file(models_dir)),
+        Entry("oracle", _none, term="oracle"),
+    ]  # fmt: skip
+    for e in entries:
+        register(e)
+
+
+_register_shipped()
 
 
 def physics_file(models_dir=None, aero: str = "basic") -> Path:
@@ -231,13 +378,7 @@ def physics_estimator(
         learned_term, prior, rem_record = remainder_lib.load(where, bound=bound)
         own_profiles = rem_record.get("profiles", {})
     else:
-        found = record.get("identified")
-        if not found:
-            raise ValueError(
-                f"physics-dob needs the drag coefficients in {path}: run `piwan identify "
-                "--data DATASET --out DIR` on a dataset of your vehicle and pass --models DIR"
-            )
-        prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+        prior = _identified(record, path, "pass --models DIR")
     if tuned is None and profile in own_profiles:
         tuned = own_profiles[profile].get("params", {})
     if tuned is None:
@@ -280,7 +421,9 @@ def adaptation_file(controller: str, models_dir=None) -> Path:
     observer's in the shipped ``checkpoints/dob.json``."""
     if controller == "dob":
         return shipped_root() / "dob.json"
-    return checkpoint_root(models_dir) / defaults.DERIVED[controller] / defaults.ADAPTATION_FILE
+    found = _ENTRIES.get(controller)
+    model = found.model if found is not None and found.model else controller
+    return checkpoint_root(models_dir) / model / defaults.ADAPTATION_FILE
 
 
 def _tuned(path: Path, controller: str) -> dict:
@@ -327,13 +470,23 @@ def identified_prior(path=None):
     ``pi-wan-physics``' remainder is trained against, read from ``path`` (a
     ``physics-dob.json``; the shipped one by default), or a ``ValueError`` that says how to
     make one."""
-    from piwan_jax.estimators import aero_filter, identify
+    from piwan_jax.estimators import identify
 
     prior_file = Path(path) if path else shipped_root() / identify.FILE
-    found = identify.read(prior_file).get("identified")
+    return _identified(
+        identify.read(prior_file), prior_file, "pass --prior DIR/physics-dob.json"
+    ), prior_file
+
+
+def _identified(record: dict, path, then: str):
+    """The identified ``aero_filter.Coefficients`` of a ``physics-dob.json`` record, or a
+    ``ValueError`` that says how to make them (``then``: what to pass after)."""
+    from piwan_jax.estimators import aero_filter
+
+    found = record.get("identified")
     if not found:
         raise ValueError(
-            f"{prior_file} holds no identified coefficients: run `piwan identify --data "
-            "DATASET --out DIR` and pass --prior DIR/physics-dob.json"
+            f"{path} holds no identified drag coefficients: run `piwan identify --data "
+            f"DATASET --out DIR` on a dataset of your vehicle and {then}"
         )
-    return aero_filter.Coefficients.of(found["rotor_drag"], found["cda"]), prior_file
+    return aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])

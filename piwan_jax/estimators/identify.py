@@ -193,6 +193,12 @@ def identify(
     )
 
 
+def provenance(record: dict) -> dict:
+    """What a coefficients file keeps of a ``dataset.provenance`` record: the command, the
+    dataset and its checksum (the file's own keys since it has had them)."""
+    return {k: record[k] for k in ("command", "dataset", "dataset_sha256")}
+
+
 def report(found: Identified, dataset=None) -> dict:
     """JSON-ready: the coefficients, the fit, and (for simulated data, whose episodes
     record their wind) how far the fitted winds are from the flown ones."""

@@ -182,12 +182,17 @@ class _Run:
         return self.out / "checkpoints"
 
     def model_dir(self, variant: str) -> Path:
-        """Where a variant trained on this run's data goes: ``checkpoints/<variant>``, or
-        ``checkpoints/<profile>/<variant>`` under a sensing profile (the lookup rule of
-        ``registry.model_directory``)."""
-        if self.sensing.profile == defaults.DEFAULT_SENSING:
-            return self.ckpt / variant
-        return self.ckpt / self.sensing.profile / variant
+        """Where a variant trained on this run's data goes: the first level of the registry's
+        lookup rule for this run's sensing profile and aerodynamics
+        (``registry.model_path``: ``checkpoints[/<aero>][/<profile>]/<variant>``)."""
+        from piwan_jax.control import registry
+
+        return registry.model_path(self.ckpt, variant, self.sensing.profile, self.aero)
+
+    def provenance(self, dataset: data_lib.Dataset) -> dict:
+        """What this run's files record of the training data and of the command."""
+        command = f"piwan reproduce --profile {self.profile} --out {self.out}"
+        return data_lib.provenance(dataset, self.out / "data" / "train.npz", command)
 
     @property
     def variants(self) -> tuple[str, ...]:
@@ -271,11 +276,7 @@ def _train_stage(run: _Run, dataset: data_lib.Dataset, variant: str) -> None:
         meta = {
             "seeds": len(prof["seeds"]),
             "seed_values": list(prof["seeds"]),
-            "dataset": str(run.out / "data" / "train.npz"),
-            "dataset_sha256": data_lib.digest(dataset),
-            "aero": dataset.aero,
-            "version": VERSION,
-            "command": f"piwan reproduce --profile {run.profile} --out {run.out}",
+            **run.provenance(dataset),
             "best_val_rmse": [float(v) for v in state.best_val],
             "history": history,
         }
@@ -297,11 +298,7 @@ def _identify_stage(run: _Run, dataset: data_lib.Dataset) -> None:
         if target.is_file() and identify.read(target).get("identified"):
             return
         entry = identify.report(identify.identify(dataset), dataset)
-        entry.update(
-            command=f"piwan reproduce --profile {run.profile} --out {run.out}",
-            dataset=str(run.out / "data" / "train.npz"),
-            dataset_sha256=data_lib.digest(dataset),
-        )
+        entry.update(identify.provenance(run.provenance(dataset)))
         shipped = identify.read(registry.shipped_root() / identify.FILE)
         for profile, tuned in shipped.get("profiles", {}).items():
             identify.write(target, profile=profile, entry=tuned)
@@ -314,31 +311,25 @@ def _remainder_stage(run: _Run, dataset: data_lib.Dataset) -> None:
     """pi-wan-physics' remainder, learned on this run's training data against the
     coefficients the identify stage fitted to it (the paper profile: the shipped model's
     protocol; the others: their epochs)."""
-    from piwan_jax.estimators import aero_filter, identify
+    from piwan_jax.control import registry
+    from piwan_jax.estimators import identify
     from piwan_jax.estimators import remainder as remainder_lib
+    from piwan_jax.learn import train_remainder
 
     target = run.model_dir(defaults.PHYSICS_VARIANT)
     if run.profile == "paper":
-        cfg = remainder_lib.RemainderConfig()
+        cfg = train_remainder.RemainderConfig()
     else:
-        cfg = remainder_lib.RemainderConfig(
+        cfg = train_remainder.RemainderConfig(
             epochs=run.prof["epochs"], steps_per_epoch=run.prof["steps_per_epoch"]
         )
 
     def fn():
         if (target / remainder_lib.FILE).is_file():
             return
-        found = identify.read(run.ckpt / identify.FILE)["identified"]
-        prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
-        model, report = remainder_lib.fit(dataset, prior, cfg)
-        meta = {
-            "dataset": str(run.out / "data" / "train.npz"),
-            "dataset_sha256": data_lib.digest(dataset),
-            "aero": dataset.aero,
-            "prior_file": str(run.ckpt / identify.FILE),
-            "command": f"piwan reproduce --profile {run.profile} --out {run.out}",
-            "report": report,
-        }
+        prior, prior_file = registry.identified_prior(run.ckpt / identify.FILE)
+        model, report = train_remainder.fit(dataset, prior, cfg)
+        meta = {**run.provenance(dataset), "prior_file": str(prior_file), "report": report}
         remainder_lib.save(target, model, prior, meta)
 
     run.stage(f"train {defaults.PHYSICS_VARIANT}", fn, cfg.describe())

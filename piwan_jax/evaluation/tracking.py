@@ -59,9 +59,7 @@ def fly_cells(
     """
     from piwan_jax.loop import closed_loop
 
-    if "sensing_seeds" in flight:
-        flight["sensing_seeds"] = tuple(flight["sensing_seeds"])
-    settings = closed_loop.FlightSettings.merge(settings, **flight)
+    settings = flight_settings(settings, **flight)
     plant, profile = settings.on_plant(), settings.profile
     for name in controller_names:
         registry.check(name)
@@ -126,25 +124,37 @@ def _record(settings) -> dict:
     return sensing_record(settings.sensing, settings.sensing_seeds, settings.plant)
 
 
-def _settings(settings, **keywords):
+def flight_settings(settings=None, **flight):
+    """How a sweep's episodes fly: ``settings`` (a ``closed_loop.FlightSettings``) or its
+    fields as keywords: ``plant`` (MJX by default), ``seconds`` (each trajectory's duration by
+    default), ``models_dir`` (where named variants load from), ``progress``, ``reference``
+    (``"aware"`` or ``"paper"``), ``actuator_model`` (every MPC predicts through the
+    actuators), ``sensing`` (a profile) and ``sensing_seeds`` (``sensing_seed=s``: the one
+    seed ``s``). Every sweep here takes them the same way; any other keyword is refused."""
+    import dataclasses
+
     from piwan_jax.loop import closed_loop
 
-    return closed_loop.FlightSettings.merge(settings, **keywords)
+    if "sensing_seed" in flight:
+        flight["sensing_seeds"] = (flight.pop("sensing_seed"),)
+    if "sensing_seeds" in flight:
+        flight["sensing_seeds"] = tuple(flight["sensing_seeds"])
+    known = [f.name for f in dataclasses.fields(closed_loop.FlightSettings)]
+    unknown = sorted(set(flight) - set(known))
+    if unknown:
+        raise ValueError(
+            f"unknown flight settings {', '.join(unknown)}: give fields of "
+            f"closed_loop.FlightSettings ({', '.join(known)}) or sensing_seed"
+        )
+    return closed_loop.FlightSettings.merge(settings, **flight)
 
 
 def tracking_table(
     controller_names=defaults.CONTROLLERS,
     *,
     wind=PAPER_WIND,
-    plant=None,
-    seconds=None,
-    models_dir=None,
-    progress: bool = True,
-    reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
-    sensing=defaults.DEFAULT_SENSING,
-    sensing_seeds=(0,),
     settings=None,
+    **flight,
 ) -> dict:
     """Table II: tracking RMSE in m of each controller on all seven trajectories in ``wind``
     ``(vx, vy)`` m/s; mean and std over the training seeds of learned controllers (each
@@ -154,21 +164,10 @@ def tracking_table(
     Args:
       controller_names: the rows (names of ``defaults.CONTROLLERS`` or model directories).
       wind: ``(vx, vy)`` m/s.
-      sensing_seeds: every cell flies once per seed.
-      plant: the plant (``plant.make()``, MJX, by default).
-      seconds: each episode's length (the trajectory's duration by default).
-      models_dir: where named variants load from (``disturbance_registry``).
-      progress: show a progress bar.
-      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
-      actuator_model: every MPC predicts through the actuators (``dynamics.ActuatedDynamics``).
-      sensing: a sensing profile (``sensing.resolve``).
-      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+      settings, flight: how the episodes fly, a ``closed_loop.FlightSettings`` or its
+        fields as keywords (see ``flight_settings``). Every cell flies once per sensing seed.
     """
-    settings = _settings(
-        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, actuator_model=actuator_model, sensing=sensing,
-        sensing_seeds=tuple(sensing_seeds),
-    )  # fmt: skip
+    settings = flight_settings(settings, **flight)
     names = trajectories.names()
     vx, vy = float(wind[0]), float(wind[1])
     cells = [(n, (vx, vy), 1.0, 1.0) for n in names]
@@ -207,15 +206,8 @@ def wind_sweep(
     trajectory_names=HEATMAP_TRAJECTORIES,
     wind_x=HEATMAP_WIND_X,
     wind_y=HEATMAP_WIND_Y,
-    plant=None,
-    seconds=None,
-    models_dir=None,
-    progress: bool = True,
-    reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
-    sensing=defaults.DEFAULT_SENSING,
-    sensing_seed: int = 0,
     settings=None,
+    **flight,
 ) -> dict:
     """Tracking RMSE over a wind grid for each controller (seed 0 of learned ones) over
     trajectories x winds.
@@ -224,25 +216,14 @@ def wind_sweep(
       controller_names: names of ``defaults.CONTROLLERS`` or model directories.
       trajectory_names: the trajectories flown.
       wind_x, wind_y: the grid's constant winds, m/s.
-      sensing_seed: the seed of the profile's noise.
-      plant: the plant (``plant.make()``, MJX, by default).
-      seconds: each episode's length (the trajectory's duration by default).
-      models_dir: where named variants load from (``disturbance_registry``).
-      progress: show a progress bar.
-      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
-      actuator_model: every MPC predicts through the actuators (``dynamics.ActuatedDynamics``).
-      sensing: a sensing profile (``sensing.resolve``).
-      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+      settings, flight: how the episodes fly, a ``closed_loop.FlightSettings`` or its
+        fields as keywords (see ``flight_settings``). The first sensing seed flies.
 
     Returns:
       A JSON-ready object with ``rmse[controller]`` of shape
       ``(trajectories, len(wind_y), len(wind_x))``.
     """
-    settings = _settings(
-        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, actuator_model=actuator_model, sensing=sensing,
-        sensing_seeds=(sensing_seed,),
-    )  # fmt: skip
+    settings = flight_settings(settings, **flight)
     cells = [(n, (vx, vy), 1.0, 1.0) for n in trajectory_names for vy in wind_y for vx in wind_x]
     flown = fly_cells(controller_names, cells, settings=settings, all_seeds=False, desc="sweep")
     shape = (len(trajectory_names), len(wind_y), len(wind_x))
@@ -273,16 +254,9 @@ def stress_sweep(
     gust: float = STRESS_GUST,
     mass_scales=STRESS_SCALES,
     drag_scales=STRESS_SCALES,
-    plant=None,
-    seconds=None,
     seed: int = 0,
-    models_dir=None,
-    progress: bool = True,
-    reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
-    sensing=defaults.DEFAULT_SENSING,
-    sensing_seed: int = 0,
     settings=None,
+    **flight,
 ) -> dict:
     """Every controller over trajectories x mean wind speeds x mass scales x drag scales, in
     Dryden gusts, the wind heading and gust seed drawn per episode from ``seed`` (the same
@@ -297,23 +271,12 @@ def stress_sweep(
       speeds: mean wind speeds, m/s; gust: the Dryden sigma, m/s.
       mass_scales, drag_scales: the plant's scales flown, each.
       seed: draws the headings and gust seeds.
-      sensing_seed: the seed of the profile's noise.
-      plant: the plant (``plant.make()``, MJX, by default).
-      seconds: each episode's length (the trajectory's duration by default).
-      models_dir: where named variants load from (``disturbance_registry``).
-      progress: show a progress bar.
-      reference: the MPC's reference, ``"aware"`` or ``"paper"``.
-      actuator_model: every MPC predicts through the actuators (``dynamics.ActuatedDynamics``).
-      sensing: a sensing profile (``sensing.resolve``).
-      settings: a ``closed_loop.FlightSettings`` instead of the keywords above.
+      settings, flight: how the episodes fly, a ``closed_loop.FlightSettings`` or its
+        fields as keywords (see ``flight_settings``). The first sensing seed flies.
     """
     from piwan_jax.model import wind as wind_lib
 
-    settings = _settings(
-        settings, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-        reference=reference, actuator_model=actuator_model, sensing=sensing,
-        sensing_seeds=(sensing_seed,),
-    )  # fmt: skip
+    settings = flight_settings(settings, **flight)
     grid = [
         (n, v, m, d)
         for n in trajectory_names
@@ -401,14 +364,9 @@ def disturbance_matrix(
     *,
     sensings=MATRIX_SENSING,
     trajectory_names=MATRIX_TRAJECTORIES,
-    plant=None,
-    seconds=None,
-    models_dir=None,
-    progress: bool = True,
-    reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
     sensing_seeds=(0, 1, 2),
     checked=None,
+    **flight,
 ) -> dict:
     """Tracking RMSE (m) of every controller in every disturbance case on every trajectory
     under every sensing profile: mean and std over model seeds x sensing seeds (x gust seeds
@@ -421,12 +379,17 @@ def disturbance_matrix(
       controller_names: the columns (names of ``defaults.CONTROLLERS``).
       sensings: the sensing profiles, one table each.
       trajectory_names: the trajectories (``trajectories.get`` names).
-      plant, seconds, models_dir, progress, reference, actuator_model: as for
-        ``tracking_table``.
       sensing_seeds: every non-ideal cell flies once per seed.
       checked: the controllers the ``checks`` describe (default: every one of
         ``controller_names`` but ``nom``, ``dob`` and ``oracle``).
+      flight: the other fields of ``closed_loop.FlightSettings`` (``flight_settings``), for
+        every profile.
     """
+    import dataclasses
+
+    if "sensing" in flight:
+        raise ValueError("the matrix flies every profile of sensings=; give no sensing=")
+    base = flight_settings(None, **flight)
     for t in trajectory_names:
         trajectories.get(t)
     cases = matrix_disturbances()
@@ -439,33 +402,15 @@ def disturbance_matrix(
     rows, records = {}, {}
     for profile in sensings:
         seeds = (sensing_seeds[0],) if profile == "ideal" else tuple(sensing_seeds)
-        settings = _settings(
-            None, plant=plant, seconds=seconds, models_dir=models_dir, progress=progress,
-            reference=reference, actuator_model=actuator_model, sensing=profile,
-            sensing_seeds=seeds,
-        )  # fmt: skip
+        settings = dataclasses.replace(base, sensing=profile, sensing_seeds=seeds)
         flown = fly_cells(controller_names, cells, settings=settings, desc=f"matrix {profile}")
         records[profile] = _record(settings)
-        table = {}
-        for name, res in flown.items():
-            table[name] = {}
-            for dist in cases:
-                table[name][dist] = {}
-                for t in trajectory_names:
-                    idx = [i for i, w in enumerate(where) if w == (dist, t)]
-                    vals = res["rmse"][:, idx].ravel()
-                    finite = res["finite"][:, idx].ravel()
-                    table[name][dist][t] = {
-                        "mean": float(vals.mean()),
-                        "std": float(vals.std()),
-                        "diverged": int((~finite).sum()),
-                    }
-        rows[profile] = table
+        rows[profile] = _matrix_rows(flown, where, cases, trajectory_names)
     out = {
         "table": "disturbance_matrix",
         "unit": "m",
-        "reference": reference,
-        "actuator_model": actuator_model,
+        "reference": base.reference,
+        "actuator_model": base.actuator_model,
         "controllers": list(controller_names),
         "trajectories": list(trajectory_names),
         "peak_speed": {t: trajectories.describe(t)["peak_speed"] for t in trajectory_names},
@@ -483,6 +428,26 @@ def disturbance_matrix(
         for profile, entry in matrix_checks(out, name).items():
             out["checks"].setdefault(profile, {})[name] = entry
     return out
+
+
+def _matrix_rows(flown: dict, where: list, cases, trajectory_names) -> dict:
+    """``{controller: {disturbance: {trajectory: mean, std, diverged}}}`` of one profile's
+    flights; ``where[i]`` is the ``(disturbance, trajectory)`` of cell ``i``."""
+    table = {}
+    for name, res in flown.items():
+        table[name] = {}
+        for dist in cases:
+            table[name][dist] = {}
+            for t in trajectory_names:
+                idx = [i for i, w in enumerate(where) if w == (dist, t)]
+                vals = res["rmse"][:, idx].ravel()
+                finite = res["finite"][:, idx].ravel()
+                table[name][dist][t] = {
+                    "mean": float(vals.mean()),
+                    "std": float(vals.std()),
+                    "diverged": int((~finite).sum()),
+                }
+    return table
 
 
 def _ratios(table: dict) -> dict:

@@ -189,6 +189,19 @@ def digest(dataset: Dataset) -> str:
     return h.hexdigest()
 
 
+def provenance(dataset: Dataset, path, command: str) -> dict:
+    """What a model or coefficients file records of the data it was made from: the dataset's
+    path and checksum (``digest``), the plant's aerodynamics it was flown under, the
+    package's version and the command that made it."""
+    return {
+        "dataset": str(path),
+        "dataset_sha256": digest(dataset),
+        "aero": dataset.aero,
+        "version": defaults.VERSION,
+        "command": command,
+    }
+
+
 def split(dataset: Dataset, val_fraction: float = 0.2, seed: int = 0):
     """(train, validation) by episode: no window of a validation episode is trained on."""
     e = dataset.num_episodes

@@ -198,14 +198,24 @@ def pi_loss(pred_normalized: jax.Array, targets: jax.Array, norm: models.Normali
     return jnp.mean(((pred_normalized - target) / scale[None]) ** 2)
 
 
-def _schedule(cfg: TrainConfig):
+def schedule(learning_rate: float, warmup_steps: int, total_steps: int, final_fraction: float):
+    """The learning rate of every training here: a linear warm-up over ``warmup_steps`` (at
+    most a tenth of the run), then a cosine decay to ``final_fraction`` of the peak."""
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
-        peak_value=cfg.learning_rate,
-        warmup_steps=min(cfg.warmup_steps, max(1, cfg.total_steps // 10)),
-        decay_steps=max(cfg.total_steps, 2),
-        end_value=cfg.learning_rate * cfg.final_lr_fraction,
+        peak_value=learning_rate,
+        warmup_steps=min(warmup_steps, max(1, total_steps // 10)),
+        decay_steps=max(total_steps, 2),
+        end_value=learning_rate * final_fraction,
     )
+
+
+def keep_best(params, val: jax.Array, best_params, best_val: jax.Array):
+    """``(best_params, best_val)`` after an epoch that validated at ``val``: the epoch's
+    parameters where they did better (a non-finite ``val`` never does)."""
+    better = val < best_val
+    best = jax.tree.map(lambda a, b: jnp.where(better, a, b), params, best_params)
+    return best, jnp.where(better, val, best_val)
 
 
 @struct.dataclass
@@ -245,6 +255,68 @@ def prepare(cfg: TrainConfig, dataset: data_lib.Dataset) -> TrainData:
     )
 
 
+def _losses(cfg: TrainConfig, params, windows, labels, pi: PIPool, norm):
+    """``(L_SL + λ L_PI, (L_SL, L_PI))`` on a batch of windows and of PI samples."""
+    spec = cfg.spec
+    pred = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(windows)
+    target = (labels - norm.y_mean[None]) / norm.y_std[None]
+    loss_sl = jnp.mean((pred - target) ** 2)
+    if not cfg.uses_pi:
+        return loss_sl, (loss_sl, jnp.zeros(()))
+    pred_pi = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(pi.windows)
+    loss_pi = pi_loss(pred_pi, pi.targets, norm)
+    return loss_sl + cfg.lam * loss_pi, (loss_sl, loss_pi)
+
+
+def _pool(cfg: TrainConfig, state: TrainState, key, dt: float):
+    """``(pool, draws)``: the PI samples of this step. PI-WAN redraws a fresh pool every
+    ``pi_every`` steps, here on device; the other variants keep the one drawn at ``init``."""
+    if not (cfg.uses_pi and cfg.redraws):
+        return state.pool, state.pool_draws
+    redraw = (state.step % cfg.pi_every == 0) & (state.step > 0)
+    pool = jax.lax.cond(
+        redraw, lambda: draw_pi_samples(key, cfg.pi_pool, cfg, dt), lambda: state.pool
+    )
+    return pool, state.pool_draws + redraw.astype(jnp.int32)
+
+
+def _batch(cfg: TrainConfig, data: TrainData, pool: PIPool, keys, mesh):
+    """``(windows, labels, PI samples)`` of one step, each split over ``mesh``."""
+    k_ep, k_st, k_pi = keys
+    e, n = data.feats.shape[0], data.feats.shape[1]
+    ep = jax.random.randint(k_ep, (cfg.batch_size,), 0, e)
+    st = jax.random.randint(k_st, (cfg.batch_size,), cfg.window - 1, n)
+    windows = jax.vmap(lambda a, b: data_lib.window_at(data.feats, a, b, cfg.window))(ep, st)
+    windows = sharding.constrain_leading(windows, mesh)
+    labels = sharding.constrain_leading(data.accel[ep, st], mesh)
+    pick = jax.random.randint(k_pi, (cfg.pi_batch,), 0, cfg.pi_pool)
+    pi = PIPool(
+        windows=sharding.constrain_leading(pool.windows[pick], mesh),
+        targets=sharding.constrain_leading(pool.targets[pick], mesh),
+    )
+    return windows, labels, pi
+
+
+def _finite_update(optimizer, state: TrainState, grads, loss):
+    """``(params, opt_state, finite)``: the optimiser's step, or the state unchanged where the
+    loss or a gradient is not finite (the step is then counted as skipped)."""
+    finite = jnp.isfinite(loss) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+    )
+    grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+    params = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_params, state.params)
+    opt_state = jax.tree.map(lambda a, b: jnp.where(finite, a, b), opt_state, state.opt_state)
+    return params, opt_state, finite
+
+
+def _validate(spec, params, data: TrainData) -> jax.Array:
+    """The validation RMSE (m/s^2) of ``v'`` over the held-out windows."""
+    pred = jax.vmap(lambda w: models.predict(spec, params, data.norm, w))(data.val_windows)
+    return jnp.sqrt(jnp.mean(jnp.sum((pred - data.val_labels) ** 2, axis=-1)))
+
+
 def make_train(cfg: TrainConfig, mesh=None, *, dt: float = defaults.CONTROL_DT):
     """``(init, epoch, train)``: ``init(key, data) -> TrainState``, ``epoch(state, data) ->
     (state, Metrics)`` (one ``lax.scan`` over ``steps_per_epoch`` steps, then validation),
@@ -255,7 +327,12 @@ def make_train(cfg: TrainConfig, mesh=None, *, dt: float = defaults.CONTROL_DT):
     samples is split across its devices: data-parallel training, the gradient of the mean
     loss averaged across devices by XLA."""
     spec = cfg.spec
-    optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(_schedule(cfg)))
+    optimizer = optax.chain(
+        optax.clip_by_global_norm(1.0),
+        optax.adam(
+            schedule(cfg.learning_rate, cfg.warmup_steps, cfg.total_steps, cfg.final_lr_fraction)
+        ),
+    )
 
     def init(key, data: TrainData) -> TrainState:
         k_params, k_pool, k_run = jax.random.split(key, 3)
@@ -273,51 +350,14 @@ def make_train(cfg: TrainConfig, mesh=None, *, dt: float = defaults.CONTROL_DT):
             skipped=jnp.zeros((), jnp.int32),
         )
 
-    def losses(params, windows, labels, pi: PIPool, norm):
-        pred = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(windows)
-        target = (labels - norm.y_mean[None]) / norm.y_std[None]
-        loss_sl = jnp.mean((pred - target) ** 2)
-        if not cfg.uses_pi:
-            return loss_sl, (loss_sl, jnp.zeros(()))
-        pred_pi = jax.vmap(lambda w: models.predict_normalized(spec, params, norm, w))(pi.windows)
-        loss_pi = pi_loss(pred_pi, pi.targets, norm)
-        return loss_sl + cfg.lam * loss_pi, (loss_sl, loss_pi)
-
     def train_step(state: TrainState, data: TrainData):
         key, k_ep, k_st, k_pi, k_draw = jax.random.split(state.key, 5)
-        if cfg.uses_pi and cfg.redraws:
-            # The PI-WAN resampling: a fresh pool every K steps, drawn here on device.
-            redraw = (state.step % cfg.pi_every == 0) & (state.step > 0)
-            pool = jax.lax.cond(
-                redraw,
-                lambda: draw_pi_samples(k_draw, cfg.pi_pool, cfg, dt),
-                lambda: state.pool,
-            )
-            draws = state.pool_draws + redraw.astype(jnp.int32)
-        else:
-            pool, draws = state.pool, state.pool_draws
-        e, n = data.feats.shape[0], data.feats.shape[1]
-        ep = jax.random.randint(k_ep, (cfg.batch_size,), 0, e)
-        st = jax.random.randint(k_st, (cfg.batch_size,), cfg.window - 1, n)
-        windows = jax.vmap(lambda a, b: data_lib.window_at(data.feats, a, b, cfg.window))(ep, st)
-        windows = sharding.constrain_leading(windows, mesh)
-        labels = sharding.constrain_leading(data.accel[ep, st], mesh)
-        pick = jax.random.randint(k_pi, (cfg.pi_batch,), 0, cfg.pi_pool)
-        pi = PIPool(
-            windows=sharding.constrain_leading(pool.windows[pick], mesh),
-            targets=sharding.constrain_leading(pool.targets[pick], mesh),
+        pool, draws = _pool(cfg, state, k_draw, dt)
+        windows, labels, pi = _batch(cfg, data, pool, (k_ep, k_st, k_pi), mesh)
+        (loss, (loss_sl, loss_pi)), grads = jax.value_and_grad(_losses, argnums=1, has_aux=True)(
+            cfg, state.params, windows, labels, pi, data.norm
         )
-        (loss, (loss_sl, loss_pi)), grads = jax.value_and_grad(losses, has_aux=True)(
-            state.params, windows, labels, pi, data.norm
-        )
-        finite = jnp.isfinite(loss) & jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
-        )
-        grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        new_params = optax.apply_updates(state.params, updates)
-        params = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_params, state.params)
-        opt_state = jax.tree.map(lambda a, b: jnp.where(finite, a, b), opt_state, state.opt_state)
+        params, opt_state, finite = _finite_update(optimizer, state, grads, loss)
         state = state.replace(
             params=params,
             opt_state=opt_state,
@@ -334,22 +374,13 @@ def make_train(cfg: TrainConfig, mesh=None, *, dt: float = defaults.CONTROL_DT):
             jnp.where(finite, loss_pi, zero),
         )
 
-    def validate(params, data: TrainData) -> jax.Array:
-        pred = jax.vmap(lambda w: models.predict(spec, params, data.norm, w))(data.val_windows)
-        return jnp.sqrt(jnp.mean(jnp.sum((pred - data.val_labels) ** 2, axis=-1)))
-
     def epoch(state: TrainState, data: TrainData):
         state, (loss, loss_sl, loss_pi) = jax.lax.scan(
             lambda s, _: train_step(s, data), state, None, length=cfg.steps_per_epoch
         )
-        val = validate(state.params, data)
-        better = val < state.best_val
-        state = state.replace(
-            best_params=jax.tree.map(
-                lambda a, b: jnp.where(better, a, b), state.params, state.best_params
-            ),
-            best_val=jnp.where(better, val, state.best_val),
-        )
+        val = _validate(spec, state.params, data)
+        best_params, best_val = keep_best(state.params, val, state.best_params, state.best_val)
+        state = state.replace(best_params=best_params, best_val=best_val)
         metrics = Metrics(
             loss=loss.mean(),
             loss_sl=loss_sl.mean(),
@@ -374,6 +405,49 @@ def _manager(directory: Path):
 
     options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
     return ocp.CheckpointManager(directory.resolve(), options=options)
+
+
+def _resume(workdir, state: TrainState):
+    """``(manager, state, history, first epoch)``: the checkpoints of ``workdir`` (``None``:
+    none kept) and the latest epoch saved there, or ``state`` from epoch 0."""
+    if workdir is None:
+        return None, state, [], 0
+    import orbax.checkpoint as ocp
+
+    workdir = Path(workdir)
+    manager = _manager(workdir / "state")
+    # Every process must resume from the same epoch (or all collectives would diverge):
+    # process 0's reading of the directory decides.
+    latest = hosts.from_main(manager.latest_step())
+    if latest is None:
+        return manager, state, [], 0
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    state = manager.restore(latest, args=ocp.args.StandardRestore(abstract))
+    log_path = workdir / "history.json"
+    history = json.loads(log_path.read_text())[:latest] if log_path.is_file() else []
+    return manager, state, history, latest
+
+
+def _epoch_row(cfg: TrainConfig, e: int, metrics: Metrics) -> dict:
+    """The history row of epoch ``e`` (0-based), each value a list over seeds."""
+    return {
+        "epoch": e + 1,
+        "train/loss": np.asarray(metrics.loss).tolist(),
+        "train/loss_sl": np.asarray(metrics.loss_sl).tolist(),
+        "train/loss_pi": np.asarray(metrics.loss_pi).tolist(),
+        "eval/val_rmse": np.asarray(metrics.val_rmse).tolist(),
+        "train/skipped": np.asarray(metrics.skipped).tolist(),
+    }
+
+
+def _check_skipped(cfg: TrainConfig, row: dict) -> None:
+    """A ``FloatingPointError`` once more steps were skipped than ``cfg.max_skipped``."""
+    if int(np.max(row["train/skipped"])) > cfg.max_skipped:
+        raise FloatingPointError(
+            f"training {cfg.variant} skipped {max(row['train/skipped'])} steps with a "
+            f"non-finite loss or gradient (limit {cfg.max_skipped}): lower the learning "
+            "rate or check the dataset for NaN"
+        )
 
 
 def fit(
@@ -416,51 +490,22 @@ def fit(
         return fn(*args) if mesh.size > 1 else graphs.call(name, fn, args, static=static)
 
     state = stored("train-init", init_v, keys, data)
-    history: list[dict] = []
-    start_epoch = 0
-    manager = None
-    if workdir is not None:
-        import orbax.checkpoint as ocp
-
-        workdir = Path(workdir)
-        manager = _manager(workdir / "state")
-        # Every process must resume from the same epoch (or all collectives would diverge):
-        # process 0's reading of the directory decides.
-        latest = hosts.from_main(manager.latest_step())
-        if latest is not None:
-            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-            state = manager.restore(latest, args=ocp.args.StandardRestore(abstract))
-            log_path = workdir / "history.json"
-            if log_path.is_file():
-                history = json.loads(log_path.read_text())[:latest]
-            start_epoch = latest
+    manager, state, history, start_epoch = _resume(workdir, state)
     bar = io_lib.progress_bar(cfg.epochs, f"train {cfg.variant}", progress, unit="epoch")
     bar.update(start_epoch)
     for e in range(start_epoch, cfg.epochs):
         state, metrics = stored("train-epoch", epoch_v, state, data)
-        row = {
-            "epoch": e + 1,
-            "train/loss": np.asarray(metrics.loss).tolist(),
-            "train/loss_sl": np.asarray(metrics.loss_sl).tolist(),
-            "train/loss_pi": np.asarray(metrics.loss_pi).tolist(),
-            "eval/val_rmse": np.asarray(metrics.val_rmse).tolist(),
-            "train/skipped": np.asarray(metrics.skipped).tolist(),
-        }
+        row = _epoch_row(cfg, e, metrics)
         history.append(row)
         if log is not None:
             log(row)
-        if int(np.max(row["train/skipped"])) > cfg.max_skipped:
-            raise FloatingPointError(
-                f"training {cfg.variant} skipped {max(row['train/skipped'])} steps with a "
-                f"non-finite loss or gradient (limit {cfg.max_skipped}): lower the learning "
-                "rate or check the dataset for NaN"
-            )
+        _check_skipped(cfg, row)
         if manager is not None:
             import orbax.checkpoint as ocp
 
             manager.save(e + 1, args=ocp.args.StandardSave(state))
             manager.wait_until_finished()
-            io_lib.write_text(workdir / "history.json", json.dumps(history))
+            io_lib.write_text(Path(workdir) / "history.json", json.dumps(history))
             hosts.barrier(f"piwan_jax.train.fit:epoch:{e + 1}")  # every process sees both
         bar.update(1)
     bar.close()

@@ -312,7 +312,12 @@ def tune(
     cfg = TuneConfig() if cfg is None else cfg
     plant = plant or plant_lib.make("jax")
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
-    est = registry.make_estimator(controller) if estimator is None else estimator
+    if estimator is None:  # the estimator ``track`` flies under this profile and plant
+        est = registry.make_estimator(
+            controller, profile=cfg.profile().profile, aero=plant.params.aero
+        )
+    else:
+        est = estimator
     dt = plant.params.control_dt
     steps = int(round(cfg.window_seconds / dt))
     burn_in = int(round(cfg.burn_in_seconds / dt))
@@ -359,7 +364,11 @@ def flown_rmse(
     (``actuator_model``: the MPC predicts through the actuators)."""
     plant = plant or plant_lib.make("jax")
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
-    est = registry.make_estimator(controller) if estimator is None else estimator
+    if estimator is None:  # the estimator ``track`` flies under this profile and plant
+        profile = sensing_lib.resolve(sensing).profile
+        est = registry.make_estimator(controller, profile=profile, aero=plant.params.aero)
+    else:
+        est = estimator
     # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.
     mpc, est = apply(hand_set(est) if params is None else params, mpc, est)
     result = closed_loop.track_many(

@@ -274,14 +274,9 @@ def read_bag(
     return _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window, name)
 
 
-def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window, name):
-    t_cmd, cmds, cmd_frame = got["command"]
-    masks = np.array([m.type_mask for m in cmds])
-    if np.any(masks & IGNORE_RATES) or np.any(masks & IGNORE_THRUST):
-        raise ValueError(
-            f"{path}: {chosen['command']} has messages whose type_mask ignores the body rates "
-            "or the thrust: they do not command this package's inputs (rates + thrust)"
-        )
+def _pose(got, cmd_frame):
+    """``(t_pose, positions, quaternions, t_vel, velocities, velocity in body?, world frame,
+    body frame)`` of the bag's odometry, or of its pose and twist topics."""
     if "odometry" in got:
         t_pose, msgs, world = got["odometry"]
         body = msgs[0].child_frame_id
@@ -296,6 +291,62 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
         t_vel, tw, twist_frame = got["twist"]
         vel = np.array([_xyz(_twist_of(m).linear) for m in tw])
         vel_in_body = twist_frame != world
+    return t_pose, pos, quat, t_vel, vel, vel_in_body, world, body
+
+
+def _airborne(got, chosen, t):
+    """``(airborne (M,) bool, the rule)``: armed and not on the ground, where the bag says."""
+    airborne, rules = np.ones(len(t), bool), []
+    if "state" in got:
+        t_st, st, _ = got["state"]
+        airborne &= flight_log_lib.held(t_st, np.array([m.armed for m in st]), t)
+        rules.append(f"{chosen['state']}.armed")
+    if "extended_state" in got:
+        t_ex, ex, _ = got["extended_state"]
+        landed = np.array([m.landed_state for m in ex])
+        airborne &= flight_log_lib.held(t_ex, landed, t) != ON_GROUND
+        rules.append(f"{chosen['extended_state']}.landed_state != {ON_GROUND}")
+    airborne_rule = " and ".join(rules) or "every row (no State or ExtendedState topic)"
+
+    return airborne, airborne_rule
+
+
+def _accel(got, chosen, q, t):
+    """``(acceleration (M, 3) world or None, the labels' source)`` from the IMU's specific
+    force at attitudes ``q`` (ENU/FLU)."""
+    accel, labels = None, "savitzky-golay"
+    if "accel" in got:
+        t_imu, imu, imu_frame = got["accel"]
+        f = flight_log_lib.resample(t_imu, np.array([_xyz(m.linear_acceleration) for m in imu]), t)
+        f = frames.frd_to_flu(f) if frames.is_frd(imu_frame) else f
+        # the IMU measures the specific force in the body: v' = R f - g e_z
+        accel = frames.rotate(q, f) - np.array([0.0, 0.0, defaults.GRAVITY])
+        labels = f"{chosen['accel']}.linear_acceleration, v' = R f - g e_z"
+    return accel, labels
+
+
+def _setpoint(got, chosen, t):
+    """``(position set-point (M, 3) ENU or None, its source)``, each held until the next."""
+    setpoint, setpoint_source = None, None
+    if "reference" in got:
+        t_sp, sp, sp_frame = got["reference"]
+        ref = np.array([_xyz(_position_of(m)) for m in sp])
+        ref = frames.ned_to_enu(ref) if frames.is_ned(sp_frame) else ref
+        setpoint = flight_log_lib.held(t_sp, ref, t)
+        setpoint[t < t_sp[0]] = np.nan
+        setpoint_source = f"{chosen['reference']}, held"
+    return setpoint, setpoint_source
+
+
+def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window, name):
+    t_cmd, cmds, cmd_frame = got["command"]
+    masks = np.array([m.type_mask for m in cmds])
+    if np.any(masks & IGNORE_RATES) or np.any(masks & IGNORE_THRUST):
+        raise ValueError(
+            f"{path}: {chosen['command']} has messages whose type_mask ignores the body rates "
+            "or the thrust: they do not command this package's inputs (rates + thrust)"
+        )
+    t_pose, pos, quat, t_vel, vel, vel_in_body, world, body = _pose(got, cmd_frame)
     ned, frd = frames.is_ned(world), frames.is_frd(body)
 
     inside = (t_cmd >= max(t_pose[0], t_vel[0])) & (t_cmd <= min(t_pose[-1], t_vel[-1]))
@@ -318,34 +369,10 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
     thrust = np.array([m.thrust for m in cmds], dtype=float)[inside]
     u = np.concatenate([defaults.GRAVITY * thrust[:, None] / hover_thrust, rates], axis=1)
 
-    airborne, rules = np.ones(len(t), bool), []
-    if "state" in got:
-        t_st, st, _ = got["state"]
-        airborne &= flight_log_lib.held(t_st, np.array([m.armed for m in st]), t)
-        rules.append(f"{chosen['state']}.armed")
-    if "extended_state" in got:
-        t_ex, ex, _ = got["extended_state"]
-        landed = np.array([m.landed_state for m in ex])
-        airborne &= flight_log_lib.held(t_ex, landed, t) != ON_GROUND
-        rules.append(f"{chosen['extended_state']}.landed_state != {ON_GROUND}")
-    airborne_rule = " and ".join(rules) or "every row (no State or ExtendedState topic)"
-
-    accel, labels = None, "savitzky-golay"
-    if "accel" in got:
-        t_imu, imu, imu_frame = got["accel"]
-        f = flight_log_lib.resample(t_imu, np.array([_xyz(m.linear_acceleration) for m in imu]), t)
-        f = frames.frd_to_flu(f) if frames.is_frd(imu_frame) else f
-        # the IMU measures the specific force in the body: v' = R f - g e_z
-        accel = frames.rotate(q, f) - np.array([0.0, 0.0, defaults.GRAVITY])
-        labels = f"{chosen['accel']}.linear_acceleration, v' = R f - g e_z"
-    setpoint, setpoint_source = None, None
-    if "reference" in got:
-        t_sp, sp, sp_frame = got["reference"]
-        ref = np.array([_xyz(_position_of(m)) for m in sp])
-        ref = frames.ned_to_enu(ref) if frames.is_ned(sp_frame) else ref
-        setpoint = flight_log_lib.held(t_sp, ref, t)
-        setpoint[t < t_sp[0]] = np.nan
-        setpoint_source = f"{chosen['reference']}, held"
+    airborne, airborne_rule = _airborne(got, chosen, t)
+    accel, labels = _accel(got, chosen, q, t)
+    setpoint, setpoint_source = _setpoint(got, chosen, t)
+    digest = flight_log_lib.file_digest(path)  # once: the dataset's record and the log's
     extra = {
         "log": {
             "format": "rosbag1" if path.suffix.lower() == ".bag" else "rosbag2",
@@ -360,13 +387,13 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
             "labels": labels,
             "setpoint": setpoint_source,
             "airborne": airborne_rule,
-            "sha256": flight_log_lib.file_digest(path),
+            "sha256": digest,
         }
     }
     return flight_log_lib.from_rows(
         path, t, p, q, v, u, airborne, accel=accel, setpoint=setpoint, dt=dt,
         segment_seconds=segment_seconds, smooth_window=smooth_window, name=name,
-        kind="import-rosbag", extra=extra,
+        kind="import-rosbag", extra=extra, digest=digest,
     )  # fmt: skip
 
 
@@ -377,37 +404,17 @@ def _position_of(msg):
     return msg.position if hasattr(msg, "position") else _pose_of(msg).position
 
 
-def write_bag(
-    path, times, states, inputs, *, hover_thrust: float, setpoint=None, ros1: bool = False,
-    storage: str = "mcap", armed=None,
-) -> Path:  # fmt: skip
-    """Write a flight as MAVROS would record it: ``times (M,)`` s, ``states (M, 10)`` and
-    ``inputs (M, 4)`` in this package's frames, as ``/mavros/local_position/odom``
-    (Odometry, ``map`` -> ``base_link``, twist in the body frame), the commands as
-    ``/mavros/setpoint_raw/attitude`` (thrust ``u_0 * hover_thrust / g``), ``/mavros/state``
-    (``armed (M,)``, default all armed) and, given ``setpoint (M, 3)``, ``/reference``
-    (PoseStamped). ROS 2 (a bag directory, ``storage`` ``"mcap"`` or ``"sqlite3"``) or, with
-    ``ros1``, ROS 1 (a ``.bag`` file). Written beside ``path`` and renamed onto it, so an
-    interrupted write leaves nothing at ``path``; an existing ``path`` is refused."""
-    import os
-    import shutil
-    import tempfile
+_MSGTYPES = {
+    "/mavros/local_position/odom": "nav_msgs/msg/Odometry",
+    "/mavros/setpoint_raw/attitude": "mavros_msgs/msg/AttitudeTarget",
+    "/mavros/state": "mavros_msgs/msg/State",
+    "/reference": "geometry_msgs/msg/PoseStamped",
+}
 
-    path = Path(path)
-    if path.exists():
-        raise ValueError(f"{path} exists: a bag is written once; choose a new path")
-    times = np.asarray(times, dtype=float)
-    states, inputs = np.asarray(states, dtype=float), np.asarray(inputs, dtype=float)
-    m = len(times)
-    if states.shape != (m, 10) or inputs.shape != (m, 4):
-        raise ValueError(
-            f"states must be ({m}, 10) and inputs ({m}, 4), got {states.shape}, {inputs.shape}"
-        )
-    if storage not in ("mcap", "sqlite3"):
-        raise ValueError(f"storage must be 'mcap' or 'sqlite3', got {storage!r}")
-    armed = np.ones(m, bool) if armed is None else np.asarray(armed, bool)
-    store = typestore(ros1)
-    T = store.types  # noqa: N806 - message classes
+
+def _bag_streams(types, ros1, times, states, inputs, hover_thrust, setpoint, armed) -> dict:
+    """``{topic: [message per row]}`` of a flight as MAVROS records it (``write_bag``)."""
+    T = types  # noqa: N806 - message classes
 
     def header(t, frame):
         stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t % 1) * 1e9)))
@@ -459,12 +466,16 @@ def write_bag(
                 header=header(t, "map"), pose=T["geometry_msgs/msg/Pose"](
                     position=point(setpoint[k]), orientation=quat([1.0, 0.0, 0.0, 0.0])),
             ))  # fmt: skip
-    msgtypes = {
-        "/mavros/local_position/odom": "nav_msgs/msg/Odometry",
-        "/mavros/setpoint_raw/attitude": "mavros_msgs/msg/AttitudeTarget",
-        "/mavros/state": "mavros_msgs/msg/State",
-        "/reference": "geometry_msgs/msg/PoseStamped",
-    }
+    return streams
+
+
+def _write_atomic(path: Path, store, ros1: bool, storage: str, times, streams: dict) -> Path:
+    """Write ``streams`` as a bag beside ``path``, then rename it onto ``path`` (an
+    interrupted write leaves nothing there)."""
+    import os
+    import shutil
+    import tempfile
+
     path.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
@@ -484,10 +495,40 @@ def write_bag(
             )
         with writer:
             for topic, msgs in streams.items():
-                conn = writer.add_connection(topic, msgtypes[topic], typestore=store)
+                conn = writer.add_connection(topic, _MSGTYPES[topic], typestore=store)
                 for t, msg in zip(times, msgs, strict=True):
-                    writer.write(conn, int(round(t * 1e9)), serialize(msg, msgtypes[topic]))
+                    writer.write(conn, int(round(t * 1e9)), serialize(msg, _MSGTYPES[topic]))
         os.replace(target, path)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     return path
+
+
+def write_bag(
+    path, times, states, inputs, *, hover_thrust: float, setpoint=None, ros1: bool = False,
+    storage: str = "mcap", armed=None,
+) -> Path:  # fmt: skip
+    """Write a flight as MAVROS would record it: ``times (M,)`` s, ``states (M, 10)`` and
+    ``inputs (M, 4)`` in this package's frames, as ``/mavros/local_position/odom``
+    (Odometry, ``map`` -> ``base_link``, twist in the body frame), the commands as
+    ``/mavros/setpoint_raw/attitude`` (thrust ``u_0 * hover_thrust / g``), ``/mavros/state``
+    (``armed (M,)``, default all armed) and, given ``setpoint (M, 3)``, ``/reference``
+    (PoseStamped). ROS 2 (a bag directory, ``storage`` ``"mcap"`` or ``"sqlite3"``) or, with
+    ``ros1``, ROS 1 (a ``.bag`` file). Written beside ``path`` and renamed onto it, so an
+    interrupted write leaves nothing at ``path``; an existing ``path`` is refused."""
+    path = Path(path)
+    if path.exists():
+        raise ValueError(f"{path} exists: a bag is written once; choose a new path")
+    times = np.asarray(times, dtype=float)
+    states, inputs = np.asarray(states, dtype=float), np.asarray(inputs, dtype=float)
+    m = len(times)
+    if states.shape != (m, 10) or inputs.shape != (m, 4):
+        raise ValueError(
+            f"states must be ({m}, 10) and inputs ({m}, 4), got {states.shape}, {inputs.shape}"
+        )
+    if storage not in ("mcap", "sqlite3"):
+        raise ValueError(f"storage must be 'mcap' or 'sqlite3', got {storage!r}")
+    armed = np.ones(m, bool) if armed is None else np.asarray(armed, bool)
+    store = typestore(ros1)
+    streams = _bag_streams(store.types, ros1, times, states, inputs, hover_thrust, setpoint, armed)
+    return _write_atomic(path, store, ros1, storage, times, streams)

@@ -274,11 +274,12 @@ def read_csv(
 
 def from_table(
     path, header, table, *, dt, segment_seconds, smooth_window, name=None, kind="import-csv",
-    extra: dict | None = None,
+    extra: dict | None = None, digest: str | None = None,
 ):  # fmt: skip
     """The dataset of a log already read into ``table (M, C)`` with the CSV's column names
     ``header`` (what ``read_csv`` and the ULog reader share): flights by the ``episode``
-    column, resampled, cut into equal segments; ``extra`` is added to the metadata."""
+    column, resampled, cut into equal segments; ``extra`` is added to the metadata;
+    ``digest`` is the file's ``file_digest`` when the caller has it already."""
     path = Path(path)
     check_settings(dt, segment_seconds, smooth_window)
     col = {h: i for i, h in enumerate(header)}
@@ -307,7 +308,7 @@ def from_table(
         "format": dataset_lib.FORMAT,
         "kind": kind,
         "source": str(path),
-        "source_sha256": file_digest(path),
+        "source_sha256": file_digest(path) if digest is None else digest,
         "config": {
             "dt": dt,
             "segment_seconds": segment_seconds,
@@ -391,7 +392,7 @@ def held(t_from: np.ndarray, values: np.ndarray, t_to: np.ndarray) -> np.ndarray
 
 def from_rows(
     path, t, p, q, v, u, airborne, *, accel=None, setpoint=None, dt, segment_seconds,
-    smooth_window, name=None, kind, extra=None,
+    smooth_window, name=None, kind, extra=None, digest=None,
 ):  # fmt: skip
     """The dataset of a log's rows already in this package's frames (what the ULog and bag
     readers share): time stamps ``t (M,)`` s, position ``p``, attitude ``q``, velocity
@@ -416,7 +417,7 @@ def from_rows(
     table = np.concatenate([*blocks, episode[:, None].astype(float)], axis=1)[airborne]
     return from_table(
         path, ["t", *columns, EPISODE], table, dt=dt, segment_seconds=segment_seconds,
-        smooth_window=smooth_window, name=name, kind=kind, extra=extra,
+        smooth_window=smooth_window, name=name, kind=kind, extra=extra, digest=digest,
     )  # fmt: skip
 
 

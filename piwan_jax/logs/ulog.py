@@ -34,7 +34,6 @@ CSV's (``rows.from_rows``).
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +115,78 @@ def read_ulog(
     )  # fmt: skip
 
 
+def _hover(log, hover, names, t, hover_thrust, path):
+    """``(hover thrust (M,) normalised, where it came from)`` at the rows' times: the hover
+    topic, else the ``MPC_THR_HOVER`` parameter, else ``--hover-thrust``."""
+    hover_values, hover_source = None, None
+    if hover is not None and "hover_thrust" in hover:
+        ok = np.asarray(hover.get("valid", np.ones(len(hover["timestamp"]))), bool)
+        ok &= np.isfinite(np.asarray(hover["hover_thrust"], dtype=float))
+        if ok.any():
+            t_h = np.asarray(hover["timestamp"], dtype=float)[ok] * 1e-6
+            hover_values = np.interp(t, t_h, np.asarray(hover["hover_thrust"], float)[ok])
+            hover_source = f"{names['hover']}.hover_thrust"
+    if hover_values is None and "MPC_THR_HOVER" in log.initial_parameters:
+        hover_values = np.full_like(t, float(log.initial_parameters["MPC_THR_HOVER"]))
+        hover_source = "parameter MPC_THR_HOVER"
+    if hover_values is None and hover_thrust is not None:
+        hover_values, hover_source = np.full_like(t, float(hover_thrust)), "--hover-thrust"
+    if hover_values is None:
+        raise ValueError(
+            f"{path} has no hover thrust (no {names['hover']} topic, no MPC_THR_HOVER "
+            "parameter): give --hover-thrust, the normalised thrust that hovers the vehicle"
+        )
+    if not np.all((hover_values > 0) & (hover_values <= 1)):
+        raise ValueError(f"{path}: hover thrust outside (0, 1]: {hover_values.min():.3f}")
+    return hover_values, hover_source
+
+
+def _airborne(status, landed, names, t) -> np.ndarray:
+    """``(M,)`` bool: armed (and not landed, where the log says) at the rows' times."""
+    t_st = np.asarray(status["timestamp"], dtype=float) * 1e-6
+    airborne = (
+        flight_log_lib.held(t_st, _fields(status, ("arming_state",), names["status"])[:, 0], t)
+        == ARMED
+    )
+    if landed is not None:
+        t_ld = np.asarray(landed["timestamp"], dtype=float) * 1e-6
+        airborne &= flight_log_lib.held(t_ld, np.asarray(landed["landed"], dtype=float), t) == 0
+    return airborne
+
+
+def _labels(pos, names, t_pos, t, airborne):
+    """``(measured acceleration (M, 3) ENU or None, the labels' source)``: PX4's estimate
+    where it logged a finite one over every airborne row, else smoothed differences."""
+    a, labels = None, "savitzky-golay"
+    if all(k in pos for k in ("ax", "ay", "az")):
+        a = frames.ned_to_enu(
+            flight_log_lib.resample(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t)
+        )
+        if np.all(np.isfinite(a[airborne])):
+            labels = f"{names['position']}.ax/ay/az"
+        else:
+            a = None
+    return a, labels
+
+
+def _setpoint(reference, reference_name, t):
+    """``(position set-point (M, 3) ENU or None, its source)``, each held until the next."""
+    sp, setpoint_source = None, None
+    if reference is not None:
+        fields = ("position[0]", "position[1]", "position[2]")
+        if not all(f in reference for f in fields):
+            fields = ("x", "y", "z")
+        t_sp = np.asarray(reference["timestamp"], dtype=float) * 1e-6
+        # a set-point holds until the next (a step, not a ramp); NaN where PX4 controlled
+        # velocity or attitude instead of position
+        sp = frames.ned_to_enu(
+            flight_log_lib.held(t_sp, _fields(reference, fields, reference_name), t)
+        )
+        sp[t < t_sp[0]] = np.nan
+        setpoint_source = f"{reference_name}.{'/'.join(fields)}, held"
+    return sp, setpoint_source
+
+
 def from_ulog(
     log, path, *, dt, segment_seconds, smooth_window, hover_thrust, names, name=None
 ):  # fmt: skip
@@ -160,58 +231,13 @@ def from_ulog(
         thrust, thrust_field = _fields(rates, ("thrust",), names["rates"])[:, 0], "thrust"
     thrust = thrust[inside]
 
-    hover_values, hover_source = None, None
-    if hover is not None and "hover_thrust" in hover:
-        ok = np.asarray(hover.get("valid", np.ones(len(hover["timestamp"]))), bool)
-        ok &= np.isfinite(np.asarray(hover["hover_thrust"], dtype=float))
-        if ok.any():
-            t_h = np.asarray(hover["timestamp"], dtype=float)[ok] * 1e-6
-            hover_values = np.interp(t, t_h, np.asarray(hover["hover_thrust"], float)[ok])
-            hover_source = f"{names['hover']}.hover_thrust"
-    if hover_values is None and "MPC_THR_HOVER" in log.initial_parameters:
-        hover_values = np.full_like(t, float(log.initial_parameters["MPC_THR_HOVER"]))
-        hover_source = "parameter MPC_THR_HOVER"
-    if hover_values is None and hover_thrust is not None:
-        hover_values, hover_source = np.full_like(t, float(hover_thrust)), "--hover-thrust"
-    if hover_values is None:
-        raise ValueError(
-            f"{path} has no hover thrust (no {names['hover']} topic, no MPC_THR_HOVER "
-            "parameter): give --hover-thrust, the normalised thrust that hovers the vehicle"
-        )
-    if not np.all((hover_values > 0) & (hover_values <= 1)):
-        raise ValueError(f"{path}: hover thrust outside (0, 1]: {hover_values.min():.3f}")
+    hover_values, hover_source = _hover(log, hover, names, t, hover_thrust, path)
     collective = defaults.GRAVITY * thrust / hover_values
 
-    t_st = np.asarray(status["timestamp"], dtype=float) * 1e-6
-    airborne = (
-        flight_log_lib.held(t_st, _fields(status, ("arming_state",), names["status"])[:, 0], t)
-        == ARMED
-    )
-    if landed is not None:
-        t_ld = np.asarray(landed["timestamp"], dtype=float) * 1e-6
-        airborne &= flight_log_lib.held(t_ld, np.asarray(landed["landed"], dtype=float), t) == 0
-    a, labels = None, "savitzky-golay"
-    if all(k in pos for k in ("ax", "ay", "az")):
-        a = frames.ned_to_enu(
-            flight_log_lib.resample(t_pos, _fields(pos, ("ax", "ay", "az"), names["position"]), t)
-        )
-        if np.all(np.isfinite(a[airborne])):
-            labels = f"{names['position']}.ax/ay/az"
-        else:
-            a = None
-    sp, setpoint_source = None, None
-    if reference is not None:
-        fields = ("position[0]", "position[1]", "position[2]")
-        if not all(f in reference for f in fields):
-            fields = ("x", "y", "z")
-        t_sp = np.asarray(reference["timestamp"], dtype=float) * 1e-6
-        # a set-point holds until the next (a step, not a ramp); NaN where PX4 controlled
-        # velocity or attitude instead of position
-        sp = frames.ned_to_enu(
-            flight_log_lib.held(t_sp, _fields(reference, fields, reference_name), t)
-        )
-        sp[t < t_sp[0]] = np.nan
-        setpoint_source = f"{reference_name}.{'/'.join(fields)}, held"
+    airborne = _airborne(status, landed, names, t)
+    a, labels = _labels(pos, names, t_pos, t, airborne)
+    sp, setpoint_source = _setpoint(reference, reference_name, t)
+    digest = flight_log_lib.file_digest(path)  # once: the dataset's record and the log's
     extra = {
         "log": {
             "format": "ulog",
@@ -223,11 +249,11 @@ def from_ulog(
             "setpoint": setpoint_source,
             "airborne": f"{names['status']}.arming_state == {ARMED}"
             + (f" and {names['landed']}.landed == 0" if landed is not None else ""),
-            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "sha256": digest,
         }
     }
     return flight_log_lib.from_rows(
         path, t, p, q, v, np.concatenate([collective[:, None], w], axis=1), airborne,
         accel=a, setpoint=sp, dt=dt, segment_seconds=segment_seconds,
-        smooth_window=smooth_window, name=name, kind="import-ulog", extra=extra,
+        smooth_window=smooth_window, name=name, kind="import-ulog", extra=extra, digest=digest,
     )  # fmt: skip

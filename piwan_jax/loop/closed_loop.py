@@ -1,21 +1,17 @@
-"""Closed loops: the entry points that fly controllers, and the names a user reaches for.
+"""Closed loops: the entry points that fly controllers.
 
 Notation (``B`` episodes in a batch, ``P`` reference points a controller previews). The
-loop is cut into one file per stage, each importing only the stages below it:
-
-* ``piwan_jax.control.types``: the interface types (``Reference``, ``Observation``,
-  ``ControlInfo``, ``Hooks``, ``Onboard``) and the ``Controller`` protocol;
-* ``piwan_jax.loop.scenarios``: ``Scenario``, what one episode is, validated and stacked;
-* ``piwan_jax.control.flatness``: the flatness baseline (``Flatness``);
-* ``piwan_jax.control.mpc_controller``: ``MPCController`` (Nom-, learned, DOB- and oracle MPC),
-  the disturbance-aware reference and the one constructor ``mpc_controller``;
-* ``piwan_jax.loop.episode``: one batched ``lax.scan`` over an episode, and the sensing wiring.
+loop's other stages live in their own modules, each importing only those below it:
+``control.types`` (the interface types and the ``Controller`` protocol),
+``loop.scenarios`` (``Scenario``, what one episode is), ``control.flatness`` (the flatness
+baseline), ``control.mpc_controller`` (``MPCController`` and its one constructor
+``mpc_controller``), ``sim.sensing.with_sensing`` (the sensing wiring) and
+``loop.episode`` (one batched ``lax.scan`` over an episode).
 
 This module holds ``run`` (a batch of scenarios, sharded over devices), ``fly`` (the
 flatness baseline), ``track`` (one MPC episode) and ``track_many`` (a batch), and
-re-exports the names above so that ``closed_loop.X`` keeps working.
-``piwan_jax.learn.tuning`` differentiates through ``episode`` itself. The MPC benchmark closes the
-same loop around the nominal model: ``plant.make("nominal")``.
+``FlightSettings``. ``learn.tuning`` differentiates through ``loop.episode`` itself. The
+MPC benchmark closes the same loop around the nominal model: ``plant.make("nominal")``.
 """
 
 from __future__ import annotations
@@ -41,7 +37,6 @@ from piwan_jax.control.types import (
     Hooks,
 )
 from piwan_jax.estimators import disturbance as disturbance_lib
-from piwan_jax.loop import episode as episode_lib
 from piwan_jax.loop.episode import (
     FlightResult,
     episode_fn,
@@ -96,13 +91,6 @@ class FlightSettings:
         if given:
             raise ValueError(f"give settings= or {', '.join(given)}=, not both")
         return settings
-
-
-# What tests and users take from here by these names.
-checkpoint_root = registry.checkpoint_root
-make_estimator = registry.make_estimator
-_episode_jit = episode_jit  # the previous round's private names of the jitted episode
-_episode_typed_jit = episode_lib._episode_typed_jit
 
 
 def episode_steps(duration: float, control_dt: float, seconds: float | None = None) -> int:
@@ -220,9 +208,9 @@ def track(
       seconds: the episode's length (the trajectory's duration by default).
       correction: ``(3,)`` m/s^2, a constant acceleration added to the MPC's nominal model
         (zero by default), e.g. to study a disturbance term or differentiate through it.
-      estimator: overrides the controller's disturbance estimator (``make_estimator``),
+      estimator: overrides the controller's disturbance estimator (``registry.make_estimator``),
         e.g. to change ``N_T`` or ``Λ``.
-      models_dir: where named variants are loaded from (``checkpoint_root``).
+      models_dir: where named variants are loaded from (``registry.checkpoint_root``).
       t0: ``()`` s, the start time on the trajectory.
       x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).

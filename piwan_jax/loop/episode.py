@@ -146,6 +146,8 @@ def _zero_output(plant: plant_lib.Plant, ps, hooks: Hooks) -> plant_lib.StepOutp
     )
 
 
+# Over 80 lines, one of three: the step is one closure over the episode's static settings,
+# and cutting it would thread a dozen of them through every piece of the scan body.
 def episode(
     plant: plant_lib.Plant,
     controller,

@@ -232,6 +232,8 @@ def _rate_matrix(rates: jax.Array) -> jax.Array:
     )
 
 
+# Over 80 lines, one of three: RK4's four stages written out block by block, in order, so
+# that the MPC's linearisation reads as the derivation it checks against.
 def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
     """Exact Jacobians ``(d x' / d x (10, 10), d x' / d u (10, 4))`` of ``step(x, u, dt)``.
 

@@ -245,6 +245,8 @@ def _twin_substep(params: QuadParams, qpos, qvel, rotor, ctrl, f_ext, mass_scale
     return jnp.concatenate([pos, quat]), jnp.concatenate([vel, omega]), rotor_next
 
 
+# Over 80 lines, one of three: the MJX and the twin branches scan the same closures of one
+# substep's forces (rate loop, motors, aerodynamics: ``model.physics``) and its record.
 def step(
     plant: Plant,
     ps: PlantState,

@@ -1,0 +1,83 @@
+"""The registry of named controllers: one entry per controller, read by every caller."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import LONG_S
+
+import piwan_jax as pw
+from piwan_jax import cli
+from piwan_jax.base import defaults
+from piwan_jax.control import mpc_controller, registry
+from piwan_jax.estimators import disturbance
+from piwan_jax.evaluation import tracking
+
+NAME = "test-stiff-dob"  # a test-only variant: the observer at twice the paper's gain
+
+
+def _stiff_observer(req: registry.Request):
+    # its own code: everything else (lookup, term, sweeps, the command) is the registry's
+    return disturbance.make("dob", gain=2.0 * jnp.asarray(req.gain), every=req.every)
+
+
+@pytest.fixture
+def stiff():
+    entry = registry.register(registry.Entry(NAME, _stiff_observer))
+    yield entry
+    registry.unregister(NAME)
+
+
+def test_the_shipped_entries_are_the_shipped_names_and_name_their_terms():
+    assert registry.names() == defaults.CONTROLLERS
+    assert set(registry.TERM_NAMES) == set(mpc_controller.TERMS)
+    assert {n for n in registry.names() if registry.term_of(n) != "held"} == {
+        "physics-dob", defaults.PHYSICS_VARIANT, "oracle",
+    }  # fmt: skip
+    assert [n for n in registry.names() if registry.entry(n).network] == [
+        *defaults.VARIANTS, *defaults.DERIVED,
+    ]  # fmt: skip
+    assert registry.entry("pi-wan-adaptive").model == "pi-wan"
+    oracle = mpc_controller.mpc_controller("oracle")
+    assert oracle.extra_fields == ("truth",) and mpc_controller.mpc_controller().extra_fields == ()
+    actuated = mpc_controller.mpc_controller("oracle", actuator_model=True)
+    assert actuated.extra_fields == ("truth", "actuators")
+
+
+def test_bad_entries_are_refused_with_what_to_fix():
+    with pytest.raises(ValueError, match="unknown term 'lidar'"):
+        registry.Entry("x", _stiff_observer, term="lidar")
+    with pytest.raises(ValueError, match="non-empty word"):
+        registry.Entry("a/b", _stiff_observer)
+    with pytest.raises(ValueError, match="registered already"):
+        registry.register(registry.Entry("dob", _stiff_observer))
+    with pytest.raises(ValueError, match="ships with the package"):
+        registry.unregister("dob")
+    with pytest.raises(ValueError, match="unknown controller 'test-stiff-dob'"):
+        registry.check(NAME)
+
+
+def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
+    stiff, twin_plant, capsys
+):
+    kw = dict(plant=twin_plant, seconds=LONG_S)
+    mine = pw.closed_loop.track(NAME, "warped_ellipse", (5.0, 0.0), **kw)
+    # the same episode as the observer given that estimator by hand
+    by_hand = _stiff_observer(registry.Request("dob"))
+    dob = pw.closed_loop.track("dob", "warped_ellipse", (5.0, 0.0), estimator=by_hand, **kw)
+    np.testing.assert_array_equal(np.asarray(mine.states), np.asarray(dob.states))
+    shipped = pw.closed_loop.track("dob", "warped_ellipse", (5.0, 0.0), **kw)
+    assert float(mine.rmse) != float(shipped.rmse)  # the gain it was given counts
+    sweep = tracking.wind_sweep(
+        (NAME,), trajectory_names=("warped_ellipse",), wind_x=(5.0,), wind_y=(0.0,),
+        progress=False, **kw,
+    )  # fmt: skip
+    assert np.asarray(sweep["rmse"][NAME]).shape == (1, 1, 1)
+    np.testing.assert_allclose(np.asarray(sweep["rmse"][NAME]).ravel(), float(mine.rmse), 1e-6)
+    argv = ["track", "--controller", NAME, "--backend", "jax", "--trajectory", "warped_ellipse",
+            "--wind", "5,0", "--seconds", str(LONG_S), "--json"]  # fmt: skip
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["controller"] == NAME
+    np.testing.assert_allclose(out["rmse"], float(mine.rmse), rtol=1e-6)
