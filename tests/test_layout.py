@@ -532,3 +532,18 @@ def test_the_public_contract_and_the_readme_names_are_importable_as_written():
                         assert hasattr(getattr(pw, inner.attr), node.attr), (page.name, node.attr)
                         seen += 1
     assert seen >= 8
+
+
+def test_at_most_three_library_functions_are_over_80_lines_each_with_its_reason():
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        lines = path.read_text().splitlines()
+        for node in ast.walk(ast.parse("\n".join(lines))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                if node.end_lineno - node.lineno + 1 > 80:
+                    first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                    above = "\n".join(lines[max(0, first - 4) : first - 1])
+                    long.append((f"{path.relative_to(PACKAGE)}:{node.name}", above))
+    assert len(long) <= 3, [name for name, _ in long]
+    for name, above in long:
+        assert "# Over 80 lines" in above, f"{name} needs a one-line reason above it"
