@@ -67,8 +67,11 @@ def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
     by_hand = _stiff_observer(registry.Request("dob"))
     dob = pw.closed_loop.track("dob", "warped_ellipse", (5.0, 0.0), estimator=by_hand, **kw)
     np.testing.assert_array_equal(np.asarray(mine.states), np.asarray(dob.states))
-    shipped = pw.closed_loop.track("dob", "warped_ellipse", (5.0, 0.0), **kw)
-    assert float(mine.rmse) != float(shipped.rmse)  # the gain it was given counts
+    # the gain it was given counts (the paper's observer: test_sensing's graph, shared)
+    plain = pw.closed_loop.track(
+        "dob", "warped_ellipse", (5.0, 0.0), estimator=disturbance.make("dob"), **kw
+    )
+    assert float(mine.rmse) != float(plain.rmse)
     sweep = tracking.wind_sweep(
         (NAME,), trajectory_names=("warped_ellipse",), wind_x=(5.0,), wind_y=(0.0,),
         progress=False, **kw,
