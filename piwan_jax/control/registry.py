@@ -262,21 +262,23 @@ def _observer(req: Request) -> disturbance_lib.Estimator:
     return _with_tuned(est, tuned)
 
 
+def _model(req: Request) -> checkpoint.TrainedModel:
+    """The request's trained model: the one it brings, else the lookup rule's."""
+    if req.model is not None:
+        return req.model
+    return load_model(req.controller, req.models_dir, req.profile, req.aero)
+
+
 def _learned(req: Request) -> disturbance_lib.Estimator:
     # a trained variant or a model directory
-    model = req.model
-    if model is None:
-        model = load_model(req.controller, req.models_dir, req.profile, req.aero)
     return disturbance_lib.make(
-        "model", model=model, seed=req.seed, gain=req.gain, n_t=req.n_t, every=req.every
+        "model", model=_model(req), seed=req.seed, gain=req.gain, n_t=req.n_t, every=req.every
     )
 
 
 def _along_horizon(req: Request, adaptive: bool) -> disturbance_lib.Estimator:
     # PI-WAN's model with its residual along the horizon (and online adaptation)
-    model = req.model
-    if model is None:
-        model = load_model(req.controller, req.models_dir, req.profile, req.aero)
+    model = _model(req)
     tuned = req.tuned
     if tuned is None:
         tuned = _tuned(adaptation_file(req.controller, req.models_dir), req.controller)

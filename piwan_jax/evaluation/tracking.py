@@ -9,6 +9,7 @@ flying a list of cells (trajectory, wind, mass and drag scale) in one batched ep
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -131,8 +132,6 @@ def flight_settings(settings=None, **flight):
     (``"aware"`` or ``"paper"``), ``actuator_model`` (every MPC predicts through the
     actuators), ``sensing`` (a profile) and ``sensing_seeds`` (``sensing_seed=s``: the one
     seed ``s``). Every sweep here takes them the same way; any other keyword is refused."""
-    import dataclasses
-
     from piwan_jax.loop import closed_loop
 
     if "sensing_seed" in flight:
@@ -385,8 +384,6 @@ def disturbance_matrix(
       flight: the other fields of ``closed_loop.FlightSettings`` (``flight_settings``), for
         every profile.
     """
-    import dataclasses
-
     if "sensing" in flight:
         raise ValueError("the matrix flies every profile of sensings=; give no sensing=")
     base = flight_settings(None, **flight)

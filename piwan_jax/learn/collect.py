@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -230,8 +231,6 @@ def find_test(path, aero: str = "basic") -> dataset_lib.Dataset | None:
     """The test dataset saved at ``path``, ``None`` when there is none yet (collect it with
     ``collect_test``), or a ``ValueError`` when it was flown under other aerodynamics than
     ``aero="full"`` asks for."""
-    from pathlib import Path
-
     path = Path(path)
     test = dataset_lib.load(path) if path.is_file() else None
     if test is not None and aero == "full" and test.aero != "full":
