@@ -32,6 +32,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--controllers", default="pi-wan,physics-dob,pi-wan-physics")
     parser.add_argument("--aero", default="full", choices=("basic", "full"))
+    parser.add_argument("--rate-loop", default="p", choices=("p", "pid"))
+    parser.add_argument(
+        "--actuator-model", action="store_true",
+        help="every MPC predicts through the actuators (17 states, 23 under the PID)",
+    )  # fmt: skip
     parser.add_argument("--batches", default="1,64")
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--repeats", type=int, default=3)
@@ -42,14 +47,16 @@ def main(argv=None) -> int:
         pw.control.registry.check(n)
     if "pi-wan" not in names:
         parser.error("--controllers must include pi-wan (the costs are relative to it)")
-    plant = pw.plant.make("jax", aero=args.aero)
+    plant = pw.plant.make("jax", aero=args.aero, rate_loop=args.rate_loop)
     batches = [int(b) for b in args.batches.split(",") if b]
     rows = {}
     for batch in batches:
         best = dict.fromkeys(names, 0.0)
         for _ in range(args.repeats):
             for n in names:
-                per_s, _ = bench_mpc._throughput(plant, batch, args.seconds, 1, controller=n)
+                per_s, _ = bench_mpc._throughput(
+                    plant, batch, args.seconds, 1, controller=n, actuator_model=args.actuator_model
+                )
                 best[n] = max(best[n], per_s)
         rows[str(batch)] = {
             n: {"steps_per_s": best[n], "cost_vs_pi_wan": best["pi-wan"] / best[n]} for n in names
@@ -58,6 +65,8 @@ def main(argv=None) -> int:
         "command": "python experiments/bench_step_cost.py "
         + shlex.join(sys.argv[1:] if argv is None else list(argv)),
         "aero": args.aero,
+        "rate_loop": args.rate_loop,
+        "actuator_model": args.actuator_model,
         "seconds": args.seconds,
         "repeats": args.repeats,
         "batches": rows,

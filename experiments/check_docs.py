@@ -19,7 +19,9 @@ record and how the table is made of it::
   by ``+``), ``label=`` the rows' labels (``;`` between them, ``_`` for a space);
 * ``solvers``: the single-solve comparison of ``bench_mpc``; ``loops``: its batched loops on
   all cores; ``train``: ``bench_train``'s training throughput;
-* ``demo``: what ``piwan demo`` printed, from its ``--json`` object.
+* ``demo``: what ``piwan demo`` printed, from its ``--json`` object;
+* ``horizon``: the prediction along the horizon (``evaluate --prediction --horizon``),
+  ``flight=`` one flight's.
 
 ``python experiments/check_docs.py`` prints one JSON object (pages, tables, the tables that
 differ, the links that do not resolve) and exits 1 when anything is off; ``--write``
@@ -193,8 +195,17 @@ def _rows(record: dict, opts: dict) -> str:
     return "\n".join(lines)
 
 
+def _horizon(record: dict, opts: dict) -> str:
+    """``evaluate --prediction --horizon``'s table (``prediction.horizon_markdown``), overall
+    or of one ``flight=``."""
+    from piwan_jax.evaluation import prediction
+
+    return prediction.horizon_markdown(record["horizon"], opts.get("flight"))
+
+
 RENDERERS = {
     "rows": _rows,
+    "horizon": _horizon,
     "demo": _demo,
     "checks": _checks,
     "paper": _paper,

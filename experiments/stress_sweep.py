@@ -33,6 +33,12 @@ def main(argv=None) -> int:
         "--reference", choices=defaults.REFERENCES, default=defaults.DEFAULT_REFERENCE
     )
     parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
+    parser.add_argument("--aero", choices=pw.model.vehicle.AERO, default="basic")
+    parser.add_argument("--rate-loop", choices=pw.model.vehicle.RATE_LOOPS, default="p")
+    parser.add_argument(
+        "--actuator-model", action="store_true",
+        help="every MPC predicts through the actuators (the rotors' lag and the rate loop)",
+    )  # fmt: skip
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sensing", choices=defaults.SENSING_PROFILES, default="ideal")
@@ -49,7 +55,8 @@ def main(argv=None) -> int:
         gust=args.gust,
         mass_scales=scales,
         drag_scales=scales,
-        plant=pw.plant.make(args.backend),
+        plant=pw.plant.make(args.backend, aero=args.aero, rate_loop=args.rate_loop),
+        actuator_model=args.actuator_model,
         seconds=args.seconds,
         seed=args.seed,
         progress=not args.json,
@@ -59,6 +66,9 @@ def main(argv=None) -> int:
     )
     out.update(
         backend=args.backend,
+        aero=args.aero,
+        rate_loop=args.rate_loop,
+        actuator_model=args.actuator_model,
         seconds=args.seconds or 20.0,
         wall_s=round(time.perf_counter() - start, 1),
         machine=f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",

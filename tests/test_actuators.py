@@ -1,6 +1,8 @@
 """The MPC's actuator model: the plant's rotor lag and rate loop in the prediction
 (``dynamics.ActuatedDynamics``), its Jacobians, its limit and what the controller does with it."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,30 +27,36 @@ def _actuated(plant, inner=None, loop_dt="plant"):
     return dynamics.actuated(inner, prm.motor_tau, prm.rate_gain, loop)
 
 
-def _state(rng, n: int = 1):
-    """``n`` scattered 17-states ``(17, n)``: attitudes, velocities, actuators off hover."""
+def _state(rng, n: int = 1, n_act: int = N_ACT):
+    """``n`` scattered states ``(10 + n_act, n)``: attitudes, velocities, actuators off
+    hover."""
     x = np.tile(np.asarray(nominal.hover_state(jnp.zeros(3))), (n, 1))
     x[:, :3] += rng.uniform(-1, 1, (n, 3))
     q = np.array([1.0, 0.0, 0.0, 0.0]) + rng.uniform(-0.2, 0.2, (n, 4))
     x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
     x[:, 7:] += rng.uniform(-2, 2, (n, 3))
-    a = np.concatenate([rng.uniform(8, 11, (n, 1)), rng.uniform(-1, 1, (n, 6))], axis=1)
+    a = np.concatenate([rng.uniform(8, 11, (n, 1)), rng.uniform(-1, 1, (n, n_act - 1))], axis=1)
     u = np.concatenate([rng.uniform(8, 11, (n, 1)), rng.uniform(-1, 1, (n, 3))], axis=1)
     return jnp.asarray(np.concatenate([x, a], 1).T, jnp.float32), jnp.asarray(u.T, jnp.float32)
 
 
-def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_plant):
+@pytest.mark.parametrize("rate_loop", ["p", "pid"])
+def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_plant, rate_loop):
     """1 s of random unsaturated commands, one per control period: the model's applied
-    thrust, body rates and their rates of change against the twin's own (its rotors'
-    collective thrust, its body rates), error within 2 % of each one's range."""
+    thrust, body rates and their rates of change (under the PID also its integrator and
+    last measured rates) against the twin's own (its rotors' collective thrust, its body
+    rates, its rate loop's state), error within 2 % of each one's range, both rate loops."""
+    if rate_loop == "pid":
+        twin_plant = pw.plant.make("jax", rate_loop="pid")
     prm = twin_plant.params
-    dyn = _actuated(twin_plant)
+    dyn = dynamics.for_vehicle(dynamics.NominalDynamics(prm.control_dt), prm)
+    assert dyn.actuator_dim == (N_ACT if rate_loop == "p" else dynamics.PID_DIM)
     steps = int(round(1.0 / prm.control_dt))
     rng = np.random.default_rng(0)
     cmds = jnp.asarray(rng.uniform([8.0, -1, -1, -0.5], [11.5, 1, 1, 0.5], (steps, 4)), jnp.float32)
     wind = pw.wind.still()
     x0 = nominal.hover_state(jnp.zeros(3))
-    a0 = jnp.concatenate([nominal.hover_input(), jnp.zeros(3)])
+    a0 = dyn.steady(nominal.hover_input())
 
     @jax.jit
     def fly(cmds):
@@ -57,8 +65,7 @@ def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_p
             ps, _ = pw.plant.step(twin_plant, ps, u, wind)
             a, _ = dyn.lag(a, u, prm.control_dt)
             act = pw.plant.privileged(("actuators",), ps, wind, 1.0, 1.0, params=prm)["actuators"]
-            true = jnp.concatenate([act.thrust[None], act.rates, act.rate_accel])
-            return (ps, a), (a, true)
+            return (ps, a), (a, dyn.from_actuators(act, a.dtype))
 
         _, out = jax.lax.scan(body, (pw.plant.init(twin_plant, x0, wind), a0), cmds)
         return out
@@ -69,11 +76,15 @@ def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_p
     np.testing.assert_array_less(np.abs(pred - true).max(0), 0.02 * span)
 
 
-@pytest.mark.parametrize("inner", ["nominal", "horizon"])
+@pytest.mark.parametrize("inner", ["nominal", "horizon", "nominal-pid"])
 def test_jacobians_equal_jacfwd_one_problem_and_batch_minor(twin_plant, inner):
     dt = twin_plant.params.control_dt
+    prm = twin_plant.params
+    if inner == "nominal-pid":
+        prm = dataclasses.replace(prm, rate_loop="pid")
+    n = nominal.STATE_DIM + dynamics.actuator_dim(prm.rate_law)
     rng = np.random.default_rng(1)
-    x, u = _state(rng, 3)
+    x, u = _state(rng, 3, n - nominal.STATE_DIM)
     if inner == "horizon":
         model = dynamics.HorizonDynamics(dt)
         p = dynamics.HorizonInput(
@@ -83,9 +94,9 @@ def test_jacobians_equal_jacfwd_one_problem_and_batch_minor(twin_plant, inner):
     else:
         model = dynamics.NominalDynamics(dt)
         p = jnp.asarray(rng.uniform(-2, 2, (3, 3)), jnp.float32)
-    dyn = _actuated(twin_plant, model)
-    jx, ju = jax.jit(dyn.jacobians)(x, u, p)  # batch-minor: (17, 17, 3), (17, 4, 3)
-    assert jx.shape == (17, 17, 3) and ju.shape == (17, 4, 3)
+    dyn = dynamics.for_vehicle(model, prm)
+    jx, ju = jax.jit(dyn.jacobians)(x, u, p)  # batch-minor: (n, n, 3), (n, 4, 3)
+    assert jx.shape == (n, n, 3) and ju.shape == (n, 4, 3)
     for b in range(3):
         pb = jax.tree.map(lambda a, b=b: a[..., b], p)
         ax, au = jax.jacfwd(dyn, argnums=(0, 1))(x[:, b], u[:, b], pb)

@@ -3,10 +3,12 @@ one JSON object with the keys its issue names."""
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import piwan_jax as pw
 from experiments import bench_mpc, bench_plant
 
 pytestmark = pytest.mark.slow  # experiment smokes: the slow tier (`pytest -m slow`)
@@ -125,8 +127,10 @@ def test_stress_sweep_takes_a_sensing_profile(capsys):
     argv = ["--json", "--backend", "jax", "--seconds", "0.2", "--controllers", "dob"]
     argv += ["--trajectories", "spiral", "--speeds", "4", "--scales", "1"]
     argv += ["--sensing", "mocap", "--sensing-set", "pos_sigma=0.002", "--sensing-seed", "2"]
+    argv += ["--aero", "full", "--rate-loop", "pid"]
     assert stress_sweep.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
+    assert result["aero"] == "full" and result["rate_loop"] == "pid"
     assert result["sensing"]["profile"] == "mocap" and result["sensing"]["pos_sigma"] == 0.002
     assert result["sensing"]["seeds"] == [2]
     assert result["controllers"]["dob"]["non_finite_episodes"] == 0
@@ -270,6 +274,98 @@ def test_choose_remainder_and_bench_step_cost_print_their_keys(capsys, tmp_path)
     out = json.loads(capsys.readouterr().out)
     row = out["batches"]["1"]
     assert row["pi-wan"]["cost_vs_pi_wan"] == 1.0 and row["pi-wan-physics"]["steps_per_s"] > 0
+
+
+def test_rate_loop_table_flies_both_loops_and_bench_step_cost_takes_them(capsys):
+    from experiments import bench_step_cost, rate_loop_table
+
+    argv = ["--seconds", "0.5", "--backend", "jax", "--controllers", "dob,oracle", "--cases",
+            "1", "--json"]  # fmt: skip
+    assert rate_loop_table.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r[1] for r in out["rows"]] == ["p", "pid"]
+    assert len(out["runs"]) == 4 and all(np.isfinite(r["rmse"]) for r in out["runs"])
+    assert "--rate-loop pid" in out["runs"][-1]["command"]
+    argv = ["--controllers", "pi-wan", "--batches", "1", "--seconds", "0.5", "--repeats", "1",
+            "--rate-loop", "pid", "--actuator-model", "--json"]  # fmt: skip
+    assert bench_step_cost.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rate_loop"] == "pid" and out["actuator_model"] is True
+    assert out["batches"]["1"]["pi-wan"]["steps_per_s"] > 0
+
+
+def _neural_fly_log(path, result, hover=0.48):
+    """A flight in Neural-Fly's CSV layout (lists in cells, quaternion scalar last, throttle
+    over the hover throttle) from a simulated one: what ``neural_fly_csv`` reads."""
+    import csv
+
+    import jax
+    import jax.numpy as jnp
+
+    from piwan_jax.model import nominal
+
+    states = np.asarray(result.states, dtype=float)
+    inputs = np.asarray(result.inputs, dtype=float)
+    rot = np.asarray(jax.vmap(nominal.quat_to_rot)(jnp.asarray(states[:, 3:7])))
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["", "t", "p", "p_d", "v", "v_d", "q", "R", "w", "T_sp", "q_sp",
+                    "hover_throttle", "fa", "pwm"])  # fmt: skip
+        for i, (x, u) in enumerate(zip(states, inputs, strict=True)):
+            q = [*x[4:7], x[3]]
+            w.writerow([i, 0.02 * i, json.dumps(x[:3].tolist()),
+                        json.dumps((x[:3] + 0.1).tolist()), json.dumps(x[7:].tolist()), "[0, 0, 0]",
+                        json.dumps(q), json.dumps(rot[i].tolist()), json.dumps(u[1:].tolist()),
+                        json.dumps([float(u[0]) / 9.81 * hover]), json.dumps(q),
+                        json.dumps([hover]), "[0, 0, 0]", "[0, 0, 0, 0]"])  # fmt: skip
+    return states, inputs
+
+
+def test_neural_fly_logs_convert_and_every_log_scores_along_the_horizon(tmp_path, capsys):
+    """``neural_fly_csv`` turns Neural-Fly's layout into the importer's CSV (state, thrust and
+    set-point back to 1e-5); ``piwan evaluate --prediction --horizon`` then runs on it, on a
+    ULog (the shipped PX4 sample) and on a bag alike."""
+    from experiments import neural_fly_csv
+    from piwan_jax import cli
+    from piwan_jax.logs import rows
+    from piwan_jax.loop import closed_loop
+
+    plant = pw.plant.make("jax")
+    flight = closed_loop.track("nom", "circle", (3.0, 1.0), plant=plant, seconds=6.0)
+    states, inputs = _neural_fly_log(tmp_path / "nf.csv", flight)
+    out_csv = tmp_path / "converted.csv"
+    assert neural_fly_csv.main([str(tmp_path / "nf.csv"), "--out", str(out_csv), "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["flights"] == {"0": "nf.csv"} and record["rows"] == len(states)
+    header, table = rows._read_table(out_csv)
+    col = {h: i for i, h in enumerate(header)}
+    back = table[:, [col[c] for c in (*rows.POSITION, *rows.QUATERNION, *rows.VELOCITY)]]
+    np.testing.assert_allclose(back, states, atol=1e-5)
+    np.testing.assert_allclose(table[:, col["thrust"]], inputs[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(table[:, col["px_d"]], states[:, 0] + 0.1, atol=1e-6)
+
+    def horizon(log, *extra):
+        data = tmp_path / f"{Path(log).stem}.npz"
+        assert cli.main(["import", str(log), "--out", str(data), *extra, "--json"]) == 0
+        capsys.readouterr()
+        argv = ["evaluate", "--prediction", "--horizon", "0.1,0.2", "--test-data", str(data),
+                "--json"]  # fmt: skip
+        assert cli.main(argv) == 0
+        table = json.loads(capsys.readouterr().out)["horizon"]
+        assert table["steps"] == [1, 5, 10] and "physics-dob (input held)" in table["overall"]
+        assert all(np.isfinite(c["mean"]) for row in table["overall"].values() for c in row)
+        return table
+
+    horizon(out_csv, "--segment-seconds", "2.5")
+    horizon(Path(__file__).parent / "data" / "sample_px4_events.ulg")
+    pytest.importorskip("rosbags")
+    from experiments import write_sample_bag
+
+    bag = tmp_path / "bag"
+    argv = ["--out", str(bag), "--trajectory", "circle", "--wind", "3,1", "--seconds", "3.0"]
+    assert write_sample_bag.main([*argv, "--json"]) == 0
+    hover = json.loads(capsys.readouterr().out)["hover_thrust"]
+    horizon(bag, "--hover-thrust", str(hover), "--segment-seconds", "1.5")
 
 
 def test_write_sample_bag_writes_a_bag_the_importer_reads(tmp_path, capsys):

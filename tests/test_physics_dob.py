@@ -15,6 +15,7 @@ from piwan_jax import cli
 from piwan_jax.control import mpc_controller, registry
 from piwan_jax.estimators import aero_filter, identify
 from piwan_jax.estimators import remainder as remainder_lib
+from piwan_jax.evaluation import prediction
 from piwan_jax.learn import collect, train_remainder, tuning
 from piwan_jax.learn import dataset as data_lib
 from piwan_jax.loop import closed_loop, scenarios
@@ -325,6 +326,76 @@ def test_one_step_predictions_use_only_the_steps_before(grid_data):
     ours = rmse(preds[1:])
     theirs = rmse(pw.estimators.disturbance.one_step_predictions(dob, states, inputs, accel)[1:])
     assert ours < theirs
+
+
+def test_along_the_horizon_one_step_is_table_one(full_grid_data):
+    """``evaluation.prediction``'s rows along the horizon on the suite's ``full`` flights:
+    at one step each equals Table I's one-step row episode by episode; holding gets worse
+    with the horizon, and the rows that cannot look ahead (the observer, nom) are not
+    re-scored with a held input."""
+    data = full_grid_data
+    online = {
+        "dob": [registry.make_estimator("dob")],
+        "physics-dob": [registry.make_estimator("physics-dob", aero="full")],
+    }
+    steps = prediction.horizon_steps((0.1, 0.4), data.control_dt)
+    assert steps == (1, 5, 20)
+    sq = prediction.horizon_errors(data, {}, 20, online, steps)
+    count = sq.pop("_count")
+    table_one = prediction.prediction_rmse(data, {}, 20, online)
+    for row in ("nom", "dob", "physics-dob"):
+        per_episode = np.sqrt(sq[row][0][:, 0] / count[:, 0])
+        want = [table_one[row][e][0] for e in range(data.num_episodes)]
+        np.testing.assert_allclose(per_episode, want, rtol=1e-5)
+    assert set(sq) == {"nom", "dob", "physics-dob", "physics-dob" + prediction.HELD}
+    table = prediction.horizon_table(data, {}, 20, online, (0.1, 0.4))
+    at = lambda row, i: table["overall"][row][i]["mean"]  # noqa: E731
+    assert table["horizons_s"] == [0.02, 0.1, 0.4]
+    assert at("dob", 2) > 5 * at("dob", 0)  # holding gets worse with the horizon
+    assert "| physics-dob (input held) |" in prediction.horizon_markdown(table)
+    with pytest.raises(ValueError, match="whole number"):
+        prediction.horizon_steps((0.03,), data.control_dt)
+
+
+def test_along_the_horizon_reads_only_the_past_and_the_stand_in(full_grid_data):
+    """Changing the flight after now everywhere but at the stand-in leaves the prediction
+    of now for that step unchanged; changing the stand-in moves it."""
+    est = registry.make_estimator("physics-dob", aero="full")
+    states, inputs, accel = (jnp.asarray(a[:1]) for a in (
+        full_grid_data.states, full_grid_data.inputs, full_grid_data.accel))  # fmt: skip
+    t, k = 60, 20
+    run = prediction._lookahead((1, k), False)
+    before = np.asarray(run(est, states, inputs, accel))[0, 1, t]
+    rows = jnp.arange(states.shape[1])
+    future = ((rows > t) & (rows != t + k - 1))[None, :, None]
+    vel = jnp.asarray([0, 0, 0, 0, 0, 0, 0, 1.0, 1.0, 0])[None, None]
+    thrust = jnp.asarray([1.0, 0, 0, 0])[None, None]
+    noisy = run(est, states + 0.5 * future * vel, inputs + 2.0 * future * thrust,
+                accel + 3.0 * future)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(noisy)[0, 1, t], before)
+    stand_in = (rows == t + k - 1)[None, :, None]
+    moved = run(est, states + 2.0 * stand_in * vel, inputs, accel)
+    assert np.abs(np.asarray(moved)[0, 1, t] - before).max() > 0.05
+
+
+@pytest.mark.slow  # 10 s flights: the filter settles (in 3 s it has not), a graph of its own
+def test_along_the_horizon_the_drag_law_beats_holding_on_a_full_flight():
+    """0.4 s ahead (20 steps) on 10 s flights of the twin under ``full``: physics-dob, its
+    drag law at the recorded state there, predicts v' better than the observer's held
+    residual, with the input of then or of now."""
+    cfg = collect.CollectConfig(
+        wind_x=(2.0, 6.0), wind_y=(-3.0, 3.0), trajectories=("circle", "spiral"),
+        seconds=10.0, backend="jax", chunk=8, aero="full",
+    )  # fmt: skip
+    data = collect.collect(cfg, progress=False)
+    online = {
+        "dob": [registry.make_estimator("dob")],
+        "physics-dob": [registry.make_estimator("physics-dob", aero="full")],
+    }
+    table = prediction.horizon_table(data, {}, 20, online, (0.4,))
+    at = lambda row: table["overall"][row][1]["mean"]  # noqa: E731
+    assert at("physics-dob") < 0.95 * at("dob"), table["overall"]
+    assert at("physics-dob" + prediction.HELD) < at("dob")
 
 
 # The slow tier: 57 s of tracing and compiling on 2 cores (the drag law's Jacobians in the

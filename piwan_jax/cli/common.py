@@ -27,6 +27,8 @@ def _emit(args, out: dict, text) -> int:
         lines.append(f"  figure: {out['figure']}")
     if getattr(args, "aero", None) is not None:
         out.setdefault("aero", args.aero)  # every answer says which plant flew
+    if getattr(args, "rate_loop", None) is not None:
+        out.setdefault("rate_loop", args.rate_loop)
     if hosts.is_main():  # over several processes, one copy of the answer
         print(json.dumps(out) if getattr(args, "json", False) else "\n".join(lines))
     return 0
@@ -167,22 +169,28 @@ def _flights(args, plant, *, seconds, models_dir):
 
 
 def _plant(args):
-    """The plant a command flies: ``--backend`` with ``--aero``."""
+    """The plant a command flies: ``--backend`` with ``--aero`` and ``--rate-loop``."""
     from piwan_jax.sim import plant
 
-    return plant.make(args.backend, aero=getattr(args, "aero", None))
+    return plant.make(
+        args.backend, aero=getattr(args, "aero", None), rate_loop=getattr(args, "rate_loop", None)
+    )
 
 
 def _aero_flag(args) -> str:
-    """`` --aero full`` for a caption when the plant is not the default one."""
+    """`` --aero full --rate-loop pid`` for a caption, the flags of a plant other than the
+    default one."""
     aero = getattr(args, "aero", "basic")
-    return "" if aero == "basic" else f" --aero {aero}"
+    rate_loop = getattr(args, "rate_loop", "p")
+    return ("" if aero == "basic" else f" --aero {aero}") + (
+        "" if rate_loop == "p" else f" --rate-loop {rate_loop}"
+    )
 
 
 def _add_aero_args(sub) -> None:
-    """``--aero`` beside ``--backend`` on every command that flies (``sub``: the parser's
-    subcommands)."""
-    from piwan_jax.model.vehicle import AERO
+    """``--aero`` and ``--rate-loop`` beside ``--backend`` on every command that flies
+    (``sub``: the parser's subcommands)."""
+    from piwan_jax.model.vehicle import AERO, RATE_LOOPS
 
     for p in sub.choices.values():
         if p.get_default("backend") is not None:
@@ -191,6 +199,12 @@ def _add_aero_args(sub) -> None:
                 help="the plant's aerodynamics: basic (rotor and parasitic drag; the shipped "
                 "models' plant) or full (adds translational lift, induced inflow and the "
                 "rotors' moments, per rotor; see docs/architecture.md)",
+            )  # fmt: skip
+            p.add_argument(
+                "--rate-loop", choices=RATE_LOOPS, default="p",
+                help="the plant's body-rate loop: p (proportional; every shipped model's "
+                "plant) or pid (PX4's mc_rate_control: an integrator that rejects steady "
+                "moments, D on the measured rate; see docs/architecture.md)",
             )  # fmt: skip
 
 

@@ -56,6 +56,7 @@ def _cmd_collect(args) -> int:
         seconds=args.seconds,
         backend=args.backend,
         aero=args.aero,
+        rate_loop=args.rate_loop,
         seed=args.seed,
         sensing=args.sensing,
         sensing_set=args.sensing_set,

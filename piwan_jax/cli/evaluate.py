@@ -58,13 +58,27 @@ def _cmd_reproduce(args) -> int:
     report = reproduce.run(
         args.profile, args.out, backend=args.backend, reference=args.reference,
         sensing=_sensing(args), sensing_seeds=args.sensing_seeds,
-        actuator_model=args.actuator_model, aero=args.aero,
+        actuator_model=args.actuator_model, aero=args.aero, rate_loop=args.rate_loop,
     )  # fmt: skip
     from piwan_jax.base import hosts
 
     if hosts.is_main():
         print(f"report: {report}")
     return 0
+
+
+def _seconds_list(text: str) -> tuple[float, ...]:
+    import argparse
+
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or not all(0 < v < float("inf") for v in values):
+        raise argparse.ArgumentTypeError(
+            f"expected positive seconds separated by commas (e.g. 0.1,0.2,0.4), got {text!r}"
+        )
+    return values
 
 
 def _setup_sweep(sub) -> None:
@@ -114,6 +128,7 @@ def _cmd_sweep(args) -> int:
     sweep["wall_s"] = round(time.perf_counter() - start, 1)
     sweep["backend"] = args.backend
     sweep["aero"] = args.aero
+    sweep["rate_loop"] = args.rate_loop
     out_dir = Path(args.out)
     io.write_text(out_dir / "sweep.json", json.dumps(sweep))
     caption = (
@@ -159,6 +174,12 @@ def _setup_evaluate(sub) -> None:
         "--flight LOG: the controller that flew a log, against the log's set-point.",
     )
     ev.add_argument("--prediction", action="store_true", help="Table I")
+    ev.add_argument(
+        "--horizon", type=_seconds_list, default=None, metavar="S,S,...",
+        help="with --prediction: score every estimator along the MPC's horizon too, these "
+        "many seconds ahead (e.g. 0.1,0.2,0.4), the recorded future state and input standing "
+        "in for the MPC's prediction (docs/results.md)",
+    )  # fmt: skip
     ev.add_argument("--tracking", action="store_true", help="Table II (closed loop)")
     ev.add_argument(
         "--matrix",
@@ -183,7 +204,8 @@ def _setup_evaluate(sub) -> None:
     ev.add_argument("--models", default=None, help=_MODELS_HELP)
     ev.add_argument(
         "--test-data", default=None,
-        help="collected when missing (default data/test.npz, under --aero full data/full/test.npz)",
+        help="collected when missing (default data/test.npz; under --aero full data/full/test.npz, "
+        "under --rate-loop pid data[/full]/pid/test.npz)",
     )  # fmt: skip
     ev.add_argument(
         "--flight", default=None, metavar="LOG_OR_DATASET",
@@ -305,20 +327,24 @@ def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax.learn import collect, dataset
 
     asked = getattr(args, "aero", "basic")
-    default = "data/full/test.npz" if asked == "full" else "data/test.npz"
-    test_path = Path(args.test_data or default)
-    test = collect.find_test(test_path, asked)
+    rate_loop = getattr(args, "rate_loop", "p")
+    levels = [w for w, d in ((asked, "basic"), (rate_loop, "p")) if w != d]
+    test_path = Path(args.test_data or Path("data", *levels, "test.npz"))
+    test = collect.find_test(test_path, asked, rate_loop)
     aero = test.aero if test is not None else asked
-    # The models of the profile the test data are sensed with and of the aerodynamics they
-    # were flown under (the one lookup rule), found before any test data is collected.
-    dirs = {v: registry.model_directory(v, root, args.sensing, aero) for v in defaults.VARIANTS}
+    # The models of the profile the test data are sensed with and of the plant they were
+    # flown on (the one lookup rule), found before any test data is collected.
+    dirs = {
+        v: registry.model_directory(v, root, args.sensing, aero, rate_loop)
+        for v in defaults.VARIANTS
+    }
     trained = {v: checkpoint.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
         raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
     if test is None:
         test = collect.collect_test(
             seconds=args.seconds, progress=not args.json, sensing=args.sensing,
-            sensing_set=args.sensing_set, aero=aero,
+            sensing_set=args.sensing_set, aero=aero, rate_loop=rate_loop,
         )  # fmt: skip
         dataset.save(test, test_path)
     window = max(m.spec.window for m in trained.values())
@@ -327,9 +353,14 @@ def _evaluate_prediction(args, root: Path) -> None:
             f"{test_path} has episodes of {test.steps} steps, shorter than the models' window "
             f"of {window}: nothing to score (import with a longer --segment-seconds)"
         )
-    online = prediction.online_estimators(trained, models_dir=root, aero=test.aero)
+    online = prediction.online_estimators(
+        trained, models_dir=root, aero=test.aero, rate_loop=test.rate_loop
+    )
+    if args.horizon:  # refused before anything is scored
+        prediction.horizon_steps(args.horizon, test.control_dt)
     table = prediction.prediction_table(test, trained, window, online)
     table["aero"] = test.aero
+    table["rate_loop"] = test.rate_loop
     table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
     head = (
         f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "
@@ -348,5 +379,15 @@ def _evaluate_prediction(args, root: Path) -> None:
         text = (
             f"{head}, per flight of {test_path} ({table['episodes']} episodes)\n"
             + prediction.markdown_by_flight(table)
+        )
+    if args.horizon:
+        everyone = prediction.horizon_estimators(
+            trained, models_dir=root, aero=test.aero, rate_loop=test.rate_loop
+        )
+        table["horizon"] = prediction.horizon_table(test, trained, window, everyone, args.horizon)
+        text += (
+            "\n\nAlong the horizon: RMSE of v' [m/s^2] pooled over every row, the recorded "
+            "state and input ahead standing in for the MPC's prediction (rows that cannot look "
+            "ahead hold their value of now)\n" + prediction.horizon_markdown(table["horizon"])
         )
     _emit(args, table, text)

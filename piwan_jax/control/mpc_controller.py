@@ -6,7 +6,8 @@ model holds the ``basic`` drag law at its filter's wind and coefficients
 (``PhysicsDynamics``), and ``pi-wan-physics``, the same with its learned remainder (an
 acceleration and a body-rate offset) at every predicted state; and the ``oracle``, whose
 prediction model holds the plant's own aerodynamic law at the true wind (the floor of the
-force models: it takes the commanded rates as flown).
+force models; with the actuator model also the law's moments and a payload's inertia on the
+rates, ``OracleMomentDynamics``).
 
 Also here: the disturbance-aware reference (what the MPC tracks with ``reference="aware"``)
 and ``mpc_controller``, the one constructor of every named controller (the closed loop's
@@ -90,6 +91,30 @@ class OracleDynamics:
 
     def __call__(self, x, u, p: OracleInput):
         return _with_residual(self, x, u, p)
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleMomentDynamics(OracleDynamics):
+    """The oracle's model: ``OracleDynamics`` and what else turns the body, which the
+    actuator model (``dynamics.ActuatedDynamics``) adds to the rate loop's work, held over
+    each step: the law's moment (``full``) and a payload's inertia (the rotors' torque turns
+    a heavier vehicle less). Without the actuator model the rates are the commanded ones and
+    this goes unused."""
+
+    def moment(self, x, a, p: OracleInput) -> jax.Array:
+        """``(3,)`` rad/s^2, body frame, at ``x`` and the actuators ``a`` (the applied thrust
+        and rates first, then the rotors' torque over the nominal inertia): the law's moment
+        over the vehicle's inertia, and what a payload takes off the rotors' torque."""
+        prm, truth = self.params, p.truth
+        applied, spin = a[dynamics.APPLIED], a[dynamics.SPIN]
+        q, v = x[nominal.QUAT], x[nominal.VEL]
+        thrust = jnp.clip(applied[0], 0.0, prm.thrust_max)
+        rotor = jnp.full(4, prm.mass * thrust / 4.0, x.dtype)
+        _, torque = physics.aero_wrench(
+            prm, q, v, applied[1:], truth.wind.astype(x.dtype), rotor, truth.drag_scale
+        )
+        inertia = jnp.asarray(prm.inertia, x.dtype) * truth.mass_scale
+        return nominal.rotate_inv(q, torque) / inertia + spin * (1.0 / truth.mass_scale - 1.0)
 
 
 def _with_residual(model, x, u, p):
@@ -241,7 +266,8 @@ class OracleTerm(HeldTerm):
     privileged: tuple[str, ...] = ("truth",)
 
     def dynamics(self, mpc, est, params):
-        return OracleDynamics(mpc.dt, params)
+        # what turns the body beyond the rate loop, read only through the actuator model
+        return OracleMomentDynamics(mpc.dt, params)
 
     def initial_input(self, est, est0, correction, dtype):
         return _oracle_input(None, correction, dtype)
@@ -275,8 +301,9 @@ class MPCControllerState:
     # what a horizon estimator last handed the MPC (held between its refreshes); None for
     # an estimate held over the horizon
     horizon: dynamics.HorizonInput | None = None
-    # (7,) with the actuator model: the actuators' state at the last observation (thrust,
-    # body rates and their rates of change), as the controller's own commands drove them
+    # (7,) or (13,) with the actuator model: the actuators' state at the last observation
+    # (thrust, body rates, their rates of change; the PID's integrator and last rates), as
+    # the controller's own commands drove them
     applied: jax.Array | None = None
 
 
@@ -285,14 +312,15 @@ class SolveInput:
     """What one MPC step hands its solver, and keeps for after it."""
 
     x: jax.Array  # (n,) the state the solve starts from (past the actuation delay); n = 17
-    # with the actuator model (the applied thrust and rates after [p, q, v]), else 10
+    # with the actuator model (the applied thrust and rates after [p, q, v]; 23 under the
+    # PID rate loop), else 10
     x_ref: jax.Array  # (H + 1, n) the reference it tracks (the actuators': u_ref)
     u_ref: jax.Array  # (H, 4)
     p_model: Any  # the prediction model's input (per stage for a horizon estimator)
     disturbance: jax.Array  # (3,) the acceleration added to f_nom now, for the record
     estimator: disturbance_lib.EstimatorState
     horizon: dynamics.HorizonInput | None
-    applied: jax.Array | None  # (7,) the actuators at the observation (actuator model)
+    applied: jax.Array | None  # (7,) or (13,) the actuators at the observation
 
 
 @struct.dataclass
@@ -398,10 +426,7 @@ class MPCController:
         m, _ = self.onboard.split
         applied = None
         if self.actuated:  # at the first reference input, the rates steady
-            u0 = reference.inputs[0].astype(x0.dtype)
-            applied = jnp.concatenate(
-                [u0, jnp.zeros(dynamics.ACTUATOR_DIM - u0.shape[0], u0.dtype)]
-            )
+            applied = self.mpc.dynamics.steady(reference.inputs[0].astype(x0.dtype))
         x_model = x0 if applied is None else jnp.concatenate([x0, applied])
         return MPCControllerState(
             mpc=mpc_lib.init(self.mpc, x_model, reference.inputs[:-1], p0),
@@ -452,7 +477,7 @@ class MPCController:
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
     def _actuators(self, state: MPCControllerState, obs: Observation):
-        """``(now (7,), mean (4,))``: the actuators' state at this observation and the mean
+        """``(now (7,) or (13,), mean (4,))``: the actuators' state at this observation and the mean
         input they applied over the step just flown, driven by the commands the plant
         received from the last estimate on (the oracle's now: the plant's own)."""
         lag = self.mpc.dynamics
@@ -464,9 +489,7 @@ class MPCController:
         now = jnp.where(state.started, a, state.applied)
         mean = jnp.where(state.started, mean, before)
         if "actuators" in self.extra_fields and obs.actuators is not None:
-            truth = obs.actuators
-            now = jnp.concatenate([truth.thrust[None], truth.rates, truth.rate_accel])
-            now = now.astype(mean.dtype)
+            now = lag.from_actuators(obs.actuators, mean.dtype)
         return now, mean
 
     def _along_horizon(self, state, est_state, x, reference: Reference, now):
@@ -548,7 +571,7 @@ class MPCController:
         x_ref = reference.states
         if self.actuated:  # the actuators' reference: the reference inputs (zero weight)
             u = reference.inputs.astype(x_ref.dtype)
-            rest = jnp.zeros((u.shape[0], dynamics.ACTUATOR_DIM - u.shape[1]), u.dtype)
+            rest = jnp.zeros((u.shape[0], self.mpc.dynamics.actuator_dim - u.shape[1]), u.dtype)
             x_ref = jnp.concatenate([x_ref, u, rest], axis=1)
         return SolveInput(
             x=x, x_ref=x_ref, u_ref=reference.inputs[:-1], p_model=p_model,
@@ -697,7 +720,7 @@ def mpc_controller(
     params = _params(plant)
     est = (
         registry.make_estimator(
-            controller, models_dir=models_dir, profile=profile, aero=params.aero
+            controller, models_dir=models_dir, profile=profile, **registry.plant_keys(params)
         )
         if estimator is None
         else estimator
@@ -706,10 +729,8 @@ def mpc_controller(
     mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
     mpc = mpc.replace(dynamics=term.dynamics(mpc, est, params))
     if actuator_model:
-        prm = params
-        # the plant's rate loop runs once per physics step (``dynamics.actuator_matrices``)
-        dyn = dynamics.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
-        mpc = mpc.replace(dynamics=dyn)
+        # the plant's rate loop, once per physics step (``dynamics.actuator_system``)
+        mpc = mpc.replace(dynamics=dynamics.for_vehicle(mpc.dynamics, params))
     return MPCController(
         mpc=mpc,
         estimator=est,

@@ -11,14 +11,17 @@ Named variants are looked up by one rule, the same for every command and API cal
 
 The library reads ``$PIWAN_CHECKPOINTS`` but never writes it: a directory is passed, not set.
 
-Within a root, a model is found by the plant's aerodynamics and the sensing profile together
-(``model_directory``): ``<root>/<aero>/<profile>/<variant>``, the first that exists of
+Within a root, a model is found by the plant's aerodynamics, its body-rate loop and the
+sensing profile together (``model_directory``): ``<root>/<aero>/<rate loop>/<profile>/
+<variant>``, the first that exists of
 
-1. the model of both (``full/mocap/pi-wan``; the ``basic`` and ``ideal`` levels are not
-   written: ``mocap/pi-wan``, ``full/pi-wan``, ``pi-wan``);
-2. the aerodynamics' ideal-sensing model (``full/pi-wan``);
-3. the profile's model of the basic plant (``mocap/pi-wan``);
-4. the root's model (``pi-wan``),
+1. the model of all three (``full/pid/mocap/pi-wan``; the ``basic``, ``p`` and ``ideal``
+   levels are not written: ``mocap/pi-wan``, ``full/pi-wan``, ``pid/pi-wan``, ``pi-wan``);
+2. the aerodynamics' ideal-sensing model of the rate loop (``full/pid/pi-wan``);
+3. the profile's model of the basic plant with the rate loop (``pid/mocap/pi-wan``), then
+   that rate loop's root model (``pid/pi-wan``);
+4. the same four for the P rate loop (``full/mocap/pi-wan``, ``full/pi-wan``,
+   ``mocap/pi-wan``, ``pi-wan``: every model trained before the PID existed),
 
 with a one-line notice on stderr whenever it is not the first. physics-dob's file follows
 the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's; none ships for
@@ -62,6 +65,7 @@ class Request:
     profile: str = "ideal"
     tuned: dict | None = None  # overrides the settings file (``{}``: the defaults)
     aero: str = "basic"
+    rate_loop: str = "p"  # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,11 +172,15 @@ _NOTICED: set = set()
 
 
 def model_directory(
-    controller: str, models_dir=None, profile: str = "ideal", aero: str = "basic"
+    controller: str,
+    models_dir=None,
+    profile: str = "ideal",
+    aero: str = "basic",
+    rate_loop: str = "p",
 ) -> Path:
-    """The directory of a learned controller's model for a sensing ``profile`` and the
-    plant's aerodynamics ``aero``, by the module's rule (a notice on stderr when it falls
-    back)."""
+    """The directory of a learned controller's model for a sensing ``profile``, the
+    plant's aerodynamics ``aero`` and its rate loop ``rate_loop``, by the module's rule (a
+    notice on stderr when it falls back)."""
     check(controller)
     found = _ENTRIES.get(controller)
     if found is None or found.model is None:
@@ -180,41 +188,61 @@ def model_directory(
     controller = found.model
     root = checkpoint_root(models_dir)
     levels = [
-        (a, p) for a in dict.fromkeys((aero, "basic")) for p in dict.fromkeys((profile, "ideal"))
+        (r, a, p)
+        for r in dict.fromkeys((rate_loop, "p"))
+        for a in dict.fromkeys((aero, "basic"))
+        for p in dict.fromkeys((profile, "ideal"))
     ]
-    found = [model_path(root, controller, p, a) for a, p in levels]
+    found = [model_path(root, controller, p, a, r) for r, a, p in levels]
     chosen = next((d for d in found if d.is_dir()), found[-1])
     if chosen != found[0]:
-        wanted = " ".join(w for w in (profile, f"{aero}-aero") if w not in ("ideal", "basic-aero"))
+        asked = (profile, f"{aero}-aero", f"{rate_loop}-rate-loop")
+        wanted = " ".join(w for w in asked if w not in ("ideal", "basic-aero", "p-rate-loop"))
         _notice(
-            (profile, aero, controller, str(root)),
+            (profile, aero, rate_loop, controller, str(root)),
             f"notice: no {wanted} model of {controller} in {root}; using {chosen}",
         )
     return chosen
 
 
-def model_path(root, model: str, profile: str = "ideal", aero: str = "basic") -> Path:
-    """Where ``model`` of ``profile`` and ``aero`` lives in a root, the first level of the
-    lookup rule (``<root>[/<aero>][/<profile>]/<model>``); where a trainer writes it."""
-    return Path(root).joinpath(*_levels(aero, profile), model)
+def model_path(
+    root, model: str, profile: str = "ideal", aero: str = "basic", rate_loop: str = "p"
+) -> Path:
+    """Where ``model`` of ``profile``, ``aero`` and ``rate_loop`` lives in a root, the first
+    level of the lookup rule (``<root>[/<aero>][/pid][/<profile>]/<model>``); where a
+    trainer writes it."""
+    return Path(root).joinpath(*_levels(aero, profile, rate_loop), model)
 
 
-def _levels(aero: str, profile: str) -> tuple[str, ...]:
-    """The sub-directories of a root for ``aero`` and ``profile`` (none for the defaults)."""
+def _levels(aero: str, profile: str, rate_loop: str = "p") -> tuple[str, ...]:
+    """The sub-directories of a root for ``aero``, ``rate_loop`` and ``profile`` (none for
+    the defaults)."""
     return tuple(
         level
-        for level, default in ((aero, "basic"), (profile, defaults.DEFAULT_SENSING))
+        for level, default in (
+            (aero, "basic"), (rate_loop, "p"), (profile, defaults.DEFAULT_SENSING)
+        )
         if level != default
-    )
+    )  # fmt: skip
+
+
+def plant_keys(params) -> dict:
+    """``{"aero": ..., "rate_loop": ...}`` of a vehicle's parameters
+    (``vehicle.QuadParams``): the plant's levels of the lookup rule, as keywords."""
+    return {"aero": params.aero, "rate_loop": params.rate_loop}
 
 
 def load_model(
-    controller: str, models_dir=None, profile: str = "ideal", aero: str = "basic"
+    controller: str,
+    models_dir=None,
+    profile: str = "ideal",
+    aero: str = "basic",
+    rate_loop: str = "p",
 ) -> checkpoint.TrainedModel:
     """The trained model behind a learned controller name or a model directory."""
     if not is_learned(check(controller)):
         raise ValueError(f"controller {controller!r} has no trained model")
-    return checkpoint.load_model(model_directory(controller, models_dir, profile, aero))
+    return checkpoint.load_model(model_directory(controller, models_dir, profile, aero, rate_loop))
 
 
 def make_estimator(
@@ -229,11 +257,13 @@ def make_estimator(
     profile: str = "ideal",
     tuned: dict | None = None,
     aero: str = "basic",
+    rate_loop: str = "p",
 ) -> disturbance_lib.Estimator:
     """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
     is in its prediction model), ``dob`` the observer, a variant name its model (training
-    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile`` and plant
-    aerodynamics ``aero``, see ``model_directory``), or any model directory; ``model``
+    seed ``seed``) from ``checkpoint_root(models_dir)`` (per sensing ``profile``, plant
+    aerodynamics ``aero`` and rate loop ``rate_loop``, see ``model_directory``), or any
+    model directory; ``model``
     reuses one already loaded.
     ``pi-wan-horizon`` and ``pi-wan-adaptive`` are PI-WAN's model with the residual along
     the horizon (and online adaptation); their tuned parameters come from the model
@@ -241,7 +271,8 @@ def make_estimator(
     else the defaults; ``tuned`` (``{}``: the defaults) overrides the file."""
     check(controller)
     request = Request(controller, seed=seed, gain=gain, n_t=n_t, every=every, model=model,
-                      models_dir=models_dir, profile=profile, tuned=tuned, aero=aero)  # fmt: skip
+                      models_dir=models_dir, profile=profile, tuned=tuned, aero=aero,
+                      rate_loop=rate_loop)  # fmt: skip
     found = _ENTRIES.get(controller)
     return (found.estimator if found is not None else _learned)(request)
 
@@ -266,7 +297,7 @@ def _model(req: Request) -> checkpoint.TrainedModel:
     """The request's trained model: the one it brings, else the lookup rule's."""
     if req.model is not None:
         return req.model
-    return load_model(req.controller, req.models_dir, req.profile, req.aero)
+    return load_model(req.controller, req.models_dir, req.profile, req.aero, req.rate_loop)
 
 
 def _learned(req: Request) -> disturbance_lib.Estimator:
@@ -296,7 +327,7 @@ def _along_horizon(req: Request, adaptive: bool) -> disturbance_lib.Estimator:
 def _physics(req: Request, learned: bool) -> disturbance_lib.Estimator:
     return physics_estimator(
         models_dir=req.models_dir, profile=req.profile, gain=req.gain, every=req.every,
-        tuned=req.tuned, aero=req.aero, learned=learned,
+        tuned=req.tuned, aero=req.aero, learned=learned, rate_loop=req.rate_loop,
     )  # fmt: skip
 
 
@@ -348,7 +379,7 @@ def physics_file(models_dir=None, aero: str = "basic") -> Path:
 def physics_estimator(
     *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
     every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None, aero: str = "basic",
-    learned: bool = False, bound: str | None = None,
+    learned: bool = False, bound: str | None = None, rate_loop: str = "p",
 ) -> disturbance_lib.Estimator:  # fmt: skip
     """``physics-dob``'s estimator from ``physics_file(models_dir)`` (the shipped one, with a
     notice, when that root has none): the identified coefficients and the settings tuned
@@ -370,8 +401,9 @@ def physics_estimator(
     record = identify.read(path)
     learned_term, own_profiles = None, {}
     if learned:
-        where = model_directory(defaults.PHYSICS_VARIANT, models_dir, profile, aero)
-        shipped = model_directory(defaults.PHYSICS_VARIANT, shipped_root(), profile, aero)
+        keys = (profile, aero, rate_loop)
+        where = model_directory(defaults.PHYSICS_VARIANT, models_dir, *keys)
+        shipped = model_directory(defaults.PHYSICS_VARIANT, shipped_root(), *keys)
         if not (where / remainder_lib.FILE).is_file() and (shipped / remainder_lib.FILE).is_file():
             # as physics-dob flies the shipped coefficients where a root has none
             _notice(("remainder", str(where)), f"notice: no {where / remainder_lib.FILE}; "

@@ -464,3 +464,46 @@ def one_step_predictions(est: Estimator, states, inputs, accel_meas) -> jax.Arra
 
     _, preds = jax.lax.scan(body, init(est, states[0], inputs[0]), (states, inputs, accel_meas))
     return preds
+
+
+def states_before(est: Estimator, states, inputs, accel_meas) -> EstimatorState:
+    """The estimator's state before each step of a recorded flight is observed, stacked
+    ``(N, ...)``: row ``k`` has seen the steps ``0..k-1`` (``states (N, 10)``, ``inputs
+    (N, 4)``, measured ``accel_meas (N, 3)``), what ``one_step_predictions`` predicts from."""
+
+    def body(st, row):
+        x, u, a = row
+        return observe(est, st, x, u, a), st
+
+    _, before = jax.lax.scan(body, init(est, states[0], inputs[0]), (states, inputs, accel_meas))
+    return before
+
+
+def lookahead(est: Estimator, state: EstimatorState, now, ahead, model_input=None) -> jax.Array:
+    """``v'`` ``(3,)`` predicted for a step later in the flight from what is known now: the
+    estimator's ``state``, the state and input of now ``now = (x, u)`` and the stand-in for
+    the MPC's prediction ``ahead = (x, u)``, the state and input the step starts from.
+
+    What cannot look ahead holds its disturbance of now (the observer, a model's window);
+    the drag law (``physics``) is evaluated at the stand-in, and a model along the horizon
+    (``horizon_points``) at a window of the history continued by the stand-in's row alone, as
+    ``along_horizon`` hands the MPC (its change from now, times ``horizon_gain``).
+    ``model_input``: the input the estimator's model reads at the stand-in (default
+    ``ahead``'s; the input of now holds it). ``ahead = now`` gives ``one_step_predictions``."""
+    (x_now, u_now), (x_ahead, u_ahead) = now, ahead
+    u_model = u_ahead if model_input is None else model_input
+    g = thrust_gain(est, state)
+    pred = nominal.accel(x_ahead, u_ahead.at[0].multiply(1.0 + g))
+    if est.horizon_points:
+
+        def residual(x, u):
+            window = jnp.concatenate([state.history[1:], models.features(x, u)[None]])
+            return models.predict(est.spec, est.params, est.norm, window) - nominal.accel(x, u)
+
+        beta = est.horizon_gain.astype(x_now.dtype)
+        change = residual(x_ahead, u_model) - residual(x_now, u_now)
+        base = state.estimate + beta * change
+        pred = pred + est.gain * _corrected(est, state, base)[0]
+    else:
+        pred = pred + disturbance(est, state)
+    return pred + law_accel(est, state, x_ahead, u_model)

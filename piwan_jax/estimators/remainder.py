@@ -137,20 +137,17 @@ class Remainder:
 
 def applied_rates(controls: jax.Array, dt: float, vehicle: QuadParams | None = None):
     """``(E, N, 3)`` rad/s: the mean body rate over each step that the actuator model
-    (``dynamics.ActuatedDynamics``, ``vehicle``'s lag and rate-loop gains) gives for the
+    (``dynamics.ActuatedDynamics``, ``vehicle``'s lag and rate loop) gives for the
     recorded commands ``controls (E, N, 4)``, from actuators settled on the first command."""
     vehicle = QuadParams() if vehicle is None else vehicle
-    model = dynamics.ActuatedDynamics(
-        inner=None, motor_tau=vehicle.motor_tau, rate_gain=tuple(vehicle.rate_gain),
-        loop_dt=vehicle.physics_dt,
-    )  # fmt: skip
+    model = dynamics.for_vehicle(None, vehicle)
     return _applied(model, controls, float(dt))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
 def _applied(model, controls, dt: float):
     def episode(u_seq):
-        a0 = jnp.concatenate([u_seq[0], jnp.zeros(3, u_seq.dtype)])
+        a0 = model.steady(u_seq[0])
 
         def body(a, u):
             a_next, applied = model.lag(a, u, dt)

@@ -37,15 +37,17 @@ def _episode_rmse(pred, true) -> float:
 ONLINE_ROW = "pi-wan + online correction"  # Table I's row for what pi-wan-adaptive hands over
 
 
-def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> dict:
+def online_estimators(
+    trained: dict, models_dir=None, aero: str = "basic", rate_loop: str = "p"
+) -> dict:
     """The one-step rows of Table I beyond the models: ``pi-wan + online correction`` (the
     ``pi-wan-adaptive`` estimator on PI-WAN's model, one per seed) when PI-WAN is among
     ``trained``, the observer ``dob`` and ``physics-dob`` (its drag law at the step's state
     plus its observer, from the steps before only; its coefficients and settings from
     ``models_dir``'s ``physics-dob.json`` of the plant's aerodynamics ``aero``, else the
     shipped ones) and ``pi-wan-physics`` (the same with its learned remainder, from
-    ``models_dir``'s model of ``aero``, else the shipped one): ``{row: [estimator per
-    seed]}``."""
+    ``models_dir``'s model of ``aero`` and ``rate_loop``, else the shipped one): ``{row:
+    [estimator per seed]}``."""
     out = {}
     if "pi-wan" in trained:
         model = trained["pi-wan"]
@@ -56,7 +58,9 @@ def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> di
     out["dob"] = [registry.make_estimator("dob")]
     out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir, aero=aero)]
     out[defaults.PHYSICS_VARIANT] = [
-        registry.make_estimator(defaults.PHYSICS_VARIANT, models_dir=models_dir, aero=aero)
+        registry.make_estimator(
+            defaults.PHYSICS_VARIANT, models_dir=models_dir, aero=aero, rate_loop=rate_loop
+        )
     ]
     return out
 
@@ -64,11 +68,16 @@ def online_estimators(trained: dict, models_dir=None, aero: str = "basic") -> di
 def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
     """``(M,)``-ordered one-step predictions of an estimator over every episode, at the
     steps ``all_windows`` scores (``window - 1`` on), from the recorded measurements."""
-    dt = float(test.control_dt)
-    if est.physics is not None and est.physics.dt != dt:  # a filter runs at the rows' period
-        est = est.replace(physics=est.physics.replace(dt=dt), dt=dt)
+    est = _at_period(est, float(test.control_dt))
     preds = np.asarray(_replay()(est, test.states, test.inputs, test.accel))  # (E, N, 3)
     return preds[:, window - 1 :].reshape(-1, 3)
+
+
+def _at_period(est, dt: float):
+    """``est`` with its filter run at the rows' period ``dt``."""
+    if est.physics is not None and est.physics.dt != dt:
+        est = est.replace(physics=est.physics.replace(dt=dt), dt=dt)
+    return est
 
 
 @functools.lru_cache(maxsize=1)
@@ -226,4 +235,191 @@ def markdown_by_flight(table: dict) -> str:
             for c in cells
         ]
         lines.append(f"| {model} | " + " | ".join(text) + " |")
+    return "\n".join(lines)
+
+
+# --- along the horizon ----------------------------------------------------------------------
+
+HELD = " (input held)"  # the suffix of a look-ahead row flown with the input of now held
+
+
+def horizon_steps(horizons, dt: float) -> tuple[int, ...]:
+    """Steps ahead ``k`` (``1`` first: Table I's one-step rows) of ``horizons`` in seconds at
+    the rows' period ``dt``: ``k = h / dt``, the stage of the MPC's horizon that ends ``h``
+    after now; ``ValueError`` unless each is a positive whole number of periods."""
+    steps = [1]
+    for h in horizons:
+        k = float(h) / float(dt)
+        if not (np.isfinite(k) and k >= 1 and abs(k - round(k)) < 1e-6):
+            raise ValueError(
+                f"--horizon {h} s is not a positive whole number of the data's period {dt} s"
+            )
+        if int(round(k)) not in steps:
+            steps.append(int(round(k)))
+    return tuple(steps)
+
+
+def horizon_estimators(trained: dict, models_dir=None, aero: str = "basic", rate_loop="p"):
+    """``online_estimators`` and ``pi-wan-horizon`` (PI-WAN's model along the horizon) when
+    PI-WAN is among ``trained``: every estimator the horizon table scores online."""
+    out = online_estimators(trained, models_dir, aero, rate_loop)
+    if "pi-wan" in trained:
+        model = trained["pi-wan"]
+        out["pi-wan-horizon"] = [
+            registry.make_estimator("pi-wan-horizon", seed=s, model=model, models_dir=models_dir)
+            for s in range(model.seeds)
+        ]
+    return out
+
+
+def looks_ahead(est) -> bool:
+    """True for an estimator whose disturbance changes with the predicted state (the drag
+    law, a model along the horizon); the others hold theirs."""
+    return est.kind == "physics" or bool(est.horizon_points)
+
+
+@functools.lru_cache(maxsize=4)
+def _lookahead(steps: tuple[int, ...], held: bool):
+    """``(E, K, N, 3)`` predictions of ``v'`` at every step ``t`` for the step ``k - 1`` later
+    (the stand-in: the recorded state and input there, the last row where it runs out),
+    from the steps before ``t`` only; jitted once per horizon set."""
+    import jax
+    import jax.numpy as jnp
+
+    from piwan_jax.estimators import disturbance as disturbance_lib
+
+    def episode(est, states, inputs, accel):
+        before = disturbance_lib.states_before(est, states, inputs, accel)
+        n = states.shape[0]
+
+        def offset(j):
+            idx = jnp.minimum(jnp.arange(n) + j, n - 1)
+
+            def one(st, x, u, xa, ua):
+                return disturbance_lib.lookahead(est, st, (x, u), (xa, ua), u if held else None)
+
+            return jax.vmap(one)(before, states, inputs, states[idx], inputs[idx])
+
+        return jnp.stack([offset(k - 1) for k in steps])
+
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0, 0, 0)))
+
+
+def _squares(errors, valid) -> np.ndarray:
+    """``(E,)`` sums of the squared errors ``(E, N, 3)`` over the ``valid (E, N)`` rows."""
+    return np.sum(np.where(valid[..., None], errors, 0.0) ** 2, axis=(1, 2))
+
+
+def horizon_errors(test: data_lib.Dataset, trained: dict, window: int, online, steps) -> dict:
+    """``{row: [(E, K) sums of squared errors per seed]}`` and the ``(E, K)`` row counts
+    under ``"_count"``: for each step ``t`` a window's worth into a flight, the error of
+    ``v'`` predicted for the step ``k - 1`` later against the true one, over the rows where
+    that step is recorded. Models and ``nom`` hold their residual of ``t``; the online
+    estimators look ahead as ``disturbance.lookahead`` does, and a look-ahead row once more
+    with its input held (``HELD``)."""
+    if test.num_episodes == 0:
+        raise ValueError("the test dataset has no episodes: nothing to score")
+    n = test.steps
+    truth = np.asarray(test.label_truth)  # (E, N, 3)
+    nominal = np.asarray(test.nominal)
+    true_residual = truth - nominal
+    t = np.arange(n)
+    valid = {k: (t >= window - 1) & (t + k - 1 <= n - 1) for k in steps}
+    count = np.stack([np.full(test.num_episodes, valid[k].sum()) for k in steps], 1)
+
+    def ahead(a, k):  # a's row t + k - 1 at row t (zeros past the end)
+        return np.concatenate([a[:, k - 1 :], np.zeros_like(a[:, : k - 1])], axis=1)
+
+    def mask(k):  # (E, N): the rows t scored at step k
+        return np.broadcast_to(valid[k], truth.shape[:2])
+
+    def held_rows(residual_now):  # (E, N, 3) residual of t, held
+        return np.stack(
+            [_squares(residual_now - ahead(true_residual, k), mask(k)) for k in steps], axis=1
+        )
+
+    out = {"_count": count, "nom": [held_rows(np.zeros_like(true_residual))]}
+    if trained:
+        wins, _, nom_w, _ = data_lib.all_windows(test, window)
+        for name, model in trained.items():
+            w = wins[:, -model.spec.window :]
+            seeds = []
+            for s in range(model.seeds):
+                res = np.zeros_like(true_residual)
+                res[:, window - 1 :] = (
+                    np.asarray(model.predict(w, seed=s)) - np.asarray(nom_w)
+                ).reshape(test.num_episodes, n - window + 1, 3)
+                seeds.append(held_rows(res))
+            out[name] = seeds
+    dt = float(test.control_dt)
+    for name, ests in (online or {}).items():
+        for held in (False, True):
+            if held and not looks_ahead(ests[0]):
+                continue
+            seeds = []
+            for est in ests:
+                est = _at_period(est, dt)
+                preds = np.asarray(
+                    _lookahead(tuple(steps), held)(est, test.states, test.inputs, test.accel)
+                )  # (E, K, N, 3)
+                seeds.append(
+                    np.stack(
+                        [
+                            _squares(preds[:, i] - ahead(truth, k), mask(k))
+                            for i, k in enumerate(steps)
+                        ],
+                        axis=1,
+                    )
+                )
+            out[name + (HELD if held else "")] = seeds
+    return out
+
+
+def horizon_table(test: data_lib.Dataset, trained: dict, window: int, online, horizons) -> dict:
+    """The prediction along the horizon as one JSON-ready object: for each row and each
+    horizon (``horizons`` in seconds; the first column is one step, Table I's one-step rows),
+    the RMSE of ``v'`` pooled over the rows of each flight (``by_flight``) and of all of them
+    (``overall``), mean and std over the training seeds."""
+    dt = float(test.control_dt)
+    steps = horizon_steps(horizons, dt)
+    sq = horizon_errors(test, trained, window, online, steps)
+    count = sq.pop("_count")
+    flights = list(dict.fromkeys(test.names))
+
+    def pooled(seeds, idx):
+        per_seed = [np.sqrt(s[idx].sum(0) / count[idx].sum(0)) for s in seeds]  # (K,) each
+        mean, std = np.mean(per_seed, 0), np.std(per_seed, 0)
+        return [{"mean": float(m), "std": float(d)} for m, d in zip(mean, std, strict=True)]
+
+    names = np.asarray(test.names)
+    return {
+        "table": "horizon_prediction_rmse",
+        "unit": "m/s^2",
+        "dt": dt,
+        "steps": list(steps),
+        "horizons_s": [round(k * dt, 6) for k in steps],
+        "stand_in": "the recorded state and input at t + k; held rows: the residual of t",
+        "look_ahead_rows": sorted(r for r in sq if r.endswith(HELD) or r + HELD in sq),
+        "overall": {row: pooled(seeds, np.arange(test.num_episodes)) for row, seeds in sq.items()},
+        "by_flight": {
+            row: {f: pooled(seeds, np.nonzero(names == f)[0]) for f in flights}
+            for row, seeds in sq.items()
+        },
+    }
+
+
+def horizon_markdown(table: dict, flight: str | None = None) -> str:
+    """A row per estimator, a column per horizon (s): the pooled RMSE of ``v'`` overall, or
+    of one ``flight``."""
+    cells = table["overall"] if flight is None else {
+        r: v[flight] for r, v in table["by_flight"].items()
+    }  # fmt: skip
+    cols = [f"{h:g} s" for h in table["horizons_s"]]
+    lines = ["| row | " + " | ".join(cols) + " |", "|" + " --- |" * (len(cols) + 1)]
+    for row, values in cells.items():
+        text = [
+            f"{c['mean']:.3f}" if c["std"] < 1e-9 else f"{c['mean']:.3f} ± {c['std']:.3f}"
+            for c in values
+        ]
+        lines.append(f"| {row} | " + " | ".join(text) + " |")
     return "\n".join(lines)

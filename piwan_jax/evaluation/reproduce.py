@@ -183,11 +183,13 @@ class _Run:
 
     def model_dir(self, variant: str) -> Path:
         """Where a variant trained on this run's data goes: the first level of the registry's
-        lookup rule for this run's sensing profile and aerodynamics
-        (``registry.model_path``: ``checkpoints[/<aero>][/<profile>]/<variant>``)."""
+        lookup rule for this run's sensing profile, aerodynamics and rate loop
+        (``registry.model_path``: ``checkpoints[/<aero>][/pid][/<profile>]/<variant>``)."""
         from piwan_jax.control import registry
 
-        return registry.model_path(self.ckpt, variant, self.sensing.profile, self.aero)
+        return registry.model_path(
+            self.ckpt, variant, self.sensing.profile, **registry.plant_keys(self.plant.params)
+        )
 
     def provenance(self, dataset: data_lib.Dataset) -> dict:
         """What this run's files record of the training data and of the command."""
@@ -213,6 +215,7 @@ class _Run:
             f" --reference {self.reference}"
             + (" --actuator-model" if self.actuator_model else "")
             + (f" --aero {self.aero}" if self.aero != "basic" else "")
+            + (f" --rate-loop {self.rate_loop}" if self.rate_loop != "p" else "")
             + f" --sensing {self.sensing.profile}"
             + (f" --sensing-set {self.sensing_set}" if self.sensing_set else "")
             + f" --sensing-seeds {','.join(map(str, self.sensing_seeds))}"
@@ -221,6 +224,10 @@ class _Run:
     @property
     def aero(self) -> str:
         return self.plant.params.aero
+
+    @property
+    def rate_loop(self) -> str:
+        return self.plant.params.rate_loop
 
     @property
     def sensing_set(self) -> str:
@@ -243,7 +250,11 @@ class _Run:
 
 def _collect_stage(run: _Run) -> data_lib.Dataset:
     cfg = collect.CollectConfig(
-        backend=run.backend, aero=run.aero, **run.prof.get("collect", {}), **run.sensing_kw
+        backend=run.backend,
+        aero=run.aero,
+        rate_loop=run.rate_loop,
+        **run.prof.get("collect", {}),
+        **run.sensing_kw,
     )
     path = run.out / "data" / "train.npz"
 
@@ -497,11 +508,13 @@ def run(
     sensing_seeds=(0,),
     actuator_model: bool = False,
     aero: str = "basic",
+    rate_loop: str = "p",
 ):
     """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
     MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper
     profile, else ``aware``); ``actuator_model``: every MPC predicts through the actuators
-    (``dynamics.ActuatedDynamics``); ``aero``: the plant's aerodynamics (``plant.make``)."""
+    (``dynamics.ActuatedDynamics``); ``aero`` and ``rate_loop``: the plant's aerodynamics
+    and body-rate loop (``plant.make``)."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
     out = Path(out)
@@ -512,8 +525,8 @@ def run(
     sensing = sensing_lib.resolve(sensing)
     sensing_seeds = tuple(closed_loop.check_seed(s) for s in sensing_seeds)
     job = _Run(
-        profile, prof, out, backend, plant_lib.make(backend, aero=aero), log, reference, sensing,
-        sensing_seeds, actuator_model=bool(actuator_model),
+        profile, prof, out, backend, plant_lib.make(backend, aero=aero, rate_loop=rate_loop),
+        log, reference, sensing, sensing_seeds, actuator_model=bool(actuator_model),
     )  # fmt: skip
     dataset = _collect_stage(job)
     for variant in job.variants:

@@ -78,14 +78,14 @@ def fly_cells(
         if registry.is_learned(name):
             # once, for every seed; per profile where a model was trained on its data
             model = registry.load_model(
-                name, settings.models_dir, profile.profile, plant.params.aero
+                name, settings.models_dir, profile.profile, **registry.plant_keys(plant.params)
             )
         seeds = 1 if model is None or not all_seeds else model.seeds
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
             est = registry.make_estimator(
                 name, seed=s, model=model, models_dir=settings.models_dir,
-                profile=profile.profile, aero=plant.params.aero,
+                profile=profile.profile, **registry.plant_keys(plant.params),
             )  # fmt: skip
             ctrl = mpc_controller.mpc_controller(
                 name, plant, estimator=est, reference=settings.reference,

@@ -36,6 +36,7 @@ class CollectConfig:
     seconds: float = defaults.EPISODE_SECONDS
     backend: str = defaults.DEFAULT_BACKEND
     aero: str = "basic"  # the plant's aerodynamics (``vehicle.QuadParams.aero``)
+    rate_loop: str = "p"  # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
     seed: int = 0
     chunk: int = 12  # episodes per compiled batch (one progress-bar tick each)
     # Sensing (piwan_jax.sim.sensing): the profile, single-parameter overrides "k=v,...", and
@@ -60,6 +61,10 @@ class CollectConfig:
             )
         if self.aero not in vehicle.AERO:
             raise ValueError(f"aero must be one of {', '.join(vehicle.AERO)}, got {self.aero!r}")
+        if self.rate_loop not in vehicle.RATE_LOOPS:
+            raise ValueError(
+                f"rate_loop must be one of {', '.join(vehicle.RATE_LOOPS)}, got {self.rate_loop!r}"
+            )
         if not self.gust >= 0 or not self.seconds > 0 or self.chunk < 1:
             raise ValueError("gust must be >= 0, seconds > 0 and chunk >= 1")
         self.profile()  # raises a ValueError naming what is wrong
@@ -82,8 +87,10 @@ class CollectConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        if d["aero"] == "basic":  # a sidecar without the key reads as basic: keep old ones equal
-            del d["aero"]
+        # a sidecar without the key reads as the default: keep old ones equal
+        for key, default in (("aero", "basic"), ("rate_loop", "p")):
+            if d[key] == default:
+                del d[key]
         return d
 
 
@@ -116,7 +123,7 @@ def collect(
 ) -> dataset_lib.Dataset:
     """Fly Nom-MPC over the grid of ``config`` on the plant; one vmapped sweep per chunk."""
     config = CollectConfig() if config is None else config
-    plant = plant or plant_lib.make(config.backend, aero=config.aero)
+    plant = plant or plant_lib.make(config.backend, aero=config.aero, rate_loop=config.rate_loop)
     mpc = mpc or mpc_controller.default_mpc(plant)
     plan = config.episodes()
     profile = config.profile()
@@ -154,6 +161,7 @@ def collect(
         "config": config.to_dict(),
         "plant": dataclasses.asdict(plant.params),
         "aero": plant.params.aero,
+        "rate_loop": plant.params.rate_loop,
         "mpc": {"horizon": mpc.horizon, "dt": mpc.dt, "iterations": mpc.iterations},
         "version": dataset_lib.version(),
     }
@@ -188,6 +196,7 @@ def test_configs(
     sensing_set: str = "",
     sensing_seed: int = 1,
     aero: str = "basic",
+    rate_loop: str = "p",
 ) -> list[CollectConfig]:
     """One ``CollectConfig`` per test wind, each flying all seven trajectories."""
     return [
@@ -198,6 +207,7 @@ def test_configs(
             seconds=seconds,
             backend=backend,
             aero=aero,
+            rate_loop=rate_loop,
             seed=seed,
             chunk=len(trajectories.names()),
             sensing=sensing,
@@ -218,21 +228,29 @@ def collect_test(
     sensing: str = defaults.DEFAULT_SENSING,
     sensing_set: str = "",
     aero: str = "basic",
+    rate_loop: str = "p",
 ) -> dataset_lib.Dataset:
     """The test dataset: every trajectory at every wind of ``winds`` (under ``sensing``,
     the recorded states and labels are estimates and the truth is kept beside them)."""
     configs = test_configs(
-        winds, seconds, backend, sensing=sensing, sensing_set=sensing_set, aero=aero
-    )
+        winds, seconds, backend, sensing=sensing, sensing_set=sensing_set, aero=aero,
+        rate_loop=rate_loop,
+    )  # fmt: skip
     return dataset_lib.concatenate(collect(c, plant=plant, progress=progress) for c in configs)
 
 
-def find_test(path, aero: str = "basic") -> dataset_lib.Dataset | None:
+def find_test(path, aero: str = "basic", rate_loop: str = "p") -> dataset_lib.Dataset | None:
     """The test dataset saved at ``path``, ``None`` when there is none yet (collect it with
     ``collect_test``), or a ``ValueError`` when it was flown under other aerodynamics than
-    ``aero="full"`` asks for."""
+    ``aero="full"`` asks for or another rate loop than ``rate_loop``."""
     path = Path(path)
     test = dataset_lib.load(path) if path.is_file() else None
+    if test is not None and test.rate_loop != rate_loop:
+        raise ValueError(
+            f"{path} was flown under the {test.rate_loop} rate loop, not the --rate-loop "
+            f"{rate_loop} asked for: give --test-data a dataset flown under it (collected when "
+            "missing, e.g. --test-data data/full/pid/test.npz)"
+        )
     if test is not None and aero == "full" and test.aero != "full":
         raise ValueError(
             f"{path} was flown under {test.aero} aerodynamics, not the --aero full asked "

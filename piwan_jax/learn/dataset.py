@@ -70,6 +70,12 @@ class Dataset:
         return str(json.loads(self.meta or "{}").get("aero", "basic"))
 
     @property
+    def rate_loop(self) -> str:
+        """The plant's body-rate loop the data was flown under (``"p"`` where the sidecar
+        does not say: every dataset before the PID existed, and imported flight logs)."""
+        return str(json.loads(self.meta or "{}").get("rate_loop", "p"))
+
+    @property
     def num_episodes(self) -> int:
         return self.states.shape[0]
 
@@ -191,12 +197,13 @@ def digest(dataset: Dataset) -> str:
 
 def provenance(dataset: Dataset, path, command: str) -> dict:
     """What a model or coefficients file records of the data it was made from: the dataset's
-    path and checksum (``digest``), the plant's aerodynamics it was flown under, the
+    path and checksum (``digest``), the plant's aerodynamics and rate loop it was flown under, the
     package's version and the command that made it."""
     return {
         "dataset": str(path),
         "dataset_sha256": digest(dataset),
         "aero": dataset.aero,
+        "rate_loop": dataset.rate_loop,
         "version": defaults.VERSION,
         "command": command,
     }

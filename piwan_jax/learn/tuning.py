@@ -314,7 +314,7 @@ def tune(
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
     if estimator is None:  # the estimator ``track`` flies under this profile and plant
         est = registry.make_estimator(
-            controller, profile=cfg.profile().profile, aero=plant.params.aero
+            controller, profile=cfg.profile().profile, **registry.plant_keys(plant.params)
         )
     else:
         est = estimator
@@ -366,7 +366,9 @@ def flown_rmse(
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
     if estimator is None:  # the estimator ``track`` flies under this profile and plant
         profile = sensing_lib.resolve(sensing).profile
-        est = registry.make_estimator(controller, profile=profile, aero=plant.params.aero)
+        est = registry.make_estimator(
+            controller, profile=profile, **registry.plant_keys(plant.params)
+        )
     else:
         est = estimator
     # The defaults go through ``apply`` too: the same pytree structure, one compiled graph.

@@ -46,6 +46,12 @@ class TrainedModel:
         return str(json.loads(self.meta or "{}").get("aero", "basic"))
 
     @property
+    def rate_loop(self) -> str:
+        """The plant's body-rate loop of the data it was trained on (``"p"`` where the
+        sidecar does not say: every model before the PID existed)."""
+        return str(json.loads(self.meta or "{}").get("rate_loop", "p"))
+
+    @property
     def seeds(self) -> int:
         return int(jax.tree.leaves(self.params)[0].shape[0])
 

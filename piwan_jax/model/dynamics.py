@@ -23,6 +23,7 @@ from flax import struct
 
 from piwan_jax.base import linalg
 from piwan_jax.model import nominal
+from piwan_jax.model.vehicle import Actuators, QuadParams, RateLaw
 
 Dynamics = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -101,60 +102,106 @@ class HorizonDynamics:
 
 
 # The actuator states of ``ActuatedDynamics`` after the plant's state ``[p, q, v]``: the
-# applied thrust, the body rates and their rates of change (the rotors' torque over inertia).
-ACTUATOR_DIM = 7
-ACTUATOR = slice(nominal.STATE_DIM, nominal.STATE_DIM + ACTUATOR_DIM)
+# applied thrust, the body rates and their rates of change (the rotors' torque over inertia);
+# under the PID rate loop also its integrator and the rates it last measured.
+ACTUATOR_DIM = 7  # of the P loop
+PID_DIM = 13  # of the PID loop (``vehicle.RateLaw.integrates``)
 APPLIED = slice(0, nominal.INPUT_DIM)  # of the actuator states: what the vehicle flies with
+SPIN = slice(4, 7)  # of the actuator states: the rotors' torque over inertia (rad/s^2)
+_RATES, _SPIN, _INT, _PREV = 1, 4, 7, 10  # where each block of three starts
+MOMENT_DIM = 3  # a held angular acceleration on the body (``ActuatedDynamics.lag``)
 
 
-@functools.lru_cache(maxsize=32)
-def actuator_matrices(
-    motor_tau: float, rate_gain: tuple[float, ...], dt: float, loop_dt: float | None = None
-):
-    """The actuators over ``dt`` seconds of a held command, exactly: ``a' = Ad a + Bd u``
-    ``(7, 7)``, ``(7, 4)``, and the mean applied input over the step ``Cm a + Dm u``
-    ``(4, 7)``, ``(4, 4)``, numpy float64.
+def _law(rate_law) -> RateLaw:
+    if isinstance(rate_law, RateLaw):
+        return rate_law
+    return RateLaw(kind="p", p=tuple(float(g) for g in np.broadcast_to(rate_law, (3,))))
 
-    The thrust is a first-order lag (``motor_tau``). Each body rate ``w`` follows a
-    proportional rate loop through the same rotors: the torque over inertia ``s`` lags
-    ``k (w_cmd - w)`` by ``motor_tau`` and ``w' = s`` (the loop's gyroscopic feed-forward
-    cancels the gyroscopic term), a second order with ``k = rate_gain``.
+
+def actuator_dim(rate_law) -> int:
+    """The actuator states of a rate loop: 7 for the P loop, 13 for the PID."""
+    return PID_DIM if _law(rate_law).integrates else ACTUATOR_DIM
+
+
+@functools.lru_cache(maxsize=64)
+def actuator_system(motor_tau: float, rate_law, dt: float, loop_dt: float | None = None):
+    """The actuators over ``dt`` seconds of a held command ``u`` ``(4,)`` and a held
+    angular acceleration ``m`` ``(3,)`` on the body (a moment the rate loop does not command,
+    as the aerodynamic one), exactly: ``a' = Ad a + Bd [u, m]`` and the mean applied input
+    over the step ``Cm a + Dm [u, m]``; numpy float64 ``(n, n)``, ``(n, 7)``, ``(4, n)``,
+    ``(4, 7)``, ``n = actuator_dim(rate_law)``.
+
+    The thrust is a first-order lag (``motor_tau``). Each body rate ``w`` follows the rate
+    loop through the same rotors: the torque over inertia ``s`` lags what the loop asks,
+    ``p e + I - d w' + ff w_cmd`` (``vehicle.RateLaw``), by ``motor_tau``, and
+    ``w' = s + m`` (the loop's gyroscopic feed-forward cancels the gyroscopic term); the
+    PID's integrator ``I' = i e`` and its last measured rate are states too. ``rate_law``:
+    a ``vehicle.RateLaw`` or the P loop's gains ``(3,)``. Not modelled: the integrator's
+    limit, anti-windup and I factor (inactive while the rotors are not saturated and the
+    rate errors small), rotor saturation.
 
     ``loop_dt``: the period of a discrete rate loop, as the plant's, which reads ``w`` and
     sets the rotors once per physics step and integrates semi-implicitly (the thrust and
-    torque of a step's start act over it, the new rates turn the vehicle): ``dt`` is then a
-    whole number of loop periods. ``None``: the continuous loop (zero-order hold)."""
-    tau = float(motor_tau)
-    n, m = ACTUATOR_DIM, nominal.INPUT_DIM
-    pick = np.eye(n)[:m]  # the applied inputs among the actuator states
+    torque of a step's start act over it, the new rates turn the vehicle; the D term
+    differences the rates of two periods): ``dt`` is then a whole number of loop periods.
+    ``None``: the continuous loop (zero-order hold)."""
+    law = _law(rate_law)
     if loop_dt is None:
-        from scipy.linalg import expm
-
-        a = np.zeros((n, n))
-        b = np.zeros((n, m))
-        a[0, 0], b[0, 0] = -1.0 / tau, 1.0 / tau
-        for i, k in enumerate(rate_gain):
-            w, sw = 1 + i, 4 + i
-            a[w, sw] = 1.0
-            a[sw, w], a[sw, sw], b[sw, 1 + i] = -k / tau, -1.0 / tau, k / tau
-        # Van Loan: one exponential gives the transition and its integral over the step.
-        big = np.zeros((2 * n + m, 2 * n + m))
-        big[:n, :n], big[:n, n : n + m] = a, b
-        big[n + m :, :n] = np.eye(n)
-        e = expm(big * dt)
-        ad, bd = e[:n, :n], e[:n, n : n + m]
-        cm, dm = pick @ e[n + m :, :n] / dt, pick @ e[n + m :, n : n + m] / dt
-        return ad, bd, cm, dm
+        return _continuous_system(float(motor_tau), law, float(dt))
     steps = int(round(dt / loop_dt))
     if steps < 1 or abs(steps * loop_dt - dt) > 1e-9:
         raise ValueError(f"dt = {dt} s is not a whole number of rate-loop periods {loop_dt} s")
+    return _discrete_system(float(motor_tau), law, float(loop_dt), steps)
+
+
+def _continuous_system(tau: float, law: RateLaw, dt: float):
+    """``actuator_system``'s continuous loop, by one matrix exponential (Van Loan)."""
+    from scipy.linalg import expm
+
+    n, m = actuator_dim(law), nominal.INPUT_DIM
+    k = m + MOMENT_DIM  # the inputs: the command, then the moment
+    pick = np.eye(n)[:m]  # the applied inputs among the actuator states
+    a, b = np.zeros((n, n)), np.zeros((n, k))
+    a[0, 0], b[0, 0] = -1.0 / tau, 1.0 / tau
+    for ax in range(3):
+        w, sw, mom = _RATES + ax, _SPIN + ax, m + ax
+        kp, ki, kd, ff = law.p[ax], law.i[ax], law.d[ax], law.ff[ax]
+        a[w, sw], b[w, mom] = 1.0, 1.0
+        # tau s' = p (u - w) + I - d (s + m) + ff u - s
+        a[sw, w], a[sw, sw], b[sw, 1 + ax] = -kp / tau, -(1.0 + kd) / tau, (kp + ff) / tau
+        b[sw, mom] = -kd / tau
+        if law.integrates:
+            a[sw, _INT + ax] = 1.0 / tau
+            a[_INT + ax, w], b[_INT + ax, 1 + ax] = -ki, ki
+            a[_PREV + ax, sw], b[_PREV + ax, mom] = 1.0, 1.0  # stays the rate itself
+    # Van Loan: one exponential gives the transition and its integral over the step.
+    big = np.zeros((2 * n + k, 2 * n + k))
+    big[:n, :n], big[:n, n : n + k] = a, b
+    big[n + k :, :n] = np.eye(n)
+    e = expm(big * dt)
+    ad, bd = e[:n, :n], e[:n, n : n + k]
+    cm, dm = pick @ e[n + k :, :n] / dt, pick @ e[n + k :, n : n + k] / dt
+    return ad, bd, cm, dm
+
+
+def _discrete_system(tau: float, law: RateLaw, loop_dt: float, steps: int):
+    """``actuator_system``'s discrete loop over ``steps`` periods of ``loop_dt``."""
+    n, m = actuator_dim(law), nominal.INPUT_DIM
+    k = m + MOMENT_DIM
     lag = -np.expm1(-loop_dt / tau)  # of the rotors over one loop period
-    f, g = np.eye(n), np.zeros((n, m))
+    f, g = np.eye(n), np.zeros((n, k))
     f[0, 0], g[0, 0] = 1.0 - lag, lag
-    for i, k in enumerate(rate_gain):
-        w, sw = 1 + i, 4 + i
-        f[w, sw] = loop_dt
-        f[sw, w], f[sw, sw], g[sw, 1 + i] = -lag * k, 1.0 - lag, lag * k
+    for ax in range(3):
+        w, sw, mom = _RATES + ax, _SPIN + ax, m + ax
+        kp, ki, kd, ff = law.p[ax], law.i[ax], law.d[ax], law.ff[ax]
+        f[w, sw], g[w, mom] = loop_dt, loop_dt
+        # s' = s + lag (p (u - w) + I - d (w - w_prev) / loop_dt + ff u - s)
+        f[sw, w], f[sw, sw], g[sw, 1 + ax] = -lag * (kp + kd / loop_dt), 1.0 - lag, lag * (kp + ff)
+        if law.integrates:
+            f[sw, _INT + ax], f[sw, _PREV + ax] = lag, lag * kd / loop_dt
+            f[_INT + ax, w], g[_INT + ax, 1 + ax] = -ki * loop_dt, ki * loop_dt
+            f[_PREV + ax, :] = 0.0
+            f[_PREV + ax, w] = 1.0
     # z_j = F^j z_0 + (sum_{i<j} F^i) G u; the thrust of periods 0..S-1 acts, the rates of
     # 1..S turn the vehicle
     powers = [np.eye(n)]
@@ -164,38 +211,67 @@ def actuator_matrices(
         powers.append(f @ powers[-1])
     thrust_rows = slice(0, 1)
     rate_rows = slice(1, m)
-    cm, dm = np.zeros((m, n)), np.zeros((m, m))
+
+    def driven(total):  # the command's columns and the moment's, each product on its own
+        return np.concatenate([total @ g[:, :m], total @ g[:, m:]], axis=1)
+
+    cm, dm = np.zeros((m, n)), np.zeros((m, k))
     for j in range(steps):
         cm[thrust_rows] += powers[j][thrust_rows] / steps
-        dm[thrust_rows] += (sums[j] @ g)[thrust_rows] / steps
+        dm[thrust_rows] += driven(sums[j])[thrust_rows] / steps
         cm[rate_rows] += powers[j + 1][rate_rows] / steps
-        dm[rate_rows] += (sums[j + 1] @ g)[rate_rows] / steps
-    return powers[steps], sums[steps] @ g, cm, dm
+        dm[rate_rows] += driven(sums[j + 1])[rate_rows] / steps
+    return powers[steps], driven(sums[steps]), cm, dm
+
+
+def actuator_matrices(motor_tau: float, rate_law, dt: float, loop_dt: float | None = None):
+    """``actuator_system`` without its moment columns: ``(Ad, Bd, Cm, Dm)``, ``(n, n)``,
+    ``(n, 4)``, ``(4, n)``, ``(4, 4)``, numpy float64 (``rate_law``: a ``vehicle.RateLaw`` or
+    the P loop's gains ``(3,)``)."""
+    law = _law(rate_law)
+    ad, bd, cm, dm = actuator_system(float(motor_tau), law, float(dt), loop_dt)
+    m = nominal.INPUT_DIM
+    return ad, bd[:, :m], cm, dm[:, :m]
 
 
 @dataclasses.dataclass(frozen=True)
 class ActuatedDynamics:
     """A prediction model ``inner`` (any 10-state model of this module's signature) that
-    flies what the actuators apply rather than what is commanded. The state grows by seven,
-    ``x = [p, q, v, a] (17,)``, ``a = [T, w (3), s (3)]``: the applied mass-normalised
-    thrust, the body rates and their rates of change, driven by the command ``u`` through
-    the plant's rotor lag and rate loop (``actuator_matrices``).
+    flies what the actuators apply rather than what is commanded. The state grows by the
+    actuators', ``x = [p, q, v, a]``: under the P loop ``a = [T, w (3), s (3)]`` (17 states
+    in all), the applied mass-normalised thrust, the body rates and their rates of change;
+    under the PID also ``[I (3), w_prev (3)]`` (23 in all), its integrator and the rates it
+    last measured. The command ``u`` drives them through the plant's rotor lag and rate loop
+    (``actuator_system``).
 
     Over one step of ``dt`` with ``u`` held the actuators are propagated exactly (the
-    continuous loop, or the plant's discrete one at ``loop_dt``) and
-    ``inner`` is flown with the applied input's mean over the step (exact for what enters
-    linearly, as the thrust's impulse does), so the Jacobians follow from ``inner``'s by
-    the chain rule in closed form. Very fast actuators give ``inner`` back. Not modelled:
-    rotor saturation (the MPC's box keeps the commands inside what the rotors give)."""
+    continuous loop, or the plant's discrete one at ``loop_dt``) and ``inner`` is flown with
+    the applied input's mean over the step (exact for what enters linearly, as the thrust's
+    impulse does), so the Jacobians follow from ``inner``'s by the chain rule in closed
+    form. An ``inner`` with a ``moment(x, a, p) -> (3,)`` (rad/s^2, body frame, from the
+    actuators ``a``: the oracle's aerodynamic moment) turns the rates by it too, held over
+    the step (its
+    Jacobians then come from ``jacfwd``). Very fast actuators give ``inner`` back. Not
+    modelled: rotor saturation (the MPC's box keeps the commands inside what the rotors
+    give), the integrator's limit and anti-windup."""
 
     inner: Any  # the 10-state model flown on the applied inputs
     motor_tau: float  # s, the rotors' first-order lag
-    rate_gain: tuple[float, float, float]  # 1/s, the body-rate loop's proportional gains
-    loop_dt: float | None = None  # s, a discrete rate loop's period (``actuator_matrices``)
+    rate_gain: tuple[float, float, float]  # 1/s, the P loop's gains (``rate_law`` None)
+    loop_dt: float | None = None  # s, a discrete rate loop's period (``actuator_system``)
+    rate_law: RateLaw | None = None  # the plant's rate loop; None: the P loop of rate_gain
 
     @property
     def dt(self) -> float:
         return self.inner.dt
+
+    @property
+    def law(self) -> RateLaw:
+        return _law(self.rate_gain if self.rate_law is None else self.rate_law)
+
+    @property
+    def actuator_dim(self) -> int:
+        return actuator_dim(self.law)
 
     @property
     def staged(self) -> bool:
@@ -209,23 +285,53 @@ class ActuatedDynamics:
         """The same model over a step of ``dt`` (the delay compensation's substeps)."""
         return dataclasses.replace(self, inner=dataclasses.replace(self.inner, dt=dt))
 
-    def _matrices(self, dt: float, like: jax.Array):
-        """``actuator_matrices`` over ``dt`` as arrays of ``like``'s dtype, with a unit
-        axis per trailing batch axis of ``like`` (``(4, *batch)``)."""
-        nb = like.ndim - 1
-        mats = actuator_matrices(self.motor_tau, self.rate_gain, float(dt), self.loop_dt)
-        return tuple(_lanes(jnp.asarray(mat, like.dtype), nb) for mat in mats)
+    def steady(self, u: jax.Array) -> jax.Array:
+        """The actuators settled on the command ``u`` ``(4,)``: its thrust and rates applied,
+        nothing turning them (the PID's integrator holding what its feed-forward adds)."""
+        rates = u[1:]
+        zeros = jnp.zeros(3, u.dtype)
+        if not self.law.integrates:
+            return jnp.concatenate([u, zeros])
+        hold = -jnp.asarray(self.law.ff, u.dtype) * rates
+        return jnp.concatenate([u, zeros, hold, rates])
 
-    def lag(self, a: jax.Array, u: jax.Array, length: float) -> tuple[jax.Array, jax.Array]:
-        """``(a after length s (7,), the applied input's mean over them (4,))``: the
-        actuators ``a`` driven by the command ``u`` ``(4,)`` held for ``length`` seconds."""
+    def from_actuators(self, act: Actuators, dtype) -> jax.Array:
+        """The actuator states of what the plant reports (``vehicle.Actuators``)."""
+        parts = [act.thrust[None], act.rates, act.rate_accel]
+        if self.law.integrates:
+            parts += [act.integral, act.rate_prev]
+        return jnp.concatenate(parts).astype(dtype)
+
+    def _matrices(self, dt: float, like: jax.Array):
+        """``actuator_system`` over ``dt`` as arrays of ``like``'s dtype, with a unit axis
+        per trailing batch axis of ``like`` (``(4, *batch)``); the moment's columns apart:
+        ``(Ad, Bd, Cm, Dm, Ed, Em)``."""
+        nb = like.ndim - 1
+        m = nominal.INPUT_DIM
+        ad, bd, cm, dm = actuator_system(self.motor_tau, self.law, float(dt), self.loop_dt)
+        mats = (ad, bd[:, :m], cm, dm[:, :m], bd[:, m:], dm[:, m:])
+        return tuple(_lanes(jnp.asarray(np.ascontiguousarray(mat), like.dtype), nb) for mat in mats)
+
+    def lag(
+        self, a: jax.Array, u: jax.Array, length: float, moment=None
+    ) -> tuple[jax.Array, jax.Array]:
+        """``(a after length s, the applied input's mean over them (4,))``: the actuators
+        ``a`` driven by the command ``u`` ``(4,)`` held for ``length`` seconds (and by a held
+        angular acceleration ``moment`` ``(3,)`` rad/s^2 on the body)."""
         if length <= 0:
             return a, a[APPLIED]
-        ad, bd, cm, dm = self._matrices(length, u)
-        return _mv(ad, a) + _mv(bd, u), _mv(cm, a) + _mv(dm, u)
+        ad, bd, cm, dm, ed, em = self._matrices(length, u)
+        a_next, applied = _mv(ad, a) + _mv(bd, u), _mv(cm, a) + _mv(dm, u)
+        if moment is not None:
+            a_next, applied = a_next + _mv(ed, moment), applied + _mv(em, moment)
+        return a_next, applied
 
     def __call__(self, x: jax.Array, u: jax.Array, p=None) -> jax.Array:
-        a_next, applied = self.lag(x[ACTUATOR], u, self.dt)
+        a = x[nominal.STATE_DIM :]
+        moment = None
+        if hasattr(self.inner, "moment"):
+            moment = self.inner.moment(x[: nominal.STATE_DIM], a, p)
+        a_next, applied = self.lag(a, u, self.dt, moment)
         return jnp.concatenate([self.inner(x[: nominal.STATE_DIM], applied, p), a_next])
 
     @property
@@ -233,40 +339,43 @@ class ActuatedDynamics:
         """``inner``'s pattern with the actuator block appended: nothing depends on the
         actuators but through dense columns, and the actuators on nothing but themselves."""
         inner = getattr(self.inner, "jacobian_pattern", None)
-        if inner is None:
+        if inner is None or hasattr(self.inner, "moment"):
             return None
         sizes, blocks = inner
         rows = tuple(row + (None,) for row in blocks)
-        return sizes + (ACTUATOR_DIM,), rows + ((0.0,) * len(sizes) + (None,),)
+        return sizes + (self.actuator_dim,), rows + ((0.0,) * len(sizes) + (None,),)
 
     @property
     def jacobians(self):
-        """Exact ``(d x'/d x (17, 17), d x'/d u (17, 4))`` from ``inner``'s own Jacobians by
-        the chain rule; ``None`` when ``inner`` has none (the solver then uses ``jacfwd``)."""
+        """Exact ``(d x'/d x (n, n), d x'/d u (n, 4))`` from ``inner``'s own Jacobians by the
+        chain rule; ``None`` when ``inner`` has none or turns the rates by a moment (the
+        solver then uses ``jacfwd``)."""
         own = getattr(self.inner, "jacobians", None)
-        if own is None:
+        if own is None or hasattr(self.inner, "moment"):
             return None
+        n_act = self.actuator_dim
 
         def jacobians(x: jax.Array, u: jax.Array, p=None):
-            ad, bd, cm, dm = self._matrices(self.dt, u)
-            applied = _mv(cm, x[ACTUATOR]) + _mv(dm, u)
+            ad, bd, cm, dm, _, _ = self._matrices(self.dt, u)
+            applied = _mv(cm, x[nominal.STATE_DIM :]) + _mv(dm, u)
             jx, ju = own(x[: nominal.STATE_DIM], applied, p)
             batch = u.shape[1:]
-            zeros = jnp.zeros((ACTUATOR_DIM, nominal.STATE_DIM) + batch, u.dtype)
-            ad = jnp.broadcast_to(ad, (ACTUATOR_DIM, ACTUATOR_DIM) + batch)
+            zeros = jnp.zeros((n_act, nominal.STATE_DIM) + batch, u.dtype)
+            ad = jnp.broadcast_to(ad, (n_act, n_act) + batch)
             jx_full = jnp.concatenate(
                 [jnp.concatenate([jx, _mm(ju, cm)], axis=1), jnp.concatenate([zeros, ad], 1)]
             )
-            bd = jnp.broadcast_to(bd, (ACTUATOR_DIM, nominal.INPUT_DIM) + batch)
+            bd = jnp.broadcast_to(bd, (n_act, nominal.INPUT_DIM) + batch)
             return jx_full, jnp.concatenate([_mm(ju, dm), bd])
 
         return jacobians
 
 
-def actuated(dynamics, motor_tau: float, rate_gain, loop_dt: float | None = None):
+def actuated(dynamics, motor_tau: float, rate_gain, loop_dt: float | None = None, rate_law=None):
     """``dynamics`` flown through the actuators of a plant with rotor lag ``motor_tau`` (s),
-    body-rate loop gains ``rate_gain`` ``(3,)`` (1/s) and a rate loop running every
-    ``loop_dt`` s (``None``: continuous); an ``ActuatedDynamics`` is returned as it is."""
+    P-loop gains ``rate_gain`` ``(3,)`` (1/s) or the rate loop ``rate_law``
+    (``vehicle.RateLaw``) and a rate loop running every ``loop_dt`` s (``None``:
+    continuous); an ``ActuatedDynamics`` is returned as it is."""
     if isinstance(dynamics, ActuatedDynamics):
         return dynamics
     gains = tuple(float(g) for g in np.broadcast_to(rate_gain, (3,)))
@@ -277,8 +386,18 @@ def actuated(dynamics, motor_tau: float, rate_gain, loop_dt: float | None = None
         )
     if loop_dt is not None and not loop_dt > 0:
         raise ValueError(f"loop_dt must be a positive period in seconds or None, got {loop_dt!r}")
+    if rate_law is not None and rate_law.kind == "p":
+        rate_law = None  # the P loop is rate_gain's (one model, one hash)
     loop = None if loop_dt is None else float(loop_dt)
-    return ActuatedDynamics(dynamics, float(motor_tau), gains, loop)
+    return ActuatedDynamics(dynamics, float(motor_tau), gains, loop, rate_law)
+
+
+def for_vehicle(dynamics, params: QuadParams):
+    """``dynamics`` flown through ``params``' actuators: its rotor lag and rate loop
+    (``QuadParams.rate_law``), the loop running once per physics step as the plant's."""
+    return actuated(
+        dynamics, params.motor_tau, params.rate_gain, params.physics_dt, rate_law=params.rate_law
+    )
 
 
 def nominal_dynamics(dt: float) -> Dynamics:

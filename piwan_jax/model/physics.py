@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from piwan_jax.model import nominal
 from piwan_jax.model.vehicle import QuadParams
@@ -27,22 +28,72 @@ def mixer(params: QuadParams) -> np.ndarray:
     return np.array(rows)
 
 
+@struct.dataclass
+class RateLoopState:
+    """What the body-rate loop carries between its periods (one physics step): the PID's
+    integrator and the rate it last measured (its D term's derivative). The P loop carries
+    them untouched."""
+
+    integral: jax.Array  # (3,) rad/s^2, the integrator's angular acceleration
+    rate_prev: jax.Array  # (3,) rad/s, the body rates measured one loop period before
+
+
+def rate_loop_init(omega: jax.Array) -> RateLoopState:
+    """An integrator at rest and the rates ``omega`` ``(3,)`` as the last measured."""
+    return RateLoopState(integral=jnp.zeros_like(omega), rate_prev=omega)
+
+
 def rate_controller(
-    params: QuadParams, thrust_cmd: jax.Array, rate_cmd: jax.Array, omega: jax.Array
-) -> jax.Array:
-    """Rotor thrust set-points ``(4,)`` in N, clipped to what the rotors can give.
+    params: QuadParams,
+    thrust_cmd: jax.Array,
+    rate_cmd: jax.Array,
+    omega: jax.Array,
+    loop: RateLoopState | None = None,
+):
+    """Rotor thrust set-points ``(4,)`` in N, clipped to what the rotors can give; with a
+    ``loop`` state, ``(set-points, the loop's next state)``.
 
     ``thrust_cmd`` is the mass-normalised collective thrust (m/s^2): the flight controller
     maps it with the nominal mass, so a heavier payload shows up as a model error, as on a
-    real vehicle. A proportional body-rate loop with gyroscopic feed-forward gives the torque.
+    real vehicle. The torque is the body-rate loop's (``params.rate_law``) with gyroscopic
+    feed-forward. The PID (``rate_loop="pid"``) runs as PX4's ``RateControl::update``: the
+    output reads the integrator before it integrates; an axis whose torque the rotors'
+    saturation cut integrates only the errors that unwind it; it is clipped to its limit.
+    Left out: PX4's I factor ``1 - (e / 400 deg/s)^2``, there for flips (under 2 % at the
+    1 rad/s errors of tracking flight), the one nonlinearity of the loop in unsaturated
+    flight, which the MPC's actuator model (linear, exact) could not carry.
     """
     dtype = omega.dtype
+    law = params.rate_law
     inertia = jnp.asarray(params.inertia, dtype)
-    gain = jnp.asarray(params.rate_gain, dtype)
-    torque = inertia * gain * (rate_cmd - omega) + jnp.cross(omega, inertia * omega)
+    gain = jnp.asarray(law.p, dtype)
+    error = rate_cmd - omega
+    if not law.integrates:  # the P loop, as it always was (its order of operations kept)
+        torque = inertia * gain * error + jnp.cross(omega, inertia * omega)
+    else:
+        if loop is None:
+            raise ValueError("the PID rate loop needs its state (physics.rate_loop_init)")
+        dt = params.physics_dt
+        measured_accel = (omega - loop.rate_prev) / dt
+        alpha = (
+            gain * error + loop.integral - jnp.asarray(law.d, dtype) * measured_accel
+            + jnp.asarray(law.ff, dtype) * rate_cmd
+        )  # fmt: skip
+        torque = inertia * alpha + jnp.cross(omega, inertia * omega)
     wrench = jnp.concatenate([(params.mass * thrust_cmd)[None], torque])
-    rotor = jnp.asarray(np.linalg.inv(mixer(params)), dtype) @ wrench
-    return jnp.clip(rotor, 0.0, params.rotor_max)
+    mix = mixer(params)
+    rotor = jnp.clip(jnp.asarray(np.linalg.inv(mix), dtype) @ wrench, 0.0, params.rotor_max)
+    if loop is None:
+        return rotor
+    if not law.integrates:
+        return rotor, loop
+    given = (jnp.asarray(mix, dtype) @ rotor)[1:]
+    cut = 1e-6 * (1.0 + jnp.abs(torque))
+    e = jnp.where(given < torque - cut, jnp.minimum(error, 0.0), error)  # saturated above
+    e = jnp.where(given > torque + cut, jnp.maximum(e, 0.0), e)  # saturated below
+    limit = jnp.asarray(law.i_limit, dtype)
+    integral = jnp.clip(loop.integral + jnp.asarray(law.i, dtype) * e * dt, -limit, limit)
+    return rotor, RateLoopState(integral=integral, rate_prev=omega)
 
 
 def aero_force(

@@ -67,6 +67,7 @@ class PlantState:
     rotor: jax.Array  # (4,) rotor thrusts after the motor lag, N
     wind: wind_lib.WindState  # gust filter state
     time: jax.Array  # () s
+    rate_state: physics.RateLoopState  # the body-rate loop's integrator and last rates
 
     @property
     def x(self) -> jax.Array:
@@ -133,8 +134,9 @@ def privileged(
         inertia = jnp.asarray(params.inertia, dtype) * mass_scale
         spin = (wrench[1:] - jnp.cross(omega, inertia * omega)) / inertia
         out["actuators"] = Actuators(
-            thrust=wrench[0] / params.mass, rates=omega, rate_accel=spin.astype(dtype)
-        )
+            thrust=wrench[0] / params.mass, rates=omega, rate_accel=spin.astype(dtype),
+            integral=ps.rate_state.integral, rate_prev=ps.rate_state.rate_prev,
+        )  # fmt: skip
     return out
 
 
@@ -145,17 +147,24 @@ def mj_model(params: QuadParams) -> mujoco.MjModel:
 
 
 def make(
-    backend: str = "mjx", params: QuadParams | None = None, *, aero: str | None = None
+    backend: str = "mjx",
+    params: QuadParams | None = None,
+    *,
+    aero: str | None = None,
+    rate_loop: str | None = None,
 ) -> Plant:
     """Build the plant. ``backend="mjx"`` (default), ``"jax"`` (the twin) or ``"nominal"``
     (the nominal model, no mismatch); ``aero`` ``"basic"`` (default) or ``"full"`` sets
-    ``params.aero`` (``physics.aero_wrench``)."""
+    ``params.aero`` (``physics.aero_wrench``); ``rate_loop`` ``"p"`` (default) or ``"pid"``
+    sets ``params.rate_loop`` (``vehicle.QuadParams.rate_law``)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
     params = params or QuadParams()
     if aero is not None:
         params = dataclasses.replace(params, aero=aero)
-    params = params.validate()  # an unknown aero is refused there
+    if rate_loop is not None:
+        params = dataclasses.replace(params, rate_loop=rate_loop)
+    params = params.validate()  # an unknown aero or rate loop is refused there
     if backend == "nominal" and params.aero != "basic":
         raise ValueError(
             f"the nominal backend has no aerodynamics: aero={params.aero!r} needs the mjx or "
@@ -215,6 +224,7 @@ def init(plant: Plant, x0: jax.Array, wind: wind_lib.Wind, omega=None) -> PlantS
         rotor=jnp.full(4, plant.params.rotor_hover, dtype),
         wind=wind_lib.init(wind),
         time=jnp.zeros((), dtype),
+        rate_state=physics.rate_loop_init(omega),
     )
 
 
@@ -278,17 +288,17 @@ def step(
     drag_scale = jnp.asarray(drag_scale, dtype)
     wind_vel = wind_lib.velocity(wind, ps.wind, ps.time).astype(dtype)
 
-    def forces(qpos, qvel, rotor, u):
-        ctrl = physics.rate_controller(params, u[0], u[1:], qvel[3:])
+    def forces(qpos, qvel, rotor, u, loop):
+        ctrl, loop = physics.rate_controller(params, u[0], u[1:], qvel[3:], loop)
         if params.aero == "basic":  # no aerodynamic torque: the shipped plant, bit for bit
             f_aero = physics.aero_force(
                 params, qpos[nominal.QUAT], qvel[:3], wind_vel, rotor, drag_scale
             )
-            return ctrl, f_aero, None
+            return ctrl, loop, f_aero, None
         f_aero, t_aero = physics.aero_wrench(
             params, qpos[nominal.QUAT], qvel[:3], qvel[3:], wind_vel, rotor, drag_scale
         )
-        return ctrl, f_aero, t_aero
+        return ctrl, loop, f_aero, t_aero
 
     def record(qpos, qvel, qvel_before, dt):
         if sample is None:
@@ -298,7 +308,7 @@ def step(
 
     if plant.backend == "nominal":
         x_next = nominal.step(state_of(ps), u, params.control_dt)
-        qpos, rotor = x_next[: nominal.QUAT.stop], ps.rotor
+        qpos, rotor, loop = x_next[: nominal.QUAT.stop], ps.rotor, ps.rate_state
         qvel = jnp.concatenate([x_next[nominal.VEL], u[1:]])
         samples = record(qpos, qvel, ps.qvel, params.control_dt)
         samples = None if samples is None else jax.tree.map(lambda a: a[None], samples)
@@ -310,25 +320,27 @@ def step(
         )
         data = mjx.make_data(model).replace(qpos=ps.qpos, qvel=ps.qvel, act=ps.rotor)
 
-        def substep(d, u_i):
-            ctrl, f_aero, t_aero = forces(d.qpos, d.qvel, d.act, u_i)
+        def substep(carry, u_i):
+            d, loop = carry
+            ctrl, loop, f_aero, t_aero = forces(d.qpos, d.qvel, d.act, u_i, loop)
             xfrc = jnp.zeros_like(d.xfrc_applied).at[_BODY, :3].set(f_aero)
             if t_aero is not None:  # MuJoCo's applied torque is in the world frame too
                 xfrc = xfrc.at[_BODY, 3:].set(t_aero)
             new = mjx.step(model, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
-            return new, record(new.qpos, new.qvel, d.qvel, params.physics_dt)
+            return (new, loop), record(new.qpos, new.qvel, d.qvel, params.physics_dt)
 
-        data, samples = jax.lax.scan(substep, data, u_sub)
+        (data, loop), samples = jax.lax.scan(substep, (data, ps.rate_state), u_sub)
         qpos, qvel, rotor = data.qpos, data.qvel, data.act
     else:
 
         def substep(carry, u_i):
-            qpos, qvel, rotor = carry
-            ctrl, f_aero, t_aero = forces(qpos, qvel, rotor, u_i)
+            qpos, qvel, rotor, loop = carry
+            ctrl, loop, f_aero, t_aero = forces(qpos, qvel, rotor, u_i, loop)
             new = _twin_substep(params, qpos, qvel, rotor, ctrl, f_aero, mass_scale, t_aero)
-            return new, record(new[0], new[1], qvel, params.physics_dt)
+            return (*new, loop), record(new[0], new[1], qvel, params.physics_dt)
 
-        (qpos, qvel, rotor), samples = jax.lax.scan(substep, (ps.qpos, ps.qvel, ps.rotor), u_sub)
+        start = (ps.qpos, ps.qvel, ps.rotor, ps.rate_state)
+        (qpos, qvel, rotor, loop), samples = jax.lax.scan(substep, start, u_sub)
 
     accel = (qvel[:3] - ps.qvel[:3]) / params.control_dt
     new = PlantState(
@@ -337,6 +349,7 @@ def step(
         rotor=rotor,
         wind=wind_lib.advance(wind, ps.wind, params.control_dt),
         time=ps.time + params.control_dt,
+        rate_state=loop,
     )
     out = StepOutput(x=state_of(new), accel=accel, wind=wind_vel, rotor=rotor, samples=samples)
     return new, out
