@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     dataset = data_lib.load(args.data)
     found = identify.read(registry.shipped_root() / identify.FILE)["identified"]
-    prior = aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    prior = aero_filter.Coefficients.from_record(found)
     rows, results = [], []
     for hidden in _sizes(args.sizes):
         for lam in (float(v) for v in args.lams.split(",") if v):

@@ -88,9 +88,18 @@ def test_the_law_along_the_horizon_is_the_plants_basic_law_at_those_states():
 
 @pytest.mark.parametrize("guess", [0.5, 2.0])
 def test_identification_recovers_the_plants_coefficients_within_5_percent(grid_data, guess):
-    """From a guess half or twice the plant's coefficients, in unknown winds."""
+    """From a guess half or twice the plant's coefficients, in unknown winds; the
+    structure's further terms, which the ``basic`` plant does not have, are held at their
+    prior by the held-out test, and the fit is then the two drags' alone, exactly."""
     start = aero_filter.Coefficients.of(guess * PARAMS.rotor_drag, guess * np.array(PARAMS.cda))
     found = identify.identify(grid_data, start=start)
+    assert set(found.terms) == set(aero_filter.TERMS)
+    for name, test in found.terms.items():
+        assert not test["kept"] and test["heldout_gain"] < identify.TERM_GAIN, (name, test)
+        assert abs(test["fitted"]) < 0.5 * aero_filter.TERM_SCALE[aero_filter.TERMS.index(name)]
+    assert found.coefficients.terms is None
+    drags = identify.identify(grid_data, start=start, terms=())
+    assert drags.coefficients.describe() == found.coefficients.describe()
     got = found.coefficients.describe()
     np.testing.assert_allclose(got["rotor_drag"], PARAMS.rotor_drag, rtol=0.05)
     np.testing.assert_allclose(got["cda"], PARAMS.cda, rtol=0.05)
@@ -119,6 +128,67 @@ def test_identify_command_writes_beside_the_models_and_keeps_the_tuned_settings(
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     with pytest.raises(ValueError, match="non-negative"):
         aero_filter.Coefficients.of(-0.1, (0.01, 0.01, 0.01))
+    with pytest.raises(ValueError, match="unknown structure terms"):
+        aero_filter.Coefficients.of(0.1, (0.01, 0.01, 0.01), {"flapping": 0.1})
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["identify", "--data", str(path), "--terms", "tilt"])
+    assert stop.value.code == 2 and "unknown terms" in capsys.readouterr().err
+
+
+def test_the_structures_terms_act_along_body_z_and_round_trip_through_the_record():
+    """Each further term's acceleration at a tilted state: along the body's z axis, with the
+    size its formula gives; zero terms are the drags alone; ``describe`` and
+    ``from_record`` (what physics-dob.json holds) round-trip them."""
+    rng = np.random.default_rng(3)
+    q = rng.standard_normal(4)
+    x = jnp.asarray(np.concatenate([np.zeros(3), q / np.linalg.norm(q), [4.0, -2.0, 1.5]]),
+                    jnp.float32)  # fmt: skip
+    u = jnp.array([12.0, 0.1, -0.2, 0.0], jnp.float32)
+    wind = jnp.array([1.0, 0.5, 0.0], jnp.float32)
+    v_air = np.asarray(pw.nominal.rotate_inv(x[3:7], x[7:] - wind))
+    s = np.sqrt(12.0 / pw.nominal.GRAVITY)
+    expected = {
+        "thrust_gain": 12.0 - pw.nominal.GRAVITY,
+        "inflow": -s * v_air[2],
+        "lift": v_air[0] ** 2 + v_air[1] ** 2,
+    }
+    z_body = np.asarray(pw.nominal.rotate(x[3:7], jnp.array([0.0, 0.0, 1.0])))
+    args = (x, u, wind, 0.3, jnp.asarray(PARAMS.cda), PARAMS.mass, PARAMS.air_density)
+    drags = aero_filter.drag_accel(*args)
+    np.testing.assert_array_equal(aero_filter.drag_accel(*args, jnp.zeros(3)), drags)
+    for i, name in enumerate(aero_filter.TERMS):
+        terms = jnp.zeros(3).at[i].set(0.5)
+        got = np.asarray(aero_filter.drag_accel(*args, terms) - drags)
+        np.testing.assert_allclose(got, 0.5 * expected[name] * z_body, rtol=1e-4, atol=1e-5)
+    coeffs = aero_filter.Coefficients.of(0.2, (0.01, 0.02, 0.03), {"lift": 0.01})
+    back = aero_filter.Coefficients.from_record(coeffs.describe())
+    assert back.describe() == coeffs.describe() and back.describe()["terms"] == {
+        "lift": pytest.approx(0.01)
+    }
+    assert (
+        aero_filter.Coefficients.from_record({"rotor_drag": 0.2, "cda": [0.01] * 3}).terms is None
+    )
+
+
+@pytest.mark.slow  # the full-law flights are the slow tier's fixture
+def test_identification_recovers_the_full_laws_inflow_and_lift_and_holds_the_thrust_gain(
+    full_grid_data,
+):
+    """On flights of the ``full`` plant the held-out test keeps inflow and translational
+    lift (both in its law) and holds the thrust gain (its thrust map is exact) at zero; the
+    two come out near ``full``'s own values (``rotor_drag * inflow_ratio`` and ``4 lift_coeff
+    / mass``; what they miss trades with the parasitic area along z and the rotors' spin),
+    and the structure leaves a fraction of what the drags alone leave."""
+    found = identify.identify(full_grid_data)
+    kept = {k for k, t in found.terms.items() if t["kept"]}
+    assert kept == {"inflow", "lift"}, found.terms
+    got = found.coefficients.describe()["terms"]
+    np.testing.assert_allclose(got["inflow"], PARAMS.rotor_drag * PARAMS.inflow_ratio, rtol=0.2)
+    np.testing.assert_allclose(got["lift"], 4 * PARAMS.lift_coeff / PARAMS.mass, rtol=0.4)
+    rotor_drag = found.coefficients.describe()["rotor_drag"]
+    np.testing.assert_allclose(rotor_drag, PARAMS.rotor_drag, rtol=0.05)
+    drags = identify.identify(full_grid_data, terms=())
+    assert float(found.rmse_after) < 0.3 * float(drags.rmse_after)
 
 
 # --- pi-wan-physics: the learned remainder on top of the law -------------------------------

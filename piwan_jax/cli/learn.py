@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
@@ -139,16 +140,40 @@ def _setup_identify(sub) -> None:
         "identify",
         help="fit physics-dob's drag coefficients to a dataset -> DIR/physics-dob.json",
         description="Least squares of the basic drag law (rotor drag and three parasitic "
-        "areas, one unknown constant wind per episode) on a dataset's acceleration residuals; "
-        "writes the coefficients, the command and the dataset's checksum into "
+        "areas, one unknown constant wind per episode) on a dataset's acceleration residuals, "
+        "with the structure's further terms (--terms: the thrust map's gain error about "
+        "hover, inflow, translational lift) each kept only where a held-out fit on half the "
+        "flights says the data excite it; writes the coefficients, the test, the command and "
+        "the dataset's checksum into "
         "DIR/physics-dob.json (tuned filter settings already there are kept). Fly them with "
         "`--controller physics-dob --models DIR`.",
     )
     ident.add_argument("--data", default="data/train.npz", help="dataset (.npz)")
     ident.add_argument("--out", default="checkpoints", help="checkpoint root to write into")
     ident.add_argument("--iterations", type=int, default=30, help="Gauss-Newton steps")
+    ident.add_argument(
+        "--terms", type=_terms, default=None,
+        help="the further terms to test, comma-separated, or 'none' for the two drags alone "
+        "(default: thrust_gain,inflow,lift)",
+    )  # fmt: skip
     ident.add_argument("--json", action="store_true")
     ident.set_defaults(func=_cmd_identify)
+
+
+def _terms(text: str) -> tuple[str, ...]:
+    """``--terms``: names of ``aero_filter.TERMS``, comma-separated, or ``none``."""
+    from piwan_jax.estimators import aero_filter
+
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    if names == ("none",):
+        return ()
+    unknown = [t for t in names if t not in aero_filter.TERMS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown terms {unknown or text!r}: give some of {','.join(aero_filter.TERMS)}, "
+            "or none"
+        )
+    return names
 
 
 def _cmd_identify(args) -> int:
@@ -158,7 +183,8 @@ def _cmd_identify(args) -> int:
 
     dataset = data.load(args.data)
     start = time.perf_counter()
-    found = identify.identify(dataset, iterations=args.iterations)
+    terms = {} if args.terms is None else {"terms": args.terms}
+    found = identify.identify(dataset, iterations=args.iterations, **terms)
     entry = identify.report(found, dataset)
     entry.update(identify.provenance(data.provenance(dataset, args.data, _command_line())))
     entry["wall_s"] = round(time.perf_counter() - start, 1)

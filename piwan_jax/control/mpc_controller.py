@@ -140,6 +140,8 @@ class PhysicsInput:
     cda: jax.Array  # (3,) m^2
     offset: jax.Array  # (3,) m/s^2: the bias, the observer's Λ f_w and the correction
     remainder: Any = None  # pi-wan-physics: the learned remainder (``remainder.Remainder``)
+    # (3,) the structure's further terms (``aero_filter.TERMS``); None: the drags alone
+    terms: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,7 +161,7 @@ class PhysicsDynamics:
         dtype = x.dtype
         law = aero_filter.drag_accel(
             x, u, p.wind.astype(dtype), p.rotor_coeff.astype(dtype), p.cda.astype(dtype),
-            self.mass, self.air_density,
+            self.mass, self.air_density, p.terms,
         )  # fmt: skip
         if p.remainder is not None:
             law = law + p.remainder.accel(x, u, p.wind.astype(dtype))
@@ -179,7 +181,7 @@ class PhysicsDynamics:
             dx = nominal.xdot(x, u.at[1:4].add(rate))
             law = aero_filter.drag_accel(
                 x, u, wind, p.rotor_coeff.astype(dtype), p.cda.astype(dtype), self.mass,
-                self.air_density,
+                self.air_density, p.terms,
             )  # fmt: skip
             dv = dx[nominal.VEL] + law + accel + p.offset.astype(dtype)
             return jnp.concatenate([dx[: nominal.VEL.start], dv])
@@ -194,6 +196,7 @@ def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> Physics
     return PhysicsInput(
         wind=mean[aero_filter.WIND], rotor_coeff=rotor, cda=cda,
         offset=offset + mean[aero_filter.BIAS], remainder=filt.remainder,
+        terms=filt.prior.terms,
     )  # fmt: skip
 
 

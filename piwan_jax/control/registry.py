@@ -523,4 +523,4 @@ def _identified(record: dict, path, then: str):
             f"{path} holds no identified drag coefficients: run `piwan identify --data "
             f"DATASET --out DIR` on a dataset of your vehicle and {then}"
         )
-    return aero_filter.Coefficients.of(found["rotor_drag"], found["cda"])
+    return aero_filter.Coefficients.from_record(found)

@@ -12,6 +12,21 @@ bias ``b`` and the coefficients ``c`` it predicts the acceleration the nominal m
 faster than the horizon, as for the oracle). The MPC evaluates ``h`` at every predicted state
 along its horizon (``mpc_controller.PhysicsDynamics``), with the filter's estimate held.
 
+**The structure's further terms** (``TERMS``, ``Coefficients.terms``), what real vehicles show
+beyond the two drags, each along body z and each zero in ``basic``'s law:
+
+* ``thrust_gain``: the thrust map's slope error about hover, ``k_T (T - g)``: a log's
+  mass-normalised thrust comes from a hover-throttle map, exact at hover and nowhere else
+  (battery sag, the propeller's curve);
+* ``inflow``: thrust lost to the axial airspeed through the rotors, ``-k_i s(u) v_z`` (body
+  z airspeed; ``full``'s ``rotor_drag * inflow_ratio``);
+* ``lift``: translational lift, ``k_L (v_x^2 + v_y^2)`` (body-frame planar airspeed;
+  ``full``'s ``4 lift_coeff / mass``).
+
+``piwan identify`` fits them with the drags and keeps a term only where a held-out fit says
+the data excite it (``piwan_jax.estimators.identify``); ``terms=None`` is ``basic``'s law
+exactly (the shipped coefficients). The filter holds them at their identified values.
+
 The filter's ten states are two timescales of first-order Gauss-Markov processes, each with
 a stationary standard deviation ``sigma`` and a correlation time ``tau``:
 
@@ -47,6 +62,11 @@ BIAS = slice(3, 6)  # m/s^2, world frame
 COEFFS = slice(6, 10)  # relative departures of (rotor drag, cda_x, cda_y, cda_z)
 # Where the relative departures are kept (a coefficient never changes sign or grows 4x)
 RHO_LIMIT = (-0.9, 3.0)
+# The structure's terms beyond the drags (module docstring), in ``Coefficients.terms``' order,
+# with the size of each a typical vehicle shows (the units of identification's problem)
+TERMS = ("thrust_gain", "inflow", "lift")
+TERM_UNITS = {"thrust_gain": "1", "inflow": "1/s", "lift": "1/m"}
+TERM_SCALE = (0.1, 0.5, 0.01)
 
 # The untuned settings (``FilterSettings.of()``); the shipped ones are chosen per sensing
 # profile on the training trajectories and winds (experiments/tune_adaptation.py).
@@ -70,9 +90,14 @@ class Coefficients:
 
     rotor_drag: jax.Array  # () 1/s at hover rotor speed, as ``QuadParams.rotor_drag``
     cda: jax.Array  # (3,) m^2, parasitic areas per body axis
+    # (3,) the further terms in ``TERMS``' order (a term held at its prior is 0); None:
+    # ``basic``'s law alone, evaluated without them
+    terms: jax.Array | None = None
 
     @classmethod
-    def of(cls, rotor_drag: float, cda) -> Coefficients:
+    def of(cls, rotor_drag: float, cda, terms: dict | None = None) -> Coefficients:
+        """``terms``: ``{name: value}`` of ``TERMS`` (the others 0); ``None`` or ``{}``:
+        ``basic``'s law alone."""
         cda = np.asarray(cda, dtype=float).reshape(-1)
         if cda.shape != (3,) or not (np.all(np.isfinite(cda)) and np.isfinite(rotor_drag)):
             raise ValueError(
@@ -83,19 +108,41 @@ class Coefficients:
             raise ValueError(
                 f"drag coefficients must be non-negative, got {rotor_drag!r}, {cda.tolist()!r}"
             )
+        values = None
+        if terms:
+            unknown = sorted(set(terms) - set(TERMS))
+            if unknown:
+                raise ValueError(f"unknown structure terms {unknown}: choose of {', '.join(TERMS)}")
+            values = np.array([float(terms.get(k, 0.0)) for k in TERMS])
+            if not np.all(np.isfinite(values)):
+                raise ValueError(f"structure terms must be finite, got {dict(terms)!r}")
+            values = jnp.asarray(values, jnp.float32)
         return cls(
-            rotor_drag=jnp.asarray(rotor_drag, jnp.float32), cda=jnp.asarray(cda, jnp.float32)
-        )
+            rotor_drag=jnp.asarray(rotor_drag, jnp.float32), cda=jnp.asarray(cda, jnp.float32),
+            terms=values,
+        )  # fmt: skip
 
     @classmethod
     def of_plant(cls, params: QuadParams) -> Coefficients:
         return cls.of(params.rotor_drag, params.cda)
 
+    @classmethod
+    def from_record(cls, record: dict) -> Coefficients:
+        """The coefficients of a record ``describe`` wrote (``physics-dob.json``'s
+        ``identified``, a remainder's ``prior``): ``terms`` holds the admitted terms only."""
+        terms = {k: v for k, v in (record.get("terms") or {}).items() if v is not None}
+        return cls.of(record["rotor_drag"], record["cda"], terms)
+
     def describe(self) -> dict:
-        return {
+        out = {
             "rotor_drag": float(self.rotor_drag),
             "cda": [float(c) for c in np.asarray(self.cda)],
         }
+        if self.terms is not None:
+            out["terms"] = {
+                k: float(v) for k, v in zip(TERMS, np.asarray(self.terms), strict=True) if v != 0
+            }
+        return out
 
 
 @struct.dataclass
@@ -199,11 +246,27 @@ def speed_ratio(u: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.maximum(u[0], 0.0) / nominal.GRAVITY + 1e-6)
 
 
-def drag_accel(x, u, wind, rotor_coeff, cda, mass, air_density) -> jax.Array:
-    """``(3,)`` m/s^2: the ``basic`` law's acceleration at ``(x, u)`` in ``wind``."""
+def structure_accel(x, u, wind, terms) -> jax.Array:
+    """``(3,)`` m/s^2, world frame: the further terms' acceleration (``TERMS``, ``terms``
+    ``(3,)``) at ``(x, u)`` in ``wind``, along body z."""
+    q = x[nominal.QUAT]
+    v_air = nominal.rotate_inv(q, x[nominal.VEL] - wind)
+    along_z = (
+        terms[0] * (u[0] - nominal.GRAVITY)
+        - terms[1] * speed_ratio(u) * v_air[2]
+        + terms[2] * (v_air[0] ** 2 + v_air[1] ** 2)
+    )
+    return nominal.rotate(q, jnp.zeros(3, x.dtype).at[2].set(along_z))
+
+
+def drag_accel(x, u, wind, rotor_coeff, cda, mass, air_density, terms=None) -> jax.Array:
+    """``(3,)`` m/s^2: the ``basic`` law's acceleration at ``(x, u)`` in ``wind``, plus the
+    structure's further terms where ``terms`` ``(3,)`` is given."""
     q, v = x[nominal.QUAT], x[nominal.VEL]
     force = physics.basic_drag(q, v - wind, speed_ratio(u), rotor_coeff, cda, air_density)
-    return force / mass
+    if terms is None:
+        return force / mass
+    return force / mass + structure_accel(x, u, wind, jnp.asarray(terms, x.dtype))
 
 
 def nominal_step_mean(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
@@ -217,7 +280,8 @@ def accel(filt: AeroFilter, mean: jax.Array, x: jax.Array, u: jax.Array) -> jax.
     """``h(x, u; z)`` ``(3,)``: the drag law plus the bias at the filter state ``mean`` (and
     the learned remainder at the same wind, where the filter has one)."""
     rotor, cda = coefficients(filt, mean)
-    law = drag_accel(x, u, mean[WIND], rotor, cda, filt.mass, filt.air_density) + mean[BIAS]
+    law = drag_accel(x, u, mean[WIND], rotor, cda, filt.mass, filt.air_density, filt.prior.terms)
+    law = law + mean[BIAS]
     if filt.remainder is not None:
         law = law + filt.remainder.accel(x, u, mean[WIND])
     return law

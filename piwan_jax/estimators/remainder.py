@@ -242,7 +242,7 @@ def load(directory, bound: str | None = None):
             lo=f32(m["lo"]), hi=f32(m["hi"]), out_std=f32(m["out_std"]), limit=f32(m["limit"]),
             hidden=tuple(int(w) for w in m["hidden"]), bound=bound or m["bound"], inputs=inputs,
         )  # fmt: skip
-        prior = aero_filter.Coefficients.of(record["prior"]["rotor_drag"], record["prior"]["cda"])
+        prior = aero_filter.Coefficients.from_record(record["prior"])
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"cannot read the remainder model in {path}: {err}") from err
     if model.bound not in BOUNDS:
