@@ -191,6 +191,39 @@ def test_identification_recovers_the_full_laws_inflow_and_lift_and_holds_the_thr
     assert float(found.rmse_after) < 0.3 * float(drags.rmse_after)
 
 
+@pytest.mark.slow  # sixteen short trainings
+def test_the_remainders_design_is_chosen_leaving_one_training_flight_out(
+    full_grid_data, tmp_path, capsys
+):
+    """``piwan train --variant pi-wan-physics --choose-design``: each design trained with
+    one flight held out at a time and scored on it; the chosen design is the one the record
+    scores best, the final model reads what it chose, and the law's own scores (the same
+    rows, no remainder) are the same under every design."""
+    names = tuple(f"flight:{i // 2}" for i in range(full_grid_data.num_episodes))
+    path = data_lib.save(full_grid_data.replace(names=names), tmp_path / "flights.npz")
+    prior = aero_filter.Coefficients.of_plant(PARAMS)
+    identify.write(tmp_path / identify.FILE, identified=prior.describe())
+    args = ["train", "--variant", "pi-wan-physics", "--data", str(path), "--out",
+            str(tmp_path / "pi-wan-physics"), "--prior", str(tmp_path / identify.FILE),
+            "--choose-design", "--epochs", "2", "--steps-per-epoch", "20", "--json"]  # fmt: skip
+    assert cli.main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    record = json.loads((tmp_path / "pi-wan-physics" / remainder_lib.FILE).read_text())
+    design = record["design"]
+    assert set(design["designs"]) == set(train_remainder.DESIGNS)
+    assert design["flights"] == sorted(set(names)) and design["steps"] == 20
+    pooled = {k: v["pooled"]["remainder"]["ahead"] for k, v in design["designs"].items()}
+    assert design["chosen"] == min(pooled, key=pooled.get) == out["design"]["chosen"]
+    laws = [v["pooled"]["law"] for v in design["designs"].values()]
+    assert laws[0] == pytest.approx(laws[1], rel=1e-6)
+    for v in design["designs"].values():
+        assert set(v["by_flight"]) == set(names)
+    model, _, _ = remainder_lib.load(tmp_path / "pi-wan-physics")
+    assert model.inputs == train_remainder.DESIGNS[design["chosen"]]["inputs"]
+    with pytest.raises(ValueError, match="three or more flights"):
+        train_remainder.choose_design(full_grid_data.select([0, 1]), prior)
+
+
 # --- pi-wan-physics: the learned remainder on top of the law -------------------------------
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -50,6 +51,12 @@ def _setup_train(sub) -> None:
         "--no-rates", dest="rates", action="store_false", default=None,
         help="pi-wan-physics: learn the acceleration only, not the body-rate offset",
     )  # fmt: skip
+    train.add_argument(
+        "--choose-design", action="store_true",
+        help="pi-wan-physics: choose what the remainder reads (the airspeed alone, or with "
+        "the rotor-speed ratio and the rates) leaving one training flight out at a time, "
+        "by the prediction 0.4 s ahead; the choice and its table go into the model's file",
+    )  # fmt: skip
     train.add_argument("--json", action="store_true")
     train.set_defaults(func=_cmd_train)
 
@@ -75,6 +82,12 @@ def _cmd_train_remainder(args) -> int:
     cfg = train_remainder.RemainderConfig(**overrides)
     dataset = data.load(args.data)
     start = time.perf_counter()
+    design = None
+    if args.choose_design:
+        if args.inputs is not None:
+            raise ValueError("--choose-design chooses --inputs itself: give one or the other")
+        chosen, design = train_remainder.choose_design(dataset, prior, cfg)
+        cfg = dataclasses.replace(cfg, **train_remainder.DESIGNS[chosen])
     model, report = train_remainder.fit(dataset, prior, cfg)
     meta = {
         **data.provenance(dataset, args.data, _command_line()),
@@ -82,6 +95,8 @@ def _cmd_train_remainder(args) -> int:
         "report": report,
         "train_wall_s": round(time.perf_counter() - start, 1),
     }
+    if design is not None:
+        meta["design"] = design
     path = remainder.save(args.out, model, prior, meta)
     out = {
         "variant": defaults.PHYSICS_VARIANT,
@@ -90,6 +105,9 @@ def _cmd_train_remainder(args) -> int:
         "val_rmse_with_remainder": report["val_rmse_with_remainder"],
         "wall_s": meta["train_wall_s"],
     }
+    if design is not None:
+        out["design"] = {k: design[k] for k in ("chosen", "criterion")}
+        out["design"]["pooled"] = {k: v["pooled"] for k, v in design["designs"].items()}
     return _emit(args, out, f"wrote {path}: {out}")
 
 
@@ -102,6 +120,7 @@ def _cmd_train(args) -> int:
         return _cmd_train_remainder(args)
     only = ("prior", "bound", "inputs", "rates")
     unused = [f"--{k}" for k in only if getattr(args, k) is not None]
+    unused += ["--choose-design"] if args.choose_design else []
     if unused:
         raise ValueError(f"{', '.join(unused)} apply to pi-wan-physics only")
     overrides = {}

@@ -243,3 +243,92 @@ def fit(dataset, prior: aero_filter.Coefficients, cfg: RemainderConfig | None = 
         "largest_airspeed": float(jnp.max(jnp.linalg.norm(f_tr[:, :3], axis=1))),
     }
     return model, report
+
+
+# --- the remainder's design, chosen on held-out training flights ----------------------------
+
+# What the remainder reads: the airspeed alone, or with the rotor-speed ratio sqrt(T / g)
+# (the commanded thrust's one-to-one proxy) and the rates a log measures
+DESIGNS = {"airspeed": {"inputs": False}, "airspeed+inputs": {"inputs": True}}
+
+
+def _held_out_scores(model: Remainder, rows, steps: int) -> dict:
+    """Sums of squares on one held-out flight's ``rows`` (``training_rows``' features and
+    remainder) of what the law leaves and what the law and ``model`` leave: one step, and
+    ``steps`` ahead with the error of now held (what the filter's bias does)."""
+    feats, left, _ = rows
+    n_out = 3
+    pred = jax.vmap(jax.vmap(model.body))(feats)[..., :n_out]
+    left = left[..., :n_out]
+    out = {}
+    for name, err in (("law", left), ("remainder", left - pred)):
+        ahead = err[:, steps:] - err[:, :-steps]
+        out[name] = {
+            "one_step": float(jnp.sum(err**2)), "ahead": float(jnp.sum(ahead**2)),
+            # per row (the norm of the vector error), as the horizon table pools
+            "n_one_step": int(err[..., 0].size), "n_ahead": int(ahead[..., 0].size),
+        }  # fmt: skip
+    return out
+
+
+def choose_design(dataset, prior, cfg: RemainderConfig | None = None, *, designs=None,
+                  horizon_s: float = 0.4) -> tuple[str, dict]:  # fmt: skip
+    """The design of ``designs`` (``DESIGNS`` by default) whose remainder predicts best on
+    flights it was not trained on: each flight of ``dataset`` (its episodes' names) held
+    out in turn, the remainder trained on the others (``fit``, its own validation split
+    among them), and scored on the held-out flight by what the law and the remainder leave
+    ``horizon_s`` ahead with the error of now held (the filter's bias holds it; pooled over
+    every held-out flight's rows). Returns ``(name, record)``; the record has each design's
+    per-flight and pooled RMSE (m/s^2, the acceleration), one step and ahead, and the law's
+    alone beside them."""
+    cfg = RemainderConfig() if cfg is None else cfg
+    designs = DESIGNS if designs is None else designs
+    names = list(dataset.names)
+    flights = list(dict.fromkeys(names))
+    if len(flights) < 3:
+        raise ValueError(
+            f"choosing the design leaves one flight out of the training ones: it needs three "
+            f"or more flights (episode names), got {len(flights)}"
+        )
+    steps = int(round(float(horizon_s) / float(dataset.control_dt)))
+    if steps < 1 or steps >= dataset.steps:
+        raise ValueError(f"horizon_s={horizon_s} must be at least one row and under an episode")
+    record = {"horizon_s": float(horizon_s), "steps": steps, "flights": flights, "designs": {}}
+    for design, overrides in designs.items():
+        d_cfg = dataclasses.replace(cfg, **overrides)
+        per_flight, totals = {}, {}
+        for flight in flights:
+            held = [i for i, n in enumerate(names) if n == flight]
+            rest = [i for i, n in enumerate(names) if n != flight]
+            model, _ = fit(dataset.select(rest), prior, d_cfg)
+            kw = dict(wind_steps=d_cfg.wind_steps, inputs=d_cfg.inputs, rates=d_cfg.rates)
+            scores = _held_out_scores(
+                model, training_rows(dataset.select(held), prior, **kw), steps
+            )
+            per_flight[flight] = _rmse(scores)
+            for who, s in scores.items():
+                acc = totals.setdefault(who, dict.fromkeys(s, 0))
+                for k, v in s.items():
+                    acc[k] += v
+        record["designs"][design] = {
+            "config": overrides, "by_flight": per_flight, "pooled": _rmse(totals),
+        }  # fmt: skip
+    chosen = min(
+        record["designs"], key=lambda d: record["designs"][d]["pooled"]["remainder"]["ahead"]
+    )
+    record["chosen"] = chosen
+    record["criterion"] = (
+        f"the least pooled RMSE {horizon_s:g} s ahead (error of now held) over the held-out "
+        "training flights, leave one flight out"
+    )
+    return chosen, record
+
+
+def _rmse(scores: dict) -> dict:
+    return {
+        who: {
+            "one_step": float(np.sqrt(s["one_step"] / s["n_one_step"])),
+            "ahead": float(np.sqrt(s["ahead"] / s["n_ahead"])),
+        }
+        for who, s in scores.items()
+    }
