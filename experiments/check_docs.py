@@ -21,7 +21,11 @@ record and how the table is made of it::
   all cores; ``train``: ``bench_train``'s training throughput;
 * ``demo``: what ``piwan demo`` printed, from its ``--json`` object;
 * ``horizon``: the prediction along the horizon (``evaluate --prediction --horizon``),
-  ``flight=`` one flight's.
+  ``flight=`` one flight's; ``ratios``: each look-ahead row over the observer's, pooled and
+  on the worst flight (``prediction.horizon_ratio_markdown``);
+* ``structure``: ``piwan identify``'s held-out test of the further terms, from its record
+  (``identify.structure_markdown``); ``design``: ``piwan train --choose-design``'s table
+  (``train_remainder.design_markdown``), ``key=`` where the record holds it.
 
 ``python experiments/check_docs.py`` prints one JSON object (pages, tables, the tables that
 differ, the links that do not resolve) and exits 1 when anything is off; ``--write``
@@ -203,9 +207,30 @@ def _horizon(record: dict, opts: dict) -> str:
     return prediction.horizon_markdown(record["horizon"], opts.get("flight"))
 
 
+def _ratios(record: dict, opts: dict) -> str:
+    from piwan_jax.evaluation import prediction
+
+    return prediction.horizon_ratio_markdown(record["horizon"], opts.get("base", "dob"))
+
+
+def _structure(record: dict, opts: dict) -> str:
+    from piwan_jax.estimators import identify
+
+    return identify.structure_markdown(record[opts["key"]] if "key" in opts else record)
+
+
+def _design(record: dict, opts: dict) -> str:
+    from piwan_jax.learn import train_remainder
+
+    return train_remainder.design_markdown(record[opts["key"]] if "key" in opts else record)
+
+
 RENDERERS = {
     "rows": _rows,
     "horizon": _horizon,
+    "ratios": _ratios,
+    "structure": _structure,
+    "design": _design,
     "demo": _demo,
     "checks": _checks,
     "paper": _paper,

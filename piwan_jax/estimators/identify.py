@@ -42,9 +42,10 @@ _FLOOR = 0.05  # of _SCALE: the least coefficient the fit considers
 _WIND_STEPS = 5  # Gauss-Newton steps on the winds alone before the joint ones
 # A further term is kept when leaving it out raises the held-out mean squared residual by
 # more than this fraction of the nominal model's (what the data hold to be explained).
-# Measured (docs/results.md, the structure's table): on the simulated ``basic`` plant the
-# terms explain 1e-5 of it (the thrust gain mimics a little of the rotors' lag), under
-# ``full`` and on Neural-Fly's flights 1.3e-3 to 5e-3; the mark sits between, in ratio.
+# Measured (docs/results.md): on the simulated plants' training data a term the law lacks
+# explains at most 8e-5 of it (the thrust gain, mimicking some of the rotors' lag); the terms
+# the ``full`` law has, and those Neural-Fly's flights keep, 1.8e-3 to 5.5e-3; the mark
+# sits between, in ratio.
 TERM_GAIN = 3e-4
 
 
@@ -381,3 +382,25 @@ def write(path, *, identified: dict | None = None, profile: str | None = None, e
     path.parent.mkdir(parents=True, exist_ok=True)
     io_lib.write_text(str(path), json.dumps(current, indent=1, sort_keys=True) + "\n")
     return path
+
+
+def structure_markdown(record: dict) -> str:
+    """The held-out test of the structure's further terms in an ``identify`` record
+    (``report``'s ``structure``): each term fitted with every candidate, its standard error,
+    what leaving it out costs on the held-out half, and the value it is flown with."""
+    tests = record.get("structure") or {}
+    kept = record.get("terms") or {}
+    lines = [
+        "| term | unit | fitted with all | std | held-out gain | kept | flown with |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, t in tests.items():
+        if "fitted" not in t:
+            lines.append(f"| {name} | {aero_filter.TERM_UNITS[name]} | - | - | - | no | 0 |")
+            continue
+        flown = f"{kept[name]:.4g}" if name in kept else "0 (prior)"
+        lines.append(
+            f"| {name} | {aero_filter.TERM_UNITS[name]} | {t['fitted']:.4g} | {t['std']:.2g} | "
+            f"{t['heldout_gain']:.2e} | {'yes' if t['kept'] else 'no'} | {flown} |"
+        )
+    return "\n".join(lines)

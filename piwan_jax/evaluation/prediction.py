@@ -423,3 +423,41 @@ def horizon_markdown(table: dict, flight: str | None = None) -> str:
         ]
         lines.append(f"| {row} | " + " | ".join(text) + " |")
     return "\n".join(lines)
+
+
+def horizon_ratios(table: dict, base: str = "dob") -> dict:
+    """``{row: {"overall": [ratio per horizon], "worst_flight": [(flight, ratio) per
+    horizon]}}``: each look-ahead row's pooled RMSE over ``base``'s (the observer by
+    default), overall and on its worst flight."""
+    if base not in table["overall"]:
+        raise ValueError(f"the table has no {base!r} row to compare with")
+    out = {}
+    for row, cells in table["overall"].items():
+        if row == base or row == "nom":
+            continue
+        ratios = [c["mean"] / b["mean"] for c, b in zip(cells, table["overall"][base], strict=True)]
+        worst = []
+        for i in range(len(cells)):
+            per = {
+                f: table["by_flight"][row][f][i]["mean"] / table["by_flight"][base][f][i]["mean"]
+                for f in table["by_flight"][row]
+            }
+            flight = max(per, key=per.get)
+            worst.append((flight, per[flight]))
+        out[row] = {"overall": ratios, "worst_flight": worst}
+    return out
+
+
+def horizon_ratio_markdown(table: dict, base: str = "dob") -> str:
+    """``horizon_ratios`` as a table: a row per estimator, per horizon its pooled RMSE over
+    ``base``'s, and (after a slash) its worst flight's."""
+    cols = [f"{h:g} s" for h in table["horizons_s"]]
+    lines = [f"| row (÷ {base}: pooled / worst flight) | " + " | ".join(cols) + " |"]
+    lines.append("|" + " --- |" * (len(cols) + 1))
+    for row, r in horizon_ratios(table, base).items():
+        cells = [
+            f"{o:.3f} / {w:.3f} ({f})"
+            for o, (f, w) in zip(r["overall"], r["worst_flight"], strict=True)
+        ]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -332,3 +332,17 @@ def _rmse(scores: dict) -> dict:
         }
         for who, s in scores.items()
     }
+
+
+def design_markdown(design: dict) -> str:
+    """``choose_design``'s record as a table: per design, the pooled RMSE on the held-out
+    training flights one step and ``horizon_s`` ahead, the law alone first."""
+    h = f"{design['horizon_s']:g} s ahead"
+    lines = [f"| design | one step | {h} | chosen |", "| --- | --- | --- | --- |"]
+    law = next(iter(design["designs"].values()))["pooled"]["law"]
+    lines.append(f"| the law alone | {law['one_step']:.3f} | {law['ahead']:.3f} | |")
+    for name, d in design["designs"].items():
+        r = d["pooled"]["remainder"]
+        mark = "yes" if name == design["chosen"] else ""
+        lines.append(f"| {name} | {r['one_step']:.3f} | {r['ahead']:.3f} | {mark} |")
+    return "\n".join(lines)
