@@ -27,8 +27,12 @@ record and how the table is made of it::
   (``identify.structure_markdown``); ``design``: ``piwan train --choose-design``'s table
   (``train_remainder.design_markdown``), ``key=`` where the record holds it.
 
+Every ``piwan ...`` command on the pages (code blocks and inline code) is checked against the
+command line's parser too: its subcommand and each of its options must exist.
+
 ``python experiments/check_docs.py`` prints one JSON object (pages, tables, the tables that
-differ, the links that do not resolve) and exits 1 when anything is off; ``--write``
+differ, the links that do not resolve, the commands that do not exist) and exits 1 when
+anything is off; ``--write``
 rewrites every marked table from its record instead.
 """
 
@@ -309,6 +313,54 @@ def broken_links(page: Path, root: Path = ROOT) -> list[str]:
     return out
 
 
+FENCE = re.compile(r"```[^\n]*\n(.*?)```", re.S)
+INLINE = re.compile(r"`(piwan [^`]+)`")
+OPTION = re.compile(r"^\[?(--[A-Za-z0-9][A-Za-z0-9-]*)")
+
+
+def commands(text: str) -> list[str]:
+    """Every ``piwan ...`` command of a page: the lines of its code blocks (a backslash
+    continues one) and its inline code spans, each without its ``#`` comment."""
+    found = []
+    for block in FENCE.findall(text):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.strip().removeprefix("$ ")
+            if line.startswith("piwan "):
+                found.append(line)
+    found += INLINE.findall(FENCE.sub("", text).replace("\n", " "))
+    return [" ".join(re.split(r"\s#", c)[0].split()) for c in found]
+
+
+def unknown_commands(page: Path, root: Path = ROOT) -> list[str]:
+    """The ``piwan`` commands of ``page`` whose subcommand or an option the command line's
+    parser does not have (in-process: ``piwan_jax.cli.build_parser``). The options before
+    the subcommand are the top-level ones; a placeholder in capitals (``piwan COMMAND``) names
+    no subcommand; values are not checked."""
+    from piwan_jax.cli import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    top = parser._option_string_actions
+    out = []
+    for cmd in commands(page.read_text()):
+        tokens = cmd.split()[1:]
+        while tokens and tokens[0] in top:  # the top-level options and their values
+            action = top[tokens.pop(0)]
+            del tokens[: 1 if action.nargs is None else 0]
+        if not tokens or re.fullmatch(r"[A-Z_]+:?", tokens[0]):
+            continue
+        name, rest = tokens[0], tokens[1:]
+        if name not in subs:
+            out.append(f"{page.relative_to(root)}: `{cmd}`: no subcommand {name!r}")
+            continue
+        known = subs[name]._option_string_actions
+        for token in rest:
+            m = OPTION.match(token)
+            if m and m.group(1) not in known:
+                out.append(f"{page.relative_to(root)}: `{cmd}`: {name} has no {m.group(1)}")
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object (default)")
@@ -316,14 +368,17 @@ def main(argv=None) -> int:
     parser.add_argument("--root", default=str(ROOT), help="the repository to check")
     args = parser.parse_args(argv)
     root = Path(args.root)
-    result = {"pages": [], "tables": 0, "differing": [], "broken_links": []}
+    result = {"pages": [], "tables": 0, "differing": [], "broken_links": [], "commands": 0,
+              "unknown_commands": []}  # fmt: skip
     for page in pages(root):
         count, differing = check_tables(page, root, write=args.write)
         result["pages"].append(str(page.relative_to(root)))
         result["tables"] += count
         result["differing"] += [] if args.write else differing
         result["broken_links"] += broken_links(page, root)
-    result["ok"] = not result["differing"] and not result["broken_links"]
+        result["commands"] += len(commands(page.read_text()))
+        result["unknown_commands"] += unknown_commands(page, root)
+    result["ok"] = not (result["differing"] or result["broken_links"] or result["unknown_commands"])
     print(json.dumps(result))
     return 0 if result["ok"] else 1
 

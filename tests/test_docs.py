@@ -57,3 +57,25 @@ def test_checks_recomputed_for_a_profile_equal_the_recorded_ones():
     assert mocap == [line for line in recorded if " under mocap:" in line] and len(mocap) == 2
     ideal = check_docs.render(src, {"kind": "checks", "profiles": "ideal"}).split("\n\n")
     assert len(ideal) == 2 and all(" under ideal: worst ratio" in line for line in ideal)
+
+
+def test_every_command_on_the_pages_exists_and_a_made_up_one_is_found(tmp_path):
+    """Each ``piwan ...`` line of the README and docs/ (code blocks, continued lines, inline
+    code) names a subcommand and options the parser has, checked in-process."""
+    pages = check_docs.pages(ROOT)
+    assert sum(len(check_docs.commands(p.read_text())) for p in pages) >= 100
+    assert [c for p in pages for c in check_docs.unknown_commands(p, ROOT)] == []
+    page = tmp_path / "page.md"
+    page.write_text(
+        "Run `piwan tune --steps 3` or\n\n```bash\npiwan track --controller dob \\\n"
+        "  --no-such-flag 1   # a comment --ignored\npiwan --processes 2 --process-id 0 "
+        "--coordinator h:1 sweep --out runs/x\npiwan COMMAND --help\n```\n"
+    )
+    assert check_docs.commands(page.read_text())[0] == (
+        "piwan track --controller dob --no-such-flag 1"
+    )
+    found = check_docs.unknown_commands(page, tmp_path)
+    assert found == [
+        "page.md: `piwan track --controller dob --no-such-flag 1`: track has no --no-such-flag",
+        "page.md: `piwan tune --steps 3`: no subcommand 'tune'",
+    ]
