@@ -278,7 +278,8 @@ def choose_design(dataset, prior, cfg: RemainderConfig | None = None, *, designs
     out in turn, the remainder trained on the others (``fit``, its own validation split
     among them), and scored on the held-out flight by what the law and the remainder leave
     ``horizon_s`` ahead with the error of now held (the filter's bias holds it; pooled over
-    every held-out flight's rows). Returns ``(name, record)``; the record has each design's
+    every held-out flight's rows; its episodes' winds fitted at the prior, as in training: the
+    nuisance the filter estimates online). Returns ``(name, record)``; the record has each design's
     per-flight and pooled RMSE (m/s^2, the acceleration), one step and ahead, and the law's
     alone beside them."""
     cfg = RemainderConfig() if cfg is None else cfg
