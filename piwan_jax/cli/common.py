@@ -196,14 +196,14 @@ def _add_aero_args(sub) -> None:
         if p.get_default("backend") is not None:
             p.add_argument(
                 "--aero", choices=AERO, default="basic",
-                help="the plant's aerodynamics: basic (rotor and parasitic drag; the shipped "
-                "models' plant) or full (adds translational lift, induced inflow and the "
+                help="the plant's aerodynamics: basic (rotor and parasitic drag; the default) "
+                "or full (adds translational lift, induced inflow and the "
                 "rotors' moments, per rotor; see docs/architecture.md)",
             )  # fmt: skip
             p.add_argument(
                 "--rate-loop", choices=RATE_LOOPS, default="p",
-                help="the plant's body-rate loop: p (proportional; every shipped model's "
-                "plant) or pid (PX4's mc_rate_control: an integrator that rejects steady "
+                help="the plant's body-rate loop: p (proportional; the default) or pid (PX4's "
+                "mc_rate_control: an integrator that rejects steady "
                 "moments, D on the measured rate; see docs/architecture.md)",
             )  # fmt: skip
 
