@@ -39,6 +39,7 @@ rewrites every marked table from its record instead.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -331,16 +332,23 @@ def commands(text: str) -> list[str]:
     return [" ".join(re.split(r"\s#", c)[0].split()) for c in found]
 
 
+@functools.lru_cache(maxsize=1)
+def _parser_options():
+    """``(top-level options, {subcommand: its parser})`` of ``piwan_jax.cli``'s parser,
+    built once for every page."""
+    from piwan_jax.cli import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    return parser._option_string_actions, subs
+
+
 def unknown_commands(page: Path, root: Path = ROOT) -> list[str]:
     """The ``piwan`` commands of ``page`` whose subcommand or an option the command line's
     parser does not have (in-process: ``piwan_jax.cli.build_parser``). The options before
     the subcommand are the top-level ones; a placeholder in capitals (``piwan COMMAND``) names
     no subcommand; values are not checked."""
-    from piwan_jax.cli import build_parser
-
-    parser = build_parser()
-    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
-    top = parser._option_string_actions
+    top, subs = _parser_options()
     out = []
     for cmd in commands(page.read_text()):
         tokens = cmd.split()[1:]

@@ -180,9 +180,13 @@ def _coefficients(theta, terms: tuple[int, ...]) -> aero_filter.Coefficients:
 
 
 def _winds(theta, winds, args, steps: int, mask=None):
+    """``(winds (E, 3), mean squared residual at them)``: Gauss-Newton on the winds alone."""
+    cost = None
     for _ in range(int(steps)):
-        winds = _gauss_newton_step(theta, winds, 1e-6, *args, winds_only=True, mask=mask)[1]
-    return winds
+        _, winds, _, cost, _ = _gauss_newton_step(
+            theta, winds, 1e-6, *args, winds_only=True, mask=mask
+        )
+    return winds, cost
 
 
 def episode_winds(
@@ -197,14 +201,14 @@ def episode_winds(
     mask = _mask(range(len(aero_filter.TERMS))) if structured else None
     winds = jnp.zeros((states.shape[0], 3), jnp.float32)
     args = (states, inputs, targets, vehicle.mass, vehicle.air_density)
-    return _winds(_scaled(coefficients, structured), winds, args, steps, mask)
+    return _winds(_scaled(coefficients, structured), winds, args, steps, mask)[0]
 
 
 def _fit(args, theta, episodes: int, iterations: int, mask=None):
     """``(theta, winds, cost, information)``: damped Gauss-Newton from ``theta`` and each
     episode's wind fitted at it first (the joint problem is bilinear in the two; from still
     air it finds minima where a wind is explained by drag)."""
-    winds = _winds(theta, jnp.zeros((episodes, 3), jnp.float32), args, _WIND_STEPS, mask)
+    winds = _winds(theta, jnp.zeros((episodes, 3), jnp.float32), args, _WIND_STEPS, mask)[0]
     damping, cost, information = 1e-3, None, None
     for _ in range(int(iterations)):
         new_th, new_w, now, after, info = _gauss_newton_step(
@@ -241,9 +245,10 @@ def _heldout(args, fold, start, iterations: int, terms) -> float:
         part = lambda idx: (states[idx], inputs[idx], targets[idx], mass, air_density)  # noqa: E731
         theta = _fit(part(fit_idx), _scaled(start, True), len(fit_idx), iterations, mask)[0]
         test = part(test_idx)
-        winds = _winds(theta, jnp.zeros((len(test_idx), 3), jnp.float32), test, 10, mask)
-        r = _residuals(theta, winds, *test, mask)
-        total, count = total + float(jnp.sum(r**2)), count + int(r.size)
+        start_w = jnp.zeros((len(test_idx), 3), jnp.float32)
+        _, cost = _winds(theta, start_w, test, 10, mask)  # the last step's, at its winds
+        size = int(test[2].size)
+        total, count = total + float(cost) * size, count + size
     return total / count
 
 
