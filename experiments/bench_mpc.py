@@ -19,6 +19,7 @@ The batched part runs Nom-MPC with the plant in the loop on all cores.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -344,12 +345,13 @@ SOLVERS = ("vmapped", "batch-minor")
 
 def _throughput(
     plant, batch: int, seconds: float, repeats: int, controller: str = "nom",
-    solver: str = "batch-minor", actuator_model: bool = False,
+    solver: str = "batch-minor", actuator_model: bool = False, earlier: bool = False,
 ) -> tuple[float, float]:  # fmt: skip
     """Closed-loop control steps per second of ``batch`` episodes (``closed_loop.run``, the
     batch sharded over every device), the fixed workload of issue 16: the paper's
     references, ideal sensing, the training trajectories in winds of 0-8 m/s; ``solver``
-    forces the vmapped or the batch-minor MPC."""
+    forces the vmapped or the batch-minor MPC; ``earlier``: the prediction models as they
+    were before issue 49 (``mpc_controller.with_linearization(..., "jacfwd")``)."""
     names = pw.trajectories.TRAINING
     scenarios = [
         scenarios_lib.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0))
@@ -359,6 +361,8 @@ def _throughput(
         controller, plant, reference="paper", actuator_model=actuator_model
     )
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
+    if earlier:
+        ctrl = mpc_controller.with_linearization(ctrl, "jacfwd")
 
     def fly():
         jax.block_until_ready(cl.run(plant, ctrl, scenarios, seconds=seconds).rmse)
@@ -390,10 +394,12 @@ def _in_graph_ms(mpc, x0, x_ref, u_ref, solves: int) -> float:
     return 1e3 * (time.perf_counter() - start) / solves
 
 
-def actuator_cost(batch: int, seconds: float, repeats: int, rounds: int, solves: int = 300):
-    """The actuator model's cost (issue 25), off and on interleaved ``rounds`` times in one
-    process: the single solve of the common problem (the paper case, in the graph) and the
-    batched Nom-MPC loop on the twin (control steps per second); medians and on/off."""
+def actuator_cost(batches, seconds: float, repeats: int, rounds: int, solves: int = 300):
+    """The actuator model's cost (issues 25 and 49), off, on, and on as before issue 49
+    (``ActuatedDynamics(structured=False)``: the Riccati pass on dense 17 x 17 Jacobians),
+    interleaved ``rounds`` times in one process: the single solve of the common problem
+    (the paper case, in the graph) and the batched Nom-MPC loop on the twin at each of
+    ``batches`` (control steps per second); medians and their ratios to off."""
     trajectory, mpc, x0 = _case("paper")
     x_ref, u_ref = (jnp.asarray(a[: n], jnp.float32) for a, n in zip(
         _references(trajectory, 1), (H + 1, H), strict=True))  # fmt: skip
@@ -401,30 +407,43 @@ def actuator_cost(batch: int, seconds: float, repeats: int, rounds: int, solves:
     on = mpc.replace(
         dynamics=dynamics.actuated(mpc.dynamics, prm.motor_tau, prm.rate_gain, prm.physics_dt)
     )
+    before = on.replace(dynamics=dataclasses.replace(on.dynamics, structured=False))
     hover = jnp.concatenate([u_ref[0], jnp.zeros(dynamics.ACTUATOR_DIM - 4)])
     x0_on = jnp.concatenate([x0, hover])
     xr_on = jnp.concatenate(
         [x_ref, jnp.concatenate([u_ref, u_ref[-1:]]), jnp.zeros((H + 1, 3))], axis=1
     )
     plant = pw.plant.make("jax")
-    single, loop = {"off": [], "on": []}, {"off": [], "on": []}
+    kinds = ("off", "on", "on_before")
+    single = {k: [] for k in kinds}
+    loop = {str(b): {k: [] for k in kinds} for b in batches}
     for _ in range(rounds):
         single["off"].append(_in_graph_ms(mpc, x0, x_ref, u_ref, solves))
         single["on"].append(_in_graph_ms(on, x0_on, xr_on, u_ref, solves))
-        for key, flag in (("off", False), ("on", True)):
-            loop[key].append(_throughput(plant, batch, seconds, repeats, actuator_model=flag)[0])
-    med = {
-        k: {s: float(np.median(v[s])) for s in v} for k, v in (("single", single), ("loop", loop))
-    }
+        single["on_before"].append(_in_graph_ms(before, x0_on, xr_on, u_ref, solves))
+        for b in batches:
+            for key in kinds:
+                loop[str(b)][key].append(_throughput(
+                    plant, b, seconds, repeats, actuator_model=key != "off",
+                    earlier=key == "on_before",
+                )[0])  # fmt: skip
+    med = {k: float(np.median(v)) for k, v in single.items()}
+    loops = {}
+    for b, runs in loop.items():
+        m = {k: float(np.median(v)) for k, v in runs.items()}
+        loops[b] = {
+            **{k: round(v) for k, v in m.items()},
+            "time_ratio_on_off": round(m["off"] / m["on"], 3),
+            "time_ratio_on_before_off": round(m["off"] / m["on_before"], 3),
+            "runs": {k: [round(x) for x in v] for k, v in runs.items()},
+        }
     return {
-        "single_solve_ms": {**{k: round(v, 4) for k, v in med["single"].items()},
-                            "ratio_on_off": round(med["single"]["on"] / med["single"]["off"], 3),
+        "single_solve_ms": {**{k: round(v, 4) for k, v in med.items()},
+                            "ratio_on_off": round(med["on"] / med["off"], 3),
+                            "ratio_on_before_off": round(med["on_before"] / med["off"], 3),
                             "runs": {k: [round(x, 4) for x in v] for k, v in single.items()}},
         "batched_loop_steps_per_s": {
-            **{k: round(v) for k, v in med["loop"].items()},
-            "time_ratio_on_off": round(med["loop"]["off"] / med["loop"]["on"], 3),
-            "runs": {k: [round(x) for x in v] for k, v in loop.items()}, "batch": batch,
-            "seconds": seconds, "plant": "jax", "controller": "nom",
+            "batches": loops, "seconds": seconds, "plant": "jax", "controller": "nom",
         },
     }  # fmt: skip
 
@@ -596,8 +615,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--actuator-model",
         action="store_true",
-        help="only the actuator model's cost: the single solve and the batched loop (first "
-        "batch of --batches), off and on, --rounds interleaved runs",
+        help="only the actuator model's cost: the single solve and the batched loop (each "
+        "batch of --batches), off, on and on as before issue 49, --rounds interleaved runs",
     )
     args = parser.parse_args(argv)
     if args.pin is not None:
@@ -618,7 +637,7 @@ def main(argv=None) -> int:
         return 0
     batches = tuple(int(b) for b in args.batches.split(","))
     if args.actuator_model:
-        cost = actuator_cost(batches[0], args.seconds, args.repeats, args.rounds)
+        cost = actuator_cost(batches, args.seconds, args.repeats, args.rounds)
         print(json.dumps({"actuator_model": cost}))
         return 0
     if args.throughput_child:

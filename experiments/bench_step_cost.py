@@ -1,7 +1,12 @@
 """What one closed-loop control step costs per controller: steps per second and the cost
-relative to PI-WAN-MPC's (issue 28: pi-wan-physics at most 2x).
+relative to PI-WAN-MPC's (issue 49: pi-wan-physics at most 1.5x, physics-dob 1.2x).
 
     python experiments/bench_step_cost.py --json
+
+Before and after in one run: each physics controller (``physics-dob``, ``pi-wan-physics``)
+flies its prediction model as it is (closed-form Jacobians, batch-minor, the remainder once
+per predicted step) and as it was before issue 49 (``--before``, the default:
+``mpc_controller.with_linearization(..., "jacfwd")``, rows ``NAME (before)``).
 
 Each controller flies ``experiments/bench_mpc.py``'s fixed workload (the paper's references,
 ideal sensing, the training trajectories in winds of 0-8 m/s) on the twin plant, at each
@@ -19,6 +24,7 @@ import shlex
 import sys
 
 import jax
+import numpy as np
 
 import piwan_jax as pw
 
@@ -26,6 +32,37 @@ try:  # imported as experiments.bench_step_cost (tests) or run as a script
     from experiments import bench_mpc
 except ImportError:
     import bench_mpc
+
+
+def _tracking(plant, names, actuator_model: bool, seconds=None) -> dict:
+    """Each controller's RMSE on the training cells (``trajectories.TRAINING`` x
+    ``defaults.TRAIN_WINDS``, the paper's references, ideal sensing, on ``plant``) with its
+    prediction model as it is and as it was (``with_linearization(..., "jacfwd")``): the mean
+    over the cells and the largest relative change of a cell."""
+    cells = [
+        pw.loop.scenarios.scenario(t, w)
+        for t in pw.trajectories.TRAINING
+        for w in pw.base.defaults.TRAIN_WINDS
+    ]
+    out = {}
+    for n in names:
+        ctrl = pw.control.mpc_controller.mpc_controller(
+            n, plant, reference="paper", actuator_model=actuator_model
+        )
+        earlier = pw.control.mpc_controller.with_linearization(ctrl, "jacfwd")
+        after, before = (
+            np.asarray(pw.closed_loop.run(plant, c, cells, seconds=seconds).rmse)
+            for c in (ctrl, earlier)
+        )
+        change = np.abs(after - before) / before
+        out[n] = {
+            "cells": len(cells),
+            "rmse_after_m": round(float(after.mean()), 6),
+            "rmse_before_m": round(float(before.mean()), 6),
+            "mean_change": round(float(abs(after.mean() - before.mean()) / before.mean()), 6),
+            "largest_cell_change": round(float(change.max()), 6),
+        }
+    return out
 
 
 def main(argv=None) -> int:
@@ -40,6 +77,15 @@ def main(argv=None) -> int:
     parser.add_argument("--batches", default="1,64")
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--before", action=argparse.BooleanOptionalAction, default=True,
+        help="also fly the physics controllers' earlier prediction models (jacfwd)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--tracking", action="store_true",
+        help="also fly the training cells (training trajectories x training winds, 20 s) with "
+        "each physics controller's model as it is and as it was: the RMSE's change",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     names = [n for n in args.controllers.split(",") if n]
@@ -49,18 +95,30 @@ def main(argv=None) -> int:
         parser.error("--controllers must include pi-wan (the costs are relative to it)")
     plant = pw.plant.make("jax", aero=args.aero, rate_loop=args.rate_loop)
     batches = [int(b) for b in args.batches.split(",") if b]
+    physics = {"physics-dob", "pi-wan-physics"}
+    runs = [(n, False) for n in names]
+    if args.before:
+        runs += [(n, True) for n in names if n in physics]
+    label = lambda n, earlier: f"{n} (before)" if earlier else n  # noqa: E731
     rows = {}
     for batch in batches:
-        best = dict.fromkeys(names, 0.0)
+        best = {label(*r): 0.0 for r in runs}
         for _ in range(args.repeats):
-            for n in names:
+            for n, earlier in runs:
                 per_s, _ = bench_mpc._throughput(
-                    plant, batch, args.seconds, 1, controller=n, actuator_model=args.actuator_model
-                )
-                best[n] = max(best[n], per_s)
+                    plant, batch, args.seconds, 1, controller=n,
+                    actuator_model=args.actuator_model, earlier=earlier,
+                )  # fmt: skip
+                best[label(n, earlier)] = max(best[label(n, earlier)], per_s)
         rows[str(batch)] = {
-            n: {"steps_per_s": best[n], "cost_vs_pi_wan": best["pi-wan"] / best[n]} for n in names
+            k: {"steps_per_s": v, "cost_vs_pi_wan": best["pi-wan"] / v} for k, v in best.items()
         }
+    keys = [label(*r) for r in runs]
+    tracking = (
+        _tracking(plant, [n for n in names if n in physics], args.actuator_model)
+        if args.tracking
+        else None
+    )
     out = {
         "command": "python experiments/bench_step_cost.py "
         + shlex.join(sys.argv[1:] if argv is None else list(argv)),
@@ -70,14 +128,15 @@ def main(argv=None) -> int:
         "seconds": args.seconds,
         "repeats": args.repeats,
         "batches": rows,
+        "tracking": tracking,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",
         # the table of docs/results.md (experiments/check_docs.py, kind=rows)
-        "columns": ["batch", *(f"{n} [steps/s]" for n in names), *(f"{n} cost" for n in names)],
+        "columns": ["batch", *(f"{n} [steps/s]" for n in keys), *(f"{n} cost" for n in keys)],
         "rows": [
             [
                 b,
-                *(f"{r[n]['steps_per_s']:.0f}" for n in names),
-                *(f"{r[n]['cost_vs_pi_wan']:.2f}x" for n in names),
+                *(f"{r[n]['steps_per_s']:.0f}" for n in keys),
+                *(f"{r[n]['cost_vs_pi_wan']:.2f}x" for n in keys),
             ]
             for b, r in rows.items()
         ],  # fmt: skip

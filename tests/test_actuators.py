@@ -288,3 +288,37 @@ def test_bad_actuator_parameters_are_refused():
         dynamics.actuator_matrices(0.03, (20.0, 20.0, 8.0), 0.02, 0.003)
     dyn = dynamics.actuated(inner, 0.03, (20.0, 20.0, 8.0))
     assert dynamics.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7
+
+
+@pytest.mark.parametrize(("controller", "rate_loop"), [("nom", "pid"), ("pi-wan-physics", "p")])
+def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller, rate_loop):
+    """Batch-minor, the Riccati pass reads the actuator model's Jacobians by their structure
+    (the inner model's blocks and the actuators' constant matrices); a solve from perturbed
+    states lands on the inputs and the cost of the pass on the dense Jacobians, under the P
+    loop and the PID, with the nominal and the physics inner model."""
+    plant = pw.plant.make("jax", aero="full", rate_loop=rate_loop)
+    ctrl = mc.mpc_controller(controller, plant, actuator_model=True)
+    mpc = ctrl.mpc
+    dense = mpc.replace(dynamics=dataclasses.replace(mpc.dynamics, structured=False))
+    assert mpc.dynamics.structure is not None and dense.dynamics.structure is None
+    h, n_act, b = mpc.horizon, mpc.dynamics.actuator_dim, 3
+    rng = np.random.default_rng(3)
+    u = jnp.tile(jnp.array([9.9, 0.1, -0.2, 0.05]), (b, h, 1))
+    x0 = jnp.stack([nominal.hover_state().at[7:].set(jnp.asarray(rng.normal(size=3)))
+                    for _ in range(b)])  # fmt: skip
+    x0 = jnp.concatenate([x0, jax.vmap(mpc.dynamics.steady)(u[:, 0]) + 0.05], axis=1)
+    x_ref = jnp.zeros((b, h + 1, 10 + n_act)).at[:, :, 3].set(1.0)
+    x_ref = x_ref.at[:, :, 0].set(jnp.linspace(0.0, 0.4, h + 1)[None])
+    one, p = None, None
+    if controller != "nom":
+        est0 = pw.estimators.disturbance.init(ctrl.estimator, x0[0, :10], u[0, 0])
+        one = ctrl.term.initial_input(ctrl.estimator, est0, jnp.zeros(3), jnp.float32)
+        one = one.replace(wind=jnp.array([3.0, 1.0, 0.0]))
+        p = ctrl.term.batch_input(ctrl.estimator, jax.tree.map(lambda a: jnp.stack([a] * b), one))
+    out = {}
+    for name, m in (("structured", mpc), ("dense", dense)):
+        state = jax.vmap(lambda x, uu, m=m: mpc_lib.init(m, x, uu, one))(x0, u)
+        _, out[name] = jax.jit(lambda s, m=m: mpc_lib.update_batch(m, s, x0, x_ref, u, p))(state)
+    np.testing.assert_allclose(out["structured"].inputs, out["dense"].inputs, atol=2e-5)
+    np.testing.assert_allclose(out["structured"].cost, out["dense"].cost, rtol=1e-5)
+    assert float(jnp.abs(out["structured"].inputs - u).max()) > 1e-2  # the solve moved them

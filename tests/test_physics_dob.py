@@ -1,6 +1,7 @@
 """physics-dob: the drag law along the horizon, its identification, its filter, and the
 observer it contains."""
 
+import dataclasses
 import json
 
 import jax
@@ -299,8 +300,10 @@ def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
 def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     """The prediction model of pi-wan-physics (the shipped full-plant model, wired through
     the estimator as the controller wires it) rolls out exactly the nominal model plus the
-    law plus the remainder (its acceleration and its rate offset) evaluated directly at
-    every state RK4 visits; without the remainder the rollout differs, so the term is
+    law at every state RK4 visits plus the remainder (its acceleration and its rate offset)
+    evaluated directly at each predicted state and held over its step; the earlier model
+    (``linearization="jacfwd"``) evaluates it at every RK4 stage instead, and rolls out
+    within 2 mm of it over 0.2 s; without the remainder the rollout differs, so the term is
     there."""
     est = registry.make_estimator("pi-wan-physics", aero="full")
     x0 = HOVER.at[7:].set(jnp.array([4.0, -1.5, 0.8]))
@@ -318,27 +321,72 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
 
     assert rem.rates  # the shipped models learn the rate offset too
 
-    def xdot(x, u):
+    def remainder_at(x):
         # the remainder straight from its features at this state: the airspeed at the
         # filter's wind, in the body frame
-        v_air = nominal.rotate_inv(x[3:7], x[7:] - p.wind)
-        out = rem.body(v_air)  # (6,): acceleration (body), rate offset (body)
-        dx = nominal.xdot(x, u.at[1:].add(out[3:]))
-        law = aero_filter.drag_accel(x, u, p.wind, p.rotor_coeff, p.cda, PARAMS.mass,
-                                     PARAMS.air_density)  # fmt: skip
-        dv = dx[7:] + law + nominal.rotate(x[3:7], out[:3]) + p.offset
-        return jnp.concatenate([dx[:7], dv])
+        out = rem.body(nominal.rotate_inv(x[3:7], x[7:] - p.wind))
+        return nominal.rotate(x[3:7], out[:3]), out[3:]  # acceleration (world), rates (body)
 
-    step = nominal.rk4(xdot, mpc.dt)
-    direct = [x0]
-    for u in inputs:
-        direct.append(step(direct[-1], u))
-    np.testing.assert_allclose(ours, jnp.stack(direct), rtol=1e-5, atol=1e-5)
+    def step(x0, u, per_stage):
+        held = remainder_at(x0)
+
+        def xdot(x, u):
+            accel, rate = remainder_at(x) if per_stage else held
+            dx = nominal.xdot(x, u.at[1:].add(rate))
+            law = aero_filter.drag_accel(x, u, p.wind, p.rotor_coeff, p.cda, PARAMS.mass,
+                                         PARAMS.air_density)  # fmt: skip
+            return jnp.concatenate([dx[:7], dx[7:] + law + accel + p.offset])
+
+        return nominal.rk4(xdot, mpc.dt)(x0, u)
+
+    for per_stage, got in ((False, ours), (True, None)):
+        if per_stage:
+            earlier = dataclasses.replace(model, linearization="jacfwd")
+            got = pw.control.mpc.rollout(mpc.replace(dynamics=earlier), x0, inputs, p)
+            assert float(jnp.abs(got - ours)[:, :3].max()) < 2e-3  # m over 0.2 s
+        direct = [x0]
+        for u in inputs:
+            direct.append(step(direct[-1], u, per_stage))
+        np.testing.assert_allclose(got, jnp.stack(direct), rtol=1e-5, atol=1e-5)
     without = pw.control.mpc.rollout(
         mpc.replace(dynamics=model), x0, inputs, p.replace(remainder=None)
     )
     assert float(jnp.abs(ours - without)[:, 7:].max()) > 0.01  # m/s
     assert float(jnp.abs(ours - without)[:, 3:7].max()) > 1e-3  # the attitude turned
+
+
+@pytest.mark.parametrize("name", ["physics-dob", "pi-wan-physics"])
+@pytest.mark.parametrize("actuated", [False, True])
+def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, actuated):
+    """One step of physics-dob's and pi-wan-physics' prediction models (``full`` plant, the
+    structure's terms and the shipped remainder; alone and inside the actuator model): the
+    closed-form Jacobians equal ``jax.jacfwd`` of the same step to float32 rounding, one
+    problem and batch-minor alike; physics-dob's step is the earlier model's bit for bit."""
+    plant = pw.plant.make("jax", aero="full")
+    ctrl = mpc_controller.mpc_controller(name, plant, actuator_model=actuated)
+    model = ctrl.mpc.dynamics
+    x = HOVER.at[3:7].set(nominal.quat_normalize(jnp.array([0.95, 0.1, -0.2, 0.15])))
+    x = x.at[7:].set(jnp.array([3.0, -2.0, 0.7]))
+    u = jnp.array([10.3, 0.8, -0.5, 0.3])
+    st = pw.estimators.disturbance.init(ctrl.estimator, x, u)
+    p = ctrl.term.initial_input(ctrl.estimator, st, jnp.array([0.1, 0.0, -0.2]), jnp.float32)
+    p = p.replace(wind=jnp.array([3.0, 1.0, 0.5]), terms=jnp.array([0.05, 0.6, 0.01]))
+    if actuated:
+        x = jnp.concatenate([x, model.steady(u) + 0.1])
+    jx, ju = model.jacobians(x, u, p)
+    fx, fu = jax.jacfwd(lambda a, b: model(a, b, p), argnums=(0, 1))(x, u)
+    np.testing.assert_allclose(jx, fx, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ju, fu, rtol=1e-5, atol=1e-6)
+    lanes = jnp.stack([x, x * 1.001, x * 0.999], -1)
+    lane_p = jax.tree.map(lambda a: jnp.stack([a] * 3, -1), p)
+    bx, bu = model.jacobians(lanes, jnp.stack([u] * 3, -1), lane_p)
+    np.testing.assert_allclose(bx[..., 0], jx, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(bu[..., 0], ju, rtol=1e-6, atol=1e-7)
+    if name == "physics-dob":
+        inner = model.inner if actuated else model
+        earlier = dataclasses.replace(inner, linearization="jacfwd")
+        earlier = dataclasses.replace(model, inner=earlier) if actuated else earlier
+        np.testing.assert_array_equal(model(x, u, p), earlier(x, u, p))
 
 
 @jax.jit

@@ -14,10 +14,12 @@ without the batching interpreter.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 
 def _concrete(leaves) -> bool:
@@ -116,3 +118,23 @@ def map_batch(f, in_axes=0):
         return jax.tree.map(lambda v: jnp.expand_dims(v, 0), f(*one))
 
     return mapped
+
+
+@struct.dataclass
+class Shared:
+    """A subtree every problem of a batch shares (a learned model's parameters): the
+    batch-minor solver (``control.mpc.update_batch``) leaves it without a batch axis, so
+    that it is read once, not copied per lane."""
+
+    tree: Any
+
+
+def unshared(tree):
+    """``tree``, or the subtree a ``Shared`` wraps."""
+    return tree.tree if isinstance(tree, Shared) else tree
+
+
+def map_unshared(f, tree):
+    """``jax.tree.map(f, tree)`` that leaves every ``Shared`` subtree as it is."""
+    is_shared = lambda a: isinstance(a, Shared)  # noqa: E731
+    return jax.tree.map(lambda a: a if is_shared(a) else f(a), tree, is_leaf=is_shared)

@@ -188,11 +188,26 @@ def _per_problem(v: jax.Array, like: jax.Array) -> jax.Array:
     return jnp.reshape(v, (1,) * (like.ndim - v.ndim) + v.shape)
 
 
+def _lane_axes(tree):
+    """``vmap``'s axes of a batch-minor argument: the last of every leaf, none of a
+    ``pytrees.Shared`` subtree's."""
+    shared = lambda a: isinstance(a, pytrees.Shared)  # noqa: E731
+    return jax.tree.map(lambda a: None if shared(a) else -1, tree, is_leaf=shared)
+
+
 def _over_lanes(f, nb: int):
     """``f`` of one problem mapped over ``nb`` trailing batch axes of every argument."""
-    for _ in range(nb):
-        f = jax.vmap(f, in_axes=-1, out_axes=-1)
-    return f
+    if nb == 0:
+        return f
+
+    def mapped(*args):
+        axes = tuple(_lane_axes(a) for a in args)
+        g = f
+        for _ in range(nb):
+            g = jax.vmap(g, in_axes=axes, out_axes=-1)
+        return g(*args)
+
+    return mapped
 
 
 def _model(mpc: MPC, nb: int):
@@ -267,8 +282,115 @@ def _box(mpc: MPC, nb: int, dtype):
     )
 
 
+def _const_matmul(x: jax.Array, c: np.ndarray) -> jax.Array:
+    """``x @ c``, ``x`` ``(r, k, *batch)``, ``c`` a constant ``(k, m)`` (numpy): each column
+    the sum over ``c``'s nonzero entries alone (an actuator matrix is mostly zeros: each
+    axis's loop is on its own)."""
+    return jnp.stack(
+        [_const_terms(x[:, i] for i in range(c.shape[0]))(c[:, j]) for j in range(c.shape[1])],
+        axis=1,
+    )  # noqa: E501
+
+
+def _const_terms(rows):
+    rows = list(rows)
+
+    def combine(weights: np.ndarray) -> jax.Array:
+        scale = max(float(np.abs(weights).max()), 1e-300)
+        terms = [r * float(w) for r, w in zip(rows, weights, strict=True) if abs(w) > 1e-12 * scale]
+        return sum(terms[1:], terms[0]) if terms else jnp.zeros_like(rows[0])
+
+    return combine
+
+
+def _const_tmatmul(c: np.ndarray, y: jax.Array) -> jax.Array:
+    """``c' @ y``, ``c`` a constant ``(k, m)``, ``y`` ``(k, ...)`` (a vector or a matrix)."""
+    combine = _const_terms(y[i] for i in range(c.shape[0]))
+    return jnp.stack([combine(c[:, j]) for j in range(c.shape[1])])
+
+
+class _Products:
+    """The Riccati pass's products with the Jacobians ``a`` (of the state) and ``b`` (of the
+    input): ``a' v``, ``a' Y``, ``X a``, ``b' v``, ``b' Y``, ``X b``; over the arrays, with the
+    known blocks of a ``linalg.BlockPattern`` skipped."""
+
+    def __init__(self, pattern: linalg.BlockPattern):
+        self.pattern = pattern
+
+    def at(self, a, y):
+        return linalg.pattern_tmatmul(a, y, self.pattern)
+
+    def times_a(self, x, a):
+        return linalg.pattern_matmul(x, a, self.pattern)
+
+    def bt(self, b, y):
+        return (_mv if y.ndim == b.ndim - 1 else _mm)(_t(b), y)
+
+    def times_b(self, x, b):
+        return _mm(x, b)
+
+
+class _ActuatedProducts(_Products):
+    """``_Products`` of a model flown through linear actuators
+    (``dynamics.ActuatedDynamics.structure``): ``a`` is ``(J_x, J_u)``, the inner model's
+    Jacobians, and ``b`` is ``J_u``, with ``A = [[J_x, J_u Cm], [0, Ad]]`` and
+    ``B = [[J_u Dm], [Bd]]``, ``Ad``, ``Bd``, ``Cm``, ``Dm`` constant. The actuators' columns
+    of ``A`` are ``J_u`` times a constant (rank 4) and their rows the constant ``Ad``, mostly
+    zeros, so no product touches a dense ``(n, n)`` Jacobian: exact, the same sums in
+    another order."""
+
+    def __init__(self, pattern, structure, n_inner: int):
+        super().__init__(pattern)
+        self.ad, self.bd, self.cm, self.dm = structure
+        self.n = n_inner
+
+    def at(self, a, y):
+        jx, ju = a
+        top = linalg.pattern_tmatmul(jx, y[: self.n], self.pattern)
+        tail = _const_tmatmul(self.cm, super().bt(ju, y[: self.n]))
+        return jnp.concatenate([top, tail + _const_tmatmul(self.ad, y[self.n :])])
+
+    def times_a(self, x, a):
+        jx, ju = a
+        left = linalg.pattern_matmul(x[:, : self.n], jx, self.pattern)
+        right = _const_matmul(_mm(x[:, : self.n], ju), self.cm)
+        return jnp.concatenate([left, right + _const_matmul(x[:, self.n :], self.ad)], axis=1)
+
+    def bt(self, b, y):
+        return _const_tmatmul(self.dm, super().bt(b, y[: self.n])) + _const_tmatmul(
+            self.bd, y[self.n :]
+        )
+
+    def times_b(self, x, b):
+        return _const_matmul(_mm(x[:, : self.n], b), self.dm) + _const_matmul(
+            x[:, self.n :], self.bd
+        )
+
+
+def _structure(mpc: MPC, nb: int):
+    """The actuators' constant matrices where the Riccati pass uses them: batch-minor (for
+    one problem the dense 17 x 17 products, a few fused loops, ran faster than the
+    unrolled sparse ones: 0.41 against 0.43 ms per solve under the P loop)."""
+    dyn = mpc.dynamics
+    if nb == 0 or not isinstance(dyn, ActuatedDynamics):
+        return None
+    return dyn.structure
+
+
+def _products(mpc: MPC, n: int, nb: int) -> _Products:
+    dyn = mpc.dynamics
+    structure = _structure(mpc, nb)
+    if structure is not None:
+        inner = getattr(dyn.inner, "jacobian_pattern", None)
+        return _ActuatedProducts(inner or linalg.dense_pattern(nominal.STATE_DIM), structure,
+                                 nominal.STATE_DIM)  # fmt: skip
+    pattern = getattr(dyn, "jacobian_pattern", None) or linalg.dense_pattern(n)
+    return _Products(pattern)
+
+
 def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
-    """Feed-forward ``k (H, 4)`` and feedback ``K (H, 4, 10)`` of one Gauss-Newton step."""
+    """Feed-forward ``k (H, 4)`` and feedback ``K (H, 4, 10)`` of one Gauss-Newton step
+    (``jac_x``, ``jac_u`` as ``_jacobians`` gives them)."""
     w = mpc.weights
     dtype = inputs.dtype
     nb = inputs.ndim - 2
@@ -281,20 +403,16 @@ def _riccati(mpc: MPC, states, inputs, x_ref, u_ref, jac_x, jac_u):
     q_hess = _lanes(jnp.diag(2.0 * wq), nb)
     r_hess = _lanes(jnp.diag(2.0 * w.r) + mu * jnp.eye(m, dtype=dtype), nb)
 
-    pattern = getattr(mpc.dynamics, "jacobian_pattern", None) or linalg.dense_pattern(
-        states.shape[1]
-    )
+    ops = _products(mpc, states.shape[1], nb)
 
     def body(carry: _Backward, stage):
         x, u, xr, ur, a, b = stage
-        qx = q2 * (x - xr) + linalg.pattern_tmatmul(a, carry.vx, pattern)
-        qu = r2 * (u - ur) + _mv(_t(b), carry.vx)
-        vxx_b = _mm(carry.vxx, b)
-        qxx = q_hess + linalg.pattern_tmatmul(
-            a, linalg.pattern_matmul(carry.vxx, a, pattern), pattern
-        )
-        quu = r_hess + _mm(_t(b), vxx_b)
-        qux = linalg.pattern_matmul(_t(vxx_b), a, pattern)  # B' V A, V symmetric
+        qx = q2 * (x - xr) + ops.at(a, carry.vx)
+        qu = r2 * (u - ur) + ops.bt(b, carry.vx)
+        vxx_b = ops.times_b(carry.vxx, b)
+        qxx = q_hess + ops.at(a, ops.times_a(carry.vxx, a))
+        quu = r_hess + ops.bt(b, vxx_b)
+        qux = ops.times_a(_t(vxx_b), a)  # B' V A, V symmetric
         # Active set of the box: an input at a bound whose gradient points out stays there.
         held = ((u <= lo) & (qu > 0)) | ((u >= hi) & (qu < 0))
         free = (~held).astype(u.dtype)
@@ -373,8 +491,25 @@ def _pick(index: jax.Array, options: jax.Array) -> jax.Array:
     return out
 
 
+def _jacobians(mpc: MPC, states: jax.Array, inputs: jax.Array, p=None):
+    """What the Riccati pass reads: ``linearize``'s Jacobians, or for a model flown through
+    linear actuators whose structure it may use (``_ActuatedProducts``) the inner model's,
+    ``((J_x (H, 10, 10), J_u (H, 10, 4)), J_u)``."""
+    dyn = mpc.dynamics
+    if _structure(mpc, states.ndim - 2) is None:
+        return linearize(mpc, states, inputs, p)
+    own = dyn.inner_jacobians
+    if not dyn.batch_minor:
+        own = _over_lanes(own, states.ndim - 2)
+    if is_staged(mpc):
+        jx, ju = jax.vmap(own)(states, inputs, p)
+    else:
+        jx, ju = jax.vmap(lambda x, u: own(x, u, p))(states, inputs)
+    return (jx, ju), ju
+
+
 def _iteration(mpc: MPC, it: _Iterate, x_ref, u_ref, p) -> _Iterate:
-    jac_x, jac_u = linearize(mpc, it.states[:-1], it.inputs, p)
+    jac_x, jac_u = _jacobians(mpc, it.states[:-1], it.inputs, p)
     k, gain = _riccati(mpc, it.states, it.inputs, x_ref, u_ref, jac_x, jac_u)
     x0 = it.states[0]
     alphas = jnp.asarray(mpc.step_lengths, dtype=it.inputs.dtype)
@@ -480,18 +615,21 @@ def update(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float =
 
 
 def to_minor(tree):
-    """Every leaf's leading (batch) axis moved last: batch-major to batch-minor."""
-    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+    """Every leaf's leading (batch) axis moved last: batch-major to batch-minor (a
+    ``pytrees.Shared`` subtree, which has no batch axis, left as it is)."""
+    return pytrees.map_unshared(lambda a: jnp.moveaxis(a, 0, -1), tree)
 
 
 def to_major(tree):
-    """Every leaf's last (batch) axis moved first: batch-minor to batch-major."""
-    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
+    """Every leaf's last (batch) axis moved first: batch-minor to batch-major (a
+    ``pytrees.Shared`` subtree left as it is)."""
+    return pytrees.map_unshared(lambda a: jnp.moveaxis(a, -1, 0), tree)
 
 
 def update_batch(mpc: MPC, state: MPCState, x, x_ref, u_ref, p=None, *, steps: float = 1.0):
     """``jax.vmap(update)`` over a batch-major batch (``x (B, 10)``, ``x_ref (B, H + 1, 10)``,
-    ``u_ref (B, H, 4)``, ``state`` and ``p`` with a leading ``B``), solved batch-minor:
+    ``u_ref (B, H, 4)``, ``state`` and ``p`` with a leading ``B``; a ``pytrees.Shared``
+    subtree of ``p`` without it, shared by every problem), solved batch-minor:
     ``(u (B, 4), new_state)``, equal to the vmapped solver to float32 rounding and faster
     from a few dozen problems on (``mpc_controller.MPCController.batch_minor_from``)."""
     u, new = update(

@@ -24,12 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax.base import defaults, pytrees
+from piwan_jax.base import defaults, linalg, pytrees
 from piwan_jax.control import mpc as mpc_lib
 from piwan_jax.control import registry
 from piwan_jax.control.types import ControlInfo, Observation, Onboard, Reference
 from piwan_jax.estimators import aero_filter
 from piwan_jax.estimators import disturbance as disturbance_lib
+from piwan_jax.estimators import remainder as remainder_lib
 from piwan_jax.model import dynamics, nominal, physics, trajectories
 from piwan_jax.model.vehicle import QuadParams, Truth
 
@@ -144,49 +145,129 @@ class PhysicsInput:
     terms: jax.Array | None = None
 
 
+LINEARIZATIONS = ("closed", "jacfwd")
+
+
 @dataclasses.dataclass(frozen=True)
 class PhysicsDynamics:
     """``physics-dob``'s model: the nominal model plus the ``basic`` drag law at the estimated
     wind and coefficients, evaluated at every state RK4 visits along the horizon, plus a held
     offset; ``mass`` and ``air_density`` are the vehicle's nominal values. With a learned
     remainder in its input (``pi-wan-physics``) the remainder's acceleration is added to the
-    law's and its rate offset to the rates the body turns at, at every one of those states."""
+    law's and its rate offset to the rates the body turns at.
+
+    ``linearization="closed"`` (the default): batch-minor, its Jacobians in closed form
+    (``dynamics.law_step_jacobians``: the law's partials chained through RK4's stages, the
+    remainder's by one forward-mode pass over its features), and the remainder evaluated
+    once per predicted step, at the step's start, and held over it (one network evaluation
+    per predicted state, not four). ``"jacfwd"``: the earlier model, kept to measure against
+    (``experiments/bench_step_cost.py --before``): the remainder at every RK4 stage's state,
+    one problem at a time, linearised by ``jax.jacfwd``."""
 
     dt: float
     mass: float
     air_density: float
+    linearization: str = "closed"
+
+    def __post_init__(self):
+        if self.linearization not in LINEARIZATIONS:
+            raise ValueError(
+                f"linearization must be one of {', '.join(LINEARIZATIONS)}, got "
+                f"{self.linearization!r}"
+            )
+
+    @property
+    def batch_minor(self) -> bool:
+        return self.linearization == "closed"
+
+    def _coefficients(self, p: PhysicsInput, dtype):
+        return dict(
+            wind=p.wind.astype(dtype), rotor_coeff=p.rotor_coeff.astype(dtype),
+            cda=p.cda.astype(dtype), mass=self.mass, air_density=self.air_density,
+            terms=p.terms,
+        )  # fmt: skip
 
     def residual(self, x, u, p: PhysicsInput) -> jax.Array:
         """The acceleration ``(3,)`` the model adds to the nominal one at ``(x, u)``."""
         dtype = x.dtype
-        law = aero_filter.drag_accel(
-            x, u, p.wind.astype(dtype), p.rotor_coeff.astype(dtype), p.cda.astype(dtype),
-            self.mass, self.air_density, p.terms,
-        )  # fmt: skip
-        if p.remainder is not None:
-            law = law + p.remainder.accel(x, u, p.wind.astype(dtype))
+        law = aero_filter.drag_accel(x, u, **self._coefficients(p, dtype))
+        model = pytrees.unshared(p.remainder)
+        if model is not None:
+            law = law + model.accel(x, u, p.wind.astype(dtype))
         return law + p.offset.astype(dtype)
 
+    def _held(self, x, u, p: PhysicsInput, jacobians: bool = False):
+        """``(held acceleration (3,), held rate offset (3,) or None, the remainder's
+        ``HeldRemainder`` or None)`` over a step from ``x``: the offset, and the remainder
+        at the step's start."""
+        offset = p.offset.astype(x.dtype)
+        model = pytrees.unshared(p.remainder)
+        if model is None:
+            return offset, None, None
+        held = remainder_lib.held(model, x, u, p.wind.astype(x.dtype), jacobians)
+        rate = held.rate if model.rates else None
+        return held.accel + offset, rate, held
+
     def __call__(self, x, u, p: PhysicsInput):
-        if p.remainder is None or not p.remainder.rates:
+        if self.linearization == "jacfwd":
+            return self._per_stage(x, u, p)
+        coefficients = self._coefficients(p, x.dtype)
+        accel, rate, _ = self._held(x, u, p)
+
+        def law(xs, us):
+            return aero_filter.drag_accel(xs, us, **coefficients)
+
+        return dynamics.law_step(x, u, self.dt, law, accel, rate)
+
+    def _per_stage(self, x, u, p: PhysicsInput):
+        """The earlier model: the remainder evaluated at every RK4 stage's state."""
+        model = pytrees.unshared(p.remainder)
+        if model is None or not model.rates:
             return _with_residual(self, x, u, p)
 
-        # pi-wan-physics: the body turns at the rates it is given (the commands, or under
-        # the actuator model the applied ones) plus the learned offset (what the aerodynamic
-        # moments leave against the rate loop), at every RK4 stage's state
         def xdot(x, u):
             dtype = x.dtype
-            wind = p.wind.astype(dtype)
-            accel, rate = p.remainder.evaluate(x, u, wind)  # one network evaluation
+            accel, rate = model.evaluate(x, u, p.wind.astype(dtype))
             dx = nominal.xdot(x, u.at[1:4].add(rate))
-            law = aero_filter.drag_accel(
-                x, u, wind, p.rotor_coeff.astype(dtype), p.cda.astype(dtype), self.mass,
-                self.air_density, p.terms,
-            )  # fmt: skip
+            law = aero_filter.drag_accel(x, u, **self._coefficients(p, dtype))
             dv = dx[nominal.VEL] + law + accel + p.offset.astype(dtype)
             return jnp.concatenate([dx[: nominal.VEL.start], dv])
 
         return nominal.rk4(xdot, self.dt)(x, u)
+
+    @property
+    def jacobian_pattern(self) -> linalg.BlockPattern | None:
+        """Nothing depends on the position, and it moves by itself: ``d p'/d p = I``."""
+        if self.linearization != "closed":
+            return None
+        return (3, 4, 3), ((1.0, None, None), (0.0, None, None), (0.0, None, None))
+
+    @property
+    def jacobians(self):
+        """Exact ``(d x'/d x (10, 10), d x'/d u (10, 4))`` in closed form (batch-minor too);
+        ``None`` under ``linearization="jacfwd"`` (the solver then uses ``jax.jacfwd``)."""
+        if self.linearization != "closed":
+            return None
+        return self._jacobians
+
+    def _jacobians(self, x, u, p: PhysicsInput):
+        coefficients = self._coefficients(p, x.dtype)
+        accel, rate, held = self._held(x, u, p, jacobians=True)
+
+        def partials(xs, us):
+            return aero_filter.drag_accel_partials(xs, us, **coefficients)
+
+        jac = dynamics.law_step_jacobians(
+            x, u, self.dt, partials, accel, rate, by_accel=held is not None
+        )
+        if held is None:
+            return jac.x, jac.u
+        # the held terms move with the step's start state (and input) through the remainder
+        through = linalg.small_matmul(jac.accel, held.d_accel)
+        if rate is not None:
+            through = through + linalg.small_matmul(jac.rate, held.d_rate)
+        n = nominal.STATE_DIM
+        return jac.x + through[:, :n], jac.u + through[:, n:]
 
 
 def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> PhysicsInput:
@@ -236,6 +317,11 @@ class HeldTerm:
     def model_input(self, est, est_state, obs: Observation, p):
         return p
 
+    def batch_input(self, est, p_model):
+        """``p_model`` of a batch (a leading batch axis) as the batch-minor solver reads it:
+        what every episode shares marked ``pytrees.Shared``."""
+        return p_model
+
     @property
     def has_residual(self) -> bool:
         return False  # the disturbance it is handed is its whole residual
@@ -255,6 +341,13 @@ class PhysicsTerm(HeldTerm):
 
     def model_input(self, est, est_state, obs, p):
         return _physics_input(est, est_state, p)
+
+    def batch_input(self, est, p_model):
+        # the remainder is the estimator's own, one model for every episode: read once
+        remainder = est.physics.remainder
+        if remainder is None:
+            return p_model
+        return p_model.replace(remainder=pytrees.Shared(remainder))
 
     @property
     def has_residual(self) -> bool:
@@ -621,8 +714,9 @@ class MPCController:
         if states.started.shape[0] < self.batch_minor_from:
             return pytrees.map_batch(self.step)(states, obs, references)
         prep = jax.vmap(self._prepare)(states, obs, references)
+        p_model = self.term.batch_input(self.estimator, prep.p_model)
         u, solved = mpc_lib.update_batch(
-            self.mpc, states.mpc, prep.x, prep.x_ref, prep.u_ref, prep.p_model, steps=self._shift
+            self.mpc, states.mpc, prep.x, prep.x_ref, prep.u_ref, p_model, steps=self._shift
         )
         return jax.vmap(self._finish)(states, obs, prep, u, solved)
 
@@ -653,6 +747,26 @@ def prediction_mpc(mpc: mpc_lib.MPC, est: disturbance_lib.Estimator) -> mpc_lib.
     if est.staged and not mpc_lib.is_staged(mpc):
         return mpc.replace(dynamics=dynamics.HorizonDynamics(mpc.dt))
     return mpc
+
+
+def with_linearization(ctrl: MPCController, linearization: str) -> MPCController:
+    """``ctrl`` with its prediction model linearised as ``linearization`` says
+    (``LINEARIZATIONS``): ``"closed"`` as built; ``"jacfwd"`` as before issue 49, what
+    ``experiments/bench_step_cost.py`` and ``bench_mpc.py --actuator-model`` measure against
+    (a physics model, ``PhysicsDynamics``, in its earlier form, and the actuator model's
+    Jacobians taken dense, ``ActuatedDynamics(structured=False)``)."""
+    if linearization not in LINEARIZATIONS:
+        raise ValueError(
+            f"linearization must be one of {', '.join(LINEARIZATIONS)}, got {linearization!r}"
+        )
+    dyn = ctrl.mpc.dynamics
+    actuated = isinstance(dyn, dynamics.ActuatedDynamics)
+    inner = dyn.inner if actuated else dyn
+    if isinstance(inner, PhysicsDynamics):
+        inner = dataclasses.replace(inner, linearization=linearization)
+    if actuated:
+        inner = dataclasses.replace(dyn, inner=inner, structured=linearization == "closed")
+    return ctrl.replace(mpc=ctrl.mpc.replace(dynamics=inner))
 
 
 def check_reference(reference: str) -> str:

@@ -52,8 +52,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piwan_jax.base import defaults
-from piwan_jax.model import nominal, physics
+from piwan_jax.base import defaults, linalg
+from piwan_jax.model import dynamics, nominal, physics
 from piwan_jax.model.vehicle import QuadParams
 
 STATE_DIM = 10
@@ -246,27 +246,72 @@ def speed_ratio(u: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.maximum(u[0], 0.0) / nominal.GRAVITY + 1e-6)
 
 
+def _structure_along_z(v_air, u, terms):
+    """The structure's body-z acceleration ``()`` at the body-frame airspeed ``v_air``."""
+    return (
+        terms[0] * (u[0] - nominal.GRAVITY)
+        - terms[1] * speed_ratio(u) * v_air[2]
+        + terms[2] * (v_air[0] ** 2 + v_air[1] ** 2)
+    )
+
+
 def structure_accel(x, u, wind, terms) -> jax.Array:
     """``(3,)`` m/s^2, world frame: the further terms' acceleration (``TERMS``, ``terms``
     ``(3,)``) at ``(x, u)`` in ``wind``, along body z."""
     q = x[nominal.QUAT]
     v_air = nominal.rotate_inv(q, x[nominal.VEL] - wind)
-    along_z = (
-        terms[0] * (u[0] - nominal.GRAVITY)
-        - terms[1] * speed_ratio(u) * v_air[2]
-        + terms[2] * (v_air[0] ** 2 + v_air[1] ** 2)
-    )
-    return nominal.rotate(q, jnp.zeros(3, x.dtype).at[2].set(along_z))
+    return nominal.body_z(q) * _structure_along_z(v_air, u, terms)[None]
 
 
 def drag_accel(x, u, wind, rotor_coeff, cda, mass, air_density, terms=None) -> jax.Array:
     """``(3,)`` m/s^2: the ``basic`` law's acceleration at ``(x, u)`` in ``wind``, plus the
-    structure's further terms where ``terms`` ``(3,)`` is given."""
+    structure's further terms where ``terms`` ``(3,)`` is given. Batch-minor too (every
+    argument with the same trailing batch axes, ``x (10, *batch)``)."""
     q, v = x[nominal.QUAT], x[nominal.VEL]
     force = physics.basic_drag(q, v - wind, speed_ratio(u), rotor_coeff, cda, air_density)
     if terms is None:
         return force / mass
     return force / mass + structure_accel(x, u, wind, jnp.asarray(terms, x.dtype))
+
+
+def drag_accel_partials(
+    x, u, wind, rotor_coeff, cda, mass, air_density, terms=None
+) -> dynamics.LawPartials:
+    """``drag_accel`` with its derivatives in closed form (what the MPC's Jacobians chain
+    through its RK4 stages, ``model.dynamics.law_step_jacobians``); batch-minor too.
+
+    The law is ``R(q) g(b, T)`` with ``b = R(q)' (v - wind)`` the body airspeed and ``g`` the
+    body-frame drags over the mass plus the structure's body-z terms, so
+    ``d/dv = R (dg/db) R'``, ``d/dq = dR/dq g + R (dg/db) db/dq`` and ``d/dT = R dg/dT``."""
+    dtype = x.dtype
+    q, v = x[nominal.QUAT], x[nominal.VEL]
+    air = v - wind
+    rot = nominal.quat_to_rot(q)
+    b = nominal.rotate_inv(q, air)
+    ratio = speed_ratio(u)
+    # d sqrt(max(T, 0) / g + 1e-6) / dT
+    d_ratio = jnp.where(u[0] > 0.0, 0.5 / (nominal.GRAVITY * ratio), 0.0)
+    g_body = physics.basic_drag_body(b, ratio, rotor_coeff, cda, air_density) / mass
+    g_b = physics.basic_drag_body_jacobian(b, ratio, rotor_coeff, cda, air_density) / mass
+    planar = jnp.concatenate([b[:2], jnp.zeros_like(b[2:])])
+    rotor = physics.scalar_lanes(rotor_coeff, b)
+    g_thrust = -rotor * d_ratio[None] * planar / mass
+    if terms is not None:
+        t = jnp.asarray(terms, dtype)
+        z = _structure_along_z(b, u, t)
+        ez = jnp.zeros_like(b).at[2].set(1.0)
+        g_body = g_body + ez * z[None]
+        dz_db = jnp.stack([2.0 * t[2] * b[0], 2.0 * t[2] * b[1], -t[1] * ratio])
+        g_b = g_b + ez[:, None] * dz_db[None, :]
+        g_thrust = g_thrust + ez * (t[0] - t[1] * b[2] * d_ratio)[None]
+    rg_b = linalg.small_matmul(rot, g_b)
+    return dynamics.LawPartials(
+        accel=linalg.small_matvec(rot, g_body),  # drag_accel to float rounding
+        d_quat=nominal.rotate_jacobian(q, g_body)
+        + linalg.small_matmul(rg_b, nominal.rotate_inv_jacobian(q, air)),
+        d_vel=linalg.small_matmul(rg_b, jnp.swapaxes(rot, 0, 1)),
+        d_thrust=linalg.small_matvec(rot, g_thrust),
+    )
 
 
 def nominal_step_mean(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:

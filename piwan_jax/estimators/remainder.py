@@ -50,6 +50,7 @@ import numpy as np
 from flax import serialization, struct
 
 from piwan_jax.base import io as io_lib
+from piwan_jax.base import linalg
 from piwan_jax.estimators import aero_filter
 from piwan_jax.model import dynamics, nominal
 from piwan_jax.model.vehicle import QuadParams
@@ -133,6 +134,114 @@ class Remainder:
         y = self.body(features(x, u, wind, self.inputs))
         rate = y[3:] if self.rates else jnp.zeros(3, x.dtype)
         return nominal.rotate(x[nominal.QUAT], y[:3]), rate
+
+
+@struct.dataclass
+class HeldRemainder:
+    """The remainder at a predicted step's start, held over the step (``PhysicsDynamics``),
+    and, where asked, its Jacobians by that state and the input."""
+
+    accel: jax.Array  # (3,) m/s^2, world frame
+    rate: jax.Array  # (3,) rad/s, body frame (zeros where the rate offset is not learned)
+    d_accel: jax.Array | None = None  # (3, 14) by [x (10), u (4)]
+    d_rate: jax.Array | None = None  # (3, 14)
+
+
+def _param(a: jax.Array, axes: int, like: jax.Array) -> jax.Array:
+    """A parameter with ``axes`` axes of its own, and the trailing batch axes of ``like``
+    (``(*own, *batch)`` once batch-minor, or none: then unit axes are added)."""
+    nb = like.ndim - 1
+    a = jnp.asarray(a, like.dtype)
+    return a if a.ndim == axes + nb else linalg.lanes(a, nb)
+
+
+def _layers(params) -> list[dict]:
+    """The MLP's Dense layers in order (flax names them ``Dense_0``, ``Dense_1``, ...)."""
+    layers = params["params"]
+    return [layers[k] for k in sorted(layers, key=lambda k: int(k.rsplit("_", 1)[1]))]
+
+
+def held(model: Remainder, x, u, wind, jacobians: bool = False) -> HeldRemainder:
+    """The remainder at state ``x``, input ``u`` in ``wind``, batch-minor too (``x (10,
+    *batch)``; the model's arrays with or without those trailing axes), its network written
+    as broadcast products so that it fuses across the lanes; with ``jacobians`` also its
+    Jacobians (the network's by one forward-mode pass over its features, written out: tanh
+    layers and the bound's clips)."""
+    f = features(x, u, wind, model.inputs)  # (F, *batch)
+    n_f = f.shape[0]
+    clip = model.bound == "clip"
+    std = _param(model.feature_std, 1, f)
+    tangent = None
+    if clip:
+        lo, hi = _param(model.lo, 1, f), _param(model.hi, 1, f)
+        inside = ((f > lo) & (f < hi)).astype(f.dtype)
+        f = jnp.clip(f, lo, hi)
+    z = (f - _param(model.feature_mean, 1, f)) / std
+    if jacobians:
+        scale = (inside / std) if clip else 1.0 / std
+        tangent = jnp.eye(n_f, dtype=f.dtype).reshape((n_f, n_f) + (1,) * (f.ndim - 1))
+        tangent = tangent * scale[:, None]  # (F, F, *batch): d z / d f
+    layers = _layers(model.params)
+    for j, layer in enumerate(layers):
+        kernel, bias = layer["kernel"], _param(layer["bias"], 1, z)
+        if kernel.ndim == 2:  # one model for every lane: a product the CPU's BLAS takes
+            kernel = jnp.asarray(kernel, z.dtype)
+            z = jnp.tensordot(kernel, z, axes=(0, 0)) + bias
+            if jacobians:
+                tangent = jnp.tensordot(kernel, tangent, axes=(0, 0))
+        else:  # a model per lane (batch-minor parameters)
+            kernel = _param(kernel, 2, z)
+            z = jnp.sum(kernel * z[:, None], axis=0) + bias
+            if jacobians:
+                tangent = jnp.sum(kernel[:, :, None] * tangent[:, None], axis=0)
+        if j < len(layers) - 1:
+            z = jnp.tanh(z)
+            if jacobians:
+                tangent = tangent * (1.0 - z**2)[:, None]
+    out_std = _param(model.out_std, 1, z)
+    y = z * out_std
+    if jacobians:
+        tangent = tangent * out_std[:, None]
+    if clip:
+        limit = _param(model.limit, 1, z)
+        if jacobians:
+            tangent = tangent * (jnp.abs(y) < limit).astype(y.dtype)[:, None]
+        y = jnp.clip(y, -limit, limit)
+    q = x[nominal.QUAT]
+    accel = nominal.rotate(q, y[:3])
+    rate = y[3:] if model.rates else jnp.zeros_like(y[:3])
+    if not jacobians:
+        return HeldRemainder(accel=accel, rate=rate)
+    d_f = _feature_jacobian(x, u, wind, model.inputs)  # (F, 14)
+    d_y = linalg.small_matmul(tangent, d_f)  # (O, 14)
+    rot = nominal.quat_to_rot(q)
+    d_accel = linalg.small_matmul(rot, d_y[:3])
+    d_accel = d_accel + jnp.concatenate(
+        [
+            jnp.zeros_like(d_accel[:, :3]),
+            nominal.rotate_jacobian(q, y[:3]),
+            jnp.zeros_like(d_accel[:, 7:]),
+        ],
+        axis=1,
+    )
+    d_rate = d_y[3:] if model.rates else jnp.zeros_like(d_accel)
+    return HeldRemainder(accel=accel, rate=rate, d_accel=d_accel, d_rate=d_rate)
+
+
+def _feature_jacobian(x, u, wind, inputs: bool) -> jax.Array:
+    """``d features / d [x, u]`` ``(F, 14)``."""
+    q = x[nominal.QUAT]
+    rot_t = jnp.swapaxes(nominal.quat_to_rot(q), 0, 1)
+    d_q = nominal.rotate_inv_jacobian(q, x[nominal.VEL] - wind)
+    zeros = jnp.zeros((3, 3) + x.shape[1:], x.dtype)
+    air = jnp.concatenate([zeros, d_q, rot_t, jnp.zeros_like(d_q)], axis=1)  # (3, 14)
+    if not inputs:
+        return air
+    ratio = aero_filter.speed_ratio(u)
+    d_ratio = jnp.where(u[0] > 0.0, 0.5 / (nominal.GRAVITY * ratio), 0.0)
+    row = jnp.zeros_like(air[:1]).at[0, 10].set(d_ratio)
+    rates = jnp.zeros_like(air).at[0, 11].set(1.0).at[1, 12].set(1.0).at[2, 13].set(1.0)
+    return jnp.concatenate([air, row, rates])
 
 
 def applied_rates(controls: jax.Array, dt: float, vehicle: QuadParams | None = None):

@@ -64,6 +64,104 @@ class NominalDynamics:
 
 
 @struct.dataclass
+class LawPartials:
+    """An acceleration law ``a(q, v, T)`` ``(3,)`` at one state and input, with its partial
+    derivatives (what ``law_step_jacobians`` chains through RK4's stages)."""
+
+    accel: jax.Array  # (3,) m/s^2, world frame
+    d_quat: jax.Array  # (3, 4)
+    d_vel: jax.Array  # (3, 3)
+    d_thrust: jax.Array  # (3,) along the commanded collective thrust
+
+
+def law_step(x, u, dt: float, law, held_accel, held_rate=None) -> jax.Array:
+    """One RK4 step ``(10,)`` of the nominal model plus an acceleration law evaluated at
+    every stage's state, ``law(x, u) -> (3,)``, plus an acceleration ``held_accel`` ``(3,)``
+    and a body-rate offset ``held_rate`` ``(3,)`` (or ``None``) held over the step.
+    Batch-minor too (``x (10, *batch)``)."""
+
+    rates = u if held_rate is None else u.at[1:4].add(held_rate)
+
+    def xdot(xs, _):
+        dx = nominal.xdot(xs, rates)
+        dv = dx[nominal.VEL] + (law(xs, u) + held_accel)
+        return jnp.concatenate([dx[: nominal.VEL.start], dv])
+
+    return nominal.rk4(xdot, dt)(x, u)
+
+
+@struct.dataclass
+class LawStepJacobians:
+    """``law_step``'s Jacobians: by the state, the input, and the two held terms."""
+
+    x: jax.Array  # (10, 10) d x'/d x
+    u: jax.Array  # (10, 4) d x'/d u
+    rate: jax.Array  # (10, 3) d x'/d held_rate (the rate columns of ``u``)
+    accel: jax.Array | None = None  # (10, 3) d x'/d held_accel, where asked for
+
+
+def law_step_jacobians(
+    x, u, dt: float, partials, held_accel, held_rate=None, by_accel: bool = False
+) -> LawStepJacobians:
+    """Exact Jacobians of ``law_step`` with ``partials(x, u) -> LawPartials`` the law's
+    value and derivatives at a stage, chained through RK4's stages (batch-minor too); with
+    ``by_accel`` also by the held acceleration.
+
+    Each stage ``k_i = f(x_i)``, ``x_i = x + c_i h k_{i-1}``, has ``dk_i = F_i dx_i``. No
+    stage depends on ``p``; with the rates held the quaternion's stages are the nominal
+    model's, in closed form (``nominal.quaternion_stages``), so only the velocity's stages
+    are chained: ``dv_i`` ``(3, 11)`` by ``q``, ``v``, ``T``, ``w`` (and the held
+    acceleration), about 200 multiply-adds a stage, where ``jax.jacfwd`` pushes 14 dense
+    tangents through the law and the quaternion algebra at every stage."""
+    dtype = x.dtype
+    batch = jnp.shape(x)[1:]
+    nb = len(batch)
+
+    def const(c):
+        c = jnp.asarray(c, dtype)
+        return jnp.broadcast_to(_lanes(c, nb), c.shape + batch)
+
+    v0, thrust = x[nominal.VEL], u[0]
+    rates = u[1:4] if held_rate is None else u[1:4] + held_rate
+    stages, (quat_q, quat_w) = nominal.quaternion_stages(x[nominal.QUAT], rates, dt)
+    zeros = lambda r, c: const(jnp.zeros((r, c)))  # noqa: E731
+    # dv's columns: q0 (4), v0 (3), T, w (3) [, held accel (3)]
+    extra = [const(jnp.eye(3))] if by_accel else []
+    dv0 = jnp.concatenate([zeros(3, 4), const(jnp.eye(3)), zeros(3, 4 + 3 * by_accel)], axis=1)
+    gravity = _lanes(nominal.gravity().astype(dtype), nb)
+    vi, dv = v0, dv0
+    sum_v, sum_dv, sum_dka = 0.0, 0.0, 0.0
+    weights, offsets = (1.0, 2.0, 2.0, 1.0), (0.5, 0.5, 1.0, None)
+    for (qi, qi_q, qi_w), wgt, c in zip(stages, weights, offsets, strict=True):
+        lp = partials(jnp.concatenate([x[nominal.POS], qi, vi]), u)
+        bz = nominal.body_z(qi)
+        a_q = thrust[None, None] * nominal._body_z_jacobian(qi) + lp.d_quat  # (3, 4)
+        own = [_mm(a_q, qi_q), zeros(3, 3), (bz + lp.d_thrust)[:, None], _mm(a_q, qi_w)]
+        dka = _mm(lp.d_vel, dv) + jnp.concatenate(own + extra, axis=1)
+        sum_v, sum_dv, sum_dka = sum_v + wgt * vi, sum_dv + wgt * dv, sum_dka + wgt * dka
+        if c is not None:
+            ka = thrust[None] * bz + gravity + (lp.accel + held_accel)
+            vi, dv = v0 + (c * dt) * ka, dv0 + (c * dt) * dka
+    d_pos = (dt / 6.0) * sum_dv  # p' = p + h/6 sum w_i v_i
+    d_vel = dv0 + (dt / 6.0) * sum_dka
+    jac_x = jnp.concatenate(
+        [
+            jnp.concatenate([const(jnp.eye(3)), d_pos[:, :7]], axis=1),
+            jnp.concatenate([zeros(4, 3), quat_q, zeros(4, 3)], axis=1),
+            jnp.concatenate([zeros(3, 3), d_vel[:, :7]], axis=1),
+        ]
+    )
+    d_rate = jnp.concatenate([d_pos[:, 8:11], quat_w, d_vel[:, 8:11]])
+    d_thrust = jnp.concatenate([d_pos[:, 7:8], zeros(4, 1), d_vel[:, 7:8]])
+    d_held = None
+    if by_accel:
+        d_held = jnp.concatenate([d_pos[:, 11:], zeros(4, 3), d_vel[:, 11:]])
+    return LawStepJacobians(
+        x=jac_x, u=jnp.concatenate([d_thrust, d_rate], axis=1), rate=d_rate, accel=d_held
+    )
+
+
+@struct.dataclass
 class HorizonInput:
     """What ``HorizonDynamics`` reads at one stage: an additive acceleration and a thrust
     gain. The MPC is handed it with a leading horizon axis, ``offsets (H, 3)``,
@@ -260,6 +358,9 @@ class ActuatedDynamics:
     rate_gain: tuple[float, float, float]  # 1/s, the P loop's gains (``rate_law`` None)
     loop_dt: float | None = None  # s, a discrete rate loop's period (``actuator_system``)
     rate_law: RateLaw | None = None  # the plant's rate loop; None: the P loop of rate_gain
+    # the solver's Riccati pass reads the Jacobians' structure (``structure``); False: it
+    # takes them dense, as before issue 49 (kept to measure against)
+    structured: bool = True
 
     @property
     def dt(self) -> float:
@@ -344,6 +445,23 @@ class ActuatedDynamics:
         sizes, blocks = inner
         rows = tuple(row + (None,) for row in blocks)
         return sizes + (self.actuator_dim,), rows + ((0.0,) * len(sizes) + (None,),)
+
+    @property
+    def structure(self):
+        """``(Ad, Bd, Cm, Dm)`` (numpy) when the solver may use the Jacobians' structure:
+        ``d x'/d x = [[J_x, J_u Cm], [0, Ad]]``, ``d x'/d u = [[J_u Dm], [Bd]]`` with
+        ``(J_x, J_u)`` ``inner``'s at the applied input (``inner_jacobians``); else
+        ``None``."""
+        if not self.structured or self.jacobians is None:
+            return None
+        return actuator_matrices(self.motor_tau, self.law, self.dt, self.loop_dt)
+
+    def inner_jacobians(self, x: jax.Array, u: jax.Array, p=None):
+        """``inner``'s Jacobians ``(10, 10)``, ``(10, 4)`` at the state's first ten entries
+        and the mean applied input over the step (the blocks of ``structure``)."""
+        _, _, cm, dm, _, _ = self._matrices(self.dt, u)
+        applied = _mv(cm, x[nominal.STATE_DIM :]) + _mv(dm, u)
+        return self.inner.jacobians(x[: nominal.STATE_DIM], applied, p)
 
     @property
     def jacobians(self):

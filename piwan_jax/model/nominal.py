@@ -138,7 +138,7 @@ def _check_shapes(x, u) -> None:
         )
 
 
-def _body_z(q: jax.Array) -> jax.Array:
+def body_z(q: jax.Array) -> jax.Array:
     """The body z axis ``(3,)`` in the world frame (third column of ``R(q)``), written out: no
     scatter and no 3 x 3 product, which keeps batched Jacobians of the MPC model cheap."""
     w, qx, qy, qz = q[0], q[1], q[2], q[3]
@@ -150,7 +150,7 @@ def _body_z(q: jax.Array) -> jax.Array:
 def accel(x: jax.Array, u: jax.Array) -> jax.Array:
     """Nominal linear acceleration ``v'`` ``(3,)``: thrust along body z plus gravity."""
     _check_shapes(x, u)
-    return u[:1] * _body_z(x[QUAT]) + lanes(gravity().astype(u.dtype), u.ndim - 1)
+    return u[:1] * body_z(x[QUAT]) + lanes(gravity().astype(u.dtype), u.ndim - 1)
 
 
 def xdot(x: jax.Array, u: jax.Array) -> jax.Array:
@@ -211,6 +211,33 @@ def _rate_jacobian(q: jax.Array) -> jax.Array:
     )
 
 
+def _rotation_partials(q: jax.Array) -> list[jax.Array]:
+    """``d R(q) / d q_j`` ``(3, 3)`` for ``j = w, x, y, z`` (``quat_to_rot``'s entries are
+    quadratic in ``q``, so each is linear in it)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    zero = jnp.zeros_like(w)
+
+    def mat(rows):
+        return 2.0 * jnp.stack([jnp.stack(r) for r in rows])
+
+    return [
+        mat([[zero, -z, y], [z, zero, -x], [-y, x, zero]]),
+        mat([[zero, y, z], [y, -2.0 * x, -w], [z, w, -2.0 * x]]),
+        mat([[-2.0 * y, x, w], [x, zero, z], [-w, z, -2.0 * y]]),
+        mat([[-2.0 * z, -w, x], [w, -2.0 * z, y], [x, y, zero]]),
+    ]
+
+
+def rotate_jacobian(q: jax.Array, v: jax.Array) -> jax.Array:
+    """``d rotate(q, v) / d q`` ``(3, 4)`` at a fixed body-frame ``v`` ``(3,)``."""
+    return jnp.stack([_mv(d, v) for d in _rotation_partials(q)], axis=1)
+
+
+def rotate_inv_jacobian(q: jax.Array, v: jax.Array) -> jax.Array:
+    """``d rotate_inv(q, v) / d q`` ``(3, 4)`` at a fixed world-frame ``v`` ``(3,)``."""
+    return jnp.stack([_mv(jnp.swapaxes(d, 0, 1), v) for d in _rotation_partials(q)], axis=1)
+
+
 def jacobian_pattern(dt: float):
     """The block pattern (``linalg.BlockPattern``) of ``step_jacobians``' state Jacobian over
     ``[p, q, v]``: ``d p'/d p = I``, ``d p'/d v = dt I``, ``d v'/d v = I``, neither ``q'`` nor
@@ -232,36 +259,21 @@ def _rate_matrix(rates: jax.Array) -> jax.Array:
     )
 
 
-# Over 80 lines, one of three: RK4's four stages written out block by block, in order, so
-# that the MPC's linearisation reads as the derivation it checks against.
-def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
-    """Exact Jacobians ``(d x' / d x (10, 10), d x' / d u (10, 4))`` of ``step(x, u, dt)``.
-
-    Written out from the model's structure instead of pushing 14 dense tangents through RK4
-    (``jax.jacfwd``). The quaternion obeys ``q' = M(w) q`` with ``M`` fixed over the step and
-    ``M^2 = -s I``, ``s = |w|^2 / 4`` (a pure quaternion squares to ``-|w|^2``), so every RK4
-    stage quaternion is ``alpha_i(s) q + beta_i(s) M q`` in closed form, and so is the raw
-    update: the Jacobians need no chain through the stages. The acceleration depends only on
-    the stage quaternion and the thrust, position and velocity enter linearly. An additive
-    acceleration held over the step (PI-WAN's ``Λ f_w``) shifts ``v`` and ``p`` but leaves
-    both Jacobians unchanged.
-    """
-    _check_shapes(x, u)
-    dtype = x.dtype
-    batch = jnp.shape(x)[1:]
+def quaternion_stages(q: jax.Array, rates: jax.Array, dt: float):
+    """RK4's stage quaternions of ``q' = M(w) q`` over one step of ``dt`` with the rates
+    ``w`` held, and the step's normalised quaternion, each with its Jacobians by ``q`` and
+    ``w``, in closed form (see ``step_jacobians``): ``(stages, (quat_q (4, 4), quat_w (4,
+    3)))``, ``stages`` four ``(q_i (4,), d q_i / d q (4, 4), d q_i / d w (4, 3))``;
+    batch-minor too."""
+    dtype = q.dtype
+    batch = jnp.shape(q)[1:]
     nb = len(batch)
-    q, thrust, rates = x[QUAT], u[0], u[1:4]
-
-    def const(c):  # a constant matrix broadcast over the batch lanes
-        c = jnp.asarray(c, dtype)
-        return jnp.broadcast_to(lanes(c, nb), c.shape + batch)
-
     m = _rate_matrix(rates)  # (4, 4)
     mq = _mv(m, q)  # (4,)
     mq_rates = _rate_jacobian(q)  # d (M q) / d w (4, 3)
     s = 0.25 * jnp.sum(rates * rates, axis=0)
     s_rates = 0.5 * rates  # d s / d w (3,)
-    eye4 = const(jnp.eye(4))
+    eye4 = jnp.broadcast_to(lanes(jnp.eye(4, dtype=dtype), nb), (4, 4) + batch)
     h2, h3, h4 = dt * dt, dt**3, dt**4
 
     def quaternion(alpha, beta, d_alpha, d_beta):
@@ -297,7 +309,35 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     norm = jnp.linalg.norm(raw, axis=0, keepdims=True)  # (1, *batch)
     unit = raw / norm
     normalize = (eye4 - unit[:, None] * unit[None, :]) / norm[None]
-    quat_q, quat_w = small_matmul(normalize, raw_q), small_matmul(normalize, raw_w)
+    return stages, (small_matmul(normalize, raw_q), small_matmul(normalize, raw_w))
+
+
+# Over 50 lines: RK4's four stages written out block by block, in order, so that the MPC's
+# linearisation reads as the derivation it checks against.
+def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
+    """Exact Jacobians ``(d x' / d x (10, 10), d x' / d u (10, 4))`` of ``step(x, u, dt)``.
+
+    Written out from the model's structure instead of pushing 14 dense tangents through RK4
+    (``jax.jacfwd``). The quaternion obeys ``q' = M(w) q`` with ``M`` fixed over the step and
+    ``M^2 = -s I``, ``s = |w|^2 / 4`` (a pure quaternion squares to ``-|w|^2``), so every RK4
+    stage quaternion is ``alpha_i(s) q + beta_i(s) M q`` in closed form, and so is the raw
+    update: the Jacobians need no chain through the stages (``quaternion_stages``). The
+    acceleration depends only on the stage quaternion and the thrust, position and velocity
+    enter linearly. An additive acceleration held over the step (PI-WAN's ``Λ f_w``) shifts
+    ``v`` and ``p`` but leaves both Jacobians unchanged.
+    """
+    _check_shapes(x, u)
+    dtype = x.dtype
+    batch = jnp.shape(x)[1:]
+    nb = len(batch)
+    thrust = u[0]
+
+    def const(c):  # a constant matrix broadcast over the batch lanes
+        c = jnp.asarray(c, dtype)
+        return jnp.broadcast_to(lanes(c, nb), c.shape + batch)
+
+    h2 = dt * dt
+    stages, (quat_q, quat_w) = quaternion_stages(x[QUAT], u[1:4], dt)
 
     # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. q, w and T.
     acc_q, acc_w, acc_thrust = [], [], []
@@ -305,7 +345,7 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
         bz_q = thrust[None, None] * _body_z_jacobian(qi)  # (3, 4)
         acc_q.append(small_matmul(bz_q, qi_q))
         acc_w.append(small_matmul(bz_q, qi_w))
-        acc_thrust.append(_body_z(qi))
+        acc_thrust.append(body_z(qi))
     weights = (1.0, 2.0, 2.0, 1.0)
 
     def rk4_sum(terms):  # v' = v + dt/6 sum c_i a_i

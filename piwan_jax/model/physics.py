@@ -123,15 +123,47 @@ def basic_drag(quat, air_vel, speed_ratio, rotor_coeff, cda, air_density) -> jax
     at the world-frame airspeed ``air_vel`` (``vel - wind``), the rotor-speed ratio
     ``speed_ratio`` (``()``), the rotor drag ``rotor_coeff`` (N/(m/s): mass times
     ``rotor_drag``) and the parasitic areas ``cda`` ``(3,)`` m^2. The coefficients may be
-    traced (``piwan_jax.estimators.aero_filter`` identifies them)."""
-    dtype = air_vel.dtype
+    traced (``piwan_jax.estimators.aero_filter`` identifies them). Batch-minor too: every
+    argument may take the same trailing batch axes (``air_vel (3, *batch)``, ``cda (3,)`` or
+    ``(3, *batch)``, the scalars ``()`` or ``(*batch,)``)."""
     v_air = nominal.rotate_inv(quat, air_vel)  # body frame
-    planar = v_air * jnp.array([1.0, 1.0, 0.0], dtype)
-    f_rotor = -rotor_coeff * speed_ratio * planar
+    f_body = basic_drag_body(v_air, speed_ratio, rotor_coeff, cda, air_density)
+    return nominal.rotate(quat, f_body)
+
+
+def scalar_lanes(c, like: jax.Array) -> jax.Array:
+    """A per-problem scalar ``()`` or ``(*batch,)`` with unit axes in front to meet ``like``
+    ``(..., *batch)`` explicitly (strict rank promotion)."""
+    c = jnp.asarray(c, like.dtype)
+    return c if c.ndim == 0 else jnp.reshape(c, (1,) * (like.ndim - c.ndim) + c.shape)
+
+
+def vector_lanes(c, like: jax.Array) -> jax.Array:
+    """A per-axis coefficient ``(3,)`` or ``(3, *batch)`` with a unit axis per batch axis of
+    ``like`` ``(3, *batch)`` it lacks."""
+    c = jnp.asarray(c, like.dtype)
+    return jnp.reshape(c, c.shape + (1,) * (like.ndim - c.ndim))
+
+
+def basic_drag_body(v_air, speed_ratio, rotor_coeff, cda, air_density) -> jax.Array:
+    """``basic_drag`` in the body frame, at the body-frame airspeed ``v_air`` ``(3,)``."""
+    planar = jnp.concatenate([v_air[:2], jnp.zeros_like(v_air[2:])])
+    f_rotor = -scalar_lanes(rotor_coeff, v_air) * scalar_lanes(speed_ratio, v_air) * planar
     # |v| v with a smooth norm, so gradients stay finite at zero airspeed.
-    speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
-    f_parasitic = -0.5 * air_density * jnp.asarray(cda, dtype) * speed * v_air
-    return nominal.rotate(quat, f_rotor + f_parasitic)
+    speed = jnp.sqrt(jnp.sum(v_air**2, axis=0, keepdims=True) + 1e-12)
+    return f_rotor - 0.5 * air_density * vector_lanes(cda, v_air) * speed * v_air
+
+
+def basic_drag_body_jacobian(v_air, speed_ratio, rotor_coeff, cda, air_density) -> jax.Array:
+    """``d basic_drag_body / d v_air`` ``(3, 3)`` at a fixed rotor-speed ratio."""
+    speed = jnp.sqrt(jnp.sum(v_air**2, axis=0) + 1e-12)
+    eye = jnp.eye(3, dtype=v_air.dtype).reshape((3, 3) + (1,) * (v_air.ndim - 1))
+    planar = jnp.array([1.0, 1.0, 0.0], v_air.dtype).reshape((3,) + (1,) * v_air.ndim)
+    rotor = scalar_lanes(rotor_coeff, v_air[0]) * scalar_lanes(speed_ratio, v_air[0])
+    # d(|v| v)/dv = |v| I + v v' / |v|
+    norm_v = speed[None, None] * eye + v_air[:, None] * v_air[None, :] / speed[None, None]
+    cda_rows = vector_lanes(cda, v_air)[:, None]
+    return -rotor[None, None] * planar * eye - 0.5 * air_density * cda_rows * norm_v
 
 
 def aero_wrench(
