@@ -346,12 +346,14 @@ SOLVERS = ("vmapped", "batch-minor")
 def _throughput(
     plant, batch: int, seconds: float, repeats: int, controller: str = "nom",
     solver: str = "batch-minor", actuator_model: bool = False, earlier: bool = False,
+    remainder_at: str = "stage",
 ) -> tuple[float, float]:  # fmt: skip
     """Closed-loop control steps per second of ``batch`` episodes (``closed_loop.run``, the
     batch sharded over every device), the fixed workload of issue 16: the paper's
     references, ideal sensing, the training trajectories in winds of 0-8 m/s; ``solver``
     forces the vmapped or the batch-minor MPC; ``earlier``: the prediction models as they
-    were before issue 49 (``mpc_controller.with_linearization(..., "jacfwd")``)."""
+    were before issue 49, ``remainder_at``: where a physics model evaluates its remainder
+    (``mpc_controller.with_model_form``)."""
     names = pw.trajectories.TRAINING
     scenarios = [
         scenarios_lib.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0))
@@ -361,8 +363,9 @@ def _throughput(
         controller, plant, reference="paper", actuator_model=actuator_model
     )
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
-    if earlier:
-        ctrl = mpc_controller.with_linearization(ctrl, "jacfwd")
+    ctrl = mpc_controller.with_model_form(
+        ctrl, "jacfwd" if earlier else "closed", remainder_at=remainder_at
+    )
 
     def fly():
         jax.block_until_ready(cl.run(plant, ctrl, scenarios, seconds=seconds).rmse)

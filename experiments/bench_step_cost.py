@@ -4,9 +4,10 @@ relative to PI-WAN-MPC's (issue 49: pi-wan-physics at most 1.5x, physics-dob 1.2
     python experiments/bench_step_cost.py --json
 
 Before and after in one run: each physics controller (``physics-dob``, ``pi-wan-physics``)
-flies its prediction model as it is (closed-form Jacobians, batch-minor, the remainder once
-per predicted step) and as it was before issue 49 (``--before``, the default:
-``mpc_controller.with_linearization(..., "jacfwd")``, rows ``NAME (before)``).
+flies its prediction model as it is (batch-minor, Jacobians without ``jacfwd`` mapped over
+the problems) and as it was before issue 49 (``--before``, the default:
+``mpc_controller.with_model_form(..., "jacfwd")``, rows ``NAME (before)``), and
+pi-wan-physics with its remainder evaluated once per predicted step (row ``(per step)``).
 
 Each controller flies ``experiments/bench_mpc.py``'s fixed workload (the paper's references,
 ideal sensing, the training trajectories in winds of 0-8 m/s) on the twin plant, at each
@@ -37,31 +38,35 @@ except ImportError:
 def _tracking(plant, names, actuator_model: bool, seconds=None) -> dict:
     """Each controller's RMSE on the training cells (``trajectories.TRAINING`` x
     ``defaults.TRAIN_WINDS``, the paper's references, ideal sensing, on ``plant``) with its
-    prediction model as it is and as it was (``with_linearization(..., "jacfwd")``): the mean
-    over the cells and the largest relative change of a cell."""
+    prediction model as it is, as it was (``with_model_form(..., "jacfwd")``) and, for a
+    learned remainder, evaluated once per predicted step (``remainder_at="step"``): the mean
+    over the cells and the largest relative change of a cell, against as it was."""
     cells = [
         pw.loop.scenarios.scenario(t, w)
         for t in pw.trajectories.TRAINING
         for w in pw.base.defaults.TRAIN_WINDS
     ]
     out = {}
+    form = pw.control.mpc_controller.with_model_form
     for n in names:
         ctrl = pw.control.mpc_controller.mpc_controller(
             n, plant, reference="paper", actuator_model=actuator_model
         )
-        earlier = pw.control.mpc_controller.with_linearization(ctrl, "jacfwd")
-        after, before = (
-            np.asarray(pw.closed_loop.run(plant, c, cells, seconds=seconds).rmse)
-            for c in (ctrl, earlier)
-        )
-        change = np.abs(after - before) / before
-        out[n] = {
-            "cells": len(cells),
-            "rmse_after_m": round(float(after.mean()), 6),
-            "rmse_before_m": round(float(before.mean()), 6),
-            "mean_change": round(float(abs(after.mean() - before.mean()) / before.mean()), 6),
-            "largest_cell_change": round(float(change.max()), 6),
+        forms = {"after": form(ctrl), "before": form(ctrl, "jacfwd")}
+        if n == "pi-wan-physics":
+            forms["per step"] = form(ctrl, remainder_at="step")
+        rmse = {
+            k: np.asarray(pw.closed_loop.run(plant, c, cells, seconds=seconds).rmse)
+            for k, c in forms.items()
         }
+        before = rmse.pop("before")
+        out[n] = {"cells": len(cells), "rmse_before_m": round(float(before.mean()), 6)}
+        for k, r in rmse.items():
+            out[n][k] = {
+                "rmse_m": round(float(r.mean()), 6),
+                "mean_change": round(float(abs(r.mean() - before.mean()) / before.mean()), 6),
+                "largest_cell_change": round(float((np.abs(r - before) / before).max()), 6),
+            }
     return out
 
 
@@ -96,20 +101,22 @@ def main(argv=None) -> int:
     plant = pw.plant.make("jax", aero=args.aero, rate_loop=args.rate_loop)
     batches = [int(b) for b in args.batches.split(",") if b]
     physics = {"physics-dob", "pi-wan-physics"}
-    runs = [(n, False) for n in names]
+    runs = [(n, "") for n in names]
     if args.before:
-        runs += [(n, True) for n in names if n in physics]
-    label = lambda n, earlier: f"{n} (before)" if earlier else n  # noqa: E731
+        runs += [(n, "before") for n in names if n in physics]
+        runs += [(n, "per step") for n in names if n == "pi-wan-physics"]
+    label = lambda n, form: f"{n} ({form})" if form else n  # noqa: E731
     rows = {}
     for batch in batches:
         best = {label(*r): 0.0 for r in runs}
         for _ in range(args.repeats):
-            for n, earlier in runs:
+            for n, form in runs:
                 per_s, _ = bench_mpc._throughput(
                     plant, batch, args.seconds, 1, controller=n,
-                    actuator_model=args.actuator_model, earlier=earlier,
+                    actuator_model=args.actuator_model, earlier=form == "before",
+                    remainder_at="step" if form == "per step" else "stage",
                 )  # fmt: skip
-                best[label(n, earlier)] = max(best[label(n, earlier)], per_s)
+                best[label(n, form)] = max(best[label(n, form)], per_s)
         rows[str(batch)] = {
             k: {"steps_per_s": v, "cost_vs_pi_wan": best["pi-wan"] / v} for k, v in best.items()
         }

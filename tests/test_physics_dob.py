@@ -300,11 +300,11 @@ def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
 def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     """The prediction model of pi-wan-physics (the shipped full-plant model, wired through
     the estimator as the controller wires it) rolls out exactly the nominal model plus the
-    law at every state RK4 visits plus the remainder (its acceleration and its rate offset)
-    evaluated directly at each predicted state and held over its step; the earlier model
-    (``linearization="jacfwd"``) evaluates it at every RK4 stage instead, and rolls out
-    within 2 mm of it over 0.2 s; without the remainder the rollout differs, so the term is
-    there."""
+    law plus the remainder (its acceleration and its rate offset) evaluated directly at
+    every state RK4 visits, as the earlier model (``linearization="jacfwd"``) does; with
+    ``remainder_at="step"`` the remainder is evaluated at each predicted state and held over
+    its step, within 2 mm over 0.2 s; without the remainder the rollout differs, so the term
+    is there."""
     est = registry.make_estimator("pi-wan-physics", aero="full")
     x0 = HOVER.at[7:].set(jnp.array([4.0, -1.5, 0.8]))
     st = pw.estimators.disturbance.init(est, x0, HOVER_U)
@@ -339,11 +339,14 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
 
         return nominal.rk4(xdot, mpc.dt)(x0, u)
 
-    for per_stage, got in ((False, ours), (True, None)):
-        if per_stage:
-            earlier = dataclasses.replace(model, linearization="jacfwd")
-            got = pw.control.mpc.rollout(mpc.replace(dynamics=earlier), x0, inputs, p)
-            assert float(jnp.abs(got - ours)[:, :3].max()) < 2e-3  # m over 0.2 s
+    earlier = dataclasses.replace(model, linearization="jacfwd")
+    np.testing.assert_allclose(
+        pw.control.mpc.rollout(mpc.replace(dynamics=earlier), x0, inputs, p), ours, atol=1e-6
+    )
+    held = dataclasses.replace(model, remainder_at="step")
+    held = pw.control.mpc.rollout(mpc.replace(dynamics=held), x0, inputs, p)
+    assert 0.0 < float(jnp.abs(held - ours)[:, :3].max()) < 2e-3  # m over 0.2 s
+    for per_stage, got in ((True, ours), (False, held)):
         direct = [x0]
         for u in inputs:
             direct.append(step(direct[-1], u, per_stage))
@@ -355,15 +358,22 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     assert float(jnp.abs(ours - without)[:, 3:7].max()) > 1e-3  # the attitude turned
 
 
-@pytest.mark.parametrize("name", ["physics-dob", "pi-wan-physics"])
-@pytest.mark.parametrize("actuated", [False, True])
-def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, actuated):
+@pytest.mark.parametrize(
+    ("name", "remainder_at", "actuated"),
+    [("physics-dob", "stage", False), ("physics-dob", "stage", True),
+     ("pi-wan-physics", "stage", False), ("pi-wan-physics", "step", False),
+     ("pi-wan-physics", "step", True)],
+)  # fmt: skip
+def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder_at, actuated):
     """One step of physics-dob's and pi-wan-physics' prediction models (``full`` plant, the
-    structure's terms and the shipped remainder; alone and inside the actuator model): the
-    closed-form Jacobians equal ``jax.jacfwd`` of the same step to float32 rounding, one
-    problem and batch-minor alike; physics-dob's step is the earlier model's bit for bit."""
+    structure's terms and the shipped remainder at every stage or held per step; alone and
+    inside the actuator model): the Jacobians the solver reads (written out, or one
+    batch-minor forward-mode pass) equal ``jax.jacfwd`` of the same step to float32
+    rounding, one problem and batch-minor alike; physics-dob's step is the earlier model's
+    bit for bit."""
     plant = pw.plant.make("jax", aero="full")
     ctrl = mpc_controller.mpc_controller(name, plant, actuator_model=actuated)
+    ctrl = mpc_controller.with_model_form(ctrl, remainder_at=remainder_at)
     model = ctrl.mpc.dynamics
     x = HOVER.at[3:7].set(nominal.quat_normalize(jnp.array([0.95, 0.1, -0.2, 0.15])))
     x = x.at[7:].set(jnp.array([3.0, -2.0, 0.7]))

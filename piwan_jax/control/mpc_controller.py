@@ -146,6 +146,7 @@ class PhysicsInput:
 
 
 LINEARIZATIONS = ("closed", "jacfwd")
+REMAINDER_AT = ("stage", "step")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,26 +155,36 @@ class PhysicsDynamics:
     wind and coefficients, evaluated at every state RK4 visits along the horizon, plus a held
     offset; ``mass`` and ``air_density`` are the vehicle's nominal values. With a learned
     remainder in its input (``pi-wan-physics``) the remainder's acceleration is added to the
-    law's and its rate offset to the rates the body turns at.
+    law's and its rate offset to the rates the body turns at: at every RK4 stage's state
+    (``remainder_at="stage"``, the default), or once per predicted step, at its start, held
+    over its stages (``"step"``: a quarter of the network evaluations; it moved the training
+    cells' RMSE by 1.8 % on average, beyond issue 49's 1 %, so it is not the default:
+    docs/results.md).
 
-    ``linearization="closed"`` (the default): batch-minor, its Jacobians in closed form
-    (``dynamics.law_step_jacobians``: the law's partials chained through RK4's stages, the
-    remainder's by one forward-mode pass over its features), and the remainder evaluated
-    once per predicted step, at the step's start, and held over it (one network evaluation
-    per predicted state, not four). ``"jacfwd"``: the earlier model, kept to measure against
-    (``experiments/bench_step_cost.py --before``): the remainder at every RK4 stage's state,
-    one problem at a time, linearised by ``jax.jacfwd``."""
+    ``linearization="closed"`` (the default): batch-minor, its Jacobians exact and formed
+    without ``jax.jacfwd`` mapped over the problems: the law's partials in closed form
+    chained through RK4's stages (``dynamics.law_step_jacobians``; with the remainder held,
+    its Jacobian by one forward-mode pass over its features), or with the remainder at every
+    stage one batch-minor forward-mode pass over the step (14 tangents side by side with the
+    lanes). ``"jacfwd"``: the earlier model, kept to measure against
+    (``experiments/bench_step_cost.py``): one problem at a time, linearised by
+    ``jax.jacfwd``."""
 
     dt: float
     mass: float
     air_density: float
     linearization: str = "closed"
+    remainder_at: str = "stage"
 
     def __post_init__(self):
         if self.linearization not in LINEARIZATIONS:
             raise ValueError(
                 f"linearization must be one of {', '.join(LINEARIZATIONS)}, got "
                 f"{self.linearization!r}"
+            )
+        if self.remainder_at not in REMAINDER_AT:
+            raise ValueError(
+                f"remainder_at must be one of {', '.join(REMAINDER_AT)}, got {self.remainder_at!r}"
             )
 
     @property
@@ -198,20 +209,25 @@ class PhysicsDynamics:
 
     def _held(self, x, u, p: PhysicsInput, jacobians: bool = False):
         """``(held acceleration (3,), held rate offset (3,) or None, the remainder's
-        ``HeldRemainder`` or None)`` over a step from ``x``: the offset, and the remainder
-        at the step's start."""
+        ``HeldRemainder`` or None)`` over a step from ``x``: the offset, and with
+        ``remainder_at="step"`` the remainder at the step's start."""
         offset = p.offset.astype(x.dtype)
         model = pytrees.unshared(p.remainder)
-        if model is None:
+        if model is None or self.remainder_at == "stage":
             return offset, None, None
         held = remainder_lib.held(model, x, u, p.wind.astype(x.dtype), jacobians)
         rate = held.rate if model.rates else None
         return held.accel + offset, rate, held
 
+    def _per_stage_remainder(self, p: PhysicsInput) -> bool:
+        return pytrees.unshared(p.remainder) is not None and self.remainder_at == "stage"
+
     def __call__(self, x, u, p: PhysicsInput):
         if self.linearization == "jacfwd":
-            return self._per_stage(x, u, p)
+            return self._earlier(x, u, p)
         coefficients = self._coefficients(p, x.dtype)
+        if self._per_stage_remainder(p):
+            return self._remainder_per_stage(x, u, p, coefficients)
         accel, rate, _ = self._held(x, u, p)
 
         def law(xs, us):
@@ -219,8 +235,22 @@ class PhysicsDynamics:
 
         return dynamics.law_step(x, u, self.dt, law, accel, rate)
 
-    def _per_stage(self, x, u, p: PhysicsInput):
-        """The earlier model: the remainder evaluated at every RK4 stage's state."""
+    def _remainder_per_stage(self, x, u, p: PhysicsInput, coefficients):
+        """The law and the remainder at every RK4 stage's state (batch-minor too)."""
+        model = pytrees.unshared(p.remainder)
+        wind = p.wind.astype(x.dtype)
+
+        def xdot(xs, _):
+            rem = remainder_lib.held(model, xs, u, wind)  # one evaluation: both outputs
+            dx = nominal.xdot(xs, u.at[1:4].add(rem.rate) if model.rates else u)
+            law = aero_filter.drag_accel(xs, u, **coefficients)
+            dv = dx[nominal.VEL] + law + rem.accel + p.offset.astype(x.dtype)
+            return jnp.concatenate([dx[: nominal.VEL.start], dv])
+
+        return nominal.rk4(xdot, self.dt)(x, u)
+
+    def _earlier(self, x, u, p: PhysicsInput):
+        """The earlier model: one problem, the remainder's flax network at every stage."""
         model = pytrees.unshared(p.remainder)
         if model is None or not model.rates:
             return _with_residual(self, x, u, p)
@@ -244,13 +274,16 @@ class PhysicsDynamics:
 
     @property
     def jacobians(self):
-        """Exact ``(d x'/d x (10, 10), d x'/d u (10, 4))`` in closed form (batch-minor too);
-        ``None`` under ``linearization="jacfwd"`` (the solver then uses ``jax.jacfwd``)."""
+        """Exact ``(d x'/d x (10, 10), d x'/d u (10, 4))``, batch-minor too (see the class
+        notes); ``None`` under ``linearization="jacfwd"`` (the solver then uses
+        ``jax.jacfwd``)."""
         if self.linearization != "closed":
             return None
         return self._jacobians
 
     def _jacobians(self, x, u, p: PhysicsInput):
+        if self._per_stage_remainder(p):
+            return _forward_mode_jacobians(lambda xs, us: self(xs, us, p), x, u)
         coefficients = self._coefficients(p, x.dtype)
         accel, rate, held = self._held(x, u, p, jacobians=True)
 
@@ -268,6 +301,23 @@ class PhysicsDynamics:
             through = through + linalg.small_matmul(jac.rate, held.d_rate)
         n = nominal.STATE_DIM
         return jac.x + through[:, :n], jac.u + through[:, n:]
+
+
+def _forward_mode_jacobians(f, x, u):
+    """``(d f/d x (n, n), d f/d u (n, 4))`` of a batch-minor model ``f(x, u)`` by one
+    forward-mode pass: the ``n + 4`` unit tangents side by side (``vmap`` of ``jvp``), so
+    every operation stays element-wise across the lanes (``jax.jacfwd`` mapped over them
+    works one problem at a time)."""
+    n, m = x.shape[0], u.shape[0]
+    tail = (1,) * (x.ndim - 1)
+    basis = jnp.eye(n + m, dtype=x.dtype).reshape((n + m, n + m) + tail)
+    basis = jnp.broadcast_to(basis, (n + m, n + m) + x.shape[1:])
+
+    def along(t):
+        return jax.jvp(f, (x, u), (t[:n], t[n:]))[1]
+
+    cols = jax.vmap(along, in_axes=1, out_axes=1)(basis)  # (n, n + m, *batch)
+    return cols[:, :n], cols[:, n:]
 
 
 def _physics_input(est: disturbance_lib.Estimator, est_state, offset) -> PhysicsInput:
@@ -749,12 +799,15 @@ def prediction_mpc(mpc: mpc_lib.MPC, est: disturbance_lib.Estimator) -> mpc_lib.
     return mpc
 
 
-def with_linearization(ctrl: MPCController, linearization: str) -> MPCController:
-    """``ctrl`` with its prediction model linearised as ``linearization`` says
-    (``LINEARIZATIONS``): ``"closed"`` as built; ``"jacfwd"`` as before issue 49, what
-    ``experiments/bench_step_cost.py`` and ``bench_mpc.py --actuator-model`` measure against
-    (a physics model, ``PhysicsDynamics``, in its earlier form, and the actuator model's
-    Jacobians taken dense, ``ActuatedDynamics(structured=False)``)."""
+def with_model_form(
+    ctrl: MPCController, linearization: str = "closed", remainder_at: str = "stage"
+) -> MPCController:
+    """``ctrl`` with its prediction model in another form: ``linearization``
+    (``LINEARIZATIONS``) ``"closed"`` as built, ``"jacfwd"`` as before issue 49 (a physics
+    model, ``PhysicsDynamics``, in its earlier form, and the actuator model's Jacobians taken
+    dense, ``ActuatedDynamics(structured=False)``); ``remainder_at`` (``REMAINDER_AT``) where
+    a physics model evaluates its learned remainder. What ``experiments/bench_step_cost.py``
+    and ``bench_mpc.py --actuator-model`` measure against; any other model as it is."""
     if linearization not in LINEARIZATIONS:
         raise ValueError(
             f"linearization must be one of {', '.join(LINEARIZATIONS)}, got {linearization!r}"
@@ -763,7 +816,7 @@ def with_linearization(ctrl: MPCController, linearization: str) -> MPCController
     actuated = isinstance(dyn, dynamics.ActuatedDynamics)
     inner = dyn.inner if actuated else dyn
     if isinstance(inner, PhysicsDynamics):
-        inner = dataclasses.replace(inner, linearization=linearization)
+        inner = dataclasses.replace(inner, linearization=linearization, remainder_at=remainder_at)
     if actuated:
         inner = dataclasses.replace(dyn, inner=inner, structured=linearization == "closed")
     return ctrl.replace(mpc=ctrl.mpc.replace(dynamics=inner))
