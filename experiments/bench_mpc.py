@@ -23,6 +23,7 @@ import dataclasses
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -397,6 +398,11 @@ def _in_graph_ms(mpc, x0, x_ref, u_ref, solves: int) -> float:
     return 1e3 * (time.perf_counter() - start) / solves
 
 
+def _time_ratio(loop: dict, key: str) -> str:
+    """The time of ``key``'s loop over the off loop's, ``1.00x`` for off itself."""
+    return f"{loop['off'] / loop[key]:.2f}x"
+
+
 def actuator_cost(batches, seconds: float, repeats: int, rounds: int, solves: int = 300):
     """The actuator model's cost (issues 25 and 49), off, on, and on as before issue 49
     (``ActuatedDynamics(structured=False)``: the Riccati pass on dense 17 x 17 Jacobians),
@@ -440,7 +446,17 @@ def actuator_cost(batches, seconds: float, repeats: int, rounds: int, solves: in
             "time_ratio_on_before_off": round(m["off"] / m["on_before"], 3),
             "runs": {k: [round(x) for x in v] for k, v in runs.items()},
         }
+    labels = {"off": "off", "on": "on", "on_before": "on, before issue 49 (dense Jacobians)"}
+    table_rows = [
+        [labels[k], f"{med[k]:.3f}", f"{med[k] / med['off']:.2f}x",
+         *(f"{loops[b][k]} ({_time_ratio(loops[b], k)})" for b in loops)]
+        for k in kinds
+    ]  # fmt: skip
     return {
+        # the table of docs/results.md (experiments/check_docs.py, kind=rows)
+        "columns": ["actuator model", "single solve [ms]", "vs off",
+                    *(f"loop, batch {b} [steps/s] (time vs off)" for b in loops)],
+        "rows": table_rows,
         "single_solve_ms": {**{k: round(v, 4) for k, v in med.items()},
                             "ratio_on_off": round(med["on"] / med["off"], 3),
                             "ratio_on_before_off": round(med["on_before"] / med["off"], 3),
@@ -641,7 +657,13 @@ def main(argv=None) -> int:
     batches = tuple(int(b) for b in args.batches.split(","))
     if args.actuator_model:
         cost = actuator_cost(batches, args.seconds, args.repeats, args.rounds)
-        print(json.dumps({"actuator_model": cost}))
+        table = {k: cost.pop(k) for k in ("columns", "rows")}
+        command = "python experiments/bench_mpc.py " + shlex.join(
+            sys.argv[1:] if argv is None else list(argv)
+        )
+        machine = f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}"
+        print(json.dumps({"actuator_model": cost, **table, "command": command,
+                          "machine": machine}))  # fmt: skip
         return 0
     if args.throughput_child:
         controllers = tuple(args.controllers.split(","))

@@ -370,7 +370,7 @@ class _ActuatedProducts(_Products):
 def _structure(mpc: MPC, nb: int):
     """The actuators' constant matrices where the Riccati pass uses them: batch-minor (for
     one problem the dense 17 x 17 products, a few fused loops, ran faster than the
-    unrolled sparse ones: 0.41 against 0.43 ms per solve under the P loop)."""
+    unrolled sparse ones: 0.196 against 0.200 ms per solve under the P loop)."""
     dyn = mpc.dynamics
     if nb == 0 or not isinstance(dyn, ActuatedDynamics):
         return None
