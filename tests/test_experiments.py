@@ -274,6 +274,24 @@ def test_choose_remainder_and_bench_step_cost_print_their_keys(capsys, tmp_path)
     out = json.loads(capsys.readouterr().out)
     row = out["batches"]["1"]
     assert row["pi-wan"]["cost_vs_pi_wan"] == 1.0 and row["pi-wan-physics"]["steps_per_s"] > 0
+    assert set(row) == {"pi-wan", "pi-wan-physics", "pi-wan-physics (before)",
+                        "pi-wan-physics (per step)"}  # fmt: skip
+    assert len(out["rows"][0]) == len(out["columns"]) == 1 + 2 * len(row)
+
+
+def test_bench_mpc_actuator_model_reports_off_on_and_before(capsys):
+    from experiments import bench_mpc
+
+    argv = ["--actuator-model", "--batches", "1,2", "--seconds", "0.2", "--repeats", "1",
+            "--rounds", "1", "--json"]  # fmt: skip
+    assert bench_mpc.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    cost = out["actuator_model"]
+    assert set(cost["single_solve_ms"]) >= {"off", "on", "on_before", "ratio_on_off"}
+    assert set(cost["batched_loop_steps_per_s"]["batches"]) == {"1", "2"}
+    assert [r[0] for r in out["rows"]][:2] == ["off", "on"]
+    assert all(len(r) == len(out["columns"]) for r in out["rows"])
+    assert out["command"].startswith("python experiments/bench_mpc.py --actuator-model")
 
 
 def test_rate_loop_table_flies_both_loops_and_bench_step_cost_takes_them(capsys):
