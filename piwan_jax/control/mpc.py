@@ -282,31 +282,26 @@ def _box(mpc: MPC, nb: int, dtype):
     )
 
 
+def _weighted_sum(rows: list[jax.Array], weights: np.ndarray) -> jax.Array:
+    """``sum_i weights[i] rows[i]`` over the weights that are not zero (to 1e-12 of the
+    largest): a constant matrix's zeros cost nothing."""
+    scale = max(float(np.abs(weights).max()), 1e-300)
+    terms = [r * float(w) for r, w in zip(rows, weights, strict=True) if abs(w) > 1e-12 * scale]
+    return sum(terms[1:], terms[0]) if terms else jnp.zeros_like(rows[0])
+
+
 def _const_matmul(x: jax.Array, c: np.ndarray) -> jax.Array:
-    """``x @ c``, ``x`` ``(r, k, *batch)``, ``c`` a constant ``(k, m)`` (numpy): each column
-    the sum over ``c``'s nonzero entries alone (an actuator matrix is mostly zeros: each
-    axis's loop is on its own)."""
-    return jnp.stack(
-        [_const_terms(x[:, i] for i in range(c.shape[0]))(c[:, j]) for j in range(c.shape[1])],
-        axis=1,
-    )  # noqa: E501
-
-
-def _const_terms(rows):
-    rows = list(rows)
-
-    def combine(weights: np.ndarray) -> jax.Array:
-        scale = max(float(np.abs(weights).max()), 1e-300)
-        terms = [r * float(w) for r, w in zip(rows, weights, strict=True) if abs(w) > 1e-12 * scale]
-        return sum(terms[1:], terms[0]) if terms else jnp.zeros_like(rows[0])
-
-    return combine
+    """``x @ c``, ``x`` ``(r, k, *batch)``, ``c`` a constant ``(k, m)`` (numpy), column by
+    column over ``c``'s nonzero entries (an actuator matrix is mostly zeros: each axis's
+    loop is on its own)."""
+    cols = [x[:, i] for i in range(c.shape[0])]
+    return jnp.stack([_weighted_sum(cols, c[:, j]) for j in range(c.shape[1])], axis=1)
 
 
 def _const_tmatmul(c: np.ndarray, y: jax.Array) -> jax.Array:
     """``c' @ y``, ``c`` a constant ``(k, m)``, ``y`` ``(k, ...)`` (a vector or a matrix)."""
-    combine = _const_terms(y[i] for i in range(c.shape[0]))
-    return jnp.stack([combine(c[:, j]) for j in range(c.shape[1])])
+    rows = [y[i] for i in range(c.shape[0])]
+    return jnp.stack([_weighted_sum(rows, c[:, j]) for j in range(c.shape[1])])
 
 
 class _Products:
