@@ -130,15 +130,15 @@ def law_step_jacobians(
     dv0 = jnp.concatenate([zeros(3, 4), const(jnp.eye(3)), zeros(3, 4 + 3 * by_accel)], axis=1)
     gravity = _lanes(nominal.gravity().astype(dtype), nb)
     vi, dv = v0, dv0
-    sum_v, sum_dv, sum_dka = 0.0, 0.0, 0.0
+    sum_dv, sum_dka = 0.0, 0.0
     weights, offsets = (1.0, 2.0, 2.0, 1.0), (0.5, 0.5, 1.0, None)
     for (qi, qi_q, qi_w), wgt, c in zip(stages, weights, offsets, strict=True):
         lp = partials(jnp.concatenate([x[nominal.POS], qi, vi]), u)
         bz = nominal.body_z(qi)
-        a_q = thrust[None, None] * nominal._body_z_jacobian(qi) + lp.d_quat  # (3, 4)
+        a_q = thrust[None, None] * nominal.body_z_jacobian(qi) + lp.d_quat  # (3, 4)
         own = [_mm(a_q, qi_q), zeros(3, 3), (bz + lp.d_thrust)[:, None], _mm(a_q, qi_w)]
         dka = _mm(lp.d_vel, dv) + jnp.concatenate(own + extra, axis=1)
-        sum_v, sum_dv, sum_dka = sum_v + wgt * vi, sum_dv + wgt * dv, sum_dka + wgt * dka
+        sum_dv, sum_dka = sum_dv + wgt * dv, sum_dka + wgt * dka
         if c is not None:
             ka = thrust[None] * bz + gravity + (lp.accel + held_accel)
             vi, dv = v0 + (c * dt) * ka, dv0 + (c * dt) * dka

@@ -185,7 +185,7 @@ def step(x: jax.Array, u: jax.Array, dt: float) -> jax.Array:
     return rk4(xdot, dt)(x, u)
 
 
-def _body_z_jacobian(q: jax.Array) -> jax.Array:
+def body_z_jacobian(q: jax.Array) -> jax.Array:
     """``d body_z / d q`` ``(3, 4)`` of the body z axis in the world frame (see ``accel``)."""
     w, qx, qy, qz = q[0], q[1], q[2], q[3]
     zero = jnp.zeros_like(w)
@@ -342,7 +342,7 @@ def step_jacobians(x: jax.Array, u: jax.Array, dt: float) -> tuple[jax.Array, ja
     # Stage accelerations a_i = T body_z(q_i) + g (+ p): derivatives w.r.t. q, w and T.
     acc_q, acc_w, acc_thrust = [], [], []
     for qi, qi_q, qi_w in stages:
-        bz_q = thrust[None, None] * _body_z_jacobian(qi)  # (3, 4)
+        bz_q = thrust[None, None] * body_z_jacobian(qi)  # (3, 4)
         acc_q.append(small_matmul(bz_q, qi_q))
         acc_w.append(small_matmul(bz_q, qi_w))
         acc_thrust.append(body_z(qi))
