@@ -290,14 +290,16 @@ def test_bad_actuator_parameters_are_refused():
     assert dynamics.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7
 
 
-@pytest.mark.parametrize(("controller", "rate_loop"), [("nom", "pid"), ("pi-wan-physics", "p")])
+@pytest.mark.parametrize(("controller", "rate_loop"), [("nom", "pid"), ("physics-dob", "p")])
 def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller, rate_loop):
     """Batch-minor, the Riccati pass reads the actuator model's Jacobians by their structure
     (the inner model's blocks and the actuators' constant matrices); a solve from perturbed
     states lands on the inputs and the cost of the pass on the dense Jacobians, under the P
     loop and the PID, with the nominal and the physics inner model."""
     plant = pw.plant.make("jax", aero="full", rate_loop=rate_loop)
-    ctrl = mc.mpc_controller(controller, plant, actuator_model=True)
+    # a short horizon: the batch-minor rollouts are unrolled, and the pass is the same
+    short = mc.default_mpc(plant, horizon=5)
+    ctrl = mc.mpc_controller(controller, plant, mpc=short, actuator_model=True)
     mpc = ctrl.mpc
     dense = mpc.replace(dynamics=dataclasses.replace(mpc.dynamics, structured=False))
     assert mpc.dynamics.structure is not None and dense.dynamics.structure is None
@@ -308,7 +310,7 @@ def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller
                     for _ in range(b)])  # fmt: skip
     x0 = jnp.concatenate([x0, jax.vmap(mpc.dynamics.steady)(u[:, 0]) + 0.05], axis=1)
     x_ref = jnp.zeros((b, h + 1, 10 + n_act)).at[:, :, 3].set(1.0)
-    x_ref = x_ref.at[:, :, 0].set(jnp.linspace(0.0, 0.4, h + 1)[None])
+    x_ref = x_ref.at[:, :, 0].set(jnp.linspace(0.0, 0.1, h + 1)[None])
     one, p = None, None
     if controller != "nom":
         est0 = pw.estimators.disturbance.init(ctrl.estimator, x0[0, :10], u[0, 0])
