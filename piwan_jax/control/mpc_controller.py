@@ -166,9 +166,8 @@ class PhysicsDynamics:
     chained through RK4's stages (``dynamics.law_step_jacobians``; with the remainder held,
     its Jacobian by one forward-mode pass over its features), or with the remainder at every
     stage one batch-minor forward-mode pass over the step (14 tangents side by side with the
-    lanes). ``"jacfwd"``: the earlier model, kept to measure against
-    (``experiments/bench_step_cost.py``): one problem at a time, linearised by
-    ``jax.jacfwd``."""
+    lanes). ``"jacfwd"``: the same model linearised as before issue 49, kept to measure
+    against (``experiments/bench_step_cost.py``): one problem at a time, by ``jax.jacfwd``."""
 
     dt: float
     mass: float
@@ -223,8 +222,6 @@ class PhysicsDynamics:
         return pytrees.unshared(p.remainder) is not None and self.remainder_at == "stage"
 
     def __call__(self, x, u, p: PhysicsInput):
-        if self.linearization == "jacfwd":
-            return self._earlier(x, u, p)
         coefficients = self._coefficients(p, x.dtype)
         if self._per_stage_remainder(p):
             return self._remainder_per_stage(x, u, p, coefficients)
@@ -245,22 +242,6 @@ class PhysicsDynamics:
             dx = nominal.xdot(xs, u.at[1:4].add(rem.rate) if model.rates else u)
             law = aero_filter.drag_accel(xs, u, **coefficients)
             dv = dx[nominal.VEL] + law + rem.accel + p.offset.astype(x.dtype)
-            return jnp.concatenate([dx[: nominal.VEL.start], dv])
-
-        return nominal.rk4(xdot, self.dt)(x, u)
-
-    def _earlier(self, x, u, p: PhysicsInput):
-        """The earlier model: one problem, the remainder's flax network at every stage."""
-        model = pytrees.unshared(p.remainder)
-        if model is None or not model.rates:
-            return _with_residual(self, x, u, p)
-
-        def xdot(x, u):
-            dtype = x.dtype
-            accel, rate = model.evaluate(x, u, p.wind.astype(dtype))
-            dx = nominal.xdot(x, u.at[1:4].add(rate))
-            law = aero_filter.drag_accel(x, u, **self._coefficients(p, dtype))
-            dv = dx[nominal.VEL] + law + accel + p.offset.astype(dtype)
             return jnp.concatenate([dx[: nominal.VEL.start], dv])
 
         return nominal.rk4(xdot, self.dt)(x, u)
