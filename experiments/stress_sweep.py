@@ -1,7 +1,7 @@
 """Stress sweep: every controller up to 12 m/s mean wind in Dryden gusts with +-30 % mass
 and drag; the fraction of episodes that diverged (position error > 2 m or non-finite).
 
-    python experiments/stress_sweep.py --json
+    python experiments/stress_sweep.py --json [--aero full] [--actuator-model best]
 
 Prints one JSON object (``tracking.stress_sweep``) plus the wall time and the machine.
 """
@@ -34,11 +34,16 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--backend", choices=("mjx", "jax"), default="mjx")
     parser.add_argument("--aero", choices=pw.model.vehicle.AERO, default="basic")
-    parser.add_argument("--rate-loop", choices=pw.model.vehicle.RATE_LOOPS, default="p")
     parser.add_argument(
-        "--actuator-model", action="store_true",
-        help="every MPC predicts through the actuators (the rotors' lag and the rate loop)",
+        "--rate-loop", choices=pw.model.vehicle.RATE_LOOPS, default=defaults.DEFAULT_RATE_LOOP
+    )
+    parser.add_argument(
+        "--actuator-model", nargs="?", const="on", default="off",
+        choices=defaults.ACTUATOR_MODELS,
+        help="every MPC predicts through the actuators (the rotors' lag and the rate loop); "
+        "best: each controller with its better setting (checkpoints/weights.json)",
     )  # fmt: skip
+    parser.add_argument("--weights", choices=defaults.WEIGHTS, default="tuned")
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sensing", choices=defaults.SENSING_PROFILES, default="ideal")
@@ -57,6 +62,7 @@ def main(argv=None) -> int:
         drag_scales=scales,
         plant=pw.plant.make(args.backend, aero=args.aero, rate_loop=args.rate_loop),
         actuator_model=args.actuator_model,
+        weights=args.weights,
         seconds=args.seconds,
         seed=args.seed,
         progress=not args.json,
@@ -68,7 +74,6 @@ def main(argv=None) -> int:
         backend=args.backend,
         aero=args.aero,
         rate_loop=args.rate_loop,
-        actuator_model=args.actuator_model,
         seconds=args.seconds or 20.0,
         wall_s=round(time.perf_counter() - start, 1),
         machine=f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",

@@ -192,7 +192,8 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
         names=("circle", "lemniscate_e"),
     )
     dataset.save(ds, tmp_path / "test.npz")
-    argv = ["evaluate", "--prediction", "--test-data", "test.npz", "--json"]
+    # a dataset without a sidecar reads as flown under the P loop, so it is asked for
+    argv = ["evaluate", "--prediction", "--test-data", "test.npz", "--rate-loop", "p", "--json"]
     assert cli.main(argv) == 0
     table = json.loads(capsys.readouterr().out)
     # the models, and the one-step rows of the adaptive estimator and the observers

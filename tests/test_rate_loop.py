@@ -1,5 +1,6 @@
-"""The plant's body-rate loops: the P loop every result before the PID was flown with, and
-the PID in PX4's form (``physics.rate_controller``, ``vehicle.QuadParams.rate_law``)."""
+"""The plant's body-rate loops: the PID in PX4's form (the default since issue 46;
+``physics.rate_controller``, ``vehicle.QuadParams.rate_law``), and the P loop every result
+before it was flown with."""
 
 import dataclasses
 import math
@@ -18,6 +19,7 @@ from piwan_jax.model.vehicle import QuadParams, closed_loop_bandwidth
 from piwan_jax.sim import plant as plant_lib
 
 PID = QuadParams(rate_loop="pid")
+P = QuadParams(rate_loop="p")
 
 
 def _hold_under_moment(params: QuadParams, moment, seconds: float) -> np.ndarray:
@@ -54,20 +56,18 @@ def test_the_pid_rejects_a_steady_moment_that_the_p_loop_leaves():
     for axis, within in ((0, 3.0), (1, 3.0), (2, 8.0)):
         moment = np.zeros(3)
         moment[axis] = 0.01
-        p_rates = _hold_under_moment(QuadParams(), moment, within)[:, axis]
+        p_rates = _hold_under_moment(P, moment, within)[:, axis]
         pid_rates = _hold_under_moment(PID, moment, within)[:, axis]
         steady = p_rates[-1]
         assert steady > 0 and abs(p_rates[-50] - steady) < 1e-3 * steady  # the P loop settled
         # the P loop's steady error is the moment over its gain: k_p w = M / J
-        assert steady == pytest.approx(0.01 / QuadParams().inertia[axis] / 20.0 * (
+        assert steady == pytest.approx(0.01 / P.inertia[axis] / 20.0 * (
             1.0 if axis < 2 else 20.0 / 8.0), rel=2e-3)  # fmt: skip
         assert abs(pid_rates[-1]) < 0.02 * steady, (axis, pid_rates[-1] / steady)
     # and yaw at 3 s, what its slower integrator leaves: 24 %
     yaw = np.zeros(3)
     yaw[2] = 0.01
-    ratio = (
-        _hold_under_moment(PID, yaw, 3.0)[-1, 2] / _hold_under_moment(QuadParams(), yaw, 3.0)[-1, 2]
-    )
+    ratio = _hold_under_moment(PID, yaw, 3.0)[-1, 2] / _hold_under_moment(P, yaw, 3.0)[-1, 2]
     assert 0.15 < ratio < 0.35
 
 
@@ -124,7 +124,8 @@ def test_the_pid_keeps_the_p_loops_bandwidth_and_pxs_ratios():
         assert law.d[ax] / law.p[ax] == pytest.approx(ratio_d)
         assert law.i_limit[ax] == pytest.approx(0.3 * authority[ax])
     assert law.p[0] == pytest.approx(31.9, abs=0.1) and law.p[2] == pytest.approx(7.64, abs=0.01)
-    assert QuadParams().rate_law.p == (20.0, 20.0, 8.0) and not QuadParams().rate_law.integrates
+    assert P.rate_law.p == (20.0, 20.0, 8.0) and not P.rate_law.integrates
+    assert QuadParams().rate_loop == "pid" and QuadParams().rate_law.integrates  # the default
     with pytest.raises(ValueError, match="rate loop"):
         QuadParams(rate_loop="pi").validate()
     with pytest.raises(ValueError, match="px4_rate_i"):
@@ -134,15 +135,16 @@ def test_the_pid_keeps_the_p_loops_bandwidth_and_pxs_ratios():
 
 
 def test_the_pid_loop_flies_its_golden_and_the_p_loop_keeps_its_own(twin_plant):
-    """The 1 s DOB-MPC episode of test_sensing's golden (the hand-set observer), on the P
-    loop (its value kept: rate_loop="p" is the plant every result before the PID flew) and
-    on the PID beside it (this machine's float32)."""
+    """The 1 s DOB-MPC episode of test_sensing's golden (the hand-set observer, the paper's
+    weights), on the P loop (its value kept: rate_loop="p" is the plant every result before
+    the PID flew) and on the PID, the default plant's, beside it (this machine's float32)."""
     est = pw.estimators.disturbance.make("dob")
-    kw = dict(seconds=LONG_S, estimator=est)
-    p = cl.track("dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, **kw)
+    kw = dict(seconds=LONG_S, estimator=est, weights="paper")
+    p_plant = pw.plant.make("jax", rate_loop="p")
+    p = cl.track("dob", "warped_ellipse", (5.0, 0.0), plant=p_plant, **kw)
     np.testing.assert_allclose(p.states[-1, :3], [0.043041, 0.047862, 1.540120], atol=2e-4)
-    pid_plant = pw.plant.make("jax", rate_loop="pid")
-    pid = cl.track("dob", "warped_ellipse", (5.0, 0.0), plant=pid_plant, **kw)
+    assert twin_plant.params.rate_loop == "pid"
+    pid = cl.track("dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, **kw)
     np.testing.assert_allclose(pid.states[-1, :3], PID_GOLDEN, atol=2e-4)
     assert float(np.abs(np.asarray(pid.states) - np.asarray(p.states)).max()) > 1e-4
 
@@ -157,13 +159,14 @@ def test_the_plant_keys_find_a_rate_loops_own_model_else_the_p_loops(tmp_path, c
     assert registry.model_path(tmp_path, "pi-wan", "mocap", "full", "pid") == (
         tmp_path / "full" / "pid" / "mocap" / "pi-wan"
     )
-    assert registry.model_path(tmp_path, "pi-wan") == tmp_path / "pi-wan"
+    # the default loop is the PID; the P loop's level is the one not written
+    assert registry.model_path(tmp_path, "pi-wan") == tmp_path / "pid" / "pi-wan"
+    assert registry.model_path(tmp_path, "pi-wan", rate_loop="p") == tmp_path / "pi-wan"
     (tmp_path / "pi-wan").mkdir()
+    assert registry.model_directory("pi-wan", tmp_path) == tmp_path / "pi-wan"  # fallback
     (tmp_path / "pid" / "pi-wan").mkdir(parents=True)
-    assert (
-        registry.model_directory("pi-wan", tmp_path, rate_loop="pid") == tmp_path / "pid" / "pi-wan"
-    )
-    assert registry.model_directory("pi-wan", tmp_path) == tmp_path / "pi-wan"
+    assert registry.model_directory("pi-wan", tmp_path) == tmp_path / "pid" / "pi-wan"
+    assert registry.model_directory("pi-wan", tmp_path, rate_loop="p") == tmp_path / "pi-wan"
     chosen = registry.model_directory("pi-wan", tmp_path, "mocap", "full", "pid")
     assert chosen == tmp_path / "pid" / "pi-wan"
     assert "mocap full-aero pid-rate-loop" in capsys.readouterr().err
@@ -181,8 +184,11 @@ def test_the_command_line_flies_and_records_the_rate_loop():
         assert args.rate_loop == "pid", command
     args = parser.parse_args(["track", "--rate-loop", "pid", "--aero", "full", "--backend", "jax"])
     assert _plant(args).params.rate_loop == "pid"
-    assert _aero_flag(args) == " --aero full --rate-loop pid"
-    assert _aero_flag(parser.parse_args(["track", "--backend", "jax"])) == ""
+    assert _aero_flag(args) == " --aero full"  # the PID is the default
+    default = parser.parse_args(["track", "--backend", "jax"])
+    assert _aero_flag(default) == "" and _plant(default).params.rate_loop == "pid"
+    p_loop = parser.parse_args(["track", "--rate-loop", "p", "--backend", "jax"])
+    assert _aero_flag(p_loop) == " --rate-loop p" and _plant(p_loop).params.rate_loop == "p"
     with pytest.raises(SystemExit):
         parser.parse_args(["track", "--rate-loop", "pi"])
 
@@ -217,5 +223,6 @@ def test_mjx_and_twin_agree_under_the_pid_and_full(mjx_plant):
     )
     assert float(jnp.abs(a.positions - b.positions).max()) < 1e-5
     assert float(jnp.abs(a.accel - b.accel).max()) < 1e-3
-    p_loop = pw.closed_loop.fly(traj, wind, plant=pw.plant.make("jax", aero="full"), **kw)
+    p_plant = pw.plant.make("jax", aero="full", rate_loop="p")
+    p_loop = pw.closed_loop.fly(traj, wind, plant=p_plant, **kw)
     assert float(jnp.abs(b.positions - p_loop.positions).max()) > 1e-3  # another loop

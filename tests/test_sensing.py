@@ -145,17 +145,25 @@ def test_the_estimator_beats_finite_differences_within_the_stated_bounds(twin_pl
     assert vel_rms < 0.5 * rms(fd_err[25:])
 
 
-def test_ideal_is_the_loop_without_sensing_bit_for_bit(twin_plant):
+def test_ideal_is_the_loop_without_sensing_bit_for_bit():
     """``sensing="ideal"`` flies exactly the loop with the default hooks, and the numbers
     of the loop before sensing existed (golden values of ``track``, this machine's float32)."""
-    # The hand-set observer (N_T = 10) the golden values were flown with, not the tuned one.
+    # The hand-set observer (N_T = 10), the paper's weights and the P rate loop the golden
+    # values were flown with, not the tuned ones and the PID of today's default.
+    twin_plant = pw.plant.make("jax", rate_loop="p")
     est = pw.estimators.disturbance.make("dob")
-    ctrl = mpc_controller.mpc_controller("dob", twin_plant, estimator=est)
+    ctrl = mpc_controller.mpc_controller("dob", twin_plant, estimator=est, weights="paper")
     sc = [scenarios.scenario("warped_ellipse", (5.0, 0.0))]
     plain = cl.run(twin_plant, ctrl, sc, seconds=LONG_S)
     ideal = cl.run(twin_plant, ctrl, sc, seconds=LONG_S, sensing="ideal")
     via_track = cl.track(
-        "dob", "warped_ellipse", (5.0, 0.0), plant=twin_plant, seconds=LONG_S, estimator=est
+        "dob",
+        "warped_ellipse",
+        (5.0, 0.0),
+        plant=twin_plant,
+        seconds=LONG_S,
+        estimator=est,
+        weights="paper",
     )
     np.testing.assert_array_equal(np.asarray(plain.states), np.asarray(ideal.states))
     np.testing.assert_array_equal(np.asarray(plain.states[0]), np.asarray(via_track.states))

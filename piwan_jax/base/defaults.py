@@ -53,6 +53,13 @@ UNLEARNED_CONTROLLERS = ("nom", "dob", "physics-dob", PHYSICS_VARIANT, "oracle")
 SENSING_PROFILES = ("ideal", "mocap", "onboard", "outdoor")
 DEFAULT_SENSING = "ideal"
 
+# The plant's body-rate loop (``vehicle.QuadParams.rate_loop``): PX4's PID by default (a real
+# autopilot's integrator rejects steady moments); "p" is the proportional loop every result
+# before issue 46 was flown with. The model layout does not write the "p" level
+# (``registry.model_path``: the models of that loop were trained before the PID existed).
+DEFAULT_RATE_LOOP = "pid"
+UNWRITTEN_RATE_LOOP = "p"
+
 # The MPC's reference: "aware" flies the trajectory in the disturbance the MPC is given
 # (flatness of a_ref - d); "paper" is the wind-free flatness reference of the paper.
 REFERENCES = ("aware", "paper")
@@ -78,6 +85,9 @@ ADAPT_BANDWIDTH = 20.0
 # 0.026 m with N_T = 1 against 0.043 m with 10, held over the horizon).
 ADAPTIVE_N_T = 1
 ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the checkpoint root
+WEIGHTS_FILE = "weights.json"  # the MPC weights tuned per family, in the checkpoint root
+WEIGHTS = ("tuned", "paper")  # which MPC weights a controller flies (``mpc_controller``)
+ACTUATOR_MODELS = ("off", "on", "best")  # ``--actuator-model``: best reads weights.json
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
 

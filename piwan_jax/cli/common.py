@@ -88,21 +88,51 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 
 
 def _actuator_flag(args) -> str:
-    """`` --actuator-model`` when it was given (for the commands a caption repeats)."""
-    return " --actuator-model" if args.actuator_model else ""
+    """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
+    commands a caption repeats)."""
+    flag = {True: " --actuator-model", "best": " --actuator-model best"}.get(
+        args.actuator_model, ""
+    )
+    return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
 
 
 def _actuator_words(args) -> str:
     """``, the actuator model`` when it was given (for the captions that describe a run)."""
-    return ", the actuator model" if args.actuator_model else ""
+    words = {True: ", the actuator model", "best": ", each its better actuator-model setting"}
+    return words.get(args.actuator_model, "") + (
+        ", the paper's weights" if getattr(args, "weights", "tuned") == "paper" else ""
+    )
 
 
-def _add_actuator_arg(p: argparse.ArgumentParser) -> None:
+def _actuator_choice(text: str):
+    choices = {"on": True, "off": False, "best": "best"}
+    if text not in choices:
+        raise argparse.ArgumentTypeError(f"--actuator-model takes on, off or best, got {text!r}")
+    return choices[text]
+
+
+def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
+    """``--actuator-model`` and (``weights``) ``--weights``."""
     p.add_argument(
         "--actuator-model",
-        action="store_true",
+        nargs="?",
+        const=True,
+        default=False,
+        type=_actuator_choice,
+        metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
-        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); off by default",
+        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); off by default; "
+        "best: each controller with its better setting on the training cells "
+        "(checkpoints/weights.json)",
+    )
+    if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
+        return
+    p.add_argument(
+        "--weights",
+        choices=defaults.WEIGHTS,
+        default="tuned",
+        help="the MPC's weights: tuned (each controller family's, tuned through the loop "
+        "for this actuator-model setting: checkpoints/weights.json; the default) or paper",
     )
 
 
@@ -164,7 +194,7 @@ def _flights(args, plant, *, seconds, models_dir):
     return closed_loop.FlightSettings(
         plant=plant, seconds=seconds, models_dir=models_dir, progress=not args.json,
         reference=args.reference, actuator_model=args.actuator_model, sensing=_sensing(args),
-        sensing_seeds=tuple(seeds),
+        sensing_seeds=tuple(seeds), weights=args.weights,
     )  # fmt: skip
 
 
@@ -181,9 +211,9 @@ def _aero_flag(args) -> str:
     """`` --aero full --rate-loop pid`` for a caption, the flags of a plant other than the
     default one."""
     aero = getattr(args, "aero", "basic")
-    rate_loop = getattr(args, "rate_loop", "p")
+    rate_loop = getattr(args, "rate_loop", defaults.DEFAULT_RATE_LOOP)
     return ("" if aero == "basic" else f" --aero {aero}") + (
-        "" if rate_loop == "p" else f" --rate-loop {rate_loop}"
+        "" if rate_loop == defaults.DEFAULT_RATE_LOOP else f" --rate-loop {rate_loop}"
     )
 
 
@@ -201,10 +231,11 @@ def _add_aero_args(sub) -> None:
                 "rotors' moments, per rotor; see docs/architecture.md)",
             )  # fmt: skip
             p.add_argument(
-                "--rate-loop", choices=RATE_LOOPS, default="p",
-                help="the plant's body-rate loop: p (proportional; the default) or pid (PX4's "
-                "mc_rate_control: an integrator that rejects steady "
-                "moments, D on the measured rate; see docs/architecture.md)",
+                "--rate-loop", choices=RATE_LOOPS, default=defaults.DEFAULT_RATE_LOOP,
+                help="the plant's body-rate loop: pid (PX4's mc_rate_control: an integrator "
+                "that rejects steady moments, D on the measured rate; the default) or p "
+                "(proportional, no integrator: every result before issue 46; see "
+                "docs/architecture.md)",
             )  # fmt: skip
 
 

@@ -47,7 +47,7 @@ def _setup_reproduce(sub) -> None:
         default=None,
         help="the MPC's reference (default: the profile's; paper for --profile paper, else aware)",
     )
-    _add_actuator_arg(rep)
+    _add_actuator_arg(rep, weights=False)
     _add_sensing_args(rep, many=True)
     rep.set_defaults(func=_cmd_reproduce)
 
@@ -155,7 +155,8 @@ def _cmd_sweep(args) -> int:
         "mean_rmse": {c: float(np.mean(sweep["rmse"][c])) for c in args.controllers},
         "episodes": int(rmse.size),
         "reference": args.reference,
-        "actuator_model": args.actuator_model,
+        "actuator_model": sweep["actuator_model"],
+        "weights": args.weights,
         "sensing": sweep["sensing"],
         "wall_s": sweep["wall_s"],
     }
@@ -301,7 +302,7 @@ def _evaluate_matrix(args, root: Path) -> None:
         names, sensings=sensings, trajectory_names=trajs, plant=_plant(args),
         seconds=args.track_seconds, models_dir=root, progress=not args.json,
         reference=args.reference, actuator_model=args.actuator_model,
-        sensing_seeds=args.sensing_seeds,
+        sensing_seeds=args.sensing_seeds, weights=args.weights,
     )  # fmt: skip
     chosen = ""
     if args.matrix_sensing:
@@ -327,8 +328,8 @@ def _evaluate_prediction(args, root: Path) -> None:
     from piwan_jax.learn import collect, dataset
 
     asked = getattr(args, "aero", "basic")
-    rate_loop = getattr(args, "rate_loop", "p")
-    levels = [w for w, d in ((asked, "basic"), (rate_loop, "p")) if w != d]
+    rate_loop = getattr(args, "rate_loop", defaults.DEFAULT_RATE_LOOP)
+    levels = [w for w, d in ((asked, "basic"), (rate_loop, defaults.UNWRITTEN_RATE_LOOP)) if w != d]
     test_path = Path(args.test_data or Path("data", *levels, "test.npz"))
     test = collect.find_test(test_path, asked, rate_loop)
     aero = test.aero if test is not None else asked

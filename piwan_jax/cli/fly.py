@@ -65,6 +65,7 @@ def _cmd_demo(args) -> int:
             actuator_model=args.actuator_model,
             sensing=sensing,
             sensing_seed=args.sensing_seed,
+            weights=args.weights,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -77,6 +78,7 @@ def _cmd_demo(args) -> int:
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
         "reference": args.reference,
         "actuator_model": args.actuator_model,
+        "weights": args.weights,
         "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
         "checkpoints": str(pw.control.registry.checkpoint_root(args.models)),
@@ -220,7 +222,7 @@ def _cmd_track(args) -> int:
         args.controller, traj, wind, plant=plant, mass_scale=args.mass_scale,
         drag_scale=args.drag_scale, seconds=args.seconds, models_dir=args.models,
         reference=args.reference, actuator_model=args.actuator_model, sensing=sensing,
-        sensing_seed=args.sensing_seed,
+        sensing_seed=args.sensing_seed, weights=args.weights,
     )  # fmt: skip
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
@@ -234,7 +236,10 @@ def _cmd_track(args) -> int:
         "drag_scale": args.drag_scale,
         "backend": args.backend,
         "reference": args.reference,
-        "actuator_model": args.actuator_model,
+        "actuator_model": pw.control.registry.resolve_actuator_model(
+            args.controller, args.actuator_model, args.models
+        ),
+        "weights": args.weights,
         "sensing": _sensing_json(args, plant),
         "rmse": rmse,
         "max_error": float(result.max_error),

@@ -69,6 +69,19 @@ class Weights:
         q = pytrees.array(PAPER_Q)
         return cls(q=q, r=pytrees.array(PAPER_R), qf=q)
 
+    @classmethod
+    def scaled(cls, q_scale, r_scale) -> Weights:
+        """The paper's weights times ``q_scale`` ``(10,)`` (stage and terminal) and
+        ``r_scale`` ``(4,)``: how tuned weights are stored (``tuning.LoopParams``,
+        ``registry.tuned_weights``)."""
+        scales = [pytrees.concrete(v) for v in (q_scale, r_scale)]
+        if all(v is not None for v in scales):  # on the host: no compiled product
+            q = pytrees.array(np.asarray(PAPER_Q) * scales[0])
+            return cls(q=q, r=pytrees.array(np.asarray(PAPER_R) * scales[1]), qf=q)
+        paper = cls.paper()
+        q = paper.q * q_scale
+        return cls(q=q, r=paper.r * r_scale, qf=q)
+
 
 @struct.dataclass
 class Bounds:

@@ -847,6 +847,7 @@ def mpc_controller(
     reference: str = defaults.DEFAULT_REFERENCE,
     profile: str = defaults.DEFAULT_SENSING,
     actuator_model: bool = False,
+    weights: str | mpc_lib.Weights = "tuned",
 ) -> MPCController:
     """The MPC controller named ``controller`` (or a model directory) on ``plant``.
 
@@ -866,9 +867,16 @@ def mpc_controller(
       actuator_model: predict through the plant's actuators (``dynamics.ActuatedDynamics``: the
         rotors' lag on the thrust, the body-rate loop through the same rotors, once per
         physics step) rather than taking the commands as applied.
+      weights: the MPC's cost weights: ``"tuned"`` (the default) those its family was tuned
+        to through the loop with this ``actuator_model`` (``registry.tuned_scales``: the
+        root's ``weights.json``; the paper's where it has none), ``"paper"`` the paper's, or
+        an ``mpc.Weights``. A given ``mpc`` keeps its own weights unless ``weights`` is an
+        ``mpc.Weights``.
     """
     check_reference(reference)
     params = _params(plant)
+    if isinstance(weights, str) and weights not in defaults.WEIGHTS:
+        raise ValueError(f"weights must be one of {', '.join(defaults.WEIGHTS)} or an mpc.Weights")
     est = (
         registry.make_estimator(
             controller, models_dir=models_dir, profile=profile, **registry.plant_keys(params)
@@ -877,7 +885,18 @@ def mpc_controller(
         else estimator
     )
     term = model_term(controller, est)
-    mpc = prediction_mpc(default_mpc(plant) if mpc is None else mpc, est)
+    if mpc is None:
+        mpc = default_mpc(plant)
+        scales = (
+            registry.tuned_scales(controller, actuator_model, models_dir)
+            if weights == "tuned"
+            else None
+        )
+        if scales is not None:
+            mpc = mpc.replace(weights=mpc_lib.Weights.scaled(*map(np.asarray, scales)))
+    if isinstance(weights, mpc_lib.Weights):
+        mpc = mpc.replace(weights=weights)
+    mpc = prediction_mpc(mpc, est)
     mpc = mpc.replace(dynamics=term.dynamics(mpc, est, params))
     if actuator_model:
         # the plant's rate loop, once per physics step (``dynamics.actuator_system``)

@@ -65,7 +65,8 @@ class Request:
     profile: str = "ideal"
     tuned: dict | None = None  # overrides the settings file (``{}``: the defaults)
     aero: str = "basic"
-    rate_loop: str = "p"  # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
+    # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,7 +177,7 @@ def model_directory(
     models_dir=None,
     profile: str = "ideal",
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> Path:
     """The directory of a learned controller's model for a sensing ``profile``, the
     plant's aerodynamics ``aero`` and its rate loop ``rate_loop``, by the module's rule (a
@@ -189,7 +190,7 @@ def model_directory(
     root = checkpoint_root(models_dir)
     levels = [
         (r, a, p)
-        for r in dict.fromkeys((rate_loop, "p"))
+        for r in dict.fromkeys((rate_loop, defaults.UNWRITTEN_RATE_LOOP))
         for a in dict.fromkeys((aero, "basic"))
         for p in dict.fromkeys((profile, "ideal"))
     ]
@@ -206,7 +207,11 @@ def model_directory(
 
 
 def model_path(
-    root, model: str, profile: str = "ideal", aero: str = "basic", rate_loop: str = "p"
+    root,
+    model: str,
+    profile: str = "ideal",
+    aero: str = "basic",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> Path:
     """Where ``model`` of ``profile``, ``aero`` and ``rate_loop`` lives in a root, the first
     level of the lookup rule (``<root>[/<aero>][/pid][/<profile>]/<model>``); where a
@@ -214,13 +219,16 @@ def model_path(
     return Path(root).joinpath(*_levels(aero, profile, rate_loop), model)
 
 
-def _levels(aero: str, profile: str, rate_loop: str = "p") -> tuple[str, ...]:
+def _levels(
+    aero: str, profile: str, rate_loop: str = defaults.DEFAULT_RATE_LOOP
+) -> tuple[str, ...]:
     """The sub-directories of a root for ``aero``, ``rate_loop`` and ``profile`` (none for
     the defaults)."""
     return tuple(
         level
         for level, default in (
-            (aero, "basic"), (rate_loop, "p"), (profile, defaults.DEFAULT_SENSING)
+            (aero, "basic"), (rate_loop, defaults.UNWRITTEN_RATE_LOOP),
+            (profile, defaults.DEFAULT_SENSING),
         )
         if level != default
     )  # fmt: skip
@@ -237,7 +245,7 @@ def load_model(
     models_dir=None,
     profile: str = "ideal",
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> checkpoint.TrainedModel:
     """The trained model behind a learned controller name or a model directory."""
     if not is_learned(check(controller)):
@@ -257,7 +265,7 @@ def make_estimator(
     profile: str = "ideal",
     tuned: dict | None = None,
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> disturbance_lib.Estimator:
     """The estimator of a controller: ``nom`` and ``oracle`` none (the oracle's knowledge
     is in its prediction model), ``dob`` the observer, a variant name its model (training
@@ -379,7 +387,7 @@ def physics_file(models_dir=None, aero: str = "basic") -> Path:
 def physics_estimator(
     *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
     every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None, aero: str = "basic",
-    learned: bool = False, bound: str | None = None, rate_loop: str = "p",
+    learned: bool = False, bound: str | None = None, rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> disturbance_lib.Estimator:  # fmt: skip
     """``physics-dob``'s estimator from ``physics_file(models_dir)`` (the shipped one, with a
     notice, when that root has none): the identified coefficients and the settings tuned
@@ -458,6 +466,66 @@ def adaptation_file(controller: str, models_dir=None) -> Path:
     found = _ENTRIES.get(controller)
     model = found.model if found is not None and found.model else controller
     return checkpoint_root(models_dir) / model / defaults.ADAPTATION_FILE
+
+
+def weights_file(models_dir=None) -> Path:
+    """The MPC weights tuned through the loop, one set per controller family (``term_of``:
+    ``held``, ``physics``, ``oracle``) with the actuator model off and on, and each
+    controller's better setting of the actuator model on the training cells
+    (``experiments/tune_weights.py`` writes it): ``weights.json`` in the checkpoint root."""
+    return checkpoint_root(models_dir) / defaults.WEIGHTS_FILE
+
+
+def _weights_record(models_dir=None) -> dict:
+    path = weights_file(models_dir)
+    if not path.is_file():
+        return {}
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read tuned MPC weights from {path}: {err}") from err
+
+
+def tuned_scales(controller: str, actuator_model: bool = False, models_dir=None):
+    """``(q_scale (10,), r_scale (4,))`` on the paper's weights that ``controller``'s family
+    was tuned to with the actuator model ``actuator_model``, or ``None`` where the root's
+    ``weights.json`` has none (the paper's weights fly)."""
+    family = _weights_record(models_dir).get("families", {}).get(term_of(controller), {})
+    entry = family.get("on" if actuator_model else "off", {}).get("params")
+    if not entry:
+        return None
+    q, r = entry.get("q_scale"), entry.get("r_scale")
+    if q is None or r is None or len(q) != 10 or len(r) != 4 or min(q + r) <= 0:
+        raise ValueError(
+            f"{weights_file(models_dir)}: the {term_of(controller)} family's weights need "
+            f"10 positive q_scale and 4 positive r_scale values, got {q!r}, {r!r}"
+        )
+    return tuple(q), tuple(r)
+
+
+def best_actuator_model(controller: str, models_dir=None) -> bool:
+    """Whether ``controller`` flew the training cells better with the actuator model than
+    without (each with its tuned weights; ``weights.json``'s ``actuator_model`` table);
+    ``False`` where the table has no entry for it."""
+    entry = _weights_record(models_dir).get("actuator_model", {}).get(controller, {})
+    return entry.get("best") == "on"
+
+
+def resolve_actuator_model(controller: str, actuator_model, models_dir=None) -> bool:
+    """``actuator_model`` (``True``/``False``, or ``"on"``/``"off"``/``"best"``:
+    ``defaults.ACTUATOR_MODELS``) as the bool ``controller`` flies."""
+    if isinstance(actuator_model, str):
+        if actuator_model not in defaults.ACTUATOR_MODELS:
+            raise ValueError(
+                f"actuator_model must be True, False or one of "
+                f"{', '.join(defaults.ACTUATOR_MODELS)}, got {actuator_model!r}"
+            )
+        if actuator_model == "best":
+            return best_actuator_model(controller, models_dir)
+        return actuator_model == "on"
+    return bool(actuator_model)
 
 
 def _tuned(path: Path, controller: str) -> dict:

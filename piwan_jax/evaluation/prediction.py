@@ -38,7 +38,7 @@ ONLINE_ROW = "pi-wan + online correction"  # Table I's row for what pi-wan-adapt
 
 
 def online_estimators(
-    trained: dict, models_dir=None, aero: str = "basic", rate_loop: str = "p"
+    trained: dict, models_dir=None, aero: str = "basic", rate_loop: str = defaults.DEFAULT_RATE_LOOP
 ) -> dict:
     """The one-step rows of Table I beyond the models: ``pi-wan + online correction`` (the
     ``pi-wan-adaptive`` estimator on PI-WAN's model, one per seed) when PI-WAN is among
@@ -259,7 +259,9 @@ def horizon_steps(horizons, dt: float) -> tuple[int, ...]:
     return tuple(steps)
 
 
-def horizon_estimators(trained: dict, models_dir=None, aero: str = "basic", rate_loop="p"):
+def horizon_estimators(
+    trained: dict, models_dir=None, aero: str = "basic", rate_loop=defaults.DEFAULT_RATE_LOOP
+):
     """``online_estimators`` and ``pi-wan-horizon`` (PI-WAN's model along the horizon) when
     PI-WAN is among ``trained``: every estimator the horizon table scores online."""
     out = online_estimators(trained, models_dir, aero, rate_loop)

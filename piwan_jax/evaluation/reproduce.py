@@ -92,6 +92,7 @@ def figures(
     reference: str = defaults.DEFAULT_REFERENCE,
     sensing=defaults.DEFAULT_SENSING,
     actuator_model: bool = False,
+    weights: str = "paper",
 ):
     """The paper's figures into ``out``: ``tracks.png`` (3-D tracks and projections of
     Nom-MPC against PI-WAN-MPC on spiral, warped_ellipse and lemniscate_e at 5 m/s),
@@ -113,6 +114,7 @@ def figures(
             reference=reference,
             actuator_model=actuator_model,
             sensing=sensing,
+            weights=weights,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -176,6 +178,8 @@ class _Run:
     sensing_seeds: tuple[int, ...] = (0,)
     stages: list = dataclasses.field(default_factory=list)
     actuator_model: bool = False  # every MPC predicts through the actuators
+    # the paper's MPC weights, as the paper sets its tables up (tuned ones: weights.json)
+    weights: str = "paper"
 
     @property
     def ckpt(self) -> Path:
@@ -215,7 +219,11 @@ class _Run:
             f" --reference {self.reference}"
             + (" --actuator-model" if self.actuator_model else "")
             + (f" --aero {self.aero}" if self.aero != "basic" else "")
-            + (f" --rate-loop {self.rate_loop}" if self.rate_loop != "p" else "")
+            + (
+                f" --rate-loop {self.rate_loop}"
+                if self.rate_loop != defaults.DEFAULT_RATE_LOOP
+                else ""
+            )
             + f" --sensing {self.sensing.profile}"
             + (f" --sensing-set {self.sensing_set}" if self.sensing_set else "")
             + f" --sensing-seeds {','.join(map(str, self.sensing_seeds))}"
@@ -382,6 +390,7 @@ def _table2_stage(run: _Run) -> dict:
         table = evaluate.tracking_table(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
             reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            weights=run.weights,
             sensing_seeds=run.sensing_seeds,
         )  # fmt: skip
         io_lib.write_text(run.out / "table2.json", json.dumps(table))
@@ -406,6 +415,7 @@ def _heatmap_stage(run: _Run) -> dict:
         sweep = evaluate.wind_sweep(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
             reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            weights=run.weights,
             sensing_seed=run.sensing_seeds[0],
             **grid,
         )  # fmt: skip
@@ -439,6 +449,7 @@ def _figures_stage(run: _Run) -> None:
             run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
             seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
             reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            weights=run.weights,
         )  # fmt: skip
 
     config = {
@@ -508,7 +519,7 @@ def run(
     sensing_seeds=(0,),
     actuator_model: bool = False,
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ):
     """Run every stage of ``profile``; returns the path of ``report.md``. ``reference`` is the
     MPC's reference of every closed loop (default: the profile's, ``paper`` for the paper

@@ -89,7 +89,8 @@ def fly_cells(
             )  # fmt: skip
             ctrl = mpc_controller.mpc_controller(
                 name, plant, estimator=est, reference=settings.reference,
-                actuator_model=settings.actuator_model,
+                actuator_model=actuator_model(settings, name), models_dir=settings.models_dir,
+                weights=settings.weights,
             )  # fmt: skip
             result = closed_loop.run(
                 plant, ctrl, scenarios, seconds=settings.seconds, sensing=profile
@@ -107,6 +108,20 @@ def fly_cells(
         bar.update(1)
     bar.close()
     return out
+
+
+def actuator_model(settings, name: str) -> bool:
+    """Whether ``name`` predicts through the actuators under ``settings`` (its better
+    setting on the training cells where ``settings.actuator_model`` is ``"best"``)."""
+    return registry.resolve_actuator_model(name, settings.actuator_model, settings.models_dir)
+
+
+def actuator_record(settings, names) -> bool | dict:
+    """The ``actuator_model`` of a sweep's JSON: the flag, or per controller under
+    ``"best"``."""
+    if settings.actuator_model == "best":
+        return {n: actuator_model(settings, n) for n in names}
+    return registry.resolve_actuator_model("nom", settings.actuator_model)
 
 
 def sensing_record(sensing, sensing_seeds, plant=None) -> dict:
@@ -189,7 +204,8 @@ def tracking_table(
         "table": "tracking_rmse",
         "unit": "m",
         "reference": settings.reference,
-        "actuator_model": settings.actuator_model,
+        "actuator_model": actuator_record(settings, controller_names),
+        "weights": settings.weights,
         "sensing": _record(settings),
         "wind": [vx, vy, 0.0],
         "seeds": max(res["rmse"].shape[0] for res in flown.values()),
@@ -230,7 +246,8 @@ def wind_sweep(
         "table": "wind_sweep_rmse",
         "unit": "m",
         "reference": settings.reference,
-        "actuator_model": settings.actuator_model,
+        "actuator_model": actuator_record(settings, controller_names),
+        "weights": settings.weights,
         "sensing": _record(settings),
         "trajectories": list(trajectory_names),
         "wind_x": list(wind_x),
@@ -295,7 +312,8 @@ def stress_sweep(
     out = {
         "table": "stress_diverged_fraction",
         "reference": settings.reference,
-        "actuator_model": settings.actuator_model,
+        "actuator_model": actuator_record(settings, controller_names),
+        "weights": settings.weights,
         "sensing": _record(settings),
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
         "trajectories": list(trajectory_names),
@@ -407,7 +425,8 @@ def disturbance_matrix(
         "table": "disturbance_matrix",
         "unit": "m",
         "reference": base.reference,
-        "actuator_model": base.actuator_model,
+        "actuator_model": actuator_record(base, controller_names),
+        "weights": base.weights,
         "controllers": list(controller_names),
         "trajectories": list(trajectory_names),
         "peak_speed": {t: trajectories.describe(t)["peak_speed"] for t in trajectory_names},

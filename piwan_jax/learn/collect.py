@@ -36,7 +36,8 @@ class CollectConfig:
     seconds: float = defaults.EPISODE_SECONDS
     backend: str = defaults.DEFAULT_BACKEND
     aero: str = "basic"  # the plant's aerodynamics (``vehicle.QuadParams.aero``)
-    rate_loop: str = "p"  # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
+    # the plant's body-rate loop (``vehicle.QuadParams.rate_loop``)
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP
     seed: int = 0
     chunk: int = 12  # episodes per compiled batch (one progress-bar tick each)
     # Sensing (piwan_jax.sim.sensing): the profile, single-parameter overrides "k=v,...", and
@@ -196,7 +197,7 @@ def test_configs(
     sensing_set: str = "",
     sensing_seed: int = 1,
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> list[CollectConfig]:
     """One ``CollectConfig`` per test wind, each flying all seven trajectories."""
     return [
@@ -228,7 +229,7 @@ def collect_test(
     sensing: str = defaults.DEFAULT_SENSING,
     sensing_set: str = "",
     aero: str = "basic",
-    rate_loop: str = "p",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> dataset_lib.Dataset:
     """The test dataset: every trajectory at every wind of ``winds`` (under ``sensing``,
     the recorded states and labels are estimates and the truth is kept beside them)."""
@@ -239,7 +240,9 @@ def collect_test(
     return dataset_lib.concatenate(collect(c, plant=plant, progress=progress) for c in configs)
 
 
-def find_test(path, aero: str = "basic", rate_loop: str = "p") -> dataset_lib.Dataset | None:
+def find_test(
+    path, aero: str = "basic", rate_loop: str = defaults.DEFAULT_RATE_LOOP
+) -> dataset_lib.Dataset | None:
     """The test dataset saved at ``path``, ``None`` when there is none yet (collect it with
     ``collect_test``), or a ``ValueError`` when it was flown under other aerodynamics than
     ``aero="full"`` asks for or another rate loop than ``rate_loop``."""

@@ -85,11 +85,9 @@ def hand_set(est: disturbance_lib.Estimator) -> LoopParams:
 
 def apply(params: LoopParams, mpc: mpc_lib.MPC, est: disturbance_lib.Estimator):
     """The ``(mpc, estimator)`` that ``params`` describe."""
-    paper = mpc_lib.Weights.paper()
     log_q = jnp.clip(params.log_q, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
     log_r = jnp.clip(params.log_r, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
-    q = paper.q * jnp.exp(log_q)
-    weights = mpc_lib.Weights(q=q, r=paper.r * jnp.exp(log_r), qf=q)
+    weights = mpc_lib.Weights.scaled(jnp.exp(log_q), jnp.exp(log_r))
     est = est.replace(
         gain=params.gain,
         log_weights=params.log_window,
@@ -126,6 +124,9 @@ class TuneConfig:
     # noise seed from ``seed``.
     sensing: str = defaults_lib.DEFAULT_SENSING
     sensing_set: str = ""
+    # the MPC predicts through the actuators (``dynamics.ActuatedDynamics``) in the loss
+    # episodes: the weights are tuned for the model they fly with
+    actuator_model: bool = False
 
     def __post_init__(self):
         if self.steps < 0 or self.batch < 1:
@@ -165,6 +166,7 @@ class _Step:
     sensing: Any  # a sensing.Sensing (hashable)
     learn_adapt: bool = False
     name: str = "nom"  # the controller tuned (the oracle's prediction model differs)
+    actuator_model: bool = False
 
     @classmethod
     def of(cls, cfg: TuneConfig, name: str = "nom") -> _Step:
@@ -179,6 +181,7 @@ class _Step:
             cfg.profile(),
             cfg.learn_adapt,
             name,
+            cfg.actuator_model,
         )
 
 
@@ -197,12 +200,21 @@ def _mask(params: LoopParams, cfg) -> LoopParams:
 
 
 def controller(
-    params, plant, mpc, est, reference: str = defaults_lib.DEFAULT_REFERENCE, name: str = "nom"
+    params,
+    plant,
+    mpc,
+    est,
+    reference: str = defaults_lib.DEFAULT_REFERENCE,
+    name: str = "nom",
+    actuator_model: bool = False,
 ) -> mpc_controller_lib.MPCController:
-    """The MPC controller ``name`` (its prediction model: the oracle's holds the plant's law)
-    that ``params`` describe, for ``episode.episode``; built by the one constructor."""
+    """The MPC controller ``name`` (its prediction model: the oracle's holds the plant's law;
+    through the actuators with ``actuator_model``) that ``params`` describe, for
+    ``episode.episode``; built by the one constructor."""
     m, e = apply(params, mpc, est)
-    return mpc_controller_lib.mpc_controller(name, plant, mpc=m, estimator=e, reference=reference)
+    return mpc_controller_lib.mpc_controller(
+        name, plant, mpc=m, estimator=e, reference=reference, actuator_model=actuator_model
+    )
 
 
 def batch_loss(
@@ -217,12 +229,14 @@ def batch_loss(
     reference: str = defaults_lib.DEFAULT_REFERENCE,
     sensing=None,
     name: str = "nom",
+    actuator_model: bool = False,
 ):
     """Mean squared position error (m^2) over a batch of closed-loop windows (``scenarios``
     with a leading batch axis), the first ``burn_in`` steps of each flown but not scored;
     ``sensing`` a ``sensing.Sensing`` (``None``: ideal), its noise from each scenario's key;
-    ``name`` the controller whose prediction model flies (only ``"oracle"`` differs)."""
-    ctrl = controller(params, plant, mpc, est, reference, name)
+    ``name`` the controller whose prediction model flies (only ``"oracle"`` differs);
+    ``actuator_model``: it predicts through the actuators."""
+    ctrl = controller(params, plant, mpc, est, reference, name, actuator_model)
     hooks = types.Hooks()
     if sensing is not None:
         ctrl, hooks = sensing_lib.with_sensing(plant, ctrl, sensing)
@@ -273,7 +287,7 @@ def _update(params, opt_state, start, plant, mpc, est, batch, *, cfg, steps, bur
     (_, loss), grads = jax.value_and_grad(_regularised, has_aux=True)(
         params, start, cfg, plant, mpc, est, batch, steps=steps, burn_in=burn_in,
         reference=cfg.reference, sensing=None if cfg.sensing.is_ideal else cfg.sensing,
-        name=cfg.name,
+        name=cfg.name, actuator_model=cfg.actuator_model,
     )  # fmt: skip
     mask = _mask(start, cfg)
     grads = jax.tree.map(lambda g, m: jnp.where(jnp.isfinite(g), g, 0.0) * m, grads, mask)

@@ -62,12 +62,26 @@ class FlightSettings:
     models_dir: Any = None  # where named variants load from (disturbance_registry)
     progress: bool = True  # a progress bar per controller
     reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
-    actuator_model: bool = False  # the MPC predicts through the actuators (mpc.ActuatedDynamics)
+    # the MPC predicts through the actuators (mpc.ActuatedDynamics): True, False or "best"
+    # (each controller's better setting on the training cells, registry.best_actuator_model)
+    actuator_model: bool | str = False
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     sensing_seeds: tuple[int, ...] = (0,)  # every cell flies once per seed
+    weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
 
     def __post_init__(self):
         check_reference(self.reference)
+        if self.weights not in defaults.WEIGHTS:
+            raise ValueError(
+                f"weights must be one of {', '.join(defaults.WEIGHTS)}, got {self.weights!r}"
+            )
+        if isinstance(self.actuator_model, str) and (
+            self.actuator_model not in defaults.ACTUATOR_MODELS
+        ):
+            raise ValueError(
+                f"actuator_model must be True, False or one of "
+                f"{', '.join(defaults.ACTUATOR_MODELS)}, got {self.actuator_model!r}"
+            )
         seeds = tuple(check_seed(s) for s in self.sensing_seeds)
         if not seeds:
             raise ValueError("sensing_seeds needs at least one seed")
@@ -189,9 +203,10 @@ def track(
     t0=0.0,
     x0_offset=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
+    actuator_model: bool | str = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
+    weights="tuned",
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -215,7 +230,10 @@ def track(
       x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
       actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
-        the body-rate loop (``dynamics.ActuatedDynamics``); off by default.
+        the body-rate loop (``dynamics.ActuatedDynamics``); off by default; ``"best"``: the
+        controller's better setting on the training cells (``registry.best_actuator_model``).
+      weights: the MPC's weights, ``"tuned"`` (default), ``"paper"`` or an ``mpc.Weights``
+        (``mpc_controller.mpc_controller``).
       sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
         of its parameters.
       sensing_seed: draws the profile's noise.
@@ -229,7 +247,8 @@ def track(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
         models_dir=models_dir, reference=reference, profile=profile.profile,
-        actuator_model=actuator_model,
+        actuator_model=registry.resolve_actuator_model(controller, actuator_model, models_dir),
+        weights=weights,
     )  # fmt: skip
     sc = scenario(
         trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
@@ -261,9 +280,10 @@ def track_many(
     devices=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool = False,
+    actuator_model: bool | str = False,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
+    weights="tuned",
 ) -> FlightResult:
     """``track`` over a batch of ``B`` episodes in one graph.
 
@@ -271,8 +291,8 @@ def track_many(
       controller: a name of ``defaults.CONTROLLERS`` or a model directory.
       trajectories: ``B`` trajectories (objects, names or ``"module:function"``).
       winds: ``B`` winds (``Wind`` or ``(vx, vy[, vz])`` m/s).
-      plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing: as for
-        ``track``.
+      plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing,
+        weights: as for ``track``.
       mass_scales, drag_scales: ``(B,)`` (ones by default).
       devices: split the batch over these (default all, see ``run``).
       sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
@@ -303,6 +323,8 @@ def track_many(
     plant = plant or plant_lib.make()
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
-        reference=reference, profile=profile.profile, actuator_model=actuator_model,
+        reference=reference, profile=profile.profile,
+        actuator_model=registry.resolve_actuator_model(controller, actuator_model, models_dir),
+        weights=weights,
     )  # fmt: skip
     return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)

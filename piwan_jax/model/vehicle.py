@@ -39,12 +39,13 @@ class QuadParams:
     motor_tau: float = 0.03  # s, first-order rotor thrust lag
     yaw_coeff: float = 0.0135  # m, reaction torque per newton of rotor thrust
     rate_gain: tuple[float, float, float] = (20.0, 20.0, 8.0)  # 1/s, the P loop's gains
-    # The body-rate loop (``rate_law``): "p", proportional with gyroscopic feed-forward
-    # (every result before the PID existed), or "pid", PX4's mc_rate_control: P, I with its
+    # The body-rate loop (``rate_law``): "pid" (the default), PX4's mc_rate_control: P, I with its
     # limit and anti-windup, D on the measured rate, feed-forward. The PID's gains are PX4's
     # defaults (src/modules/mc_rate_control/mc_rate_control_params.yaml, PX4-Autopilot
     # commit 0227117), in PX4's units (normalised torque per rad/s, per rad, per rad/s^2;
-    # roll, pitch, yaw), mapped to this vehicle by ``rate_law``.
+    # roll, pitch, yaw), mapped to this vehicle by ``rate_law``; or "p", proportional with
+    # gyroscopic feed-forward (every result before issue 46: it leaves a steady rate error
+    # under a steady moment, which no autopilot does).
     px4_rate_p: tuple[float, float, float] = (0.15, 0.15, 0.2)  # MC_{ROLL,PITCH,YAW}RATE_P
     px4_rate_i: tuple[float, float, float] = (0.2, 0.2, 0.1)  # MC_*RATE_I
     px4_rate_d: tuple[float, float, float] = (0.003, 0.003, 0.0)  # MC_*RATE_D
@@ -53,7 +54,7 @@ class QuadParams:
     # MC_*RATE_K, PX4's overall gain on P, I and D; None: chosen per axis so that the
     # loop's closed-loop bandwidth equals the P loop's (``rate_law``)
     px4_rate_k: tuple[float, float, float] | None = None
-    rate_loop: str = "p"
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP
     # Rotor drag: F = -mass * rotor_drag * mean_i sqrt(f_i / f_hover) * (v_air in the rotor plane).
     rotor_drag: float = 0.3  # 1/s at hover rotor speed
     # Parasitic drag: F = -0.5 rho CdA |v_air| v_air per body axis.

@@ -155,8 +155,9 @@ def make(
 ) -> Plant:
     """Build the plant. ``backend="mjx"`` (default), ``"jax"`` (the twin) or ``"nominal"``
     (the nominal model, no mismatch); ``aero`` ``"basic"`` (default) or ``"full"`` sets
-    ``params.aero`` (``physics.aero_wrench``); ``rate_loop`` ``"p"`` (default) or ``"pid"``
-    sets ``params.rate_loop`` (``vehicle.QuadParams.rate_law``)."""
+    ``params.aero`` (``physics.aero_wrench``); ``rate_loop`` ``"pid"`` (default, PX4's) or
+    ``"p"`` (proportional, the loop before issue 46) sets ``params.rate_loop``
+    (``vehicle.QuadParams.rate_law``)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown plant backend {backend!r}: choose one of {BACKENDS}")
     params = params or QuadParams()

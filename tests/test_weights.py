@@ -1,0 +1,135 @@
+"""The MPC weights tuned per controller family (``checkpoints/weights.json``), the actuator
+model's per-controller better setting, and how every flight reads them."""
+
+import json
+
+import numpy as np
+import pytest
+
+import piwan_jax as pw
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.control import mpc_controller, registry
+from piwan_jax.learn import tuning
+from piwan_jax.loop import closed_loop as cl
+from piwan_jax.model import dynamics
+
+
+def _root(tmp_path, q_off=2.0, q_on=3.0):
+    """A checkpoint root whose weights.json tunes the held family only."""
+    record = {
+        "format": 1,
+        "families": {
+            "held": {
+                "off": {"params": {"q_scale": [q_off] * 10, "r_scale": [0.5] * 4}},
+                "on": {"params": {"q_scale": [q_on] * 10, "r_scale": [0.25] * 4}},
+            }
+        },
+        "actuator_model": {"dob": {"off": 0.05, "on": 0.04, "best": "on"},
+                           "nom": {"off": 0.30, "on": 0.31, "best": "off"}},
+    }  # fmt: skip
+    (tmp_path / "weights.json").write_text(json.dumps(record))
+    return tmp_path
+
+
+def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twin_plant):
+    root = _root(tmp_path)
+    paper = mpc_lib.Weights.paper()
+    assert registry.tuned_scales("dob", False, root) == ((2.0,) * 10, (0.5,) * 4)
+    # one set per family: every held-estimate controller reads the held family's
+    assert registry.tuned_scales("pi-wan-adaptive", True, root) == ((3.0,) * 10, (0.25,) * 4)
+    assert registry.tuned_scales("physics-dob", False, root) is None  # none tuned: the paper's
+    assert registry.tuned_scales("dob", False, tmp_path / "elsewhere") is None
+
+    def weights(**kw):
+        ctrl = mpc_controller.mpc_controller("dob", twin_plant, models_dir=root, **kw)
+        return ctrl.mpc.weights, ctrl.mpc.dynamics
+
+    w, dyn = weights()
+    np.testing.assert_allclose(w.q, 2.0 * np.asarray(paper.q))
+    np.testing.assert_allclose(w.qf, 2.0 * np.asarray(paper.q))
+    np.testing.assert_allclose(w.r, 0.5 * np.asarray(paper.r))
+    w, dyn = weights(actuator_model=True)
+    assert isinstance(dyn, dynamics.ActuatedDynamics)
+    np.testing.assert_allclose(w.q, 3.0 * np.asarray(paper.q))
+    np.testing.assert_allclose(weights(weights="paper")[0].q, paper.q)
+    mine = mpc_lib.Weights.scaled(np.full(10, 4.0), np.ones(4))
+    np.testing.assert_allclose(weights(weights=mine)[0].q, 4.0 * np.asarray(paper.q))
+    # a given optimiser keeps its own weights
+    given = mpc_controller.default_mpc(twin_plant)
+    ctrl = mpc_controller.mpc_controller("dob", twin_plant, mpc=given, models_dir=root)
+    np.testing.assert_allclose(ctrl.mpc.weights.q, paper.q)
+    # the traced form (tuning's) equals the host one
+    traced = mpc_lib.Weights.scaled(pw.base.pytrees.array(np.full(10, 2.0)), np.full(4, 0.5))
+    np.testing.assert_allclose(traced.q, weights()[0].q)
+
+
+def test_bad_weights_and_actuator_settings_are_refused_at_the_boundary(tmp_path, twin_plant):
+    with pytest.raises(ValueError, match="weights must be one of tuned, paper"):
+        mpc_controller.mpc_controller("nom", twin_plant, weights="tight")
+    with pytest.raises(ValueError, match="weights must be one of"):
+        cl.FlightSettings(weights="tight")
+    with pytest.raises(ValueError, match="actuator_model must be True, False or one of"):
+        cl.FlightSettings(actuator_model="sometimes")
+    bad = {"families": {"held": {"off": {"params": {"q_scale": [1.0] * 9, "r_scale": [1] * 4}}}}}
+    (tmp_path / "weights.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="10 positive q_scale and 4 positive r_scale"):
+        registry.tuned_scales("nom", False, tmp_path)
+    (tmp_path / "weights.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read tuned MPC weights"):
+        registry.tuned_scales("nom", False, tmp_path)
+
+
+def test_best_is_each_controllers_better_setting_on_the_training_cells(tmp_path):
+    root = _root(tmp_path)
+    assert registry.best_actuator_model("dob", root) is True
+    assert registry.best_actuator_model("nom", root) is False
+    assert registry.best_actuator_model("oracle", root) is False  # no entry: off
+    resolve = registry.resolve_actuator_model
+    assert [resolve("dob", v, root) for v in (True, False, "on", "off", "best")] == [
+        True, False, True, False, True
+    ]  # fmt: skip
+    assert resolve("nom", "best", root) is False
+    with pytest.raises(ValueError, match="one of off, on, best"):
+        resolve("nom", "both", root)
+    from piwan_jax.evaluation import tracking
+
+    settings = cl.FlightSettings(actuator_model="best", models_dir=root)
+    assert tracking.actuator_record(settings, ["nom", "dob"]) == {"nom": False, "dob": True}
+    assert tracking.actuator_record(cl.FlightSettings(actuator_model=True), ["nom"]) is True
+
+
+def test_the_command_takes_on_off_best_and_the_weights():
+    from piwan_jax.cli import build_parser
+    from piwan_jax.cli.common import _actuator_flag
+
+    parser = build_parser()
+    parse = lambda *a: parser.parse_args(["track", "--backend", "jax", *a])  # noqa: E731
+    assert parse().actuator_model is False and parse().weights == "tuned"
+    assert parse("--actuator-model").actuator_model is True
+    assert parse("--actuator-model", "on").actuator_model is True
+    assert parse("--actuator-model", "off").actuator_model is False
+    best = parse("--actuator-model", "best", "--weights", "paper")
+    assert best.actuator_model == "best" and best.weights == "paper"
+    assert _actuator_flag(best) == " --actuator-model best --weights paper"
+    assert _actuator_flag(parse("--actuator-model")) == " --actuator-model"
+    with pytest.raises(SystemExit):
+        parse("--actuator-model", "sometimes")
+    # the paper's reproduction flies the paper's weights: no --weights there
+    with pytest.raises(SystemExit):
+        parser.parse_args(["reproduce", "--weights", "tuned"])
+    for command in ("demo", "sweep", "evaluate"):
+        assert parser.parse_args([command]).weights == "tuned"
+
+
+def test_tuning_flies_its_loss_through_the_actuator_model_when_asked(twin_plant):
+    """``TuneConfig.actuator_model`` reaches the compiled step and the loss's controller."""
+    cfg = tuning.TuneConfig(steps=1, learn_gain=False, actuator_model=True)
+    assert tuning._Step.of(cfg, "dob").actuator_model is True
+    est = registry.make_estimator("dob")
+    mpc = mpc_controller.default_mpc(twin_plant)
+    params = tuning.hand_set(est)
+    on = tuning.controller(params, twin_plant, mpc, est, name="dob", actuator_model=True)
+    off = tuning.controller(params, twin_plant, mpc, est, name="dob")
+    assert isinstance(on.mpc.dynamics, dynamics.ActuatedDynamics)
+    assert not isinstance(off.mpc.dynamics, dynamics.ActuatedDynamics)
+    np.testing.assert_allclose(on.mpc.weights.q, mpc.weights.q)  # log-scales of zero
