@@ -16,7 +16,9 @@ sensing profile together (``model_directory``): ``<root>/<aero>/<rate loop>/<pro
 <variant>``, the first that exists of
 
 1. the model of all three (``full/pid/mocap/pi-wan``; the ``basic``, ``p`` and ``ideal``
-   levels are not written: ``mocap/pi-wan``, ``full/pi-wan``, ``pid/pi-wan``, ``pi-wan``);
+   levels are not written: ``mocap/pi-wan``, ``full/pi-wan``, ``pid/pi-wan``, ``pi-wan``;
+   the PID, the default plant's loop since issue 46, has its level because the P loop's
+   models were shipped before it existed);
 2. the aerodynamics' ideal-sensing model of the rate loop (``full/pid/pi-wan``);
 3. the profile's model of the basic plant with the rate loop (``pid/mocap/pi-wan``), then
    that rate loop's root model (``pid/pi-wan``);
@@ -28,7 +30,10 @@ the aerodynamics alike (``<root>/full/physics-dob.json``, else the root's; none 
 ``full``: the coefficients identified on its data flew worse on the training cells than the
 basic plant's, docs/results.md). The tuned
 estimator settings (``dob.json``, ``pi-wan/adaptation.json``, physics-dob's ``profiles``)
-are the root's under every aerodynamics: they were tuned once, on the basic plant.
+are the root's under every aerodynamics and rate loop: they were tuned once, on the basic
+plant with the P loop. The MPC weights tuned through the loop (``weights.json``,
+``tuned_scales``) are the root's too: one set per controller family (``term_of``) with the
+actuator model off and one with it on, tuned on the basic plant with the PID.
 ``pi-wan-physics`` is physics-dob's filter with a learned remainder
 (``piwan_jax.estimators.remainder``): its ``remainder.json`` is found by the variants' rule
 (``full/pi-wan-physics``, else ``pi-wan-physics``) and flies the coefficients it was trained

@@ -1,0 +1,123 @@
+"""Each controller at its best in the disturbance matrices: its mean and worst ratio to
+DOB-MPC and to physics-dob, and pi-wan-physics's targets, met or not.
+
+    python experiments/at_best_summary.py docs/records/matrix_best_basic.json \
+        docs/records/matrix_best_full.json --json > docs/records/at_best_summary.json
+
+Reads the JSON of ``piwan evaluate --matrix`` (one per plant law; each may hold several
+sensing profiles) and, per law, profile and controller, computes from the cell means:
+
+* the mean ratio to DOB-MPC over the *changing cells* (``tracking._changing``: the Dryden
+  gust and the sinusoid on every trajectory, and every cell of ``fast_circle``, whose
+  disturbance changes along the horizon), and the worst ratio over every cell;
+* the same two against physics-dob;
+* the smallest reduction against Nom-MPC over every cell.
+
+pi-wan-physics's targets (issue 46): at most 0.75x DOB-MPC on the changing cells, no cell
+above 1.05x DOB-MPC, at least 60 % below Nom-MPC in every cell, and under ``full`` at most
+0.9x physics-dob (the mean over every cell). Prints one JSON object with ``columns`` and
+``rows`` (the docs' marked table) beside the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from piwan_jax.evaluation import tracking
+
+TARGETS = {"changing_vs_dob": 0.75, "worst_vs_dob": 1.05, "below_nom_percent": 60.0,
+           "full_vs_physics_dob": 0.9}  # fmt: skip
+TARGETED = "pi-wan-physics"
+
+
+def _cells(rows: dict) -> list[tuple[str, str]]:
+    first = next(iter(rows.values()))
+    return [(d, t) for d in first for t in first[d]]
+
+
+def summarise(record: dict) -> dict:
+    """``{profile: {controller: {...}}}`` of one matrix record."""
+    out = {}
+    for profile, rows in record["rows"].items():
+        cells = _cells(rows)
+        changing = [c for c in cells if tracking._changing(*c)]
+        mean = {n: {c: rows[n][c[0]][c[1]]["mean"] for c in cells} for n in rows}
+        entry = {}
+        for name in rows:
+            row = {}
+            for base in ("dob", "physics-dob"):
+                if base not in mean:
+                    continue
+                ratio = {c: mean[name][c] / mean[base][c] for c in cells}
+                key = "dob" if base == "dob" else "physics_dob"
+                row[f"mean_changing_vs_{key}"] = float(np.mean([ratio[c] for c in changing]))
+                row[f"mean_vs_{key}"] = float(np.mean(list(ratio.values())))
+                worst = max(cells, key=lambda c, r=ratio: r[c])
+                row[f"worst_vs_{key}"] = float(ratio[worst])
+                row[f"worst_cell_vs_{key}"] = list(worst)
+            if "nom" in mean:
+                row["below_nom_min_percent"] = float(
+                    min(100.0 * (1.0 - mean[name][c] / mean["nom"][c]) for c in cells)
+                )
+            row["diverged"] = int(sum(rows[name][d][t]["diverged"] for d, t in cells))
+            entry[name] = row
+        out[profile] = entry
+    return out
+
+
+def targets(row: dict, aero: str) -> dict:
+    met = {
+        "changing_vs_dob": row["mean_changing_vs_dob"] <= TARGETS["changing_vs_dob"],
+        "worst_vs_dob": row["worst_vs_dob"] <= TARGETS["worst_vs_dob"],
+        "below_nom_percent": row["below_nom_min_percent"] >= TARGETS["below_nom_percent"],
+    }
+    if aero == "full" and "mean_vs_physics_dob" in row:
+        met["full_vs_physics_dob"] = row["mean_vs_physics_dob"] <= TARGETS["full_vs_physics_dob"]
+    return met
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("matrices", nargs="+", help="JSON records of piwan evaluate --matrix")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    out = {"matrices": {}, "targets": TARGETS, "columns": [], "rows": []}
+    out["columns"] = [
+        "aero", "sensing", "controller", "actuator model", "changing / DOB", "worst / DOB",
+        "changing / physics-dob", "worst / physics-dob", "below Nom (min)", "targets met",
+    ]  # fmt: skip
+    for path in args.matrices:
+        with open(path) as f:
+            record = json.load(f)
+        aero = record.get("aero", "basic")
+        summary = summarise(record)
+        am = record.get("actuator_model")
+        for profile, entry in summary.items():
+            for name, row in entry.items():
+                if name == TARGETED:
+                    row["targets_met"] = targets(row, aero)
+                setting = am.get(name) if isinstance(am, dict) else am
+                row["actuator_model"] = bool(setting)
+                met = row.get("targets_met")
+                out["rows"].append([
+                    aero, profile, name, "on" if setting else "off",
+                    f"{row.get('mean_changing_vs_dob', float('nan')):.3f}",
+                    f"{row.get('worst_vs_dob', float('nan')):.3f}",
+                    f"{row.get('mean_changing_vs_physics_dob', float('nan')):.3f}",
+                    f"{row.get('worst_vs_physics_dob', float('nan')):.3f}",
+                    f"{row.get('below_nom_min_percent', float('nan')):.0f} %",
+                    "-" if met is None else f"{sum(met.values())}/{len(met)}"
+                    + ("" if all(met.values()) else " (missed: " + ", ".join(
+                        k for k, v in met.items() if not v) + ")"),
+                ])  # fmt: skip
+        out["matrices"][path] = {"aero": aero, "command": record.get("command"),
+                                 "summary": summary}  # fmt: skip
+    print(json.dumps(out) if args.json else "\n".join(" | ".join(r) for r in out["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
