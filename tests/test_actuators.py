@@ -46,8 +46,7 @@ def test_the_applied_thrust_and_rates_follow_the_twins_within_two_percent(twin_p
     thrust, body rates and their rates of change (under the PID also its integrator and
     last measured rates) against the twin's own (its rotors' collective thrust, its body
     rates, its rate loop's state), error within 2 % of each one's range, both rate loops."""
-    if rate_loop == "pid":
-        twin_plant = pw.plant.make("jax", rate_loop="pid")
+    twin_plant = pw.plant.make("jax", rate_loop=rate_loop)
     prm = twin_plant.params
     dyn = dynamics.for_vehicle(dynamics.NominalDynamics(prm.control_dt), prm)
     assert dyn.actuator_dim == (N_ACT if rate_loop == "p" else dynamics.PID_DIM)
@@ -240,7 +239,9 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     """Under an actuation delay of 13 physics steps (one control period and 3 steps) the
     actuators are driven by the commands the plant received over the step just flown, and
     the state the solve starts from is carried over the delay through the full model; the
-    oracle takes the plant's actuators instead of its own propagation."""
+    oracle takes the plant's actuators instead of its own propagation (on the P loop: its
+    seven actuator states; the PID's carry over the same way)."""
+    twin_plant = pw.plant.make("jax", rate_loop="p")
     prm = twin_plant.params
     onboard = types.Onboard(control_dt=prm.control_dt, physics_dt=prm.physics_dt, delay=13)
     dob = mc.mpc_controller("dob", twin_plant, actuator_model=True).with_onboard(onboard)

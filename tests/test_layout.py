@@ -280,7 +280,10 @@ def test_one_rule_covers_aerodynamics_and_sensing_together(tmp_path, capsys):
     registry._NOTICED.clear()
     for level in ("pi-wan", "mocap/pi-wan", "full/pi-wan", "full/onboard/pi-wan"):
         (tmp_path / level).mkdir(parents=True)
-    look = lambda profile, aero: registry.model_directory("pi-wan", tmp_path, profile, aero)  # noqa: E731
+    # the P loop's levels (the PID's own level falls back to them: test_rate_loop)
+    look = lambda profile, aero: registry.model_directory(  # noqa: E731
+        "pi-wan", tmp_path, profile, aero, rate_loop="p"
+    )
     assert look("ideal", "basic") == tmp_path / "pi-wan"
     assert look("onboard", "full") == tmp_path / "full/onboard/pi-wan"
     assert capsys.readouterr().err == ""

@@ -108,7 +108,9 @@ def test_mjx_and_twin_agree_over_2s_in_turbulence(mjx_plant, twin_plant):
 
 
 def test_rotor_saturation_and_rate_loop_bounds():
-    params = pw.model.vehicle.QuadParams()
+    params = pw.model.vehicle.QuadParams(
+        rate_loop="p"
+    )  # the stateless loop (the PID's: test_rate_loop)
     rotor = physics.rate_controller(
         params, jnp.array(60.0), jnp.array([20.0, -20.0, 5.0]), jnp.zeros(3)
     )

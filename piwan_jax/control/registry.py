@@ -201,7 +201,8 @@ def model_directory(
     ]
     found = [model_path(root, controller, p, a, r) for r, a, p in levels]
     chosen = next((d for d in found if d.is_dir()), found[-1])
-    if chosen != found[0]:
+    # no notice where nothing exists at all: the caller's error says what to do
+    if chosen != found[0] and chosen.is_dir():
         asked = (profile, f"{aero}-aero", f"{rate_loop}-rate-loop")
         wanted = " ".join(w for w in asked if w not in ("ideal", "basic-aero", "p-rate-loop"))
         _notice(

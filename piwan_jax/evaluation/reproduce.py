@@ -103,19 +103,12 @@ def figures(
     prepended to every caption."""
     out = Path(out)
     wind = wind_lib.constant(*defaults.PAPER_WIND)
+    flight = dict(
+        plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
+        actuator_model=actuator_model, sensing=sensing, weights=weights,
+    )  # fmt: skip
     runs = {
-        c: closed_loop.track_many(
-            c,
-            list(FIGURE_TRAJECTORIES),
-            [wind] * 3,
-            plant=plant,
-            seconds=seconds,
-            models_dir=models_dir,
-            reference=reference,
-            actuator_model=actuator_model,
-            sensing=sensing,
-            weights=weights,
-        )  # fmt: skip
+        c: closed_loop.track_many(c, list(FIGURE_TRAJECTORIES), [wind] * 3, **flight)
         for c in ("nom", "pi-wan")
     }
     labels = {"nom": "Nom-MPC", "pi-wan": "PI-WAN-MPC"}

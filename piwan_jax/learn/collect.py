@@ -248,16 +248,16 @@ def find_test(
     ``aero="full"`` asks for or another rate loop than ``rate_loop``."""
     path = Path(path)
     test = dataset_lib.load(path) if path.is_file() else None
+    if test is not None and aero == "full" and test.aero != "full":
+        raise ValueError(
+            f"{path} was flown under {test.aero} aerodynamics, not the --aero full asked "
+            "for: give --test-data a dataset flown under full (collected when missing, e.g. "
+            "--test-data data/full/pid/test.npz)"
+        )
     if test is not None and test.rate_loop != rate_loop:
         raise ValueError(
             f"{path} was flown under the {test.rate_loop} rate loop, not the --rate-loop "
             f"{rate_loop} asked for: give --test-data a dataset flown under it (collected when "
             "missing, e.g. --test-data data/full/pid/test.npz)"
-        )
-    if test is not None and aero == "full" and test.aero != "full":
-        raise ValueError(
-            f"{path} was flown under {test.aero} aerodynamics, not the --aero full asked "
-            "for: give --test-data a dataset flown under full (collected when missing, e.g. "
-            "--test-data data/full/test.npz)"
         )
     return test

@@ -156,6 +156,12 @@ def load(path) -> Dataset:
         raise ValueError(f"no dataset at {path}: run `piwan collect --out {path}` first")
     blob = path.read_bytes()
     try:
+        # numpy reads each member's bytes without reaching the end of its stream, where zip
+        # checks the CRC: a flipped byte inside a member could pass unseen, so check them all
+        with zipfile.ZipFile(_io.BytesIO(blob)) as archive:
+            bad = archive.testzip()
+        if bad is not None:
+            raise zipfile.BadZipFile(f"bad CRC-32 for {bad}")
         with np.load(_io.BytesIO(blob)) as z:
             arrays = {k: pytrees.array(z[k]) for k in ARRAYS}
             arrays.update({k: pytrees.array(z[k]) for k in OPTIONAL_ARRAYS if k in z.files})
@@ -180,6 +186,16 @@ def load(path) -> Dataset:
             )
         meta = sidecar or {}
     else:
+        # A sidecar written with this very npz (the same metadata) whose checksum differs:
+        # the npz changed after it was written, even where no zip CRC covers the change (a
+        # member's header). A sidecar of another dataset (a torn write) is not evidence.
+        ours = sidecar is not None and {k: v for k, v in sidecar.items() if k != "sha256"} == (
+            embedded
+        )
+        if ours and sidecar.get("sha256") and not matches:
+            raise ValueError(
+                f"{path} does not match the checksum in {sidecar_path}: the file is corrupt"
+            )
         meta = dict(embedded, sha256=hashlib.sha256(blob).hexdigest())
     if meta.get("format", FORMAT) > FORMAT:
         raise ValueError(f"{path} has format {meta['format']}; this piwan_jax reads {FORMAT}")
