@@ -198,7 +198,9 @@ def _demo(record: dict, opts: dict) -> str:
 
 
 def _rows(record: dict, opts: dict) -> str:
-    """A record that carries its own table: ``columns`` and ``rows`` of formatted cells."""
+    """A record that carries its own table: ``columns`` and ``rows`` of formatted cells (of
+    ``record[key]`` where the record carries several)."""
+    record = record[opts["key"]] if "key" in opts else record
     lines = ["| " + " | ".join(record["columns"]) + " |", "|" + " --- |" * len(record["columns"])]
     lines += ["| " + " | ".join(row) + " |" for row in record["rows"]]
     return "\n".join(lines)

@@ -22,6 +22,30 @@ from piwan_jax.evaluation import tracking as evaluate
 from piwan_jax.sim import sensing
 
 
+def table(out: dict) -> dict:
+    """The docs' table of a sweep: per controller, the episodes that diverged (of all, and
+    at the highest speed), the MPC's fallback steps and the median RMSE of those that held."""
+    top = f"{max(out['speeds']):g}"
+    rows = []
+    for name, row in out["controllers"].items():
+        held = row["median_rmse_held"]
+        n = out["episodes_per_controller"]
+        rows.append([
+            name, "on" if _setting(out, name) else "off",
+            f"{round(row['diverged_fraction'] * n)} of {n}",
+            f"{100 * row['diverged_fraction_by_speed'][top]:.0f} %",
+            str(row["mpc_fallback_steps"]), "-" if held is None else f"{held:.3f}",
+        ])  # fmt: skip
+    columns = ["controller", "actuator model", "diverged", f"diverged at {top} m/s",
+               "MPC fallback steps", "median RMSE held [m]"]  # fmt: skip
+    return {"columns": columns, "rows": rows}
+
+
+def _setting(out: dict, name: str) -> bool:
+    am = out.get("actuator_model")
+    return bool(am.get(name) if isinstance(am, dict) else am)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--controllers", default=",".join(defaults.CONTROLLERS))
@@ -78,6 +102,7 @@ def main(argv=None) -> int:
         wall_s=round(time.perf_counter() - start, 1),
         machine=f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",
     )
+    out.update(table(out))
     if args.json:
         print(json.dumps(out))
     else:

@@ -14,7 +14,8 @@ training-grid winds with the paper's and the learned weights (the same sensing s
 learned weights are kept only where they fly those cells no worse.
 
 Then each controller of ``--compare`` flies the same cells with its family's kept weights,
-the actuator model off and on: its better setting is recorded (what ``--actuator-model
+the actuator model off and on, on each plant law of ``--compare-aero`` (the weights are the
+basic plant's for both): its better setting per law is recorded (what ``--actuator-model
 best`` and ``registry.best_actuator_model`` read), and whether every controller is no worse
 with the model on. ``--write`` stores all of it, with this command, in the checkpoint
 root's ``weights.json`` (atomic), which ``mpc_controller.mpc_controller(weights="tuned")``
@@ -56,11 +57,48 @@ def _params_with(est, scales) -> tuning.LoopParams:
     return params.replace(log_q=jnp.log(jnp.asarray(q)), log_r=jnp.log(jnp.asarray(r)))
 
 
+def tables(record: dict) -> dict:
+    """The docs' two tables of a ``weights.json``-shaped record: the weights per family and
+    setting (``columns``/``rows``) and each controller's flights off and on
+    (``actuator``)."""
+    weights = {
+        "columns": ["family (tuned on)", "actuator model", "Q scale x, y, z / vel", "R scale "
+                    "T, wx, wy, wz", "training cells, paper -> learned [m]", "flies"],
+        "rows": [],
+    }  # fmt: skip
+    for family, entries in record.get("families", {}).items():
+        for setting in ("off", "on"):
+            if setting not in entries:
+                continue
+            e = entries[setting]
+            q, r = e["learned"]["q_scale"], e["learned"]["r_scale"]
+            before, after = e["rmse_training_paper_learned"]
+            weights["rows"].append([
+                f"{family} ({e['tuned_on']})", setting,
+                f"{q[0]:.2f}, {q[1]:.2f}, {q[2]:.2f} / {q[7]:.2f}, {q[8]:.2f}, {q[9]:.2f}",
+                ", ".join(f"{v:.2f}" for v in r), f"{before:.4f} -> {after:.4f}",
+                "learned" if e["kept"] == "learned" else "paper's",
+            ])  # fmt: skip
+    actuator = {
+        "columns": ["aero", "controller", "off [m]", "on [m]", "better"],
+        "rows": [
+            [aero, name, f"{row['off']:.4f}", f"{row['on']:.4f}", row["best"]]
+            for aero, rows in record.get("actuator_model", {}).items()
+            for name, row in rows.items()
+        ],
+    }
+    return {**weights, "actuator": actuator}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--settings", default="off,on", help="actuator model: off, on")
     parser.add_argument("--compare", default=",".join(COMPARE))
+    parser.add_argument(
+        "--compare-aero", default="basic,full",
+        help="the plant laws whose training cells choose each controller's actuator setting",
+    )  # fmt: skip
     parser.add_argument("--steps", type=int, default=30, help="gradient steps")
     parser.add_argument("--batch", type=int, default=8, help="episodes per step")
     parser.add_argument("--window-seconds", type=float, default=3.0)
@@ -80,6 +118,9 @@ def main(argv=None) -> int:
     families = [f for f in args.families.split(",") if f]
     settings = [s for s in args.settings.split(",") if s]
     compare = [c for c in args.compare.split(",") if c]
+    compare_aero = [a for a in args.compare_aero.split(",") if a]
+    if not set(compare_aero) <= set(pw.model.vehicle.AERO):
+        parser.error(f"--compare-aero takes {', '.join(pw.model.vehicle.AERO)}")
     if not set(families) <= set(FAMILIES):
         parser.error(f"--families takes {', '.join(FAMILIES)}")
     if not set(settings) <= set(SETTINGS):
@@ -99,10 +140,12 @@ def main(argv=None) -> int:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}"
     start_all = time.perf_counter()
 
-    def rmse(name, scales, actuator_model) -> np.ndarray:
-        est = registry.make_estimator(name, models_dir=args.models, profile=args.sensing, **keys)
+    def rmse(name, scales, actuator_model, on=plant) -> np.ndarray:
+        est = registry.make_estimator(
+            name, models_dir=args.models, profile=args.sensing, **registry.plant_keys(on.params)
+        )
         return tuning.flown_rmse(
-            name, _params_with(est, scales), cells, plant=plant, mpc=mpc, estimator=est,
+            name, _params_with(est, scales), cells, plant=on, mpc=mpc, estimator=est,
             seconds=args.eval_seconds, sensing=args.sensing, sensing_seeds=[0] * len(cells),
             actuator_model=actuator_model,
         )  # fmt: skip
@@ -111,6 +154,8 @@ def main(argv=None) -> int:
     record = {"format": 1, "families": {}, "actuator_model": {}}
     if path.is_file():
         record.update(json.loads(path.read_text()))
+    if any("best" in row for row in record["actuator_model"].values()):  # one flat table
+        record["actuator_model"] = {"basic": record["actuator_model"]}
     out = {"command": command, "machine": machine, "families": {}, "actuator_model": {}}
     for family in families:
         name = FAMILIES[family]
@@ -159,25 +204,32 @@ def main(argv=None) -> int:
         entry = record["families"].get(registry.term_of(name), {}).get(setting)
         return None if entry is None else (entry["params"]["q_scale"], entry["params"]["r_scale"])
 
-    for name in compare:
-        row = {}
-        for setting, am in SETTINGS.items():
-            row[setting] = float(rmse(name, family_scales(name, setting), am).mean())
-        row["best"] = "on" if row["on"] <= row["off"] else "off"
-        row["command"] = command
-        out["actuator_model"][name] = row
-        record["actuator_model"][name] = row
-        if not args.json:
-            print(f"{name}: off {row['off']:.4f}, on {row['on']:.4f} m -> {row['best']}")
-    record["actuator_model_no_worse_for_all"] = all(
-        r["on"] <= r["off"] for r in record["actuator_model"].values()
-    )
-    out["actuator_model_no_worse_for_all"] = record["actuator_model_no_worse_for_all"]
+    # the actuator model's better setting per plant law (the weights are the basic plant's)
+    for aero in compare_aero:
+        on = pw.plant.make(args.backend, aero=aero, rate_loop=args.rate_loop)
+        table = record["actuator_model"].setdefault(aero, {})
+        for name in compare:
+            row = {}
+            for setting, am in SETTINGS.items():
+                row[setting] = float(rmse(name, family_scales(name, setting), am, on).mean())
+            row["best"] = "on" if row["on"] <= row["off"] else "off"
+            row["command"] = command
+            out["actuator_model"].setdefault(aero, {})[name] = row
+            table[name] = row
+            if not args.json:
+                print(f"{aero} {name}: off {row['off']:.4f}, on {row['on']:.4f} -> {row['best']}")
+    no_worse = {
+        aero: all(r["on"] <= r["off"] for r in rows.values())
+        for aero, rows in record["actuator_model"].items()
+    }
+    record["actuator_model_no_worse_for_all"] = no_worse
+    out["actuator_model_no_worse_for_all"] = no_worse
     record.update(
         cells=[[n, list(w)] for n, w in cells], sensing=args.sensing, backend=args.backend,
         rate_loop=args.rate_loop, machine=machine,
     )  # fmt: skip
     out["wall_s"] = round(time.perf_counter() - start_all, 1)
+    out.update(tables(record))
     if args.write:
         io.write_text(str(path), json.dumps(record, indent=1, sort_keys=True) + "\n")
         out["written"] = str(path)

@@ -24,8 +24,11 @@ def _root(tmp_path, q_off=2.0, q_on=3.0):
                 "on": {"params": {"q_scale": [q_on] * 10, "r_scale": [0.25] * 4}},
             }
         },
-        "actuator_model": {"dob": {"off": 0.05, "on": 0.04, "best": "on"},
-                           "nom": {"off": 0.30, "on": 0.31, "best": "off"}},
+        "actuator_model": {
+            "basic": {"dob": {"off": 0.05, "on": 0.04, "best": "on"},
+                      "nom": {"off": 0.30, "on": 0.31, "best": "off"}},
+            "full": {"nom": {"off": 0.50, "on": 0.40, "best": "on"}},
+        },
     }  # fmt: skip
     (tmp_path / "weights.json").write_text(json.dumps(record))
     return tmp_path
@@ -84,6 +87,10 @@ def test_best_is_each_controllers_better_setting_on_the_training_cells(tmp_path)
     assert registry.best_actuator_model("dob", root) is True
     assert registry.best_actuator_model("nom", root) is False
     assert registry.best_actuator_model("oracle", root) is False  # no entry: off
+    # one table per plant law, the basic plant's where a law has none
+    assert registry.best_actuator_model("nom", root, aero="full") is True
+    assert registry.best_actuator_model("dob", root, aero="full") is False
+    assert registry.best_actuator_model("dob", root, aero="other") is True
     resolve = registry.resolve_actuator_model
     assert [resolve("dob", v, root) for v in (True, False, "on", "off", "best")] == [
         True, False, True, False, True

@@ -7,7 +7,7 @@ Names live here; what a name loads or builds is owned by the module of that stag
 
 from __future__ import annotations
 
-VERSION = "0.1.0"
+VERSION = "0.2.0"
 
 GRAVITY = 9.81  # m/s^2
 PHYSICS_DT = 0.002  # s, the plant's physics step (500 Hz)

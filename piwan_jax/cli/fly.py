@@ -237,7 +237,7 @@ def _cmd_track(args) -> int:
         "backend": args.backend,
         "reference": args.reference,
         "actuator_model": pw.control.registry.resolve_actuator_model(
-            args.controller, args.actuator_model, args.models
+            args.controller, args.actuator_model, args.models, plant.params.aero
         ),
         "weights": args.weights,
         "sensing": _sensing_json(args, plant),

@@ -511,17 +511,21 @@ def tuned_scales(controller: str, actuator_model: bool = False, models_dir=None)
     return tuple(q), tuple(r)
 
 
-def best_actuator_model(controller: str, models_dir=None) -> bool:
-    """Whether ``controller`` flew the training cells better with the actuator model than
-    without (each with its tuned weights; ``weights.json``'s ``actuator_model`` table);
+def best_actuator_model(controller: str, models_dir=None, aero: str = "basic") -> bool:
+    """Whether ``controller`` flew the training cells of the plant's law ``aero`` better with
+    the actuator model than without (each with its tuned weights; ``weights.json``'s
+    ``actuator_model`` table, one per law; the basic plant's where ``aero`` has none);
     ``False`` where the table has no entry for it."""
-    entry = _weights_record(models_dir).get("actuator_model", {}).get(controller, {})
-    return entry.get("best") == "on"
+    tables = _weights_record(models_dir).get("actuator_model", {})
+    table = tables.get(aero) or tables.get("basic", {})
+    return table.get(controller, {}).get("best") == "on"
 
 
-def resolve_actuator_model(controller: str, actuator_model, models_dir=None) -> bool:
+def resolve_actuator_model(
+    controller: str, actuator_model, models_dir=None, aero: str = "basic"
+) -> bool:
     """``actuator_model`` (``True``/``False``, or ``"on"``/``"off"``/``"best"``:
-    ``defaults.ACTUATOR_MODELS``) as the bool ``controller`` flies."""
+    ``defaults.ACTUATOR_MODELS``) as the bool ``controller`` flies on a plant of ``aero``."""
     if isinstance(actuator_model, str):
         if actuator_model not in defaults.ACTUATOR_MODELS:
             raise ValueError(
@@ -529,7 +533,7 @@ def resolve_actuator_model(controller: str, actuator_model, models_dir=None) -> 
                 f"{', '.join(defaults.ACTUATOR_MODELS)}, got {actuator_model!r}"
             )
         if actuator_model == "best":
-            return best_actuator_model(controller, models_dir)
+            return best_actuator_model(controller, models_dir, aero)
         return actuator_model == "on"
     return bool(actuator_model)
 

@@ -113,7 +113,8 @@ def fly_cells(
 def actuator_model(settings, name: str) -> bool:
     """Whether ``name`` predicts through the actuators under ``settings`` (its better
     setting on the training cells where ``settings.actuator_model`` is ``"best"``)."""
-    return registry.resolve_actuator_model(name, settings.actuator_model, settings.models_dir)
+    aero = "basic" if settings.plant is None else settings.plant.params.aero
+    return registry.resolve_actuator_model(name, settings.actuator_model, settings.models_dir, aero)
 
 
 def actuator_record(settings, names) -> bool | dict:

@@ -247,7 +247,9 @@ def track(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
         models_dir=models_dir, reference=reference, profile=profile.profile,
-        actuator_model=registry.resolve_actuator_model(controller, actuator_model, models_dir),
+        actuator_model=registry.resolve_actuator_model(
+            controller, actuator_model, models_dir, plant.params.aero
+        ),
         weights=weights,
     )  # fmt: skip
     sc = scenario(
@@ -324,7 +326,9 @@ def track_many(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
         reference=reference, profile=profile.profile,
-        actuator_model=registry.resolve_actuator_model(controller, actuator_model, models_dir),
+        actuator_model=registry.resolve_actuator_model(
+            controller, actuator_model, models_dir, plant.params.aero
+        ),
         weights=weights,
     )  # fmt: skip
     return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)
