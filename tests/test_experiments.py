@@ -463,3 +463,50 @@ def test_every_experiment_starts_as_a_script(tmp_path):
         cwd=tmp_path, capture_output=True, text=True, timeout=600, check=True,
     )  # fmt: skip
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-2000:] + out.stderr[-2000:]
+
+
+def test_tune_weights_tunes_compares_and_writes_only_where_asked(capsys, tmp_path):
+    """One step on one trajectory, one-second evaluations: the family's entry, both
+    settings' flights per law, the tables; ``--write`` into the given root only."""
+    from experiments import tune_weights
+
+    argv = ["--json", "--families", "held", "--settings", "off", "--compare", "nom",
+            "--compare-aero", "basic", "--steps", "1", "--batch", "2", "--eval-seconds", "0.2",
+            "--trajectories", "circle", "--models", str(tmp_path), "--write"]  # fmt: skip
+    assert tune_weights.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    entry = result["families"]["held"]["off"]
+    assert entry["tuned_on"] == "dob" and len(entry["learned"]["q_scale"]) == 10
+    before, after = entry["rmse_training_paper_learned"]
+    assert entry["kept"] == ("learned" if after <= before else "paper")
+    row = result["actuator_model"]["basic"]["nom"]
+    assert row["best"] == ("on" if row["on"] <= row["off"] else "off")
+    assert result["rows"][0][0] == "held (dob)" and result["actuator"]["rows"][0][:2] == [
+        "basic", "nom"
+    ]  # fmt: skip
+    written = json.loads((tmp_path / "weights.json").read_text())
+    assert written["families"]["held"]["off"] == entry
+    from piwan_jax.control import registry
+
+    assert registry.tuned_scales("nom", False, tmp_path) == tuple(
+        tuple(entry["params"][k]) for k in ("q_scale", "r_scale")
+    )
+
+
+def test_at_best_summary_recomputes_the_matrix_checks(capsys):
+    """On a recorded matrix: the ratios to DOB-MPC it prints are the matrix's own checks."""
+    from experiments import at_best_summary
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "matrix_pid_full.json"
+    assert at_best_summary.main([str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    record = json.loads(path.read_text())
+    summary = out["matrices"][str(path)]["summary"]["mocap"]
+    check = record["checks"]["mocap"]["pi-wan-physics"]
+    row = summary["pi-wan-physics"]
+    assert row["mean_changing_vs_dob"] == pytest.approx(check["mean_ratio_changing"])
+    assert row["worst_vs_dob"] == pytest.approx(check["worst_ratio_to_dob"])
+    assert row["below_nom_min_percent"] == pytest.approx(check["reduction_vs_nom_min_percent"])
+    assert summary["physics-dob"]["mean_vs_physics_dob"] == pytest.approx(1.0)
+    assert set(row["targets_met"]) == {"changing_vs_dob", "worst_vs_dob", "below_nom_percent",
+                                       "full_vs_physics_dob"}  # fmt: skip

@@ -438,14 +438,16 @@ def test_the_filter_reaches_a_wind_follows_a_step_and_its_covariance_stays_bound
 
 def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
     """Coefficients zero and the bias held at zero: the law adds nothing, the observer sees
-    the plain residual, and the closed loop flies DOB-MPC's (same window and gain)."""
+    the plain residual, and the closed loop flies DOB-MPC's (same window and gain, the same
+    weights: the families' tuned ones differ)."""
     dob = registry.make_estimator("dob")
     filt = aero_filter.make(aero_filter.Coefficients.of(0.0, (0.0, 0.0, 0.0)),
                             {"bias_sigma": 1e-6})  # fmt: skip
     ours = pw.estimators.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
     runs = {
         name: closed_loop.track(
-            name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, estimator=est
+            name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, estimator=est,
+            weights="paper",
         )  # fmt: skip
         for name, est in (("dob", dob), ("physics-dob", ours))
     }
