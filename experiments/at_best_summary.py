@@ -79,6 +79,21 @@ def targets(row: dict, aero: str) -> dict:
     return met
 
 
+def compact(out: dict) -> dict:
+    """The README's table: a row per controller, a column per law and profile, each cell its
+    mean ratio to DOB-MPC on the changing cells with its worst cell's in brackets."""
+    columns, cells = ["controller"], {}
+    for m in out["matrices"].values():
+        for profile, entry in m["summary"].items():
+            columns.append(f"{m['aero']}, {profile}")
+            for name, row in entry.items():
+                cells.setdefault(name, []).append(
+                    f"{row['mean_changing_vs_dob']:.2f} ({row['worst_vs_dob']:.2f})"
+                )
+    rows = [[name, *values] for name, values in cells.items() if name != "dob"]
+    return {"columns": columns, "rows": rows}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("matrices", nargs="+", help="JSON records of piwan evaluate --matrix")
@@ -115,6 +130,7 @@ def main(argv=None) -> int:
                 ])  # fmt: skip
         out["matrices"][path] = {"aero": aero, "command": record.get("command"),
                                  "summary": summary}  # fmt: skip
+    out["compact"] = compact(out)
     print(json.dumps(out) if args.json else "\n".join(" | ".join(r) for r in out["rows"]))
     return 0
 
