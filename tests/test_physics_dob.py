@@ -446,7 +446,12 @@ def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
     ours = pw.estimators.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
     runs = {
         name: closed_loop.track(
-            name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, estimator=est,
+            name,
+            "circle",
+            (4.0, 1.0),
+            plant=twin_plant,
+            seconds=SHORT_S,
+            estimator=est,
             weights="paper",
         )  # fmt: skip
         for name, est in (("dob", dob), ("physics-dob", ours))

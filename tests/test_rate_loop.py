@@ -226,3 +226,28 @@ def test_mjx_and_twin_agree_under_the_pid_and_full(mjx_plant):
     p_plant = pw.plant.make("jax", aero="full", rate_loop="p")
     p_loop = pw.closed_loop.fly(traj, wind, plant=p_plant, **kw)
     assert float(jnp.abs(b.positions - p_loop.positions).max()) > 1e-3  # another loop
+
+
+def test_train_writes_where_a_flight_of_the_datas_plant_looks():
+    """``piwan train`` without ``--out``: the lookup rule's first level for the plant and
+    sensing the data were flown under (the PID's data into ``pid/``; a log, which says
+    neither, into the level-less place)."""
+    import argparse
+    import json
+
+    from piwan_jax.cli.learn import _default_out
+    from piwan_jax.learn import dataset
+
+    def out(meta, given=None):
+        ds = dataset.Dataset(
+            states=jnp.zeros((1, 2, 10)), inputs=jnp.zeros((1, 2, 4)), accel=jnp.zeros((1, 2, 3)),
+            nominal=jnp.zeros((1, 2, 3)), wind=jnp.zeros((1, 2, 3)),
+            episode_wind=jnp.zeros((1, 3)), names=("circle",), meta=json.dumps(meta),
+        )  # fmt: skip
+        return _default_out(argparse.Namespace(out=given, variant="pi-wan"), ds)
+
+    pid_mocap = {"rate_loop": "pid", "aero": "basic", "sensing": {"profile": "mocap"}}
+    assert out(pid_mocap) == "checkpoints/pid/mocap/pi-wan"
+    assert out({"rate_loop": "pid", "aero": "full"}) == "checkpoints/full/pid/pi-wan"
+    assert out({}) == "checkpoints/pi-wan"  # a log: the P loop's level-less place
+    assert out(pid_mocap, given="mine") == "mine"

@@ -93,8 +93,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    if args.command == "train" and args.out is None:
-        args.out = f"checkpoints/{args.variant}"
     from piwan_jax.base import graphs, hosts, io
 
     if os.environ.get("PIWAN_XLA_DEFAULTS", "0") != "1":

@@ -24,7 +24,11 @@ def _setup_train(sub) -> None:
         "--variant", required=True, choices=(*defaults.VARIANTS, defaults.PHYSICS_VARIANT)
     )
     train.add_argument("--data", default="data/train.npz")
-    train.add_argument("--out", default=None, help="model directory (default checkpoints/VARIANT)")
+    train.add_argument(
+        "--out", default=None,
+        help="model directory (default: where the lookup rule finds a model of the data's "
+        "plant and sensing, checkpoints[/full][/pid][/mocap]/VARIANT)",
+    )  # fmt: skip
     train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
     train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
     train.add_argument("--epochs", type=int, default=None)
@@ -81,6 +85,7 @@ def _cmd_train_remainder(args) -> int:
             overrides[name] = value
     cfg = train_remainder.RemainderConfig(**overrides)
     dataset = data.load(args.data)
+    _default_out(args, dataset)
     start = time.perf_counter()
     design = None
     if args.choose_design:
@@ -111,6 +116,25 @@ def _cmd_train_remainder(args) -> int:
     return _emit(args, out, f"wrote {path}: {out}")
 
 
+def _default_out(args, dataset) -> str:
+    """``--out`` when given, else the first level of the registry's lookup rule for the
+    plant and sensing the data were flown under (``registry.model_path``): a model trained
+    on the PID's data lands where a PID flight looks for it."""
+    if args.out is None:
+        import json
+
+        from piwan_jax.control import registry
+
+        sensing = json.loads(dataset.meta or "{}").get("sensing")
+        profile = sensing.get("profile", "ideal") if isinstance(sensing, dict) else "ideal"
+        args.out = str(
+            registry.model_path(
+                "checkpoints", args.variant, profile, dataset.aero, dataset.rate_loop
+            )
+        )
+    return args.out
+
+
 def _cmd_train(args) -> int:
 
     from piwan_jax.learn import dataset as data
@@ -130,6 +154,7 @@ def _cmd_train(args) -> int:
             overrides[name] = value
     cfg = train.TrainConfig(variant=args.variant, **overrides)
     dataset = data.load(args.data)
+    _default_out(args, dataset)
     workdir = args.workdir or f"{args.out}.work"
     start = time.perf_counter()
     state, history, norm = train.fit(
