@@ -32,20 +32,17 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     root = tmp_path / "repo"
     shutil.copytree(ROOT / "docs", root / "docs")
     readme = (ROOT / "README.md").read_text()
-    tampered = readme.replace("| pi-wan | 0.135", "| pi-wan | 0.136", 1)
+    tampered = readme.replace("| physics-dob | 0.80 (1.04)", "| physics-dob | 0.70 (1.04)", 1)
     assert tampered != readme  # the README's table holds that cell
     (root / "README.md").write_text(tampered + "\n[gone](docs/no-such-page.md)\n")
     assert check_docs.main(["--json", "--root", str(root)]) == 1
     result = json.loads(capsys.readouterr().out)
-    assert result["differing"] == [
-        "README.md: docs/table2_pi_wan_physics.json kind=paper "
-        "rows=nom,pi-wan,pi-wan-adaptive,dob,physics-dob,pi-wan-physics,oracle"
-    ]
+    assert result["differing"] == ["README.md: docs/at_best_summary.json kind=rows key=compact"]
     assert result["broken_links"] == ["README.md: docs/no-such-page.md"]
     # --write puts the record's numbers back.
     assert check_docs.main(["--json", "--root", str(root), "--write"]) == 1  # the link stays
     capsys.readouterr()
-    assert "| pi-wan | 0.135" in (root / "README.md").read_text()
+    assert "| physics-dob | 0.80 (1.04)" in (root / "README.md").read_text()
 
 
 def test_checks_recomputed_for_a_profile_equal_the_recorded_ones():
