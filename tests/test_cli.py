@@ -157,7 +157,9 @@ def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
                   "figures"):  # fmt: skip
         assert f"| {stage} |" in report, stage
     # pi-wan-physics learned on this run's data, against the coefficients it identified
-    record = json.loads((out / "checkpoints" / "pi-wan-physics" / "remainder.json").read_text())
+    # (the default plant's PID level of the run's checkpoints)
+    path = out / "checkpoints" / "pid" / "pi-wan-physics" / "remainder.json"
+    record = json.loads(path.read_text())
     assert (
         record["prior_file"].endswith("physics-dob.json") and "--profile tiny" in record["command"]
     )
@@ -166,6 +168,7 @@ def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
     table2 = json.loads((out / "table2.json").read_text())
     assert table2["table"] == "tracking_rmse" and set(table2["rows"]) >= {"nom", "pi-wan", "dob"}
     assert table2["reference"] == "aware" and "aware references" in report
+    assert table2["weights"] == "paper"  # the paper's reproduction flies the paper's weights
 
 
 def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monkeypatch, capsys):

@@ -40,10 +40,12 @@ def grid_data():
 
 @pytest.fixture(scope="module")
 def full_grid_data():
-    """The same flights on the twin under the ``full`` law (what pi-wan-physics learns)."""
+    """The same flights on the twin under the ``full`` law (what pi-wan-physics learns), on
+    the P rate loop: its steady rate offsets are the strong signal the remainder's training
+    and its bound are tested on (the PID rejects them: tests/test_rate_loop.py)."""
     cfg = collect.CollectConfig(
         wind_x=(2.0, 6.0), wind_y=(-3.0, 3.0), trajectories=("circle", "spiral"),
-        seconds=3.0, backend="jax", chunk=8, aero="full",
+        seconds=3.0, backend="jax", chunk=8, aero="full", rate_loop="p",
     )  # fmt: skip
     return collect.collect(cfg, progress=False)
 

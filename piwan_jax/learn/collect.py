@@ -245,7 +245,8 @@ def find_test(
 ) -> dataset_lib.Dataset | None:
     """The test dataset saved at ``path``, ``None`` when there is none yet (collect it with
     ``collect_test``), or a ``ValueError`` when it was flown under other aerodynamics than
-    ``aero="full"`` asks for or another rate loop than ``rate_loop``."""
+    ``aero="full"`` asks for or another rate loop than ``rate_loop`` (a flight log, which
+    flew no simulated rate loop, passes under either)."""
     path = Path(path)
     test = dataset_lib.load(path) if path.is_file() else None
     if test is not None and aero == "full" and test.aero != "full":
@@ -254,7 +255,7 @@ def find_test(
             "for: give --test-data a dataset flown under full (collected when missing, e.g. "
             "--test-data data/full/pid/test.npz)"
         )
-    if test is not None and test.rate_loop != rate_loop:
+    if test is not None and not test.is_log and test.rate_loop != rate_loop:
         raise ValueError(
             f"{path} was flown under the {test.rate_loop} rate loop, not the --rate-loop "
             f"{rate_loop} asked for: give --test-data a dataset flown under it (collected when "

@@ -76,6 +76,12 @@ class Dataset:
         return str(json.loads(self.meta or "{}").get("rate_loop", "p"))
 
     @property
+    def is_log(self) -> bool:
+        """Imported from a flight log (``piwan import``), not flown on the simulated plant: it
+        has no simulated rate loop to check, and is scored against the level-less models."""
+        return str(json.loads(self.meta or "{}").get("kind", "")).startswith("import")
+
+    @property
     def num_episodes(self) -> int:
         return self.states.shape[0]
 
