@@ -1,6 +1,6 @@
 """The residual each aerodynamic law leaves the nominal model, against the wind speed.
 
-    python experiments/aero_residual.py --json > docs/aero_residual.json
+    python experiments/aero_residual.py --json > docs/records/aero_residual.json
 
 Flies Nom-MPC on the lemniscate (a figure-8, as the public fan-wind logs fly) in steady
 wind of each speed blowing along -x (so the drag's sign is the logs') on the chosen plant

@@ -11,7 +11,7 @@ kept for the command where its run times (warm track, batched loop, the sweep's 
 stay within the spread of the defaults' rounds. Prints one JSON object: every round's
 figures and, per setting, their median.
 
-    python experiments/bench_cpu_flags.py --json > docs/bench_cpu_flags.json
+    python experiments/bench_cpu_flags.py --json > docs/records/bench_cpu_flags.json
 """
 
 from __future__ import annotations

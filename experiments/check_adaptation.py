@@ -5,7 +5,7 @@
 Re-flies cells of the disturbance matrix (``piwan_jax.evaluation.tracking.disturbance_matrix``; by
 default ``pi-wan-adaptive`` and ``dob`` under ``mocap``, every disturbance and trajectory,
 3 sensing seeds, the MJX plant, 20 s) with the parameters shipped in ``checkpoints/`` and
-compares each cell's mean RMSE with the record the README quotes (``docs/matrix.json``,
+compares each cell's mean RMSE with the record the README quotes (``docs/records/matrix.json``,
 written by ``piwan evaluate --matrix --json``). Prints one JSON object: the cells compared,
 the largest relative difference and ``ok`` (within ``--tolerance``); exit status 1 when not.
 ``--write-record`` stores this run as the record instead (for a new record or a test).
@@ -23,7 +23,7 @@ import piwan_jax as pw
 from piwan_jax.base import defaults, io
 from piwan_jax.evaluation import tracking as evaluate
 
-DEFAULT_RECORD = Path(__file__).resolve().parents[1] / "docs" / "matrix.json"
+DEFAULT_RECORD = Path(__file__).resolve().parents[1] / "docs" / "records" / "matrix.json"
 
 
 def main(argv=None) -> int:

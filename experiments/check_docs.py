@@ -4,7 +4,7 @@ what the record gives, and every relative link resolves.
 A table taken from a record is written between two markers, the opening one naming the
 record and how the table is made of it::
 
-    <!-- table: docs/table2_adaptive.json kind=paper rows=nom,pi-wan,dob,oracle -->
+    <!-- table: docs/records/table2_adaptive.json kind=paper rows=nom,pi-wan,dob,oracle -->
     | model | circle | ...
     <!-- /table -->
 

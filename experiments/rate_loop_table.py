@@ -1,7 +1,7 @@
 """Issue 45's table: three cases under ``full`` with the actuator model and ``mocap``
 sensing, each controller on both body-rate loops (``--rate-loop p`` and ``pid``).
 
-    python experiments/rate_loop_table.py --json > docs/rate_loop_table.json
+    python experiments/rate_loop_table.py --json > docs/records/rate_loop_table.json
 
 Every cell is one ``piwan track`` run, in this process, exactly as the command line gives
 it (``--controller C --trajectory T --wind W --gust G --seconds 20 --backend mjx --aero full

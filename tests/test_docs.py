@@ -37,7 +37,9 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     (root / "README.md").write_text(tampered + "\n[gone](docs/no-such-page.md)\n")
     assert check_docs.main(["--json", "--root", str(root)]) == 1
     result = json.loads(capsys.readouterr().out)
-    assert result["differing"] == ["README.md: docs/at_best_summary.json kind=rows key=compact"]
+    assert result["differing"] == [
+        "README.md: docs/records/at_best_summary.json kind=rows key=compact"
+    ]
     assert result["broken_links"] == ["README.md: docs/no-such-page.md"]
     # --write puts the record's numbers back.
     assert check_docs.main(["--json", "--root", str(root), "--write"]) == 1  # the link stays
@@ -48,7 +50,7 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
 def test_checks_recomputed_for_a_profile_equal_the_recorded_ones():
     """``kind=checks profiles=...`` recomputes the summary from the rows: for a profile the
     matrix recorded it equals the record's, and ``ideal`` (never recorded) gets its own."""
-    src = "docs/matrix_pi_wan_physics_full_actuator.json"
+    src = "docs/records/matrix_pi_wan_physics_full_actuator.json"
     recorded = check_docs.render(src, {"kind": "checks"}).split("\n\n")
     mocap = check_docs.render(src, {"kind": "checks", "profiles": "mocap"}).split("\n\n")
     assert mocap == [line for line in recorded if " under mocap:" in line] and len(mocap) == 2

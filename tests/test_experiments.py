@@ -497,7 +497,7 @@ def test_at_best_summary_recomputes_the_matrix_checks(capsys):
     """On a recorded matrix: the ratios to DOB-MPC it prints are the matrix's own checks."""
     from experiments import at_best_summary
 
-    path = Path(__file__).resolve().parents[1] / "docs" / "matrix_pid_full.json"
+    path = Path(__file__).resolve().parents[1] / "docs" / "records" / "matrix_pid_full.json"
     assert at_best_summary.main([str(path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     record = json.loads(path.read_text())
