@@ -125,6 +125,8 @@ def collect(
     """Fly Nom-MPC over the grid of ``config`` on the plant; one vmapped sweep per chunk."""
     config = CollectConfig() if config is None else config
     plant = plant or plant_lib.make(config.backend, aero=config.aero, rate_loop=config.rate_loop)
+    # the paper's weights, not a root's tuned ones: the data's policy depends on no settings
+    # file (every shipped dataset was collected so)
     mpc = mpc or mpc_controller.default_mpc(plant)
     plan = config.episodes()
     profile = config.profile()
