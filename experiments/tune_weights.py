@@ -154,8 +154,6 @@ def main(argv=None) -> int:
     record = {"format": 1, "families": {}, "actuator_model": {}}
     if path.is_file():
         record.update(json.loads(path.read_text()))
-    if any("best" in row for row in record["actuator_model"].values()):  # one flat table
-        record["actuator_model"] = {"basic": record["actuator_model"]}
     out = {"command": command, "machine": machine, "families": {}, "actuator_model": {}}
     for family in families:
         name = FAMILIES[family]

@@ -846,7 +846,7 @@ def mpc_controller(
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
     profile: str = defaults.DEFAULT_SENSING,
-    actuator_model: bool = False,
+    actuator_model: bool | str = False,
     weights: str | mpc_lib.Weights = "tuned",
 ) -> MPCController:
     """The MPC controller named ``controller`` (or a model directory) on ``plant``.
@@ -866,7 +866,9 @@ def mpc_controller(
         aerodynamics: ``registry.model_directory``).
       actuator_model: predict through the plant's actuators (``dynamics.ActuatedDynamics``: the
         rotors' lag on the thrust, the body-rate loop through the same rotors, once per
-        physics step) rather than taking the commands as applied.
+        physics step) rather than taking the commands as applied; ``"on"``, ``"off"``, or
+        ``"best"``: the controller's better setting for the plant's law on the training cells
+        (``registry.best_actuator_model``).
       weights: the MPC's cost weights: ``"tuned"`` (the default) those its family was tuned
         to through the loop with this ``actuator_model`` (``registry.tuned_scales``: the
         root's ``weights.json``; the paper's where it has none), ``"paper"`` the paper's, or
@@ -875,6 +877,9 @@ def mpc_controller(
     """
     check_reference(reference)
     params = _params(plant)
+    actuator_model = registry.resolve_actuator_model(
+        controller, actuator_model, models_dir, params.aero
+    )
     if isinstance(weights, str) and weights not in defaults.WEIGHTS:
         raise ValueError(f"weights must be one of {', '.join(defaults.WEIGHTS)} or an mpc.Weights")
     est = (
@@ -887,11 +892,8 @@ def mpc_controller(
     term = model_term(controller, est)
     if mpc is None:
         mpc = default_mpc(plant)
-        scales = (
-            registry.tuned_scales(controller, actuator_model, models_dir)
-            if weights == "tuned"
-            else None
-        )
+        tuned = weights == "tuned"
+        scales = registry.tuned_scales(controller, actuator_model, models_dir) if tuned else None
         if scales is not None:
             mpc = mpc.replace(weights=mpc_lib.Weights.scaled(*map(np.asarray, scales)))
     if isinstance(weights, mpc_lib.Weights):

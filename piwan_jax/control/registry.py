@@ -483,7 +483,11 @@ def weights_file(models_dir=None) -> Path:
 
 
 def _weights_record(models_dir=None) -> dict:
-    path = weights_file(models_dir)
+    return _settings_file(weights_file(models_dir), "tuned MPC weights")
+
+
+def _settings_file(path: Path, what: str) -> dict:
+    """A settings file's JSON (``{}`` when absent), or a ``ValueError`` naming ``what``."""
     if not path.is_file():
         return {}
     import json
@@ -491,7 +495,7 @@ def _weights_record(models_dir=None) -> dict:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise ValueError(f"cannot read tuned MPC weights from {path}: {err}") from err
+        raise ValueError(f"cannot read {what} from {path}: {err}") from err
 
 
 def tuned_scales(controller: str, actuator_model: bool = False, models_dir=None):
@@ -521,17 +525,23 @@ def best_actuator_model(controller: str, models_dir=None, aero: str = "basic") -
     return table.get(controller, {}).get("best") == "on"
 
 
+def check_actuator_model(actuator_model):
+    """``actuator_model`` if it is ``True``, ``False`` or a name of
+    ``defaults.ACTUATOR_MODELS``, else a ``ValueError`` naming them."""
+    if isinstance(actuator_model, str) and actuator_model not in defaults.ACTUATOR_MODELS:
+        raise ValueError(
+            f"actuator_model must be True, False or one of "
+            f"{', '.join(defaults.ACTUATOR_MODELS)}, got {actuator_model!r}"
+        )
+    return actuator_model
+
+
 def resolve_actuator_model(
     controller: str, actuator_model, models_dir=None, aero: str = "basic"
 ) -> bool:
     """``actuator_model`` (``True``/``False``, or ``"on"``/``"off"``/``"best"``:
     ``defaults.ACTUATOR_MODELS``) as the bool ``controller`` flies on a plant of ``aero``."""
-    if isinstance(actuator_model, str):
-        if actuator_model not in defaults.ACTUATOR_MODELS:
-            raise ValueError(
-                f"actuator_model must be True, False or one of "
-                f"{', '.join(defaults.ACTUATOR_MODELS)}, got {actuator_model!r}"
-            )
+    if isinstance(check_actuator_model(actuator_model), str):
         if actuator_model == "best":
             return best_actuator_model(controller, models_dir, aero)
         return actuator_model == "on"
@@ -540,15 +550,8 @@ def resolve_actuator_model(
 
 def _tuned(path: Path, controller: str) -> dict:
     """The tuned parameters of ``controller`` in a sidecar JSON file (``{}`` when absent)."""
-    if not path.is_file():
-        return {}
-    import json
-
-    try:
-        entry = json.loads(path.read_text()).get("controllers", {}).get(controller, {})
-    except (OSError, ValueError) as err:
-        raise ValueError(f"cannot read tuned parameters from {path}: {err}") from err
-    return entry.get("params", {})
+    record = _settings_file(path, "tuned parameters")
+    return record.get("controllers", {}).get(controller, {}).get("params", {})
 
 
 def _with_tuned(est: disturbance_lib.Estimator, tuned: dict) -> disturbance_lib.Estimator:

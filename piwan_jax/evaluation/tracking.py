@@ -89,7 +89,7 @@ def fly_cells(
             )  # fmt: skip
             ctrl = mpc_controller.mpc_controller(
                 name, plant, estimator=est, reference=settings.reference,
-                actuator_model=actuator_model(settings, name), models_dir=settings.models_dir,
+                actuator_model=settings.actuator_model, models_dir=settings.models_dir,
                 weights=settings.weights,
             )  # fmt: skip
             result = closed_loop.run(
@@ -110,19 +110,13 @@ def fly_cells(
     return out
 
 
-def actuator_model(settings, name: str) -> bool:
-    """Whether ``name`` predicts through the actuators under ``settings`` (its better
-    setting on the training cells where ``settings.actuator_model`` is ``"best"``)."""
-    aero = "basic" if settings.plant is None else settings.plant.params.aero
-    return registry.resolve_actuator_model(name, settings.actuator_model, settings.models_dir, aero)
-
-
 def actuator_record(settings, names) -> bool | dict:
-    """The ``actuator_model`` of a sweep's JSON: the flag, or per controller under
-    ``"best"``."""
-    if settings.actuator_model == "best":
-        return {n: actuator_model(settings, n) for n in names}
-    return registry.resolve_actuator_model("nom", settings.actuator_model)
+    """The ``actuator_model`` of a sweep's JSON: the flag, or under ``"best"`` what each
+    controller flew (``mpc_controller`` resolves it the same way)."""
+    if settings.actuator_model != "best":
+        return registry.resolve_actuator_model("nom", settings.actuator_model)
+    aero = "basic" if settings.plant is None else settings.plant.params.aero
+    return {n: registry.resolve_actuator_model(n, "best", settings.models_dir, aero) for n in names}
 
 
 def sensing_record(sensing, sensing_seeds, plant=None) -> dict:

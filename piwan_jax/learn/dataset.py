@@ -162,12 +162,6 @@ def load(path) -> Dataset:
         raise ValueError(f"no dataset at {path}: run `piwan collect --out {path}` first")
     blob = path.read_bytes()
     try:
-        # numpy reads each member's bytes without reaching the end of its stream, where zip
-        # checks the CRC: a flipped byte inside a member could pass unseen, so check them all
-        with zipfile.ZipFile(_io.BytesIO(blob)) as archive:
-            bad = archive.testzip()
-        if bad is not None:
-            raise zipfile.BadZipFile(f"bad CRC-32 for {bad}")
         with np.load(_io.BytesIO(blob)) as z:
             arrays = {k: pytrees.array(z[k]) for k in ARRAYS}
             arrays.update({k: pytrees.array(z[k]) for k in OPTIONAL_ARRAYS if k in z.files})

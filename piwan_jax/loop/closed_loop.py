@@ -75,13 +75,7 @@ class FlightSettings:
             raise ValueError(
                 f"weights must be one of {', '.join(defaults.WEIGHTS)}, got {self.weights!r}"
             )
-        if isinstance(self.actuator_model, str) and (
-            self.actuator_model not in defaults.ACTUATOR_MODELS
-        ):
-            raise ValueError(
-                f"actuator_model must be True, False or one of "
-                f"{', '.join(defaults.ACTUATOR_MODELS)}, got {self.actuator_model!r}"
-            )
+        registry.check_actuator_model(self.actuator_model)
         seeds = tuple(check_seed(s) for s in self.sensing_seeds)
         if not seeds:
             raise ValueError("sensing_seeds needs at least one seed")
@@ -247,9 +241,7 @@ def track(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, correction=correction,
         models_dir=models_dir, reference=reference, profile=profile.profile,
-        actuator_model=registry.resolve_actuator_model(
-            controller, actuator_model, models_dir, plant.params.aero
-        ),
+        actuator_model=actuator_model,
         weights=weights,
     )  # fmt: skip
     sc = scenario(
@@ -326,9 +318,7 @@ def track_many(
     ctrl = mpc_controller(
         controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
         reference=reference, profile=profile.profile,
-        actuator_model=registry.resolve_actuator_model(
-            controller, actuator_model, models_dir, plant.params.aero
-        ),
+        actuator_model=actuator_model,
         weights=weights,
     )  # fmt: skip
     return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)
