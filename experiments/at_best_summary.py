@@ -10,8 +10,9 @@ sensing profiles) and, per law, profile and controller, computes from the cell m
 * the mean ratio to DOB-MPC over the *changing cells* (``tracking._changing``: the Dryden
   gust and the sinusoid on every trajectory, and every cell of ``fast_circle``, whose
   disturbance changes along the horizon), and the worst ratio over every cell;
-* the same two against physics-dob;
-* the smallest reduction against Nom-MPC over every cell.
+* the same two against physics-dob, and against the oracle (the floor);
+* the smallest reduction against Nom-MPC over every cell, and the cells where the controller
+  has the lowest mean of all.
 
 pi-wan-physics's targets (issue 46): at most 0.75x DOB-MPC on the changing cells, no cell
 above 1.05x DOB-MPC, at least 60 % below Nom-MPC in every cell, and under ``full`` at most
@@ -48,21 +49,29 @@ def summarise(record: dict) -> dict:
         entry = {}
         for name in rows:
             row = {}
-            for base in ("dob", "physics-dob"):
+            for base in ("dob", "physics-dob", "oracle"):
                 if base not in mean:
                     continue
                 ratio = {c: mean[name][c] / mean[base][c] for c in cells}
-                key = "dob" if base == "dob" else "physics_dob"
+                key = base.replace("-", "_")
                 row[f"mean_changing_vs_{key}"] = float(np.mean([ratio[c] for c in changing]))
                 row[f"mean_vs_{key}"] = float(np.mean(list(ratio.values())))
                 worst = max(cells, key=lambda c, r=ratio: r[c])
                 row[f"worst_vs_{key}"] = float(ratio[worst])
                 row[f"worst_cell_vs_{key}"] = list(worst)
+                best = min(cells, key=lambda c, r=ratio: r[c])
+                row[f"best_vs_{key}"] = float(ratio[best])
+                row[f"best_cell_vs_{key}"] = list(best)
             if "nom" in mean:
                 row["below_nom_min_percent"] = float(
                     min(100.0 * (1.0 - mean[name][c] / mean["nom"][c]) for c in cells)
                 )
             row["diverged"] = int(sum(rows[name][d][t]["diverged"] for d, t in cells))
+            # the cells where this controller has the lowest mean of all (the floor's count)
+            row["lowest_cells"] = sum(
+                min(mean, key=lambda n, c=c: mean[n][c]) == name for c in cells
+            )
+            row["cells"] = len(cells)
             entry[name] = row
         out[profile] = entry
     return out
@@ -102,7 +111,8 @@ def main(argv=None) -> int:
     out = {"matrices": {}, "targets": TARGETS, "columns": [], "rows": []}
     out["columns"] = [
         "aero", "sensing", "controller", "actuator model", "changing / DOB", "worst / DOB",
-        "changing / physics-dob", "worst / physics-dob", "below Nom (min)", "targets met",
+        "changing / physics-dob", "worst / physics-dob", "changing / oracle",
+        "below Nom (min)", "targets met",
     ]  # fmt: skip
     for path in args.matrices:
         with open(path) as f:
@@ -123,6 +133,7 @@ def main(argv=None) -> int:
                     f"{row.get('worst_vs_dob', float('nan')):.3f}",
                     f"{row.get('mean_changing_vs_physics_dob', float('nan')):.3f}",
                     f"{row.get('worst_vs_physics_dob', float('nan')):.3f}",
+                    f"{row.get('mean_changing_vs_oracle', float('nan')):.3f}",
                     f"{row.get('below_nom_min_percent', float('nan')):.0f} %",
                     "-" if met is None else f"{sum(met.values())}/{len(met)}"
                     + ("" if all(met.values()) else " (missed: " + ", ".join(

@@ -50,6 +50,9 @@ MARK = re.compile(
     r"<!-- table: (?P<src>\S+)(?P<opts>[^>]*)-->\n(?P<body>.*?)<!-- /table -->\n", re.S
 )
 LINK = re.compile(r"\]\(([^)\s]+)\)")
+FENCE = re.compile(r"```[^\n]*\n(.*?)```", re.S)
+INLINE = re.compile(r"`(piwan [^`]+)`")
+OPTION = re.compile(r"^\[?(--[A-Za-z0-9][A-Za-z0-9-]*)")
 
 
 def pages(root: Path = ROOT) -> list[Path]:
@@ -232,7 +235,282 @@ def _design(record: dict, opts: dict) -> str:
     return train_remainder.design_markdown(record[opts["key"]] if "key" in opts else record)
 
 
+# --- prose: the sentences that summarise a table, from the same record -------------------
+# Each renders a paragraph or a list from a record, so that the figures in it cannot drift
+# from the table beside it (``<!-- table: RECORD kind=NAME -->`` as for a table).
+
+_LAWS = (("basic", "mocap"), ("basic", "onboard"), ("full", "mocap"), ("full", "onboard"))
+
+
+def _x(value: float, digits: int = 2) -> str:
+    return f"{value:.{digits}f}x"
+
+
+def _span(values, digits: int = 2) -> str:
+    lo, hi = min(values), max(values)
+    return _x(lo, digits) if f"{lo:.{digits}f}" == f"{hi:.{digits}f}" else (
+        f"{lo:.{digits}f}-{hi:.{digits}f}x"
+    )
+
+
+def _summary_cells(record: dict) -> dict:
+    """``{(aero, profile): {controller: row}}`` of ``at_best_summary``'s record."""
+    return {(m["aero"], p): e for m in record["matrices"].values() for p, e in m["summary"].items()}
+
+
+# at_best_summary's targets: (what the sentence calls it, the row's field, its unit)
+_TARGET_WORDS = {
+    "changing_vs_dob": ("DOB-MPC on the changing cells", "mean_changing_vs_dob", "x"),
+    "worst_vs_dob": ("DOB-MPC in its worst cell", "worst_vs_dob", "x"),
+    "below_nom_percent": ("below Nom-MPC in every cell", "below_nom_min_percent", " %"),
+    "full_vs_physics_dob": ("physics-dob over all cells", "mean_vs_physics_dob", "x"),
+}
+
+
+def _missed_targets(record: dict, s: dict, laws) -> list[str]:
+    """pi-wan-physics's missed targets, each with the laws and values it missed by."""
+    out = []
+    for target, (words, key, unit) in _TARGET_WORDS.items():
+        miss = [
+            f"{a} {p} {s[(a, p)]['pi-wan-physics'][key]:.3f}{unit}"
+            for a, p in laws
+            if s[(a, p)]["pi-wan-physics"].get("targets_met", {}).get(target) is False
+        ]
+        if miss:
+            bound = "at least" if unit == " %" else "at most"
+            out.append(f"{bound} {record['targets'][target]:g}{unit} {words} ({', '.join(miss)})")
+    return out
+
+
+def _at_best_text(record: dict, opts: dict) -> str:
+    """The results page's reading of the summary table (``experiments/at_best_summary.py``)."""
+    s = _summary_cells(record)
+    laws = [k for k in _LAWS if k in s]
+
+    def field(name, key):
+        return [s[k][name][key] for k in laws]
+
+    where = ", ".join(f"{a} {p}" for a, p in laws)
+    pd_, pwp, ada, ora = "physics-dob", "pi-wan-physics", "pi-wan-adaptive", "oracle"
+    full = [k for k in laws if k[0] == "full"]
+    basic = [k for k in laws if k[0] == "basic"]
+    missed = _missed_targets(record, s, laws)
+    cells = sum(s[k][ora]["cells"] for k in laws)
+    lowest = sum(s[k][ora]["lowest_cells"] for k in laws)
+    diverged = sum(row["diverged"] for k in laws for row in s[k].values())
+    lines = [
+        f"* **physics-dob, which learns nothing**, flies {', '.join(_x(v) for v in field(pd_, 'mean_changing_vs_dob'))}"
+        f" DOB-MPC on the changing cells ({where}); its worst cell is"
+        f" {_x(max(field(pd_, 'worst_vs_dob')))} the observer.",
+        f"* **pi-wan-physics** (physics-dob plus the learned remainder) is"
+        f" {_span([s[k][pwp]['mean_vs_physics_dob'] for k in basic], 3)} physics-dob over all the"
+        f" cells on the basic plant (every cell within"
+        f" {_span([s[k][pwp][b] for k in basic for b in ('best_vs_physics_dob', 'worst_vs_physics_dob')], 3)}),"
+        f" and under `full` {', '.join(_x(s[k][pwp]['mean_changing_vs_physics_dob'], 3) for k in full)}"
+        f" on the changing cells ({', '.join(p for _, p in full)}), its cells from"
+        f" {_x(min(s[k][pwp]['best_vs_physics_dob'] for k in full), 3)} to"
+        f" {_x(max(s[k][pwp]['worst_vs_physics_dob'] for k in full), 3)}: what learning adds"
+        " over the law is measured in these ratios to physics-dob.",
+        f"* **Its targets** (at most {_x(record['targets']['changing_vs_dob'])} DOB-MPC on the"
+        f" changing cells, no cell above {_x(record['targets']['worst_vs_dob'])} it, at least"
+        f" {record['targets']['below_nom_percent']:.0f} % below Nom-MPC in every cell, under `full`"
+        f" at most {_x(record['targets']['full_vs_physics_dob'])} physics-dob over all cells): "
+        + ("all met." if not missed else "missed: " + "; ".join(missed) + "; met otherwise."),
+        f"* **pi-wan-adaptive** is worse than the observer: {_span(field(ada, 'mean_changing_vs_dob'))}"
+        f" DOB-MPC on the changing cells, {_span(field(ada, 'mean_changing_vs_physics_dob'))}"
+        " physics-dob.",
+        f"* **The oracle** sets the floor: {_span(field(ora, 'mean_changing_vs_dob'))} DOB-MPC on"
+        f" the changing cells, the lowest in {lowest} of {cells} cells;"
+        f" {diverged} episodes diverged in all {len(laws)} tables.",
+    ]
+    return "\n".join(lines)
+
+
+def _readme_text(records: list[dict], opts: dict) -> str:
+    """The README's two sentences: what wins (``at_best_summary``) and what it costs
+    (``bench_step_cost``)."""
+    summary, cost = records
+    s = _summary_cells(summary)
+    laws = [k for k in _LAWS if k in s]
+    pd_ = [s[k]["physics-dob"]["mean_changing_vs_dob"] for k in laws]
+    pwp = [s[k]["pi-wan-physics"]["mean_vs_physics_dob"] for k in laws]
+    ora = [s[k]["oracle"]["mean_changing_vs_dob"] for k in laws]
+    missed = _missed_targets(summary, s, laws)
+    b1, b64 = cost["batches"]["1"], cost["batches"]["64"]
+    return (
+        f"physics-dob, the drag law along the horizon with nothing learned, flies"
+        f" {_span(pd_)} the observer on the changing cells, and pi-wan-physics, the same law"
+        f" with a learned remainder, {_span(pwp, 3)} physics-dob over all cells: learning adds"
+        f" at most {100 * (1 - min(pwp)):.0f} % here, and pi-wan-physics misses its targets of"
+        f" {'; and of '.join(missed)}; the oracle, told the plant's law"
+        f" and the true wind, is the floor at {_span(ora)}. What it costs: a control step of"
+        f" physics-dob is {_x(b1['physics-dob']['cost_vs_pi_wan'])} and"
+        f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's (batch 1 and 64, the twin"
+        f" under `full`), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
+        f" {_x(b64['pi-wan-physics']['cost_vs_pi_wan'])}, against targets of"
+        f" {_x(COST_TARGETS['physics-dob'], 1)} and {_x(COST_TARGETS['pi-wan-physics'], 1)}."
+    )
+
+
+COST_TARGETS = {"physics-dob": 1.2, "pi-wan-physics": 1.5}  # x PI-WAN-MPC's step (issue 49)
+
+
+def _cost_text(record: dict, opts: dict) -> str:
+    """What ``bench_step_cost`` measured against the cost targets."""
+    b = {int(k): v for k, v in record["batches"].items()}
+    batches = sorted(b)
+
+    def costs(name):
+        return " and ".join(_x(b[n][name]["cost_vs_pi_wan"]) for n in batches)
+
+    at = " and ".join(str(n) for n in batches)
+    tracking = record.get("tracking", {})
+    lines = [
+        f"* **The targets are missed** where a cost is above its target: physics-dob costs"
+        f" {costs('physics-dob')} PI-WAN-MPC's step at batches {at} (target"
+        f" {_x(COST_TARGETS['physics-dob'], 1)}; before the Jacobians were written out"
+        f" {costs('physics-dob (before)')}), pi-wan-physics {costs('pi-wan-physics')} (target"
+        f" {_x(COST_TARGETS['pi-wan-physics'], 1)}; before {costs('pi-wan-physics (before)')};"
+        f" the remainder held per step {costs('pi-wan-physics (per step)')}).",
+    ]
+    for name, t in tracking.items():
+        after = t["after"]
+        lines.append(
+            f"* **{name} flies as before**: over {t['cells']} training cells its RMSE is"
+            f" {after['rmse_m']:.6f} m against {t['rmse_before_m']:.6f} m, the largest cell"
+            f" change {after['largest_cell_change']:.0e} m"
+            + (
+                f"; with the remainder held per step {t['per step']['rmse_m']:.6f} m."
+                if "per step" in t
+                else "."
+            )
+        )
+    return "\n".join(lines)
+
+
+def _actuator_text(record: dict, opts: dict) -> str:
+    """``tune_weights``' weights and actuator-model tables, read."""
+    q_xy, r_rp = [], []
+    for row in record["rows"]:
+        q = [float(v) for v in row[2].split("/")[0].split(",")]
+        r = [float(v) for v in row[3].split(",")]
+        q_xy += q[:2]
+        r_rp += r[1:3]
+    kept = sum(row[-1] == "learned" for row in record["rows"])
+    by_law: dict = {}
+    for aero, name, off, on, better in record["actuator"]["rows"]:
+        by_law.setdefault(aero, []).append((name, float(off), float(on), better))
+    parts = []
+    for aero, rows in by_law.items():
+        worse = [100 * (on / off - 1) for _, off, on, _ in rows if on > off]
+        better = [(n, on, off) for n, off, on, _ in rows if on < off]
+        text = (
+            f"under `{aero}` {len(worse)} of {len(rows)} controllers fly the training cells"
+            f" worse with it" + (f" (by {min(worse):.0f}-{max(worse):.0f} %)" if worse else "")
+        )
+        if better:
+            text += "; " + ", ".join(f"{n} better ({on:.4f} against {off:.4f} m)"
+                                     for n, on, off in better)  # fmt: skip
+        parts.append(text)
+    return (
+        f"The learned weights ship where they fly the training cells no worse: {kept} of"
+        f" {len(record['rows'])} do. They move the same way: stiffer on the position (`Q`"
+        f" x{min(q_xy):.2f}-{max(q_xy):.2f} on x and y) and cheaper roll and pitch rates (`R`"
+        f" x{min(r_rp):.2f}-{max(r_rp):.2f}). With the actuator model on, even at each"
+        f" controller's own tuned weights, " + "; ".join(parts) + "."
+    )
+
+
+def _stress_text(records: list[dict], opts: dict) -> str:
+    """The stress sweeps' divergences and fallbacks, over the records joined."""
+    out = []
+    for record in records:
+        law = record.get("aero", "basic")
+        for name, c in record["controllers"].items():
+            n = round(c["diverged_fraction"] * record["episodes_per_controller"])
+            if n or c["mpc_fallback_steps"] or c["non_finite_episodes"]:
+                out.append(f"{name} under `{law}`: {n} diverged,"
+                           f" {c['mpc_fallback_steps']} fallback steps")  # fmt: skip
+    names = sorted({n for r in records for n in r["controllers"]})
+    episodes = records[0]["episodes_per_controller"]
+    if not out:
+        return (
+            f"None of the {len(names)} controllers diverged in any of its {episodes} episodes"
+            f" under {'either law' if len(records) == 2 else 'any law'}, and none needed the"
+            " MPC's fallback."
+        )
+    return "Of the sweeps' " + f"{episodes} episodes per controller: " + "; ".join(out) + "."
+
+
+PAPER_TABLE_II = {"warped_ellipse": -41.2, "lemniscate_e": -40.5}  # PI-WAN vs Nom, the paper
+
+
+def _table2_text(record: dict, opts: dict) -> str:
+    """Table II's reading: PI-WAN-MPC against Nom-MPC and the paper, the observer, the
+    physics controllers and the oracle, trajectory by trajectory."""
+    rows, change = record["rows"], record["change_vs_nom_percent"]
+    trajs = list(rows["nom"])
+    m = {n: {t: rows[n][t]["mean"] for t in trajs} for n in rows}
+
+    def ratio(a, b):
+        return [m[a][t] / m[b][t] for t in trajs]
+
+    unseen = [t for t, split in record["split"].items() if split == "unseen"]
+    pwp_pd = [abs(v - 1) for v in ratio("pi-wan-physics", "physics-dob")]
+    tcn = [m["tcn"][t] for t in trajs]
+    ours = " and ".join(f"{change['pi-wan'][t]:+.1f} %" for t in unseen)
+    paper = " and ".join(f"{PAPER_TABLE_II[t]:+.1f} %" for t in unseen)
+    return (
+        f"PI-WAN-MPC is {ours} against Nom-MPC on the unseen pair (the paper: {paper});"
+        f" the observer is"
+        f" {_span([1 / v for v in ratio('dob', 'pi-wan')], 1)} below PI-WAN-MPC on every"
+        f" trajectory; physics-dob flies {_span(ratio('physics-dob', 'dob'))} the observer and"
+        f" {_span(ratio('physics-dob', 'oracle'))} the oracle; pi-wan-physics is within"
+        f" {100 * max(pwp_pd):.1f} % of physics-dob on all {len(trajs)}; the purely data-driven"
+        f" TCN flies {min(tcn):.2f}-{max(tcn):.2f} m, {sum(v > 1.0 for v in tcn)} of"
+        f" {len(trajs)} above 1 m."
+    )
+
+
+# the horizon targets on the held-out flights: pooled ratio to the observer per horizon [s]
+HORIZON_TARGETS = {
+    "physics-dob": {0.02: 1.02, 0.2: 0.97, 0.4: 0.9},
+    "pi-wan-physics": {0.02: 1.02, 0.2: 0.85, 0.4: 0.75},
+}
+
+
+def _horizon_text(record: dict, opts: dict) -> str:
+    """Each physics row against its horizon targets (pooled ratio to the observer), and its
+    worst flight at the longest horizon."""
+    from piwan_jax.evaluation import prediction
+
+    table = record["horizon"]
+    ratios = prediction.horizon_ratios(table, "dob")
+    hs = table["horizons_s"]
+    lines = []
+    for name, targets in HORIZON_TARGETS.items():
+        r = ratios[name]
+        parts, missed = [], []
+        for h, target in targets.items():
+            i = hs.index(h)
+            parts.append(f"{_x(r['overall'][i], 3)} at {h:g} s (target {_x(target)})")
+            if r["overall"][i] > target:
+                missed.append(f"{h:g} s")
+        flight, worst = r["worst_flight"][-1]
+        verdict = "meets every target" if not missed else "misses " + ", ".join(missed)
+        lines.append(
+            f"* **{name} {verdict}**: " + ", ".join(parts) + f"; its worst flight at"
+            f" {hs[-1]:g} s {_x(worst, 3)} ({flight})."
+        )
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "at_best_text": _at_best_text,
+    "cost_text": _cost_text,
+    "actuator_text": _actuator_text,
+    "table2_text": _table2_text,
+    "horizon_text": _horizon_text,
     "rows": _rows,
     "horizon": _horizon,
     "ratios": _ratios,
@@ -269,10 +547,9 @@ def render(src: str, opts: dict, root: Path = ROOT) -> str:
     ``kind=pair``) gives."""
     records = [json.loads((root / part).read_text()) for part in src.split("+")]
     kind = opts.get("kind", "paper")
-    if kind == "sweep":
-        return _sweep(records, opts)
-    if kind == "pair":
-        return _pair(records, opts)
+    several = {"sweep": _sweep, "pair": _pair, "readme": _readme_text, "stress_text": _stress_text}
+    if kind in several:
+        return several[kind](records, opts)
     if kind not in RENDERERS:
         raise ValueError(
             f"unknown table kind {kind!r}: choose sweep, pair or {', '.join(RENDERERS)}"
@@ -303,22 +580,78 @@ def check_tables(page: Path, root: Path = ROOT, write: bool = False) -> tuple[in
     return count, differing
 
 
-def broken_links(page: Path, root: Path = ROOT) -> list[str]:
-    """Relative links of ``page`` whose target does not exist (web links and anchors are not
-    checked)."""
-    out = []
-    for target in LINK.findall(page.read_text()):
-        if re.match(r"^[a-z]+:", target) or target.startswith("#"):
-            continue
-        path = target.split("#", 1)[0]
-        if path and not (page.parent / path).exists():
-            out.append(f"{page.relative_to(root)}: {target}")
+def _slug(heading: str) -> str:
+    """A heading's anchor as GitHub writes it: lower case, punctuation but ``-`` and ``_``
+    dropped, each space a ``-``."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def anchors(page: Path) -> set[str]:
+    """The anchors of ``page``'s headings (outside code blocks); a repeated heading's later
+    anchors get ``-1``, ``-2``, ... as on GitHub."""
+    out: set[str] = set()
+    for line in FENCE.sub("", page.read_text()).splitlines():
+        m = re.match(r"^#{1,6} (.+)$", line)
+        if m:
+            slug, n = _slug(m.group(1)), 1
+            name = slug
+            while name in out:
+                name, n = f"{slug}-{n}", n + 1
+            out.add(name)
     return out
 
 
-FENCE = re.compile(r"```[^\n]*\n(.*?)```", re.S)
-INLINE = re.compile(r"`(piwan [^`]+)`")
-OPTION = re.compile(r"^\[?(--[A-Za-z0-9][A-Za-z0-9-]*)")
+def broken_links(page: Path, root: Path = ROOT) -> list[str]:
+    """Relative links of ``page`` whose target does not exist, or whose ``#anchor`` names no
+    heading of the markdown page it points to (web links are not checked)."""
+    out = []
+    for target in LINK.findall(page.read_text()):
+        if re.match(r"^[a-z]+:", target):
+            continue
+        path, _, anchor = target.partition("#")
+        dest = (page.parent / path) if path else page
+        if path and not dest.exists():
+            out.append(f"{page.relative_to(root)}: {target}")
+        elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+            out.append(f"{page.relative_to(root)}: {target} (no such heading)")
+    return out
+
+
+# A table whose numbers come from no record says where they do come from, on the line
+# before it: ``<!-- unrecorded: the PID's gains, piwan_jax/model/vehicle.py -->``. The
+# results page and the README may not: every number there is a record's.
+UNRECORDED = re.compile(r"<!-- unrecorded: (?P<why>[^>]+?) -->\n(?=\|)")
+RECORDED_ONLY = ("README.md", "docs/results.md")
+
+
+def unmarked_tables(page: Path, root: Path = ROOT) -> tuple[list[str], list[str]]:
+    """``(unmarked, unrecorded)``: the tables of ``page`` with a digit in a body row that no
+    record marker holds and no ``unrecorded`` line explains, and the ones it explains (as
+    ``page:line: why``)."""
+    text = page.read_text()
+    blank = MARK.sub(lambda m: "\n" * m.group(0).count("\n"), text)
+    blank = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), blank)
+    lines = blank.split("\n")
+    name = str(page.relative_to(root))
+    unmarked, unrecorded = [], []
+    i = 0
+    while i < len(lines):
+        if not lines[i].lstrip().startswith("|"):
+            i += 1
+            continue
+        j = i
+        while j < len(lines) and lines[j].lstrip().startswith("|"):
+            j += 1
+        if any(re.search(r"\d", row) for row in lines[i + 2 : j]):
+            why = UNRECORDED.match(lines[i - 1].strip() + "\n|") if i else None
+            if why and name not in RECORDED_ONLY:
+                unrecorded.append(f"{name}:{i + 1}: {why['why']}")
+            else:
+                unmarked.append(f"{name}:{i + 1}: {lines[i][:60]}")
+        i = j
+    return unmarked, unrecorded
+
+
 
 
 def commands(text: str) -> list[str]:
@@ -378,17 +711,23 @@ def main(argv=None) -> int:
     parser.add_argument("--root", default=str(ROOT), help="the repository to check")
     args = parser.parse_args(argv)
     root = Path(args.root)
-    result = {"pages": [], "tables": 0, "differing": [], "broken_links": [], "commands": 0,
+    result = {"pages": [], "tables": 0, "differing": [], "unmarked_tables": [],
+              "unrecorded_tables": [], "broken_links": [], "commands": 0,
               "unknown_commands": []}  # fmt: skip
     for page in pages(root):
         count, differing = check_tables(page, root, write=args.write)
         result["pages"].append(str(page.relative_to(root)))
         result["tables"] += count
         result["differing"] += [] if args.write else differing
+        unmarked, unrecorded = unmarked_tables(page, root)
+        result["unmarked_tables"] += unmarked
+        result["unrecorded_tables"] += unrecorded
         result["broken_links"] += broken_links(page, root)
         result["commands"] += len(commands(page.read_text()))
         result["unknown_commands"] += unknown_commands(page, root)
-    result["ok"] = not (result["differing"] or result["broken_links"] or result["unknown_commands"])
+    result["ok"] = not any(
+        result[k] for k in ("differing", "unmarked_tables", "broken_links", "unknown_commands")
+    )
     print(json.dumps(result))
     return 0 if result["ok"] else 1
 

@@ -218,6 +218,7 @@ def test_closed_loop_gradients_through_the_model_match_finite_differences():
             np.testing.assert_allclose(grad[i], fd, rtol=1e-3, atol=1e-4 * np.abs(grad).max())
 
 
+@pytest.mark.slow  # 22 s; the default tier flies the actuator model in the solver tests
 def test_dob_flies_with_it_and_the_batch_minor_solve_agrees(twin_plant):
     """DOB-MPC with the model on flies SHORT_S of fast_circle in two winds without a
     fallback, and the batch solved batch-minor flies as the vmapped one."""
@@ -291,7 +292,11 @@ def test_bad_actuator_parameters_are_refused():
     assert dynamics.actuated(dyn, 1.0, 1.0) is dyn and N_ACT == 7
 
 
-@pytest.mark.parametrize(("controller", "rate_loop"), [("nom", "pid"), ("physics-dob", "p")])
+# physics-dob on the P loop (19 s, most of it compiling) in the slow tier
+@pytest.mark.parametrize(
+    ("controller", "rate_loop"),
+    [("nom", "pid"), pytest.param("physics-dob", "p", marks=pytest.mark.slow)],
+)
 def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller, rate_loop):
     """Batch-minor, the Riccati pass reads the actuator model's Jacobians by their structure
     (the inner model's blocks and the actuators' constant matrices); a solve from perturbed

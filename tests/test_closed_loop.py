@@ -265,6 +265,7 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
     np.testing.assert_allclose(batched.positions, plain.positions, atol=1e-6)
 
 
+@pytest.mark.slow  # 18 s; test_mpc's batch-minor solver test holds it in the default tier
 def test_the_batch_minor_step_flies_the_vmapped_one(twin_plant):
     """``MPCController.step_batch`` solves batch-minor from ``batch_minor_from`` episodes on
     (here: always); the episodes equal the vmapped solver's."""

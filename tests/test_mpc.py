@@ -261,7 +261,13 @@ def _user_model(dt):
     return f
 
 
-@pytest.mark.parametrize("model", ["nominal", "horizon", "user"])
+# the nominal model in the default tier; the horizon and user models (the same solver on
+# other prediction models, 20 s of compiling) in the slow one
+@pytest.mark.parametrize(
+    "model",
+    ["nominal", pytest.param("horizon", marks=pytest.mark.slow),
+     pytest.param("user", marks=pytest.mark.slow)],
+)  # fmt: skip
 def test_batch_minor_solver_equals_the_vmapped_one_with_active_bounds(model):
     n = 12
     rng = np.random.default_rng(1)

@@ -66,6 +66,7 @@ def test_nom_mpc_flies_the_same_under_both_references(twin_plant):
     np.testing.assert_allclose(aware.positions, paper.positions, atol=1e-5)
 
 
+@pytest.mark.slow  # a comparison of two references (13 s), not an invariant
 def test_dob_with_aware_references_beats_paper_references(twin_plant):
     """The observer's estimate is no longer fought by the MPC's own cost: in steady 5 m/s
     wind DOB-MPC on the unseen lemniscate_e tracks better with aware references."""
