@@ -248,8 +248,10 @@ def _x(value: float, digits: int = 2) -> str:
 
 def _span(values, digits: int = 2) -> str:
     lo, hi = min(values), max(values)
-    return _x(lo, digits) if f"{lo:.{digits}f}" == f"{hi:.{digits}f}" else (
-        f"{lo:.{digits}f}-{hi:.{digits}f}x"
+    return (
+        _x(lo, digits)
+        if f"{lo:.{digits}f}" == f"{hi:.{digits}f}"
+        else (f"{lo:.{digits}f}-{hi:.{digits}f}x")
     )
 
 
@@ -298,27 +300,31 @@ def _at_best_text(record: dict, opts: dict) -> str:
     cells = sum(s[k][ora]["cells"] for k in laws)
     lowest = sum(s[k][ora]["lowest_cells"] for k in laws)
     diverged = sum(row["diverged"] for k in laws for row in s[k].values())
+    pd_changing = ", ".join(_x(v) for v in field(pd_, "mean_changing_vs_dob"))
+    basic_cells = [
+        s[k][pwp][b] for k in basic for b in ("best_vs_physics_dob", "worst_vs_physics_dob")
+    ]
+    full_changing = ", ".join(_x(s[k][pwp]["mean_changing_vs_physics_dob"], 3) for k in full)
+    t = record["targets"]
     lines = [
-        f"* **physics-dob, which learns nothing**, flies {', '.join(_x(v) for v in field(pd_, 'mean_changing_vs_dob'))}"
-        f" DOB-MPC on the changing cells ({where}); its worst cell is"
-        f" {_x(max(field(pd_, 'worst_vs_dob')))} the observer.",
+        f"* **physics-dob, which learns nothing**, flies {pd_changing} DOB-MPC on the changing"
+        f" cells ({where}); its worst cell is {_x(max(field(pd_, 'worst_vs_dob')))} the"
+        " observer.",
         f"* **pi-wan-physics** (physics-dob plus the learned remainder) is"
         f" {_span([s[k][pwp]['mean_vs_physics_dob'] for k in basic], 3)} physics-dob over all the"
-        f" cells on the basic plant (every cell within"
-        f" {_span([s[k][pwp][b] for k in basic for b in ('best_vs_physics_dob', 'worst_vs_physics_dob')], 3)}),"
-        f" and under `full` {', '.join(_x(s[k][pwp]['mean_changing_vs_physics_dob'], 3) for k in full)}"
-        f" on the changing cells ({', '.join(p for _, p in full)}), its cells from"
-        f" {_x(min(s[k][pwp]['best_vs_physics_dob'] for k in full), 3)} to"
+        f" cells on the basic plant (every cell within {_span(basic_cells, 3)}), and under"
+        f" `full` {full_changing} on the changing cells ({', '.join(p for _, p in full)}), its"
+        f" cells from {_x(min(s[k][pwp]['best_vs_physics_dob'] for k in full), 3)} to"
         f" {_x(max(s[k][pwp]['worst_vs_physics_dob'] for k in full), 3)}: what learning adds"
         " over the law is measured in these ratios to physics-dob.",
-        f"* **Its targets** (at most {_x(record['targets']['changing_vs_dob'])} DOB-MPC on the"
-        f" changing cells, no cell above {_x(record['targets']['worst_vs_dob'])} it, at least"
-        f" {record['targets']['below_nom_percent']:.0f} % below Nom-MPC in every cell, under `full`"
-        f" at most {_x(record['targets']['full_vs_physics_dob'])} physics-dob over all cells): "
+        f"* **Its targets** (at most {_x(t['changing_vs_dob'])} DOB-MPC on the changing cells,"
+        f" no cell above {_x(t['worst_vs_dob'])} it, at least {t['below_nom_percent']:.0f} %"
+        f" below Nom-MPC in every cell, under `full` at most {_x(t['full_vs_physics_dob'])}"
+        " physics-dob over all cells): "
         + ("all met." if not missed else "missed: " + "; ".join(missed) + "; met otherwise."),
-        f"* **pi-wan-adaptive** is worse than the observer: {_span(field(ada, 'mean_changing_vs_dob'))}"
-        f" DOB-MPC on the changing cells, {_span(field(ada, 'mean_changing_vs_physics_dob'))}"
-        " physics-dob.",
+        f"* **pi-wan-adaptive** is worse than the observer:"
+        f" {_span(field(ada, 'mean_changing_vs_dob'))} DOB-MPC on the changing cells,"
+        f" {_span(field(ada, 'mean_changing_vs_physics_dob'))} physics-dob.",
         f"* **The oracle** sets the floor: {_span(field(ora, 'mean_changing_vs_dob'))} DOB-MPC on"
         f" the changing cells, the lowest in {lowest} of {cells} cells;"
         f" {diverged} episodes diverged in all {len(laws)} tables.",
@@ -327,9 +333,10 @@ def _at_best_text(record: dict, opts: dict) -> str:
 
 
 def _readme_text(records: list[dict], opts: dict) -> str:
-    """The README's two sentences: what wins (``at_best_summary``) and what it costs
-    (``bench_step_cost``)."""
-    summary, cost = records
+    """The README's sentences: what wins (``at_best_summary``), what it costs
+    (``bench_step_cost``) and, with a third record, how far ahead the physics rows predict
+    on real logs (``evaluate --prediction --horizon``)."""
+    summary, cost = records[:2]
     s = _summary_cells(summary)
     laws = [k for k in _LAWS if k in s]
     pd_ = [s[k]["physics-dob"]["mean_changing_vs_dob"] for k in laws]
@@ -339,16 +346,32 @@ def _readme_text(records: list[dict], opts: dict) -> str:
     b1, b64 = cost["batches"]["1"], cost["batches"]["64"]
     return (
         f"physics-dob, the drag law along the horizon with nothing learned, flies"
-        f" {_span(pd_)} the observer on the changing cells, and pi-wan-physics, the same law"
+        f" {_span(pd_)} the observer on those cells, and pi-wan-physics, the same law"
         f" with a learned remainder, {_span(pwp, 3)} physics-dob over all cells: learning adds"
         f" at most {100 * (1 - min(pwp)):.0f} % here, and pi-wan-physics misses its targets of"
         f" {'; and of '.join(missed)}; the oracle, told the plant's law"
         f" and the true wind, is the floor at {_span(ora)}. What it costs: a control step of"
         f" physics-dob is {_x(b1['physics-dob']['cost_vs_pi_wan'])} and"
-        f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's (batch 1 and 64, the twin"
-        f" under `full`), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
+        f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's (the paper's controller; batch"
+        f" 1 and 64, the twin plant under `full`, the {cost.get('rate_loop', 'p').upper()} rate"
+        " loop), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
         f" {_x(b64['pi-wan-physics']['cost_vs_pi_wan'])}, against targets of"
         f" {_x(COST_TARGETS['physics-dob'], 1)} and {_x(COST_TARGETS['pi-wan-physics'], 1)}."
+        + (_horizon_sentence(records[2]) if len(records) > 2 else "")
+    )
+
+
+def _horizon_sentence(record: dict) -> str:
+    from piwan_jax.evaluation import prediction
+
+    table = record["horizon"]
+    ratios = prediction.horizon_ratios(table, "dob")
+    h = table["horizons_s"][-1]
+    return (
+        f" On real flight logs (Neural-Fly's held-out flights) physics-dob and pi-wan-physics"
+        f" predict the disturbance {h:g} s ahead at"
+        f" {_x(ratios['physics-dob']['overall'][-1])} and"
+        f" {_x(ratios['pi-wan-physics']['overall'][-1])} the observer's error."
     )
 
 
@@ -617,6 +640,22 @@ def broken_links(page: Path, root: Path = ROOT) -> list[str]:
     return out
 
 
+PATH = re.compile(r"(?<![\w/.])((?:piwan_jax|experiments|tests)/[\w/.-]*\w)")
+
+
+def missing_paths(page: Path, root: Path = ROOT) -> list[str]:
+    """The repository paths ``page`` names (``piwan_jax/...``, ``experiments/...``,
+    ``tests/...``) that do not exist; a path with a placeholder
+    (``tests/test_X.py``, ``[/full]``, ``*``, ``{p,pid}``) is not checked."""
+    out = []
+    for path in sorted(set(PATH.findall(page.read_text()))):
+        if re.search(r"[\[\]{}*<>]|/[A-Z]+(/|$)|/[A-Z]+\.", path):
+            continue
+        if not (root / path).exists():
+            out.append(f"{page.relative_to(root)}: {path}")
+    return out
+
+
 # A table whose numbers come from no record says where they do come from, on the line
 # before it: ``<!-- unrecorded: the PID's gains, piwan_jax/model/vehicle.py -->``. The
 # results page and the README may not: every number there is a record's.
@@ -650,8 +689,6 @@ def unmarked_tables(page: Path, root: Path = ROOT) -> tuple[list[str], list[str]
                 unmarked.append(f"{name}:{i + 1}: {lines[i][:60]}")
         i = j
     return unmarked, unrecorded
-
-
 
 
 def commands(text: str) -> list[str]:
@@ -712,7 +749,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     root = Path(args.root)
     result = {"pages": [], "tables": 0, "differing": [], "unmarked_tables": [],
-              "unrecorded_tables": [], "broken_links": [], "commands": 0,
+              "unrecorded_tables": [], "broken_links": [], "missing_paths": [], "commands": 0,
               "unknown_commands": []}  # fmt: skip
     for page in pages(root):
         count, differing = check_tables(page, root, write=args.write)
@@ -723,11 +760,11 @@ def main(argv=None) -> int:
         result["unmarked_tables"] += unmarked
         result["unrecorded_tables"] += unrecorded
         result["broken_links"] += broken_links(page, root)
+        result["missing_paths"] += missing_paths(page, root)
         result["commands"] += len(commands(page.read_text()))
         result["unknown_commands"] += unknown_commands(page, root)
-    result["ok"] = not any(
-        result[k] for k in ("differing", "unmarked_tables", "broken_links", "unknown_commands")
-    )
+    failing = ("differing", "unmarked_tables", "broken_links", "missing_paths", "unknown_commands")
+    result["ok"] = not any(result[k] for k in failing)
     print(json.dumps(result))
     return 0 if result["ok"] else 1
 

@@ -78,3 +78,49 @@ def test_every_command_on_the_pages_exists_and_a_made_up_one_is_found(tmp_path):
         "page.md: `piwan track --controller dob --no-such-flag 1`: track has no --no-such-flag",
         "page.md: `piwan tune --steps 3`: no subcommand 'tune'",
     ]
+
+
+def test_an_unmarked_table_a_dead_anchor_and_a_missing_path_are_found(tmp_path):
+    """A table with a number that no record marker holds fails unless the line before it
+    says where its numbers come from, and that is refused on the results page; a link to a
+    heading that does not exist and a named module that does not exist fail too."""
+    (tmp_path / "docs").mkdir()
+    page = tmp_path / "docs" / "notes.md"
+    page.write_text(
+        "# Notes\n\n## The gains\n\n| a | b |\n| --- | --- |\n| x | 1.5 |\n\n"
+        "<!-- unrecorded: the gains of piwan_jax/model/vehicle.py -->\n"
+        "| a | b |\n| --- | --- |\n| y | 2 |\n\n"
+        "| words | only |\n| --- | --- |\n| no | digits |\n\n"
+        "[ok](#the-gains) [gone](#no-such-heading) `piwan_jax/no_such_module.py`\n"
+    )
+    unmarked, unrecorded = check_docs.unmarked_tables(page, tmp_path)
+    assert unmarked == ["docs/notes.md:5: | a | b |"]
+    assert unrecorded == ["docs/notes.md:10: the gains of piwan_jax/model/vehicle.py"]
+    results = tmp_path / "docs" / "results.md"
+    results.write_text(page.read_text())
+    assert len(check_docs.unmarked_tables(results, tmp_path)[0]) == 2  # no excuse taken there
+    assert check_docs.broken_links(page, tmp_path) == [
+        "docs/notes.md: #no-such-heading (no such heading)"
+    ]
+    (tmp_path / "piwan_jax").symlink_to(ROOT / "piwan_jax")  # the gains' module exists
+    assert check_docs.missing_paths(page, tmp_path) == [
+        "docs/notes.md: piwan_jax/no_such_module.py"
+    ]
+
+
+def test_the_sentences_are_the_records_numbers():
+    """The prose kinds print the record's figures: the summary's ratios, the targets it
+    misses, Table II's cut and the horizon's ratios, each as the record gives it."""
+    summary = json.loads((ROOT / "docs/records/at_best_summary.json").read_text())
+    cells = check_docs._summary_cells(summary)
+    text = check_docs.render("docs/records/at_best_summary.json", {"kind": "at_best_text"})
+    pd_ = cells[("basic", "onboard")]["physics-dob"]["mean_changing_vs_dob"]
+    assert f"{pd_:.2f}x" in text
+    pwp = cells[("full", "mocap")]["pi-wan-physics"]
+    assert pwp["targets_met"]["changing_vs_dob"] is False
+    assert f"full mocap {pwp['mean_changing_vs_dob']:.3f}x" in text  # a miss is named
+    table2 = json.loads((ROOT / "docs/records/table2_pid.json").read_text())
+    text = check_docs.render("docs/records/table2_pid.json", {"kind": "table2_text"})
+    assert f"{table2['change_vs_nom_percent']['pi-wan']['lemniscate_e']:+.1f} %" in text
+    text = check_docs.render("docs/records/neural_fly_horizon.json", {"kind": "horizon_text"})
+    assert "physics-dob meets every target" in text and "pi-wan-physics misses 0.2 s" in text
