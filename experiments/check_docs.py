@@ -354,7 +354,7 @@ def _readme_text(records: list[dict], opts: dict) -> str:
         f" physics-dob is {_x(b1['physics-dob']['cost_vs_pi_wan'])} and"
         f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's (the paper's controller; batch"
         f" 1 and 64, the twin plant under `full`, the {cost.get('rate_loop', 'p').upper()} rate"
-        " loop), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
+        f" loop), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
         f" {_x(b64['pi-wan-physics']['cost_vs_pi_wan'])}, against targets of"
         f" {_x(COST_TARGETS['physics-dob'], 1)} and {_x(COST_TARGETS['pi-wan-physics'], 1)}."
         + (_horizon_sentence(records[2]) if len(records) > 2 else "")

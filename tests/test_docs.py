@@ -124,3 +124,17 @@ def test_the_sentences_are_the_records_numbers():
     assert f"{table2['change_vs_nom_percent']['pi-wan']['lemniscate_e']:+.1f} %" in text
     text = check_docs.render("docs/records/neural_fly_horizon.json", {"kind": "horizon_text"})
     assert "physics-dob meets every target" in text and "pi-wan-physics misses 0.2 s" in text
+
+
+def test_no_sentence_on_the_pages_keeps_a_placeholder():
+    """Every prose marker on the pages renders with each of its fields filled."""
+    prose = {"at_best_text", "actuator_text", "stress_text", "table2_text", "horizon_text",
+             "cost_text", "readme"}  # fmt: skip
+    found = 0
+    for page in check_docs.pages(ROOT):
+        for m in check_docs.MARK.finditer(page.read_text()):
+            opts = check_docs._options(m["opts"])
+            if opts.get("kind") in prose:
+                found += 1
+                assert "{" not in check_docs.render(m["src"], opts), (page, m["src"])
+    assert found >= 7

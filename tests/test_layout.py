@@ -496,8 +496,8 @@ def _python_blocks(path: Path) -> list[str]:
 
 def test_the_public_contract_and_the_readme_names_are_importable_as_written():
     """``../shared/design.md``'s contract (``pw.nominal``, ``pw.trajectories``, ``pw.wind``,
-    ``pw.plant``, ``pw.closed_loop``) and every ``piwan_jax`` name the README's and the
-    architecture page's examples use resolve, with no forwarding module in between."""
+    ``pw.plant``, ``pw.closed_loop``) and every ``piwan_jax`` name the examples of the README
+    and of every page under docs/ use resolve, with no forwarding module in between."""
     import importlib
 
     import piwan_jax as pw
@@ -520,7 +520,7 @@ def test_the_public_contract_and_the_readme_names_are_importable_as_written():
     assert sub.choices["import-csv"] is sub.choices["import"]
     root = PACKAGE.parent
     seen = 0
-    for page in (root / "README.md", root / "docs" / "architecture.md"):
+    for page in (root / "README.md", *sorted((root / "docs").glob("*.md"))):
         for block in _python_blocks(page):
             tree = ast.parse(block)
             for node in ast.walk(tree):
