@@ -528,7 +528,20 @@ def _horizon_text(record: dict, opts: dict) -> str:
     return "\n".join(lines)
 
 
+def _horizon_best(record: dict, opts: dict) -> str:
+    """Per horizon, the row with the lowest pooled RMSE, and the observer's beside it."""
+    table = record["horizon"]
+    parts = []
+    for i, h in enumerate(table["horizons_s"]):
+        rows = {n: v[i]["mean"] for n, v in table["overall"].items()}
+        best = min(rows, key=rows.get)
+        text = f"at {h:g} s {best} ({rows[best]:.3f} m/s^2"
+        parts.append(text + (")" if best == "dob" else f"; dob {rows['dob']:.3f})"))
+    return "The lowest pooled RMSE: " + ", ".join(parts) + "."
+
+
 RENDERERS = {
+    "horizon_best": _horizon_best,
     "at_best_text": _at_best_text,
     "cost_text": _cost_text,
     "actuator_text": _actuator_text,

@@ -129,7 +129,7 @@ def test_the_sentences_are_the_records_numbers():
 def test_no_sentence_on_the_pages_keeps_a_placeholder():
     """Every prose marker on the pages renders with each of its fields filled."""
     prose = {"at_best_text", "actuator_text", "stress_text", "table2_text", "horizon_text",
-             "cost_text", "readme"}  # fmt: skip
+             "horizon_best", "cost_text", "readme"}  # fmt: skip
     found = 0
     for page in check_docs.pages(ROOT):
         for m in check_docs.MARK.finditer(page.read_text()):
@@ -137,4 +137,4 @@ def test_no_sentence_on_the_pages_keeps_a_placeholder():
             if opts.get("kind") in prose:
                 found += 1
                 assert "{" not in check_docs.render(m["src"], opts), (page, m["src"])
-    assert found >= 7
+    assert found >= 8
