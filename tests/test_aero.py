@@ -85,18 +85,17 @@ def test_basic_is_the_law_it_was(twin_plant):
     assert pw.plant.make("jax").params.aero == "basic"
 
 
-def test_full_flies_otherwise_and_the_two_backends_agree_in_turbulence(mjx_plant):
+def test_full_flies_otherwise_than_basic(twin_plant):
+    """``full`` is another plant than ``basic`` in the turbulence episode of test_plant.py
+    (whose twin flight this shares); that MJX and the twin agree under ``full``, the default
+    PID loop's, is test_rate_loop.py's test of the same episode."""
     traj = pw.trajectories.get("lemniscate")
     wind = pw.wind.dryden((5.0, 2.0, 0.0), sigma=1.0, seed=1)
     kw = dict(seconds=2.0, mass_scale=1.2, drag_scale=1.1)
-    mjx_full = pw.plant.make("mjx", aero="full")
-    a = pw.closed_loop.fly(traj, wind, plant=mjx_full, **kw)
-    b = pw.closed_loop.fly(traj, wind, plant=pw.plant.make("jax", aero="full"), **kw)
-    # the tolerance of test_plant.py's turbulence test
-    assert float(jnp.abs(a.positions - b.positions).max()) < 1e-5
-    assert float(jnp.abs(a.accel - b.accel).max()) < 1e-3
-    basic = pw.closed_loop.fly(traj, wind, plant=mjx_plant, **kw)
-    assert float(jnp.abs(a.positions - basic.positions).max()) > 1e-3  # a different plant
+    full = pw.closed_loop.fly(traj, wind, plant=pw.plant.make("jax", aero="full"), **kw)
+    basic = pw.closed_loop.fly(traj, wind, plant=twin_plant, **kw)
+    assert np.isfinite(np.asarray(full.positions)).all()
+    assert float(jnp.abs(full.positions - basic.positions).max()) > 1e-3  # a different plant
 
 
 def test_bad_aerodynamics_are_refused_with_one_line(capsys):

@@ -43,12 +43,13 @@ def test_bad_estimator_settings_are_refused():
 def test_dob_cancels_a_steady_wind(twin_plant):
     traj = pw.trajectories.get("lemniscate_e")
     wind = pw.wind.constant(5.0, 0.0)
-    nom = cl.track("nom", traj, wind, plant=twin_plant, seconds=8.0)
-    dob = cl.track("dob", traj, wind, plant=twin_plant, seconds=8.0)
+    # the suite's long shape: within a second the wind has pushed Nom-MPC off by 0.15 m
+    nom = cl.track("nom", traj, wind, plant=twin_plant, seconds=LONG_S)
+    dob = cl.track("dob", traj, wind, plant=twin_plant, seconds=LONG_S)
     assert float(dob.rmse) < 0.5 * float(nom.rmse)
     assert float(jnp.abs(nom.disturbance).max()) == 0.0
     # The estimate is the drag the wind adds: it pushes along +x, about 1-3 m/s^2.
-    late = np.asarray(dob.disturbance[-100:]).mean(axis=0)
+    late = np.asarray(dob.disturbance[-25:]).mean(axis=0)
     assert 0.5 < late[0] < 4.0
 
 

@@ -260,7 +260,7 @@ def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
         _, out = pw.plant.step(twin_plant, ps, u, pw.wind.constant(*wind), mass, drag)
         actual = np.asarray(out.accel - pw.nominal.accel(x, u))
         np.testing.assert_allclose(np.asarray(dyn.residual(x, u, truth)), actual, atol=0.05)
-    kw = dict(plant=twin_plant, seconds=4.0)
+    kw = dict(plant=twin_plant, seconds=LONG_S)  # the suite's long shape
     oracle = cl.track("oracle", "warped_ellipse", (5.0, 0.0), **kw)
     dob = cl.track("dob", "warped_ellipse", (5.0, 0.0), **kw)
     assert float(oracle.rmse) < float(dob.rmse)
