@@ -115,6 +115,7 @@ def test_demo_runs_from_the_shipped_checkpoints(tmp_path, capsys):
     assert fig.stat().st_size > 10_000
 
 
+@pytest.mark.slow  # a batch of episodes and its figures (13 s): the pipeline's tier
 def test_sweep_writes_heat_maps_and_json(tmp_path, capsys):
     argv = [
         "sweep",

@@ -29,6 +29,7 @@ def test_nom_mpc_tracks_all_seven_in_still_air_and_wind_pushes_it_off(mjx_plant)
     assert int(np.asarray(result.fallbacks).sum()) == 0
 
 
+@pytest.mark.slow  # seven 20 s episodes on a plant of its own (11 s): a diagnosis, not a golden
 def test_nom_mpc_meets_five_cm_in_still_air_without_the_unmodelled_drag():
     """Nom-MPC tracks all seven within 5 cm in still air once the plant's drag is removed:
     motor lag, the inner rate loop and the MPC's own approximation leave 0.4-1.7 cm (MJX,

@@ -363,7 +363,7 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
 @pytest.mark.parametrize(
     ("name", "remainder_at", "actuated"),
     [("physics-dob", "stage", True), ("pi-wan-physics", "stage", False),
-     ("pi-wan-physics", "step", True)],
+     pytest.param("pi-wan-physics", "step", True, marks=pytest.mark.slow)],  # not the default
 )  # fmt: skip
 def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder_at, actuated):
     """One step of physics-dob's and pi-wan-physics' prediction models (``full`` plant, the
