@@ -1,5 +1,6 @@
-"""Check the README and the pages under docs/: every table that comes from a JSON record equals
-what the record gives, and every relative link resolves.
+"""Check the README and the pages under docs/: every table and every summarising sentence that
+comes from a JSON record equals what the record gives, every other table with a number says
+where its numbers come from, and every link, anchor, named path and command exists.
 
 A table taken from a record is written between two markers, the opening one naming the
 record and how the table is made of it::
@@ -27,12 +28,26 @@ record and how the table is made of it::
   (``identify.structure_markdown``); ``design``: ``piwan train --choose-design``'s table
   (``train_remainder.design_markdown``), ``key=`` where the record holds it.
 
-Every ``piwan ...`` command on the pages (code blocks and inline code) is checked against the
-command line's parser too: its subcommand and each of its options must exist.
+The prose kinds render the sentences that read a record, so that their figures are the
+record's: ``at_best_text`` (``at_best_summary``'s reading, pi-wan-physics's missed targets
+with their values), ``actuator_text`` (``tune_weights``' weights and actuator model),
+``stress_text`` (stress sweeps joined by ``+``), ``table2_text`` (Table II against Nom-MPC,
+the paper, the observer and the oracle), ``horizon_text`` (the physics rows against their
+horizon targets), ``horizon_best`` (the lowest row per horizon), ``cost_text``
+(``bench_step_cost`` against its targets) and ``readme`` (the README's sentences, from
+``at_best_summary``, ``bench_step_cost`` and a horizon record joined by ``+``).
+
+A table outside the markers with a digit in a body row fails the check unless the line
+before it says where its numbers come from, ``<!-- unrecorded: WHY -->``; the README and the
+results page may not say so (``RECORDED_ONLY``). A relative link must resolve, and its
+``#anchor`` must name a heading of the page it points to; every ``piwan_jax/``,
+``experiments/`` and ``tests/`` path a page names must exist. Every ``piwan ...`` command on
+the pages (code blocks and inline code) is checked against the command line's parser too:
+its subcommand and each of its options must exist.
 
 ``python experiments/check_docs.py`` prints one JSON object (pages, tables, the tables that
-differ, the links that do not resolve, the commands that do not exist) and exits 1 when
-anything is off; ``--write``
+differ, the unmarked and the unrecorded tables, the links that do not resolve, the missing
+paths, the commands that do not exist) and exits 1 when anything is off; ``--write``
 rewrites every marked table from its record instead.
 """
 
