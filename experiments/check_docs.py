@@ -263,11 +263,9 @@ def _x(value: float, digits: int = 2) -> str:
 
 def _span(values, digits: int = 2) -> str:
     lo, hi = min(values), max(values)
-    return (
-        _x(lo, digits)
-        if f"{lo:.{digits}f}" == f"{hi:.{digits}f}"
-        else (f"{lo:.{digits}f}-{hi:.{digits}f}x")
-    )
+    if f"{lo:.{digits}f}" == f"{hi:.{digits}f}":
+        return _x(lo, digits)
+    return f"{lo:.{digits}f}-{hi:.{digits}f}x"
 
 
 def _summary_cells(record: dict) -> dict:
@@ -637,11 +635,16 @@ def _slug(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
-def anchors(page: Path) -> set[str]:
+def anchors(page: Path) -> frozenset[str]:
     """The anchors of ``page``'s headings (outside code blocks); a repeated heading's later
     anchors get ``-1``, ``-2``, ... as on GitHub."""
+    return _anchors(page.read_text())
+
+
+@functools.lru_cache(maxsize=64)  # a page is linked to many times; parse its headings once
+def _anchors(text: str) -> frozenset[str]:
     out: set[str] = set()
-    for line in FENCE.sub("", page.read_text()).splitlines():
+    for line in FENCE.sub("", text).splitlines():
         m = re.match(r"^#{1,6} (.+)$", line)
         if m:
             slug, n = _slug(m.group(1)), 1
@@ -649,7 +652,7 @@ def anchors(page: Path) -> set[str]:
             while name in out:
                 name, n = f"{slug}-{n}", n + 1
             out.add(name)
-    return out
+    return frozenset(out)
 
 
 def broken_links(page: Path, root: Path = ROOT) -> list[str]:
@@ -687,7 +690,7 @@ def missing_paths(page: Path, root: Path = ROOT) -> list[str]:
 # A table whose numbers come from no record says where they do come from, on the line
 # before it: ``<!-- unrecorded: the PID's gains, piwan_jax/model/vehicle.py -->``. The
 # results page and the README may not: every number there is a record's.
-UNRECORDED = re.compile(r"<!-- unrecorded: (?P<why>[^>]+?) -->\n(?=\|)")
+UNRECORDED = re.compile(r"<!-- unrecorded: (?P<why>[^>]+?) -->")
 RECORDED_ONLY = ("README.md", "docs/results.md")
 
 
@@ -710,7 +713,7 @@ def unmarked_tables(page: Path, root: Path = ROOT) -> tuple[list[str], list[str]
         while j < len(lines) and lines[j].lstrip().startswith("|"):
             j += 1
         if any(re.search(r"\d", row) for row in lines[i + 2 : j]):
-            why = UNRECORDED.match(lines[i - 1].strip() + "\n|") if i else None
+            why = UNRECORDED.fullmatch(lines[i - 1].strip()) if i else None
             if why and name not in RECORDED_ONLY:
                 unrecorded.append(f"{name}:{i + 1}: {why['why']}")
             else:
