@@ -247,7 +247,8 @@ def test_train_writes_where_a_flight_of_the_datas_plant_looks():
         return _default_out(argparse.Namespace(out=given, variant="pi-wan"), ds)
 
     pid_mocap = {"rate_loop": "pid", "aero": "basic", "sensing": {"profile": "mocap"}}
-    assert out(pid_mocap) == "checkpoints/pid/mocap/pi-wan"
-    assert out({"rate_loop": "pid", "aero": "full"}) == "checkpoints/full/pid/pi-wan"
-    assert out({}) == "checkpoints/pi-wan"  # a log: the P loop's level-less place
+    # the user's own root, never the shipped checkpoints/
+    assert out(pid_mocap) == "runs/models/pid/mocap/pi-wan"
+    assert out({"rate_loop": "pid", "aero": "full"}) == "runs/models/full/pid/pi-wan"
+    assert out({}) == "runs/models/pi-wan"  # a log: the level-less place
     assert out(pid_mocap, given="mine") == "mine"

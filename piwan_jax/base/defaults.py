@@ -90,6 +90,9 @@ WEIGHTS = ("tuned", "paper")  # which MPC weights a controller flies (``mpc_cont
 ACTUATOR_MODELS = ("off", "on", "best")  # ``--actuator-model``: best reads weights.json
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
+# Where `piwan train` and `piwan identify` write without `--out`: a root of the user's own,
+# so that no default writes over the shipped `checkpoints/` (fly them with `--models`).
+USER_MODELS = "runs/models"
 
 # The batched MPC solves batch-minor (the vector lanes across episodes) from this many
 # episodes in a batch on; below it the vmapped single-problem solver is as fast or faster

@@ -71,6 +71,28 @@ def write_bytes(path: str | os.PathLike, blob: bytes) -> Path:
     return Path(path)
 
 
+def digest(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, or of a directory's files (each one's path relative to it and its
+    bytes, in sorted order; the aside copies of an interrupted swap skipped): what a record
+    names to say which model it scored."""
+    import hashlib
+
+    root = Path(path)
+    h = hashlib.sha256()
+    if root.is_file():
+        h.update(root.read_bytes())
+        return h.hexdigest()
+    if not root.is_dir():
+        raise ValueError(f"nothing at {root} to take a checksum of")
+    for file in sorted(f for f in root.rglob("*") if f.is_file()):
+        rel = file.relative_to(root)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        h.update(str(rel.as_posix()).encode() + b"\0")
+        h.update(file.read_bytes())
+    return h.hexdigest()
+
+
 class _Silent:
     def update(self, n):
         pass

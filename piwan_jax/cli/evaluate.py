@@ -332,16 +332,19 @@ def _evaluate_prediction(args, root: Path) -> None:
     levels = [w for w, d in ((asked, "basic"), (rate_loop, defaults.UNWRITTEN_RATE_LOOP)) if w != d]
     test_path = Path(args.test_data or Path("data", *levels, "test.npz"))
     test = collect.find_test(test_path, asked, rate_loop)
-    aero = test.aero if test is not None else asked
-    # The models of the profile the test data are sensed with and of the plant they were
-    # flown on (the one lookup rule), found before any test data is collected.
-    dirs = {
-        v: registry.model_directory(v, root, args.sensing, aero, rate_loop)
-        for v in defaults.VARIANTS
-    }
+    # One plant for every row: the test data's (a flight log's is its own, which flew no
+    # simulated rate loop: the level-less models), else the one it will be collected on.
+    aero, rate_loop = (test.aero, test.rate_loop) if test is not None else (asked, rate_loop)
+    keys = (args.sensing, aero, rate_loop)
+    # Only under --models (the one lookup rule), found before any test data is collected.
+    dirs = {v: registry.model_directory(v, root, *keys) for v in defaults.VARIANTS}
     trained = {v: checkpoint.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
-        raise ValueError(f"no trained variants under {root}: run `piwan train` or give --models")
+        raise ValueError(
+            f"no trained variants under {root} for this plant (looked for "
+            f"{', '.join(str(d) for d in dirs.values())}): run `piwan train --out DIR/VARIANT` "
+            "and give --models DIR"
+        )
     if test is None:
         test = collect.collect_test(
             seconds=args.seconds, progress=not args.json, sensing=args.sensing,
@@ -362,6 +365,8 @@ def _evaluate_prediction(args, root: Path) -> None:
     table = prediction.prediction_table(test, trained, window, online)
     table["aero"] = test.aero
     table["rate_loop"] = test.rate_loop
+    table["models_dir"] = str(root)
+    table["models"] = _scored(table["overall"], keys, root)
     table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
     head = (
         f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "
@@ -386,9 +391,28 @@ def _evaluate_prediction(args, root: Path) -> None:
             trained, models_dir=root, aero=test.aero, rate_loop=test.rate_loop
         )
         table["horizon"] = prediction.horizon_table(test, trained, window, everyone, args.horizon)
+        table["models"] = _scored({**table["overall"], **everyone}, keys, root)
         text += (
             "\n\nAlong the horizon: RMSE of v' [m/s^2] pooled over every row, the recorded "
             "state and input ahead standing in for the MPC's prediction (rows that cannot look "
             "ahead hold their value of now)\n" + prediction.horizon_markdown(table["horizon"])
         )
     _emit(args, table, text)
+
+
+def _scored(rows, keys: tuple, root: Path) -> dict:
+    """``{row: what it read}`` for the rows of a prediction table (``registry.sources``: the
+    model directory or file and its checksum; ``{}`` for the nominal model), so a record
+    says which models it scored."""
+    from piwan_jax.control import registry
+
+    named = {prediction.ONLINE_ROW: "pi-wan-adaptive"}
+    out = {}
+    for row in rows:
+        name = named.get(row, row)
+        # the physics rows are built with their ideal-sensing settings
+        # (``prediction.online_estimators``), the networks with the profile's models
+        ideal = registry.term_of(name) == "physics"
+        row_keys = ("ideal", *keys[1:]) if ideal else keys
+        out[row] = {} if name == "nom" else registry.sources(name, root, *row_keys)
+    return out

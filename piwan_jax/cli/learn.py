@@ -27,7 +27,9 @@ def _setup_train(sub) -> None:
     train.add_argument(
         "--out", default=None,
         help="model directory (default: where the lookup rule finds a model of the data's "
-        "plant and sensing, checkpoints[/full][/pid][/mocap]/VARIANT)",
+        f"plant and sensing in {defaults.USER_MODELS}, "
+        f"{defaults.USER_MODELS}[/full][/pid][/mocap]/VARIANT; fly it with --models "
+        f"{defaults.USER_MODELS})",
     )  # fmt: skip
     train.add_argument("--workdir", default=None, help="training checkpoints (default OUT.work)")
     train.add_argument("--seeds", type=_ints, default=(0, 1, 2))
@@ -118,8 +120,9 @@ def _cmd_train_remainder(args) -> int:
 
 def _default_out(args, dataset) -> str:
     """``--out`` when given, else the first level of the registry's lookup rule for the
-    plant and sensing the data were flown under (``registry.model_path``): a model trained
-    on the PID's data lands where a PID flight looks for it."""
+    plant and sensing the data were flown under (``registry.model_path``) in the user's root
+    ``defaults.USER_MODELS``, never the shipped ``checkpoints/``: a model trained on the
+    PID's data lands where a PID flight with ``--models runs/models`` looks for it."""
     if args.out is None:
         import json
 
@@ -129,7 +132,7 @@ def _default_out(args, dataset) -> str:
         profile = sensing.get("profile", "ideal") if isinstance(sensing, dict) else "ideal"
         args.out = str(
             registry.model_path(
-                "checkpoints", args.variant, profile, dataset.aero, dataset.rate_loop
+                defaults.USER_MODELS, args.variant, profile, dataset.aero, dataset.rate_loop
             )
         )
     return args.out
@@ -193,7 +196,11 @@ def _setup_identify(sub) -> None:
         "`--controller physics-dob --models DIR`.",
     )
     ident.add_argument("--data", default="data/train.npz", help="dataset (.npz)")
-    ident.add_argument("--out", default="checkpoints", help="checkpoint root to write into")
+    ident.add_argument(
+        "--out", default=defaults.USER_MODELS,
+        help=f"models root to write DIR/physics-dob.json into (default {defaults.USER_MODELS}; "
+        "fly it with --models DIR)",
+    )  # fmt: skip
     ident.add_argument("--iterations", type=int, default=30, help="Gauss-Newton steps")
     ident.add_argument(
         "--terms", type=_terms, default=None,

@@ -390,6 +390,72 @@ def physics_file(models_dir=None, aero: str = "basic") -> Path:
     return root / identify.FILE
 
 
+def physics_paths(
+    *, models_dir=None, profile: str = "ideal", aero: str = "basic", learned: bool = False,
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
+) -> tuple[Path, Path | None]:  # fmt: skip
+    """``(coefficients file, remainder directory or None)`` that physics-dob (``learned``:
+    pi-wan-physics) flies from ``checkpoint_root(models_dir)``: the root's own, else the
+    shipped ones, with a notice that names the shipped path it takes instead."""
+    from piwan_jax.estimators import identify
+    from piwan_jax.estimators import remainder as remainder_lib
+
+    path = physics_file(models_dir, aero)
+    if not path.is_file() and path != shipped_root() / identify.FILE:
+        shipped = shipped_root() / identify.FILE
+        _notice(("physics", str(path)), f"notice: no {path}; using {shipped}")
+        path = shipped
+    if not learned:
+        return path, None
+    keys = (profile, aero, rate_loop)
+    where = model_directory(defaults.PHYSICS_VARIANT, models_dir, *keys)
+    shipped = model_directory(defaults.PHYSICS_VARIANT, shipped_root(), *keys)
+    if not (where / remainder_lib.FILE).is_file() and (shipped / remainder_lib.FILE).is_file():
+        # as physics-dob flies the shipped coefficients where a root has none
+        _notice(("remainder", str(where)), f"notice: no {where / remainder_lib.FILE}; "
+                f"pi-wan-physics flies {shipped}")  # fmt: skip
+        where = shipped
+    return path, where
+
+
+def sources(
+    controller: str,
+    models_dir=None,
+    profile: str = "ideal",
+    aero: str = "basic",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
+) -> dict:
+    """What ``controller``'s estimator reads, as a record names it: ``{"model": dir,
+    "model_sha256": ...}`` for a trained network (``base.io.digest`` of its directory),
+    ``{"settings": file, "settings_sha256": ...}`` for a tuned settings file, the
+    coefficients file and the remainder's directory for the physics controllers; ``{}`` for
+    one that reads nothing (``nom``, ``oracle``). Paths are resolved by the same rules, and
+    with the same notices, as building the estimator."""
+    from piwan_jax.base import io
+
+    check(controller)
+    found = _ENTRIES.get(controller)
+    out: dict = {}
+
+    def add(key, path):
+        if path is not None and Path(path).exists():
+            out[key], out[f"{key}_sha256"] = str(path), io.digest(path)
+
+    if found is None or found.network:
+        add("model", model_directory(controller, models_dir, profile, aero, rate_loop))
+    if found is not None and found.term == "physics":
+        learned = controller == defaults.PHYSICS_VARIANT
+        path, where = physics_paths(
+            models_dir=models_dir, profile=profile, aero=aero, learned=learned,
+            rate_loop=rate_loop,
+        )  # fmt: skip
+        add("coefficients", path)
+        add("model", where)
+    elif found is not None and found.settings is not None:
+        add("settings", found.settings(models_dir))
+    return out
+
+
 def physics_estimator(
     *, models_dir=None, profile: str = "ideal", gain=defaults.ESTIMATOR_GAIN,
     every: int = defaults.ESTIMATOR_EVERY, tuned: dict | None = None, aero: str = "basic",
@@ -407,22 +473,12 @@ def physics_estimator(
     from piwan_jax.estimators import aero_filter, identify
     from piwan_jax.estimators import remainder as remainder_lib
 
-    path = physics_file(models_dir, aero)
-    if not path.is_file() and path != shipped_root() / identify.FILE:
-        shipped = shipped_root() / identify.FILE
-        _notice(("physics", str(path)), f"notice: no {path}; using {shipped}")
-        path = shipped
+    path, where = physics_paths(
+        models_dir=models_dir, profile=profile, aero=aero, learned=learned, rate_loop=rate_loop
+    )
     record = identify.read(path)
     learned_term, own_profiles = None, {}
     if learned:
-        keys = (profile, aero, rate_loop)
-        where = model_directory(defaults.PHYSICS_VARIANT, models_dir, *keys)
-        shipped = model_directory(defaults.PHYSICS_VARIANT, shipped_root(), *keys)
-        if not (where / remainder_lib.FILE).is_file() and (shipped / remainder_lib.FILE).is_file():
-            # as physics-dob flies the shipped coefficients where a root has none
-            _notice(("remainder", str(where)), f"notice: no {where / remainder_lib.FILE}; "
-                    f"pi-wan-physics flies {shipped}")  # fmt: skip
-            where = shipped
         learned_term, prior, rem_record = remainder_lib.load(where, bound=bound)
         own_profiles = rem_record.get("profiles", {})
     else:
