@@ -508,6 +508,76 @@ def _table2_text(record: dict, opts: dict) -> str:
     )
 
 
+def _pct(cut: dict) -> str:
+    """``{trajectory: % below Nom}`` as "-17.6 % / -60.9 %" (warped_ellipse / lemniscate_e)."""
+    return " / ".join(f"{-v:+.1f} %" for v in cut.values())
+
+
+def _paper_verdict(records: list[dict], opts: dict) -> str:
+    """The paper's claims against Table I and Table II in both setups
+    (``evaluation.paper.verdict``; records: Table I, Table II paper setup, Table II aware)."""
+    from piwan_jax.evaluation import paper
+
+    claims = paper.verdict(*records[:3])
+    word = {True: "reproduces", False: "does not reproduce", None: "not comparable"}
+    c = {i: claim for i, claim in enumerate(claims)}
+    t1, rank, t2, tcn, obs, scale, t3 = (c[i] for i in range(7))
+    first = {k: all(v[0] == "pi-wan" for v in o.values()) for k, o in rank["ours"].items()}
+    order = {}
+    for k, o in rank["ours"].items():
+        pairs = [" > ".join(v[:2]) for v in o.values()]
+        order[k] = f"{pairs[0]} on both" if len(set(pairs)) == 1 else " and ".join(pairs)
+    holds_in = [k for k, v in first.items() if v]
+    not_in = [k for k, v in first.items() if not v]
+    obs_span = {k: _span(v.values(), 1) for k, v in obs["ours"].items()}
+    scale_span = {k: _span(v.values(), 1) for k, v in scale["ours"].items()}
+    tol = f"{paper.TOLERANCE_POINTS:g}"
+
+    def metres(record, names):
+        v = [c["mean"] for n in names for c in record["rows"][n].values()]
+        return f"{min(v):.3f}-{max(v):.3f}"
+
+    estimators = ("dob", "physics-dob", "pi-wan-physics", "pi-wan-adaptive")
+    floor_span = metres(records[1], estimators)
+    oracle_span, aware_oracle = metres(records[1], ["oracle"]), metres(records[2], ["oracle"])
+    lines = [
+        f"* **Table I's cut on the unseen pair** ({word[t1['holds']]}; within {tol} points"
+        f" of the paper's, on the average over the test winds, as the paper's table spans"
+        f" several wind speeds): PI-WAN {_pct(t1['ours']['wind average'])} against Nom on"
+        f" warped_ellipse / lemniscate_e averaged over the winds, {_pct(t1['ours']['5 m/s'])}"
+        f" at 5 m/s; the paper {_pct(t1['paper'])}.",
+        f"* **PI-WAN first of the four learned models on the unseen pair** (the paper: in"
+        f" both tables): {word[rank['holds']]}; it holds in {' and '.join(holds_in) or 'none'},"
+        f" not in {' or '.join(not_in) or 'none'} (the best two on the unseen pair: "
+        + "; ".join(f"{k}: {v}" for k, v in order.items())
+        + ").",
+        f"* **Table II's cut on the unseen pair** ({word[t2['holds']]} in the paper's setup):"
+        f" PI-WAN-MPC {_pct(t2['ours']['paper references'])} against Nom-MPC with the paper's"
+        f" references and weights, {_pct(t2['ours']['aware references'])} with aware"
+        f" references; the paper {_pct(t2['paper'])}.",
+        f"* **TCN-MPC, without the physics-informed loss** ({word[tcn['holds']]}: the paper"
+        f" has it {_pct(tcn['paper'])}): {_pct(tcn['ours']['paper references'])} with the"
+        f" paper's references, {_pct(tcn['ours']['aware references'])} with aware ones,"
+        f" whose reference is built from the disturbance the model estimates, so its errors"
+        f" off the training trajectories move the reference too.",
+        f"* **The observer**, which the paper does not fly: PI-WAN-MPC's error is"
+        f" {obs_span['paper references']} DOB-MPC's on the seven trajectories with the"
+        f" paper's references and {obs_span['aware references']} with aware ones.",
+        f"* **The floor under wind-free references**: DOB-MPC, physics-dob, pi-wan-physics"
+        f" and pi-wan-adaptive fly {floor_span} m on the seven trajectories with the paper's"
+        f" references, the oracle {oracle_span} m (with aware references the oracle flies"
+        f" {aware_oracle} m).",
+        f"* **The scale**: Nom-MPC's error on the unseen pair is {scale_span['paper references']}"
+        f" the paper's ({scale['paper']['warped_ellipse']:.3f} and"
+        f" {scale['paper']['lemniscate_e']:.4f} m on AirSim), so the cuts compare, the metres do"
+        f" not.",
+        f"* **Table III**, the paper's real flight (Nom-MPC {t3['paper']['nom']:.4f} m,"
+        f" PI-WAN-MPC {t3['paper']['pi-wan']:.4f} m in a fan's wind), is not reproduced: it"
+        f" needs the vehicle.",
+    ]
+    return "\n".join(lines)
+
+
 # the horizon targets on the held-out flights: pooled ratio to the observer per horizon [s]
 HORIZON_TARGETS = {
     "physics-dob": {0.02: 1.02, 0.2: 0.97, 0.4: 0.9},
@@ -596,7 +666,8 @@ def render(src: str, opts: dict, root: Path = ROOT) -> str:
     ``kind=pair``) gives."""
     records = [json.loads((root / part).read_text()) for part in src.split("+")]
     kind = opts.get("kind", "paper")
-    several = {"sweep": _sweep, "pair": _pair, "readme": _readme_text, "stress_text": _stress_text}
+    several = {"sweep": _sweep, "pair": _pair, "readme": _readme_text, "stress_text": _stress_text,
+               "paper_verdict": _paper_verdict}  # fmt: skip
     if kind in several:
         return several[kind](records, opts)
     if kind not in RENDERERS:
