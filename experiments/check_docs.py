@@ -346,46 +346,112 @@ def _at_best_text(record: dict, opts: dict) -> str:
 
 
 def _readme_text(records: list[dict], opts: dict) -> str:
-    """The README's sentences: what wins (``at_best_summary``), what it costs
-    (``bench_step_cost``) and, with a third record, how far ahead the physics rows predict
-    on real logs (``evaluate --prediction --horizon``)."""
+    """The README's sentences after its table: pi-wan-physics's targets (``at_best_summary``)
+    and what the controllers cost (``bench_step_cost``: the plant and loop it flew, µs per
+    episode step and the ratio to PI-WAN-MPC's)."""
     summary, cost = records[:2]
     s = _summary_cells(summary)
     laws = [k for k in _LAWS if k in s]
-    pd_ = [s[k]["physics-dob"]["mean_changing_vs_dob"] for k in laws]
-    pwp = [s[k]["pi-wan-physics"]["mean_vs_physics_dob"] for k in laws]
-    ora = [s[k]["oracle"]["mean_changing_vs_dob"] for k in laws]
     missed = _missed_targets(summary, s, laws)
     b1, b64 = cost["batches"]["1"], cost["batches"]["64"]
+
+    def us(row):
+        return f"{1e6 / row['steps_per_s']:.0f} µs"
+
+    plant = f"the twin plant under `{cost.get('aero', 'basic')}`"
+    loop = f"the {cost.get('rate_loop', 'p').upper()} rate loop"
     return (
-        f"physics-dob, the drag law along the horizon with nothing learned, flies"
-        f" {_span(pd_)} the observer on those cells, and pi-wan-physics, the same law"
-        f" with a learned remainder, {_span(pwp, 3)} physics-dob over all cells: learning adds"
-        f" at most {100 * (1 - min(pwp)):.0f} % here, and pi-wan-physics misses its targets of"
-        f" {'; and of '.join(missed)}; the oracle, told the plant's law"
-        f" and the true wind, is the floor at {_span(ora)}. What it costs: a control step of"
-        f" physics-dob is {_x(b1['physics-dob']['cost_vs_pi_wan'])} and"
-        f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's (the paper's controller; batch"
-        f" 1 and 64, the twin plant under `full`, the {cost.get('rate_loop', 'p').upper()} rate"
-        f" loop), pi-wan-physics {_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
-        f" {_x(b64['pi-wan-physics']['cost_vs_pi_wan'])}, against targets of"
+        f"pi-wan-physics misses its targets of {'; and of '.join(missed) or 'none'}. What it"
+        f" costs ({plant}, {loop}, ideal sensing; `{cost['command']}`): a control step of"
+        f" PI-WAN-MPC, the paper's controller, takes {us(b1['pi-wan'])} at batch 1 and"
+        f" {us(b64['pi-wan'])} per episode at batch 64; physics-dob {us(b1['physics-dob'])} and"
+        f" {us(b64['physics-dob'])} ({_x(b1['physics-dob']['cost_vs_pi_wan'])} and"
+        f" {_x(b64['physics-dob']['cost_vs_pi_wan'])} PI-WAN-MPC's), pi-wan-physics"
+        f" {us(b1['pi-wan-physics'])} and {us(b64['pi-wan-physics'])}"
+        f" ({_x(b1['pi-wan-physics']['cost_vs_pi_wan'])} and"
+        f" {_x(b64['pi-wan-physics']['cost_vs_pi_wan'])}), against targets of"
         f" {_x(COST_TARGETS['physics-dob'], 1)} and {_x(COST_TARGETS['pi-wan-physics'], 1)}."
-        + (_horizon_sentence(records[2]) if len(records) > 2 else "")
     )
 
 
-def _horizon_sentence(record: dict) -> str:
+# The real-log rows a sentence reads: which rows stand for what an MPC would hand its model
+# (a later stand-in changes this table only), as (row name template, what it means).
+REAL_LOG_ROWS = {
+    "look_ahead": ("{name}", "the logged state and input ahead standing in for the MPC's plan"),
+    "held": ("{name} (input held)", "the input held at its value of now"),
+}
+
+
+def _real_log_sentence(record: dict) -> str:
     from piwan_jax.evaluation import prediction
 
     table = record["horizon"]
     ratios = prediction.horizon_ratios(table, "dob")
     h = table["horizons_s"][-1]
+    parts = []
+    for template, meaning in REAL_LOG_ROWS.values():
+        rows = [template.format(name=n) for n in ("physics-dob", "pi-wan-physics")]
+        if all(r in ratios for r in rows):
+            pair = " and ".join(_x(ratios[r]["overall"][-1]) for r in rows)
+            parts.append(f"{pair} with {meaning}")
     return (
-        f" On real flight logs (Neural-Fly's held-out flights) physics-dob and pi-wan-physics"
-        f" predict the disturbance {h:g} s ahead at"
-        f" {_x(ratios['physics-dob']['overall'][-1])} and"
-        f" {_x(ratios['pi-wan-physics']['overall'][-1])} the observer's error."
+        f"**On real flight logs** (Neural-Fly's five held-out flights), in open-loop prediction"
+        f" {h:g} s ahead, physics-dob and pi-wan-physics score {'; '.join(parts)}, against"
+        f" the observer's error (the logged input is a bound, not a result: the logging"
+        f" controller's future input reacts to the very disturbance being predicted)"
     )
+
+
+def _coefficient_gap(physics: dict) -> float:
+    """The largest relative gap of physics-dob's identified coefficients to the simulated
+    plant's own (``vehicle.QuadParams``'s defaults), in %."""
+    from piwan_jax.model import vehicle
+
+    plant = vehicle.QuadParams()
+    found = physics["identified"]
+    pairs = [(found["rotor_drag"], plant.rotor_drag)]
+    pairs += list(zip(found["cda"], plant.cda, strict=True))
+    return max(100.0 * abs(a - b) / b for a, b in pairs)
+
+
+def _who_wins(records: list[dict], opts: dict) -> str:
+    """The README's opening sentences: the observer against the paper's method (Table II in
+    both setups and the matrix), physics-dob against the observer with its caveat, what
+    learning adds on top, and what the real logs say. Records: ``at_best_summary``, Table II
+    aware, Table II paper, ``checkpoints/physics-dob.json``, the real-log horizon table."""
+    summary, aware, paper_setup, physics, logs = records[:5]
+    s = _summary_cells(summary)
+    laws = [k for k in _LAWS if k in s]
+
+    def times_below(record):
+        m = {n: {t: c["mean"] for t, c in record["rows"][n].items()} for n in ("pi-wan", "dob")}
+        return _span([m["pi-wan"][t] / m["dob"][t] for t in m["dob"]], 1)
+
+    pd_ = [s[k]["physics-dob"]["mean_changing_vs_dob"] for k in laws]
+    pwp_mean = [s[k]["pi-wan-physics"]["mean_vs_physics_dob"] for k in laws]
+    pwp_lo = min(s[k]["pi-wan-physics"]["best_vs_physics_dob"] for k in laws)
+    pwp_hi = max(s[k]["pi-wan-physics"]["worst_vs_physics_dob"] for k in laws)
+    ora = [s[k]["oracle"]["mean_changing_vs_dob"] for k in laws]
+    matrix = ""
+    if all("pi-wan" in s[k] for k in laws):
+        pw = [s[k]["pi-wan"]["mean_changing_vs_dob"] for k in laws]
+        matrix = f", and in the disturbance matrix below {_span(pw)} the observer's on the changing cells"
+    return "\n".join([
+        f"* **A learning-free observer beats the paper's method.** PI-WAN-MPC's tracking"
+        f" error is {times_below(aware)} DOB-MPC's (the observer: the measured residual, held)"
+        f" on Table II's seven trajectories with our aware references,"
+        f" {times_below(paper_setup)} with the paper's wind-free ones{matrix}.",
+        f"* **physics-dob beats the observer**: the drag law along the horizon, with its wind"
+        f" and coefficients filtered online, flies {_span(pd_)} DOB-MPC on the changing cells."
+        f" In simulation that is partly by construction: its law has the simulated plant's own"
+        f" form, and its identified coefficients are within {_coefficient_gap(physics):.0f} %"
+        f" of the plant's, so it comes close to knowing the plant.",
+        f"* **Learning adds little on top**: pi-wan-physics, the same law with a learned"
+        f" remainder, flies {_span(pwp_mean, 3)} physics-dob over all cells (the mean per table),"
+        f" {pwp_lo:.3f}-{pwp_hi:.3f}x cell by cell; the oracle, told the plant's law and the true"
+        f" wind, is the floor at {_span(ora)} the observer.",
+        f"* {_real_log_sentence(logs)}.",
+    ])  # fmt: skip
 
 
 COST_TARGETS = {"physics-dob": 1.2, "pi-wan-physics": 1.5}  # x PI-WAN-MPC's step (issue 49)
@@ -454,6 +520,60 @@ def _actuator_text(record: dict, opts: dict) -> str:
         f" x{min(q_xy):.2f}-{max(q_xy):.2f} on x and y) and cheaper roll and pitch rates (`R`"
         f" x{min(r_rp):.2f}-{max(r_rp):.2f}). With the actuator model on, even at each"
         f" controller's own tuned weights, " + "; ".join(parts) + "."
+    )
+
+
+def actuator_worse(weights: dict) -> tuple[int, int]:
+    """``(worse, pairs)``: the controller/law pairs of ``weights.json``'s actuator table
+    that fly the training cells worse with the actuator model than without."""
+    pairs = [row for table in weights["actuator_model"].values() for row in table.values()]
+    return sum(row["on"] > row["off"] for row in pairs), len(pairs)
+
+
+def _ceiling_text(records: list[dict], opts: dict) -> str:
+    """The remainder trained on the scored flights against the shipped one (records: the
+    ceiling's horizon table, then the shipped models')."""
+    from piwan_jax.evaluation import prediction
+
+    ceiling, shipped = (prediction.horizon_ratios(r["horizon"], "dob") for r in records[:2])
+    hs = records[1]["horizon"]["horizons_s"]
+    row = "pi-wan-physics"
+    pairs = [(h, ceiling[row]["overall"][i], shipped[row]["overall"][i]) for i, h in enumerate(hs)]
+    worse = [f"{h:g} s" for h, c, s in pairs if c > s]
+    at = "; ".join(f"{h:g} s {c:.3f}x against {s:.3f}x" for h, c, s in pairs)
+    verdict = (
+        f"so it is no ceiling: trained with this recipe on the very flights it is scored on,"
+        f" it is worse than the shipped remainder at {', '.join(worse)}"
+        if worse
+        else "so it bounds what this recipe reaches with these features"
+    )
+    return (
+        f"Over the observer, pooled over the NF-C flights, the remainder trained on them scores"
+        f" {at} (the shipped one, trained on the training flights, second), {verdict}. Both"
+        f" are one training seed, so the gap is within what another seed may move."
+    )
+
+
+def _demo_times(record: dict, opts: dict) -> str:
+    """``bench_demo``'s times: the demo cold and once cached."""
+    warm = record["warm_s"]
+    return (
+        f"{record['cold_s']:.0f} s from an empty compilation cache and"
+        f" {min(warm):.0f}-{max(warm):.0f} s once cached, on {record['machine']}."
+        if len(warm) > 1 and round(min(warm)) != round(max(warm))
+        else f"{record['cold_s']:.0f} s from an empty compilation cache and {warm[0]:.0f} s"
+        f" once cached, on {record['machine']}."
+    )
+
+
+def _actuator_count(record: dict, opts: dict) -> str:
+    """One line for where ``--actuator-model`` is offered (``checkpoints/weights.json``)."""
+    worse, pairs = actuator_worse(record)
+    return (
+        f"With the actuator model on, {worse} of {pairs} controller/law pairs fly the training"
+        f" cells worse than without it, each at its own tuned weights, so it is off by"
+        f" default and `best` flies it for the other {pairs - worse}"
+        f" ([the table](docs/results.md#the-actuator-model-per-controller-and-law))."
     )
 
 
@@ -628,6 +748,8 @@ RENDERERS = {
     "at_best_text": _at_best_text,
     "cost_text": _cost_text,
     "actuator_text": _actuator_text,
+    "actuator_count": _actuator_count,
+    "demo_times": _demo_times,
     "table2_text": _table2_text,
     "horizon_text": _horizon_text,
     "rows": _rows,
@@ -667,7 +789,8 @@ def render(src: str, opts: dict, root: Path = ROOT) -> str:
     records = [json.loads((root / part).read_text()) for part in src.split("+")]
     kind = opts.get("kind", "paper")
     several = {"sweep": _sweep, "pair": _pair, "readme": _readme_text, "stress_text": _stress_text,
-               "paper_verdict": _paper_verdict}  # fmt: skip
+               "paper_verdict": _paper_verdict, "who_wins": _who_wins,
+               "ceiling_text": _ceiling_text}  # fmt: skip
     if kind in several:
         return several[kind](records, opts)
     if kind not in RENDERERS:

@@ -196,6 +196,21 @@ def test_bench_first_answer_prints_its_split(capsys):
     assert split["command_wall_s"] > split["import_s"] and split["rmse"] > 0
 
 
+def test_bench_demo_times_a_cold_and_a_warm_demo_with_the_recorded_answer(capsys):
+    """The README's demo times come from this script: a cold and a warm fresh process, each
+    flying the demo the record holds (the same RMSEs: the cache changes the time only)."""
+    from pathlib import Path
+
+    from experiments import bench_demo
+
+    assert bench_demo.main(["--json", "--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["cold_s"] > 0 and len(result["warm_s"]) == 1 and result["warm_s"][0] > 0
+    record = json.loads((Path(__file__).parents[1] / "docs/records/demo.json").read_text())
+    for name, rmse in record["rmse"].items():
+        assert result["rmse"][name] == pytest.approx(rmse, rel=1e-4), name
+
+
 def test_tune_adaptation_prints_its_keys_and_writes_nothing_unasked(capsys, tmp_path):
     from experiments import tune_adaptation
 

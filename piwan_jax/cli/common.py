@@ -111,6 +111,11 @@ def _actuator_choice(text: str):
     return choices[text]
 
 
+# How many controller/law pairs of checkpoints/weights.json's actuator table fly the
+# training cells worse with the actuator model (tests/test_docs.py holds it to the file).
+ACTUATOR_WORSE = "10 of 12"
+
+
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
     """``--actuator-model`` and (``weights``) ``--weights``."""
     p.add_argument(
@@ -121,9 +126,10 @@ def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> No
         type=_actuator_choice,
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
-        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); off by default; "
-        "best: each controller with its better setting on the training cells "
-        "(checkpoints/weights.json)",
+        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); off by default: "
+        f"at the tuned weights it flies the training cells worse for {ACTUATOR_WORSE} "
+        "controller/law pairs (docs/results.md); best: each controller with its better "
+        "setting on the training cells (checkpoints/weights.json)",
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return
@@ -234,8 +240,8 @@ def _add_aero_args(sub) -> None:
                 "--rate-loop", choices=RATE_LOOPS, default=defaults.DEFAULT_RATE_LOOP,
                 help="the plant's body-rate loop: pid (PX4's mc_rate_control: an integrator "
                 "that rejects steady moments, D on the measured rate; the default) or p "
-                "(proportional, no integrator: every result before issue 46; see "
-                "docs/architecture.md)",
+                "(proportional, no integrator: the loop of every result before version "
+                "0.2.0; see docs/architecture.md)",
             )  # fmt: skip
 
 

@@ -50,8 +50,9 @@ def _setup_train(sub) -> None:
     )  # fmt: skip
     train.add_argument(
         "--inputs", action="store_true", default=None,
-        help="pi-wan-physics: the remainder reads the rotor-speed ratio and the commanded "
-        "rates besides the airspeed",
+        help="pi-wan-physics: the remainder reads the rotor-speed ratio and the input's body "
+        "rates besides the airspeed (the commanded rates in simulated data; in a log, what "
+        "its rate columns hold: experiments/neural_fly_csv.py writes the measured rates)",
     )  # fmt: skip
     train.add_argument(
         "--no-rates", dest="rates", action="store_false", default=None,

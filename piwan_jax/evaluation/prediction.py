@@ -400,7 +400,7 @@ def horizon_table(test: data_lib.Dataset, trained: dict, window: int, online, ho
         "dt": dt,
         "steps": list(steps),
         "horizons_s": [round(k * dt, 6) for k in steps],
-        "stand_in": "the recorded state and input at t + k; held rows: the residual of t",
+        "stand_in": "the recorded state and input at t + k - 1; held rows: the residual of t",
         "look_ahead_rows": sorted(r for r in sq if r.endswith(HELD) or r + HELD in sq),
         "overall": {row: pooled(seeds, np.arange(test.num_episodes)) for row, seeds in sq.items()},
         "by_flight": {
