@@ -435,7 +435,10 @@ def _who_wins(records: list[dict], opts: dict) -> str:
     matrix = ""
     if all("pi-wan" in s[k] for k in laws):
         pw = [s[k]["pi-wan"]["mean_changing_vs_dob"] for k in laws]
-        matrix = f", and in the disturbance matrix below {_span(pw)} the observer's on the changing cells"
+        matrix = (
+            f", and in the disturbance matrix below {_span(pw)} the observer's on the"
+            " changing cells"
+        )
     return "\n".join([
         f"* **A learning-free observer beats the paper's method.** PI-WAN-MPC's tracking"
         f" error is {times_below(aware)} DOB-MPC's (the observer: the measured residual, held)"
