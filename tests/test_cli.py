@@ -175,9 +175,13 @@ def test_reproduce_tiny_profile_runs_every_stage(tmp_path, capsys):
 def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monkeypatch, capsys):
     """One default for every command: run from any directory, `piwan evaluate` reads the
     shipped models as `track` and `demo` do (it used to look for ./checkpoints)."""
+    import shutil
+    from pathlib import Path
+
     import jax.numpy as jnp
 
-    from piwan_jax.base import defaults
+    from piwan_jax.base import defaults, io
+    from piwan_jax.control import registry
     from piwan_jax.learn import dataset
 
     monkeypatch.chdir(tmp_path)
@@ -205,3 +209,26 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
     assert set(table["rows"]) == {"nom", *defaults.VARIANTS, *online}
     assert set(table["rows"]["pi-wan"]) == {"circle", "lemniscate_e"}
     assert not (tmp_path / "checkpoints").exists()
+    # each row names what it scored: the P loop's level-less models, as asked for
+    shipped = registry.shipped_root()
+    assert table["models"]["pi-wan"] == {
+        "model": str(shipped / "pi-wan"), "model_sha256": io.digest(shipped / "pi-wan"),
+    }  # fmt: skip
+    assert table["models"]["nom"] == {} and "coefficients" in table["models"]["physics-dob"]
+
+    # A flight log is its own plant: scored with the level-less models of --models even
+    # where the PID's level exists there, whatever --rate-loop says; and what a row takes
+    # from elsewhere (here physics-dob's coefficients) is named, in a notice and the JSON.
+    models = tmp_path / "models"
+    shutil.copytree(shipped / "pi-wan", models / "pi-wan")
+    shutil.copytree(shipped / "pid" / "pi-wan", models / "pid" / "pi-wan")
+    log = ds.replace(meta=json.dumps({"kind": "import-csv"}))
+    dataset.save(log, tmp_path / "log.npz")
+    argv = ["evaluate", "--prediction", "--test-data", "log.npz", "--models", "models", "--json"]
+    assert cli.main(argv) == 0
+    captured = capsys.readouterr()
+    table = json.loads(captured.out)
+    assert table["models"]["pi-wan"]["model"] == str(Path("models") / "pi-wan")
+    assert set(table["overall"]) >= {"nom", "pi-wan"} and "tcn" not in table["overall"]
+    assert table["models"]["physics-dob"]["coefficients"] == str(shipped / "physics-dob.json")
+    assert f"using {shipped / 'physics-dob.json'}" in captured.err

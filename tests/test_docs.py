@@ -5,6 +5,8 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
+
 from experiments import check_docs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,7 +131,8 @@ def test_the_sentences_are_the_records_numbers():
 def test_no_sentence_on_the_pages_keeps_a_placeholder():
     """Every prose marker on the pages renders with each of its fields filled."""
     prose = {"at_best_text", "actuator_text", "stress_text", "table2_text", "horizon_text",
-             "horizon_best", "cost_text", "readme"}  # fmt: skip
+             "horizon_best", "cost_text", "readme", "who_wins", "paper_verdict",
+             "actuator_count", "ceiling_text", "demo_times"}  # fmt: skip
     found = 0
     for page in check_docs.pages(ROOT):
         for m in check_docs.MARK.finditer(page.read_text()):
@@ -138,3 +141,45 @@ def test_no_sentence_on_the_pages_keeps_a_placeholder():
                 found += 1
                 assert "{" not in check_docs.render(m["src"], opts), (page, m["src"])
     assert found >= 8
+
+
+def test_the_front_doors_sentences_read_their_records():
+    """The README's who-wins sentences, the paper's verdict and the actuator count carry the
+    records' figures; the count the command's help quotes is the weights file's."""
+    from piwan_jax.cli import common
+    from piwan_jax.evaluation import paper
+
+    table2 = json.loads((ROOT / "docs/records/table2_pid.json").read_text())
+    rows = table2["rows"]
+    below = [rows["pi-wan"][t]["mean"] / rows["dob"][t]["mean"] for t in rows["dob"]]
+    src = ("docs/records/at_best_summary.json+docs/records/table2_pid.json+"
+           "docs/records/table2_paper.json+checkpoints/physics-dob.json+"
+           "docs/records/neural_fly_horizon.json")  # fmt: skip
+    text = check_docs.render(src, {"kind": "who_wins"})
+    assert f"{min(below):.1f}-{max(below):.1f}x" in text and "open-loop prediction" in text
+    assert "(input held)" not in text and "the input held at its value of now" in text
+    verdict = check_docs.render(
+        "docs/records/table1_pid.json+docs/records/table2_paper.json+docs/records/table2_pid.json",
+        {"kind": "paper_verdict"},
+    )
+    assert "-79.4 % / -73.4 %" in verdict  # the paper's Table I cut, from its numbers
+    weights = json.loads((ROOT / "checkpoints/weights.json").read_text())
+    worse, pairs = check_docs.actuator_worse(weights)
+    assert common.ACTUATOR_WORSE == f"{worse} of {pairs}"
+    # the verdict's cuts are the records' own: PI-WAN's in the paper's setup
+    paper_setup = json.loads((ROOT / "docs/records/table2_paper.json").read_text())
+    cut = paper.cuts(paper_setup["rows"])
+    change = paper_setup["change_vs_nom_percent"]["pi-wan"]
+    assert all(abs(cut[t] + change[t]) < 1e-9 for t in paper.UNSEEN)
+
+
+def test_the_paper_verdict_refuses_a_table_of_the_other_reference():
+    from piwan_jax.evaluation import paper
+
+    table1 = json.loads((ROOT / "docs/records/table1_pid.json").read_text())
+    aware = json.loads((ROOT / "docs/records/table2_pid.json").read_text())
+    with pytest.raises(ValueError, match="paper references"):
+        paper.verdict(table1, aware, aware)
+    claims = paper.verdict(table1, json.loads((ROOT / "docs/records/table2_paper.json")
+                                              .read_text()), aware)  # fmt: skip
+    assert [c["holds"] for c in claims][:4] == [False, False, True, False]

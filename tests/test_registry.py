@@ -84,3 +84,30 @@ def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["controller"] == NAME
     np.testing.assert_allclose(out["rmse"], float(mine.rmse), rtol=1e-6)
+
+
+def test_sources_name_what_each_controller_reads_with_its_checksum(tmp_path):
+    """``registry.sources``: the model directory a learned name resolves to and its checksum,
+    the coefficients file (and remainder) of the physics controllers, a settings file, and
+    nothing for the controllers that read none; the checksum follows the files' bytes."""
+    import shutil
+
+    from piwan_jax.base import io
+
+    root = registry.shipped_root()
+    found = registry.sources("pi-wan", root, "ideal", "basic", "pid")
+    assert found["model"] == str(root / "pid" / "pi-wan")
+    assert found["model_sha256"] == io.digest(root / "pid" / "pi-wan")
+    assert registry.sources("nom", root) == {} and registry.sources("oracle", root) == {}
+    assert registry.sources("dob", root)["settings"] == str(root / "dob.json")
+    pwp = registry.sources("pi-wan-physics", root, "ideal", "basic", "pid")
+    assert pwp["coefficients"] == str(root / "physics-dob.json")
+    assert pwp["model"] == str(root / "pid" / "pi-wan-physics")
+    mine = tmp_path / "pi-wan"
+    shutil.copytree(root / "pid" / "pi-wan", mine)
+    assert registry.sources(str(mine))["model_sha256"] == found["model_sha256"]
+    (mine / "model.json").write_text((mine / "model.json").read_text() + " ")
+    assert registry.sources(str(mine))["model_sha256"] != found["model_sha256"]
+    (tmp_path / ".pi-wan.old").mkdir()  # an interrupted swap's aside copy is not the model
+    with pytest.raises(ValueError, match="nothing at"):
+        io.digest(tmp_path / "absent")
