@@ -335,6 +335,21 @@ def _at_best_text(record: dict, opts: dict) -> str:
         f" below Nom-MPC in every cell, under `full` at most {_x(t['full_vs_physics_dob'])}"
         " physics-dob over all cells): "
         + ("all met." if not missed else "missed: " + "; ".join(missed) + "; met otherwise."),
+        *(
+            [
+                f"* **PI-WAN-MPC** (`pi-wan`, the paper's controller) is far worse than the"
+                f" observer: {_span(field('pi-wan', 'mean_changing_vs_dob'))} DOB-MPC on the"
+                f" changing cells, its worst cell {_x(max(field('pi-wan', 'worst_vs_dob')))};"
+                f" in its worst cell against Nom-MPC it is"
+                f" {-min(field('pi-wan', 'below_nom_min_percent')):.0f} % above it."
+                if min(field("pi-wan", "below_nom_min_percent")) < 0
+                else f"* **PI-WAN-MPC** (`pi-wan`, the paper's controller) flies"
+                f" {_span(field('pi-wan', 'mean_changing_vs_dob'))} DOB-MPC on the changing"
+                f" cells, its worst cell {_x(max(field('pi-wan', 'worst_vs_dob')))}."
+            ]
+            if all("pi-wan" in s[k] for k in laws)
+            else []
+        ),
         f"* **pi-wan-adaptive** is worse than the observer:"
         f" {_span(field(ada, 'mean_changing_vs_dob'))} DOB-MPC on the changing cells,"
         f" {_span(field(ada, 'mean_changing_vs_physics_dob'))} physics-dob.",

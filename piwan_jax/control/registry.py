@@ -300,7 +300,9 @@ def _none(req: Request) -> disturbance_lib.Estimator:
 
 
 def _observer(req: Request) -> disturbance_lib.Estimator:
-    tuned = _tuned(adaptation_file("dob"), "dob") if req.tuned is None else req.tuned
+    tuned = (
+        _tuned(adaptation_file("dob", req.models_dir), "dob") if req.tuned is None else req.tuned
+    )
     # its window is chosen with the rest (a grid on the training trajectories)
     n_t = int(tuned.get("n_t", req.n_t))
     est = disturbance_lib.make("dob", gain=req.gain, n_t=n_t, every=req.every)
@@ -357,7 +359,7 @@ def _register_shipped() -> None:
         for name, model in defaults.DERIVED.items()
     ]  # fmt: skip
     entries += [
-        Entry("dob", _observer, settings=lambda models_dir: adaptation_file("dob")),
+        Entry("dob", _observer, settings=lambda models_dir: adaptation_file("dob", models_dir)),
         Entry("physics-dob", lambda req: _physics(req, False), term="physics",
               settings=lambda models_dir: physics_file(models_dir)),
         Entry(defaults.PHYSICS_VARIANT, lambda req: _physics(req, True), term="physics",
@@ -522,9 +524,17 @@ def adaptation_file(controller: str, models_dir=None) -> Path:
     """Where a derived controller's tuned parameters live: ``adaptation.json`` in its
     model's directory of ``checkpoint_root(models_dir)``, one file for every sensing profile
     (the parameters are learned under ``mocap``; see experiments/tune_adaptation.py); the
-    observer's in the shipped ``checkpoints/dob.json``."""
+    observer's ``dob.json`` in the root, else the shipped ``checkpoints/dob.json`` (with a
+    notice naming it: a root of another vehicle flies the observer tuned for the simulated
+    one)."""
     if controller == "dob":
-        return shipped_root() / "dob.json"
+        own, shipped = checkpoint_root(models_dir) / "dob.json", shipped_root() / "dob.json"
+        if own.is_file() or own == shipped:
+            return own
+        _notice(
+            ("dob", str(own)), f"notice: no {own}; the observer flies the settings of {shipped}"
+        )
+        return shipped
     found = _ENTRIES.get(controller)
     model = found.model if found is not None and found.model else controller
     return checkpoint_root(models_dir) / model / defaults.ADAPTATION_FILE
