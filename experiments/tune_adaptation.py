@@ -49,6 +49,8 @@ EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # on the training grid
 def _sidecar(name: str, models_dir) -> str:
     if name == "physics-dob":
         return str(registry.physics_file(models_dir))
+    if name == "dob":  # the root's own file, which the registry reads before the shipped one
+        return str(registry.checkpoint_root(models_dir) / "dob.json")
     return str(registry.adaptation_file(name, models_dir))
 
 
