@@ -573,14 +573,16 @@ def _ceiling_text(records: list[dict], opts: dict) -> str:
 
 
 def _demo_times(record: dict, opts: dict) -> str:
-    """``bench_demo``'s times: the demo cold and once cached."""
-    warm = record["warm_s"]
+    """``bench_demo``'s times: the demo cold and once cached, over its rounds."""
+
+    def seconds(values) -> str:
+        lo, hi = round(min(values)), round(max(values))
+        return f"{lo} s" if lo == hi else f"{lo}-{hi} s"
+
+    cold = record["cold_s"] if isinstance(record["cold_s"], list) else [record["cold_s"]]
     return (
-        f"{record['cold_s']:.0f} s from an empty compilation cache and"
-        f" {min(warm):.0f}-{max(warm):.0f} s once cached, on {record['machine']}."
-        if len(warm) > 1 and round(min(warm)) != round(max(warm))
-        else f"{record['cold_s']:.0f} s from an empty compilation cache and {warm[0]:.0f} s"
-        f" once cached, on {record['machine']}."
+        f"{seconds(cold)} from an empty compilation cache and {seconds(record['warm_s'])} once"
+        f" cached ({len(cold)} rounds), on {record['machine']}."
     )
 
 

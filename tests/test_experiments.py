@@ -203,9 +203,10 @@ def test_bench_demo_times_a_cold_and_a_warm_demo_with_the_recorded_answer(capsys
 
     from experiments import bench_demo
 
-    assert bench_demo.main(["--json", "--repeats", "1"]) == 0
+    assert bench_demo.main(["--json", "--repeats", "1", "--cold", "1"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["cold_s"] > 0 and len(result["warm_s"]) == 1 and result["warm_s"][0] > 0
+    assert len(result["cold_s"]) == 1 and result["cold_s"][0] > 0
+    assert len(result["warm_s"]) == 1 and result["warm_s"][0] > 0
     record = json.loads((Path(__file__).parents[1] / "docs/records/demo.json").read_text())
     for name, rmse in record["rmse"].items():
         assert result["rmse"][name] == pytest.approx(rmse, rel=1e-4), name
