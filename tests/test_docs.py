@@ -33,6 +33,9 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     # A copy of the repository's pages with one number changed and one link broken.
     root = tmp_path / "repo"
     shutil.copytree(ROOT / "docs", root / "docs")
+    (root / "checkpoints").mkdir()
+    for name in ("weights.json", "physics-dob.json"):  # the README's sentences read them too
+        shutil.copy(ROOT / "checkpoints" / name, root / "checkpoints" / name)
     readme = (ROOT / "README.md").read_text()
     tampered = readme.replace("| physics-dob | 0.80 (1.04)", "| physics-dob | 0.70 (1.04)", 1)
     assert tampered != readme  # the README's table holds that cell

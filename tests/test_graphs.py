@@ -23,6 +23,7 @@ def graph_dir(tmp_path):
     graphs._CALLABLES.clear()
 
 
+@pytest.mark.slow  # a flight traced, stored and read back (21 s cold); slow tier: the 6 minutes
 def test_a_stored_graph_flies_the_traced_numbers(graph_dir, twin_plant):
     ctrl = mpc_controller.mpc_controller("dob", twin_plant)
     sc = [scenarios.scenario("circle", (3.0, 1.0))]

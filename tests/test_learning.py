@@ -196,6 +196,7 @@ def test_training_beats_the_nominal_model_on_validation_episodes(dataset):
     assert rmse == pytest.approx(float(state.best_val[0]), rel=1e-4)
 
 
+@pytest.mark.slow  # three trainings compared (27 s cold); slow tier: the 6 minutes
 def test_seeds_in_parallel_equal_separate_runs(dataset):
     cfg = train.TrainConfig(variant="tcn", **{**SMALL, "epochs": 1})
     both, _, _ = train.fit(cfg, dataset, seeds=(0, 1), progress=False)
@@ -270,6 +271,7 @@ def test_table_one_layout(dataset, tmp_path):
         train.TrainConfig(variant="lstm")
 
 
+@pytest.mark.slow  # a training graph of its own (23 s cold); slow tier: the 6 minutes
 def test_pi_samples_are_spaced_at_the_datasets_control_period():
     """A 100 Hz dataset (``control_dt = 0.01``) trains with PI samples rolled out at 0.01 s:
     inside each sample, consecutive velocities differ by 0.01 s times the acceleration."""

@@ -30,6 +30,7 @@ def _still_samples(n, dtype=jnp.float32):
     )  # fmt: skip
 
 
+@pytest.mark.slow  # statistics of long noise draws (21 s cold); slow tier: the 6 minutes
 def test_noise_statistics_match_their_parameters():
     """White noise, turn-on biases and the bias wander each within 5 % of their parameters
     over long samples."""
@@ -177,6 +178,7 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit():
     np.testing.assert_allclose(np.asarray(via_track.states[-1, :3]), golden, atol=2e-4)
 
 
+@pytest.mark.slow  # three batched sensing flights (29 s cold); slow tier: the 6 minutes
 def test_sensing_seeds_reproduce_differ_and_vmap_like_winds(twin_plant):
     kw = dict(plant=twin_plant, sensing="mocap", seconds=LONG_S)
     a = cl.track("dob", "circle", (3.0, 1.0), sensing_seed=0, **kw)
