@@ -55,6 +55,7 @@ def test_every_command_that_flies_an_mpc_takes_the_actuator_switch(command):
     assert parser.parse_args([command, "--actuator-model"]).actuator_model is True
 
 
+@pytest.mark.slow  # a check another default test flies past; slow tier: the 6 minutes
 def test_track_under_a_sensing_profile_records_it_and_refuses_bad_values(capsys):
     argv = ["track", "--controller", "oracle", "--trajectory", "circle", "--wind", "3,0"]
     argv += ["--backend", "jax", "--seconds", "1", "--json", "--sensing", "onboard"]

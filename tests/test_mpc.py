@@ -323,6 +323,7 @@ def test_batch_minor_gradients_equal_the_vmapped_ones():
         np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(jnp.max(jnp.abs(b))))
 
 
+@pytest.mark.slow  # a check another default test flies past; slow tier: the 6 minutes
 def test_the_jacobian_pattern_changes_no_solution():
     """The Riccati pass skips the state Jacobian's known blocks (``jacobian_pattern``); the
     same model without the declaration (every block read from the array) solves to the same

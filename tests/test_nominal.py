@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import piwan_jax as pw
 from piwan_jax.model import dynamics, nominal
@@ -73,6 +74,7 @@ def test_public_contract_names():
     assert pw.nominal.step(nominal.hover_state(), nominal.hover_input(), 0.02).shape == (10,)
 
 
+@pytest.mark.slow  # Jacobians against jacfwd (15 s cold); slow tier: the 6 minutes
 def test_analytic_step_jacobians_equal_autodiff():
     """``step_jacobians`` (written out, what the MPC linearises with) equals ``jax.jacfwd`` of
     ``step`` to float64 round-off, at tilted, spinning, fast states and several step lengths,

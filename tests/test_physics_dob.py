@@ -438,6 +438,7 @@ def test_the_filter_reaches_a_wind_follows_a_step_and_its_covariance_stays_bound
     np.testing.assert_allclose(mean[:, :3], 0.0, atol=1e-3)  # no wind made up
 
 
+@pytest.mark.slow  # a check another default test flies past; slow tier: the 6 minutes
 def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
     """Coefficients zero and the bias held at zero: the law adds nothing, the observer sees
     the plain residual, and the closed loop flies DOB-MPC's (same window and gain, the same

@@ -215,6 +215,7 @@ def test_profiles_record_rounding_and_refuse_bad_input():
             sensing.resolve(*bad)
 
 
+@pytest.mark.slow  # a check another default test flies past; slow tier: the 6 minutes
 def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
     """``mpc_every=3``: between solves the commands are the last solution's next inputs;
     ``estimator_period=0.2``: the disturbance handed to the MPC changes every 10 steps."""
