@@ -434,13 +434,14 @@ def _who_wins(records: list[dict], opts: dict) -> str:
     both setups and the matrix), physics-dob against the observer with its caveat, what
     learning adds on top, and what the real logs say. Records: ``at_best_summary``, Table II
     aware, Table II paper, ``checkpoints/physics-dob.json``, the real-log horizon table."""
+    from piwan_jax.evaluation import paper
+
     summary, aware, paper_setup, physics, logs = records[:5]
     s = _summary_cells(summary)
     laws = [k for k in _LAWS if k in s]
 
     def times_below(record):
-        m = {n: {t: c["mean"] for t, c in record["rows"][n].items()} for n in ("pi-wan", "dob")}
-        return _span([m["pi-wan"][t] / m["dob"][t] for t in m["dob"]], 1)
+        return _span(paper.ratios(record["rows"]).values(), 1)
 
     pd_ = [s[k]["physics-dob"]["mean_changing_vs_dob"] for k in laws]
     pwp_mean = [s[k]["pi-wan-physics"]["mean_vs_physics_dob"] for k in laws]

@@ -50,7 +50,7 @@ def _sidecar(name: str, models_dir) -> str:
     if name == "physics-dob":
         return str(registry.physics_file(models_dir))
     if name == "dob":  # the root's own file, which the registry reads before the shipped one
-        return str(registry.checkpoint_root(models_dir) / "dob.json")
+        return str(registry.checkpoint_root(models_dir) / defaults.OBSERVER_FILE)
     return str(registry.adaptation_file(name, models_dir))
 
 

@@ -108,6 +108,5 @@ def test_sources_name_what_each_controller_reads_with_its_checksum(tmp_path):
     assert registry.sources(str(mine))["model_sha256"] == found["model_sha256"]
     (mine / "model.json").write_text((mine / "model.json").read_text() + " ")
     assert registry.sources(str(mine))["model_sha256"] != found["model_sha256"]
-    (tmp_path / ".pi-wan.old").mkdir()  # an interrupted swap's aside copy is not the model
     with pytest.raises(ValueError, match="nothing at"):
         io.digest(tmp_path / "absent")

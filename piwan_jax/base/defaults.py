@@ -84,7 +84,8 @@ ADAPT_BANDWIDTH = 20.0
 # the model's bias, and averaging would only add lag (training trajectories, twin, ideal:
 # 0.026 m with N_T = 1 against 0.043 m with 10, held over the horizon).
 ADAPTIVE_N_T = 1
-ADAPTATION_FILE = "adaptation.json"  # beside model.json; "dob.json" in the checkpoint root
+ADAPTATION_FILE = "adaptation.json"  # beside model.json
+OBSERVER_FILE = "dob.json"  # the observer's tuned settings, in the checkpoint root
 WEIGHTS_FILE = "weights.json"  # the MPC weights tuned per family, in the checkpoint root
 WEIGHTS = ("tuned", "paper")  # which MPC weights a controller flies (``mpc_controller``)
 ACTUATOR_MODELS = ("off", "on", "best")  # ``--actuator-model``: best reads weights.json

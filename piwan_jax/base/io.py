@@ -72,24 +72,17 @@ def write_bytes(path: str | os.PathLike, blob: bytes) -> Path:
 
 
 def digest(path: str | os.PathLike) -> str:
-    """SHA-256 of a file, or of a directory's files (each one's path relative to it and its
-    bytes, in sorted order; the aside copies of an interrupted swap skipped): what a record
-    names to say which model it scored."""
+    """SHA-256 of a file, or of a directory's files in path order (a ROS 2 bag, a model
+    directory): what a record names to say which log it read or which model it scored."""
     import hashlib
 
     root = Path(path)
-    h = hashlib.sha256()
-    if root.is_file():
-        h.update(root.read_bytes())
-        return h.hexdigest()
-    if not root.is_dir():
+    if not root.exists():
         raise ValueError(f"nothing at {root} to take a checksum of")
-    for file in sorted(f for f in root.rglob("*") if f.is_file()):
-        rel = file.relative_to(root)
-        if any(part.startswith(".") for part in rel.parts):
-            continue
-        h.update(str(rel.as_posix()).encode() + b"\0")
-        h.update(file.read_bytes())
+    h = hashlib.sha256()
+    for file in sorted(root.rglob("*")) if root.is_dir() else [root]:
+        if file.is_file():
+            h.update(file.read_bytes())
     return h.hexdigest()
 
 

@@ -366,7 +366,7 @@ def _evaluate_prediction(args, root: Path) -> None:
     table["aero"] = test.aero
     table["rate_loop"] = test.rate_loop
     table["models_dir"] = str(root)
-    table["models"] = _scored(table["overall"], keys, root)
+    rows = dict(table["overall"])
     table["sensing"] = json.loads(test.meta).get("sensing", {"profile": "ideal"})
     head = (
         f"Table I: prediction RMSE of v' [m/s^2] against the true acceleration, mean ± std "
@@ -391,28 +391,11 @@ def _evaluate_prediction(args, root: Path) -> None:
             trained, models_dir=root, aero=test.aero, rate_loop=test.rate_loop
         )
         table["horizon"] = prediction.horizon_table(test, trained, window, everyone, args.horizon)
-        table["models"] = _scored({**table["overall"], **everyone}, keys, root)
+        rows.update(everyone)
         text += (
             "\n\nAlong the horizon: RMSE of v' [m/s^2] pooled over every row, the recorded "
             "state and input ahead standing in for the MPC's prediction (rows that cannot look "
             "ahead hold their value of now)\n" + prediction.horizon_markdown(table["horizon"])
         )
+    table["models"] = prediction.row_sources(rows, root, *keys)
     _emit(args, table, text)
-
-
-def _scored(rows, keys: tuple, root: Path) -> dict:
-    """``{row: what it read}`` for the rows of a prediction table (``registry.sources``: the
-    model directory or file and its checksum; ``{}`` for the nominal model), so a record
-    says which models it scored."""
-    from piwan_jax.control import registry
-
-    named = {prediction.ONLINE_ROW: "pi-wan-adaptive"}
-    out = {}
-    for row in rows:
-        name = named.get(row, row)
-        # the physics rows are built with their ideal-sensing settings
-        # (``prediction.online_estimators``), the networks with the profile's models
-        ideal = registry.term_of(name) == "physics"
-        row_keys = ("ideal", *keys[1:]) if ideal else keys
-        out[row] = {} if name == "nom" else registry.sources(name, root, *row_keys)
-    return out

@@ -528,7 +528,8 @@ def adaptation_file(controller: str, models_dir=None) -> Path:
     notice naming it: a root of another vehicle flies the observer tuned for the simulated
     one)."""
     if controller == "dob":
-        own, shipped = checkpoint_root(models_dir) / "dob.json", shipped_root() / "dob.json"
+        name = defaults.OBSERVER_FILE
+        own, shipped = checkpoint_root(models_dir) / name, shipped_root() / name
         if own.is_file() or own == shipped:
             return own
         _notice(

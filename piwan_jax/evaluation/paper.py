@@ -52,6 +52,12 @@ def cuts(rows: dict, model: str = "pi-wan") -> dict:
     return {t: 100.0 * (1.0 - m[model][t] / m["nom"][t]) for t in UNSEEN}
 
 
+def ratios(rows: dict, model: str = "pi-wan", base: str = "dob") -> dict:
+    """``{trajectory: model's RMSE over base's}`` on every trajectory the rows hold."""
+    m = _means(rows)
+    return {t: m[model][t] / m[base][t] for t in m[base]}
+
+
 def ranking(rows: dict) -> dict:
     """``{trajectory: the learned models from best to worst}`` on the unseen pair."""
     m = _means(rows)
@@ -108,11 +114,7 @@ def verdict(table1: dict, table2_paper: dict, table2_aware: dict) -> list[dict]:
         "ours": tcn,
         "holds": all(tcn["paper references"][t] > 0 for t in UNSEEN),
     })  # fmt: skip
-    observer = {}
-    for k, r in t2.items():
-        m = _means(r["rows"])
-        if "dob" in m:
-            observer[k] = {t: m["pi-wan"][t] / m["dob"][t] for t in m["nom"]}
+    observer = {k: ratios(r["rows"]) for k, r in t2.items() if "dob" in r["rows"]}
     out.append({
         "claim": "the observer (DOB-MPC, not in the paper) against PI-WAN-MPC: times lower",
         "paper": None,

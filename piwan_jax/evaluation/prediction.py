@@ -65,6 +65,24 @@ def online_estimators(
     return out
 
 
+def row_sources(
+    rows, models_dir=None, profile: str = "ideal", aero: str = "basic",
+    rate_loop: str = defaults.DEFAULT_RATE_LOOP,
+) -> dict:  # fmt: skip
+    """``{row: what it read}`` for the rows of a prediction table (``registry.sources``: the
+    model directory or file and its checksum; ``{}`` for the nominal model), resolved as
+    ``online_estimators`` and the variants' lookup build them, so a record says which models
+    it scored."""
+    named = {ONLINE_ROW: "pi-wan-adaptive"}
+    out = {}
+    for row in rows:
+        name = named.get(row, row)
+        # the physics rows are built with their ideal-sensing settings (online_estimators)
+        own = "ideal" if registry.term_of(name) == "physics" else profile
+        out[row] = {} if name == "nom" else registry.sources(name, models_dir, own, aero, rate_loop)
+    return out
+
+
 def _online_predictions(test: data_lib.Dataset, est, window: int) -> np.ndarray:
     """``(M,)``-ordered one-step predictions of an estimator over every episode, at the
     steps ``all_windows`` scores (``window - 1`` on), from the recorded measurements."""

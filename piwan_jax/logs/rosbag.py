@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from piwan_jax.base import defaults
+from piwan_jax.base import io as io_lib
 from piwan_jax.logs import frames
 from piwan_jax.logs import rows as flight_log_lib
 
@@ -372,7 +373,7 @@ def _dataset(path, got, chosen, hover_thrust, dt, segment_seconds, smooth_window
     airborne, airborne_rule = _airborne(got, chosen, t)
     accel, labels = _accel(got, chosen, q, t)
     setpoint, setpoint_source = _setpoint(got, chosen, t)
-    digest = flight_log_lib.file_digest(path)  # once: the dataset's record and the log's
+    digest = io_lib.digest(path)  # once: the dataset's record and the log's
     extra = {
         "log": {
             "format": "rosbag1" if path.suffix.lower() == ".bag" else "rosbag2",

@@ -34,7 +34,6 @@ mean acceleration over the step, the same label ``collect`` records.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 from pathlib import Path
 
@@ -279,7 +278,7 @@ def from_table(
     """The dataset of a log already read into ``table (M, C)`` with the CSV's column names
     ``header`` (what ``read_csv`` and the ULog reader share): flights by the ``episode``
     column, resampled, cut into equal segments; ``extra`` is added to the metadata;
-    ``digest`` is the file's ``file_digest`` when the caller has it already."""
+    ``digest`` is the file's ``base.io.digest`` when the caller has it already."""
     path = Path(path)
     check_settings(dt, segment_seconds, smooth_window)
     col = {h: i for i, h in enumerate(header)}
@@ -308,7 +307,7 @@ def from_table(
         "format": dataset_lib.FORMAT,
         "kind": kind,
         "source": str(path),
-        "source_sha256": file_digest(path) if digest is None else digest,
+        "source_sha256": io_lib.digest(path) if digest is None else digest,
         "config": {
             "dt": dt,
             "segment_seconds": segment_seconds,
@@ -419,13 +418,3 @@ def from_rows(
         path, ["t", *columns, EPISODE], table, dt=dt, segment_seconds=segment_seconds,
         smooth_window=smooth_window, name=name, kind=kind, extra=extra, digest=digest,
     )  # fmt: skip
-
-
-def file_digest(path) -> str:
-    """SHA-256 of a log file, or of a log directory's files (a ROS 2 bag) in name order."""
-    path = Path(path)
-    h = hashlib.sha256()
-    for f in sorted(path.rglob("*")) if path.is_dir() else [path]:
-        if f.is_file():
-            h.update(f.read_bytes())
-    return h.hexdigest()

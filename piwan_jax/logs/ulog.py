@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from piwan_jax.base import defaults
+from piwan_jax.base import io as io_lib
 from piwan_jax.logs import frames
 from piwan_jax.logs import rows as flight_log_lib
 
@@ -237,7 +238,7 @@ def from_ulog(
     airborne = _airborne(status, landed, names, t)
     a, labels = _labels(pos, names, t_pos, t, airborne)
     sp, setpoint_source = _setpoint(reference, reference_name, t)
-    digest = flight_log_lib.file_digest(path)  # once: the dataset's record and the log's
+    digest = io_lib.digest(path)  # once: the dataset's record and the log's
     extra = {
         "log": {
             "format": "ulog",
