@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import piwan_jax as pw
+from piwan_jax.control import config, controllers, mpc_controller
 from piwan_jax.control import mpc as mpc_lib
-from piwan_jax.control import mpc_controller
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop import scenarios as scenarios_lib
 from piwan_jax.model import dynamics, nominal
@@ -360,8 +360,8 @@ def _throughput(
         scenarios_lib.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0))
         for i in range(batch)
     ]
-    ctrl = mpc_controller.mpc_controller(
-        controller, plant, reference="paper", actuator_model=actuator_model
+    ctrl = controllers.mpc_controller(
+        controller, plant, reference="paper", actuator_model=config.spelled(actuator_model)
     )
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
     ctrl = mpc_controller.with_model_form(

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax.control import mpc_controller, types
+from piwan_jax.control import controllers, types
 from piwan_jax.loop import episode
 from piwan_jax.loop import scenarios as scenarios_lib
 from piwan_jax.sim import sensing as sensing_lib
@@ -40,7 +40,7 @@ def _timed(fn, repeats):
 
 def run(batch=256, seconds=2.0, profiles=("mocap",), repeats=3, backend="jax"):
     plant = pw.plant.make(backend)
-    ctrl = mpc_controller.mpc_controller("nom", plant)
+    ctrl = controllers.mpc_controller("nom", plant)
     names = pw.trajectories.names()
     scenarios = [
         scenarios_lib.scenario(names[i % len(names)], (3.0 + (i % 5), -1.0 + (i % 3)), seed=i)

@@ -49,8 +49,8 @@ def _tracking(plant, names, actuator_model: bool, seconds=None) -> dict:
     out = {}
     form = pw.control.mpc_controller.with_model_form
     for n in names:
-        ctrl = pw.control.mpc_controller.mpc_controller(
-            n, plant, reference="paper", actuator_model=actuator_model
+        ctrl = pw.control.controllers.mpc_controller(
+            n, plant, reference="paper", actuator_model=pw.control.config.spelled(actuator_model)
         )
         forms = {"after": form(ctrl), "before": form(ctrl, "jacfwd")}
         if n == "pi-wan-physics":

@@ -23,7 +23,7 @@ import jax
 
 import piwan_jax as pw
 from piwan_jax.base import defaults
-from piwan_jax.control import mpc_controller, registry
+from piwan_jax.control import controllers, registry
 from piwan_jax.evaluation import tracking as evaluate
 from piwan_jax.loop import scenarios as scenarios_lib
 
@@ -33,7 +33,7 @@ def _episodes(controllers, seconds: float) -> tuple[int, int]:
     for c in controllers:
         seeds = 1
         if registry.is_learned(c):
-            seeds = registry.load_model(c).seeds
+            seeds = controllers.resolve(c).seeds
         table2 += seeds * len(pw.trajectories.names())
     grid = len(evaluate.HEATMAP_TRAJECTORIES) * len(evaluate.HEATMAP_WIND_X)
     sweep = len(controllers) * grid * len(evaluate.HEATMAP_WIND_Y)
@@ -49,7 +49,7 @@ def step_costs(plant, names, seconds: float, repeats: int = 2) -> dict:
     steps = int(round(seconds / plant.params.control_dt))
     out = {}
     for name in names:
-        ctrl = mpc_controller.mpc_controller(name, plant)
+        ctrl = controllers.mpc_controller(name, plant)
         jax.block_until_ready(closed_loop.run(plant, ctrl, scenarios, seconds=seconds).states)
         best = float("inf")
         for _ in range(repeats):

@@ -69,12 +69,12 @@ def main(argv=None) -> int:
         out = {"sensing": profile, "cells": len(cells), "seconds": args.seconds or 20.0}
         for name in ("dob", *names):
             if name == defaults.PHYSICS_VARIANT:
-                est = pw.control.registry.physics_estimator(
-                    models_dir=args.models, profile=profile, aero=args.aero, learned=True,
+                est = pw.control.controllers.make_estimator(
+                    name, models_dir=args.models, profile=profile, aero=args.aero,
                     bound=args.bound,
                 )  # fmt: skip
             else:
-                est = pw.control.registry.make_estimator(
+                est = pw.control.controllers.make_estimator(
                     name, models_dir=args.models, profile=profile, aero=args.aero
                 )
             rmse = tuning.flown_rmse(
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
             "cells": [[n, list(w)] for n, w in cells],
             "aero": args.aero,
             "actuator_model": args.actuator_model,
-            "coefficients": str(pw.control.registry.physics_file(args.models, args.aero)),
+            "coefficients": str(pw.control.settings_files.physics_file(args.models, args.aero)),
             "controllers": names,
             "bound": args.bound,
             "profiles": results,

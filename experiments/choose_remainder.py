@@ -20,7 +20,7 @@ import sys
 import time
 
 from piwan_jax.base import defaults
-from piwan_jax.control import registry
+from piwan_jax.control import controllers, layout
 from piwan_jax.estimators import aero_filter, identify, remainder
 from piwan_jax.learn import dataset as data_lib
 from piwan_jax.learn import train_remainder
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     dataset = data_lib.load(args.data)
-    found = identify.read(registry.shipped_root() / identify.FILE)["identified"]
+    found = identify.read(layout.shipped_root() / identify.FILE)["identified"]
     prior = aero_filter.Coefficients.from_record(found)
     rows, results = [], []
     for hidden in _sizes(args.sizes):
@@ -68,11 +68,11 @@ def main(argv=None) -> int:
             ])  # fmt: skip
     shipped = {}
     for aero in ("basic", "full"):
-        where = registry.model_directory(defaults.PHYSICS_VARIANT, aero=aero)
+        where = controllers.model_directory(defaults.PHYSICS_VARIANT, aero=aero)
         model, _, record = remainder.load(where)
         speed = record["report"]["largest_airspeed"]
         shipped[aero] = {
-            "model": str(where.relative_to(registry.shipped_root().parent)),
+            "model": str(where.relative_to(layout.shipped_root().parent)),
             "largest_airspeed": speed,
             "limit": record["report"]["limit"],
             "beyond_envelope": remainder.beyond_envelope(model, speed),

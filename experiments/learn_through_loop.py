@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     )
     plant = pw.plant.make(args.backend)
     mpc = pw.control.mpc_controller.default_mpc(plant)
-    est = pw.control.registry.make_estimator(args.controller)
+    est = pw.control.controllers.make_estimator(args.controller)
     start = time.perf_counter()
     params, history = tuning.tune(
         args.controller, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    models = pw.control.registry.checkpoint_root(args.models)
+    models = pw.control.layout.checkpoint_root(args.models)
     plant = pw.plant.make(args.backend)
     test_path = Path(args.test_data)
     if test_path.is_file():

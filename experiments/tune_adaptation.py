@@ -15,7 +15,7 @@ stores the learned values with this command in the PI-WAN model directory's
 ``adaptation.json`` (the derived controllers; one file for every sensing profile, learned
 with the model the profile flies) and in
 ``checkpoints/dob.json`` (the observer), and physics-dob's under its profile in
-``checkpoints/physics-dob.json``, which ``registry.make_estimator`` reads.
+``checkpoints/physics-dob.json``, which ``controllers.make_estimator`` reads.
 Prints one JSON object per run (``--json``).
 """
 
@@ -32,8 +32,8 @@ import time
 import jax
 
 import piwan_jax as pw
-from piwan_jax.base import defaults, io
-from piwan_jax.control import registry
+from piwan_jax.base import defaults
+from piwan_jax.control import controllers, layout, registry, settings_files
 from piwan_jax.estimators import identify
 from piwan_jax.learn import tuning
 from piwan_jax.model import trajectories
@@ -48,20 +48,15 @@ EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # on the training grid
 
 def _sidecar(name: str, models_dir) -> str:
     if name == "physics-dob":
-        return str(registry.physics_file(models_dir))
+        return str(settings_files.physics_file(models_dir))
     if name == "dob":  # the root's own file, which the registry reads before the shipped one
-        return str(registry.checkpoint_root(models_dir) / defaults.OBSERVER_FILE)
-    return str(registry.adaptation_file(name, models_dir))
+        return str(layout.checkpoint_root(models_dir) / defaults.OBSERVER_FILE)
+    return str(settings_files.adaptation_file(registry.entry(name).model, models_dir))
 
 
 def _write(path: str, name: str, entry: dict) -> None:
     """Merge ``entry`` for ``name`` into the sidecar at ``path`` (atomic)."""
-    current = {"format": 1, "controllers": {}}
-    if os.path.isfile(path):
-        with open(path) as f:
-            current = json.load(f)
-    current.setdefault("controllers", {})[name] = entry
-    io.write_text(path, json.dumps(current, indent=1, sort_keys=True) + "\n")
+    settings_files.write_controller(path, name, entry)
 
 
 def main(argv=None) -> int:
@@ -115,7 +110,7 @@ def main(argv=None) -> int:
         grid = {}
         if name == "physics-dob":  # its observer's window: the DOB's grid, under this profile
             for n_t in WINDOW_GRID:
-                trial = registry.make_estimator(
+                trial = controllers.make_estimator(
                     name, models_dir=args.models, profile=args.sensing, tuned={"n_t": n_t}
                 )
                 grid[n_t] = float(
@@ -126,7 +121,7 @@ def main(argv=None) -> int:
                     ).mean()
                 )  # fmt: skip
             window = {"n_t": min(grid, key=grid.get)}
-        est = registry.make_estimator(
+        est = controllers.make_estimator(
             name, models_dir=args.models, profile=args.sensing, tuned=dict(window)
         )
         start = time.perf_counter()

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 import piwan_jax as pw
-from piwan_jax.control import registry
+from piwan_jax.control import controllers
 from piwan_jax.loop import closed_loop as cl
 
 WINDS = ((4.0, 0.0), (2.0, -3.0), (6.0, 3.0))  # on the training grid
@@ -42,7 +42,7 @@ def run(
         grid = {}
         for n_t in windows:
             for gain in gains:
-                est = registry.make_estimator(controller, n_t=n_t, gain=gain)
+                est = controllers.make_estimator(controller, n_t=n_t, gain=gain)
                 r = cl.track_many(
                     controller, trajs, winds, plant=plant, seconds=seconds, estimator=est,
                     reference=reference,

@@ -18,7 +18,7 @@ the actuator model off and on, on each plant law of ``--compare-aero`` (the weig
 basic plant's for both): its better setting per law is recorded (what ``--actuator-model
 best`` and ``registry.best_actuator_model`` read), and whether every controller is no worse
 with the model on. ``--write`` stores all of it, with this command, in the checkpoint
-root's ``weights.json`` (atomic), which ``mpc_controller.mpc_controller(weights="tuned")``
+root's ``weights.json`` (atomic), which ``controllers.mpc_controller(weights="tuned")``
 reads. Prints one JSON object (``--json``).
 """
 
@@ -38,7 +38,7 @@ import numpy as np
 
 import piwan_jax as pw
 from piwan_jax.base import defaults, io
-from piwan_jax.control import registry
+from piwan_jax.control import controllers, layout, registry, settings_files
 from piwan_jax.learn import tuning
 from piwan_jax.model import trajectories
 
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     plant = pw.plant.make(args.backend, rate_loop=args.rate_loop)
     mpc = pw.control.mpc_controller.default_mpc(plant)
     cells = [(n, w) for n in trajs for w in EVAL_WINDS]
-    keys = registry.plant_keys(plant.params)
+    keys = layout.plant_keys(plant.params)
     command = "python experiments/tune_weights.py " + shlex.join(
         sys.argv[1:] if argv is None else list(argv)
     )
@@ -141,8 +141,8 @@ def main(argv=None) -> int:
     start_all = time.perf_counter()
 
     def rmse(name, scales, actuator_model, on=plant) -> np.ndarray:
-        est = registry.make_estimator(
-            name, models_dir=args.models, profile=args.sensing, **registry.plant_keys(on.params)
+        est = controllers.make_estimator(
+            name, models_dir=args.models, profile=args.sensing, **layout.plant_keys(on.params)
         )
         return tuning.flown_rmse(
             name, _params_with(est, scales), cells, plant=on, mpc=mpc, estimator=est,
@@ -150,7 +150,7 @@ def main(argv=None) -> int:
             actuator_model=actuator_model,
         )  # fmt: skip
 
-    path = registry.weights_file(args.models)
+    path = settings_files.weights_file(args.models)
     record = {"format": 1, "families": {}, "actuator_model": {}}
     if path.is_file():
         record.update(json.loads(path.read_text()))
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
                 learning_rate=args.learning_rate, learn_weights=True, learn_gain=False,
                 trajectories=trajs, seed=args.seed, sensing=args.sensing, actuator_model=am,
             )  # fmt: skip
-            est = registry.make_estimator(
+            est = controllers.make_estimator(
                 name, models_dir=args.models, profile=args.sensing, **keys
             )
             t0 = time.perf_counter()

@@ -9,8 +9,8 @@ import pytest
 from conftest import LONG_S, stored_jit
 
 import piwan_jax as pw
+from piwan_jax.control import controllers, layout, mpc_controller
 from piwan_jax.control import mpc as mpc_lib
-from piwan_jax.control import mpc_controller, registry
 from piwan_jax.estimators import disturbance as E
 from piwan_jax.learn import tuning
 from piwan_jax.loop import closed_loop
@@ -206,7 +206,7 @@ def test_derived_controllers_read_their_sidecar(tmp_path):
     import json
     import shutil
 
-    shutil.copytree(registry.shipped_root() / "pi-wan", tmp_path / "pi-wan")
+    shutil.copytree(layout.shipped_root() / "pi-wan", tmp_path / "pi-wan")
     side = {
         "controllers": {
             "pi-wan-adaptive": {
@@ -219,16 +219,16 @@ def test_derived_controllers_read_their_sidecar(tmp_path):
         }
     }
     (tmp_path / "pi-wan" / "adaptation.json").write_text(json.dumps(side))  # fmt: skip
-    est = registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
+    est = controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
     np.testing.assert_allclose(est.gain, [0.9, 0.8, 1.1], rtol=1e-6)
     np.testing.assert_allclose(est.horizon_gain, [0.2, 0.3, 0.4], rtol=1e-6)
     assert est.adapt.describe()["bandwidth"] == pytest.approx(7.5, rel=1e-5)
-    plain = registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path, tuned={})
+    plain = controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path, tuned={})
     assert plain.adapt.describe()["bandwidth"] == pytest.approx(20.0, rel=1e-5)
-    assert registry.make_estimator("pi-wan-horizon", models_dir=tmp_path).adaptation == "none"
+    assert controllers.make_estimator("pi-wan-horizon", models_dir=tmp_path).adaptation == "none"
     (tmp_path / "pi-wan" / "adaptation.json").write_text("{not json")
     with pytest.raises(ValueError, match="cannot read tuned parameters"):
-        registry.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
+        controllers.make_estimator("pi-wan-adaptive", models_dir=tmp_path)
     with pytest.raises(ValueError, match="horizon_points"):
         E.make("model", model=_model(), horizon_points=(3, 1))
     with pytest.raises(ValueError, match="learned model"):

@@ -182,7 +182,7 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
     import jax.numpy as jnp
 
     from piwan_jax.base import defaults, io
-    from piwan_jax.control import registry
+    from piwan_jax.control import layout
     from piwan_jax.learn import dataset
 
     monkeypatch.chdir(tmp_path)
@@ -211,7 +211,7 @@ def test_evaluate_finds_the_shipped_models_outside_the_repository(tmp_path, monk
     assert set(table["rows"]["pi-wan"]) == {"circle", "lemniscate_e"}
     assert not (tmp_path / "checkpoints").exists()
     # each row names what it scored: the P loop's level-less models, as asked for
-    shipped = registry.shipped_root()
+    shipped = layout.shipped_root()
     assert table["models"]["pi-wan"] == {
         "model": str(shipped / "pi-wan"), "model_sha256": io.digest(shipped / "pi-wan"),
     }  # fmt: skip

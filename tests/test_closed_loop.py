@@ -5,8 +5,8 @@ import pytest
 from conftest import LONG_S, SHORT_S
 
 import piwan_jax as pw
+from piwan_jax.control import controllers, mpc_controller, types
 from piwan_jax.control import flatness as flatness_lib
-from piwan_jax.control import mpc_controller, types
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop import scenarios as scenarios_lib
 
@@ -172,7 +172,7 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
     import jax.numpy as jnp
 
     traj = pw.trajectories.get("spiral")
-    ctrl = mpc_controller.mpc_controller("nom", twin_plant)
+    ctrl = controllers.mpc_controller("nom", twin_plant)
     sc = [scenarios_lib.scenario(traj, (4.0, 1.0))]
     ideal = cl.run(twin_plant, ctrl, sc, seconds=1.5)
 
@@ -216,7 +216,7 @@ def test_hooks_form_the_observation_delay_the_commands_and_sample_substeps(twin_
         def __call__(self, carry, ps, last, key):
             return types.Observation(x=pw.plant.state_of(ps), accel=last.samples.mean(0)), carry
 
-    dob = mpc_controller.mpc_controller("dob", twin_plant)
+    dob = controllers.mpc_controller("dob", twin_plant)
     hooks = types.Hooks(observation=FromSamples(), sample=lambda sub: sub.accel)
     from_samples = cl.run(twin_plant, dob, sc, seconds=1.5, hooks=hooks)
     plain = cl.run(twin_plant, dob, sc, seconds=1.5)
@@ -254,7 +254,7 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
             called.append(jax.tree.leaves(observations)[0].shape[0])
             return jax.vmap(self.step)(states, observations, references)
 
-    base = mpc_controller.mpc_controller("dob", twin_plant)
+    base = controllers.mpc_controller("dob", twin_plant)
     mine = Batched(**{f: getattr(base, f) for f in base.__dataclass_fields__})
     scenarios = [
         scenarios_lib.scenario("circle", (4.0, 0.0)),
@@ -270,7 +270,7 @@ def test_a_controller_can_bring_its_own_batched_step(twin_plant):
 def test_the_batch_minor_step_flies_the_vmapped_one(twin_plant):
     """``MPCController.step_batch`` solves batch-minor from ``batch_minor_from`` episodes on
     (here: always); the episodes equal the vmapped solver's."""
-    base = mpc_controller.mpc_controller("dob", twin_plant)
+    base = controllers.mpc_controller("dob", twin_plant)
     scenarios = [
         scenarios_lib.scenario("circle", (4.0, 0.0)),
         scenarios_lib.scenario("spiral", (0.0, 3.0), mass_scale=1.2),

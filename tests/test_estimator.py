@@ -6,7 +6,7 @@ import pytest
 from conftest import LONG_S
 
 import piwan_jax as pw
-from piwan_jax.control import registry
+from piwan_jax.control import controllers
 from piwan_jax.estimators import disturbance
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.model import nominal
@@ -37,7 +37,7 @@ def test_bad_estimator_settings_are_refused():
     with pytest.raises(ValueError, match="trained model"):
         disturbance.make("model")
     with pytest.raises(ValueError, match="unknown controller"):
-        registry.make_estimator("no-such-controller")
+        controllers.make_estimator("no-such-controller")
 
 
 def test_dob_cancels_a_steady_wind(twin_plant):

@@ -502,9 +502,9 @@ def test_tune_weights_tunes_compares_and_writes_only_where_asked(capsys, tmp_pat
     ]  # fmt: skip
     written = json.loads((tmp_path / "weights.json").read_text())
     assert written["families"]["held"]["off"] == entry
-    from piwan_jax.control import registry
+    from piwan_jax.control import controllers
 
-    assert registry.tuned_scales("nom", False, tmp_path) == tuple(
+    assert controllers.resolve("nom", models_dir=tmp_path).scales == tuple(
         tuple(entry["params"][k]) for k in ("q_scale", "r_scale")
     )
 

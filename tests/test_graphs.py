@@ -6,7 +6,7 @@ import pytest
 
 import piwan_jax as pw
 from piwan_jax.base import graphs
-from piwan_jax.control import mpc_controller, types
+from piwan_jax.control import controllers, types
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop import scenarios
 
@@ -25,7 +25,7 @@ def graph_dir(tmp_path):
 
 @pytest.mark.slow  # a flight traced, stored and read back (21 s cold); slow tier: the 6 minutes
 def test_a_stored_graph_flies_the_traced_numbers(graph_dir, twin_plant):
-    ctrl = mpc_controller.mpc_controller("dob", twin_plant)
+    ctrl = controllers.mpc_controller("dob", twin_plant)
     sc = [scenarios.scenario("circle", (3.0, 1.0))]
     graphs.enable(None)
     plain = cl.run(twin_plant, ctrl, sc, seconds=0.3)
@@ -66,7 +66,7 @@ def test_a_graph_fed_its_own_outputs_compiles_once(graph_dir):
 
 
 def test_the_key_sees_static_fields_steps_and_hooks(twin_plant):
-    ctrl = mpc_controller.mpc_controller("nom", twin_plant)
+    ctrl = controllers.mpc_controller("nom", twin_plant)
     batch = scenarios.stack_scenarios([scenarios.scenario("circle")])
     args = (twin_plant, ctrl, batch)
     base = graphs.key("episode", args, (10, types.Hooks()))

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -16,7 +17,8 @@ import pytest
 
 from piwan_jax import cli
 from piwan_jax.base import defaults, io
-from piwan_jax.control import registry
+from piwan_jax.base.notices import Notice
+from piwan_jax.control import controllers, layout, registry, settings_files
 from piwan_jax.learn import dataset as data_lib
 from piwan_jax.model import checkpoint
 from piwan_jax.model import networks as models
@@ -263,45 +265,46 @@ def test_the_defaults_module_is_jax_free_and_the_cli_reads_it():
 
 def test_one_rule_finds_the_models(tmp_path, monkeypatch):
     monkeypatch.delenv(defaults.CHECKPOINTS_ENV, raising=False)
-    shipped = registry.shipped_root()
+    shipped = layout.shipped_root()
     assert (shipped / "pi-wan" / "model.json").is_file()
-    assert registry.checkpoint_root() == shipped
+    assert layout.checkpoint_root() == shipped
     monkeypatch.setenv(defaults.CHECKPOINTS_ENV, str(tmp_path / "env"))
-    assert registry.checkpoint_root() == tmp_path / "env"
-    assert registry.checkpoint_root(tmp_path / "given") == tmp_path / "given"
-    assert registry.model_directory("tcn", tmp_path) == tmp_path / "tcn"
+    assert layout.checkpoint_root() == tmp_path / "env"
+    assert layout.checkpoint_root(tmp_path / "given") == tmp_path / "given"
+    assert controllers.model_directory("tcn", tmp_path) == tmp_path / "tcn"
     with pytest.raises(ValueError, match="no model directory"):
-        registry.load_model("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
+        controllers.resolve("pi-wan")  # $PIWAN_CHECKPOINTS names an empty place
 
 
 def test_one_rule_covers_aerodynamics_and_sensing_together(tmp_path, capsys):
     """``<root>[/<aero>][/<profile>]/<variant>``: both, else the aerodynamics' ideal model,
     else the profile's basic one, else the root's; a notice whenever it falls back."""
-    registry._NOTICED.clear()
     for level in ("pi-wan", "mocap/pi-wan", "full/pi-wan", "full/onboard/pi-wan"):
         (tmp_path / level).mkdir(parents=True)
     # the P loop's levels (the PID's own level falls back to them: test_rate_loop)
-    look = lambda profile, aero: registry.model_directory(  # noqa: E731
+    look = lambda profile, aero: controllers.model_directory(  # noqa: E731
         "pi-wan", tmp_path, profile, aero, rate_loop="p"
     )
-    assert look("ideal", "basic") == tmp_path / "pi-wan"
-    assert look("onboard", "full") == tmp_path / "full/onboard/pi-wan"
-    assert capsys.readouterr().err == ""
-    assert look("mocap", "full") == tmp_path / "full/pi-wan"
-    assert "no mocap full-aero model of pi-wan" in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Notice)  # no fallback, no notice
+        assert look("ideal", "basic") == tmp_path / "pi-wan"
+        assert look("onboard", "full") == tmp_path / "full/onboard/pi-wan"
+    with pytest.warns(Notice, match="no mocap full-aero model of pi-wan"):
+        assert look("mocap", "full") == tmp_path / "full/pi-wan"
     assert look("mocap", "basic") == tmp_path / "mocap/pi-wan"
-    assert look("onboard", "basic") == tmp_path / "pi-wan"
-    assert "no onboard model of pi-wan" in capsys.readouterr().err
+    with pytest.warns(Notice, match="no onboard model of pi-wan"):
+        assert look("onboard", "basic") == tmp_path / "pi-wan"
     # derived controllers read their variant's model, their tuned file stays the root's
-    assert registry.model_directory("pi-wan-adaptive", tmp_path, "ideal", "full") == (
+    assert controllers.model_directory("pi-wan-adaptive", tmp_path, "ideal", "full") == (
         tmp_path / "full/pi-wan"
     )
-    assert registry.adaptation_file("pi-wan-adaptive", tmp_path).parent == tmp_path / "pi-wan"
+    spec = controllers.resolve("pi-wan-adaptive", aero="full", models_dir=tmp_path, weights="paper")
+    assert dict(spec.files)["settings"] == str(tmp_path / "pi-wan" / "adaptation.json")
     # physics-dob's file: the aerodynamics' own where there is one
-    assert registry.physics_file(tmp_path, "full") == tmp_path / "physics-dob.json"
-    assert "no " in capsys.readouterr().err
+    with pytest.warns(Notice, match="no "):
+        assert settings_files.physics_file(tmp_path, "full") == tmp_path / "physics-dob.json"
     (tmp_path / "full" / "physics-dob.json").write_text("{}")
-    assert registry.physics_file(tmp_path, "full") == tmp_path / "full" / "physics-dob.json"
+    assert settings_files.physics_file(tmp_path, "full") == tmp_path / "full" / "physics-dob.json"
 
 
 def test_written_files_get_the_usual_permissions(tmp_path):
@@ -470,20 +473,20 @@ def test_physics_dob_under_full_reads_its_own_coefficients_and_the_tuned_setting
     """A root's ``full/physics-dob.json`` (what ``piwan identify --out ROOT/full`` writes: no
     settings) gives the coefficients under ``full``; the settings stay the root's, tuned on the
     basic plant. Without one (as shipped) ``full`` flies the root's coefficients."""
-    shipped = registry.shipped_root()
+    shipped = layout.shipped_root()
     base = json.loads((shipped / "physics-dob.json").read_text())
     (tmp_path / "physics-dob.json").write_text(json.dumps(base))
     own = {"format": 1, "identified": dict(base["identified"], rotor_drag=0.2, aero="full")}
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "physics-dob.json").write_text(json.dumps(own))
     for profile in ("ideal", "mocap"):
-        full = registry.make_estimator("physics-dob", profile=profile, aero="full",
+        full = controllers.make_estimator("physics-dob", profile=profile, aero="full",
                                        models_dir=tmp_path)  # fmt: skip
-        basic = registry.make_estimator("physics-dob", profile=profile, models_dir=tmp_path)
+        basic = controllers.make_estimator("physics-dob", profile=profile, models_dir=tmp_path)
         np.testing.assert_allclose(full.physics.prior.rotor_drag, 0.2)
         np.testing.assert_allclose(basic.physics.prior.cda, base["identified"]["cda"])
         assert full.n_t == basic.n_t == base["profiles"][profile]["params"]["n_t"]
-        as_shipped = registry.make_estimator("physics-dob", profile=profile, aero="full")
+        as_shipped = controllers.make_estimator("physics-dob", profile=profile, aero="full")
         np.testing.assert_allclose(
             as_shipped.physics.prior.rotor_drag, base["identified"]["rotor_drag"]
         )

@@ -13,7 +13,8 @@ from jax.flatten_util import ravel_pytree
 
 import piwan_jax as pw
 from piwan_jax import cli
-from piwan_jax.control import mpc_controller, registry
+from piwan_jax.base.notices import Notice
+from piwan_jax.control import controllers, mpc_controller
 from piwan_jax.estimators import aero_filter, identify
 from piwan_jax.estimators import remainder as remainder_lib
 from piwan_jax.evaluation import prediction
@@ -123,7 +124,7 @@ def test_identify_command_writes_beside_the_models_and_keeps_the_tuned_settings(
     assert record["profiles"]["mocap"] == {"params": {"n_t": 3}}  # kept
     assert record["identified"]["dataset_sha256"] == data_lib.digest(grid_data)
     assert record["identified"]["rotor_drag"] == pytest.approx(out["rotor_drag"])
-    est = registry.make_estimator("physics-dob", models_dir=tmp_path, profile="mocap")
+    est = controllers.make_estimator("physics-dob", models_dir=tmp_path, profile="mocap")
     assert est.kind == "physics" and est.n_t == 3
     np.testing.assert_allclose(float(est.physics.prior.rotor_drag), out["rotor_drag"], rtol=1e-6)
     # a dataset that is not there: one line, exit 2
@@ -280,23 +281,25 @@ def test_pi_wan_physics_trains_and_its_output_stays_inside_what_it_learned(
     loose = np.abs(_largest_at(model.replace(bound="none"), 3.0 * fastest)).max(axis=0)
     assert np.any(loose > on_train)
     for aero in ("basic", "full"):
-        shipped, _, rec = remainder_lib.load(registry.model_directory("pi-wan-physics", aero=aero))
+        shipped, _, rec = remainder_lib.load(
+            controllers.model_directory("pi-wan-physics", aero=aero)
+        )
         assert rec["aero"] == aero
         far = np.abs(_largest_at(shipped, 3.0 * rec["report"]["largest_airspeed"])).max(axis=0)
         assert np.all(far <= np.asarray(rec["report"]["limit"]) + 1e-6)
-    est = registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
+    est = controllers.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
     assert est.kind == "physics" and est.physics.remainder is not None
     np.testing.assert_allclose(float(est.physics.prior.rotor_drag), prior.rotor_drag)
     # bad input: one line, exit 2
     assert cli.main([*argv[:-1], "--channels", "8"]) == 2
     assert "do not apply to pi-wan-physics" in capsys.readouterr().err
     # a root without a model flies the shipped one and says so; a broken file is refused
-    as_shipped = registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "empty")
-    assert "pi-wan-physics flies" in capsys.readouterr().err
+    with pytest.warns(Notice, match="pi-wan-physics flies"):
+        as_shipped = controllers.make_estimator("pi-wan-physics", models_dir=tmp_path / "empty")
     assert as_shipped.physics.remainder is not None
     (out_dir / "remainder.json").write_text("{")
     with pytest.raises(ValueError, match="cannot read the remainder model"):
-        registry.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
+        controllers.make_estimator("pi-wan-physics", models_dir=tmp_path / "root")
 
 
 def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
@@ -307,7 +310,7 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
     ``remainder_at="step"`` the remainder is evaluated at each predicted state and held over
     its step, within 2 mm over 0.2 s; without the remainder the rollout differs, so the term
     is there."""
-    est = registry.make_estimator("pi-wan-physics", aero="full")
+    est = controllers.make_estimator("pi-wan-physics", aero="full")
     x0 = HOVER.at[7:].set(jnp.array([4.0, -1.5, 0.8]))
     st = pw.estimators.disturbance.init(est, x0, HOVER_U)
     st = st.replace(
@@ -373,7 +376,7 @@ def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder
     rounding, one problem and batch-minor alike; physics-dob's step is the earlier model's
     bit for bit."""
     plant = pw.plant.make("jax", aero="full")
-    ctrl = mpc_controller.mpc_controller(name, plant, actuator_model=actuated)
+    ctrl = controllers.mpc_controller(name, plant, actuator_model=actuated)
     ctrl = mpc_controller.with_model_form(ctrl, remainder_at=remainder_at)
     model = ctrl.mpc.dynamics
     x = HOVER.at[3:7].set(nominal.quat_normalize(jnp.array([0.95, 0.1, -0.2, 0.15])))
@@ -443,7 +446,7 @@ def test_with_no_drag_law_physics_dob_is_the_observer(twin_plant):
     """Coefficients zero and the bias held at zero: the law adds nothing, the observer sees
     the plain residual, and the closed loop flies DOB-MPC's (same window and gain, the same
     weights: the families' tuned ones differ)."""
-    dob = registry.make_estimator("dob")
+    dob = controllers.make_estimator("dob")
     filt = aero_filter.make(aero_filter.Coefficients.of(0.0, (0.0, 0.0, 0.0)),
                             {"bias_sigma": 1e-6})  # fmt: skip
     ours = pw.estimators.disturbance.make("physics", gain=dob.gain, n_t=dob.n_t, physics=filt)
@@ -481,7 +484,7 @@ def test_pi_wan_physics_flies_a_short_episode_on_its_shipped_model(twin_plant):
 
 
 def test_one_step_predictions_use_only_the_steps_before(grid_data):
-    est = registry.make_estimator("physics-dob")
+    est = controllers.make_estimator("physics-dob")
     states, inputs, accel = grid_data.states[0], grid_data.inputs[0], grid_data.accel[0]
     preds = pw.estimators.disturbance.one_step_predictions(est, states, inputs, accel)
     k = 60
@@ -491,7 +494,7 @@ def test_one_step_predictions_use_only_the_steps_before(grid_data):
     np.testing.assert_array_equal(np.asarray(preds[: k + 1]), np.asarray(later[: k + 1]))
     assert np.abs(np.asarray(later[k + 1] - preds[k + 1])).max() > 0.1
     # it predicts the label better than the observer's held residual
-    dob = registry.make_estimator("dob")
+    dob = controllers.make_estimator("dob")
     rmse = lambda e: float(jnp.sqrt(jnp.mean((e - accel[1:]) ** 2)))  # noqa: E731
     ours = rmse(preds[1:])
     theirs = rmse(pw.estimators.disturbance.one_step_predictions(dob, states, inputs, accel)[1:])
@@ -505,8 +508,8 @@ def test_along_the_horizon_one_step_is_table_one(full_grid_data):
     re-scored with a held input."""
     data = full_grid_data
     online = {
-        "dob": [registry.make_estimator("dob")],
-        "physics-dob": [registry.make_estimator("physics-dob", aero="full")],
+        "dob": [controllers.make_estimator("dob")],
+        "physics-dob": [controllers.make_estimator("physics-dob", aero="full")],
     }
     steps = prediction.horizon_steps((0.1, 0.4), data.control_dt)
     assert steps == (1, 5, 20)
@@ -530,7 +533,7 @@ def test_along_the_horizon_one_step_is_table_one(full_grid_data):
 def test_along_the_horizon_reads_only_the_past_and_the_stand_in(full_grid_data):
     """Changing the flight after now everywhere but at the stand-in leaves the prediction
     of now for that step unchanged; changing the stand-in moves it."""
-    est = registry.make_estimator("physics-dob", aero="full")
+    est = controllers.make_estimator("physics-dob", aero="full")
     states, inputs, accel = (jnp.asarray(a[:1]) for a in (
         full_grid_data.states, full_grid_data.inputs, full_grid_data.accel))  # fmt: skip
     t, k = 60, 20
@@ -559,8 +562,8 @@ def test_along_the_horizon_the_drag_law_beats_holding_on_a_full_flight():
     )  # fmt: skip
     data = collect.collect(cfg, progress=False)
     online = {
-        "dob": [registry.make_estimator("dob")],
-        "physics-dob": [registry.make_estimator("physics-dob", aero="full")],
+        "dob": [controllers.make_estimator("dob")],
+        "physics-dob": [controllers.make_estimator("physics-dob", aero="full")],
     }
     table = prediction.horizon_table(data, {}, 20, online, (0.4,))
     at = lambda row: table["overall"][row][1]["mean"]  # noqa: E731
@@ -584,7 +587,7 @@ def test_gradients_through_the_physics_dob_loop_match_finite_differences(name, a
         # a short horizon and window, one episode: float64 gradients of the loop compile
         # for minutes on 2 cores at the closed loop's full size
         mpc = mpc_controller.default_mpc(plant, horizon=6, step_lengths=(1.0,))
-        est = registry.make_estimator(name, tuned={"n_t": 4}, aero=aero)
+        est = controllers.make_estimator(name, tuned={"n_t": 4}, aero=aero)
         traj = pw.trajectories.anonymous(pw.trajectories.get("lemniscate"))
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tuning.hand_set(est))
         flat, unravel = ravel_pytree(params)

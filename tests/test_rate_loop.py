@@ -12,7 +12,8 @@ import pytest
 from conftest import LONG_S
 
 import piwan_jax as pw
-from piwan_jax.control import mpc_controller, registry
+from piwan_jax.base.notices import Notice
+from piwan_jax.control import controllers, layout, mpc_controller
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.model import nominal, physics
 from piwan_jax.model.vehicle import QuadParams, closed_loop_bandwidth
@@ -156,21 +157,21 @@ PID_GOLDEN = [0.042044, 0.048572, 1.540046]
 def test_the_plant_keys_find_a_rate_loops_own_model_else_the_p_loops(tmp_path, capsys):
     """The lookup rule's rate-loop level: ``<root>[/<aero>][/pid][/<profile>]``; a PID
     request without a model of its own falls back to the P loop's with a notice."""
-    assert registry.model_path(tmp_path, "pi-wan", "mocap", "full", "pid") == (
+    assert layout.model_path(tmp_path, "pi-wan", "mocap", "full", "pid") == (
         tmp_path / "full" / "pid" / "mocap" / "pi-wan"
     )
     # the default loop is the PID; the P loop's level is the one not written
-    assert registry.model_path(tmp_path, "pi-wan") == tmp_path / "pid" / "pi-wan"
-    assert registry.model_path(tmp_path, "pi-wan", rate_loop="p") == tmp_path / "pi-wan"
+    assert layout.model_path(tmp_path, "pi-wan") == tmp_path / "pid" / "pi-wan"
+    assert layout.model_path(tmp_path, "pi-wan", rate_loop="p") == tmp_path / "pi-wan"
     (tmp_path / "pi-wan").mkdir()
-    assert registry.model_directory("pi-wan", tmp_path) == tmp_path / "pi-wan"  # fallback
+    assert controllers.model_directory("pi-wan", tmp_path) == tmp_path / "pi-wan"  # fallback
     (tmp_path / "pid" / "pi-wan").mkdir(parents=True)
-    assert registry.model_directory("pi-wan", tmp_path) == tmp_path / "pid" / "pi-wan"
-    assert registry.model_directory("pi-wan", tmp_path, rate_loop="p") == tmp_path / "pi-wan"
-    chosen = registry.model_directory("pi-wan", tmp_path, "mocap", "full", "pid")
+    assert controllers.model_directory("pi-wan", tmp_path) == tmp_path / "pid" / "pi-wan"
+    assert controllers.model_directory("pi-wan", tmp_path, rate_loop="p") == tmp_path / "pi-wan"
+    with pytest.warns(Notice, match="mocap full-aero pid-rate-loop"):
+        chosen = controllers.model_directory("pi-wan", tmp_path, "mocap", "full", "pid")
     assert chosen == tmp_path / "pid" / "pi-wan"
-    assert "mocap full-aero pid-rate-loop" in capsys.readouterr().err
-    keys = registry.plant_keys(pw.plant.make("jax", aero="full", rate_loop="pid").params)
+    keys = layout.plant_keys(pw.plant.make("jax", aero="full", rate_loop="pid").params)
     assert keys == {"aero": "full", "rate_loop": "pid"}
 
 
@@ -204,7 +205,7 @@ def test_the_oracle_is_the_floor_under_full_with_the_actuator_model():
         for name in ("oracle", "dob", "physics-dob")
     }
     assert rmse["oracle"] < rmse["dob"] and rmse["oracle"] < rmse["physics-dob"], rmse
-    ctrl = mpc_controller.mpc_controller("oracle", plant, actuator_model=True)
+    ctrl = controllers.mpc_controller("oracle", plant, actuator_model=True)
     assert isinstance(ctrl.mpc.dynamics.inner, mpc_controller.OracleMomentDynamics)
     assert ctrl.mpc.dynamics.actuator_dim == 13 and math.isfinite(rmse["oracle"])
 

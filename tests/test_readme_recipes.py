@@ -14,7 +14,7 @@ import pytest
 
 from piwan_jax import cli
 from piwan_jax.base import io
-from piwan_jax.control import registry
+from piwan_jax.control import layout
 from piwan_jax.learn import collect
 from piwan_jax.logs import rows as flight_log
 from piwan_jax.model import trajectories
@@ -88,7 +88,7 @@ def test_the_own_data_recipe_scores_the_models_it_trained(
 ):  # mjx_plant: `track` flies MJX, whose internals promote ranks
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("PIWAN_CHECKPOINTS", raising=False)
-    shipped = registry.shipped_root()
+    shipped = layout.shipped_root()
     before = io.digest(shipped)
     _write_logs(tmp_path)
     block = _own_data_block((ROOT / "README.md").read_text())
@@ -125,7 +125,7 @@ def test_the_own_data_recipe_scores_the_models_it_trained(
 def test_the_readmes_short_commands_on_shipped_data_run(tmp_path, monkeypatch, capsys, mjx_plant):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("PIWAN_CHECKPOINTS", raising=False)
-    shipped = registry.shipped_root()
+    shipped = layout.shipped_root()
     before = io.digest(shipped)
     short = []
     for argv in readme_commands((ROOT / "README.md").read_text()):

@@ -10,7 +10,7 @@ from conftest import LONG_S
 import piwan_jax as pw
 from piwan_jax import cli
 from piwan_jax.base import defaults
-from piwan_jax.control import mpc_controller, registry
+from piwan_jax.control import controllers, layout, mpc_controller, registry
 from piwan_jax.estimators import disturbance
 from piwan_jax.evaluation import tracking
 
@@ -39,9 +39,9 @@ def test_the_shipped_entries_are_the_shipped_names_and_name_their_terms():
         *defaults.VARIANTS, *defaults.DERIVED,
     ]  # fmt: skip
     assert registry.entry("pi-wan-adaptive").model == "pi-wan"
-    oracle = mpc_controller.mpc_controller("oracle")
-    assert oracle.extra_fields == ("truth",) and mpc_controller.mpc_controller().extra_fields == ()
-    actuated = mpc_controller.mpc_controller("oracle", actuator_model=True)
+    oracle = controllers.mpc_controller("oracle")
+    assert oracle.extra_fields == ("truth",) and controllers.mpc_controller().extra_fields == ()
+    actuated = controllers.mpc_controller("oracle", actuator_model=True)
     assert actuated.extra_fields == ("truth", "actuators")
 
 
@@ -64,7 +64,7 @@ def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
     kw = dict(plant=twin_plant, seconds=LONG_S)
     mine = pw.closed_loop.track(NAME, "warped_ellipse", (5.0, 0.0), **kw)
     # the same episode as the observer given that estimator by hand
-    by_hand = _stiff_observer(registry.Request("dob"))
+    by_hand = _stiff_observer(registry.Request(controllers.resolve("dob")))
     dob = pw.closed_loop.track("dob", "warped_ellipse", (5.0, 0.0), estimator=by_hand, **kw)
     np.testing.assert_array_equal(np.asarray(mine.states), np.asarray(dob.states))
     # the gain it was given counts (the paper's observer: test_sensing's graph, shared)
@@ -87,26 +87,32 @@ def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
 
 
 def test_sources_name_what_each_controller_reads_with_its_checksum(tmp_path):
-    """``registry.sources``: the model directory a learned name resolves to and its checksum,
+    """``ControllerSpec.sources``: the model directory a learned name resolves to and its checksum,
     the coefficients file (and remainder) of the physics controllers, a settings file, and
     nothing for the controllers that read none; the checksum follows the files' bytes."""
     import shutil
 
     from piwan_jax.base import io
 
-    root = registry.shipped_root()
-    found = registry.sources("pi-wan", root, "ideal", "basic", "pid")
+    def sources(name, root=None, profile="ideal", aero="basic", rate_loop=None):
+        spec = controllers.resolve(
+            name, aero=aero, rate_loop=rate_loop, models_dir=root, sensing=profile, weights="paper"
+        )
+        return spec.sources()
+
+    root = layout.shipped_root()
+    found = sources("pi-wan", root, "ideal", "basic", "pid")
     assert found["model"] == str(root / "pid" / "pi-wan")
     assert found["model_sha256"] == io.digest(root / "pid" / "pi-wan")
-    assert registry.sources("nom", root) == {} and registry.sources("oracle", root) == {}
-    assert registry.sources("dob", root)["settings"] == str(root / "dob.json")
-    pwp = registry.sources("pi-wan-physics", root, "ideal", "basic", "pid")
+    assert sources("nom", root) == {} and sources("oracle", root) == {}
+    assert sources("dob", root)["settings"] == str(root / "dob.json")
+    pwp = sources("pi-wan-physics", root, "ideal", "basic", "pid")
     assert pwp["coefficients"] == str(root / "physics-dob.json")
     assert pwp["model"] == str(root / "pid" / "pi-wan-physics")
     mine = tmp_path / "pi-wan"
     shutil.copytree(root / "pid" / "pi-wan", mine)
-    assert registry.sources(str(mine))["model_sha256"] == found["model_sha256"]
+    assert sources(str(mine))["model_sha256"] == found["model_sha256"]
     (mine / "model.json").write_text((mine / "model.json").read_text() + " ")
-    assert registry.sources(str(mine))["model_sha256"] != found["model_sha256"]
+    assert sources(str(mine))["model_sha256"] != found["model_sha256"]
     with pytest.raises(ValueError, match="nothing at"):
         io.digest(tmp_path / "absent")

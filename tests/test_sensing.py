@@ -10,7 +10,7 @@ import pytest
 from conftest import LONG_S, SHORT_S, stored_jit
 
 import piwan_jax as pw
-from piwan_jax.control import mpc_controller, types
+from piwan_jax.control import controllers, mpc_controller, types
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop import scenarios
 from piwan_jax.model import vehicle
@@ -116,7 +116,7 @@ def test_latencies_are_exactly_the_set_number_of_steps(twin_plant):
     delayed = sensing.resolve("mocap", {"actuation_delay": 0.01})
     onboard = sensing.onboard(delayed, twin_plant.params)
     assert onboard.delay == 5 and onboard.split == (0, 5) and onboard.lead == pytest.approx(0.01)
-    ctrl = mpc_controller.mpc_controller("nom", twin_plant).with_onboard(onboard)
+    ctrl = controllers.mpc_controller("nom", twin_plant).with_onboard(onboard)
     assert ctrl.onboard.delay == 5 and ctrl.lead == pytest.approx(0.01)
     hooks = sensing.hooks(sensing.resolve("ideal", {"actuation_delay": 0.01}), twin_plant.params)
     res = cl.run(
@@ -153,7 +153,7 @@ def test_ideal_is_the_loop_without_sensing_bit_for_bit():
     # values were flown with, not the tuned ones and the PID of today's default.
     twin_plant = pw.plant.make("jax", rate_loop="p")
     est = pw.estimators.disturbance.make("dob")
-    ctrl = mpc_controller.mpc_controller("dob", twin_plant, estimator=est, weights="paper")
+    ctrl = controllers.mpc_controller("dob", twin_plant, estimator=est, weights="paper")
     sc = [scenarios.scenario("warped_ellipse", (5.0, 0.0))]
     plain = cl.run(twin_plant, ctrl, sc, seconds=LONG_S)
     ideal = cl.run(twin_plant, ctrl, sc, seconds=LONG_S, sensing="ideal")
@@ -220,7 +220,7 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
     """``mpc_every=3``: between solves the commands are the last solution's next inputs;
     ``estimator_period=0.2``: the disturbance handed to the MPC changes every 10 steps."""
     prof = sensing.resolve("ideal", {"mpc_every": 3, "estimator_period": 0.2})
-    ctrl = mpc_controller.mpc_controller("dob", twin_plant).with_onboard(
+    ctrl = controllers.mpc_controller("dob", twin_plant).with_onboard(
         sensing.onboard(prof, twin_plant.params)
     )
     assert ctrl.onboard.solve_every == 3 and ctrl.estimator.every == 10
@@ -247,7 +247,7 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
 def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
     """The oracle's model residual is the plant's own acceleration error (hover in wind,
     with a payload and extra drag), and it tracks better than the observer."""
-    ctrl = mpc_controller.mpc_controller("oracle", twin_plant)
+    ctrl = controllers.mpc_controller("oracle", twin_plant)
     dyn = ctrl.mpc.dynamics
     x = pw.nominal.hover_state((0.0, 0.0, 1.0))
     for wind, mass, drag in (((5.0, 0.0, 0.0), 1.0, 1.0), ((2.0, -3.0, 0.0), 1.2, 1.3)):

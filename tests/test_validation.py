@@ -11,7 +11,7 @@ import pytest
 
 import piwan_jax as pw
 from piwan_jax import cli
-from piwan_jax.control import mpc, registry
+from piwan_jax.control import controllers, layout, mpc
 from piwan_jax.estimators import disturbance
 from piwan_jax.learn import collect, train
 from piwan_jax.learn import dataset as data_lib
@@ -19,7 +19,7 @@ from piwan_jax.loop import closed_loop, scenarios
 from piwan_jax.model import checkpoint, nominal
 
 HOVER = np.asarray(nominal.hover_state())
-SHIPPED = registry.checkpoint_root() / "pi-wan"
+SHIPPED = layout.checkpoint_root() / "pi-wan"
 
 
 def _state(**changes):
@@ -55,7 +55,7 @@ API_CASES = {
     "estimator-kind": (lambda: disturbance.make("kalman"), "kind"),
     "estimator-gain": (lambda: disturbance.make("dob", gain=[1.0, 2.0]), "gain"),
     "estimator-window": (lambda: disturbance.make("dob", n_t=0), "positive integers"),
-    "model-seed": (lambda: registry.make_estimator("pi-wan", seed=99), "seed must be"),
+    "model-seed": (lambda: controllers.make_estimator("pi-wan", seed=99), "seed must be"),
     "wind-type": (lambda: closed_loop.track("nom", "circle", "fast"), "wind must"),
     "wind-range": (lambda: pw.wind.constant(40.0, 0.0), "within"),
     "wind-nan": (lambda: pw.wind.constant(np.nan, 0.0), "finite"),

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import piwan_jax as pw
+from piwan_jax.control import controllers, mpc_controller
 from piwan_jax.control import mpc as mpc_lib
-from piwan_jax.control import mpc_controller, registry
 from piwan_jax.learn import tuning
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.model import dynamics
@@ -34,24 +34,32 @@ def _root(tmp_path, q_off=2.0, q_on=3.0):
     return tmp_path
 
 
+def _scales(name, actuator_model, root):
+    return controllers.resolve(name, models_dir=root, actuator_model=actuator_model).scales
+
+
+def _best(name, root, aero="basic"):
+    return controllers.resolve(name, aero=aero, models_dir=root, actuator_model="best")
+
+
 def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twin_plant):
     root = _root(tmp_path)
     paper = mpc_lib.Weights.paper()
-    assert registry.tuned_scales("dob", False, root) == ((2.0,) * 10, (0.5,) * 4)
+    assert _scales("dob", "off", root) == ((2.0,) * 10, (0.5,) * 4)
     # one set per family: every held-estimate controller reads the held family's
-    assert registry.tuned_scales("pi-wan-adaptive", True, root) == ((3.0,) * 10, (0.25,) * 4)
-    assert registry.tuned_scales("physics-dob", False, root) is None  # none tuned: the paper's
-    assert registry.tuned_scales("dob", False, tmp_path / "elsewhere") is None
+    assert _scales("nom", "on", root) == ((3.0,) * 10, (0.25,) * 4)
+    assert _scales("physics-dob", "off", root) is None  # none tuned: the paper's
+    assert _scales("dob", "off", tmp_path / "elsewhere") is None
 
     def weights(**kw):
-        ctrl = mpc_controller.mpc_controller("dob", twin_plant, models_dir=root, **kw)
+        ctrl = controllers.mpc_controller("dob", twin_plant, models_dir=root, **kw)
         return ctrl.mpc.weights, ctrl.mpc.dynamics
 
     w, dyn = weights()
     np.testing.assert_allclose(w.q, 2.0 * np.asarray(paper.q))
     np.testing.assert_allclose(w.qf, 2.0 * np.asarray(paper.q))
     np.testing.assert_allclose(w.r, 0.5 * np.asarray(paper.r))
-    w, dyn = weights(actuator_model=True)
+    w, dyn = weights(actuator_model="on")
     assert isinstance(dyn, dynamics.ActuatedDynamics)
     np.testing.assert_allclose(w.q, 3.0 * np.asarray(paper.q))
     np.testing.assert_allclose(weights(weights="paper")[0].q, paper.q)
@@ -59,7 +67,7 @@ def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twi
     np.testing.assert_allclose(weights(weights=mine)[0].q, 4.0 * np.asarray(paper.q))
     # a given optimiser keeps its own weights
     given = mpc_controller.default_mpc(twin_plant)
-    ctrl = mpc_controller.mpc_controller("dob", twin_plant, mpc=given, models_dir=root)
+    ctrl = controllers.mpc_controller("dob", twin_plant, mpc=given, models_dir=root)
     np.testing.assert_allclose(ctrl.mpc.weights.q, paper.q)
     # the traced form (tuning's) equals the host one
     traced = mpc_lib.Weights.scaled(pw.base.pytrees.array(np.full(10, 2.0)), np.full(4, 0.5))
@@ -68,41 +76,46 @@ def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twi
 
 def test_bad_weights_and_actuator_settings_are_refused_at_the_boundary(tmp_path, twin_plant):
     with pytest.raises(ValueError, match="weights must be one of tuned, paper"):
-        mpc_controller.mpc_controller("nom", twin_plant, weights="tight")
+        controllers.mpc_controller("nom", twin_plant, weights="tight")
     with pytest.raises(ValueError, match="weights must be one of"):
         cl.FlightSettings(weights="tight")
-    with pytest.raises(ValueError, match="actuator_model must be True, False or one of"):
+    with pytest.raises(ValueError, match="actuator_model must be one of off, on, best"):
         cl.FlightSettings(actuator_model="sometimes")
     bad = {"families": {"held": {"off": {"params": {"q_scale": [1.0] * 9, "r_scale": [1] * 4}}}}}
     (tmp_path / "weights.json").write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="10 positive q_scale and 4 positive r_scale"):
-        registry.tuned_scales("nom", False, tmp_path)
+        _scales("nom", "off", tmp_path)
     (tmp_path / "weights.json").write_text("{not json")
     with pytest.raises(ValueError, match="cannot read tuned MPC weights"):
-        registry.tuned_scales("nom", False, tmp_path)
+        _scales("nom", "off", tmp_path)
+    (tmp_path / "weights.json").write_text(json.dumps({"format": 2}))
+    with pytest.raises(ValueError, match="has format 2; this piwan_jax reads format 1"):
+        _scales("nom", "off", tmp_path)
 
 
 def test_best_is_each_controllers_better_setting_on_the_training_cells(tmp_path):
     root = _root(tmp_path)
-    assert registry.best_actuator_model("dob", root) is True
-    assert registry.best_actuator_model("nom", root) is False
-    assert registry.best_actuator_model("oracle", root) is False  # no entry: off
+    assert _best("dob", root).actuator_model is True
+    assert _best("nom", root).actuator_model is False
+    assert _best("oracle", root).actuator_model is False  # no entry: off
     # one table per plant law, the basic plant's where a law has none
-    assert registry.best_actuator_model("nom", root, aero="full") is True
-    assert registry.best_actuator_model("dob", root, aero="full") is False
-    assert registry.best_actuator_model("dob", root, aero="other") is True
-    resolve = registry.resolve_actuator_model
-    assert [resolve("dob", v, root) for v in (True, False, "on", "off", "best")] == [
-        True, False, True, False, True
-    ]  # fmt: skip
-    assert resolve("nom", "best", root) is False
+    assert _best("nom", root, aero="full").actuator_model is True
+    assert _best("dob", root, aero="full").actuator_model is False
+    assert _best("dob", root, aero="other").actuator_model is True
+    # the one spelling; True/False kept one release, with a DeprecationWarning
+    resolve = lambda v: controllers.resolve("dob", models_dir=root, actuator_model=v)  # noqa: E731
+    assert [resolve(v).actuator_model for v in ("on", "off", "best")] == [True, False, True]
+    for flag in (True, False):
+        with pytest.warns(DeprecationWarning, match=f"actuator_model={flag} is deprecated"):
+            assert resolve(flag).actuator_model is flag
     with pytest.raises(ValueError, match="one of off, on, best"):
-        resolve("nom", "both", root)
+        resolve("both")
     from piwan_jax.evaluation import tracking
 
     settings = cl.FlightSettings(actuator_model="best", models_dir=root)
-    assert tracking.actuator_record(settings, ["nom", "dob"]) == {"nom": False, "dob": True}
-    assert tracking.actuator_record(cl.FlightSettings(actuator_model=True), ["nom"]) is True
+    flown = {n: {"spec": _best(n, root)} for n in ("nom", "dob")}
+    assert tracking.actuator_record(settings, flown) == {"nom": False, "dob": True}
+    assert tracking.actuator_record(cl.FlightSettings(actuator_model="on"), flown) is True
 
 
 def test_the_command_takes_on_off_best_and_the_weights():
@@ -111,10 +124,10 @@ def test_the_command_takes_on_off_best_and_the_weights():
 
     parser = build_parser()
     parse = lambda *a: parser.parse_args(["track", "--backend", "jax", *a])  # noqa: E731
-    assert parse().actuator_model is False and parse().weights == "tuned"
-    assert parse("--actuator-model").actuator_model is True
-    assert parse("--actuator-model", "on").actuator_model is True
-    assert parse("--actuator-model", "off").actuator_model is False
+    assert parse().actuator_model == "off" and parse().weights == "tuned"
+    assert parse("--actuator-model").actuator_model == "on"
+    assert parse("--actuator-model", "on").actuator_model == "on"
+    assert parse("--actuator-model", "off").actuator_model == "off"
     best = parse("--actuator-model", "best", "--weights", "paper")
     assert best.actuator_model == "best" and best.weights == "paper"
     assert _actuator_flag(best) == " --actuator-model best --weights paper"
@@ -132,7 +145,7 @@ def test_tuning_flies_its_loss_through_the_actuator_model_when_asked(twin_plant)
     """``TuneConfig.actuator_model`` reaches the compiled step and the loss's controller."""
     cfg = tuning.TuneConfig(steps=1, learn_gain=False, actuator_model=True)
     assert tuning._Step.of(cfg, "dob").actuator_model is True
-    est = registry.make_estimator("dob")
+    est = controllers.make_estimator("dob")
     mpc = mpc_controller.default_mpc(twin_plant)
     params = tuning.hand_set(est)
     on = tuning.controller(params, twin_plant, mpc, est, name="dob", actuator_model=True)

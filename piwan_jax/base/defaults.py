@@ -56,7 +56,7 @@ DEFAULT_SENSING = "ideal"
 # The plant's body-rate loop (``vehicle.QuadParams.rate_loop``): PX4's PID by default (a real
 # autopilot's integrator rejects steady moments); "p" is the proportional loop every result
 # before issue 46 was flown with. The model layout does not write the "p" level
-# (``registry.model_path``: the models of that loop were trained before the PID existed).
+# (``layout.model_path``: the models of that loop were trained before the PID existed).
 DEFAULT_RATE_LOOP = "pid"
 UNWRITTEN_RATE_LOOP = "p"
 

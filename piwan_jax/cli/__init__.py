@@ -93,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from piwan_jax.base import graphs, hosts, io
+    from piwan_jax.base import graphs, hosts, io, notices
 
+    notices.show_plainly()  # a fallback's notice: its text alone on stderr
     if os.environ.get("PIWAN_XLA_DEFAULTS", "0") != "1":
         try:
             io.fast_compile_cpu()  # compiles in 0.8-0.9x the time, runs as fast

@@ -90,7 +90,7 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 def _actuator_flag(args) -> str:
     """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
     commands a caption repeats)."""
-    flag = {True: " --actuator-model", "best": " --actuator-model best"}.get(
+    flag = {"on": " --actuator-model", "best": " --actuator-model best"}.get(
         args.actuator_model, ""
     )
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
@@ -98,17 +98,22 @@ def _actuator_flag(args) -> str:
 
 def _actuator_words(args) -> str:
     """``, the actuator model`` when it was given (for the captions that describe a run)."""
-    words = {True: ", the actuator model", "best": ", each its better actuator-model setting"}
+    words = {"on": ", the actuator model", "best": ", each its better actuator-model setting"}
     return words.get(args.actuator_model, "") + (
         ", the paper's weights" if getattr(args, "weights", "tuned") == "paper" else ""
     )
 
 
-def _actuator_choice(text: str):
-    choices = {"on": True, "off": False, "best": "best"}
-    if text not in choices:
+def _actuator_choice(text: str) -> str:
+    if text not in defaults.ACTUATOR_MODELS:
         raise argparse.ArgumentTypeError(f"--actuator-model takes on, off or best, got {text!r}")
-    return choices[text]
+    return text
+
+
+def _actuator_json(args):
+    """``--actuator-model`` as the JSON of a command records it: ``true``/``false``, or
+    ``"best"``."""
+    return {"on": True, "off": False}.get(args.actuator_model, args.actuator_model)
 
 
 # How many controller/law pairs of checkpoints/weights.json's actuator table fly the
@@ -121,8 +126,8 @@ def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> No
     p.add_argument(
         "--actuator-model",
         nargs="?",
-        const=True,
-        default=False,
+        const="on",
+        default="off",
         type=_actuator_choice,
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "

@@ -10,6 +10,7 @@ from piwan_jax.base import defaults
 from piwan_jax.cli.common import (
     _MODELS_HELP,
     _actuator_flag,
+    _actuator_json,
     _actuator_words,
     _add_actuator_arg,
     _add_models_arg,
@@ -58,7 +59,7 @@ def _cmd_reproduce(args) -> int:
     report = reproduce.run(
         args.profile, args.out, backend=args.backend, reference=args.reference,
         sensing=_sensing(args), sensing_seeds=args.sensing_seeds,
-        actuator_model=args.actuator_model, aero=args.aero, rate_loop=args.rate_loop,
+        actuator_model=_actuator_json(args), aero=args.aero, rate_loop=args.rate_loop,
     )  # fmt: skip
     from piwan_jax.base import hosts
 
@@ -223,7 +224,7 @@ def _setup_evaluate(sub) -> None:
 
 
 def _cmd_evaluate(args) -> int:
-    from piwan_jax.control import registry
+    from piwan_jax.control import layout
 
     if not (args.prediction or args.tracking or args.matrix or args.flight):
         raise ValueError(
@@ -234,7 +235,7 @@ def _cmd_evaluate(args) -> int:
         _evaluate_flight(args)
         if not (args.prediction or args.tracking or args.matrix):
             return 0
-    root = registry.checkpoint_root(args.models)
+    root = layout.checkpoint_root(args.models)
     if args.matrix:
         _evaluate_matrix(args, root)
     if args.tracking:
@@ -324,7 +325,7 @@ def _evaluate_matrix(args, root: Path) -> None:
 
 
 def _evaluate_prediction(args, root: Path) -> None:
-    from piwan_jax.control import registry
+    from piwan_jax.control import controllers
     from piwan_jax.learn import collect, dataset
 
     asked = getattr(args, "aero", "basic")
@@ -337,7 +338,7 @@ def _evaluate_prediction(args, root: Path) -> None:
     aero, rate_loop = (test.aero, test.rate_loop) if test is not None else (asked, rate_loop)
     keys = (args.sensing, aero, rate_loop)
     # Only under --models (the one lookup rule), found before any test data is collected.
-    dirs = {v: registry.model_directory(v, root, *keys) for v in defaults.VARIANTS}
+    dirs = {v: controllers.model_directory(v, root, *keys) for v in defaults.VARIANTS}
     trained = {v: checkpoint.load_model(d) for v, d in dirs.items() if d.is_dir()}
     if not trained:
         raise ValueError(

@@ -7,6 +7,7 @@ import time
 from piwan_jax.base import defaults
 from piwan_jax.cli.common import (
     _actuator_flag,
+    _actuator_json,
     _actuator_words,
     _add_flight_args,
     _add_models_arg,
@@ -77,11 +78,11 @@ def _cmd_demo(args) -> int:
         "rmse": rmse,
         "reduction_percent": 100.0 * (1.0 - rmse["pi-wan"] / rmse["nom"]),
         "reference": args.reference,
-        "actuator_model": args.actuator_model,
+        "actuator_model": _actuator_json(args),
         "weights": args.weights,
         "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
-        "checkpoints": str(pw.control.registry.checkpoint_root(args.models)),
+        "checkpoints": str(pw.control.layout.checkpoint_root(args.models)),
     }
     if args.out:
         caption = (
@@ -213,7 +214,6 @@ def _cmd_track(args) -> int:
     from piwan_jax.evaluation import plots
 
     traj = pw.trajectories.resolve(args.trajectory)
-    pw.control.registry.check(args.controller)
     wind = _make_wind(args)
     plant = _plant(args)
     sensing = _sensing(args)
@@ -236,9 +236,7 @@ def _cmd_track(args) -> int:
         "drag_scale": args.drag_scale,
         "backend": args.backend,
         "reference": args.reference,
-        "actuator_model": pw.control.registry.resolve_actuator_model(
-            args.controller, args.actuator_model, args.models, plant.params.aero
-        ),
+        "actuator_model": result.spec.actuator_model,
         "weights": args.weights,
         "sensing": _sensing_json(args, plant),
         "rmse": rmse,

@@ -70,7 +70,7 @@ def _setup_train(sub) -> None:
 
 def _cmd_train_remainder(args) -> int:
 
-    from piwan_jax.control import registry
+    from piwan_jax.control import controllers
     from piwan_jax.estimators import remainder
     from piwan_jax.learn import dataset as data
     from piwan_jax.learn import train_remainder
@@ -80,7 +80,7 @@ def _cmd_train_remainder(args) -> int:
         raise ValueError(
             f"{', '.join(unused)} do not apply to pi-wan-physics (an MLP of the state)"
         )
-    prior, _ = registry.identified_prior(args.prior)
+    prior, _ = controllers.identified_prior(args.prior)
     overrides = {"seed": int(args.seeds[0])}
     for name in ("epochs", "steps_per_epoch", "batch_size", "lam", "bound", "inputs", "rates"):
         value = getattr(args, name)
@@ -121,18 +121,18 @@ def _cmd_train_remainder(args) -> int:
 
 def _default_out(args, dataset) -> str:
     """``--out`` when given, else the first level of the registry's lookup rule for the
-    plant and sensing the data were flown under (``registry.model_path``) in the user's root
+    plant and sensing the data were flown under (``layout.model_path``) in the user's root
     ``defaults.USER_MODELS``, never the shipped ``checkpoints/``: a model trained on the
     PID's data lands where a PID flight with ``--models runs/models`` looks for it."""
     if args.out is None:
         import json
 
-        from piwan_jax.control import registry
+        from piwan_jax.control import layout
 
         sensing = json.loads(dataset.meta or "{}").get("sensing")
         profile = sensing.get("profile", "ideal") if isinstance(sensing, dict) else "ideal"
         args.out = str(
-            registry.model_path(
+            layout.model_path(
                 defaults.USER_MODELS, args.variant, profile, dataset.aero, dataset.rate_loop
             )
         )

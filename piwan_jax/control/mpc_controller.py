@@ -10,8 +10,8 @@ force models; with the actuator model also the law's moments and a payload's ine
 rates, ``OracleMomentDynamics``).
 
 Also here: the disturbance-aware reference (what the MPC tracks with ``reference="aware"``)
-and ``mpc_controller``, the one constructor of every named controller (the closed loop's
-entry points and ``tuning`` both build through it).
+and ``assemble``, the one constructor of the controller from an optimiser and an estimator
+(``controllers.build`` makes a named one through it, ``tuning`` its traced one).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from flax import struct
 
 from piwan_jax.base import defaults, linalg, pytrees
 from piwan_jax.control import mpc as mpc_lib
-from piwan_jax.control import registry
 from piwan_jax.control.types import ControlInfo, Observation, Onboard, Reference
 from piwan_jax.estimators import aero_filter
 from piwan_jax.estimators import disturbance as disturbance_lib
@@ -827,79 +826,36 @@ def check_correction(correction) -> jax.Array:
     return jnp.broadcast_to(jnp.asarray(correction, jnp.float32), (3,))
 
 
-def model_term(controller: str, est: disturbance_lib.Estimator) -> HeldTerm:
-    """The prediction model's term of ``controller`` (its registry entry's), physics-dob's
-    law for any estimator of kind ``physics``."""
-    term = registry.term_of(controller)
+def model_term(term: str, est: disturbance_lib.Estimator) -> HeldTerm:
+    """The prediction model's term ``term`` (a ``registry.TERM_NAMES`` name: an entry's),
+    physics-dob's law for any estimator of kind ``physics``."""
     if term != "oracle" and est.kind == "physics":
         return TERMS["physics"]
     return TERMS[term]
 
 
-def mpc_controller(
-    controller: str = "nom",
+def assemble(
+    mpc: mpc_lib.MPC,
+    est: disturbance_lib.Estimator,
+    term: str = "held",
     plant=None,
     *,
-    mpc: mpc_lib.MPC | None = None,
-    estimator: disturbance_lib.Estimator | None = None,
-    correction=None,
-    models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    profile: str = defaults.DEFAULT_SENSING,
-    actuator_model: bool | str = False,
-    weights: str | mpc_lib.Weights = "tuned",
+    actuator_model: bool = False,
+    correction=None,
 ) -> MPCController:
-    """The MPC controller named ``controller`` (or a model directory) on ``plant``.
-
-    Args:
-      controller: a name of ``defaults.CONTROLLERS`` or a model directory.
-      plant: whose control period, physics step and thrust bound it uses (the twin's by
-        default).
-      mpc: the optimiser (``default_mpc(plant)`` by default); its prediction model is
-        replaced by what the estimator or the oracle needs.
-      estimator: overrides the default disturbance estimator of the name
-        (``registry.make_estimator``).
-      correction: ``(3,)`` m/s^2, a constant acceleration added to the prediction model.
-      models_dir: where named variants are loaded from (``disturbance_registry``).
-      reference: ``"aware"`` or ``"paper"`` (see ``MPCController``).
-      profile: the sensing profile whose model a learned name loads (with the plant's
-        aerodynamics: ``registry.model_directory``).
-      actuator_model: predict through the plant's actuators (``dynamics.ActuatedDynamics``: the
-        rotors' lag on the thrust, the body-rate loop through the same rotors, once per
-        physics step) rather than taking the commands as applied; ``"on"``, ``"off"``, or
-        ``"best"``: the controller's better setting for the plant's law on the training cells
-        (``registry.best_actuator_model``).
-      weights: the MPC's cost weights: ``"tuned"`` (the default) those its family was tuned
-        to through the loop with this ``actuator_model`` (``registry.tuned_scales``: the
-        root's ``weights.json``; the paper's where it has none), ``"paper"`` the paper's, or
-        an ``mpc.Weights``. A given ``mpc`` keeps its own weights unless ``weights`` is an
-        ``mpc.Weights``.
-    """
+    """The MPC controller of an optimiser ``mpc`` (at the weights it flies) and an estimator
+    ``est`` on ``plant`` (whose ``params`` alone are read; ``None``: the default vehicle):
+    the prediction model ``term`` needs (``model_term``), through the plant's actuators with
+    ``actuator_model`` (``dynamics.ActuatedDynamics``: the rotors' lag on the thrust, the
+    body-rate loop through the same rotors, once per physics step). What
+    ``controllers.build`` makes of a resolved spec, and what tuning builds inside its traced
+    loss."""
     check_reference(reference)
     params = _params(plant)
-    actuator_model = registry.resolve_actuator_model(
-        controller, actuator_model, models_dir, params.aero
-    )
-    if isinstance(weights, str) and weights not in defaults.WEIGHTS:
-        raise ValueError(f"weights must be one of {', '.join(defaults.WEIGHTS)} or an mpc.Weights")
-    est = (
-        registry.make_estimator(
-            controller, models_dir=models_dir, profile=profile, **registry.plant_keys(params)
-        )
-        if estimator is None
-        else estimator
-    )
-    term = model_term(controller, est)
-    if mpc is None:
-        mpc = default_mpc(plant)
-        tuned = weights == "tuned"
-        scales = registry.tuned_scales(controller, actuator_model, models_dir) if tuned else None
-        if scales is not None:
-            mpc = mpc.replace(weights=mpc_lib.Weights.scaled(*map(np.asarray, scales)))
-    if isinstance(weights, mpc_lib.Weights):
-        mpc = mpc.replace(weights=weights)
+    term_ = model_term(term, est)
     mpc = prediction_mpc(mpc, est)
-    mpc = mpc.replace(dynamics=term.dynamics(mpc, est, params))
+    mpc = mpc.replace(dynamics=term_.dynamics(mpc, est, params))
     if actuator_model:
         # the plant's rate loop, once per physics step (``dynamics.actuator_system``)
         mpc = mpc.replace(dynamics=dynamics.for_vehicle(mpc.dynamics, params))
@@ -909,5 +865,5 @@ def mpc_controller(
         correction=check_correction(correction),
         onboard=Onboard(control_dt=params.control_dt, physics_dt=params.physics_dt),
         reference=reference,
-        term=term,
+        term=term_,
     )

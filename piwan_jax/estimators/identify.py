@@ -12,7 +12,7 @@ eliminated first (a Schur complement) and the step costs one 4x4 solve plus one 
 episode, however many episodes there are.
 
 The result is written beside the models, in ``physics-dob.json`` of a checkpoint root
-(``registry.physics_file``), with the command and the dataset's checksum; the
+(``settings_files.physics_file``), with the command and the dataset's checksum; the
 filter settings the tuning chose per sensing profile live in the same file and are kept
 when the coefficients are rewritten.
 """

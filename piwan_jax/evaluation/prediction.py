@@ -16,7 +16,7 @@ import json
 import numpy as np
 
 from piwan_jax.base import defaults
-from piwan_jax.control import registry
+from piwan_jax.control import controllers, registry
 from piwan_jax.learn import dataset as data_lib
 from piwan_jax.model import trajectories
 
@@ -52,13 +52,17 @@ def online_estimators(
     if "pi-wan" in trained:
         model = trained["pi-wan"]
         out[ONLINE_ROW] = [
-            registry.make_estimator("pi-wan-adaptive", seed=s, model=model, models_dir=models_dir)
+            controllers.make_estimator(
+                "pi-wan-adaptive", seed=s, model=model, models_dir=models_dir
+            )
             for s in range(model.seeds)
         ]
-    out["dob"] = [registry.make_estimator("dob")]
-    out["physics-dob"] = [registry.make_estimator("physics-dob", models_dir=models_dir, aero=aero)]
+    out["dob"] = [controllers.make_estimator("dob")]
+    out["physics-dob"] = [
+        controllers.make_estimator("physics-dob", models_dir=models_dir, aero=aero)
+    ]
     out[defaults.PHYSICS_VARIANT] = [
-        registry.make_estimator(
+        controllers.make_estimator(
             defaults.PHYSICS_VARIANT, models_dir=models_dir, aero=aero, rate_loop=rate_loop
         )
     ]
@@ -69,7 +73,7 @@ def row_sources(
     rows, models_dir=None, profile: str = "ideal", aero: str = "basic",
     rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> dict:  # fmt: skip
-    """``{row: what it read}`` for the rows of a prediction table (``registry.sources``: the
+    """``{row: what it read}`` for the rows of a prediction table (``ControllerSpec.sources``: the
     model directory or file and its checksum; ``{}`` for the nominal model), resolved as
     ``online_estimators`` and the variants' lookup build them, so a record says which models
     it scored."""
@@ -79,7 +83,14 @@ def row_sources(
         name = named.get(row, row)
         # the physics rows are built with their ideal-sensing settings (online_estimators)
         own = "ideal" if registry.term_of(name) == "physics" else profile
-        out[row] = {} if name == "nom" else registry.sources(name, models_dir, own, aero, rate_loop)
+        if name == "nom":
+            out[row] = {}
+            continue
+        spec = controllers.resolve(
+            name, aero=aero, rate_loop=rate_loop, models_dir=models_dir, sensing=own,
+            weights="paper",
+        )  # fmt: skip
+        out[row] = spec.sources()
     return out
 
 
@@ -286,7 +297,7 @@ def horizon_estimators(
     if "pi-wan" in trained:
         model = trained["pi-wan"]
         out["pi-wan-horizon"] = [
-            registry.make_estimator("pi-wan-horizon", seed=s, model=model, models_dir=models_dir)
+            controllers.make_estimator("pi-wan-horizon", seed=s, model=model, models_dir=models_dir)
             for s in range(model.seeds)
         ]
     return out

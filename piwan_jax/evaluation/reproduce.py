@@ -22,6 +22,7 @@ import numpy as np
 from piwan_jax.base import defaults
 from piwan_jax.base import io as io_lib
 from piwan_jax.control import mpc_controller
+from piwan_jax.control.config import spelled
 from piwan_jax.evaluation import plots, prediction
 from piwan_jax.evaluation import tracking as evaluate
 from piwan_jax.learn import collect, train
@@ -99,13 +100,13 @@ def figures(
     ``prediction.png`` (predicted against true v' on warped_ellipse at 5 m/s, every
     variant's seed-0 model) and ``prediction_rmse.png`` (Table I as bars, from
     ``out/table1.json``). Named controllers resolve to the models under ``models_dir``
-    (``registry.checkpoint_root``), flying ``reference`` MPC references; ``how`` is
+    (``layout.checkpoint_root``), flying ``reference`` MPC references; ``how`` is
     prepended to every caption."""
     out = Path(out)
     wind = wind_lib.constant(*defaults.PAPER_WIND)
     flight = dict(
         plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
-        actuator_model=actuator_model, sensing=sensing, weights=weights,
+        actuator_model=spelled(actuator_model), sensing=sensing, weights=weights,
     )  # fmt: skip
     runs = {
         c: closed_loop.track_many(c, list(FIGURE_TRAJECTORIES), [wind] * 3, **flight)
@@ -181,11 +182,11 @@ class _Run:
     def model_dir(self, variant: str) -> Path:
         """Where a variant trained on this run's data goes: the first level of the registry's
         lookup rule for this run's sensing profile, aerodynamics and rate loop
-        (``registry.model_path``: ``checkpoints[/<aero>][/pid][/<profile>]/<variant>``)."""
-        from piwan_jax.control import registry
+        (``layout.model_path``: ``checkpoints[/<aero>][/pid][/<profile>]/<variant>``)."""
+        from piwan_jax.control import layout
 
-        return registry.model_path(
-            self.ckpt, variant, self.sensing.profile, **registry.plant_keys(self.plant.params)
+        return layout.model_path(
+            self.ckpt, variant, self.sensing.profile, **layout.plant_keys(self.plant.params)
         )
 
     def provenance(self, dataset: data_lib.Dataset) -> dict:
@@ -301,7 +302,7 @@ def _identify_stage(run: _Run, dataset: data_lib.Dataset) -> None:
     """physics-dob's coefficients fitted to this run's training data, into the run's
     checkpoint root; the filter settings tuned per sensing profile are the shipped ones (as
     DOB-MPC flies the shipped ``dob.json``)."""
-    from piwan_jax.control import registry
+    from piwan_jax.control import layout
     from piwan_jax.estimators import identify
 
     target = run.ckpt / identify.FILE
@@ -311,7 +312,7 @@ def _identify_stage(run: _Run, dataset: data_lib.Dataset) -> None:
             return
         entry = identify.report(identify.identify(dataset), dataset)
         entry.update(identify.provenance(run.provenance(dataset)))
-        shipped = identify.read(registry.shipped_root() / identify.FILE)
+        shipped = identify.read(layout.shipped_root() / identify.FILE)
         for profile, tuned in shipped.get("profiles", {}).items():
             identify.write(target, profile=profile, entry=tuned)
         identify.write(target, identified=entry)
@@ -323,7 +324,7 @@ def _remainder_stage(run: _Run, dataset: data_lib.Dataset) -> None:
     """pi-wan-physics' remainder, learned on this run's training data against the
     coefficients the identify stage fitted to it (the paper profile: the shipped model's
     protocol; the others: their epochs)."""
-    from piwan_jax.control import registry
+    from piwan_jax.control import controllers
     from piwan_jax.estimators import identify
     from piwan_jax.estimators import remainder as remainder_lib
     from piwan_jax.learn import train_remainder
@@ -339,7 +340,7 @@ def _remainder_stage(run: _Run, dataset: data_lib.Dataset) -> None:
     def fn():
         if (target / remainder_lib.FILE).is_file():
             return
-        prior, prior_file = registry.identified_prior(run.ckpt / identify.FILE)
+        prior, prior_file = controllers.identified_prior(run.ckpt / identify.FILE)
         model, report = train_remainder.fit(dataset, prior, cfg)
         meta = {**run.provenance(dataset), "prior_file": str(prior_file), "report": report}
         remainder_lib.save(target, model, prior, meta)
@@ -382,7 +383,8 @@ def _table2_stage(run: _Run) -> dict:
     def fn():
         table = evaluate.tracking_table(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            reference=run.reference, actuator_model=spelled(run.actuator_model),
+            sensing=run.sensing,
             weights=run.weights,
             sensing_seeds=run.sensing_seeds,
         )  # fmt: skip
@@ -407,7 +409,8 @@ def _heatmap_stage(run: _Run) -> dict:
     def fn():
         sweep = evaluate.wind_sweep(
             run.controllers, plant=run.plant, seconds=seconds, models_dir=run.ckpt.resolve(),
-            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            reference=run.reference, actuator_model=spelled(run.actuator_model),
+            sensing=run.sensing,
             weights=run.weights,
             sensing_seed=run.sensing_seeds[0],
             **grid,
@@ -441,7 +444,8 @@ def _figures_stage(run: _Run) -> None:
         return figures(
             run.out, plant=run.plant, test=_test_data(run), trained=_trained(run),
             seconds=seconds, how=run.how, models_dir=run.ckpt.resolve(),
-            reference=run.reference, actuator_model=run.actuator_model, sensing=run.sensing,
+            reference=run.reference, actuator_model=spelled(run.actuator_model),
+            sensing=run.sensing,
             weights=run.weights,
         )  # fmt: skip
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from piwan_jax.base import defaults
 from piwan_jax.base import io as io_lib
-from piwan_jax.control import mpc_controller, registry
+from piwan_jax.control import controllers, registry
 from piwan_jax.evaluation.prediction import (
     trajectory_split,
 )
@@ -54,7 +54,8 @@ def fly_cells(
       desc: the progress bar's label.
 
     Returns:
-      ``{controller: {"rmse", "max_error", "finite", "fallbacks"}}``, each an array
+      ``{controller: {"rmse", "max_error", "finite", "fallbacks", "spec"}}``, each but the
+      ``spec`` (the controller as resolved, ``controllers.ControllerSpec``) an array
       ``(model seeds x sensing seeds, cells)``; all cells of a controller and model seed
       are one batched episode (every cell once per sensing seed).
     """
@@ -74,24 +75,12 @@ def fly_cells(
     out = {}
     bar = io_lib.progress_bar(len(controller_names), desc, settings.progress, unit="controller")
     for name in controller_names:
-        model = None
-        if registry.is_learned(name):
-            # once, for every seed; per profile where a model was trained on its data
-            model = registry.load_model(
-                name, settings.models_dir, profile.profile, **registry.plant_keys(plant.params)
-            )
-        seeds = 1 if model is None or not all_seeds else model.seeds
+        # once, for every seed; per profile where a model was trained on its data
+        spec = controllers.resolve(name, plant, settings=settings)
+        seeds = spec.seeds if all_seeds else 1
         rows = {"rmse": [], "max_error": [], "finite": [], "fallbacks": []}
         for s in range(seeds):
-            est = registry.make_estimator(
-                name, seed=s, model=model, models_dir=settings.models_dir,
-                profile=profile.profile, **registry.plant_keys(plant.params),
-            )  # fmt: skip
-            ctrl = mpc_controller.mpc_controller(
-                name, plant, estimator=est, reference=settings.reference,
-                actuator_model=settings.actuator_model, models_dir=settings.models_dir,
-                weights=settings.weights,
-            )  # fmt: skip
+            ctrl = controllers.build(spec, plant, seed=s)
             result = closed_loop.run(
                 plant, ctrl, scenarios, seconds=settings.seconds, sensing=profile
             )
@@ -105,18 +94,23 @@ def fly_cells(
             for key, value in per.items():  # (sensing seeds, cells), one row per seed
                 rows[key].extend(value.reshape(n_sense, n_cells))
         out[name] = {k: np.stack(v) for k, v in rows.items()}
+        out[name]["spec"] = spec
         bar.update(1)
     bar.close()
     return out
 
 
-def actuator_record(settings, names) -> bool | dict:
+def spec_records(flown: dict) -> dict:
+    """``{controller: spec.record()}`` of a ``fly_cells`` result: what each one read."""
+    return {name: res["spec"].record() for name, res in flown.items()}
+
+
+def actuator_record(settings, flown: dict) -> bool | dict:
     """The ``actuator_model`` of a sweep's JSON: the flag, or under ``"best"`` what each
-    controller flew (``mpc_controller`` resolves it the same way)."""
+    controller of a ``fly_cells`` result flew (its spec's)."""
     if settings.actuator_model != "best":
-        return registry.resolve_actuator_model("nom", settings.actuator_model)
-    aero = "basic" if settings.plant is None else settings.plant.params.aero
-    return {n: registry.resolve_actuator_model(n, "best", settings.models_dir, aero) for n in names}
+        return settings.actuator_model == "on"
+    return {name: res["spec"].actuator_model for name, res in flown.items()}
 
 
 def sensing_record(sensing, sensing_seeds, plant=None) -> dict:
@@ -199,7 +193,7 @@ def tracking_table(
         "table": "tracking_rmse",
         "unit": "m",
         "reference": settings.reference,
-        "actuator_model": actuator_record(settings, controller_names),
+        "actuator_model": actuator_record(settings, flown),
         "weights": settings.weights,
         "sensing": _record(settings),
         "wind": [vx, vy, 0.0],
@@ -207,6 +201,7 @@ def tracking_table(
         "rows": rows,
         "change_vs_nom_percent": change,
         "split": trajectory_split(),
+        "spec": spec_records(flown),
     }
 
 
@@ -241,13 +236,14 @@ def wind_sweep(
         "table": "wind_sweep_rmse",
         "unit": "m",
         "reference": settings.reference,
-        "actuator_model": actuator_record(settings, controller_names),
+        "actuator_model": actuator_record(settings, flown),
         "weights": settings.weights,
         "sensing": _record(settings),
         "trajectories": list(trajectory_names),
         "wind_x": list(wind_x),
         "wind_y": list(wind_y),
         "rmse": {c: res["rmse"][0].reshape(shape).tolist() for c, res in flown.items()},
+        "spec": spec_records(flown),
     }
 
 
@@ -307,7 +303,7 @@ def stress_sweep(
     out = {
         "table": "stress_diverged_fraction",
         "reference": settings.reference,
-        "actuator_model": actuator_record(settings, controller_names),
+        "actuator_model": actuator_record(settings, flown),
         "weights": settings.weights,
         "sensing": _record(settings),
         "diverged_when": f"position error > {DIVERGED_ERROR} m or a non-finite state",
@@ -319,6 +315,7 @@ def stress_sweep(
         "episodes_per_controller": len(cells),
         "seed": seed,
         "controllers": {},
+        "spec": spec_records(flown),
     }
     for name, res in flown.items():
         finite, max_error, rmse = res["finite"][0], res["max_error"][0], res["rmse"][0]
@@ -409,18 +406,20 @@ def disturbance_matrix(
             for wind, mass, drag in variants:
                 where.append((dist, t))
                 cells.append((t, wind, mass, drag))
-    rows, records = {}, {}
+    rows, records, specs, first = {}, {}, {}, None
     for profile in sensings:
         seeds = (sensing_seeds[0],) if profile == "ideal" else tuple(sensing_seeds)
         settings = dataclasses.replace(base, sensing=profile, sensing_seeds=seeds)
         flown = fly_cells(controller_names, cells, settings=settings, desc=f"matrix {profile}")
         records[profile] = _record(settings)
         rows[profile] = _matrix_rows(flown, where, cases, trajectory_names)
+        specs[profile] = spec_records(flown)
+        first = flown if first is None else first
     out = {
         "table": "disturbance_matrix",
         "unit": "m",
         "reference": base.reference,
-        "actuator_model": actuator_record(base, controller_names),
+        "actuator_model": actuator_record(base, first),
         "weights": base.weights,
         "controllers": list(controller_names),
         "trajectories": list(trajectory_names),
@@ -428,6 +427,7 @@ def disturbance_matrix(
         "disturbances": {k: v[0] for k, v in cases.items()},
         "sensing": records,
         "rows": rows,
+        "spec": specs,
     }
     out["ratio_to_dob"] = _ratios(out)
     if checked is None:

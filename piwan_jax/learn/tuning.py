@@ -36,9 +36,9 @@ from flax import struct
 
 from piwan_jax.base import defaults as defaults_lib
 from piwan_jax.base import graphs, io
+from piwan_jax.control import config, controllers, layout, registry, types
 from piwan_jax.control import mpc as mpc_lib
 from piwan_jax.control import mpc_controller as mpc_controller_lib
-from piwan_jax.control import registry, types
 from piwan_jax.estimators import disturbance as disturbance_lib
 from piwan_jax.loop import closed_loop
 from piwan_jax.loop import episode as episode_lib
@@ -212,8 +212,8 @@ def controller(
     through the actuators with ``actuator_model``) that ``params`` describe, for
     ``episode.episode``; built by the one constructor."""
     m, e = apply(params, mpc, est)
-    return mpc_controller_lib.mpc_controller(
-        name, plant, mpc=m, estimator=e, reference=reference, actuator_model=actuator_model
+    return mpc_controller_lib.assemble(
+        m, e, registry.term_of(name), plant, reference=reference, actuator_model=actuator_model
     )
 
 
@@ -327,8 +327,8 @@ def tune(
     plant = plant or plant_lib.make("jax")
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
     if estimator is None:  # the estimator ``track`` flies under this profile and plant
-        est = registry.make_estimator(
-            controller, profile=cfg.profile().profile, **registry.plant_keys(plant.params)
+        est = controllers.make_estimator(
+            controller, profile=cfg.profile().profile, **layout.plant_keys(plant.params)
         )
     else:
         est = estimator
@@ -380,8 +380,8 @@ def flown_rmse(
     mpc = mpc_controller_lib.default_mpc(plant) if mpc is None else mpc
     if estimator is None:  # the estimator ``track`` flies under this profile and plant
         profile = sensing_lib.resolve(sensing).profile
-        est = registry.make_estimator(
-            controller, profile=profile, **registry.plant_keys(plant.params)
+        est = controllers.make_estimator(
+            controller, profile=profile, **layout.plant_keys(plant.params)
         )
     else:
         est = estimator
@@ -398,7 +398,7 @@ def flown_rmse(
         reference=reference,
         sensing=sensing,
         sensing_seeds=sensing_seeds,
-        actuator_model=actuator_model,
+        actuator_model=config.spelled(actuator_model),
     )
     return np.asarray(result.rmse)
 

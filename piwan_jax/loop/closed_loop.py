@@ -4,8 +4,8 @@ Notation (``B`` episodes in a batch, ``P`` reference points a controller preview
 loop's other stages live in their own modules, each importing only those below it:
 ``control.types`` (the interface types and the ``Controller`` protocol),
 ``loop.scenarios`` (``Scenario``, what one episode is), ``control.flatness`` (the flatness
-baseline), ``control.mpc_controller`` (``MPCController`` and its one constructor
-``mpc_controller``), ``sim.sensing.with_sensing`` (the sensing wiring) and
+baseline), ``control.mpc_controller`` (``MPCController``), ``control.controllers`` (a name resolved
+to a ``ControllerSpec``, then built), ``sim.sensing.with_sensing`` (the sensing wiring) and
 ``loop.episode`` (one batched ``lax.scan`` over an episode).
 
 This module holds ``run`` (a batch of scenarios, sharded over devices), ``fly`` (the
@@ -23,15 +23,12 @@ import jax
 import numpy as np
 
 from piwan_jax.base import defaults, graphs, hosts, pytrees, sharding
+from piwan_jax.control import controllers, registry
 from piwan_jax.control import mpc as mpc_lib
-from piwan_jax.control import registry
+from piwan_jax.control.config import ControllerSettings
 from piwan_jax.control.flatness import (
     FeedbackGains,
     flatness_controller,
-)
-from piwan_jax.control.mpc_controller import (
-    check_reference,
-    mpc_controller,
 )
 from piwan_jax.control.types import (
     Hooks,
@@ -53,29 +50,19 @@ from piwan_jax.sim.sensing import with_sensing
 
 
 @dataclasses.dataclass(frozen=True)
-class FlightSettings:
-    """How a set of evaluation flights is flown: the one bundle that the sweeps of
-    ``evaluate``, ``tuning.flown_rmse`` and the ``piwan`` command pass around."""
+class FlightSettings(ControllerSettings):
+    """How a set of flights is flown: the controller's settings
+    (``config.ControllerSettings``: models, reference, actuator model, weights, sensing)
+    and the flights' own, validated once. The one bundle that ``track``, ``track_many``,
+    the sweeps of ``evaluate``, ``tuning.flown_rmse`` and the ``piwan`` command pass around."""
 
     plant: Any = None  # a plant.Plant; None: plant.make() (MJX)
     seconds: float | None = None  # episode length (None: each trajectory's duration)
-    models_dir: Any = None  # where named variants load from (disturbance_registry)
     progress: bool = True  # a progress bar per controller
-    reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
-    # the MPC predicts through the actuators (mpc.ActuatedDynamics): True, False or "best"
-    # (each controller's better setting on the training cells, registry.best_actuator_model)
-    actuator_model: bool | str = False
-    sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     sensing_seeds: tuple[int, ...] = (0,)  # every cell flies once per seed
-    weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
 
     def __post_init__(self):
-        check_reference(self.reference)
-        if self.weights not in defaults.WEIGHTS:
-            raise ValueError(
-                f"weights must be one of {', '.join(defaults.WEIGHTS)}, got {self.weights!r}"
-            )
-        registry.check_actuator_model(self.actuator_model)
+        super().__post_init__()
         seeds = tuple(check_seed(s) for s in self.sensing_seeds)
         if not seeds:
             raise ValueError("sensing_seeds needs at least one seed")
@@ -84,6 +71,10 @@ class FlightSettings:
     @property
     def profile(self) -> sensing_lib.Sensing:
         return sensing_lib.resolve(self.sensing)
+
+    @property
+    def profile_name(self) -> str:
+        return self.profile.profile
 
     def on_plant(self) -> plant_lib.Plant:
         """The plant the flights fly on (MJX when none was given)."""
@@ -197,10 +188,11 @@ def track(
     t0=0.0,
     x0_offset=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool | str = False,
+    actuator_model: str = "off",
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     weights="tuned",
+    settings: FlightSettings | None = None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
 
@@ -217,40 +209,55 @@ def track(
       seconds: the episode's length (the trajectory's duration by default).
       correction: ``(3,)`` m/s^2, a constant acceleration added to the MPC's nominal model
         (zero by default), e.g. to study a disturbance term or differentiate through it.
-      estimator: overrides the controller's disturbance estimator (``registry.make_estimator``),
-        e.g. to change ``N_T`` or ``Λ``.
-      models_dir: where named variants are loaded from (``registry.checkpoint_root``).
+      estimator: overrides the controller's disturbance estimator
+        (``controllers.make_estimator``), e.g. to change ``N_T`` or ``Λ``.
+      models_dir: where named variants are loaded from (``layout.checkpoint_root``).
       t0: ``()`` s, the start time on the trajectory.
       x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
       actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
-        the body-rate loop (``dynamics.ActuatedDynamics``); off by default; ``"best"``: the
-        controller's better setting on the training cells (``registry.best_actuator_model``).
-      weights: the MPC's weights, ``"tuned"`` (default), ``"paper"`` or an ``mpc.Weights``
-        (``mpc_controller.mpc_controller``).
+        the body-rate loop (``dynamics.ActuatedDynamics``): ``"off"`` (default), ``"on"``
+        or ``"best"``, the controller's better setting on the training cells
+        (``settings_files.best_actuator``).
       sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
         of its parameters.
       sensing_seed: draws the profile's noise.
+      weights: the MPC's weights, ``"tuned"`` (default), ``"paper"`` or an ``mpc.Weights``.
+      settings: a ``FlightSettings`` instead of ``plant``, ``seconds``, ``models_dir``,
+        ``reference``, ``actuator_model``, ``sensing``, ``sensing_seed`` and ``weights``.
 
     Returns:
-      A ``FlightResult`` of one episode: ``rmse ()``, ``positions (N, 3)``, ...
+      A ``FlightResult`` of one episode: ``rmse ()``, ``positions (N, 3)``, ...; its
+      ``spec`` is the controller as resolved (``spec.record()``).
     """
-    registry.check(controller)
-    profile = sensing_lib.resolve(sensing)
-    plant = plant or plant_lib.make()
-    ctrl = mpc_controller(
-        controller, plant, mpc=mpc, estimator=estimator, correction=correction,
-        models_dir=models_dir, reference=reference, profile=profile.profile,
-        actuator_model=actuator_model,
+    registry.check(controller)  # before a plant is made
+    given, weights = _weights_given(weights)
+    settings = FlightSettings.merge(
+        settings, plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
+        actuator_model=actuator_model, sensing=sensing, sensing_seeds=(check_seed(sensing_seed),),
         weights=weights,
     )  # fmt: skip
+    plant = settings.on_plant()
+    spec = controllers.resolve(controller, plant, settings=settings)
+    ctrl = controllers.build(
+        spec, plant, mpc=mpc, estimator=estimator, correction=correction, weights=given
+    )
     sc = scenario(
         trajectory, wind, mass_scale=mass_scale, drag_scale=drag_scale, t0=t0,
-        x0_offset=x0_offset, seed=check_seed(sensing_seed),
+        x0_offset=x0_offset, seed=settings.sensing_seeds[0],
     )  # fmt: skip
-    return _first(
-        run(plant, ctrl, [sc], seconds=seconds, sensing=profile, devices=jax.local_devices()[:1])
-    )
+    result = run(
+        plant, ctrl, [sc], seconds=settings.seconds, sensing=settings.profile,
+        devices=jax.local_devices()[:1],
+    )  # fmt: skip
+    return _first(result).replace(spec=spec)
+
+
+def _weights_given(weights):
+    """``(an mpc.Weights to fly or None, the weights setting)``."""
+    if isinstance(weights, mpc_lib.Weights):
+        return weights, "tuned"
+    return None, weights
 
 
 def check_seed(seed) -> int:
@@ -274,10 +281,11 @@ def track_many(
     devices=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: bool | str = False,
+    actuator_model: str = "off",
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
     weights="tuned",
+    settings: FlightSettings | None = None,
 ) -> FlightResult:
     """``track`` over a batch of ``B`` episodes in one graph.
 
@@ -290,12 +298,19 @@ def track_many(
       mass_scales, drag_scales: ``(B,)`` (ones by default).
       devices: split the batch over these (default all, see ``run``).
       sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
+      settings: a ``FlightSettings`` instead of the flight's keywords (its
+        ``sensing_seeds`` unused: one seed per episode is ``sensing_seeds=``).
 
     Returns:
-      A ``FlightResult`` whose every field has a leading batch axis ``(B, ...)``.
+      A ``FlightResult`` whose every field has a leading batch axis ``(B, ...)``; its
+      ``spec`` the controller as resolved.
     """
-    registry.check(controller)
-    profile = sensing_lib.resolve(sensing)
+    registry.check(controller)  # before a plant is made
+    given, weights = _weights_given(weights)
+    settings = FlightSettings.merge(
+        settings, plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
+        actuator_model=actuator_model, sensing=sensing, weights=weights,
+    )  # fmt: skip
     trajectories, winds = list(trajectories), list(winds)
     n = len(trajectories)
     if n == 0 or len(winds) != n:
@@ -314,11 +329,11 @@ def track_many(
         scenario(t, w, mass_scale=m, drag_scale=d, seed=s)
         for t, w, m, d, s in zip(trajectories, winds, mass_scales, drag_scales, seeds, strict=True)
     ]
-    plant = plant or plant_lib.make()
-    ctrl = mpc_controller(
-        controller, plant, mpc=mpc, estimator=estimator, models_dir=models_dir,
-        reference=reference, profile=profile.profile,
-        actuator_model=actuator_model,
-        weights=weights,
+    plant = settings.on_plant()
+    spec = controllers.resolve(controller, plant, settings=settings)
+    ctrl = controllers.build(spec, plant, mpc=mpc, estimator=estimator, weights=given)
+    result = run(
+        plant, ctrl, scenarios, seconds=settings.seconds, sensing=settings.profile,
+        devices=devices,
     )  # fmt: skip
-    return run(plant, ctrl, scenarios, seconds=seconds, sensing=profile, devices=devices)
+    return result.replace(spec=spec)

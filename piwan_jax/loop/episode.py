@@ -60,6 +60,9 @@ class FlightResult:
     # What the controller was told (the true values under ``ideal`` sensing):
     observed_states: jax.Array  # (N, 10) the state estimate at the start of each step
     observed_accel: jax.Array  # (N, 3) m/s^2, the acceleration estimate of the step before
+    # the ``controllers.ControllerSpec`` a named controller was resolved to (``track`` and
+    # ``track_many`` set it; ``spec.record()`` says what it read); None from ``run``
+    spec: Any = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass
