@@ -298,8 +298,8 @@ def test_one_rule_covers_aerodynamics_and_sensing_together(tmp_path, capsys):
     assert controllers.model_directory("pi-wan-adaptive", tmp_path, "ideal", "full") == (
         tmp_path / "full/pi-wan"
     )
-    spec = controllers.resolve("pi-wan-adaptive", aero="full", models_dir=tmp_path, weights="paper")
-    assert dict(spec.files)["settings"] == str(tmp_path / "pi-wan" / "adaptation.json")
+    model = registry.entry("pi-wan-adaptive").model
+    assert settings_files.adaptation_file(model, tmp_path).parent == tmp_path / "pi-wan"
     # physics-dob's file: the aerodynamics' own where there is one
     with pytest.warns(Notice, match="no "):
         assert settings_files.physics_file(tmp_path, "full") == tmp_path / "physics-dob.json"

@@ -83,6 +83,7 @@ def _cmd_demo(args) -> int:
         "sensing": _sensing_json(args, plant),
         "wall_s": round(time.perf_counter() - start, 1),
         "checkpoints": str(pw.control.layout.checkpoint_root(args.models)),
+        "spec": {c: r.spec.record() for c, r in results.items()},
     }
     if args.out:
         caption = (
@@ -245,6 +246,7 @@ def _cmd_track(args) -> int:
         "mpc_fallbacks": int(result.fallbacks),
         "seconds": float(np.asarray(result.times)[-1] + plant.params.control_dt),
         "wall_s": round(wall, 2),
+        "spec": result.spec.record(),
     }
     if args.out:
         caption = (
