@@ -121,9 +121,10 @@ def main(argv=None) -> int:
                     ).mean()
                 )  # fmt: skip
             window = {"n_t": min(grid, key=grid.get)}
-        est = controllers.make_estimator(
-            name, models_dir=args.models, profile=args.sensing, tuned=dict(window)
+        spec = controllers.resolve(
+            name, models_dir=args.models, sensing=args.sensing, tuned=dict(window), weights="paper"
         )
+        est = spec.estimator()
         start = time.perf_counter()
         params, history = tuning.tune(
             name, cfg, plant=plant, mpc=mpc, estimator=est, progress=not args.json
@@ -156,6 +157,7 @@ def main(argv=None) -> int:
             "tune_wall_s": round(tune_s, 1),
             **({"window_grid_rmse": grid} if grid else {}),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}",
+            "spec": spec.record(),
         }
         if args.write:
             # The learned values ship only where they fly the training cells no worse.
@@ -164,6 +166,7 @@ def main(argv=None) -> int:
                 "command": command,
                 "rmse_training_before_after": [before, after],
                 "config": cfg.to_dict(),
+                "spec": spec.record(),
             }
             if grid:
                 entry["window_grid_rmse"] = {str(k): v for k, v in grid.items()}

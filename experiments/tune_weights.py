@@ -16,7 +16,7 @@ learned weights are kept only where they fly those cells no worse.
 Then each controller of ``--compare`` flies the same cells with its family's kept weights,
 the actuator model off and on, on each plant law of ``--compare-aero`` (the weights are the
 basic plant's for both): its better setting per law is recorded (what ``--actuator-model
-best`` and ``registry.best_actuator_model`` read), and whether every controller is no worse
+best`` and ``controllers.resolve`` read), and whether every controller is no worse
 with the model on. ``--write`` stores all of it, with this command, in the checkpoint
 root's ``weights.json`` (atomic), which ``controllers.mpc_controller(weights="tuned")``
 reads. Prints one JSON object (``--json``).

@@ -325,12 +325,12 @@ def _evaluate_matrix(args, root: Path) -> None:
 
 
 def _evaluate_prediction(args, root: Path) -> None:
-    from piwan_jax.control import controllers
+    from piwan_jax.control import controllers, layout
     from piwan_jax.learn import collect, dataset
 
     asked = getattr(args, "aero", "basic")
     rate_loop = getattr(args, "rate_loop", defaults.DEFAULT_RATE_LOOP)
-    levels = [w for w, d in ((asked, "basic"), (rate_loop, defaults.UNWRITTEN_RATE_LOOP)) if w != d]
+    levels = layout.levels(asked, rate_loop=rate_loop)
     test_path = Path(args.test_data or Path("data", *levels, "test.npz"))
     test = collect.find_test(test_path, asked, rate_loop)
     # One plant for every row: the test data's (a flight log's is its own, which flew no

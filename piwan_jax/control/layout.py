@@ -61,14 +61,14 @@ def model_path(
     """Where ``model`` of ``profile``, ``aero`` and ``rate_loop`` lives in a root, the first
     level of the lookup rule (``<root>[/<aero>][/pid][/<profile>]/<model>``); where a
     trainer writes it."""
-    return Path(root).joinpath(*_levels(aero, profile, rate_loop), model)
+    return Path(root).joinpath(*levels(aero, profile, rate_loop), model)
 
 
-def _levels(
-    aero: str, profile: str, rate_loop: str = defaults.DEFAULT_RATE_LOOP
+def levels(
+    aero: str, profile: str = defaults.DEFAULT_SENSING, rate_loop: str = defaults.DEFAULT_RATE_LOOP
 ) -> tuple[str, ...]:
     """The sub-directories of a root for ``aero``, ``rate_loop`` and ``profile`` (none for
-    the defaults)."""
+    the defaults): the models' and the collected datasets' (``data/full/pid/test.npz``)."""
     return tuple(
         level
         for level, default in (

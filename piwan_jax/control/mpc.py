@@ -73,7 +73,7 @@ class Weights:
     def scaled(cls, q_scale, r_scale) -> Weights:
         """The paper's weights times ``q_scale`` ``(10,)`` (stage and terminal) and
         ``r_scale`` ``(4,)``: how tuned weights are stored (``tuning.LoopParams``,
-        ``registry.tuned_scales``)."""
+        ``controllers.resolve`` reads them from ``weights.json``)."""
         scales = [pytrees.concrete(v) for v in (q_scale, r_scale)]
         if all(v is not None for v in scales):  # on the host: no compiled product
             q = pytrees.array(np.asarray(PAPER_Q) * scales[0])
