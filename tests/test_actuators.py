@@ -10,9 +10,9 @@ import pytest
 from conftest import SHORT_S, stored_jit
 
 import piwan_jax as pw
+from piwan_jax.control import controllers, types
 from piwan_jax.control import mpc as mpc_lib
 from piwan_jax.control import mpc_controller as mc
-from piwan_jax.control import types
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop import scenarios
 from piwan_jax.model import dynamics, nominal
@@ -226,7 +226,7 @@ def test_dob_flies_with_it_and_the_batch_minor_solve_agrees(twin_plant):
     scs = [
         scenarios.scenario(traj, w) for w in (pw.wind.constant(4.0, 0.0), pw.wind.constant(0, 3))
     ]
-    dob = mc.mpc_controller("dob", twin_plant, actuator_model=True)
+    dob = controllers.mpc_controller("dob", twin_plant, actuator_model="on")
     vmapped = cl.run(twin_plant, dob, scs, seconds=SHORT_S)
     minor = cl.run(twin_plant, dob.replace(batch_minor_from=1), scs, seconds=SHORT_S)
     assert np.all(np.isfinite(np.asarray(vmapped.states))) and int(np.sum(vmapped.fallbacks)) == 0
@@ -245,7 +245,7 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     twin_plant = pw.plant.make("jax", rate_loop="p")
     prm = twin_plant.params
     onboard = types.Onboard(control_dt=prm.control_dt, physics_dt=prm.physics_dt, delay=13)
-    dob = mc.mpc_controller("dob", twin_plant, actuator_model=True).with_onboard(onboard)
+    dob = controllers.mpc_controller("dob", twin_plant, actuator_model="on").with_onboard(onboard)
     dyn = dob.mpc.dynamics
     rng = np.random.default_rng(4)
     x, _ = _state(rng, 1)
@@ -269,9 +269,9 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     manual = dyn(dyn.with_dt(head)(full, pipe[-2], jnp.zeros(3)), pipe[-1], jnp.zeros(3))
     np.testing.assert_allclose(ahead[10:], manual[10:], atol=1e-5)
     np.testing.assert_allclose(ahead[:3], manual[:3], atol=1e-5)
-    oracle = mc.mpc_controller("oracle", twin_plant, actuator_model=True)
+    oracle = controllers.mpc_controller("oracle", twin_plant, actuator_model="on")
     assert oracle.extra_fields == ("truth", "actuators") and oracle.actuated
-    assert mc.mpc_controller("oracle", twin_plant).extra_fields == ("truth",)
+    assert controllers.mpc_controller("oracle", twin_plant).extra_fields == ("truth",)
     truth = pw.model.vehicle.Actuators(
         thrust=jnp.asarray(9.0), rates=jnp.array([0.1, -0.2, 0.3]), rate_accel=jnp.ones(3)
     )
@@ -305,7 +305,7 @@ def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller
     plant = pw.plant.make("jax", aero="full", rate_loop=rate_loop)
     # a short horizon: the batch-minor rollouts are unrolled, and the pass is the same
     short = mc.default_mpc(plant, horizon=5)
-    ctrl = mc.mpc_controller(controller, plant, mpc=short, actuator_model=True)
+    ctrl = controllers.mpc_controller(controller, plant, mpc=short, actuator_model="on")
     mpc = ctrl.mpc
     dense = mpc.replace(dynamics=dataclasses.replace(mpc.dynamics, structured=False))
     assert mpc.dynamics.structure is not None and dense.dynamics.structure is None

@@ -51,8 +51,8 @@ def test_track_json_follows_the_contract(capsys):
 @pytest.mark.parametrize("command", ["demo", "track", "sweep", "evaluate", "reproduce"])
 def test_every_command_that_flies_an_mpc_takes_the_actuator_switch(command):
     parser = cli.build_parser()
-    assert parser.parse_args([command]).actuator_model is False
-    assert parser.parse_args([command, "--actuator-model"]).actuator_model is True
+    assert parser.parse_args([command]).actuator_model == "off"
+    assert parser.parse_args([command, "--actuator-model"]).actuator_model == "on"
 
 
 @pytest.mark.slow  # a check another default test flies past; slow tier: the 6 minutes

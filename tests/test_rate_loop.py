@@ -199,13 +199,13 @@ def test_the_oracle_is_the_floor_under_full_with_the_actuator_model():
     """Under ``full`` with the PID and the actuator model the oracle's model holds the law's
     forces and moments: it tracks better than DOB-MPC and physics-dob (3 s, mocap)."""
     plant = pw.plant.make("jax", aero="full", rate_loop="pid")
-    kw = dict(plant=plant, seconds=3.0, sensing="mocap", actuator_model=True)
+    kw = dict(plant=plant, seconds=3.0, sensing="mocap", actuator_model="on")
     rmse = {
         name: float(cl.track(name, "fast_circle", (5.0, 0.0), **kw).rmse)
         for name in ("oracle", "dob", "physics-dob")
     }
     assert rmse["oracle"] < rmse["dob"] and rmse["oracle"] < rmse["physics-dob"], rmse
-    ctrl = controllers.mpc_controller("oracle", plant, actuator_model=True)
+    ctrl = controllers.mpc_controller("oracle", plant, actuator_model="on")
     assert isinstance(ctrl.mpc.dynamics.inner, mpc_controller.OracleMomentDynamics)
     assert ctrl.mpc.dynamics.actuator_dim == 13 and math.isfinite(rmse["oracle"])
 

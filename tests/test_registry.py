@@ -41,7 +41,7 @@ def test_the_shipped_entries_are_the_shipped_names_and_name_their_terms():
     assert registry.entry("pi-wan-adaptive").model == "pi-wan"
     oracle = controllers.mpc_controller("oracle")
     assert oracle.extra_fields == ("truth",) and controllers.mpc_controller().extra_fields == ()
-    actuated = controllers.mpc_controller("oracle", actuator_model=True)
+    actuated = controllers.mpc_controller("oracle", actuator_model="on")
     assert actuated.extra_fields == ("truth", "actuators")
 
 
