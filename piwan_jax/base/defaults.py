@@ -58,6 +58,9 @@ DEFAULT_SENSING = "ideal"
 # before issue 46 was flown with. The model layout does not write the "p" level
 # (``layout.model_path``: the models of that loop were trained before the PID existed).
 DEFAULT_RATE_LOOP = "pid"
+# the plant's aerodynamic law by default (``vehicle.AERO``), the level the model lookup does not
+# write
+DEFAULT_AERO = "basic"
 UNWRITTEN_RATE_LOOP = "p"
 
 # The MPC's reference: "aware" flies the trajectory in the disturbance the MPC is given

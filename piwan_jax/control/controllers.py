@@ -49,7 +49,7 @@ class ControllerSpec:
     name: str  # the name asked for, or a model directory
     entry: registry.Entry
     settings: ControllerSettings
-    aero: str = "basic"  # the plant's law its models and tables are looked up by
+    aero: str = defaults.DEFAULT_AERO  # the plant's law its models and tables are looked up by
     rate_loop: str = defaults.DEFAULT_RATE_LOOP
     actuator_model: bool = False  # resolved: "best" read from weights.json
     # (q_scale (10,), r_scale (4,)) of the tuned weights; None: the paper's weights
@@ -136,7 +136,7 @@ def _plant_levels(params, aero, rate_loop) -> tuple[str, str]:
     # ``params`` a ``vehicle.QuadParams`` or a plant (its ``params``); keywords override
     params = getattr(params, "params", params)
     if aero is None:
-        aero = "basic" if params is None else params.aero
+        aero = defaults.DEFAULT_AERO if params is None else params.aero
     if rate_loop is None:
         rate_loop = defaults.DEFAULT_RATE_LOOP if params is None else params.rate_loop
     return aero, rate_loop
@@ -372,7 +372,7 @@ def make_estimator(
     models_dir=None,
     profile: str = defaults.DEFAULT_SENSING,
     tuned: dict | None = None,
-    aero: str = "basic",
+    aero: str = defaults.DEFAULT_AERO,
     rate_loop: str = defaults.DEFAULT_RATE_LOOP,
     bound: str | None = None,
 ) -> disturbance_lib.Estimator:
@@ -393,7 +393,7 @@ def model_directory(
     controller: str,
     models_dir=None,
     profile: str = defaults.DEFAULT_SENSING,
-    aero: str = "basic",
+    aero: str = defaults.DEFAULT_AERO,
     rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> Path:
     """The directory of a learned controller's model (``layout.find`` of its entry's model;

@@ -55,7 +55,7 @@ def model_path(
     root,
     model: str,
     profile: str = defaults.DEFAULT_SENSING,
-    aero: str = "basic",
+    aero: str = defaults.DEFAULT_AERO,
     rate_loop: str = defaults.DEFAULT_RATE_LOOP,
 ) -> Path:
     """Where ``model`` of ``profile``, ``aero`` and ``rate_loop`` lives in a root, the first
@@ -72,7 +72,7 @@ def levels(
     return tuple(
         level
         for level, default in (
-            (aero, "basic"), (rate_loop, defaults.UNWRITTEN_RATE_LOOP),
+            (aero, defaults.DEFAULT_AERO), (rate_loop, defaults.UNWRITTEN_RATE_LOOP),
             (profile, defaults.DEFAULT_SENSING),
         )
         if level != default
@@ -83,7 +83,7 @@ def find(
     model: str,
     models_dir=None,
     profile: str = defaults.DEFAULT_SENSING,
-    aero: str = "basic",
+    aero: str = defaults.DEFAULT_AERO,
     rate_loop: str = defaults.DEFAULT_RATE_LOOP,
     taken: list | None = None,
 ) -> Path:
@@ -95,7 +95,7 @@ def find(
     levels = [
         (r, a, p)
         for r in dict.fromkeys((rate_loop, defaults.UNWRITTEN_RATE_LOOP))
-        for a in dict.fromkeys((aero, "basic"))
+        for a in dict.fromkeys((aero, defaults.DEFAULT_AERO))
         for p in dict.fromkeys((profile, defaults.DEFAULT_SENSING))
     ]
     found = [model_path(root, model, p, a, r) for r, a, p in levels]

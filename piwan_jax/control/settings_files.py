@@ -90,11 +90,13 @@ def weights_file(models_dir=None) -> Path:
     return layout.checkpoint_root(models_dir) / defaults.WEIGHTS_FILE
 
 
-def physics_file(models_dir=None, aero: str = "basic", taken: list | None = None) -> Path:
+def physics_file(
+    models_dir=None, aero: str = defaults.DEFAULT_AERO, taken: list | None = None
+) -> Path:
     """``physics-dob``'s file in a checkpoint root; ``<root>/<aero>/`` holds the file of a
     plant other than ``basic`` (the root's, with a notice, where it has none)."""
     root = layout.checkpoint_root(models_dir)
-    if aero != "basic":
+    if aero != defaults.DEFAULT_AERO:
         own = root / aero / PHYSICS_FILE
         if own.is_file():
             return own
@@ -122,10 +124,10 @@ def family_scales(record: dict, family: str, actuator_model: bool, path) -> tupl
     return tuple(q), tuple(r)
 
 
-def best_actuator(record: dict, controller: str, aero: str = "basic") -> bool:
+def best_actuator(record: dict, controller: str, aero: str = defaults.DEFAULT_AERO) -> bool:
     """Whether ``controller`` flew the training cells of the plant's law ``aero`` better with
     the actuator model than without, by a ``weights.json`` record's ``actuator_model`` table
     (the basic plant's where ``aero`` has none); ``False`` where it has no entry."""
     tables = record.get("actuator_model", {})
-    table = tables.get(aero) or tables.get("basic", {})
+    table = tables.get(aero) or tables.get(defaults.DEFAULT_AERO, {})
     return table.get(controller, {}).get("best") == "on"
