@@ -364,11 +364,11 @@ def test_the_remainder_along_the_horizon_is_the_model_at_the_predicted_states():
 
 
 @pytest.mark.parametrize(
-    ("name", "remainder_at", "actuated"),
-    [("physics-dob", "stage", True), ("pi-wan-physics", "stage", False),
-     pytest.param("pi-wan-physics", "step", True, marks=pytest.mark.slow)],  # not the default
+    ("name", "remainder_at", "actuator"),
+    [("physics-dob", "stage", "on"), ("pi-wan-physics", "stage", "off"),
+     pytest.param("pi-wan-physics", "step", "on", marks=pytest.mark.slow)],  # not the default
 )  # fmt: skip
-def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder_at, actuated):
+def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder_at, actuator):
     """One step of physics-dob's and pi-wan-physics' prediction models (``full`` plant, the
     structure's terms and the shipped remainder at every stage or held per step; alone and
     inside the actuator model): the Jacobians the solver reads (written out, or one
@@ -376,7 +376,8 @@ def test_the_physics_models_jacobians_in_closed_form_are_jacfwds(name, remainder
     rounding, one problem and batch-minor alike; physics-dob's step is the earlier model's
     bit for bit."""
     plant = pw.plant.make("jax", aero="full")
-    ctrl = controllers.mpc_controller(name, plant, actuator_model=actuated)
+    actuated = actuator == "on"
+    ctrl = controllers.mpc_controller(name, plant, actuator_model=actuator)
     ctrl = mpc_controller.with_model_form(ctrl, remainder_at=remainder_at)
     model = ctrl.mpc.dynamics
     x = HOVER.at[3:7].set(nominal.quat_normalize(jnp.array([0.95, 0.1, -0.2, 0.15])))

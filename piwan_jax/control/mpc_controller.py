@@ -465,8 +465,8 @@ class MPCController:
     it re-solves every that many control periods and plays the last solution out in
     between.
 
-    With the actuator model (``dynamics.ActuatedDynamics``, ``actuator_model=True`` of
-    ``mpc_controller``) the solve starts from the observed state and the thrust and body
+    With the actuator model (``dynamics.ActuatedDynamics``, ``actuator_model="on"`` of
+    ``controllers.mpc_controller``) the solve starts from the observed state and the thrust and body
     rates the actuators apply: propagated from its own commands through the lag (the oracle
     reads the plant's), and the estimator is shown the applied input of the step just flown,
     so its disturbance is what remains beyond the actuators."""
