@@ -25,7 +25,7 @@ t0 = time.perf_counter()
 import jax
 import piwan_jax as pw
 from piwan_jax.base import io
-from piwan_jax.control.mpc_controller import mpc_controller
+from piwan_jax.control.controllers import mpc_controller
 from piwan_jax.control.types import Hooks
 from piwan_jax.loop import closed_loop as cl
 from piwan_jax.loop.scenarios import scenario, stack_scenarios

@@ -537,7 +537,7 @@ class MPCController:
             raise ValueError(
                 "an estimator along the horizon (or with a thrust gain) needs the MPC's model "
                 "mpc.HorizonDynamics and no other estimator may use it: build the controller "
-                "with mpc_controller.mpc_controller or mpc_controller.prediction_mpc"
+                "with controllers.mpc_controller or mpc_controller.prediction_mpc"
             )
         correction = self.correction.astype(x0.dtype)
         est0 = disturbance_lib.init(self.estimator, x0, reference.inputs[0])

@@ -18,7 +18,7 @@ estimator's window average, the MPC's Gauss-Newton iteration and its warm start,
 
 ``LoopParams`` is a pytree; ``apply`` turns it into the MPC and estimator the closed loop
 flies, so a tuned controller is flown with ``closed_loop.track(..., mpc=, estimator=)``.
-The loss episodes build their controller with ``mpc_controller.mpc_controller`` and wire
+The loss episodes build their controller with ``mpc_controller.assemble`` and wire
 their sensing with ``sensing.with_sensing``, as every other flight does.
 """
 
