@@ -526,3 +526,23 @@ def test_at_best_summary_recomputes_the_matrix_checks(capsys):
     assert summary["physics-dob"]["mean_vs_physics_dob"] == pytest.approx(1.0)
     assert set(row["targets_met"]) == {"changing_vs_dob", "worst_vs_dob", "below_nom_percent",
                                        "full_vs_physics_dob"}  # fmt: skip
+
+
+def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys, tmp_path):
+    """Two candidates on one trajectory's three cells, 0.3 s each: every row scored, the
+    shipped weights beside them, the choice the lowest RMSE that holds, one gradient step from
+    it; the record written where asked, nothing in the checkpoints."""
+    from experiments import search_weights
+
+    out = tmp_path / "search.json"
+    argv = ["--json", "--families", "held", "--settings", "on", "--r-scales", "1,0.1",
+            "--position-scales", "1", "--velocity-scales", "1", "--seconds", "0.3",
+            "--trajectories", "circle", "--tune-steps", "1", "--out", str(out)]  # fmt: skip
+    assert search_weights.main(argv) == 0
+    record = json.loads(capsys.readouterr().out)
+    entry = record["families"]["held"]["on"]
+    assert [row["r_scale"][0] for row in entry["rows"]] == [1.0, 0.1]
+    held = [row for row in entry["rows"] if row["holds"]]
+    assert entry["choice"] == min(held, key=lambda row: row["rmse"])
+    assert entry["shipped"]["rmse"] > 0 and len(entry["tuned"]["r_scale"]) == 4
+    assert json.loads(out.read_text()) == record

@@ -50,7 +50,7 @@ from piwan_jax.sim import sensing as sensing_lib
 # Winds of the training grid (as collected) and a held-out set none of which is on it.
 TUNE_WINDS = defaults_lib.TRAIN_WINDS
 HELDOUT_WINDS = defaults_lib.TEST_WINDS
-LOG_SCALE_LIMIT = 3.0  # weights stay within e^-3 .. e^3 of the paper's
+LOG_SCALE_LIMIT = 5.0  # weights stay within e^-5 .. e^5 of the paper's (a searched R to 1/100)
 
 
 @struct.dataclass
@@ -80,6 +80,15 @@ def hand_set(est: disturbance_lib.Estimator) -> LoopParams:
         horizon_gain=est.horizon_gain,
         adapt=est.adapt,
         physics=None if est.physics is None else est.physics.settings,
+    )
+
+
+def with_weights(params: LoopParams, q_scale, r_scale) -> LoopParams:
+    """``params`` flying the weights ``q_scale`` ``(10,)`` and ``r_scale`` ``(4,)`` on the
+    paper's (as ``describe`` writes them)."""
+    return params.replace(
+        log_q=jnp.log(jnp.asarray(q_scale, jnp.float32)),
+        log_r=jnp.log(jnp.asarray(r_scale, jnp.float32)),
     )
 
 
@@ -316,9 +325,12 @@ def tune(
     estimator: disturbance_lib.Estimator | None = None,
     progress: bool = True,
     log=None,
+    start: LoopParams | None = None,
 ):
     """Gradient descent (Adam, clipped) on the closed-loop tracking error of ``controller``
-    over windows of the training trajectories in the training winds.
+    over windows of the training trajectories in the training winds, from ``start`` (the
+    hand-set loop by default; e.g. ``with_weights(hand_set(est), q, r)`` at a searched grid
+    point, ``learn.weight_search``), with a small pull back towards it.
 
     Returns ``(params, history)``: the learned ``LoopParams`` and one dict per step with the
     batch loss (m^2) and the gradient norm. The batches are drawn on the host from ``seed``
@@ -335,7 +347,7 @@ def tune(
     dt = plant.params.control_dt
     steps = int(round(cfg.window_seconds / dt))
     burn_in = int(round(cfg.burn_in_seconds / dt))
-    start = hand_set(est)
+    start = hand_set(est) if start is None else start
     rng = np.random.default_rng(cfg.seed)
     duration = min(trajectories.get(n).duration for n in cfg.trajectories)
     step_cfg = _Step.of(cfg, controller)

@@ -1,0 +1,104 @@
+"""A global search of the MPC weights: a log-scale grid on the training cells, scored for
+tracking and for robustness, before any gradient step.
+
+Gradient tuning (``learn.tuning``) starts at the paper's weights and takes local steps; with
+the actuator model the MPC can afford a far smaller input weight, a region those steps never
+reach (issue 61). ``search`` flies every candidate of a ``Grid`` (scales on the paper's ``R``
+and on ``Q``'s position and velocity entries) over the same cells, in one compiled graph (the
+weights are traced), and scores each: the mean tracking RMSE, the largest position error,
+how often an input sits on its bound, and whether any episode diverged. ``choose`` picks the
+lowest RMSE among the candidates that hold (no divergence, the bounds not ridden), so a weight
+that wins on RMSE by riding the bounds is not chosen; the gradient tuning then starts there
+(``tuning.tune(..., start=)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.model import nominal
+
+R_SCALES = (1.0, 0.3, 0.1, 0.03, 0.01)  # on the paper's R: 1 to 1/100, log-spaced
+POSITION_SCALES = (0.5, 1.0, 2.0)  # on Q's position entries
+VELOCITY_SCALES = (0.5, 1.0, 2.0)  # on Q's velocity entries
+DIVERGED_ERROR = 2.0  # m: a candidate with an episode further off than this diverged
+SATURATED_MAX = 0.05  # the largest fraction of steps with an input on its bound that holds
+BOUND_MARGIN = 0.01  # an input within 1 % of its range of a bound is on it
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """The candidates: every combination of the scales, on the paper's weights."""
+
+    r_scales: tuple[float, ...] = R_SCALES
+    position_scales: tuple[float, ...] = POSITION_SCALES
+    velocity_scales: tuple[float, ...] = VELOCITY_SCALES
+
+    def __post_init__(self):
+        for name in ("r_scales", "position_scales", "velocity_scales"):
+            values = tuple(float(v) for v in getattr(self, name))
+            if not values or not all(np.isfinite(v) and v > 0 for v in values):
+                raise ValueError(f"{name} must be positive numbers, got {values!r}")
+            object.__setattr__(self, name, values)
+
+    def candidates(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """``[(q_scale (10,), r_scale (4,))]``: ``Weights.scaled``'s arguments."""
+        out = []
+        for r, p, v in itertools.product(self.r_scales, self.position_scales, self.velocity_scales):
+            q = np.ones(10)
+            q[nominal.POS] = p
+            q[nominal.VEL] = v
+            out.append((tuple(float(x) for x in q), (float(r),) * 4))
+        return out
+
+
+def saturated_fraction(inputs: np.ndarray, bounds: mpc_lib.Bounds) -> float:
+    """The fraction of steps ``(..., N, 4)`` at which any input is within ``BOUND_MARGIN`` of
+    its range of a bound."""
+    low, high = np.asarray(bounds.lower), np.asarray(bounds.upper)
+    margin = BOUND_MARGIN * (high - low)
+    on = (inputs <= low + margin) | (inputs >= high - margin)
+    return float(np.mean(np.any(on, axis=-1)))
+
+
+def score(result, bounds: mpc_lib.Bounds) -> dict:
+    """What a candidate's flights say (``result`` a batch ``FlightResult``): its mean RMSE,
+    the largest position error, the saturated fraction, whether it holds."""
+    rmse = np.asarray(result.rmse)
+    max_error = np.asarray(result.max_error)
+    finite = bool(np.all(np.isfinite(np.asarray(result.states))))
+    diverged = (not finite) or bool(np.any(~(max_error <= DIVERGED_ERROR)))
+    saturated = saturated_fraction(np.asarray(result.inputs), bounds)
+    return {
+        "rmse": float(np.mean(rmse)) if finite else float("inf"),
+        "max_error": float(np.max(max_error)) if finite else float("inf"),
+        "saturated_fraction": saturated,
+        "fallbacks": int(np.sum(np.asarray(result.fallbacks))),
+        "diverged": diverged,
+        "holds": (not diverged) and saturated <= SATURATED_MAX,
+    }
+
+
+def search(fly, grid: Grid, bounds: mpc_lib.Bounds) -> list[dict]:
+    """Every candidate of ``grid`` flown by ``fly(weights) -> FlightResult`` (the same cells
+    each time), scored: one row per candidate, in the grid's order."""
+    rows = []
+    for q, r in grid.candidates():
+        result = fly(mpc_lib.Weights.scaled(np.asarray(q), np.asarray(r)))
+        rows.append({"q_scale": list(q), "r_scale": list(r), **score(result, bounds)})
+    return rows
+
+
+def choose(rows: list[dict]) -> dict:
+    """The lowest-RMSE row that holds; a ``ValueError`` when none does."""
+    held = [row for row in rows if row["holds"]]
+    if not held:
+        raise ValueError(
+            "no candidate of the grid holds (every one diverged or rode its bounds): widen "
+            "the grid towards the paper's weights"
+        )
+    return min(held, key=lambda row: row["rmse"])

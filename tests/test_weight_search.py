@@ -1,0 +1,81 @@
+"""The global search of the MPC weights (``learn.weight_search``): its grid, its scores and
+its choice, on flights whose numbers are known."""
+
+import types
+
+import numpy as np
+import pytest
+
+from piwan_jax.control import mpc as mpc_lib
+from piwan_jax.learn import tuning, weight_search
+
+
+def _flights(rmse, max_error, inputs, finite=True):
+    n = len(rmse)
+    states = np.zeros((n, 4, 10)) if finite else np.full((n, 4, 10), np.nan)
+    return types.SimpleNamespace(
+        rmse=np.asarray(rmse), max_error=np.asarray(max_error), inputs=np.asarray(inputs),
+        states=states, fallbacks=np.zeros(n, int),
+    )  # fmt: skip
+
+
+BOUNDS = mpc_lib.Bounds.box(thrust_max=40.0, rate_max=6.0)
+CALM = np.tile([9.81, 0.0, 0.0, 0.0], (2, 4, 1))  # (B, N, 4): hover, far from every bound
+
+
+def test_the_grid_scales_r_and_q_s_position_and_velocity_entries():
+    grid = weight_search.Grid((1.0, 0.01), (2.0,), (0.5, 1.0))
+    cands = grid.candidates()
+    assert len(cands) == 4
+    q, r = cands[1]
+    assert r == (1.0,) * 4
+    assert q[:3] == (2.0,) * 3 and q[3:7] == (1.0,) * 4 and q[7:] == (1.0,) * 3
+    assert cands[2][1] == (0.01,) * 4  # R's scale varies slowest
+    w = mpc_lib.Weights.scaled(np.asarray(q), np.asarray(r))
+    np.testing.assert_allclose(np.asarray(w.q)[:3], 2.0 * np.asarray(mpc_lib.Weights.paper().q)[:3])
+    with pytest.raises(ValueError, match="r_scales must be positive"):
+        weight_search.Grid((0.0,))
+    # the gradient tuning can start at a searched point as small as R / 100
+    params = tuning.with_weights(tuning.hand_set(_estimator()), q, (0.01,) * 4)
+    np.testing.assert_allclose(tuning.describe(params)["r_scale"], [0.01] * 4, rtol=1e-5)
+
+
+def _estimator():
+    from piwan_jax.estimators import disturbance
+
+    return disturbance.make("dob")
+
+
+def test_scores_say_how_far_off_how_often_on_a_bound_and_whether_it_held():
+    calm = weight_search.score(_flights([0.1, 0.3], [0.5, 0.9], CALM), BOUNDS)
+    assert calm["rmse"] == pytest.approx(0.2) and calm["max_error"] == pytest.approx(0.9)
+    assert calm["saturated_fraction"] == 0.0 and calm["holds"] and not calm["diverged"]
+    riding = CALM.copy()
+    riding[0, :, 1] = 6.0  # one episode's roll rate on its bound every step: half the steps
+    rode = weight_search.score(_flights([0.1, 0.1], [0.2, 0.2], riding), BOUNDS)
+    assert rode["saturated_fraction"] == pytest.approx(0.5) and not rode["holds"]
+    far = weight_search.score(_flights([0.1, 0.1], [0.2, 2.5], CALM), BOUNDS)
+    assert far["diverged"] and not far["holds"]
+    lost = weight_search.score(_flights([np.nan, 0.1], [np.nan, 0.2], CALM, False), BOUNDS)
+    assert lost["diverged"] and lost["rmse"] == float("inf")
+
+
+def test_the_choice_is_the_lowest_rmse_that_holds():
+    rows = [
+        {"rmse": 0.01, "holds": False},  # wins by riding the bounds: not chosen
+        {"rmse": 0.03, "holds": True},
+        {"rmse": 0.02, "holds": True},
+    ]
+    assert weight_search.choose(rows) is rows[2]
+    with pytest.raises(ValueError, match="no candidate of the grid holds"):
+        weight_search.choose(rows[:1])
+    flown = []
+
+    def fly(weights):
+        flown.append(float(np.asarray(weights.r)[0]))
+        return _flights([0.1, 0.2], [0.3, 0.4], CALM)
+
+    out = weight_search.search(fly, weight_search.Grid((1.0, 0.1), (1.0,), (1.0,)), BOUNDS)
+    paper_r = float(np.asarray(mpc_lib.Weights.paper().r)[0])
+    np.testing.assert_allclose(flown, [paper_r, 0.1 * paper_r], rtol=1e-6)
+    assert [row["r_scale"][0] for row in out] == [1.0, 0.1] and out[0]["holds"]
