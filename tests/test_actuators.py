@@ -330,3 +330,45 @@ def test_the_riccati_pass_on_the_actuators_structure_is_the_dense_one(controller
     np.testing.assert_allclose(out["structured"].inputs, out["dense"].inputs, atol=2e-5)
     np.testing.assert_allclose(out["structured"].cost, out["dense"].cost, rtol=1e-5)
     assert float(jnp.abs(out["structured"].inputs - u).max()) > 1e-2  # the solve moved them
+
+
+def test_along_a_horizon_the_actuator_model_predicts_the_plant_closer_than_the_plain_model(
+    twin_plant,
+):
+    """One MPC horizon of varied commands from hover (still air, the shipped PID rate
+    loop): the positions and velocities the actuator model predicts, against the twin's,
+    are at most a fifth as far off at every stage as those of the plain model, which takes
+    each command as applied at once (issue 61: why the model can afford a smaller input
+    weight)."""
+    prm = twin_plant.params
+    horizon = pw.control.mpc_controller.default_mpc(twin_plant).horizon
+    plain = dynamics.NominalDynamics(prm.control_dt)
+    dyn = dynamics.for_vehicle(plain, prm)
+    rng = np.random.default_rng(3)
+    cmds = jnp.asarray(
+        rng.uniform([8.5, -1.5, -1.5, -0.5], [11.0, 1.5, 1.5, 0.5], (horizon, 4)), jnp.float32
+    )
+    wind, x0 = pw.wind.still(), nominal.hover_state(jnp.zeros(3))
+    zero = jnp.zeros(3, jnp.float32)
+
+    @jax.jit
+    def fly(cmds):
+        def body(carry, u):
+            ps, xa, xp = carry
+            ps, _ = pw.plant.step(twin_plant, ps, u, wind)
+            xa, xp = dyn(xa, u, zero), plain(xp, u, zero)
+            return (ps, xa, xp), (ps.x, xa[: nominal.STATE_DIM], xp)
+
+        start = (
+            pw.plant.init(twin_plant, x0, wind),
+            jnp.concatenate([x0, dyn.steady(nominal.hover_input())]),
+            x0,
+        )
+        return jax.lax.scan(body, start, cmds)[1]
+
+    true, act, flat = (np.asarray(v) for v in fly(cmds))
+    part = np.r_[nominal.POS, nominal.VEL]
+    err_act = np.linalg.norm((act - true)[:, part], axis=1)
+    err_plain = np.linalg.norm((flat - true)[:, part], axis=1)
+    assert err_plain[-1] > 0.05  # the lag moved the plant off the plain prediction
+    np.testing.assert_array_less(err_act, 0.2 * err_plain)  # measured: 0.01-0.1x
