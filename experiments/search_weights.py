@@ -10,7 +10,11 @@ cells (``tune_weights.py``'s: the five training trajectories in three training-g
 largest position error, the fraction of steps with an input on its bound, divergence); the
 shipped weights (``weights.json``) are scored beside them. ``choose`` takes the lowest RMSE
 that holds; ``--tune-steps N`` then runs the gradient tuning from it and scores that too.
-Nothing is written to the checkpoints: what the choice changes is issue 61's to ship.
+Then each controller of ``--compare`` flies the same cells on each law of ``--compare-aero``
+at its family's searched weights, the actuator model off and on, beside what it flies today
+(the shipped weights, the model off). Nothing is written to the checkpoints: what the choice
+changes is issue 61's to ship. The record carries the docs' tables (``columns``/``rows``,
+``compare``).
 """
 
 from __future__ import annotations
@@ -28,12 +32,61 @@ import numpy as np
 
 import piwan_jax as pw
 from piwan_jax.base import defaults, io
-from piwan_jax.control import controllers
+from piwan_jax.control import controllers, registry
 from piwan_jax.learn import tuning, weight_search
 from piwan_jax.model import trajectories
 
 FAMILIES = {"held": "dob", "physics": "physics-dob", "oracle": "oracle"}  # searched on
 EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # tune_weights.py's training cells
+COMPARE = ("dob", "physics-dob", "pi-wan-physics", "pi-wan-adaptive", "oracle")
+
+
+def _scales(row: dict) -> str:
+    q, r = row["q_scale"], row["r_scale"]
+    return f"R x {r[0]:g}, pos x {q[0]:g}, vel x {q[7]:g}"
+
+
+def _scored(row: dict | None) -> str:
+    if row is None:
+        return "none holds"
+    held = "" if row["holds"] else " (does not hold)"
+    return f"{row['rmse']:.4f} / {row['max_error']:.3f} / {row['saturated_fraction']:.1%}{held}"
+
+
+def tables(record: dict) -> dict:
+    """The docs' two tables of a search record: per family and setting the shipped weights,
+    the grid's choice and the tuned point with their scores (``columns``/``rows``), and each
+    controller at its family's searched weights against today's default (``compare``)."""
+    out = {
+        "columns": ["family (searched on)", "actuator model", "shipped: RMSE [m] / max [m] / "
+                    "saturated", "grid's choice", "its scores", "tuned from it", "held of grid"],
+        "rows": [],
+    }  # fmt: skip
+    for family, entries in record["families"].items():
+        for setting, e in entries.items():
+            choice = e.get("choice")
+            tuned = e.get("tuned")
+            out["rows"].append([
+                f"{family} ({FAMILIES[family]})", setting, _scored(e.get("shipped")),
+                "none" if choice is None else _scales(choice), _scored(choice),
+                "not run" if tuned is None else f"{_scales(tuned)}: {_scored(tuned)}",
+                f"{sum(r['holds'] for r in e['rows'])} of {len(e['rows'])}",
+            ])  # fmt: skip
+    compare = {
+        "columns": ["aero", "controller", "today (shipped weights, off) [m]",
+                    "searched, off [m]", "searched, on [m]", "on / today"],
+        "rows": [],
+    }  # fmt: skip
+    for aero, rows in record.get("compare", {}).items():
+        for name, row in rows.items():
+            on = row.get("on")
+            compare["rows"].append([
+                aero, name, f"{row['today']['rmse']:.4f}",
+                "-" if row.get("off") is None else f"{row['off']['rmse']:.4f}",
+                "-" if on is None else f"{on['rmse']:.4f}",
+                "-" if on is None else f"{on['rmse'] / row['today']['rmse']:.2f}",
+            ])  # fmt: skip
+    return {**out, "compare": compare}
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -52,6 +105,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=None, help="default: 20 s")
     parser.add_argument("--trajectories", default=",".join(trajectories.TRAINING))
     parser.add_argument("--tune-steps", type=int, default=0, help="gradient steps from the choice")
+    parser.add_argument(
+        "--compare", default=",".join(COMPARE),
+        help="controllers flown at their family's searched weights beside today's default",
+    )  # fmt: skip
+    parser.add_argument("--compare-aero", default="basic,full", help="plant laws of --compare")
     parser.add_argument("--models", default=None, help="checkpoint root (read only)")
     parser.add_argument("--out", default=None, help="also write the record here (atomic)")
     parser.add_argument("--json", action="store_true", help="print the record as JSON")
@@ -60,6 +118,13 @@ def main(argv=None) -> int:
     settings = [s for s in args.settings.split(",") if s]
     if not set(families) <= set(FAMILIES) or not set(settings) <= {"off", "on"}:
         parser.error(f"--families takes {', '.join(FAMILIES)}; --settings off, on")
+    compare = [c for c in args.compare.split(",") if c]
+    compare_aero = [a for a in args.compare_aero.split(",") if a]
+    if not set(compare_aero) <= set(pw.model.vehicle.AERO):
+        parser.error(f"--compare-aero takes {', '.join(pw.model.vehicle.AERO)}")
+    unknown = [c for c in compare if c not in registry.names()]
+    if unknown:
+        parser.error(f"--compare: unknown controllers {', '.join(unknown)}")
     trajs = tuple(t for t in args.trajectories.split(",") if t)
     if not set(trajs) <= set(trajectories.TRAINING):
         parser.error("--trajectories must be training trajectories (the rest are for reporting)")
@@ -148,6 +213,37 @@ def main(argv=None) -> int:
                     )
                 )
                 print(f"{family} ({name}), actuator model {setting}: {said}", flush=True)
+
+    def flown(name, on, setting, weights="tuned"):
+        result = pw.closed_loop.track_many(
+            name, [n for n, _ in cells], [w for _, w in cells], plant=on, seconds=args.seconds,
+            models_dir=args.models, sensing=args.sensing, sensing_seeds=[0] * len(cells),
+            actuator_model=setting, weights=weights,
+        )  # fmt: skip
+        bounds = pw.control.mpc_controller.default_mpc(on).bounds
+        return weight_search.score(result, bounds)
+
+    # each controller at its family's searched weights (the basic plant's choice on every
+    # law, as the shipped weights are) beside what it flies today: the tuned weights, off
+    for aero in compare_aero:
+        on = pw.plant.make("jax", aero=aero)
+        for name in compare:
+            chosen = record["families"].get(registry.term_of(name), {})
+            row = {"today": flown(name, on, "off")}
+            for setting, entry in chosen.items():
+                pick = entry.get("tuned") or entry.get("choice")
+                if pick is not None:
+                    w = pw.control.mpc.Weights.scaled(
+                        np.asarray(pick["q_scale"]), np.asarray(pick["r_scale"])
+                    )
+                    row[setting] = flown(name, on, setting, weights=w)
+            record.setdefault("compare", {}).setdefault(aero, {})[name] = row
+            if not args.json:
+                said = ", ".join(
+                    f"{k} {v['rmse']:.4f}" for k, v in row.items() if isinstance(v, dict)
+                )
+                print(f"{aero} {name}: {said}", flush=True)
+    record.update(tables(record))
     record["wall_s"] = round(time.perf_counter() - start_all, 1)
     if args.out:
         io.write_text(args.out, json.dumps(record, indent=1) + "\n")

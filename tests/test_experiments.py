@@ -531,13 +531,15 @@ def test_at_best_summary_recomputes_the_matrix_checks(capsys):
 def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys, tmp_path):
     """Two candidates on one trajectory's three cells, 0.3 s each: every row scored, the
     shipped weights beside them, the choice the lowest RMSE that holds, one gradient step from
-    it; the record written where asked, nothing in the checkpoints."""
+    it, dob flown there beside today; the record written where asked, nothing in the
+    checkpoints."""
     from experiments import search_weights
 
     out = tmp_path / "search.json"
     argv = ["--json", "--families", "held", "--settings", "on", "--r-scales", "1,0.1",
             "--position-scales", "1", "--velocity-scales", "1", "--seconds", "0.3",
-            "--trajectories", "circle", "--tune-steps", "1", "--out", str(out)]  # fmt: skip
+            "--trajectories", "circle", "--tune-steps", "1", "--compare", "dob",
+            "--compare-aero", "basic", "--out", str(out)]  # fmt: skip
     assert search_weights.main(argv) == 0
     record = json.loads(capsys.readouterr().out)
     entry = record["families"]["held"]["on"]
@@ -545,4 +547,9 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     held = [row for row in entry["rows"] if row["holds"]]
     assert entry["choice"] == min(held, key=lambda row: row["rmse"])
     assert entry["shipped"]["rmse"] > 0 and len(entry["tuned"]["r_scale"]) == 4
+    # dob at its family's tuned point with the model on, beside today's default
+    row = record["compare"]["basic"]["dob"]
+    assert set(row) == {"today", "on"} and row["on"]["rmse"] != row["today"]["rmse"]
+    assert [r[:2] for r in record["compare"]["rows"]] == [["basic", "dob"]]
+    assert len(record["rows"]) == 1 and record["rows"][0][-1] == f"{len(held)} of 2"
     assert json.loads(out.read_text()) == record
