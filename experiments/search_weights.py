@@ -14,7 +14,7 @@ Then each controller of ``--compare`` flies the same cells on each law of ``--co
 at its family's searched weights, the actuator model off and on, beside what it flies today
 (the shipped weights, the model off). Nothing is written to the checkpoints: what the choice
 changes is issue 61's to ship. The record carries the docs' tables (``columns``/``rows``,
-``compare``).
+``compare_table``).
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def _scored(row: dict | None) -> str:
 def tables(record: dict) -> dict:
     """The docs' two tables of a search record: per family and setting the shipped weights,
     the grid's choice and the tuned point with their scores (``columns``/``rows``), and each
-    controller at its family's searched weights against today's default (``compare``)."""
+    controller at its family's searched weights against today's default
+    (``compare_table``)."""
     out = {
         "columns": ["family (searched on)", "actuator model", "shipped: RMSE [m] / max [m] / "
                     "saturated", "grid's choice", "its scores", "tuned from it", "held of grid"],
@@ -86,7 +87,7 @@ def tables(record: dict) -> dict:
                 "-" if on is None else f"{on['rmse']:.4f}",
                 "-" if on is None else f"{on['rmse'] / row['today']['rmse']:.2f}",
             ])  # fmt: skip
-    return {**out, "compare": compare}
+    return {**out, "compare_table": compare}
 
 
 def _floats(text: str) -> tuple[float, ...]:

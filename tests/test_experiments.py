@@ -550,6 +550,6 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     # dob at its family's tuned point with the model on, beside today's default
     row = record["compare"]["basic"]["dob"]
     assert set(row) == {"today", "on"} and row["on"]["rmse"] != row["today"]["rmse"]
-    assert [r[:2] for r in record["compare"]["rows"]] == [["basic", "dob"]]
+    assert [r[:2] for r in record["compare_table"]["rows"]] == [["basic", "dob"]]
     assert len(record["rows"]) == 1 and record["rows"][0][-1] == f"{len(held)} of 2"
     assert json.loads(out.read_text()) == record
