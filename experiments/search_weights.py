@@ -4,7 +4,7 @@
 
 For each family (``held`` on DOB-MPC, ``physics`` on physics-dob, ``oracle``) and each setting
 of the actuator model, flies every candidate of ``learn.weight_search.Grid`` (scales on the
-paper's ``R`` from 1 to 1/100 and on ``Q``'s position and velocity entries) over the training
+paper's ``R`` from 3 to 1/300 and on ``Q``'s position and velocity entries) over the training
 cells (``tune_weights.py``'s: the five training trajectories in three training-grid winds,
 20 s, twin, PID, ``mocap``), and scores each for tracking (mean RMSE) and robustness (the
 largest position error, the fraction of steps with an input on its bound, divergence); the

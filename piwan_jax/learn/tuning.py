@@ -50,7 +50,7 @@ from piwan_jax.sim import sensing as sensing_lib
 # Winds of the training grid (as collected) and a held-out set none of which is on it.
 TUNE_WINDS = defaults_lib.TRAIN_WINDS
 HELDOUT_WINDS = defaults_lib.TEST_WINDS
-LOG_SCALE_LIMIT = 5.0  # weights stay within e^-5 .. e^5 of the paper's (a searched R to 1/100)
+LOG_SCALE_LIMIT = 7.0  # weights stay within e^-7 .. e^7 of the paper's (a searched R to 1/300)
 
 
 @struct.dataclass

@@ -22,9 +22,12 @@ import numpy as np
 from piwan_jax.control import mpc as mpc_lib
 from piwan_jax.model import nominal
 
-R_SCALES = (1.0, 0.3, 0.1, 0.03, 0.01)  # on the paper's R: 1 to 1/100, log-spaced
-POSITION_SCALES = (0.5, 1.0, 2.0)  # on Q's position entries
-VELOCITY_SCALES = (0.5, 1.0, 2.0)  # on Q's velocity entries
+# On the paper's weights, log-spaced. A first grid of R 1 to 1/100 and Q's position and
+# velocity scales 0.5 to 2 put every family's choice on an edge (R x 1/100 with the
+# actuator model, R x 1 without; position x 2, velocity x 0.5), so the grid reaches past them.
+R_SCALES = (3.0, 1.0, 0.3, 0.1, 0.03, 0.01, 0.003)  # on R
+POSITION_SCALES = (0.5, 1.0, 2.0, 4.0, 8.0)  # on Q's position entries
+VELOCITY_SCALES = (0.25, 0.5, 1.0, 2.0)  # on Q's velocity entries
 DIVERGED_ERROR = 2.0  # m: a candidate with an episode further off than this diverged
 SATURATED_MAX = 0.05  # the largest fraction of steps with an input on its bound that holds
 BOUND_MARGIN = 0.01  # an input within 1 % of its range of a bound is on it
