@@ -26,6 +26,7 @@ import platform
 import shlex
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -60,7 +61,8 @@ def tables(record: dict) -> dict:
     (``compare_table``)."""
     out = {
         "columns": ["family (searched on)", "actuator model", "shipped: RMSE [m] / max [m] / "
-                    "saturated", "grid's choice", "its scores", "tuned from it", "held of grid"],
+                    "saturated", "grid's choice", "its scores", "tuned from it", "held of grid",
+                    "flies"],
         "rows": [],
     }  # fmt: skip
     for family, entries in record["families"].items():
@@ -72,6 +74,7 @@ def tables(record: dict) -> dict:
                 "none" if choice is None else _scales(choice), _scored(choice),
                 "not run" if tuned is None else f"{_scales(tuned)}: {_scored(tuned)}",
                 f"{sum(r['holds'] for r in e['rows'])} of {len(e['rows'])}",
+                "tuned" if tuned is not None and weight_search.kept(e) is tuned else "grid",
             ])  # fmt: skip
     compare = {
         "columns": ["aero", "controller", "today (shipped weights, off) [m]",
@@ -112,6 +115,10 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--compare-aero", default="basic,full", help="plant laws of --compare")
     parser.add_argument("--models", default=None, help="checkpoint root (read only)")
+    parser.add_argument(
+        "--from", dest="from_record", default=None,
+        help="a record of this script: its families' search is reused, only --compare flown",
+    )  # fmt: skip
     parser.add_argument("--out", default=None, help="also write the record here (atomic)")
     parser.add_argument("--json", action="store_true", help="print the record as JSON")
     args = parser.parse_args(argv)
@@ -157,6 +164,16 @@ def main(argv=None) -> int:
         "families": {},
     }
     start_all = time.perf_counter()
+    if args.from_record:
+        try:
+            earlier = json.loads(Path(args.from_record).read_text())
+            record["families"] = earlier["families"]
+        except (OSError, ValueError, KeyError) as err:
+            parser.error(f"--from {args.from_record}: not a record of this script ({err})")
+        if earlier.get("cells") != record["cells"] or earlier.get("aero") != args.aero:
+            parser.error(f"--from {args.from_record}: searched on other cells or another law")
+        record["families_from"] = {"record": args.from_record, "command": earlier["command"]}
+        families = []
     for family in families:
         name = FAMILIES[family]
         for setting in settings:
@@ -232,7 +249,7 @@ def main(argv=None) -> int:
             chosen = record["families"].get(registry.term_of(name), {})
             row = {"today": flown(name, on, "off")}
             for setting, entry in chosen.items():
-                pick = entry.get("tuned") or entry.get("choice")
+                pick = weight_search.kept(entry)
                 if pick is not None:
                     w = pw.control.mpc.Weights.scaled(
                         np.asarray(pick["q_scale"]), np.asarray(pick["r_scale"])

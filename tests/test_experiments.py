@@ -551,5 +551,11 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     row = record["compare"]["basic"]["dob"]
     assert set(row) == {"today", "on"} and row["on"]["rmse"] != row["today"]["rmse"]
     assert [r[:2] for r in record["compare_table"]["rows"]] == [["basic", "dob"]]
-    assert len(record["rows"]) == 1 and record["rows"][0][-1] == f"{len(held)} of 2"
+    assert len(record["rows"]) == 1 and record["rows"][0][-2] == f"{len(held)} of 2"
     assert json.loads(out.read_text()) == record
+    # --from reuses the search and flies the comparison alone: the same numbers
+    again = ["--json", "--trajectories", "circle", "--seconds", "0.3", "--compare", "dob",
+             "--compare-aero", "basic", "--from", str(out)]  # fmt: skip
+    assert search_weights.main(again) == 0
+    reused = json.loads(capsys.readouterr().out)
+    assert reused["families"] == record["families"] and reused["compare"] == record["compare"]

@@ -79,3 +79,14 @@ def test_the_choice_is_the_lowest_rmse_that_holds():
     paper_r = float(np.asarray(mpc_lib.Weights.paper().r)[0])
     np.testing.assert_allclose(flown, [paper_r, 0.1 * paper_r], rtol=1e-6)
     assert [row["r_scale"][0] for row in out] == [1.0, 0.1] and out[0]["holds"]
+
+
+def test_a_family_keeps_the_tuned_point_only_where_it_holds_and_flies_no_worse():
+    choice = {"rmse": 0.010, "holds": True}
+    better, worse = {"rmse": 0.009, "holds": True}, {"rmse": 0.011, "holds": True}
+    riding = {"rmse": 0.005, "holds": False}
+    assert weight_search.kept({"choice": choice, "tuned": better}) is better
+    assert weight_search.kept({"choice": choice, "tuned": worse}) is choice
+    assert weight_search.kept({"choice": choice, "tuned": riding}) is choice
+    assert weight_search.kept({"choice": choice}) is choice
+    assert weight_search.kept({"choice": None}) is None

@@ -105,3 +105,14 @@ def choose(rows: list[dict]) -> dict:
             "the grid towards the paper's weights"
         )
     return min(held, key=lambda row: row["rmse"])
+
+
+def kept(entry: dict) -> dict | None:
+    """What a family flies after its search (``entry`` with ``choice`` and, where tuned,
+    ``tuned``): the tuned point where it holds and flies the training cells no worse than
+    the grid's choice (the rule ``tune_weights`` keeps learned weights by), else the choice;
+    ``None`` when nothing held."""
+    choice, tuned = entry.get("choice"), entry.get("tuned")
+    if tuned is not None and tuned["holds"] and (choice is None or tuned["rmse"] <= choice["rmse"]):
+        return tuned
+    return choice
