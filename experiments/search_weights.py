@@ -119,7 +119,14 @@ def main(argv=None) -> int:
         "--from", dest="from_record", default=None,
         help="a record of this script: its families' search is reused, only --compare flown",
     )  # fmt: skip
-    parser.add_argument("--out", default=None, help="also write the record here (atomic)")
+    parser.add_argument(
+        "--out", default=None,
+        help="also write the record here (atomic, after each family and each comparison)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="go on from what --out holds (an interrupted run): its finished parts are kept",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the record as JSON")
     args = parser.parse_args(argv)
     families = [f for f in args.families.split(",") if f]
@@ -163,6 +170,25 @@ def main(argv=None) -> int:
         ),
         "families": {},
     }
+    if args.resume and not args.out:
+        parser.error("--resume goes on from --out: give --out")
+    done_before = {}
+    if args.resume and Path(args.out).is_file():
+        try:
+            done_before = json.loads(Path(args.out).read_text())
+        except ValueError as err:
+            parser.error(f"--resume: {args.out} is not a record ({err})")
+        same = ("cells", "grid", "sensing", "aero")
+        if any(done_before.get(k) != record[k] for k in same):
+            parser.error(f"--resume: {args.out} was run on other cells, grid, sensing or law")
+        record["families"] = done_before.get("families", {})
+        record["compare"] = done_before.get("compare", {})
+
+    def save():
+        # after every part, so that an interrupted run loses at most the part it was in
+        if args.out:
+            io.write_text(args.out, json.dumps({**record, **tables(record)}, indent=1) + "\n")
+
     start_all = time.perf_counter()
     if args.from_record:
         try:
@@ -177,6 +203,8 @@ def main(argv=None) -> int:
     for family in families:
         name = FAMILIES[family]
         for setting in settings:
+            if setting in record["families"].get(family, {}):
+                continue  # resumed: searched already
             spec = controllers.resolve(
                 name, plant, models_dir=args.models, sensing=args.sensing, actuator_model=setting
             )
@@ -220,6 +248,8 @@ def main(argv=None) -> int:
                 entry["tuned"] = {"q_scale": q, "r_scale": r, "steps": args.tune_steps,
                                   **weight_search.score(tuned, mpc.bounds)}  # fmt: skip
             record["families"].setdefault(family, {})[setting] = entry
+            save()
+            jax.clear_caches()  # each family's graphs are its own: memory stays bounded
             if not args.json:
                 best = entry["choice"]
                 said = (
@@ -246,6 +276,8 @@ def main(argv=None) -> int:
     for aero in compare_aero:
         on = pw.plant.make("jax", aero=aero)
         for name in compare:
+            if name in record.get("compare", {}).get(aero, {}):
+                continue  # resumed: flown already
             chosen = record["families"].get(registry.term_of(name), {})
             row = {"today": flown(name, on, "off")}
             for setting, entry in chosen.items():
@@ -256,15 +288,16 @@ def main(argv=None) -> int:
                     )
                     row[setting] = flown(name, on, setting, weights=w)
             record.setdefault("compare", {}).setdefault(aero, {})[name] = row
+            save()
+            jax.clear_caches()
             if not args.json:
                 said = ", ".join(
                     f"{k} {v['rmse']:.4f}" for k, v in row.items() if isinstance(v, dict)
                 )
                 print(f"{aero} {name}: {said}", flush=True)
     record.update(tables(record))
-    record["wall_s"] = round(time.perf_counter() - start_all, 1)
-    if args.out:
-        io.write_text(args.out, json.dumps(record, indent=1) + "\n")
+    record["wall_s"] = round(time.perf_counter() - start_all, 1)  # of this run (resumed: its part)
+    save()
     if args.json:
         print(json.dumps(record))
     return 0

@@ -559,3 +559,9 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     assert search_weights.main(again) == 0
     reused = json.loads(capsys.readouterr().out)
     assert reused["families"] == record["families"] and reused["compare"] == record["compare"]
+    # an interrupted run goes on from its --out: the finished parts are kept, not flown again
+    partial = {**record, "compare": {}}
+    out.write_text(json.dumps(partial))
+    assert search_weights.main([*argv, "--resume"]) == 0
+    resumed = json.loads(capsys.readouterr().out)
+    assert resumed["families"] == record["families"] and resumed["compare"] == record["compare"]
