@@ -72,6 +72,17 @@ class ControllerSettings:
             )
         object.__setattr__(self, "actuator_model", actuator_setting(self.actuator_model))
 
+    @classmethod
+    def merge(cls, settings=None, **keywords):
+        """``settings`` when given (then every keyword must be at its default, so nothing a
+        caller passed is silently dropped), else the settings the keywords describe."""
+        if settings is None:
+            return cls(**keywords)
+        given = [k for k, v in keywords.items() if v != getattr(cls, k, None)]
+        if given:
+            raise ValueError(f"give settings= or {', '.join(given)}=, not both")
+        return settings
+
     @property
     def profile_name(self) -> str:
         return profile_name(self.sensing)

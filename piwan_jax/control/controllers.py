@@ -121,17 +121,6 @@ class ControllerSpec:
         return out
 
 
-def settings_of(settings: ControllerSettings | None = None, **fields) -> ControllerSettings:
-    """``settings`` when given (then no field may be given too, so nothing is silently
-    dropped), else the ``ControllerSettings`` the fields describe."""
-    if settings is None:
-        return ControllerSettings(**fields)
-    given = [k for k, v in fields.items() if v != getattr(ControllerSettings, k, None)]
-    if given:
-        raise ValueError(f"give settings= or {', '.join(given)}=, not both")
-    return settings
-
-
 def _plant_levels(params, aero, rate_loop) -> tuple[str, str]:
     # ``params`` a ``vehicle.QuadParams`` or a plant (its ``params``); keywords override
     params = getattr(params, "params", params)
@@ -162,7 +151,7 @@ def resolve(
     defaults) overrides the settings file; ``bound`` overrides pi-wan-physics' stored
     remainder bound (``"none"``: unbounded)."""
     entry = registry.of(controller)
-    settings = settings_of(settings, **fields)
+    settings = ControllerSettings.merge(settings, **fields)
     aero, rate_loop = _plant_levels(params, aero, rate_loop)
     taken: list[str] = []
     root = settings.models_dir

@@ -80,17 +80,6 @@ class FlightSettings(ControllerSettings):
         """The plant the flights fly on (MJX when none was given)."""
         return self.plant or plant_lib.make()
 
-    @classmethod
-    def merge(cls, settings: FlightSettings | None, **keywords) -> FlightSettings:
-        """``settings`` when given (then every keyword must be at its default, so nothing
-        a caller passed is silently dropped), else the settings the keywords describe."""
-        if settings is None:
-            return cls(**keywords)
-        given = [k for k, v in keywords.items() if v != getattr(cls, k, None)]
-        if given:
-            raise ValueError(f"give settings= or {', '.join(given)}=, not both")
-        return settings
-
 
 def episode_steps(duration: float, control_dt: float, seconds: float | None = None) -> int:
     """Number of control steps of an episode (``seconds`` overrides the trajectory length)."""
