@@ -39,6 +39,8 @@ from piwan_jax.model import trajectories
 
 FAMILIES = {"held": "dob", "physics": "physics-dob", "oracle": "oracle"}  # searched on
 EVAL_WINDS = ((2.0, -3.0), (4.0, 0.0), (6.0, 3.0))  # tune_weights.py's training cells
+# searched on its own: its adapted estimate does not hold at the held family's small R
+OWN = ("pi-wan-adaptive",)
 COMPARE = ("dob", "physics-dob", "pi-wan-physics", "pi-wan-adaptive", "oracle")
 
 
@@ -60,21 +62,25 @@ def tables(record: dict) -> dict:
     controller at its family's searched weights against today's default
     (``compare_table``)."""
     out = {
-        "columns": ["family (searched on)", "actuator model", "shipped: RMSE [m] / max [m] / "
-                    "saturated", "grid's choice", "its scores", "tuned from it", "held of grid",
-                    "flies"],
+        "columns": ["searched (on)", "actuator model", "shipped: RMSE [m] / max [m] / "
+                    "saturated", "choice", "its scores", "tuned from it", "held / flown",
+                    "choice interior", "flies"],
         "rows": [],
     }  # fmt: skip
-    for family, entries in record["families"].items():
+    searched = [(f"{k} ({FAMILIES.get(k, k)})", v) for k, v in record["families"].items()]
+    searched += [(f"{k} (its own)", v) for k, v in record.get("own", {}).items()]
+    for label, entries in searched:
         for setting, e in entries.items():
             choice = e.get("choice")
             tuned = e.get("tuned")
+            n_grid = len(e["rows"]) - e.get("extended_points", 0)
             out["rows"].append([
-                f"{family} ({FAMILIES[family]})", setting, _scored(e.get("shipped")),
+                label, setting, _scored(e.get("shipped")),
                 "none" if choice is None else _scales(choice), _scored(choice),
                 "not run" if tuned is None else f"{_scales(tuned)}: {_scored(tuned)}",
-                f"{sum(r['holds'] for r in e['rows'])} of {len(e['rows'])}",
-                "tuned" if tuned is not None and weight_search.kept(e) is tuned else "grid",
+                f"{sum(r['holds'] for r in e['rows'])} / {n_grid} + {len(e['rows']) - n_grid}",
+                {True: "yes", False: "no (rounds ran out)"}.get(e.get("settled"), "not extended"),
+                "tuned" if tuned is not None and weight_search.kept(e) is tuned else "choice",
             ])  # fmt: skip
     compare = {
         "columns": ["aero", "controller", "today (shipped weights, off) [m]",
@@ -110,6 +116,14 @@ def main(argv=None) -> int:
     parser.add_argument("--trajectories", default=",".join(trajectories.TRAINING))
     parser.add_argument("--tune-steps", type=int, default=0, help="gradient steps from the choice")
     parser.add_argument(
+        "--extend-rounds", type=int, default=4,
+        help="rounds of the choice's unflown neighbours flown while it is on the flown set's edge",
+    )  # fmt: skip
+    parser.add_argument(
+        "--own", default=",".join(OWN),
+        help="controllers searched for weights of their own (not their family's)",
+    )  # fmt: skip
+    parser.add_argument(
         "--compare", default=",".join(COMPARE),
         help="controllers flown at their family's searched weights beside today's default",
     )  # fmt: skip
@@ -134,12 +148,13 @@ def main(argv=None) -> int:
     if not set(families) <= set(FAMILIES) or not set(settings) <= {"off", "on"}:
         parser.error(f"--families takes {', '.join(FAMILIES)}; --settings off, on")
     compare = [c for c in args.compare.split(",") if c]
+    own = [c for c in args.own.split(",") if c]
     compare_aero = [a for a in args.compare_aero.split(",") if a]
     if not set(compare_aero) <= set(pw.model.vehicle.AERO):
         parser.error(f"--compare-aero takes {', '.join(pw.model.vehicle.AERO)}")
-    unknown = [c for c in compare if c not in registry.names()]
+    unknown = [c for c in compare + own if c not in registry.names()]
     if unknown:
-        parser.error(f"--compare: unknown controllers {', '.join(unknown)}")
+        parser.error(f"--compare, --own: unknown controllers {', '.join(unknown)}")
     trajs = tuple(t for t in args.trajectories.split(",") if t)
     if not set(trajs) <= set(trajectories.TRAINING):
         parser.error("--trajectories must be training trajectories (the rest are for reporting)")
@@ -169,6 +184,7 @@ def main(argv=None) -> int:
             f"{weight_search.SATURATED_MAX:.0%} of steps with an input on its bound"
         ),
         "families": {},
+        "own": {},
     }
     if args.resume and not args.out:
         parser.error("--resume goes on from --out: give --out")
@@ -182,6 +198,7 @@ def main(argv=None) -> int:
         if any(done_before.get(k) != record[k] for k in same):
             parser.error(f"--resume: {args.out} was run on other cells, grid, sensing or law")
         record["families"] = done_before.get("families", {})
+        record["own"] = done_before.get("own", {})
         record["compare"] = done_before.get("compare", {})
 
     def save():
@@ -194,73 +211,91 @@ def main(argv=None) -> int:
         try:
             earlier = json.loads(Path(args.from_record).read_text())
             record["families"] = earlier["families"]
+            record["own"] = earlier.get("own", {})
         except (OSError, ValueError, KeyError) as err:
             parser.error(f"--from {args.from_record}: not a record of this script ({err})")
         if earlier.get("cells") != record["cells"] or earlier.get("aero") != args.aero:
             parser.error(f"--from {args.from_record}: searched on other cells or another law")
         record["families_from"] = {"record": args.from_record, "command": earlier["command"]}
         families = []
-    for family in families:
-        name = FAMILIES[family]
-        for setting in settings:
-            if setting in record["families"].get(family, {}):
-                continue  # resumed: searched already
-            spec = controllers.resolve(
-                name, plant, models_dir=args.models, sensing=args.sensing, actuator_model=setting
-            )
-            est = spec.estimator()
-            mpc = pw.control.mpc_controller.default_mpc(plant)
 
-            def fly(weights, name=name, setting=setting, est=est, mpc=mpc):
-                return pw.closed_loop.track_many(
-                    name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
-                    mpc=mpc.replace(weights=weights), estimator=est, seconds=args.seconds,
-                    sensing=args.sensing, sensing_seeds=[0] * len(cells), actuator_model=setting,
-                )  # fmt: skip
+    def searched(name, setting, entry):
+        """``entry`` (``{}`` for a new search) searched, extended from its choice and tuned
+        from its final choice, each part skipped where a resumed record has it."""
+        spec = controllers.resolve(
+            name, plant, models_dir=args.models, sensing=args.sensing, actuator_model=setting
+        )
+        est = spec.estimator()
+        mpc = pw.control.mpc_controller.default_mpc(plant)
 
+        def fly(weights):
+            return pw.closed_loop.track_many(
+                name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
+                mpc=mpc.replace(weights=weights), estimator=est, seconds=args.seconds,
+                sensing=args.sensing, sensing_seeds=[0] * len(cells), actuator_model=setting,
+            )  # fmt: skip
+
+        if "rows" not in entry:
             t0 = time.perf_counter()
-            rows = weight_search.search(fly, grid, mpc.bounds)
-            entry = {"rows": rows, "search_wall_s": round(time.perf_counter() - t0, 1)}
-            if spec.scales is not None:  # what ships today, scored on the same cells
-                q, r = spec.scales
-                shipped = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
-                entry["shipped"] = {"q_scale": list(q), "r_scale": list(r),
-                                    **weight_search.score(shipped, mpc.bounds)}  # fmt: skip
-            try:
-                entry["choice"] = weight_search.choose(rows)
-            except ValueError as err:
-                entry["choice"] = None
-                entry["no_choice"] = str(err)
-            if entry["choice"] is not None and args.tune_steps > 0:
-                cfg = tuning.TuneConfig(
-                    steps=args.tune_steps, learn_weights=True, learn_gain=False,
-                    trajectories=trajs, sensing=args.sensing, actuator_model=setting == "on",
-                )  # fmt: skip
-                begin = tuning.with_weights(
-                    tuning.hand_set(est), entry["choice"]["q_scale"], entry["choice"]["r_scale"]
+            entry["rows"] = weight_search.search(fly, grid, mpc.bounds)
+            entry["search_wall_s"] = round(time.perf_counter() - t0, 1)
+        if "shipped" not in entry and spec.scales is not None:  # today's, on the same cells
+            q, r = spec.scales
+            shipped = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
+            entry["shipped"] = {"q_scale": list(q), "r_scale": list(r),
+                                **weight_search.score(shipped, mpc.bounds)}  # fmt: skip
+        entry.pop("no_choice", None)
+        try:
+            if args.extend_rounds > 0 and "extended_rounds" not in entry:
+                t0 = time.perf_counter()
+                if "tuned" in entry:  # a record from before the extension: tuned from the grid's
+                    grid_choice = weight_search.choose(entry["rows"])
+                    entry["tuned"].setdefault(
+                        "start", [grid_choice["q_scale"], grid_choice["r_scale"]]
+                    )
+                n_grid = len(entry["rows"])
+                entry["rows"], entry["extended_rounds"] = weight_search.extend(
+                    fly, entry["rows"], mpc.bounds, rounds=args.extend_rounds
                 )
-                params, _ = tuning.tune(
-                    name, cfg, plant=plant, mpc=mpc, estimator=est, progress=False, start=begin
-                )
-                learned = tuning.describe(params)
-                q, r = learned["q_scale"], learned["r_scale"]
-                tuned = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
-                entry["tuned"] = {"q_scale": q, "r_scale": r, "steps": args.tune_steps,
-                                  **weight_search.score(tuned, mpc.bounds)}  # fmt: skip
-            record["families"].setdefault(family, {})[setting] = entry
+                entry["extended_points"] = len(entry["rows"]) - n_grid
+                entry["extend_wall_s"] = round(time.perf_counter() - t0, 1)
+            entry["choice"] = weight_search.choose(entry["rows"])
+            entry["settled"] = weight_search.settled(entry["rows"])
+        except ValueError as err:
+            entry["choice"] = None
+            entry["no_choice"] = str(err)
+        choice, tuned = entry["choice"], entry.get("tuned")
+        start = None if choice is None else [choice["q_scale"], choice["r_scale"]]
+        if tuned is not None and tuned.get("start", start) != start:
+            entry.pop("tuned")  # tuned from an earlier choice: the extension moved it
+        if choice is not None and args.tune_steps > 0 and "tuned" not in entry:
+            cfg = tuning.TuneConfig(
+                steps=args.tune_steps, learn_weights=True, learn_gain=False,
+                trajectories=trajs, sensing=args.sensing, actuator_model=setting == "on",
+            )  # fmt: skip
+            begin = tuning.with_weights(tuning.hand_set(est), *start)
+            params, _ = tuning.tune(
+                name, cfg, plant=plant, mpc=mpc, estimator=est, progress=False, start=begin
+            )
+            learned = tuning.describe(params)
+            q, r = learned["q_scale"], learned["r_scale"]
+            result = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
+            entry["tuned"] = {"q_scale": q, "r_scale": r, "steps": args.tune_steps, "start": start,
+                              **weight_search.score(result, mpc.bounds)}  # fmt: skip
+        return entry
+
+    searches = [("families", family, FAMILIES[family]) for family in families]
+    searches += [("own", name, name) for name in own]
+    for part, key, name in searches:
+        for setting in settings:
+            entry = record[part].setdefault(key, {}).get(setting, {})
+            record[part][key][setting] = searched(name, setting, entry)
             save()
-            jax.clear_caches()  # each family's graphs are its own: memory stays bounded
+            jax.clear_caches()  # each search's graphs are its own: memory stays bounded
             if not args.json:
                 best = entry["choice"]
-                said = (
-                    "none holds"
-                    if best is None
-                    else (
-                        f"R x {best['r_scale'][0]:g}, pos x {best['q_scale'][0]:g}, vel x "
-                        f"{best['q_scale'][7]:g}: {best['rmse']:.4f} m"
-                    )
-                )
-                print(f"{family} ({name}), actuator model {setting}: {said}", flush=True)
+                said = "none holds" if best is None else f"{_scales(best)}: {best['rmse']:.4f} m"
+                print(f"{key} ({name}), actuator model {setting}: {said}", flush=True)
 
     def flown(name, on, setting, weights="tuned"):
         result = pw.closed_loop.track_many(
@@ -278,7 +313,7 @@ def main(argv=None) -> int:
         for name in compare:
             if name in record.get("compare", {}).get(aero, {}):
                 continue  # resumed: flown already
-            chosen = record["families"].get(registry.term_of(name), {})
+            chosen = record["own"].get(name) or record["families"].get(registry.term_of(name), {})
             row = {"today": flown(name, on, "off")}
             for setting, entry in chosen.items():
                 pick = weight_search.kept(entry)

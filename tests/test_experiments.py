@@ -539,11 +539,15 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     argv = ["--json", "--families", "held", "--settings", "on", "--r-scales", "1,0.1",
             "--position-scales", "1", "--velocity-scales", "1", "--seconds", "0.3",
             "--trajectories", "circle", "--tune-steps", "1", "--compare", "dob",
-            "--compare-aero", "basic", "--out", str(out)]  # fmt: skip
+            "--compare-aero", "basic", "--extend-rounds", "1", "--own", "",
+            "--out", str(out)]  # fmt: skip
     assert search_weights.main(argv) == 0
     record = json.loads(capsys.readouterr().out)
     entry = record["families"]["held"]["on"]
-    assert [row["r_scale"][0] for row in entry["rows"]] == [1.0, 0.1]
+    assert [row["r_scale"][0] for row in entry["rows"][:2]] == [1.0, 0.1]
+    # one round of the choice's neighbours: its 3 x 3 x 3 block less what the grid flew
+    assert entry["extended_rounds"] == 1 and entry["extended_points"] == len(entry["rows"]) - 2
+    assert 0 < entry["extended_points"] <= 26
     held = [row for row in entry["rows"] if row["holds"]]
     assert entry["choice"] == min(held, key=lambda row: row["rmse"])
     assert entry["shipped"]["rmse"] > 0 and len(entry["tuned"]["r_scale"]) == 4
@@ -551,7 +555,9 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     row = record["compare"]["basic"]["dob"]
     assert set(row) == {"today", "on"} and row["on"]["rmse"] != row["today"]["rmse"]
     assert [r[:2] for r in record["compare_table"]["rows"]] == [["basic", "dob"]]
-    assert len(record["rows"]) == 1 and record["rows"][0][-2] == f"{len(held)} of 2"
+    n_more = entry["extended_points"]
+    assert len(record["rows"]) == 1 and record["rows"][0][-3] == f"{len(held)} / 2 + {n_more}"
+    assert entry["tuned"]["start"] == [entry["choice"]["q_scale"], entry["choice"]["r_scale"]]
     assert json.loads(out.read_text()) == record
     # --from reuses the search and flies the comparison alone: the same numbers
     again = ["--json", "--trajectories", "circle", "--seconds", "0.3", "--compare", "dob",

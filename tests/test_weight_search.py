@@ -90,3 +90,34 @@ def test_a_family_keeps_the_tuned_point_only_where_it_holds_and_flies_no_worse()
     assert weight_search.kept({"choice": choice, "tuned": riding}) is choice
     assert weight_search.kept({"choice": choice}) is choice
     assert weight_search.kept({"choice": None}) is None
+
+
+def test_the_extension_walks_past_the_grid_s_edge_to_an_interior_minimum():
+    # a bowl in log scale with its floor at R x 1/1000, position x 16, velocity x 1: beyond
+    # the grid's corner; the extension must go there and stop once every neighbour is flown
+    paper = mpc_lib.Weights.paper()
+    floor = np.log([1e-3, 16.0, 1.0])
+
+    def fly(weights):
+        r = float(np.asarray(weights.r)[0] / np.asarray(paper.r)[0])
+        q = np.asarray(weights.q) / np.asarray(paper.q)
+        here = np.log([r, q[0], q[7]])
+        cost = 0.01 + 0.001 * float(np.sum((here - floor) ** 2))
+        return _flights([cost, cost], [0.1, 0.1], CALM)
+
+    grid = weight_search.Grid((1.0, 0.1, 0.01), (1.0, 2.0, 4.0), (0.5, 1.0, 2.0))
+    rows = weight_search.search(fly, grid, BOUNDS)
+    assert weight_search.point(weight_search.choose(rows)) == (0.01, 4.0, 1.0)  # on the edge
+    assert not weight_search.settled(rows)
+    grown, rounds = weight_search.extend(fly, rows, BOUNDS, rounds=10)
+    best = weight_search.point(weight_search.choose(grown))
+    np.testing.assert_allclose(best, [0.01 / 9, 16.0, 1.0], rtol=1e-6)  # R by steps of 3
+    assert weight_search.settled(grown) and rounds < 10
+    assert grown[: len(rows)] == rows  # the grid's rows kept, in order
+    # nothing flown twice: every pair of points differs by more than SAME on some axis
+    pts = np.log([weight_search.point(r) for r in grown])
+    far = np.abs(pts[:, None] - pts[None]) > np.log1p(weight_search.SAME)
+    assert np.all(np.any(far, axis=-1) | np.eye(len(pts), dtype=bool))
+    # out of rounds: it says so by returning the rounds it ran
+    _, ran = weight_search.extend(fly, rows, BOUNDS, rounds=1)
+    assert ran == 1

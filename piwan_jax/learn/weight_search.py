@@ -8,7 +8,10 @@ and on ``Q``'s position and velocity entries) over the same cells, in one compil
 weights are traced), and scores each: the mean tracking RMSE, the largest position error,
 how often an input sits on its bound, and whether any episode diverged. ``choose`` picks the
 lowest RMSE among the candidates that hold (no divergence, the bounds not ridden), so a weight
-that wins on RMSE by riding the bounds is not chosen; the gradient tuning then starts there
+that wins on RMSE by riding the bounds is not chosen. A choice on the grid's edge says the best
+lies beyond it: ``extend`` flies the choice's neighbours (one step along each axis, both ways)
+that were not flown, and goes on from the new choice until every neighbour of it has been
+flown (or its rounds run out); the gradient tuning then starts there
 (``tuning.tune(..., start=)``).
 """
 
@@ -31,6 +34,10 @@ VELOCITY_SCALES = (0.25, 0.5, 1.0, 2.0)  # on Q's velocity entries
 DIVERGED_ERROR = 2.0  # m: a candidate with an episode further off than this diverged
 SATURATED_MAX = 0.05  # the largest fraction of steps with an input on its bound that holds
 BOUND_MARGIN = 0.01  # an input within 1 % of its range of a bound is on it
+# ``extend``'s steps: about the grid's own spacing along R (3 to 3.3) and along Q (2)
+STEPS = {"r": 3.0, "position": 2.0, "velocity": 2.0}
+SAME = 0.2  # a candidate within 20 % of a flown one on every axis counts as flown
+SCALE_LIMIT = 1000.0  # scales stay within 1/1000 .. 1000 (the tuning's e^+-7 clip holds them)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,13 +57,27 @@ class Grid:
 
     def candidates(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
         """``[(q_scale (10,), r_scale (4,))]``: ``Weights.scaled``'s arguments."""
-        out = []
-        for r, p, v in itertools.product(self.r_scales, self.position_scales, self.velocity_scales):
-            q = np.ones(10)
-            q[nominal.POS] = p
-            q[nominal.VEL] = v
-            out.append((tuple(float(x) for x in q), (float(r),) * 4))
-        return out
+        return [
+            candidate(r, p, v)
+            for r, p, v in itertools.product(
+                self.r_scales, self.position_scales, self.velocity_scales
+            )
+        ]
+
+
+def candidate(r: float, position: float, velocity: float) -> tuple[tuple, tuple]:
+    """``(q_scale (10,), r_scale (4,))`` of one point: ``R`` scaled by ``r``, ``Q``'s position
+    entries by ``position`` and its velocity entries by ``velocity``."""
+    q = np.ones(10)
+    q[nominal.POS] = position
+    q[nominal.VEL] = velocity
+    return tuple(float(x) for x in q), (float(r),) * 4
+
+
+def point(row: dict) -> tuple[float, float, float]:
+    """``(r, position, velocity)``: the three scales of a row (of ``search``)."""
+    q = row["q_scale"]
+    return float(row["r_scale"][0]), float(q[nominal.POS][0]), float(q[nominal.VEL][0])
 
 
 def saturated_fraction(inputs: np.ndarray, bounds: mpc_lib.Bounds) -> float:
@@ -89,11 +110,54 @@ def score(result, bounds: mpc_lib.Bounds) -> dict:
 def search(fly, grid: Grid, bounds: mpc_lib.Bounds) -> list[dict]:
     """Every candidate of ``grid`` flown by ``fly(weights) -> FlightResult`` (the same cells
     each time), scored: one row per candidate, in the grid's order."""
+    return fly_each(fly, grid.candidates(), bounds)
+
+
+def fly_each(fly, candidates, bounds: mpc_lib.Bounds) -> list[dict]:
+    """``candidates`` (``[(q_scale, r_scale)]``) flown by ``fly`` and scored, in order."""
     rows = []
-    for q, r in grid.candidates():
+    for q, r in candidates:
         result = fly(mpc_lib.Weights.scaled(np.asarray(q), np.asarray(r)))
         rows.append({"q_scale": list(q), "r_scale": list(r), **score(result, bounds)})
     return rows
+
+
+def unflown_neighbours(rows: list[dict], row: dict) -> list[tuple[tuple, tuple]]:
+    """The points one ``STEPS`` step from ``row`` along any of the three axes, either way
+    (the 26 of its 3 x 3 x 3 block), that no row of ``rows`` has flown (within ``SAME``) and
+    that stay within ``SCALE_LIMIT``."""
+    here = np.log(point(row))
+    steps = np.log([STEPS["r"], STEPS["position"], STEPS["velocity"]])
+    flown = np.log([point(r) for r in rows])  # (M, 3)
+    out = []
+    for offset in itertools.product((-1, 0, 1), repeat=3):
+        if offset == (0, 0, 0):
+            continue
+        there = here + np.asarray(offset) * steps
+        if np.any(np.abs(there) > np.log(SCALE_LIMIT)):
+            continue
+        if np.any(np.all(np.abs(flown - there) <= np.log1p(SAME), axis=1)):
+            continue
+        out.append(candidate(*np.exp(there)))
+    return out
+
+
+def extend(fly, rows: list[dict], bounds: mpc_lib.Bounds, rounds: int = 4) -> tuple[list, int]:
+    """``rows`` with the chosen row's unflown neighbours flown, from each new choice in turn,
+    until every neighbour of the choice has been flown or ``rounds`` rounds ran: ``(rows, the
+    rounds run)``. A ``ValueError`` (``choose``'s) when nothing of ``rows`` holds."""
+    rows = list(rows)
+    for done in range(rounds):
+        new = unflown_neighbours(rows, choose(rows))
+        if not new:
+            return rows, done
+        rows += fly_each(fly, new, bounds)
+    return rows, rounds
+
+
+def settled(rows: list[dict]) -> bool:
+    """Whether every neighbour of ``rows``' choice was flown: the choice is interior."""
+    return not unflown_neighbours(rows, choose(rows))
 
 
 def choose(rows: list[dict]) -> dict:
