@@ -74,6 +74,31 @@ def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twi
     np.testing.assert_allclose(traced.q, weights()[0].q)
 
 
+def test_a_controller_searched_alone_flies_its_own_weights_over_its_family_s(tmp_path):
+    from piwan_jax.control import settings_files
+
+    record = json.loads((_root(tmp_path) / "weights.json").read_text())
+    own = {"on": {"params": {"q_scale": [5.0] * 10, "r_scale": [0.1] * 4}}}
+    record["controllers"] = {"pi-wan-adaptive": own}
+
+    def scales(name, on):
+        return settings_files.family_scales(record, "held", on, "w.json", controller=name)
+
+    assert scales("pi-wan-adaptive", True) == ((5.0,) * 10, (0.1,) * 4)
+    # its other setting has none of its own: the family's; the family's members keep theirs
+    assert scales("pi-wan-adaptive", False) == ((2.0,) * 10, (0.5,) * 4)
+    assert scales("dob", True) == ((3.0,) * 10, (0.25,) * 4)
+    own["on"]["params"]["r_scale"] = [0.1] * 3
+    with pytest.raises(ValueError, match="the pi-wan-adaptive weights need 10 positive"):
+        scales("pi-wan-adaptive", True)
+    # resolve passes the controller's name: dob's spec reads no other controller's weights
+    record["controllers"] = {"dob": {"off": {"params": {"q_scale": [7.0] * 10,
+                                                        "r_scale": [1.0] * 4}}}}  # fmt: skip
+    (tmp_path / "weights.json").write_text(json.dumps(record))
+    assert _scales("dob", "off", tmp_path) == ((7.0,) * 10, (1.0,) * 4)
+    assert _scales("nom", "off", tmp_path) == ((2.0,) * 10, (0.5,) * 4)
+
+
 def test_bad_weights_and_actuator_settings_are_refused_at_the_boundary(tmp_path, twin_plant):
     with pytest.raises(ValueError, match="weights must be one of tuned, paper"):
         controllers.mpc_controller("nom", twin_plant, weights="tight")

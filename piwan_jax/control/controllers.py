@@ -190,7 +190,9 @@ def resolve(
         )
         out["actuator_model"] = actuated
         if settings.weights == "tuned":
-            out["scales"] = settings_files.family_scales(record, entry.term, actuated, path)
+            out["scales"] = settings_files.family_scales(
+                record, entry.term, actuated, path, controller=controller
+            )
     else:
         out["actuator_model"] = settings.actuator_model == "on"
     return ControllerSpec(**out, files=tuple(files), fallbacks=tuple(dict.fromkeys(taken)))

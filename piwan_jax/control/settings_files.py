@@ -6,10 +6,11 @@
 * ``<model>/adaptation.json`` (``adaptation_file``): a derived controller's tuned
   parameters (``pi-wan-horizon``, ``pi-wan-adaptive``; learned under ``mocap``, one file for
   every sensing profile: experiments/tune_adaptation.py);
-* ``weights.json`` (``weights_file``): the MPC weights tuned through the loop, one set per
-  controller family (``registry.term_of``) with the actuator model off and one with it on,
-  and each controller's better actuator-model setting per plant law
-  (experiments/tune_weights.py); tuned on the basic plant with the PID;
+* ``weights.json`` (``weights_file``): the MPC weights, one set per controller family
+  (``registry.term_of``) with the actuator model off and one with it on, a controller's own
+  where it was searched alone (``"controllers"``: pi-wan-adaptive), and each controller's
+  better actuator-model setting per plant law (experiments/search_weights.py, the global
+  search; experiments/tune_weights.py, the gradient tuning); on the basic plant with the PID;
 * ``physics-dob.json`` (``physics_file``): physics-dob's identified coefficients and its
   filter settings per sensing profile (``estimators.identify`` reads and writes it; a plant
   other than ``basic`` has its own under ``<root>/<aero>/``).
@@ -107,19 +108,23 @@ def physics_file(
     return root / PHYSICS_FILE
 
 
-def family_scales(record: dict, family: str, actuator_model: bool, path) -> tuple | None:
+def family_scales(
+    record: dict, family: str, actuator_model: bool, path, controller: str | None = None
+) -> tuple | None:
     """``(q_scale (10,), r_scale (4,))`` on the paper's weights that ``family`` was tuned
     to with the actuator model ``actuator_model`` in a ``weights.json`` record, or ``None``
-    where it has none (the paper's weights fly)."""
-    entry = record.get("families", {}).get(family, {})
-    entry = entry.get("on" if actuator_model else "off", {}).get("params")
+    where it has none (the paper's weights fly). A ``controller`` with weights of its own
+    there (``"controllers"``) flies those instead of its family's."""
+    setting = "on" if actuator_model else "off"
+    own = record.get("controllers", {}).get(controller, {}).get(setting, {}).get("params")
+    entry = own or record.get("families", {}).get(family, {}).get(setting, {}).get("params")
     if not entry:
         return None
     q, r = entry.get("q_scale"), entry.get("r_scale")
     if q is None or r is None or len(q) != 10 or len(r) != 4 or min(q + r) <= 0:
         raise ValueError(
-            f"{path}: the {family} family's weights need 10 positive q_scale and 4 positive "
-            f"r_scale values, got {q!r}, {r!r}"
+            f"{path}: the {controller if own else family} weights need 10 positive q_scale "
+            f"and 4 positive r_scale values, got {q!r}, {r!r}"
         )
     return tuple(q), tuple(r)
 
