@@ -33,7 +33,7 @@ import numpy as np
 
 import piwan_jax as pw
 from piwan_jax.base import defaults, io
-from piwan_jax.control import controllers, registry
+from piwan_jax.control import controllers, registry, settings_files
 from piwan_jax.learn import tuning, weight_search
 from piwan_jax.model import trajectories
 
@@ -99,6 +99,65 @@ def tables(record: dict) -> dict:
     return {**out, "compare_table": compare}
 
 
+def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
+    """A search's entry in ``weights.json``: the point it keeps (``weight_search.kept``)
+    as ``params``, with how it was found; ``None`` when nothing held."""
+    pick = weight_search.kept(entry)
+    if pick is None:
+        return None
+    brief = ("q_scale", "r_scale", "rmse", "max_error", "saturated_fraction")
+    return {
+        "tuned_on": name,
+        "params": {"q_scale": pick["q_scale"], "r_scale": pick["r_scale"]},
+        "kept": "tuned" if pick is entry.get("tuned") else "choice",
+        "choice": {k: entry["choice"][k] for k in brief},
+        "rmse_training_before_after": [
+            entry["shipped"]["rmse"] if "shipped" in entry else None,
+            pick["rmse"],
+        ],
+        "searched_points": len(entry["rows"]),
+        "command": command,
+    }
+
+
+def weights_file(record: dict, current: dict) -> dict:
+    """``weights.json``'s record (``current``: what the file holds) with every search's kept
+    point and, per law compared, each compared controller's better actuator-model setting at
+    its searched weights. A law's table is replaced whole: a controller not compared there
+    has no entry, so ``"best"`` flies it off (its old entry measured other weights)."""
+    out = {**current, "families": dict(current.get("families", {}))}
+    out["controllers"] = dict(current.get("controllers", {}))
+    for part, names in (("families", FAMILIES), ("own", None)):
+        for key, entries in record.get(part, {}).items():
+            name = names[key] if names else key
+            target = out["families" if names else "controllers"]
+            target[key] = dict(target.get(key, {}))
+            for setting, entry in entries.items():
+                written = _searched_entry(name, entry, record["command"])
+                if written is not None:
+                    target[key][setting] = written
+    tables_now = dict(current.get("actuator_model", {}))
+    for aero, rows in record.get("compare", {}).items():
+        table = {}
+        for name, row in rows.items():
+            if row.get("off") is None or row.get("on") is None:
+                continue
+            off, on = row["off"]["rmse"], row["on"]["rmse"]
+            table[name] = {
+                "off": off, "on": on, "best": "on" if row["on"]["holds"] and on <= off else "off",
+                "today": row["today"]["rmse"], "command": record["command"],
+            }  # fmt: skip
+        tables_now[aero] = table
+    out["actuator_model"] = tables_now
+    out["actuator_model_no_worse_for_all"] = {
+        aero: all(r["on"] <= r["off"] for r in rows.values()) for aero, rows in tables_now.items()
+    }
+    out.update(cells=record["cells"], sensing=record["sensing"], backend="jax")
+    out["rate_loop"] = record.get("rate_loop", "pid")  # a record from before it was kept: pid
+    out["machine"] = record["machine"]
+    return out
+
+
 def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(",") if v)
 
@@ -128,7 +187,15 @@ def main(argv=None) -> int:
         help="controllers flown at their family's searched weights beside today's default",
     )  # fmt: skip
     parser.add_argument("--compare-aero", default="basic,full", help="plant laws of --compare")
-    parser.add_argument("--models", default=None, help="checkpoint root (read only)")
+    parser.add_argument(
+        "--models", default=None,
+        help="checkpoint root: read, and written by --write (default: the shipped checkpoints)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--write", action="store_true",
+        help="write each search's kept point and the actuator model's better setting per "
+             "compared controller (both at their searched weights) into the root's weights.json",
+    )  # fmt: skip
     parser.add_argument(
         "--from", dest="from_record", default=None,
         help="a record of this script: its families' search is reused, only --compare flown",
@@ -174,6 +241,7 @@ def main(argv=None) -> int:
         "cells": [[n, list(w)] for n, w in cells],
         "sensing": args.sensing,
         "aero": args.aero,
+        "rate_loop": str(plant.params.rate_loop),
         "grid": {
             "r_scales": list(grid.r_scales),
             "position_scales": list(grid.position_scales),
@@ -332,6 +400,10 @@ def main(argv=None) -> int:
                 print(f"{aero} {name}: {said}", flush=True)
     record.update(tables(record))
     record["wall_s"] = round(time.perf_counter() - start_all, 1)  # of this run (resumed: its part)
+    if args.write:
+        path = settings_files.weights_file(args.models)
+        settings_files.write(path, weights_file(record, settings_files.read(path, "weights")))
+        record["written"] = str(path)
     save()
     if args.json:
         print(json.dumps(record))

@@ -532,8 +532,10 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     """Two candidates on one trajectory's three cells, 0.3 s each: every row scored, the
     shipped weights beside them, the choice the lowest RMSE that holds, one gradient step from
     it, dob flown there beside today; the record written where asked, nothing in the
-    checkpoints."""
+    checkpoints; ``--write`` ships the kept point where asked."""
     from experiments import search_weights
+    from piwan_jax.control import controllers
+    from piwan_jax.learn import weight_search
 
     out = tmp_path / "search.json"
     argv = ["--json", "--families", "held", "--settings", "on", "--r-scales", "1,0.1",
@@ -571,3 +573,15 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     assert search_weights.main([*argv, "--resume"]) == 0
     resumed = json.loads(capsys.readouterr().out)
     assert resumed["families"] == record["families"] and resumed["compare"] == record["compare"]
+    # --write ships each search's kept point and the better actuator setting per controller
+    root = tmp_path / "root"
+    assert search_weights.main([*argv, "--resume", "--write", "--models", str(root)]) == 0
+    capsys.readouterr()
+    weights = json.loads((root / "weights.json").read_text())
+    kept = weight_search.kept(entry)
+    assert weights["families"]["held"]["on"]["params"] == {
+        "q_scale": kept["q_scale"], "r_scale": kept["r_scale"]
+    }  # fmt: skip
+    assert set(weights["actuator_model"]["basic"]) == set()  # dob was flown "on" only
+    spec = controllers.resolve("dob", models_dir=root, actuator_model="on")
+    assert spec.scales == (tuple(kept["q_scale"]), tuple(kept["r_scale"]))
