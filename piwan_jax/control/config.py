@@ -59,6 +59,10 @@ class ControllerSettings:
     actuator_model: str = "off"
     weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
+    # the rate loop's disturbance estimated online from the gyro and the integrator
+    # (``estimators.moment``): "on" or "off"; flown only with the actuator model, by an
+    # estimate held over the horizon (dob, physics-dob, pi-wan-physics, ...; not the oracle)
+    moment_estimate: str = "off"
 
     def __post_init__(self):
         if self.reference not in defaults.REFERENCES:
@@ -71,6 +75,8 @@ class ControllerSettings:
                 f"weights must be one of {', '.join(defaults.WEIGHTS)}, got {self.weights!r}"
             )
         object.__setattr__(self, "actuator_model", actuator_setting(self.actuator_model))
+        if self.moment_estimate not in ("off", "on"):
+            raise ValueError(f"moment_estimate must be 'off' or 'on', got {self.moment_estimate!r}")
 
     @classmethod
     def merge(cls, settings=None, **keywords):

@@ -27,6 +27,7 @@ from piwan_jax.control import mpc_controller as mpc_controller_lib
 from piwan_jax.control.config import ControllerSettings
 from piwan_jax.estimators import aero_filter
 from piwan_jax.estimators import disturbance as disturbance_lib
+from piwan_jax.estimators import moment as moment_lib
 from piwan_jax.model import checkpoint
 
 
@@ -52,6 +53,7 @@ class ControllerSpec:
     aero: str = defaults.DEFAULT_AERO  # the plant's law its models and tables are looked up by
     rate_loop: str = defaults.DEFAULT_RATE_LOOP
     actuator_model: bool = False  # resolved: "best" read from weights.json
+    moment_estimate: bool = False  # resolved: asked, and the actuator model flown
     # (q_scale (10,), r_scale (4,)) of the tuned weights; None: the paper's weights
     scales: tuple | None = None
     model: Any = None  # a ``checkpoint.TrainedModel`` for a trained network
@@ -110,6 +112,7 @@ class ControllerSpec:
             "reference": s.reference,
             "actuator_model": self.actuator_model,
             "actuator_model_asked": s.actuator_model,
+            "moment_estimate": self.moment_estimate,
             "weights": s.weights,
             "q_scale": None if self.scales is None else list(self.scales[0]),
             "r_scale": None if self.scales is None else list(self.scales[1]),
@@ -195,6 +198,18 @@ def resolve(
             )
     else:
         out["actuator_model"] = settings.actuator_model == "on"
+    if settings.moment_estimate == "on":
+        if entry.term == "oracle":
+            raise ValueError(
+                "the oracle is told the plant's moment: fly it with moment_estimate='off'"
+            )
+        out["moment_estimate"] = bool(out["actuator_model"])
+        if not out["moment_estimate"]:  # "best" chose to fly without the actuator model
+            notices.notice(
+                f"notice: {controller} flies without the actuator model, so without the "
+                "moment estimate (it is an offset in the actuator model's rate dynamics)",
+                taken,
+            )
     return ControllerSpec(**out, files=tuple(files), fallbacks=tuple(dict.fromkeys(taken)))
 
 
@@ -316,6 +331,7 @@ def build(
     return mpc_controller_lib.assemble(
         mpc, est, spec.entry.term, plant, reference=spec.settings.reference,
         actuator_model=spec.actuator_model, correction=correction,
+        moment=moment_lib.MomentObserver() if spec.moment_estimate else None,
     )  # fmt: skip
 
 

@@ -29,6 +29,7 @@ from piwan_jax.control import mpc as mpc_lib
 from piwan_jax.control.types import ControlInfo, Observation, Onboard, Reference
 from piwan_jax.estimators import aero_filter
 from piwan_jax.estimators import disturbance as disturbance_lib
+from piwan_jax.estimators import moment as moment_lib
 from piwan_jax.estimators import remainder as remainder_lib
 from piwan_jax.model import dynamics, nominal, physics, trajectories
 from piwan_jax.model.vehicle import QuadParams, Truth
@@ -431,6 +432,8 @@ class MPCControllerState:
     # (thrust, body rates, their rates of change; the PID's integrator and last rates), as
     # the controller's own commands drove them
     applied: jax.Array | None = None
+    # (3,) rad/s^2 with a moment observer: the moment on the body it estimates
+    moment: jax.Array | None = None
 
 
 @struct.dataclass
@@ -447,6 +450,7 @@ class SolveInput:
     estimator: disturbance_lib.EstimatorState
     horizon: dynamics.HorizonInput | None
     applied: jax.Array | None  # (7,) or (13,) the actuators at the observation
+    moment: jax.Array | None = None  # (3,) rad/s^2, the moment observer's estimate
 
 
 @struct.dataclass
@@ -469,7 +473,10 @@ class MPCController:
     ``controllers.mpc_controller``) the solve starts from the observed state and the thrust and body
     rates the actuators apply: propagated from its own commands through the lag (the oracle
     reads the plant's), and the estimator is shown the applied input of the step just flown,
-    so its disturbance is what remains beyond the actuators."""
+    so its disturbance is what remains beyond the actuators. With a ``moment`` observer
+    (``estimators.moment``) that state is corrected at each observation by the gyro's rates
+    and the rate loop's integrator, and the moment it estimates is held over the horizon
+    (``dynamics.MomentInput``)."""
 
     mpc: mpc_lib.MPC
     estimator: disturbance_lib.Estimator
@@ -483,6 +490,8 @@ class MPCController:
     # From this many episodes in a batch on, ``step_batch`` solves batch-minor (the vector
     # lanes across episodes); below it, the vmapped single-problem solver is faster.
     batch_minor_from: int = struct.field(pytree_node=False, default=defaults.BATCH_MINOR_FROM)
+    # the rate loop's disturbance estimated online (needs the actuator model); None: none
+    moment: moment_lib.MomentObserver | None = struct.field(pytree_node=False, default=None)
 
     # --- the optional members of ``types.Controller`` ---
 
@@ -553,6 +562,16 @@ class MPCController:
         applied = None
         if self.actuated:  # at the first reference input, the rates steady
             applied = self.mpc.dynamics.steady(reference.inputs[0].astype(x0.dtype))
+        moment = None
+        if self.moment is not None:
+            if not self.actuated or self.staged or self.term.privileged:
+                raise ValueError(
+                    "a moment observer needs the actuator model, an estimate held over the "
+                    "horizon and no privileged truth (not the oracle): build it with "
+                    "controllers.mpc_controller(..., actuator_model='on', moment_estimate='on')"
+                )
+            moment = jnp.zeros(dynamics.MOMENT_DIM, x0.dtype)
+            p0 = dynamics.MomentInput(inner=p0, moment=moment)
         x_model = x0 if applied is None else jnp.concatenate([x0, applied])
         return MPCControllerState(
             mpc=mpc_lib.init(self.mpc, x_model, reference.inputs[:-1], p0),
@@ -563,6 +582,7 @@ class MPCController:
             age=jnp.zeros((), jnp.int32),
             horizon=horizon,
             applied=applied,
+            moment=moment,
         )
 
     def _dynamics_for(self, dt: float):
@@ -603,20 +623,29 @@ class MPCController:
         return frac * pipe[-(m + 2)] + (1.0 - frac) * pipe[-(m + 1)]
 
     def _actuators(self, state: MPCControllerState, obs: Observation):
-        """``(now (7,) or (13,), mean (4,))``: the actuators' state at this observation and the mean
-        input they applied over the step just flown, driven by the commands the plant
-        received from the last estimate on (the oracle's now: the plant's own)."""
+        """``(now (7,) or (13,), mean (4,), moment (3,) or None)``: the actuators' state at this
+        observation and the mean input they applied over the step just flown, driven by the
+        commands the plant received from the last estimate on (and the held moment
+        estimate), then corrected by the observation's rates and integrator where there is
+        a moment observer (the oracle's now: the plant's own)."""
         lag = self.mpc.dynamics
         a, mean, total = state.applied, 0.0, self.onboard.control_dt
         before = state.applied[dynamics.APPLIED]
         for length, u in self._received(state.pipe):
-            end, avg = lag.lag(a, u, length)
+            end, avg = lag.lag(a, u, length, state.moment)
             a, mean = end, mean + (length / total) * avg
+        moment = state.moment
+        if self.moment is not None and obs.rates is not None:
+            a, moment = moment_lib.correct(
+                self.moment, lag, self.onboard.control_dt, a, state.moment, obs.rates,
+                obs.rate_integral,
+            )  # fmt: skip
+            moment = jnp.where(state.started, moment, state.moment)
         now = jnp.where(state.started, a, state.applied)
         mean = jnp.where(state.started, mean, before)
         if "actuators" in self.extra_fields and obs.actuators is not None:
             now = lag.from_actuators(obs.actuators, mean.dtype)
-        return now, mean
+        return now, mean, moment
 
     def _along_horizon(self, state, est_state, x, reference: Reference, now):
         """The estimator's disturbance at each stage of the horizon (along the reference or
@@ -672,13 +701,15 @@ class MPCController:
     def _prepare(self, state: MPCControllerState, obs: Observation, reference: Reference):
         """Everything of a step before the solve: the estimate, the state the solve starts
         from (past the delay) and the reference it tracks."""
-        applied, x = None, obs.x
+        applied, x, moment = None, obs.x, None
         if self.actuated:
-            applied, shown = self._actuators(state, obs)
+            applied, shown, moment = self._actuators(state, obs)
             x = jnp.concatenate([obs.x, applied])
         else:
             shown = self._applied(state.pipe)
         est_state, p, p_model = self._estimate(state, obs, shown)
+        if moment is not None:
+            p_model = dynamics.MomentInput(inner=p_model, moment=moment)
         x = x if self.onboard.delay == 0 else self._predict(x, state.pipe, p_model)
         horizon = state.horizon
         if self.staged:
@@ -701,7 +732,7 @@ class MPCController:
             x_ref = jnp.concatenate([x_ref, u, rest], axis=1)
         return SolveInput(
             x=x, x_ref=x_ref, u_ref=reference.inputs[:-1], p_model=p_model,
-            disturbance=p, estimator=est_state, horizon=horizon, applied=applied,
+            disturbance=p, estimator=est_state, horizon=horizon, applied=applied, moment=moment,
         )  # fmt: skip
 
     def _finish(self, state: MPCControllerState, obs: Observation, prep: SolveInput, u, solved):
@@ -725,9 +756,13 @@ class MPCController:
             age=age,
             horizon=prep.horizon,
             applied=prep.applied,
+            moment=prep.moment,
         )
+        moment = prep.moment
         info = ControlInfo(
-            disturbance=prep.disturbance, fallback=solved.fallbacks - state.mpc.fallbacks
+            disturbance=prep.disturbance,
+            fallback=solved.fallbacks - state.mpc.fallbacks,
+            moment=jnp.zeros(3, prep.disturbance.dtype) if moment is None else moment,
         )
         return u, new, info
 
@@ -744,7 +779,10 @@ class MPCController:
         if states.started.shape[0] < self.batch_minor_from:
             return pytrees.map_batch(self.step)(states, obs, references)
         prep = jax.vmap(self._prepare)(states, obs, references)
-        p_model = self.term.batch_input(self.estimator, prep.p_model)
+        inner, moment = dynamics.split_moment(prep.p_model)
+        p_model = self.term.batch_input(self.estimator, inner)
+        if moment is not None:
+            p_model = dynamics.MomentInput(inner=p_model, moment=moment)
         u, solved = mpc_lib.update_batch(
             self.mpc, states.mpc, prep.x, prep.x_ref, prep.u_ref, p_model, steps=self._shift
         )
@@ -843,12 +881,14 @@ def assemble(
     reference: str = defaults.DEFAULT_REFERENCE,
     actuator_model: bool = False,
     correction=None,
+    moment: moment_lib.MomentObserver | None = None,
 ) -> MPCController:
     """The MPC controller of an optimiser ``mpc`` (at the weights it flies) and an estimator
     ``est`` on ``plant`` (whose ``params`` alone are read; ``None``: the default vehicle):
     the prediction model ``term`` needs (``model_term``), through the plant's actuators with
     ``actuator_model`` (``dynamics.ActuatedDynamics``: the rotors' lag on the thrust, the
-    body-rate loop through the same rotors, once per physics step). What
+    body-rate loop through the same rotors, once per physics step), and with a ``moment``
+    observer the rate loop's disturbance estimated online (``estimators.moment``). What
     ``controllers.build`` makes of a resolved spec, and what tuning builds inside its traced
     loss."""
     check_reference(reference)
@@ -866,4 +906,5 @@ def assemble(
         onboard=Onboard(control_dt=params.control_dt, physics_dt=params.physics_dt),
         reference=reference,
         term=term_,
+        moment=moment,
     )

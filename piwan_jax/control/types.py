@@ -57,6 +57,12 @@ class Observation:
     accel: jax.Array  # (3,) m/s^2, measured mean acceleration of the step just flown (0 first)
     truth: Truth | None = None  # filled only for a controller whose extra_fields ask for it
     actuators: Actuators | None = None  # likewise (``"actuators"``)
+    # What the autopilot publishes, at the IMU's rate (the newest sample of the step): the
+    # bias-corrected gyro (PX4's vehicle_angular_velocity; the sensing profile's noise and
+    # bias wander) and the rate loop's integrator (rate_ctrl_status). None where the source
+    # has none (a log that did not record them).
+    rates: jax.Array | None = None  # (3,) rad/s, body frame
+    rate_integral: jax.Array | None = None  # (3,) rad/s^2, the rate loop's integrator
 
 
 @struct.dataclass
@@ -65,11 +71,16 @@ class ControlInfo:
 
     disturbance: jax.Array  # (3,) m/s^2 acceleration the MPC added to f_nom (0 for others)
     fallback: jax.Array  # () int, 1 when this step's solve was non-finite and replaced
+    # (3,) rad/s^2, the moment on the body a moment observer estimates (0 without one)
+    moment: jax.Array | None = None
 
     @classmethod
     def none(cls, dtype) -> ControlInfo:
         """The report of a controller with no disturbance model and no solver."""
-        return cls(disturbance=jnp.zeros(3, dtype), fallback=jnp.zeros((), jnp.int32))
+        return cls(
+            disturbance=jnp.zeros(3, dtype), fallback=jnp.zeros((), jnp.int32),
+            moment=jnp.zeros(3, dtype),
+        )  # fmt: skip
 
 
 def delay_split(delay: int, substeps: int) -> tuple[int, int]:
@@ -204,7 +215,10 @@ class TrueObservation:
 
     def __call__(self, carry, ps, last, key):
         # ps: the plant's PlantState, last: its StepOutput (``piwan_jax.sim.plant``)
-        return Observation(x=ps.x, accel=last.accel), carry
+        obs = Observation(
+            x=ps.x, accel=last.accel, rates=ps.qvel[3:], rate_integral=ps.rate_state.integral
+        )
+        return obs, carry
 
 
 @dataclasses.dataclass(frozen=True)

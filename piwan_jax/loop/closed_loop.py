@@ -181,6 +181,7 @@ def track(
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     weights="tuned",
+    moment_estimate: str = "off",
     settings: FlightSettings | None = None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
@@ -212,8 +213,12 @@ def track(
         of its parameters.
       sensing_seed: draws the profile's noise.
       weights: the MPC's weights, ``"tuned"`` (default), ``"paper"`` or an ``mpc.Weights``.
+      moment_estimate: ``"on"``: the moment on the body estimated online from the gyro
+        and the rate loop's integrator and held in the actuator model's rate dynamics
+        (``estimators.moment``; flown with the actuator model only); ``"off"`` (default).
       settings: a ``FlightSettings`` instead of ``plant``, ``seconds``, ``models_dir``,
-        ``reference``, ``actuator_model``, ``sensing``, ``sensing_seed`` and ``weights``.
+        ``reference``, ``actuator_model``, ``sensing``, ``sensing_seed``, ``weights`` and
+        ``moment_estimate``.
 
     Returns:
       A ``FlightResult`` of one episode: ``rmse ()``, ``positions (N, 3)``, ...; its
@@ -224,7 +229,7 @@ def track(
     settings = FlightSettings.merge(
         settings, plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
         actuator_model=actuator_model, sensing=sensing, sensing_seeds=(check_seed(sensing_seed),),
-        weights=weights,
+        weights=weights, moment_estimate=moment_estimate,
     )  # fmt: skip
     plant = settings.on_plant()
     spec = controllers.resolve(controller, plant, settings=settings)
@@ -274,6 +279,7 @@ def track_many(
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
     weights="tuned",
+    moment_estimate: str = "off",
     settings: FlightSettings | None = None,
 ) -> FlightResult:
     """``track`` over a batch of ``B`` episodes in one graph.
@@ -283,7 +289,7 @@ def track_many(
       trajectories: ``B`` trajectories (objects, names or ``"module:function"``).
       winds: ``B`` winds (``Wind`` or ``(vx, vy[, vz])`` m/s).
       plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing,
-        weights: as for ``track``.
+        weights, moment_estimate: as for ``track``.
       mass_scales, drag_scales: ``(B,)`` (ones by default).
       devices: split the batch over these (default all, see ``run``).
       sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
@@ -299,6 +305,7 @@ def track_many(
     settings = FlightSettings.merge(
         settings, plant=plant, seconds=seconds, models_dir=models_dir, reference=reference,
         actuator_model=actuator_model, sensing=sensing, weights=weights,
+        moment_estimate=moment_estimate,
     )  # fmt: skip
     trajectories, winds = list(trajectories), list(winds)
     n = len(trajectories)

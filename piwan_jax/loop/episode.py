@@ -60,6 +60,9 @@ class FlightResult:
     # What the controller was told (the true values under ``ideal`` sensing):
     observed_states: jax.Array  # (N, 10) the state estimate at the start of each step
     observed_accel: jax.Array  # (N, 3) m/s^2, the acceleration estimate of the step before
+    # (N, 3) rad/s^2: the moment on the body the controller's moment observer estimated (0
+    # for one without)
+    moment: jax.Array
     # the ``controllers.ControllerSpec`` a named controller was resolved to (``track`` and
     # ``track_many`` set it; ``spec.record()`` says what it read); None from ``run``
     spec: Any = struct.field(pytree_node=False, default=None)
@@ -76,6 +79,7 @@ class _Record:
     accel: jax.Array  # (3,)
     wind: jax.Array  # (3,)
     disturbance: jax.Array  # (3,)
+    moment: jax.Array  # (3,)
     fallback: jax.Array  # ()
     x_obs: jax.Array  # (10,)
     accel_obs: jax.Array  # (3,)
@@ -227,6 +231,7 @@ def episode(
             accel=out.accel,
             wind=out.wind,
             disturbance=d.info.disturbance,
+            moment=d.info.disturbance * 0 if d.info.moment is None else d.info.moment,
             fallback=d.info.fallback,
             x_obs=d.observation.x,
             accel_obs=d.observation.accel,
@@ -277,6 +282,7 @@ def _result(r: _Record, times, weights: mpc_lib.Weights) -> FlightResult:
         cost=cost,
         fallbacks=jnp.sum(r.fallback),
         disturbance=r.disturbance,
+        moment=r.moment,
         observed_states=r.x_obs,
         observed_accel=r.accel_obs,
     )

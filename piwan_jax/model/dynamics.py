@@ -332,6 +332,24 @@ def actuator_matrices(motor_tau: float, rate_law, dt: float, loop_dt: float | No
     return ad, bd[:, :m], cm, dm[:, :m]
 
 
+@struct.dataclass
+class MomentInput:
+    """What an ``ActuatedDynamics`` reads when a moment estimate rides with the model input:
+    ``inner``'s own input and a held angular acceleration on the body, turning the rates
+    beyond what the rate loop commands (``estimators.moment``: the aerodynamic moment the
+    autopilot's integrator holds)."""
+
+    inner: Any  # what the 10-state model reads (a held disturbance, physics-dob's input, ...)
+    moment: jax.Array  # (3,) rad/s^2, body frame, held over the horizon
+
+
+def split_moment(p) -> tuple[Any, jax.Array | None]:
+    """``(inner input, held moment (3,) or None)`` of a model input."""
+    if isinstance(p, MomentInput):
+        return p.inner, p.moment
+    return p, None
+
+
 @dataclasses.dataclass(frozen=True)
 class ActuatedDynamics:
     """A prediction model ``inner`` (any 10-state model of this module's signature) that
@@ -349,7 +367,9 @@ class ActuatedDynamics:
     form. An ``inner`` with a ``moment(x, a, p) -> (3,)`` (rad/s^2, body frame, from the
     actuators ``a``: the oracle's aerodynamic moment) turns the rates by it too, held over
     the step (its
-    Jacobians then come from ``jacfwd``). Very fast actuators give ``inner`` back. Not
+    Jacobians then come from ``jacfwd``). A ``MomentInput`` for ``p`` adds its held moment
+    the same way; it depends on neither the state nor the command, so the closed-form
+    Jacobians hold. Very fast actuators give ``inner`` back. Not
     modelled: rotor saturation (the MPC's box keeps the commands inside what the rotors
     give), the integrator's limit and anti-windup."""
 
@@ -429,11 +449,21 @@ class ActuatedDynamics:
 
     def __call__(self, x: jax.Array, u: jax.Array, p=None) -> jax.Array:
         a = x[nominal.STATE_DIM :]
-        moment = None
+        p, moment = split_moment(p)
         if hasattr(self.inner, "moment"):
-            moment = self.inner.moment(x[: nominal.STATE_DIM], a, p)
+            own = self.inner.moment(x[: nominal.STATE_DIM], a, p)
+            moment = own if moment is None else moment + own
         a_next, applied = self.lag(a, u, self.dt, moment)
         return jnp.concatenate([self.inner(x[: nominal.STATE_DIM], applied, p), a_next])
+
+    def _applied(self, x: jax.Array, u: jax.Array, p):
+        """``(inner's input, the mean applied input over the step (4,))`` at ``x``, ``u``."""
+        p, moment = split_moment(p)
+        _, _, cm, dm, _, em = self._matrices(self.dt, u)
+        applied = _mv(cm, x[nominal.STATE_DIM :]) + _mv(dm, u)
+        if moment is not None:
+            applied = applied + _mv(em, moment)
+        return p, applied
 
     @property
     def jacobian_pattern(self) -> linalg.BlockPattern | None:
@@ -459,8 +489,7 @@ class ActuatedDynamics:
     def inner_jacobians(self, x: jax.Array, u: jax.Array, p=None):
         """``inner``'s Jacobians ``(10, 10)``, ``(10, 4)`` at the state's first ten entries
         and the mean applied input over the step (the blocks of ``structure``)."""
-        _, _, cm, dm, _, _ = self._matrices(self.dt, u)
-        applied = _mv(cm, x[nominal.STATE_DIM :]) + _mv(dm, u)
+        p, applied = self._applied(x, u, p)
         return self.inner.jacobians(x[: nominal.STATE_DIM], applied, p)
 
     @property
@@ -475,8 +504,8 @@ class ActuatedDynamics:
 
         def jacobians(x: jax.Array, u: jax.Array, p=None):
             ad, bd, cm, dm, _, _ = self._matrices(self.dt, u)
-            applied = _mv(cm, x[nominal.STATE_DIM :]) + _mv(dm, u)
-            jx, ju = own(x[: nominal.STATE_DIM], applied, p)
+            inner_p, applied = self._applied(x, u, p)
+            jx, ju = own(x[: nominal.STATE_DIM], applied, inner_p)
             batch = u.shape[1:]
             zeros = jnp.zeros((n_act, nominal.STATE_DIM) + batch, u.dtype)
             ad = jnp.broadcast_to(ad, (n_act, n_act) + batch)

@@ -317,8 +317,15 @@ class SensedObservation:
             started=jnp.ones((), bool),
         )
         d0 = carry.delayed  # at the first step: the aligned start estimate, nothing measured
-        first = Observation(x=jnp.concatenate([d0.p, d0.q, d0.v]), accel=jnp.zeros(3, accel.dtype))
+        integral = ps.rate_state.integral  # the autopilot's own state, as it publishes it
+        first = Observation(
+            x=jnp.concatenate([d0.p, d0.q, d0.v]), accel=jnp.zeros(3, accel.dtype),
+            rates=ps.qvel[3:], rate_integral=integral,
+        )  # fmt: skip
+        # the newest gyro sample, less the estimator's bias (what the rate loop reads)
+        rates = imu[-1, 3:] - now.b_g
         pick = lambda a, b: jnp.where(carry.started, a, b)  # noqa: E731
-        obs = jax.tree.map(pick, Observation(x=x_hat, accel=accel), first)
+        told = Observation(x=x_hat, accel=accel, rates=rates, rate_integral=integral)
+        obs = jax.tree.map(pick, told, first)
         new = jax.tree.map(pick, new, carry.replace(started=jnp.ones((), bool)))
         return obs, new
