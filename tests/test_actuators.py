@@ -256,7 +256,7 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     pipe = jnp.asarray(rng.uniform([8, -1, -1, -0.5], [11, 1, 1, 0.5], (3, 4)), jnp.float32)
     state = state.replace(pipe=pipe, applied=x[10:], started=jnp.ones((), bool))
     obs = types.Observation(x=x[:10], accel=jnp.zeros(3))
-    now, mean = dob._actuators(state, obs)
+    now, mean, _ = dob._actuators(state, obs)
     head = 3 * prm.physics_dt
     a1, m1 = dyn.lag(x[10:], pipe[-3], head)
     a2, m2 = dyn.lag(a1, pipe[-2], prm.control_dt - head)
@@ -276,7 +276,7 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
         thrust=jnp.asarray(9.0), rates=jnp.array([0.1, -0.2, 0.3]), rate_accel=jnp.ones(3)
     )
     o_state = oracle.init(x[:10], reference).replace(started=jnp.ones((), bool))
-    o_now, _ = oracle._actuators(o_state, obs.replace(actuators=truth))
+    o_now, _, _ = oracle._actuators(o_state, obs.replace(actuators=truth))
     np.testing.assert_allclose(o_now, [9.0, 0.1, -0.2, 0.3, 1.0, 1.0, 1.0], atol=1e-6)
 
 
