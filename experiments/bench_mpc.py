@@ -347,22 +347,24 @@ SOLVERS = ("vmapped", "batch-minor")
 def _throughput(
     plant, batch: int, seconds: float, repeats: int, controller: str = "nom",
     solver: str = "batch-minor", actuator_model: bool = False, earlier: bool = False,
-    remainder_at: str = "stage",
+    remainder_at: str = "stage", moment_estimate: str = "off",
 ) -> tuple[float, float]:  # fmt: skip
     """Closed-loop control steps per second of ``batch`` episodes (``closed_loop.run``, the
     batch sharded over every device), the fixed workload of issue 16: the paper's
     references, ideal sensing, the training trajectories in winds of 0-8 m/s; ``solver``
     forces the vmapped or the batch-minor MPC; ``earlier``: the prediction models as they
     were before issue 49, ``remainder_at``: where a physics model evaluates its remainder
-    (``mpc_controller.with_model_form``)."""
+    (``mpc_controller.with_model_form``); ``moment_estimate``: ``"on"`` with the moment
+    observer (``estimators.moment``)."""
     names = pw.trajectories.TRAINING
     scenarios = [
         scenarios_lib.scenario(names[i % len(names)], (8.0 * i / max(batch, 1), 1.0))
         for i in range(batch)
     ]
     ctrl = controllers.mpc_controller(
-        controller, plant, reference="paper", actuator_model=config.spelled(actuator_model)
-    )
+        controller, plant, reference="paper", actuator_model=config.spelled(actuator_model),
+        moment_estimate=moment_estimate,
+    )  # fmt: skip
     ctrl = ctrl.replace(batch_minor_from=1 if solver == "batch-minor" else 10**9)
     ctrl = mpc_controller.with_model_form(
         ctrl, "jacfwd" if earlier else "closed", remainder_at=remainder_at

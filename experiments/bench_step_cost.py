@@ -91,8 +91,15 @@ def main(argv=None) -> int:
         help="also fly the training cells (training trajectories x training winds, 20 s) with "
         "each physics controller's model as it is and as it was: the RMSE's change",
     )  # fmt: skip
+    parser.add_argument(
+        "--moment-estimate", action="store_true",
+        help="also fly each controller but pi-wan and the oracle with the moment estimate "
+        "(rows NAME (moment); needs --actuator-model)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    if args.moment_estimate and not args.actuator_model:
+        parser.error("--moment-estimate is an offset in the actuator model: give --actuator-model")
     names = [n for n in args.controllers.split(",") if n]
     for n in names:
         pw.control.registry.check(n)
@@ -105,6 +112,8 @@ def main(argv=None) -> int:
     if args.before:
         runs += [(n, "before") for n in names if n in physics]
         runs += [(n, "per step") for n in names if n == "pi-wan-physics"]
+    if args.moment_estimate:
+        runs += [(n, "moment") for n in names if n not in ("pi-wan", "oracle")]
     label = lambda n, form: f"{n} ({form})" if form else n  # noqa: E731
     rows = {}
     for batch in batches:
@@ -115,6 +124,7 @@ def main(argv=None) -> int:
                     plant, batch, args.seconds, 1, controller=n,
                     actuator_model=args.actuator_model, earlier=form == "before",
                     remainder_at="step" if form == "per step" else "stage",
+                    moment_estimate="on" if form == "moment" else "off",
                 )  # fmt: skip
                 best[label(n, form)] = max(best[label(n, form)], per_s)
         rows[str(batch)] = {
@@ -132,6 +142,7 @@ def main(argv=None) -> int:
         "aero": args.aero,
         "rate_loop": args.rate_loop,
         "actuator_model": args.actuator_model,
+        "moment_estimate": args.moment_estimate,
         "seconds": args.seconds,
         "repeats": args.repeats,
         "batches": rows,

@@ -93,14 +93,18 @@ def _actuator_flag(args) -> str:
     flag = {"on": " --actuator-model", "best": " --actuator-model best"}.get(
         args.actuator_model, ""
     )
+    flag += " --moment-estimate" if getattr(args, "moment_estimate", "off") == "on" else ""
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
 
 
 def _actuator_words(args) -> str:
     """``, the actuator model`` when it was given (for the captions that describe a run)."""
     words = {"on": ", the actuator model", "best": ", each its better actuator-model setting"}
-    return words.get(args.actuator_model, "") + (
-        ", the paper's weights" if getattr(args, "weights", "tuned") == "paper" else ""
+    moment = getattr(args, "moment_estimate", "off") == "on"
+    return (
+        words.get(args.actuator_model, "")
+        + (", the moment estimate" if moment else "")
+        + (", the paper's weights" if getattr(args, "weights", "tuned") == "paper" else "")
     )
 
 
@@ -138,6 +142,16 @@ def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> No
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return
+    p.add_argument(
+        "--moment-estimate",
+        nargs="?",
+        const="on",
+        default="off",
+        choices=("on", "off"),
+        help="with the actuator model, the moment on the body estimated online from the "
+        "gyro and the rate loop's integrator (piwan_jax.estimators.moment) and held in the "
+        "model's rate dynamics; off by default",
+    )
     p.add_argument(
         "--weights",
         choices=defaults.WEIGHTS,
@@ -206,6 +220,7 @@ def _flights(args, plant, *, seconds, models_dir):
         plant=plant, seconds=seconds, models_dir=models_dir, progress=not args.json,
         reference=args.reference, actuator_model=args.actuator_model, sensing=_sensing(args),
         sensing_seeds=tuple(seeds), weights=args.weights,
+        moment_estimate=getattr(args, "moment_estimate", "off"),
     )  # fmt: skip
 
 

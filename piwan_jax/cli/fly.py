@@ -67,6 +67,7 @@ def _cmd_demo(args) -> int:
             sensing=sensing,
             sensing_seed=args.sensing_seed,
             weights=args.weights,
+            moment_estimate=args.moment_estimate,
         )  # fmt: skip
         for c in ("nom", "pi-wan")
     }
@@ -224,6 +225,7 @@ def _cmd_track(args) -> int:
         drag_scale=args.drag_scale, seconds=args.seconds, models_dir=args.models,
         reference=args.reference, actuator_model=args.actuator_model, sensing=sensing,
         sensing_seed=args.sensing_seed, weights=args.weights,
+        moment_estimate=args.moment_estimate,
     )  # fmt: skip
     rmse = float(result.rmse)
     wall = time.perf_counter() - start
@@ -238,6 +240,7 @@ def _cmd_track(args) -> int:
         "backend": args.backend,
         "reference": args.reference,
         "actuator_model": result.spec.actuator_model,
+        "moment_estimate": result.spec.moment_estimate,
         "weights": args.weights,
         "sensing": _sensing_json(args, plant),
         "rmse": rmse,
