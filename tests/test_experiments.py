@@ -585,3 +585,26 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     assert set(weights["actuator_model"]["basic"]) == set()  # dob was flown "on" only
     spec = controllers.resolve("dob", models_dir=root, actuator_model="on")
     assert spec.scales == (tuple(kept["q_scale"]), tuple(kept["r_scale"]))
+
+
+def test_check_moment_chooses_on_training_cells_and_writes_the_design(capsys, tmp_path):
+    """Two designs on one trajectory's training cells, reported on one trajectory's unseen
+    winds, 0.3 s each: the choice is the lowest mean RMSE, the report beside the oracle, the
+    design written where asked."""
+    from experiments import check_moment
+
+    argv = ["--json", "--sigmas", "1,10", "--trajectories", "circle", "--report-trajectories",
+            "circle", "--seconds", "0.3", "--models", str(tmp_path), "--write"]  # fmt: skip
+    assert check_moment.main(argv) == 0
+    record = json.loads(capsys.readouterr().out)
+    rows = record["choice"]["rows"]
+    assert [r["moment_sigma"] for r in rows] == [1.0, 10.0]
+    assert record["choice"]["moment_sigma"] == min(rows, key=lambda r: r["mean"])["moment_sigma"]
+    assert len(record["train_cells"]) == 3 and len(record["report_cells"]) == 4
+    report = record["report"]["controllers"]
+    assert set(report) == {"dob", "physics-dob"} and record["report"]["oracle"] > 0
+    for r in report.values():
+        assert r["on_vs_off"] == pytest.approx(r["on"] / r["off"])
+    written = json.loads((tmp_path / "moment.json").read_text())
+    assert written["observer"]["moment_sigma"] == record["choice"]["moment_sigma"]
+    assert [r[0] for r in record["rows"]] == ["dob", "physics-dob"]

@@ -132,3 +132,28 @@ def test_the_moment_estimate_is_refused_where_it_cannot_fly(twin_plant):
     ref = pw.control.types.reference_points(trajectories.get("circle"), DT * jnp.arange(21))
     with pytest.raises(ValueError, match="a moment observer needs the actuator model"):
         ctrl.init(ref.states[0], ref)
+
+
+def test_a_root_s_moment_design_is_flown_and_a_bad_one_refused(tmp_path, twin_plant):
+    import json
+
+    (tmp_path / "moment.json").write_text(
+        json.dumps({"format": 1, "observer": {"moment_sigma": 3.0}})
+    )
+    spec = controllers.resolve(
+        "dob", twin_plant, models_dir=tmp_path, actuator_model="on", moment_estimate="on"
+    )
+    assert spec.moment_observer == moment_lib.MomentObserver(moment_sigma=3.0)
+    assert ("moment", str(tmp_path / "moment.json")) in spec.files
+    ctrl = controllers.build(spec, twin_plant)
+    assert ctrl.moment == spec.moment_observer
+    (tmp_path / "moment.json").write_text(json.dumps({"observer": {"moment_sigma": -1}}))
+    with pytest.raises(ValueError, match="moment_sigma must be positive"):
+        controllers.resolve(
+            "dob", twin_plant, models_dir=tmp_path, actuator_model="on", moment_estimate="on"
+        )
+    (tmp_path / "moment.json").write_text(json.dumps({"observer": {"bandwidth": 2.0}}))
+    with pytest.raises(ValueError, match="not a moment observer's design"):
+        controllers.resolve(
+            "dob", twin_plant, models_dir=tmp_path, actuator_model="on", moment_estimate="on"
+        )

@@ -54,6 +54,8 @@ class ControllerSpec:
     rate_loop: str = defaults.DEFAULT_RATE_LOOP
     actuator_model: bool = False  # resolved: "best" read from weights.json
     moment_estimate: bool = False  # resolved: asked, and the actuator model flown
+    # the moment observer's design (moment.json) when the estimate is flown
+    moment_observer: moment_lib.MomentObserver | None = None
     # (q_scale (10,), r_scale (4,)) of the tuned weights; None: the paper's weights
     scales: tuple | None = None
     model: Any = None  # a ``checkpoint.TrainedModel`` for a trained network
@@ -113,6 +115,9 @@ class ControllerSpec:
             "actuator_model": self.actuator_model,
             "actuator_model_asked": s.actuator_model,
             "moment_estimate": self.moment_estimate,
+            "moment_observer": None
+            if self.moment_observer is None
+            else dataclasses.asdict(self.moment_observer),
             "weights": s.weights,
             "q_scale": None if self.scales is None else list(self.scales[0]),
             "r_scale": None if self.scales is None else list(self.scales[1]),
@@ -204,7 +209,17 @@ def resolve(
                 "the oracle is told the plant's moment: fly it with moment_estimate='off'"
             )
         out["moment_estimate"] = bool(out["actuator_model"])
-        if not out["moment_estimate"]:  # "best" chose to fly without the actuator model
+        if out["moment_estimate"]:
+            path = settings_files.moment_file(root)
+            record = settings_files.read(path, "the moment observer's design")
+            try:
+                observer = moment_lib.MomentObserver(**settings_files.moment_design(record, path))
+            except TypeError as err:
+                raise ValueError(f"{path}: not a moment observer's design ({err})") from err
+            out["moment_observer"] = observer
+            if path.is_file():
+                files.append(("moment", str(path)))
+        else:  # "best" chose to fly without the actuator model
             notices.notice(
                 f"notice: {controller} flies without the actuator model, so without the "
                 "moment estimate (it is an offset in the actuator model's rate dynamics)",
@@ -331,7 +346,7 @@ def build(
     return mpc_controller_lib.assemble(
         mpc, est, spec.entry.term, plant, reference=spec.settings.reference,
         actuator_model=spec.actuator_model, correction=correction,
-        moment=moment_lib.MomentObserver() if spec.moment_estimate else None,
+        moment=spec.moment_observer if spec.moment_estimate else None,
     )  # fmt: skip
 
 

@@ -11,6 +11,9 @@
   where it was searched alone (``"controllers"``: pi-wan-adaptive), and each controller's
   better actuator-model setting per plant law (experiments/search_weights.py, the global
   search; experiments/tune_weights.py, the gradient tuning); on the basic plant with the PID;
+* ``moment.json`` (``moment_file``): the moment observer's design (``estimators.moment``),
+  chosen on the training cells (experiments/check_moment.py); the root's, else the shipped
+  one;
 * ``physics-dob.json`` (``physics_file``): physics-dob's identified coefficients and its
   filter settings per sensing profile (``estimators.identify`` reads and writes it; a plant
   other than ``basic`` has its own under ``<root>/<aero>/``).
@@ -29,6 +32,7 @@ from piwan_jax.control import layout
 
 FORMAT = 1
 PHYSICS_FILE = "physics-dob.json"  # ``estimators.identify.FILE``
+MOMENT_FILE = "moment.json"
 
 
 def read(path, what: str = "settings") -> dict:
@@ -84,6 +88,22 @@ def adaptation_file(model: str, models_dir=None) -> Path:
     """A derived controller's tuned parameters: ``adaptation.json`` in its model's directory
     (``model``) of the root."""
     return layout.checkpoint_root(models_dir) / model / defaults.ADAPTATION_FILE
+
+
+def moment_file(models_dir=None) -> Path:
+    """The moment observer's ``moment.json``: the root's, else the shipped one."""
+    own = layout.checkpoint_root(models_dir) / MOMENT_FILE
+    return own if own.is_file() else layout.shipped_root() / MOMENT_FILE
+
+
+def moment_design(record: dict, path) -> dict:
+    """The observer's design of a ``moment.json`` record (``{}``: the defaults), or a
+    ``ValueError`` naming what is wrong."""
+    design = record.get("observer", {})
+    bad = [k for k, v in design.items() if not isinstance(v, (int, float)) or not v > 0]
+    if bad:
+        raise ValueError(f"{path}: the moment observer's {', '.join(bad)} must be positive")
+    return dict(design)
 
 
 def weights_file(models_dir=None) -> Path:
