@@ -12,8 +12,10 @@ here). On each training row the remainder has two parts:
   ends) minus the one the actuator model (``dynamics.ActuatedDynamics``: the rotors' lag behind
   the rate loop, which is physics) gives for the recorded commands. No drag law carries it:
   it is what the aerodynamic moments (the rotors' drag at the hub height, translational
-  lift per rotor, under ``full``) leave against the vehicle's rate loop, and every other
-  prediction model here, the oracle's too, lacks it.
+  lift per rotor, under ``full``) leave against the vehicle's rate loop. The oracle's model
+  carries those moments (``mpc_controller.OracleMomentDynamics``, through the actuator
+  model), and ``estimators.moment`` estimates them online, learning-free, from the gyro and
+  the rate loop's integrator; the remainder was learned without that estimate under it.
 
 A small MLP ``g`` maps the body-frame airspeed at the wind (3 features; the airspeed is taken
 at the filter's wind, as the law's is, so ``aero_filter``'s Jacobians see the remainder too)
