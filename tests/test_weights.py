@@ -55,7 +55,7 @@ def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twi
         ctrl = controllers.mpc_controller("dob", twin_plant, models_dir=root, **kw)
         return ctrl.mpc.weights, ctrl.mpc.dynamics
 
-    w, dyn = weights()
+    w, dyn = weights(actuator_model="off")
     np.testing.assert_allclose(w.q, 2.0 * np.asarray(paper.q))
     np.testing.assert_allclose(w.qf, 2.0 * np.asarray(paper.q))
     np.testing.assert_allclose(w.r, 0.5 * np.asarray(paper.r))
@@ -71,7 +71,7 @@ def test_a_family_flies_its_tuned_weights_for_its_actuator_setting(tmp_path, twi
     np.testing.assert_allclose(ctrl.mpc.weights.q, paper.q)
     # the traced form (tuning's) equals the host one
     traced = mpc_lib.Weights.scaled(pw.base.pytrees.array(np.full(10, 2.0)), np.full(4, 0.5))
-    np.testing.assert_allclose(traced.q, weights()[0].q)
+    np.testing.assert_allclose(traced.q, weights(actuator_model="off")[0].q)
 
 
 def test_a_controller_searched_alone_flies_its_own_weights_over_its_family_s(tmp_path):
@@ -149,13 +149,14 @@ def test_the_command_takes_on_off_best_and_the_weights():
 
     parser = build_parser()
     parse = lambda *a: parser.parse_args(["track", "--backend", "jax", *a])  # noqa: E731
-    assert parse().actuator_model == "off" and parse().weights == "tuned"
+    assert parse().actuator_model == "best" and parse().weights == "tuned"
     assert parse("--actuator-model").actuator_model == "on"
     assert parse("--actuator-model", "on").actuator_model == "on"
     assert parse("--actuator-model", "off").actuator_model == "off"
     best = parse("--actuator-model", "best", "--weights", "paper")
     assert best.actuator_model == "best" and best.weights == "paper"
-    assert _actuator_flag(best) == " --actuator-model best --weights paper"
+    assert _actuator_flag(best) == " --weights paper"  # best is the default
+    assert _actuator_flag(parse("--actuator-model", "off")) == " --actuator-model off"
     assert _actuator_flag(parse("--actuator-model")) == " --actuator-model"
     with pytest.raises(SystemExit):
         parse("--actuator-model", "sometimes")

@@ -90,16 +90,19 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 def _actuator_flag(args) -> str:
     """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
     commands a caption repeats)."""
-    flag = {"on": " --actuator-model", "best": " --actuator-model best"}.get(
-        args.actuator_model, ""
-    )
+    # best is the default: the caption spells the other two
+    flag = {"on": " --actuator-model", "off": " --actuator-model off"}.get(args.actuator_model, "")
     flag += " --moment-estimate" if getattr(args, "moment_estimate", "off") == "on" else ""
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
 
 
 def _actuator_words(args) -> str:
     """``, the actuator model`` when it was given (for the captions that describe a run)."""
-    words = {"on": ", the actuator model", "best": ", each its better actuator-model setting"}
+    words = {
+        "on": ", the actuator model",
+        "off": ", no actuator model",
+        "best": ", each its better actuator-model setting",
+    }
     moment = getattr(args, "moment_estimate", "off") == "on"
     return (
         words.get(args.actuator_model, "")
@@ -126,19 +129,24 @@ ACTUATOR_WORSE = "10 of 12"
 
 
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
-    """``--actuator-model`` and (``weights``) ``--weights``."""
+    """``--actuator-model`` and (``weights``) ``--weights`` and ``--moment-estimate``; the
+    paper's setup (``weights`` False: reproduce) flies without the actuator model."""
     p.add_argument(
         "--actuator-model",
         nargs="?",
         const="on",
-        default="off",
+        default="best" if weights else "off",
         type=_actuator_choice,
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
-        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); off by default: "
-        f"at the tuned weights it flies the training cells worse for {ACTUATOR_WORSE} "
-        "controller/law pairs (docs/results.md); best: each controller with its better "
-        "setting on the training cells (checkpoints/weights.json)",
+        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); "
+        + (
+            "best by default: each controller with its better setting on the training cells "
+            f"at its searched weights (checkpoints/weights.json; {ACTUATOR_WORSE} "
+            "controller/law pairs fly them worse with it)"
+            if weights
+            else "off by default (the paper's setup); best: each controller's better setting"
+        ),
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return

@@ -54,9 +54,10 @@ class ControllerSettings:
 
     models_dir: Any = None  # where named variants load from (``layout.checkpoint_root``)
     reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
-    # the MPC predicts through the actuators (``dynamics.ActuatedDynamics``): "on", "off" or
-    # "best" (each controller's better setting on the training cells, weights.json)
-    actuator_model: str = "off"
+    # the MPC predicts through the actuators (``dynamics.ActuatedDynamics``): "best" (each
+    # controller's better setting on the training cells at its searched weights,
+    # weights.json), "on" or "off"
+    actuator_model: str = "best"
     weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     # the rate loop's disturbance estimated online from the gyro and the integrator
