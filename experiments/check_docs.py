@@ -592,8 +592,8 @@ def _actuator_count(record: dict, opts: dict) -> str:
     worse, pairs = actuator_worse(record)
     return (
         f"With the actuator model on, {worse} of {pairs} controller/law pairs fly the training"
-        f" cells worse than without it, each at its own tuned weights, so it is off by"
-        f" default and `best` flies it for the other {pairs - worse}"
+        f" cells worse than without it, each at its own searched weights; `best`, the"
+        f" default, flies it for the other {pairs - worse} and flies those {worse} without it"
         f" ([the table](docs/results.md#the-actuator-model-per-controller-and-law))."
     )
 
