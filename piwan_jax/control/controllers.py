@@ -204,28 +204,31 @@ def resolve(
     else:
         out["actuator_model"] = settings.actuator_model == "on"
     if settings.moment_estimate == "on":
-        if entry.term == "oracle":
-            raise ValueError(
-                "the oracle is told the plant's moment: fly it with moment_estimate='off'"
-            )
-        out["moment_estimate"] = bool(out["actuator_model"])
-        if out["moment_estimate"]:
-            path = settings_files.moment_file(root)
-            record = settings_files.read(path, "the moment observer's design")
-            try:
-                observer = moment_lib.MomentObserver(**settings_files.moment_design(record, path))
-            except TypeError as err:
-                raise ValueError(f"{path}: not a moment observer's design ({err})") from err
-            out["moment_observer"] = observer
-            if path.is_file():
-                files.append(("moment", str(path)))
-        else:  # "best" chose to fly without the actuator model
-            notices.notice(
-                f"notice: {controller} flies without the actuator model, so without the "
-                "moment estimate (it is an offset in the actuator model's rate dynamics)",
-                taken,
-            )
+        out.update(_moment(controller, entry, out["actuator_model"], root, files, taken))
     return ControllerSpec(**out, files=tuple(files), fallbacks=tuple(dict.fromkeys(taken)))
+
+
+def _moment(controller, entry, actuated: bool, root, files: list, taken: list) -> dict:
+    """The moment estimate asked for: flown (with the root's ``moment.json`` design) where
+    the actuator model is, else a notice; the oracle is refused (it is told the moment)."""
+    if entry.term == "oracle":
+        raise ValueError("the oracle is told the plant's moment: fly it with moment_estimate='off'")
+    if not actuated:  # "best" chose to fly without the actuator model
+        notices.notice(
+            f"notice: {controller} flies without the actuator model, so without the moment "
+            "estimate (it is an offset in the actuator model's rate dynamics)",
+            taken,
+        )
+        return {"moment_estimate": False}
+    path = settings_files.moment_file(root)
+    record = settings_files.read(path, "the moment observer's design")
+    try:
+        observer = moment_lib.MomentObserver(**settings_files.moment_design(record, path))
+    except TypeError as err:
+        raise ValueError(f"{path}: not a moment observer's design ({err})") from err
+    if path.is_file():
+        files.append(("moment", str(path)))
+    return {"moment_estimate": True, "moment_observer": observer}
 
 
 def _read_physics(entry, settings, keys, tuned, bound, taken):

@@ -161,6 +161,7 @@ def fly(
     return _first(run(plant, ctrl, [sc], seconds=seconds, devices=jax.local_devices()[:1]))
 
 
+# Over 80 lines, one of three: its docstring is the reference of every keyword a flight takes.
 def track(
     controller: str,
     trajectory,
