@@ -17,7 +17,9 @@ controller at its searched weights (``checkpoints/weights.json``, ``weights="tun
    and the fraction of the gap to the oracle the estimate closes.
 
 ``--write`` stores the choice as the root's ``moment.json`` (``--models``; the shipped
-checkpoints by default), which ``moment_estimate="on"`` then flies.
+checkpoints by default), which ``moment_estimate="on"`` then flies, with each controller's
+better setting on the training cells of this law (``"controllers"``), which
+``moment_estimate="best"`` (the default) flies.
 """
 
 from __future__ import annotations
@@ -115,6 +117,11 @@ def main(argv=None) -> int:
     best = min(choice_rows, key=lambda r: r["mean"])
     observer = pw.estimators.moment.MomentObserver(moment_sigma=best["moment_sigma"])
     off_train = {n: fly(n, train)[0] for n in names}
+    # each controller's better setting on the training cells, at the chosen design
+    better = {
+        n: {"off": off_train[n], "on": best[n], "best": "on" if best[n] <= off_train[n] else "off"}
+        for n in names
+    }
 
     report_rows = {}
     oracle, oracle_max = fly("oracle", report)
@@ -141,7 +148,8 @@ def main(argv=None) -> int:
             "rows": choice_rows,
             "moment_sigma": best["moment_sigma"],
             "training_off": off_train,
-        },  # fmt: skip
+        },
+        "controllers": {args.aero: better},  # fmt: skip
         "report": {"oracle": oracle, "oracle_max": oracle_max, "controllers": report_rows},
         "observer": {
             "moment_sigma": observer.moment_sigma,
@@ -172,8 +180,10 @@ def main(argv=None) -> int:
     }
     if args.write:
         path = pw.control.layout.checkpoint_root(args.models) / settings_files.MOMENT_FILE
+        current = settings_files.read(path, "the moment observer's design")
+        tables = {**current.get("controllers", {}), **record["controllers"]}
         kept = ("observer", "command", "machine", "choice")
-        settings_files.write(path, {key: record[key] for key in kept})
+        settings_files.write(path, {**{key: record[key] for key in kept}, "controllers": tables})
         record["written"] = str(path)
     if args.out:
         io.write_text(args.out, json.dumps(record, indent=1) + "\n")

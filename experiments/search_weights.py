@@ -83,20 +83,32 @@ def tables(record: dict) -> dict:
                 "tuned" if tuned is not None and weight_search.kept(e) is tuned else "choice",
             ])  # fmt: skip
     compare = {
-        "columns": ["aero", "controller", "today (shipped weights, off) [m]",
-                    "searched, off [m]", "searched, on [m]", "on / today"],
+        "columns": ["aero", "controller", "before (tuned weights, off) [m]",
+                    "searched, off [m]", "searched, on [m]", "on / before", "better"],
         "rows": [],
     }  # fmt: skip
     for aero, rows in record.get("compare", {}).items():
         for name, row in rows.items():
-            on = row.get("on")
+            on, off = row.get("on"), row.get("off")
             compare["rows"].append([
-                aero, name, f"{row['today']['rmse']:.4f}",
-                "-" if row.get("off") is None else f"{row['off']['rmse']:.4f}",
-                "-" if on is None else f"{on['rmse']:.4f}",
+                aero, name, f"{row['today']['rmse']:.4f}", _said(off), _said(on),
                 "-" if on is None else f"{on['rmse'] / row['today']['rmse']:.2f}",
+                "-" if on is None or off is None else better(row),
             ])  # fmt: skip
     return {**out, "compare_table": compare}
+
+
+def _said(row: dict | None) -> str:
+    if row is None:
+        return "-"
+    return f"{row['rmse']:.4f}" + ("" if row["holds"] else " (does not hold)")
+
+
+def better(row: dict) -> str:
+    """``"on"`` where the actuator model flies a compared row no worse and holds, else
+    ``"off"`` (both at their searched weights)."""
+    on, off = row["on"], row["off"]
+    return "on" if on["holds"] and on["rmse"] <= off["rmse"] else "off"
 
 
 def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
@@ -144,8 +156,8 @@ def weights_file(record: dict, current: dict) -> dict:
                 continue
             off, on = row["off"]["rmse"], row["on"]["rmse"]
             table[name] = {
-                "off": off, "on": on, "best": "on" if row["on"]["holds"] and on <= off else "off",
-                "today": row["today"]["rmse"], "command": record["command"],
+                "off": off, "on": on, "best": better(row), "today": row["today"]["rmse"],
+                "command": record["command"],
             }  # fmt: skip
         tables_now[aero] = table
     out["actuator_model"] = tables_now
@@ -291,8 +303,9 @@ def main(argv=None) -> int:
         """``entry`` (``{}`` for a new search) searched, extended from its choice and tuned
         from its final choice, each part skipped where a resumed record has it."""
         spec = controllers.resolve(
-            name, plant, models_dir=args.models, sensing=args.sensing, actuator_model=setting
-        )
+            name, plant, models_dir=args.models, sensing=args.sensing, actuator_model=setting,
+            moment_estimate="off",
+        )  # fmt: skip
         est = spec.estimator()
         mpc = pw.control.mpc_controller.default_mpc(plant)
 
@@ -369,7 +382,7 @@ def main(argv=None) -> int:
         result = pw.closed_loop.track_many(
             name, [n for n, _ in cells], [w for _, w in cells], plant=on, seconds=args.seconds,
             models_dir=args.models, sensing=args.sensing, sensing_seeds=[0] * len(cells),
-            actuator_model=setting, weights=weights,
+            actuator_model=setting, weights=weights, moment_estimate="off",
         )  # fmt: skip
         bounds = pw.control.mpc_controller.default_mpc(on).bounds
         return weight_search.score(result, bounds)

@@ -57,7 +57,7 @@ def test_every_command_that_flies_an_mpc_takes_the_actuator_switch(command):
     )
     assert parser.parse_args([command, "--actuator-model"]).actuator_model == "on"
     if command != "reproduce":
-        assert parser.parse_args([command]).moment_estimate == "off"
+        assert parser.parse_args([command]).moment_estimate == "best"
         assert parser.parse_args([command, "--moment-estimate"]).moment_estimate == "on"
 
 

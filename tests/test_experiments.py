@@ -607,4 +607,8 @@ def test_check_moment_chooses_on_training_cells_and_writes_the_design(capsys, tm
         assert r["on_vs_off"] == pytest.approx(r["on"] / r["off"])
     written = json.loads((tmp_path / "moment.json").read_text())
     assert written["observer"]["moment_sigma"] == record["choice"]["moment_sigma"]
+    # each controller's better setting on the training cells, for moment_estimate="best"
+    for name, row in written["controllers"]["full"].items():
+        assert row["best"] == ("on" if row["on"] <= row["off"] else "off")
+        assert row["off"] == record["choice"]["training_off"][name]
     assert [r[0] for r in record["rows"]] == ["dob", "physics-dob"]

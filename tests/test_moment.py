@@ -118,7 +118,7 @@ def plant_dynamics(plant):
 def test_the_moment_estimate_is_refused_where_it_cannot_fly(twin_plant):
     with pytest.raises(ValueError, match="the oracle is told the plant's moment"):
         controllers.resolve("oracle", twin_plant, actuator_model="on", moment_estimate="on")
-    with pytest.raises(ValueError, match="moment_estimate must be 'off' or 'on'"):
+    with pytest.raises(ValueError, match="moment_estimate must be one of off, on, best"):
         controllers.resolve("dob", twin_plant, moment_estimate="yes")
     # asked for, without the actuator model: flown without, and said so
     with pytest.warns(UserWarning, match="without the moment estimate"):
@@ -147,6 +147,20 @@ def test_a_root_s_moment_design_is_flown_and_a_bad_one_refused(tmp_path, twin_pl
     assert ("moment", str(tmp_path / "moment.json")) in spec.files
     ctrl = controllers.build(spec, twin_plant)
     assert ctrl.moment == spec.moment_observer
+    # best: where the root's table says it flew the training cells better, on that law
+    table = {"basic": {"dob": {"off": 0.02, "on": 0.01, "best": "on"},
+                       "physics-dob": {"off": 0.01, "on": 0.02, "best": "off"}}}  # fmt: skip
+    (tmp_path / "moment.json").write_text(
+        json.dumps({"format": 1, "observer": {"moment_sigma": 3.0}, "controllers": table})
+    )
+
+    def best(name, **kw):
+        return controllers.resolve(name, twin_plant, models_dir=tmp_path, **kw).moment_estimate
+
+    assert best("dob", actuator_model="on") and not best("physics-dob", actuator_model="on")
+    assert not best("dob", actuator_model="off")  # the estimate lives in the actuator model
+    assert not best("dob", actuator_model="on", moment_estimate="off")
+    assert not best("oracle", actuator_model="on")  # the oracle is told; never refused here
     (tmp_path / "moment.json").write_text(json.dumps({"observer": {"moment_sigma": -1}}))
     with pytest.raises(ValueError, match="moment_sigma must be positive"):
         controllers.resolve(

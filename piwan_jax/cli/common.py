@@ -92,7 +92,8 @@ def _actuator_flag(args) -> str:
     commands a caption repeats)."""
     # best is the default: the caption spells the other two
     flag = {"on": " --actuator-model", "off": " --actuator-model off"}.get(args.actuator_model, "")
-    flag += " --moment-estimate" if getattr(args, "moment_estimate", "off") == "on" else ""
+    moment = getattr(args, "moment_estimate", "best")
+    flag += {"on": " --moment-estimate", "off": " --moment-estimate off"}.get(moment, "")
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
 
 
@@ -103,10 +104,10 @@ def _actuator_words(args) -> str:
         "off": ", no actuator model",
         "best": ", each its better actuator-model setting",
     }
-    moment = getattr(args, "moment_estimate", "off") == "on"
+    moment = {"on": ", the moment estimate", "off": ", no moment estimate"}
     return (
         words.get(args.actuator_model, "")
-        + (", the moment estimate" if moment else "")
+        + moment.get(getattr(args, "moment_estimate", "best"), "")
         + (", the paper's weights" if getattr(args, "weights", "tuned") == "paper" else "")
     )
 
@@ -154,11 +155,12 @@ def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> No
         "--moment-estimate",
         nargs="?",
         const="on",
-        default="off",
-        choices=("on", "off"),
+        default="best",
+        choices=defaults.ACTUATOR_MODELS,
         help="with the actuator model, the moment on the body estimated online from the "
         "gyro and the rate loop's integrator (piwan_jax.estimators.moment) and held in the "
-        "model's rate dynamics; off by default",
+        "model's rate dynamics; best by default: where it flew the training cells better "
+        "(checkpoints/moment.json)",
     )
     p.add_argument(
         "--weights",
@@ -228,7 +230,7 @@ def _flights(args, plant, *, seconds, models_dir):
         plant=plant, seconds=seconds, models_dir=models_dir, progress=not args.json,
         reference=args.reference, actuator_model=args.actuator_model, sensing=_sensing(args),
         sensing_seeds=tuple(seeds), weights=args.weights,
-        moment_estimate=getattr(args, "moment_estimate", "off"),
+        moment_estimate=getattr(args, "moment_estimate", "best"),
     )  # fmt: skip
 
 

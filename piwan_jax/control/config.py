@@ -61,9 +61,10 @@ class ControllerSettings:
     weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     # the rate loop's disturbance estimated online from the gyro and the integrator
-    # (``estimators.moment``): "on" or "off"; flown only with the actuator model, by an
-    # estimate held over the horizon (dob, physics-dob, pi-wan-physics, ...; not the oracle)
-    moment_estimate: str = "off"
+    # (``estimators.moment``): "best" (where it flew the training cells better, moment.json),
+    # "on" or "off"; flown only with the actuator model, by an estimate held over the
+    # horizon (dob, physics-dob, ...; not the oracle)
+    moment_estimate: str = "best"
 
     def __post_init__(self):
         if self.reference not in defaults.REFERENCES:
@@ -76,8 +77,11 @@ class ControllerSettings:
                 f"weights must be one of {', '.join(defaults.WEIGHTS)}, got {self.weights!r}"
             )
         object.__setattr__(self, "actuator_model", actuator_setting(self.actuator_model))
-        if self.moment_estimate not in ("off", "on"):
-            raise ValueError(f"moment_estimate must be 'off' or 'on', got {self.moment_estimate!r}")
+        if self.moment_estimate not in defaults.ACTUATOR_MODELS:
+            raise ValueError(
+                f"moment_estimate must be one of {', '.join(defaults.ACTUATOR_MODELS)}, got "
+                f"{self.moment_estimate!r}"
+            )
 
     @classmethod
     def merge(cls, settings=None, **keywords):

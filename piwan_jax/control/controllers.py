@@ -53,7 +53,7 @@ class ControllerSpec:
     aero: str = defaults.DEFAULT_AERO  # the plant's law its models and tables are looked up by
     rate_loop: str = defaults.DEFAULT_RATE_LOOP
     actuator_model: bool = False  # resolved: "best" read from weights.json
-    moment_estimate: bool = False  # resolved: asked, and the actuator model flown
+    moment_estimate: bool = False  # resolved ("best": moment.json), the actuator model flown
     # the moment observer's design (moment.json) when the estimate is flown
     moment_observer: moment_lib.MomentObserver | None = None
     # (q_scale (10,), r_scale (4,)) of the tuned weights; None: the paper's weights
@@ -205,6 +205,11 @@ def resolve(
         out["actuator_model"] = settings.actuator_model == "on"
     if settings.moment_estimate == "on":
         out.update(_moment(controller, entry, out["actuator_model"], root, files, taken))
+    elif settings.moment_estimate == "best" and out["actuator_model"] and entry.term != "oracle":
+        path = settings_files.moment_file(root)
+        record = settings_files.read(path, "the moment observer's design")
+        if settings_files.best_moment(record, controller, aero):
+            out.update(_moment(controller, entry, True, root, files, taken))
     return ControllerSpec(**out, files=tuple(files), fallbacks=tuple(dict.fromkeys(taken)))
 
 

@@ -106,6 +106,15 @@ def moment_design(record: dict, path) -> dict:
     return dict(design)
 
 
+def best_moment(record: dict, controller: str, aero: str = defaults.DEFAULT_AERO) -> bool:
+    """Whether ``controller`` flew the training cells of ``aero``'s plant better with the
+    moment estimate than without, by a ``moment.json`` record's ``controllers`` table (the
+    basic plant's where ``aero`` has none); ``False`` where it has no entry."""
+    tables = record.get("controllers", {})
+    table = tables.get(aero) or tables.get(defaults.DEFAULT_AERO, {})
+    return table.get(controller, {}).get("best") == "on"
+
+
 def weights_file(models_dir=None) -> Path:
     """The MPC weights tuned through the loop: ``weights.json`` in the checkpoint root."""
     return layout.checkpoint_root(models_dir) / defaults.WEIGHTS_FILE

@@ -182,7 +182,7 @@ def track(
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     weights="tuned",
-    moment_estimate: str = "off",
+    moment_estimate: str = "best",
     settings: FlightSettings | None = None,
 ) -> FlightResult:
     """Fly ``trajectory`` in ``wind`` with ``controller`` on the plant (MJX by default).
@@ -214,9 +214,10 @@ def track(
         of its parameters.
       sensing_seed: draws the profile's noise.
       weights: the MPC's weights, ``"tuned"`` (default), ``"paper"`` or an ``mpc.Weights``.
-      moment_estimate: ``"on"``: the moment on the body estimated online from the gyro
-        and the rate loop's integrator and held in the actuator model's rate dynamics
-        (``estimators.moment``; flown with the actuator model only); ``"off"`` (default).
+      moment_estimate: the moment on the body estimated online from the gyro and the rate
+        loop's integrator, held in the actuator model's rate dynamics (``estimators.moment``;
+        with the actuator model only): ``"best"`` (default: where it flew the training
+        cells better, ``moment.json``), ``"on"`` or ``"off"``.
       settings: a ``FlightSettings`` instead of ``plant``, ``seconds``, ``models_dir``,
         ``reference``, ``actuator_model``, ``sensing``, ``sensing_seed``, ``weights`` and
         ``moment_estimate``.
@@ -280,7 +281,7 @@ def track_many(
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
     weights="tuned",
-    moment_estimate: str = "off",
+    moment_estimate: str = "best",
     settings: FlightSettings | None = None,
 ) -> FlightResult:
     """``track`` over a batch of ``B`` episodes in one graph.
