@@ -90,10 +90,15 @@ def tables(record: dict) -> dict:
     for aero, rows in record.get("compare", {}).items():
         for name, row in rows.items():
             on, off = row.get("on"), row.get("off")
+            kept_before = (
+                aero != record["aero"] and on is not None and off is not None
+                and not (on["holds"] or off["holds"]) and row["today"]["holds"]
+            )  # fmt: skip
             compare["rows"].append([
                 aero, name, f"{row['today']['rmse']:.4f}", _said(off), _said(on),
                 "-" if on is None else f"{on['rmse'] / row['today']['rmse']:.2f}",
-                "-" if on is None or off is None else better(row),
+                "off, at the weights of before" if kept_before
+                else "-" if on is None or off is None else better(row),
             ])  # fmt: skip
     return {**out, "compare_table": compare}
 
@@ -149,12 +154,23 @@ def weights_file(record: dict, current: dict) -> dict:
                 if written is not None:
                     target[key][setting] = written
     tables_now = dict(current.get("actuator_model", {}))
+    out["laws"] = {}
     for aero, rows in record.get("compare", {}).items():
         table = {}
         for name, row in rows.items():
             if row.get("off") is None or row.get("on") is None:
                 continue
             off, on = row["off"]["rmse"], row["on"]["rmse"]
+            before = _before(record, name) if aero != record["aero"] else None
+            if not (row["off"]["holds"] or row["on"]["holds"]) and before is not None:
+                # neither setting holds on this law at the weights searched on the basic
+                # plant, and the weights of before did: the law keeps those for it, off
+                if row["today"]["holds"]:
+                    out["laws"].setdefault(aero, {})[name] = {"off": {
+                        "params": before, "why": "no searched weight held on this law",
+                        "command": record["command"],
+                    }}  # fmt: skip
+                    off = row["today"]["rmse"]
             table[name] = {
                 "off": off, "on": on, "best": better(row), "today": row["today"]["rmse"],
                 "command": record["command"],
@@ -168,6 +184,15 @@ def weights_file(record: dict, current: dict) -> dict:
     out["rate_loop"] = record.get("rate_loop", "pid")  # a record from before it was kept: pid
     out["machine"] = record["machine"]
     return out
+
+
+def _before(record: dict, name: str) -> dict | None:
+    """The weights ``name`` flew before the search, off (its search entry's ``shipped``)."""
+    entry = record.get("own", {}).get(name) or record["families"].get(registry.term_of(name))
+    shipped = (entry or {}).get("off", {}).get("shipped")
+    if shipped is None:
+        return None
+    return {"q_scale": shipped["q_scale"], "r_scale": shipped["r_scale"]}
 
 
 def _floats(text: str) -> tuple[float, ...]:

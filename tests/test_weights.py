@@ -179,3 +179,19 @@ def test_tuning_flies_its_loss_through_the_actuator_model_when_asked(twin_plant)
     assert isinstance(on.mpc.dynamics, dynamics.ActuatedDynamics)
     assert not isinstance(off.mpc.dynamics, dynamics.ActuatedDynamics)
     np.testing.assert_allclose(on.mpc.weights.q, mpc.weights.q)  # log-scales of zero
+
+
+def test_a_law_where_no_searched_weight_held_keeps_the_weights_of_before(tmp_path):
+    root = _root(tmp_path)
+    record = json.loads((root / "weights.json").read_text())
+    before = {"params": {"q_scale": [1.5] * 10, "r_scale": [0.9] * 4}}
+    record["laws"] = {"full": {"dob": {"off": before}}}
+    (root / "weights.json").write_text(json.dumps(record))
+
+    def scales(aero, setting, name="dob"):
+        return controllers.resolve(name, aero=aero, models_dir=root, actuator_model=setting).scales
+
+    assert scales("full", "off") == ((1.5,) * 10, (0.9,) * 4)
+    assert scales("basic", "off") == ((2.0,) * 10, (0.5,) * 4)  # the basic plant's search
+    assert scales("full", "on") == ((3.0,) * 10, (0.25,) * 4)  # the law keeps only its "off"
+    assert scales("full", "off", "nom") == ((2.0,) * 10, (0.5,) * 4)  # and only for dob

@@ -126,7 +126,7 @@ def _actuator_json(args):
 
 # How many controller/law pairs of checkpoints/weights.json's actuator table fly the
 # training cells worse with the actuator model (tests/test_docs.py holds it to the file).
-ACTUATOR_WORSE = "10 of 12"
+ACTUATOR_WORSE = "2 of 14"
 
 
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:

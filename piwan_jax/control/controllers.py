@@ -199,7 +199,7 @@ def resolve(
         out["actuator_model"] = actuated
         if settings.weights == "tuned":
             out["scales"] = settings_files.family_scales(
-                record, entry.term, actuated, path, controller=controller
+                record, entry.term, actuated, path, controller=controller, aero=aero
             )
     else:
         out["actuator_model"] = settings.actuator_model == "on"

@@ -138,14 +138,18 @@ def physics_file(
 
 
 def family_scales(
-    record: dict, family: str, actuator_model: bool, path, controller: str | None = None
-) -> tuple | None:
+    record: dict, family: str, actuator_model: bool, path, controller: str | None = None,
+    aero: str = defaults.DEFAULT_AERO,
+) -> tuple | None:  # fmt: skip
     """``(q_scale (10,), r_scale (4,))`` on the paper's weights that ``family`` was tuned
     to with the actuator model ``actuator_model`` in a ``weights.json`` record, or ``None``
     where it has none (the paper's weights fly). A ``controller`` with weights of its own
-    there (``"controllers"``) flies those instead of its family's."""
+    there (``"controllers"``) flies those instead of its family's, and a law's own for it
+    (``"laws"``: where no weights searched on the basic plant held on that law) before
+    both."""
     setting = "on" if actuator_model else "off"
-    own = record.get("controllers", {}).get(controller, {}).get(setting, {}).get("params")
+    law = record.get("laws", {}).get(aero, {}).get(controller, {}).get(setting, {}).get("params")
+    own = law or record.get("controllers", {}).get(controller, {}).get(setting, {}).get("params")
     entry = own or record.get("families", {}).get(family, {}).get(setting, {}).get("params")
     if not entry:
         return None
