@@ -32,7 +32,10 @@ R_SCALES = (3.0, 1.0, 0.3, 0.1, 0.03, 0.01, 0.003)  # on R
 POSITION_SCALES = (0.5, 1.0, 2.0, 4.0, 8.0)  # on Q's position entries
 VELOCITY_SCALES = (0.25, 0.5, 1.0, 2.0)  # on Q's velocity entries
 DIVERGED_ERROR = 2.0  # m: a candidate with an episode further off than this diverged
-SATURATED_MAX = 0.05  # the largest fraction of steps with an input on its bound that holds
+# The largest fraction of steps with an input on its bound that holds. At 5 % the held
+# family's choice with the actuator model (4.5 % on the training cells) lost every episode
+# at 7 m/s under ``full``; the choices at 1 % hold there, within 0.0002 m on the cells.
+SATURATED_MAX = 0.01
 BOUND_MARGIN = 0.01  # an input within 1 % of its range of a bound is on it
 # ``extend``'s steps: about the grid's own spacing along R (3 to 3.3) and along Q (2)
 STEPS = {"r": 3.0, "position": 2.0, "velocity": 2.0}
@@ -111,6 +114,11 @@ def search(fly, grid: Grid, bounds: mpc_lib.Bounds) -> list[dict]:
     """Every candidate of ``grid`` flown by ``fly(weights) -> FlightResult`` (the same cells
     each time), scored: one row per candidate, in the grid's order."""
     return fly_each(fly, grid.candidates(), bounds)
+
+
+def held_again(row: dict) -> dict:
+    """``row`` (``score``'s) with ``holds`` read again at today's ``SATURATED_MAX``."""
+    return {**row, "holds": (not row["diverged"]) and row["saturated_fraction"] <= SATURATED_MAX}
 
 
 def fly_each(fly, candidates, bounds: mpc_lib.Bounds) -> list[dict]:
