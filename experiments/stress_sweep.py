@@ -62,10 +62,10 @@ def main(argv=None) -> int:
         "--rate-loop", choices=pw.model.vehicle.RATE_LOOPS, default=defaults.DEFAULT_RATE_LOOP
     )
     parser.add_argument(
-        "--actuator-model", nargs="?", const="on", default="best",
+        "--actuator-model", nargs="?", const="on", default="off",
         choices=defaults.ACTUATOR_MODELS,
         help="every MPC predicts through the actuators (the rotors' lag and the rate loop); "
-        "best (default): each controller with its better setting (checkpoints/weights.json)",
+        "best: each controller with its better setting (checkpoints/weights.json)",
     )  # fmt: skip
     parser.add_argument("--weights", choices=defaults.WEIGHTS, default="tuned")
     parser.add_argument("--seconds", type=float, default=None)

@@ -51,10 +51,7 @@ def test_track_json_follows_the_contract(capsys):
 @pytest.mark.parametrize("command", ["demo", "track", "sweep", "evaluate", "reproduce"])
 def test_every_command_that_flies_an_mpc_takes_the_actuator_switch(command):
     parser = cli.build_parser()
-    # each controller's better setting by default; the paper's setup flies without
-    assert parser.parse_args([command]).actuator_model == (
-        "off" if command == "reproduce" else "best"
-    )
+    assert parser.parse_args([command]).actuator_model == "off"
     assert parser.parse_args([command, "--actuator-model"]).actuator_model == "on"
     if command != "reproduce":
         assert parser.parse_args([command]).moment_estimate == "best"

@@ -96,7 +96,8 @@ def test_a_name_resolves_once_and_the_settings_are_validated_once(tmp_path):
 
 def test_the_track_command_reads_each_settings_file_once(monkeypatch, capsys):
     """``piwan track --controller pi-wan-adaptive --actuator-model best``: the adaptation
-    file and weights.json once each, the model once, the registry's check at the edge."""
+    file, weights.json and (flown with the actuator model, its moment estimate at "best")
+    moment.json once each, the model once, the registry's check at the edge."""
     reads, loads = [], []
     read, load = settings_files.read, pw.model.checkpoint.load_model
     monkeypatch.setattr(settings_files, "read", lambda p, *a: reads.append(str(p)) or read(p, *a))
@@ -108,8 +109,8 @@ def test_the_track_command_reads_each_settings_file_once(monkeypatch, capsys):
             "--json"]  # fmt: skip
     assert cli.main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    assert sorted(reads) == sorted(set(reads)) and len(reads) == 2, reads
-    assert {Path(p).name for p in reads} == {"adaptation.json", "weights.json"}
+    assert sorted(reads) == sorted(set(reads)) and len(reads) == 3, reads
+    assert {Path(p).name for p in reads} == {"adaptation.json", "weights.json", "moment.json"}
     assert len(loads) == 1
     assert out["spec"]["controller"] == "pi-wan-adaptive"
     assert out["actuator_model"] == out["spec"]["actuator_model"]

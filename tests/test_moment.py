@@ -106,8 +106,9 @@ def test_hovering_in_a_steady_wind_the_estimate_is_the_plant_s_aerodynamic_momen
     assert close[-1] and first < _integrator_settles(plant_dynamics(plant), m_true)
     # without the observer nothing is estimated
     off = pw.closed_loop.track(
-        "dob", hover, wind, plant=plant, seconds=0.5, actuator_model="on", weights="paper"
-    )
+        "dob", hover, wind, plant=plant, seconds=0.5, actuator_model="on", weights="paper",
+        moment_estimate="off",
+    )  # fmt: skip
     assert not off.spec.moment_estimate and np.all(np.asarray(off.moment) == 0.0)
 
 

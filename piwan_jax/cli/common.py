@@ -90,8 +90,9 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 def _actuator_flag(args) -> str:
     """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
     commands a caption repeats)."""
-    # best is the default: the caption spells the other two
-    flag = {"on": " --actuator-model", "off": " --actuator-model off"}.get(args.actuator_model, "")
+    flag = {"on": " --actuator-model", "best": " --actuator-model best"}.get(
+        args.actuator_model, ""
+    )
     moment = getattr(args, "moment_estimate", "best")
     flag += {"on": " --moment-estimate", "off": " --moment-estimate off"}.get(moment, "")
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
@@ -99,11 +100,7 @@ def _actuator_flag(args) -> str:
 
 def _actuator_words(args) -> str:
     """``, the actuator model`` when it was given (for the captions that describe a run)."""
-    words = {
-        "on": ", the actuator model",
-        "off": ", no actuator model",
-        "best": ", each its better actuator-model setting",
-    }
+    words = {"on": ", the actuator model", "best": ", each its better actuator-model setting"}
     moment = {"on": ", the moment estimate", "off": ", no moment estimate"}
     return (
         words.get(args.actuator_model, "")
@@ -130,24 +127,21 @@ ACTUATOR_WORSE = "2 of 14"
 
 
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
-    """``--actuator-model`` and (``weights``) ``--weights`` and ``--moment-estimate``; the
-    paper's setup (``weights`` False: reproduce) flies without the actuator model."""
+    """``--actuator-model`` and (``weights``) ``--weights`` and ``--moment-estimate``."""
     p.add_argument(
         "--actuator-model",
         nargs="?",
         const="on",
-        default="best" if weights else "off",
+        default="off",
         type=_actuator_choice,
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
         "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); "
-        + (
-            "best by default: each controller with its better setting on the training cells "
-            f"at its searched weights (checkpoints/weights.json; {ACTUATOR_WORSE} "
-            "controller/law pairs fly them worse with it)"
-            if weights
-            else "off by default (the paper's setup); best: each controller's better setting"
-        ),
+        + "off by default: at the searched weights with it on, a start 0.37 m off the "
+        "reference loses the trajectory (docs/results.md); best: each controller with its "
+        "better setting on the training cells at its searched weights "
+        f"(checkpoints/weights.json; {ACTUATOR_WORSE} controller/law pairs fly them worse "
+        "with it)",
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return
