@@ -592,8 +592,9 @@ def _actuator_count(record: dict, opts: dict) -> str:
     worse, pairs = actuator_worse(record)
     return (
         f"With the actuator model on, {worse} of {pairs} controller/law pairs fly the training"
-        f" cells worse than without it, each at its own searched weights; `best`, the"
-        f" default, flies it for the other {pairs - worse} and flies those {worse} without it"
+        f" cells worse than without it, each at its own searched weights, and `best` flies it"
+        f" for the other {pairs - worse}; it is off by default, because at those weights a"
+        f" start 0.37 m off the reference loses the trajectory with it on"
         f" ([the table](docs/results.md#the-actuator-model-per-controller-and-law))."
     )
 
