@@ -472,9 +472,12 @@ def test_pi_wan_physics_flies_a_short_episode_on_its_shipped_model(twin_plant):
     """The default tier's flight of pi-wan-physics (the shipped remainder on the law and the
     physics-dob filter) on the suite's short shape, beside DOB-MPC's flight of the test
     above (the same graph): under ``basic``, where the law explains the drag and the
-    remainder is small, it flies within 5 % of the observer with the same estimate."""
+    remainder is small, it flies within 5 % of the observer with the same estimate (both at
+    the paper's weights: their families' searched weights differ)."""
     runs = {
-        name: closed_loop.track(name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S)
+        name: closed_loop.track(
+            name, "circle", (4.0, 1.0), plant=twin_plant, seconds=SHORT_S, weights="paper"
+        )
         for name in ("dob", "pi-wan-physics")
     }
     ours, dob = runs["pi-wan-physics"], runs["dob"]
