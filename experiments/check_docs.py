@@ -587,21 +587,13 @@ def _demo_times(record: dict, opts: dict) -> str:
     )
 
 
-def _best_on(weights: dict) -> int:
-    """How many controller/law pairs ``--actuator-model best`` flies with the model."""
-    return sum(
-        row.get("best") == "on" for t in weights["actuator_model"].values() for row in t.values()
-    )
-
-
 def _actuator_count(record: dict, opts: dict) -> str:
     """One line for where ``--actuator-model`` is offered (``checkpoints/weights.json``)."""
     worse, pairs = actuator_worse(record)
     return (
         f"With the actuator model on, {worse} of {pairs} controller/law pairs fly the training"
-        f" cells worse than without it, each at its own searched weights; it is off by"
-        f" default and `best` flies it for {_best_on(record)} of them, because at those weights"
-        f" a start 0.37 m off the reference loses the trajectory with it on"
+        f" cells worse than without it, each at its own tuned weights, so it is off by"
+        f" default and `best` flies it for the other {pairs - worse}"
         f" ([the table](docs/results.md#the-actuator-model-per-controller-and-law))."
     )
 

@@ -109,8 +109,12 @@ def test_the_track_command_reads_each_settings_file_once(monkeypatch, capsys):
             "--json"]  # fmt: skip
     assert cli.main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    assert sorted(reads) == sorted(set(reads)) and len(reads) == 3, reads
-    assert {Path(p).name for p in reads} == {"adaptation.json", "weights.json", "moment.json"}
+    assert sorted(reads) == sorted(set(reads)), reads
+    # moment.json only where best flies the actuator model (the estimate lives in it)
+    wanted = {"adaptation.json", "weights.json"} | (
+        {"moment.json"} if out["actuator_model"] else set()
+    )
+    assert {Path(p).name for p in reads} == wanted
     assert len(loads) == 1
     assert out["spec"]["controller"] == "pi-wan-adaptive"
     assert out["actuator_model"] == out["spec"]["actuator_model"]

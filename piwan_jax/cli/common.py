@@ -123,7 +123,7 @@ def _actuator_json(args):
 
 # How many controller/law pairs of checkpoints/weights.json's actuator table fly the
 # training cells worse with the actuator model (tests/test_docs.py holds it to the file).
-ACTUATOR_WORSE = "2 of 14"
+ACTUATOR_WORSE = "10 of 12"
 
 
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
@@ -137,11 +137,9 @@ def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> No
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
         "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); "
-        + "off by default: at the searched weights with it on, a start 0.37 m off the "
-        "reference loses the trajectory (docs/results.md); best: each controller with its "
-        "better setting on the training cells at its searched weights "
-        f"(checkpoints/weights.json; {ACTUATOR_WORSE} controller/law pairs fly them worse "
-        "with it)",
+        + f"off by default: at the tuned weights it flies the training cells worse for "
+        f"{ACTUATOR_WORSE} controller/law pairs (docs/results.md); best: each controller "
+        "with its better setting on the training cells (checkpoints/weights.json)",
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return

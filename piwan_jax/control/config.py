@@ -55,9 +55,7 @@ class ControllerSettings:
     models_dir: Any = None  # where named variants load from (``layout.checkpoint_root``)
     reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
     # the MPC predicts through the actuators (``dynamics.ActuatedDynamics``): "off", "on" or
-    # "best" (each controller's better setting on the training cells at its searched
-    # weights, weights.json). Off by default: at the searched weights with it on, a start
-    # 0.37 m off the reference loses the trajectory (docs/results.md)
+    # "best" (each controller's better setting on the training cells, weights.json)
     actuator_model: str = "off"
     weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict

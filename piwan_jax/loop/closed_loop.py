@@ -208,8 +208,8 @@ def track(
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
       actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
         the body-rate loop (``dynamics.ActuatedDynamics``): ``"off"`` (default), ``"on"`` or
-        ``"best"``, the controller's better setting on the training cells at its searched
-        weights (``settings_files.best_actuator``).
+        ``"best"``, the controller's better setting on the training cells
+        (``settings_files.best_actuator``).
       sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
         of its parameters.
       sensing_seed: draws the profile's noise.
