@@ -158,7 +158,16 @@ def test_a_root_s_moment_design_is_flown_and_a_bad_one_refused(tmp_path, twin_pl
     def best(name, **kw):
         return controllers.resolve(name, twin_plant, models_dir=tmp_path, **kw).moment_estimate
 
-    assert best("dob", actuator_model="on") and not best("physics-dob", actuator_model="on")
+    from piwan_jax.control import settings_files
+
+    reads, read = [], settings_files.read
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(
+            settings_files, "read", lambda path, *a: reads.append(str(path)) or read(path, *a)
+        )
+        assert best("dob", actuator_model="on")
+    assert reads.count(str(tmp_path / "moment.json")) == 1  # the file is read once
+    assert not best("physics-dob", actuator_model="on")
     assert not best("dob", actuator_model="off")  # the estimate lives in the actuator model
     assert not best("dob", actuator_model="on", moment_estimate="off")
     assert not best("oracle", actuator_model="on")  # the oracle is told; never refused here

@@ -209,13 +209,14 @@ def resolve(
         path = settings_files.moment_file(root)
         record = settings_files.read(path, "the moment observer's design")
         if settings_files.best_moment(record, controller, aero):
-            out.update(_moment(controller, entry, True, root, files, taken))
+            out.update(_moment(controller, entry, True, root, files, taken, (path, record)))
     return ControllerSpec(**out, files=tuple(files), fallbacks=tuple(dict.fromkeys(taken)))
 
 
-def _moment(controller, entry, actuated: bool, root, files: list, taken: list) -> dict:
-    """The moment estimate asked for: flown (with the root's ``moment.json`` design) where
-    the actuator model is, else a notice; the oracle is refused (it is told the moment)."""
+def _moment(controller, entry, actuated: bool, root, files: list, taken: list, read=None):
+    """The moment estimate asked for: flown (with the root's ``moment.json`` design, or
+    ``read``: ``(path, record)`` already read) where the actuator model is, else a notice;
+    the oracle is refused (it is told the moment)."""
     if entry.term == "oracle":
         raise ValueError("the oracle is told the plant's moment: fly it with moment_estimate='off'")
     if not actuated:  # "best" chose to fly without the actuator model
@@ -225,8 +226,10 @@ def _moment(controller, entry, actuated: bool, root, files: list, taken: list) -
             taken,
         )
         return {"moment_estimate": False}
-    path = settings_files.moment_file(root)
-    record = settings_files.read(path, "the moment observer's design")
+    if read is None:
+        path = settings_files.moment_file(root)
+        read = path, settings_files.read(path, "the moment observer's design")
+    path, record = read
     try:
         observer = moment_lib.MomentObserver(**settings_files.moment_design(record, path))
     except TypeError as err:

@@ -51,31 +51,35 @@ class MomentObserver:
                 raise ValueError(f"MomentObserver.{name} must be a positive number, got {value!r}")
 
 
-def measured_rows(dyn: dynamics.ActuatedDynamics) -> np.ndarray:
-    """``H`` ``(k, n + 3)``: what is measured of ``[a; m]``, the body rates and (a loop that
-    integrates) the integrator."""
-    n = dyn.actuator_dim
+def measured_rows(law) -> np.ndarray:
+    """``H`` ``(k, n + 3)``: what is measured of ``[a; m]`` under the rate loop ``law``
+    (``vehicle.RateLaw``), the body rates and (a loop that integrates) the integrator."""
+    n = dynamics.actuator_dim(law)
     rows = [dynamics._RATES + ax for ax in range(3)]
-    if dyn.law.integrates:
+    if law.integrates:
         rows += [dynamics._INT + ax for ax in range(3)]
     h = np.zeros((len(rows), n + dynamics.MOMENT_DIM))
     h[np.arange(len(rows)), rows] = 1.0
     return h
 
 
-@functools.lru_cache(maxsize=32)
 def design(observer: MomentObserver, dyn: dynamics.ActuatedDynamics, control_dt: float):
     """``(F (n+3, n+3), K (n+3, k))`` numpy float64: the augmented actuator system over one
     control period and the observer's steady-state gain (the a-priori form: ``x+ = x- + K
-    (y - H x-)``)."""
+    (y - H x-)``). It depends on the actuators alone, not on ``dyn``'s inner model."""
+    return _design(observer, dyn.motor_tau, dyn.law, dyn.loop_dt, float(control_dt))
+
+
+@functools.lru_cache(maxsize=32)
+def _design(observer: MomentObserver, motor_tau: float, law, loop_dt, control_dt: float):
     from scipy.linalg import solve_discrete_are
 
-    n, nm = dyn.actuator_dim, dynamics.MOMENT_DIM
-    ad, bd, _, _ = dynamics.actuator_system(dyn.motor_tau, dyn.law, float(control_dt), dyn.loop_dt)
+    n, nm = dynamics.actuator_dim(law), dynamics.MOMENT_DIM
+    ad, bd, _, _ = dynamics.actuator_system(motor_tau, law, control_dt, loop_dt)
     f = np.eye(n + nm)
     f[:n, :n] = ad
     f[:n, n:] = bd[:, dynamics.nominal.INPUT_DIM :]
-    h = measured_rows(dyn)
+    h = measured_rows(law)
     q = np.full(n + nm, 1e-10)  # every state a little, so that the equation is well posed
     q[[dynamics._SPIN + ax for ax in range(3)]] = observer.torque_sigma**2 * control_dt
     q[n:] = observer.moment_sigma**2 * control_dt
@@ -89,7 +93,7 @@ def design(observer: MomentObserver, dyn: dynamics.ActuatedDynamics, control_dt:
 def settling_time(observer: MomentObserver, dyn: dynamics.ActuatedDynamics, control_dt: float):
     """Seconds for the observer's slowest error mode to fall to 2 % (``4 / decay rate``)."""
     f, gain = design(observer, dyn, control_dt)
-    closed = (np.eye(f.shape[0]) - gain @ measured_rows(dyn)) @ f
+    closed = (np.eye(f.shape[0]) - gain @ measured_rows(dyn.law)) @ f
     radius = float(np.max(np.abs(np.linalg.eigvals(closed))))
     return 4.0 * control_dt / -np.log(radius)
 
@@ -109,7 +113,7 @@ def correct(
     _, gain = design(observer, dyn, float(control_dt))
     n = dyn.actuator_dim
     z = jnp.concatenate([a, moment])
-    h = measured_rows(dyn)
+    h = measured_rows(dyn.law)
     y = [rates] if integral is None or not dyn.law.integrates else [rates, integral]
     y = jnp.concatenate(y).astype(a.dtype)
     innovation = y - jnp.asarray(h, a.dtype) @ z

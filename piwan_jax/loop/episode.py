@@ -231,7 +231,7 @@ def episode(
             accel=out.accel,
             wind=out.wind,
             disturbance=d.info.disturbance,
-            moment=d.info.disturbance * 0 if d.info.moment is None else d.info.moment,
+            moment=jnp.zeros_like(d.info.disturbance) if d.info.moment is None else d.info.moment,
             fallback=d.info.fallback,
             x_obs=d.observation.x,
             accel_obs=d.observation.accel,
