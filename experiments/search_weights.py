@@ -10,6 +10,11 @@ cells (``tune_weights.py``'s: the five training trajectories in three training-g
 largest position error, the fraction of steps with an input on its bound, divergence); the
 shipped weights (``weights.json``) are scored beside them. ``choose`` takes the lowest RMSE
 that holds; ``--tune-steps N`` then runs the gradient tuning from it and scores that too.
+``--robust K`` then reads the ``K`` best holding candidates again, best training RMSE first,
+on the robustness cells (``weight_search.ROBUST_GROUPS``: the training cells started 0.37 m
+off their reference, at 1.2 x the mass, and under the ``onboard`` profile) and keeps the first
+that flies each group no worse than the controller's shipped weights with the actuator model
+off (what flies today); where none of the ``K`` does, the family keeps its shipped weights.
 Then each controller of ``--compare`` flies the same cells on each law of ``--compare-aero``
 at its family's searched weights, the actuator model off and on, beside what it flies today
 (the shipped weights, the model off). Nothing is written to the checkpoints: what the choice
@@ -64,7 +69,7 @@ def tables(record: dict) -> dict:
     out = {
         "columns": ["searched (on)", "actuator model", "shipped: RMSE [m] / max [m] / "
                     "saturated", "choice", "its scores", "tuned from it", "held / flown",
-                    "choice interior", "flies"],
+                    "choice interior", "robust: offset / payload / onboard [m]", "flies"],
         "rows": [],
     }  # fmt: skip
     searched = [(f"{k} ({FAMILIES.get(k, k)})", v) for k, v in record["families"].items()]
@@ -80,7 +85,7 @@ def tables(record: dict) -> dict:
                 "not run" if tuned is None else f"{_scales(tuned)}: {_scored(tuned)}",
                 f"{sum(r['holds'] for r in e['rows'])} / {n_grid} + {len(e['rows']) - n_grid}",
                 {True: "yes", False: "no (rounds ran out)"}.get(e.get("settled"), "not extended"),
-                "tuned" if tuned is not None and weight_search.kept(e) is tuned else "choice",
+                _robust(e), _flies(e),
             ])  # fmt: skip
     compare = {
         "columns": ["aero", "controller", "before (tuned weights, off) [m]",
@@ -101,6 +106,31 @@ def tables(record: dict) -> dict:
                 else "-" if on is None or off is None else better(row),
             ])  # fmt: skip
     return {**out, "compare_table": compare}
+
+
+def _groups(groups: dict) -> str:
+    return " / ".join(f"{g['rmse']:.4f}" + ("" if g["holds"] else "!") for g in groups.values())
+
+
+def _robust(entry: dict) -> str:
+    """The robustness cells' reading of an entry: today's weights' groups, then the choice's
+    (or how many were read and none held); ``!`` marks a group that does not hold."""
+    robust = entry.get("robust")
+    if robust is None:
+        return "not read"
+    today = f"today {_groups(robust['baseline']['groups'])}"
+    pick = robust["choice"]
+    if pick is None:
+        return f"{today}; none of {len(robust['checked'])} read holds"
+    rank = next(i for i, row in enumerate(robust["checked"]) if row["robust_holds"]) + 1
+    return f"{today}; {_scales(pick)} (#{rank}) {_groups(pick['robust'])}"
+
+
+def _flies(entry: dict) -> str:
+    pick = weight_search.kept(entry)
+    if "robust" in entry:
+        return "today's (none robust)" if pick is None else "the robust choice"
+    return "tuned" if pick is not None and pick is entry.get("tuned") else "choice"
 
 
 def _said(row: dict | None) -> str:
@@ -216,6 +246,10 @@ def main(argv=None) -> int:
         help="rounds of the choice's unflown neighbours flown while it is on the flown set's edge",
     )  # fmt: skip
     parser.add_argument(
+        "--robust", type=int, default=weight_search.ROBUST_TOP,
+        help="the best K holding candidates read again on the robustness cells (0: not read)",
+    )  # fmt: skip
+    parser.add_argument(
         "--own", default=",".join(OWN),
         help="controllers searched for weights of their own (not their family's)",
     )  # fmt: skip
@@ -324,6 +358,46 @@ def main(argv=None) -> int:
         record["families_from"] = {"record": args.from_record, "command": earlier["command"]}
         families = []
 
+    robust_offset = np.zeros(10)
+    robust_offset[:3] = weight_search.ROBUST_OFFSET
+    n_cells = len(cells)
+    robust_cells = {  # group: (sensing, track_many's keywords)
+        "offset": ("mocap", {"x0_offsets": [robust_offset] * n_cells}),
+        "payload": ("mocap", {"mass_scales": [weight_search.ROBUST_PAYLOAD] * n_cells}),
+        "onboard": ("onboard", {}),
+    }
+    assert set(robust_cells) == set(weight_search.ROBUST_GROUPS)
+    record["robust_cells"] = dict(weight_search.ROBUST_GROUPS)
+
+    def robust_scores(name, setting, weights):
+        """``{group: score}`` of ``name`` at ``weights`` on the robustness cells."""
+        mpc = pw.control.mpc_controller.default_mpc(plant)
+        out = {}
+        for group, (sensing, extra) in robust_cells.items():
+            spec = controllers.resolve(
+                name, plant, models_dir=args.models, sensing=sensing, actuator_model=setting,
+                moment_estimate="off",
+            )  # fmt: skip
+            result = pw.closed_loop.track_many(
+                name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
+                mpc=mpc.replace(weights=weights), estimator=spec.estimator(),
+                seconds=args.seconds, sensing=sensing, sensing_seeds=[0] * n_cells,
+                actuator_model=setting, moment_estimate="off", **extra,
+            )  # fmt: skip
+            out[group] = weight_search.score(result, mpc.bounds)
+        return out
+
+    baselines = {}  # name: its shipped weights' robustness scores, the actuator model off
+
+    def baseline(name):
+        if name not in baselines:
+            spec = controllers.resolve(name, plant, models_dir=args.models, actuator_model="off")
+            q, r = spec.scales or ((1.0,) * 10, (1.0,) * 4)  # none tuned: the paper's
+            weights = pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r))
+            baselines[name] = {"q_scale": list(q), "r_scale": list(r),
+                               "groups": robust_scores(name, "off", weights)}  # fmt: skip
+        return baselines[name]
+
     def searched(name, setting, entry):
         """``entry`` (``{}`` for a new search) searched, extended from its choice and tuned
         from its final choice, each part skipped where a resumed record has it."""
@@ -388,6 +462,18 @@ def main(argv=None) -> int:
             result = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
             entry["tuned"] = {"q_scale": q, "r_scale": r, "steps": args.tune_steps, "start": start,
                               **weight_search.score(result, mpc.bounds)}  # fmt: skip
+        if args.robust > 0 and "robust" not in entry and entry["choice"] is not None:
+            t0 = time.perf_counter()
+            today = baseline(name)
+            candidates = entry["rows"] + ([entry["tuned"]] if "tuned" in entry else [])
+            pick, checked = weight_search.robust_choice(
+                candidates, lambda w: robust_scores(name, setting, w), today["groups"],
+                top=args.robust,
+            )  # fmt: skip
+            entry["robust"] = {
+                "baseline": today, "top": args.robust, "checked": checked, "choice": pick,
+                "wall_s": round(time.perf_counter() - t0, 1),
+            }  # fmt: skip
         return entry
 
     searches = [("families", family, FAMILIES[family]) for family in families]
@@ -399,7 +485,7 @@ def main(argv=None) -> int:
             save()
             jax.clear_caches()  # each search's graphs are its own: memory stays bounded
             if not args.json:
-                best = entry["choice"]
+                best = weight_search.kept(entry)
                 said = "none holds" if best is None else f"{_scales(best)}: {best['rmse']:.4f} m"
                 print(f"{key} ({name}), actuator model {setting}: {said}", flush=True)
 

@@ -13,6 +13,13 @@ lies beyond it: ``extend`` flies the choice's neighbours (one step along each ax
 that were not flown, and goes on from the new choice until every neighbour of it has been
 flown (or its rounds run out); the gradient tuning then starts there
 (``tuning.tune(..., start=)``).
+
+The training cells all start on their reference, in ``mocap``, at the nominal mass; weights
+chosen on them alone won there and lost off them (a start 0.37 m off the reference, the
+``onboard`` profile, a payload). ``robust_choice`` therefore reads the candidates again in the
+order of their training RMSE and keeps the first that also flies the robustness cells (those
+three perturbations of the training cells, ``ROBUST_GROUPS``) no worse, group by group, than
+the weights that ship today do.
 """
 
 from __future__ import annotations
@@ -41,6 +48,16 @@ BOUND_MARGIN = 0.01  # an input within 1 % of its range of a bound is on it
 STEPS = {"r": 3.0, "position": 2.0, "velocity": 2.0}
 SAME = 0.2  # a candidate within 20 % of a flown one on every axis counts as flown
 SCALE_LIMIT = 1000.0  # scales stay within 1/1000 .. 1000 (the tuning's e^+-7 clip holds them)
+# The robustness cells: perturbations of the training cells (their trajectories and winds),
+# each a group whose mean RMSE a robust candidate must not make worse than today's weights.
+ROBUST_OFFSET = (0.3, 0.2, -0.1)  # m, the start's offset from the reference (0.37 m)
+ROBUST_PAYLOAD = 1.2  # mass and inertia over the nominal
+ROBUST_GROUPS = {
+    "offset": "mocap, every training cell started 0.37 m off its reference",
+    "payload": "mocap, every training cell at 1.2 x the mass",
+    "onboard": "the onboard profile (its rates, delay and noise, seed 0) on every training cell",
+}
+ROBUST_TOP = 12  # the candidates read again, best training RMSE first
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,10 +198,35 @@ def choose(rows: list[dict]) -> dict:
 
 def kept(entry: dict) -> dict | None:
     """What a family flies after its search (``entry`` with ``choice`` and, where tuned,
-    ``tuned``): the tuned point where it holds and flies the training cells no worse than
-    the grid's choice (the rule ``tune_weights`` keeps learned weights by), else the choice;
-    ``None`` when nothing held."""
+    ``tuned``): where the robustness cells were read (``robust`` in ``entry``) their choice
+    (``None`` when no candidate read held there); else the tuned point where it holds and
+    flies the training cells no worse than the grid's choice (the rule ``tune_weights``
+    keeps learned weights by), else the choice; ``None`` when nothing held."""
+    if "robust" in entry:
+        return entry["robust"]["choice"]
     choice, tuned = entry.get("choice"), entry.get("tuned")
     if tuned is not None and tuned["holds"] and (choice is None or tuned["rmse"] <= choice["rmse"]):
         return tuned
     return choice
+
+
+def robust_holds(groups: dict, baseline: dict) -> bool:
+    """Whether a candidate's robustness scores (``{group: score}``) hold in every group and
+    fly each no worse than ``baseline`` (today's weights' scores on the same groups)."""
+    return all(groups[g]["holds"] and groups[g]["rmse"] <= baseline[g]["rmse"] for g in baseline)
+
+
+def robust_choice(rows: list[dict], fly_robust, baseline: dict, top: int = ROBUST_TOP):
+    """The first of ``rows``' ``top`` holding candidates, in the order of their training RMSE,
+    that ``robust_holds`` on the robustness cells (``fly_robust(weights) -> {group: score}``)
+    against ``baseline``: ``(the row or None, the rows read, each with its groups)``."""
+    ranked = sorted((row for row in rows if row["holds"]), key=lambda row: row["rmse"])
+    checked = []
+    for row in ranked[:top]:
+        weights = mpc_lib.Weights.scaled(np.asarray(row["q_scale"]), np.asarray(row["r_scale"]))
+        groups = fly_robust(weights)
+        ok = robust_holds(groups, baseline)
+        checked.append({**row, "robust": groups, "robust_holds": ok})
+        if ok:
+            return checked[-1], checked
+    return None, checked

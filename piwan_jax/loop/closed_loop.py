@@ -272,6 +272,7 @@ def track_many(
     mpc: mpc_lib.MPC | None = None,
     mass_scales=None,
     drag_scales=None,
+    x0_offsets=None,
     seconds: float | None = None,
     estimator: disturbance_lib.Estimator | None = None,
     devices=None,
@@ -293,6 +294,8 @@ def track_many(
       plant, mpc, seconds, estimator, models_dir, reference, actuator_model, sensing,
         weights, moment_estimate: as for ``track``.
       mass_scales, drag_scales: ``(B,)`` (ones by default).
+      x0_offsets: ``(B, 10)`` each episode's start offset from its reference (see
+        ``Scenario``; zeros by default).
       devices: split the batch over these (default all, see ``run``).
       sensing_seeds: ``B`` seeds of the profile's noise (zeros by default).
       settings: a ``FlightSettings`` instead of the flight's keywords (its
@@ -320,12 +323,17 @@ def track_many(
     for name, values in (("mass_scales", mass_scales), ("drag_scales", drag_scales)):
         if values.shape != (n,):
             raise ValueError(f"{name} must have one value per episode ({n}), got {values.shape}")
+    offsets = [None] * n if x0_offsets is None else list(x0_offsets)
+    if len(offsets) != n:
+        raise ValueError(f"x0_offsets must have one offset per episode ({n}), got {len(offsets)}")
     seeds = [0] * n if sensing_seeds is None else [check_seed(s) for s in sensing_seeds]
     if len(seeds) != n:
         raise ValueError(f"sensing_seeds must have one seed per episode ({n}), got {len(seeds)}")
     scenarios = [
-        scenario(t, w, mass_scale=m, drag_scale=d, seed=s)
-        for t, w, m, d, s in zip(trajectories, winds, mass_scales, drag_scales, seeds, strict=True)
+        scenario(t, w, mass_scale=m, drag_scale=d, x0_offset=o, seed=s)
+        for t, w, m, d, o, s in zip(
+            trajectories, winds, mass_scales, drag_scales, offsets, seeds, strict=True
+        )
     ]
     plant = settings.on_plant()
     spec = controllers.resolve(controller, plant, settings=settings)
