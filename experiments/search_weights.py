@@ -10,11 +10,11 @@ cells (``tune_weights.py``'s: the five training trajectories in three training-g
 largest position error, the fraction of steps with an input on its bound, divergence); the
 shipped weights (``weights.json``) are scored beside them. ``choose`` takes the lowest RMSE
 that holds; ``--tune-steps N`` then runs the gradient tuning from it and scores that too.
-``--robust K`` then reads the ``K`` best holding candidates again, best training RMSE first,
-on the robustness cells (``weight_search.ROBUST_GROUPS``: the training cells started 0.37 m
-off their reference, at 1.2 x the mass, and under the ``onboard`` profile) and keeps the first
-that flies each group no worse than the controller's shipped weights with the actuator model
-off (what flies today); where none of the ``K`` does, the family keeps its shipped weights.
+``--robust`` then reads the holding candidates again, best training RMSE first, on the
+robustness cells (``weight_search.ROBUST_GROUPS``: the training cells started 0.37 m off their
+reference, under the ``onboard`` profile, and at 1.2 x the mass) and keeps the first that
+flies each group no worse than the controller's shipped weights with the actuator model off
+(what flies today); where none does, the family keeps its shipped weights.
 Then each controller of ``--compare`` flies the same cells on each law of ``--compare-aero``
 at its family's searched weights, the actuator model off and on, beside what it flies today
 (the shipped weights, the model off). Nothing is written to the checkpoints: what the choice
@@ -69,7 +69,7 @@ def tables(record: dict) -> dict:
     out = {
         "columns": ["searched (on)", "actuator model", "shipped: RMSE [m] / max [m] / "
                     "saturated", "choice", "its scores", "tuned from it", "held / flown",
-                    "choice interior", "robust: offset / payload / onboard [m]", "flies"],
+                    "choice interior", "robust: offset / onboard / payload [m]", "flies"],
         "rows": [],
     }  # fmt: skip
     searched = [(f"{k} ({FAMILIES.get(k, k)})", v) for k, v in record["families"].items()]
@@ -109,7 +109,10 @@ def tables(record: dict) -> dict:
 
 
 def _groups(groups: dict) -> str:
-    return " / ".join(f"{g['rmse']:.4f}" + ("" if g["holds"] else "!") for g in groups.values())
+    return " / ".join(
+        f"{groups[g]['rmse']:.4f}" + ("" if groups[g]["holds"] else "!")
+        for g in weight_search.ROBUST_GROUPS
+    )
 
 
 def _robust(entry: dict) -> str:
@@ -246,8 +249,9 @@ def main(argv=None) -> int:
         help="rounds of the choice's unflown neighbours flown while it is on the flown set's edge",
     )  # fmt: skip
     parser.add_argument(
-        "--robust", type=int, default=weight_search.ROBUST_TOP,
-        help="the best K holding candidates read again on the robustness cells (0: not read)",
+        "--robust", type=int, default=-1,
+        help="the best K holding candidates read again on the robustness cells (-1: all; "
+        "0: not read)",
     )  # fmt: skip
     parser.add_argument(
         "--own", default=",".join(OWN),
@@ -363,29 +367,27 @@ def main(argv=None) -> int:
     n_cells = len(cells)
     robust_cells = {  # group: (sensing, track_many's keywords)
         "offset": ("mocap", {"x0_offsets": [robust_offset] * n_cells}),
-        "payload": ("mocap", {"mass_scales": [weight_search.ROBUST_PAYLOAD] * n_cells}),
         "onboard": ("onboard", {}),
+        "payload": ("mocap", {"mass_scales": [weight_search.ROBUST_PAYLOAD] * n_cells}),
     }
-    assert set(robust_cells) == set(weight_search.ROBUST_GROUPS)
+    assert list(robust_cells) == list(weight_search.ROBUST_GROUPS)
     record["robust_cells"] = dict(weight_search.ROBUST_GROUPS)
 
-    def robust_scores(name, setting, weights):
-        """``{group: score}`` of ``name`` at ``weights`` on the robustness cells."""
+    def robust_group(name, setting, weights, group):
+        """The score of ``name`` at ``weights`` on one group of the robustness cells."""
         mpc = pw.control.mpc_controller.default_mpc(plant)
-        out = {}
-        for group, (sensing, extra) in robust_cells.items():
-            spec = controllers.resolve(
-                name, plant, models_dir=args.models, sensing=sensing, actuator_model=setting,
-                moment_estimate="off",
-            )  # fmt: skip
-            result = pw.closed_loop.track_many(
-                name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
-                mpc=mpc.replace(weights=weights), estimator=spec.estimator(),
-                seconds=args.seconds, sensing=sensing, sensing_seeds=[0] * n_cells,
-                actuator_model=setting, moment_estimate="off", **extra,
-            )  # fmt: skip
-            out[group] = weight_search.score(result, mpc.bounds)
-        return out
+        sensing, extra = robust_cells[group]
+        spec = controllers.resolve(
+            name, plant, models_dir=args.models, sensing=sensing, actuator_model=setting,
+            moment_estimate="off",
+        )  # fmt: skip
+        result = pw.closed_loop.track_many(
+            name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
+            mpc=mpc.replace(weights=weights), estimator=spec.estimator(),
+            seconds=args.seconds, sensing=sensing, sensing_seeds=[0] * n_cells,
+            actuator_model=setting, moment_estimate="off", **extra,
+        )  # fmt: skip
+        return weight_search.score(result, mpc.bounds)
 
     baselines = {}  # name: its shipped weights' robustness scores, the actuator model off
 
@@ -394,8 +396,8 @@ def main(argv=None) -> int:
             spec = controllers.resolve(name, plant, models_dir=args.models, actuator_model="off")
             q, r = spec.scales or ((1.0,) * 10, (1.0,) * 4)  # none tuned: the paper's
             weights = pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r))
-            baselines[name] = {"q_scale": list(q), "r_scale": list(r),
-                               "groups": robust_scores(name, "off", weights)}  # fmt: skip
+            groups = {g: robust_group(name, "off", weights, g) for g in robust_cells}
+            baselines[name] = {"q_scale": list(q), "r_scale": list(r), "groups": groups}
         return baselines[name]
 
     def searched(name, setting, entry):
@@ -462,13 +464,13 @@ def main(argv=None) -> int:
             result = fly(pw.control.mpc.Weights.scaled(np.asarray(q), np.asarray(r)))
             entry["tuned"] = {"q_scale": q, "r_scale": r, "steps": args.tune_steps, "start": start,
                               **weight_search.score(result, mpc.bounds)}  # fmt: skip
-        if args.robust > 0 and "robust" not in entry and entry["choice"] is not None:
+        if args.robust != 0 and "robust" not in entry and entry["choice"] is not None:
             t0 = time.perf_counter()
             today = baseline(name)
             candidates = entry["rows"] + ([entry["tuned"]] if "tuned" in entry else [])
             pick, checked = weight_search.robust_choice(
-                candidates, lambda w: robust_scores(name, setting, w), today["groups"],
-                top=args.robust,
+                candidates, lambda w, g: robust_group(name, setting, w, g), today["groups"],
+                top=None if args.robust < 0 else args.robust,
             )  # fmt: skip
             entry["robust"] = {
                 "baseline": today, "top": args.robust, "checked": checked, "choice": pick,

@@ -141,6 +141,15 @@ def test_a_scenario_starts_late_and_off_its_reference(twin_plant):
         cl.track("nom", traj, plant=twin_plant, t0=25.0)
     with pytest.raises(ValueError, match="x0_offset"):
         cl.track("nom", traj, plant=twin_plant, x0_offset=[0.1, 0.2])
+    # a batch takes one offset per episode
+    both = cl.track_many(
+        "nom", [traj, traj], [None, None], plant=twin_plant, seconds=0.2,
+        x0_offsets=[offset, np.zeros(10)],
+    )  # fmt: skip
+    ref = np.asarray(both.references[:, 0])
+    np.testing.assert_allclose(both.positions[:, 0] - ref, [offset[:3], np.zeros(3)], atol=1e-6)
+    with pytest.raises(ValueError, match="one offset per episode"):
+        cl.track_many("nom", [traj], [None], plant=twin_plant, x0_offsets=[offset, offset])
 
 
 def test_cost_uses_the_weights_of_the_mpc_that_flew(twin_plant):

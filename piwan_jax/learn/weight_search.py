@@ -52,12 +52,11 @@ SCALE_LIMIT = 1000.0  # scales stay within 1/1000 .. 1000 (the tuning's e^+-7 cl
 # each a group whose mean RMSE a robust candidate must not make worse than today's weights.
 ROBUST_OFFSET = (0.3, 0.2, -0.1)  # m, the start's offset from the reference (0.37 m)
 ROBUST_PAYLOAD = 1.2  # mass and inertia over the nominal
-ROBUST_GROUPS = {
+ROBUST_GROUPS = {  # in the order they are flown: the one most often lost first
     "offset": "mocap, every training cell started 0.37 m off its reference",
-    "payload": "mocap, every training cell at 1.2 x the mass",
     "onboard": "the onboard profile (its rates, delay and noise, seed 0) on every training cell",
+    "payload": "mocap, every training cell at 1.2 x the mass",
 }
-ROBUST_TOP = 12  # the candidates read again, best training RMSE first
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,20 +210,30 @@ def kept(entry: dict) -> dict | None:
 
 
 def robust_holds(groups: dict, baseline: dict) -> bool:
-    """Whether a candidate's robustness scores (``{group: score}``) hold in every group and
-    fly each no worse than ``baseline`` (today's weights' scores on the same groups)."""
-    return all(groups[g]["holds"] and groups[g]["rmse"] <= baseline[g]["rmse"] for g in baseline)
+    """Whether a candidate's robustness scores (``{group: score}``) hold in every group of
+    ``baseline`` (today's weights' scores on the same groups) and fly each no worse."""
+    return all(
+        g in groups and groups[g]["holds"] and groups[g]["rmse"] <= baseline[g]["rmse"]
+        for g in baseline
+    )
 
 
-def robust_choice(rows: list[dict], fly_robust, baseline: dict, top: int = ROBUST_TOP):
-    """The first of ``rows``' ``top`` holding candidates, in the order of their training RMSE,
-    that ``robust_holds`` on the robustness cells (``fly_robust(weights) -> {group: score}``)
-    against ``baseline``: ``(the row or None, the rows read, each with its groups)``."""
+def robust_choice(rows: list[dict], fly_group, baseline: dict, top: int | None = None):
+    """The first of ``rows``' holding candidates (the ``top`` best, all by default), in the
+    order of their training RMSE, that ``robust_holds`` against ``baseline``:
+    ``(the row or None, the rows read, each with the groups it flew)``.
+    ``fly_group(weights, group) -> score`` flies one group; a candidate's groups are flown in
+    ``baseline``'s order and its reading stops at the first it loses, so a weight that loses
+    the first group costs one group's flights."""
     ranked = sorted((row for row in rows if row["holds"]), key=lambda row: row["rmse"])
     checked = []
     for row in ranked[:top]:
         weights = mpc_lib.Weights.scaled(np.asarray(row["q_scale"]), np.asarray(row["r_scale"]))
-        groups = fly_robust(weights)
+        groups = {}
+        for group in baseline:
+            groups[group] = fly_group(weights, group)
+            if not robust_holds({group: groups[group]}, {group: baseline[group]}):
+                break
         ok = robust_holds(groups, baseline)
         checked.append({**row, "robust": groups, "robust_holds": ok})
         if ok:
