@@ -159,7 +159,9 @@ def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
     return {
         "tuned_on": name,
         "params": {"q_scale": pick["q_scale"], "r_scale": pick["r_scale"]},
-        "kept": "tuned" if pick is entry.get("tuned") else "choice",
+        "kept": (
+            "robust" if "robust" in entry else "tuned" if pick is entry.get("tuned") else "choice"
+        ),
         "choice": {k: entry["choice"][k] for k in brief},
         "rmse_training_before_after": [
             entry["shipped"]["rmse"] if "shipped" in entry else None,
@@ -167,6 +169,19 @@ def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
         ],
         "searched_points": len(entry["rows"]),
         "command": command,
+        **(
+            {
+                "robust": {
+                    "read": len(entry["robust"]["checked"]),
+                    "groups": {g: pick["robust"][g]["rmse"] for g in pick["robust"]},
+                    "today": {
+                        g: v["rmse"] for g, v in entry["robust"]["baseline"]["groups"].items()
+                    },
+                }
+            }  # fmt: skip
+            if "robust" in entry
+            else {}
+        ),
     }
 
 
