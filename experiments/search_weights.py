@@ -126,7 +126,9 @@ def _robust(entry: dict) -> str:
     if pick is None:
         return f"{today}; none of {len(robust['checked'])} read holds"
     rank = next(i for i, row in enumerate(robust["checked"]) if row["robust_holds"]) + 1
-    return f"{today}; {_scales(pick)} (#{rank}) {_groups(pick['robust'])}"
+    return (
+        f"{today}; {_scales(pick)} (#{rank}, training {pick['rmse']:.4f}) {_groups(pick['robust'])}"
+    )
 
 
 def _flies(entry: dict) -> str:

@@ -44,14 +44,15 @@ def test_track_json_follows_the_contract(capsys):
     assert out["wind"] == [0.0, 0.0, 0.0] and out["backend"] == "mjx"
     assert 0.0 < out["rmse"] < 0.15 and out["seconds"] == pytest.approx(20.0)
     assert out["mpc_fallbacks"] == 0 and out["reference"] == "aware"
-    assert out["actuator_model"] is False
+    assert out["actuator_model"] is True  # best: nom flies the training cells better with it
     assert out["sensing"]["profile"] == "ideal" and out["sensing"]["seeds"] == [0]
 
 
 @pytest.mark.parametrize("command", ["demo", "track", "sweep", "evaluate", "reproduce"])
 def test_every_command_that_flies_an_mpc_takes_the_actuator_switch(command):
     parser = cli.build_parser()
-    assert parser.parse_args([command]).actuator_model == "off"
+    default = "off" if command == "reproduce" else "best"  # the paper's setup: off
+    assert parser.parse_args([command]).actuator_model == default
     assert parser.parse_args([command, "--actuator-model"]).actuator_model == "on"
     if command != "reproduce":
         assert parser.parse_args([command]).moment_estimate == "best"

@@ -149,14 +149,17 @@ def test_the_command_takes_on_off_best_and_the_weights():
 
     parser = build_parser()
     parse = lambda *a: parser.parse_args(["track", "--backend", "jax", *a])  # noqa: E731
-    assert parse().actuator_model == "off" and parse().weights == "tuned"
+    assert parse().actuator_model == "best" and parse().weights == "tuned"
     assert parse("--actuator-model").actuator_model == "on"
     assert parse("--actuator-model", "on").actuator_model == "on"
     assert parse("--actuator-model", "off").actuator_model == "off"
     best = parse("--actuator-model", "best", "--weights", "paper")
     assert best.actuator_model == "best" and best.weights == "paper"
-    assert _actuator_flag(best) == " --actuator-model best --weights paper"
+    assert _actuator_flag(best) == " --weights paper"  # best is the default: not repeated
     assert _actuator_flag(parse("--actuator-model")) == " --actuator-model"
+    assert _actuator_flag(parse("--actuator-model", "off")) == " --actuator-model off"
+    # the paper's setup flies without the actuator model unless asked
+    assert parser.parse_args(["reproduce"]).actuator_model == "off"
     with pytest.raises(SystemExit):
         parse("--actuator-model", "sometimes")
     # the paper's reproduction flies the paper's weights: no --weights there

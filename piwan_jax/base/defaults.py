@@ -92,6 +92,9 @@ OBSERVER_FILE = "dob.json"  # the observer's tuned settings, in the checkpoint r
 WEIGHTS_FILE = "weights.json"  # the MPC weights tuned per family, in the checkpoint root
 WEIGHTS = ("tuned", "paper")  # which MPC weights a controller flies (``mpc_controller``)
 ACTUATOR_MODELS = ("off", "on", "best")  # ``--actuator-model``: best reads weights.json
+# Each controller flies its better setting on the training cells, at its robustly searched
+# weights (issue 61: the model with them flies every controller/law pair better there).
+DEFAULT_ACTUATOR_MODEL = "best"
 
 CHECKPOINTS_ENV = "PIWAN_CHECKPOINTS"  # overrides the shipped models when set
 # Where `piwan train` and `piwan identify` write without `--out`: a root of the user's own,

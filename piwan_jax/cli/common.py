@@ -90,9 +90,10 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 def _actuator_flag(args) -> str:
     """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
     commands a caption repeats)."""
-    flag = {"on": " --actuator-model", "best": " --actuator-model best"}.get(
-        args.actuator_model, ""
-    )
+    spelled = {"on": " --actuator-model", "off": " --actuator-model off"}
+    spelled["best"] = " --actuator-model best"
+    default = getattr(args, "actuator_default", defaults.DEFAULT_ACTUATOR_MODEL)
+    flag = "" if args.actuator_model == default else spelled[args.actuator_model]
     moment = getattr(args, "moment_estimate", "best")
     flag += {"on": " --moment-estimate", "off": " --moment-estimate off"}.get(moment, "")
     return flag + (" --weights paper" if getattr(args, "weights", "tuned") == "paper" else "")
@@ -123,23 +124,31 @@ def _actuator_json(args):
 
 # How many controller/law pairs of checkpoints/weights.json's actuator table fly the
 # training cells worse with the actuator model (tests/test_docs.py holds it to the file).
-ACTUATOR_WORSE = "10 of 12"
+ACTUATOR_WORSE = "1 of 14"
 
 
 def _add_actuator_arg(p: argparse.ArgumentParser, *, weights: bool = True) -> None:
-    """``--actuator-model`` and (``weights``) ``--weights`` and ``--moment-estimate``."""
+    """``--actuator-model`` and (``weights``) ``--weights`` and ``--moment-estimate``; without
+    ``weights`` (the paper's setup) the actuator model is off by default."""
+    default = defaults.DEFAULT_ACTUATOR_MODEL if weights else "off"
+    p.set_defaults(actuator_default=default)
+    said = (
+        f"best by default: each controller with its better setting on the training cells "
+        f"at its searched weights (checkpoints/weights.json; it flies them worse with the "
+        f"model for {ACTUATOR_WORSE} controller/law pairs, docs/results.md)"
+        if weights
+        else "off by default, as the paper's setup is; best: each controller with its "
+        "better setting on the training cells (checkpoints/weights.json)"
+    )
     p.add_argument(
         "--actuator-model",
         nargs="?",
         const="on",
-        default="off",
+        default=default,
         type=_actuator_choice,
         metavar="on|off|best",
         help="every MPC predicts through the plant's actuators (the rotors' 30 ms lag and "
-        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); "
-        + f"off by default: at the tuned weights it flies the training cells worse for "
-        f"{ACTUATOR_WORSE} controller/law pairs (docs/results.md); best: each controller "
-        "with its better setting on the training cells (checkpoints/weights.json)",
+        "the body-rate loop; piwan_jax.model.dynamics.ActuatedDynamics); " + said,
     )
     if not weights:  # reproduce: the paper's weights, as the paper sets its tables up
         return

@@ -55,8 +55,9 @@ class ControllerSettings:
     models_dir: Any = None  # where named variants load from (``layout.checkpoint_root``)
     reference: str = defaults.DEFAULT_REFERENCE  # "aware" or "paper"
     # the MPC predicts through the actuators (``dynamics.ActuatedDynamics``): "off", "on" or
-    # "best" (each controller's better setting on the training cells, weights.json)
-    actuator_model: str = "off"
+    # "best" (each controller's better setting on the training cells, weights.json; with the
+    # paper's weights "best" is off, as the paper's setup is)
+    actuator_model: str = defaults.DEFAULT_ACTUATOR_MODEL
     weights: str = "tuned"  # the MPC's weights: "tuned" (weights.json) or "paper"
     sensing: Any = defaults.DEFAULT_SENSING  # a profile name, sensing.Sensing or dict
     # the rate loop's disturbance estimated online from the gyro and the integrator

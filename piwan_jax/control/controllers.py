@@ -192,7 +192,8 @@ def resolve(
         record = settings_files.read(path, "tuned MPC weights")
         out["weights_file"] = str(path)
         actuated = (
-            settings_files.best_actuator(record, controller, aero)
+            # the table was measured at the tuned weights; the paper's setup flies without
+            settings.weights == "tuned" and settings_files.best_actuator(record, controller, aero)
             if settings.actuator_model == "best"
             else settings.actuator_model == "on"
         )

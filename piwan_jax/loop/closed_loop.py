@@ -178,7 +178,7 @@ def track(
     t0=0.0,
     x0_offset=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: str = "off",
+    actuator_model: str = defaults.DEFAULT_ACTUATOR_MODEL,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seed: int = 0,
     weights="tuned",
@@ -207,9 +207,9 @@ def track(
       x0_offset: ``(10,)`` the start state's offset from the reference (see ``Scenario``).
       reference: ``"aware"`` (default) or ``"paper"`` (see ``MPCController``).
       actuator_model: the MPC predicts through the plant's actuators, the rotors' lag and
-        the body-rate loop (``dynamics.ActuatedDynamics``): ``"off"`` (default), ``"on"`` or
-        ``"best"``, the controller's better setting on the training cells
-        (``settings_files.best_actuator``).
+        the body-rate loop (``dynamics.ActuatedDynamics``): ``"off"``, ``"on"`` or
+        ``"best"`` (default), the controller's better setting on the training cells
+        (``settings_files.best_actuator``; off with ``weights="paper"``).
       sensing: a profile name (``sensing.PROFILE_NAMES``), a ``sensing.Sensing`` or a dict
         of its parameters.
       sensing_seed: draws the profile's noise.
@@ -278,7 +278,7 @@ def track_many(
     devices=None,
     models_dir=None,
     reference: str = defaults.DEFAULT_REFERENCE,
-    actuator_model: str = "off",
+    actuator_model: str = defaults.DEFAULT_ACTUATOR_MODEL,
     sensing=defaults.DEFAULT_SENSING,
     sensing_seeds=None,
     weights="tuned",
