@@ -17,7 +17,9 @@ sensing profiles) and, per law, profile and controller, computes from the cell m
 pi-wan-physics's targets (issue 46): at most 0.75x DOB-MPC on the changing cells, no cell
 above 1.05x DOB-MPC, at least 60 % below Nom-MPC in every cell, and under ``full`` at most
 0.9x physics-dob (the mean over every cell). Prints one JSON object with ``columns`` and
-``rows`` (the docs' marked table) beside the numbers.
+``rows`` (the docs' marked table) beside the numbers. ``--before`` takes the matrices of an
+earlier default (one per law, in the same order) and adds ``before``: each controller's mean
+RMSE over the changing cells then and now, their ratio and the worst cell's.
 """
 
 from __future__ import annotations
@@ -103,11 +105,41 @@ def compact(out: dict) -> dict:
     return {"columns": columns, "rows": rows}
 
 
+def before_and_now(before: dict, now: dict, aero: str) -> list[list[str]]:
+    """Rows ``[aero, profile, controller, changing then [m], now [m], now / then, worst cell
+    now / then, diverged then -> now]`` of two matrix records of the same cells."""
+    rows = []
+    for profile, table in now["rows"].items():
+        then = before["rows"].get(profile, {})
+        for name, cells_now in table.items():
+            if name not in then:
+                continue
+            cells = _cells({name: cells_now})
+            changing = [c for c in cells if tracking._changing(*c)]
+            a = {c: then[name][c[0]][c[1]]["mean"] for c in cells}
+            b = {c: cells_now[c[0]][c[1]]["mean"] for c in cells}
+            mean_a = float(np.mean([a[c] for c in changing]))
+            mean_b = float(np.mean([b[c] for c in changing]))
+            div = [sum(t[name][d][tr]["diverged"] for d, tr in cells) for t in (then, table)]
+            rows.append([
+                aero, profile, name, f"{mean_a:.4f}", f"{mean_b:.4f}", f"{mean_b / mean_a:.2f}",
+                f"{max(b[c] / a[c] for c in cells):.2f}", f"{div[0]} -> {div[1]}",
+            ])  # fmt: skip
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("matrices", nargs="+", help="JSON records of piwan evaluate --matrix")
+    parser.add_argument(
+        "--before", default=None,
+        help="comma-separated matrices of an earlier default, one per law in the same order",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    befores = [] if args.before is None else [p for p in args.before.split(",") if p]
+    if befores and len(befores) != len(args.matrices):
+        parser.error("--before takes one matrix per matrix given, in the same order")
     out = {"matrices": {}, "targets": TARGETS, "columns": [], "rows": []}
     out["columns"] = [
         "aero", "sensing", "controller", "actuator model", "changing / DOB", "worst / DOB",
@@ -142,6 +174,17 @@ def main(argv=None) -> int:
         out["matrices"][path] = {"aero": aero, "command": record.get("command"),
                                  "summary": summary}  # fmt: skip
     out["compact"] = compact(out)
+    if befores:
+        out["before"] = {
+            "matrices": befores,
+            "columns": ["aero", "sensing", "controller", "changing cells, before [m]",
+                        "now [m]", "now / before", "worst cell, now / before", "diverged"],
+            "rows": [],
+        }  # fmt: skip
+        for then_path, now_path in zip(befores, args.matrices, strict=True):
+            with open(then_path) as f, open(now_path) as g:
+                now = json.load(g)
+                out["before"]["rows"] += before_and_now(json.load(f), now, now.get("aero", "basic"))
     print(json.dumps(out) if args.json else "\n".join(" | ".join(r) for r in out["rows"]))
     return 0
 

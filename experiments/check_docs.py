@@ -590,10 +590,13 @@ def _demo_times(record: dict, opts: dict) -> str:
 def _actuator_count(record: dict, opts: dict) -> str:
     """One line for where ``--actuator-model`` is offered (``checkpoints/weights.json``)."""
     worse, pairs = actuator_worse(record)
+    on = sum(
+        row.get("best") == "on" for t in record["actuator_model"].values() for row in t.values()
+    )
     return (
         f"With the actuator model on, {worse} of {pairs} controller/law pairs fly the training"
-        f" cells worse than without it, each at its own tuned weights, so it is off by"
-        f" default and `best` flies it for the other {pairs - worse}"
+        f" cells worse than without it, each at its own searched weights; `best`, the"
+        f" default, flies it for {on} of {pairs}"
         f" ([the table](docs/results.md#the-actuator-model-per-controller-and-law))."
     )
 

@@ -526,6 +526,16 @@ def test_at_best_summary_recomputes_the_matrix_checks(capsys):
     assert summary["physics-dob"]["mean_vs_physics_dob"] == pytest.approx(1.0)
     assert set(row["targets_met"]) == {"changing_vs_dob", "worst_vs_dob", "below_nom_percent",
                                        "full_vs_physics_dob"}  # fmt: skip
+    # against an earlier default: a matrix with every cell's mean halved reads 0.50x
+    halved = json.loads(path.read_text())
+    for table in halved["rows"].values():
+        for cells in table.values():
+            for by_trajectory in cells.values():
+                for cell in by_trajectory.values():
+                    cell["mean"] *= 0.5
+    rows = at_best_summary.before_and_now(record, halved, "full")
+    assert rows and all(r[5] == "0.50" and r[6] == "0.50" and r[7] == "0 -> 0" for r in rows)
+    assert {r[1] for r in rows} == set(record["rows"]) and rows[0][0] == "full"
 
 
 def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys, tmp_path):
