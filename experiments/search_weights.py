@@ -11,10 +11,10 @@ largest position error, the fraction of steps with an input on its bound, diverg
 shipped weights (``weights.json``) are scored beside them. ``choose`` takes the lowest RMSE
 that holds; ``--tune-steps N`` then runs the gradient tuning from it and scores that too.
 ``--robust`` then reads the holding candidates again, best training RMSE first, on the
-robustness cells (``weight_search.ROBUST_GROUPS``: the training cells started 0.37 m off their
-reference, under the ``onboard`` profile, and at 1.2 x the mass) and keeps the first that
-flies each group no worse than the controller's shipped weights with the actuator model off
-(what flies today); where none does, the family keeps its shipped weights.
+robustness cells (``weight_search.ROBUST_GROUPS``: the training cells started 0.37 m off
+their reference, at 0.6 x the mass, under the ``onboard`` profile, and at 1.2 x the mass)
+and keeps the first that flies each group no worse than the controller's weights of before
+with the actuator model off; where none does, the family keeps its weights of before.
 Then each controller of ``--compare`` flies the same cells on each law of ``--compare-aero``
 at its family's searched weights, the actuator model off and on, beside what it flies today
 (the shipped weights, the model off). Nothing is written to the checkpoints: what the choice
@@ -69,7 +69,7 @@ def tables(record: dict) -> dict:
     out = {
         "columns": ["searched (on)", "actuator model", "shipped: RMSE [m] / max [m] / "
                     "saturated", "choice", "its scores", "tuned from it", "held / flown",
-                    "choice interior", "robust: offset / onboard / payload [m]", "flies"],
+                    "choice interior", "robust: offset / light / onboard / payload [m]", "flies"],
         "rows": [],
     }  # fmt: skip
     searched = [(f"{k} ({FAMILIES.get(k, k)})", v) for k, v in record["families"].items()]
@@ -384,6 +384,7 @@ def main(argv=None) -> int:
     n_cells = len(cells)
     robust_cells = {  # group: (sensing, track_many's keywords)
         "offset": ("mocap", {"x0_offsets": [robust_offset] * n_cells}),
+        "light": ("mocap", {"mass_scales": [weight_search.ROBUST_LIGHT] * n_cells}),
         "onboard": ("onboard", {}),
         "payload": ("mocap", {"mass_scales": [weight_search.ROBUST_PAYLOAD] * n_cells}),
     }

@@ -19,7 +19,9 @@ basic plant's for both): its better setting per law is recorded (what ``--actuat
 best`` and ``controllers.resolve`` read), and whether every controller is no worse
 with the model on. ``--write`` stores all of it, with this command, in the checkpoint
 root's ``weights.json`` (atomic), which ``controllers.mpc_controller(weights="tuned")``
-reads. Prints one JSON object (``--json``).
+reads. Prints one JSON object (``--json``). The shipped ``weights.json`` is
+``search_weights.py``'s (the global search read for robustness); ``--write`` here replaces
+it with the local tuning's, the weights of before (docs/history.md).
 """
 
 from __future__ import annotations

@@ -17,9 +17,9 @@ flown (or its rounds run out); the gradient tuning then starts there
 The training cells all start on their reference, in ``mocap``, at the nominal mass; weights
 chosen on them alone won there and lost off them (a start 0.37 m off the reference, the
 ``onboard`` profile, a payload). ``robust_choice`` therefore reads the candidates again in the
-order of their training RMSE and keeps the first that also flies the robustness cells (those
-three perturbations of the training cells, ``ROBUST_GROUPS``) no worse, group by group, than
-the weights that ship today do.
+order of their training RMSE and keeps the first that also flies the robustness cells (four
+perturbations of the training cells, ``ROBUST_GROUPS``) no worse, group by group, than the
+weights of before did.
 """
 
 from __future__ import annotations
@@ -52,8 +52,13 @@ SCALE_LIMIT = 1000.0  # scales stay within 1/1000 .. 1000 (the tuning's e^+-7 cl
 # each a group whose mean RMSE a robust candidate must not make worse than today's weights.
 ROBUST_OFFSET = (0.3, 0.2, -0.1)  # m, the start's offset from the reference (0.37 m)
 ROBUST_PAYLOAD = 1.2  # mass and inertia over the nominal
+# A light vehicle: the thrust moves it 1/0.6 = 1.67x as far as the MPC models, a gain margin
+# of 4.4 dB that a stiff design must keep. Added after the stress sweep lost light vehicles
+# in strong winds at weights the other groups had passed (docs/results.md).
+ROBUST_LIGHT = 0.6
 ROBUST_GROUPS = {  # in the order they are flown: the one most often lost first
     "offset": "mocap, every training cell started 0.37 m off its reference",
+    "light": "mocap, every training cell at 0.6 x the mass",
     "onboard": "the onboard profile (its rates, delay and noise, seed 0) on every training cell",
     "payload": "mocap, every training cell at 1.2 x the mass",
 }
