@@ -271,7 +271,8 @@ def test_the_controller_carries_the_actuators_through_the_delay_and_the_oracle_r
     np.testing.assert_allclose(ahead[:3], manual[:3], atol=1e-5)
     oracle = controllers.mpc_controller("oracle", twin_plant, actuator_model="on")
     assert oracle.extra_fields == ("truth", "actuators") and oracle.actuated
-    assert controllers.mpc_controller("oracle", twin_plant).extra_fields == ("truth",)
+    plain = controllers.mpc_controller("oracle", twin_plant, actuator_model="off")
+    assert plain.extra_fields == ("truth",)
     truth = pw.model.vehicle.Actuators(
         thrust=jnp.asarray(9.0), rates=jnp.array([0.1, -0.2, 0.3]), rate_accel=jnp.ones(3)
     )

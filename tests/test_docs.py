@@ -37,7 +37,11 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     for name in ("weights.json", "physics-dob.json"):  # the README's sentences read them too
         shutil.copy(ROOT / "checkpoints" / name, root / "checkpoints" / name)
     readme = (ROOT / "README.md").read_text()
-    tampered = readme.replace("| physics-dob | 0.80 (1.04)", "| physics-dob | 0.70 (1.04)", 1)
+    summary = json.loads((ROOT / "docs/records/at_best_summary.json").read_text())
+    cell = dict((r[0], r[1]) for r in summary["compact"]["rows"])["physics-dob"]
+    ratio, worst = cell.split(" ", 1)
+    changed = f"{float(ratio) + 0.1:.2f} {worst}"
+    tampered = readme.replace(f"| physics-dob | {cell}", f"| physics-dob | {changed}", 1)
     assert tampered != readme  # the README's table holds that cell
     (root / "README.md").write_text(tampered + "\n[gone](docs/no-such-page.md)\n")
     assert check_docs.main(["--json", "--root", str(root)]) == 1
@@ -49,7 +53,7 @@ def test_every_generated_table_equals_its_record_and_a_tampered_one_is_found(tmp
     # --write puts the record's numbers back.
     assert check_docs.main(["--json", "--root", str(root), "--write"]) == 1  # the link stays
     capsys.readouterr()
-    assert "| physics-dob | 0.80 (1.04)" in (root / "README.md").read_text()
+    assert f"| physics-dob | {cell}" in (root / "README.md").read_text()
 
 
 def test_checks_recomputed_for_a_profile_equal_the_recorded_ones():
@@ -122,8 +126,11 @@ def test_the_sentences_are_the_records_numbers():
     pd_ = cells[("basic", "onboard")]["physics-dob"]["mean_changing_vs_dob"]
     assert f"{pd_:.2f}x" in text
     pwp = cells[("full", "mocap")]["pi-wan-physics"]
-    assert pwp["targets_met"]["changing_vs_dob"] is False
-    assert f"full mocap {pwp['mean_changing_vs_dob']:.3f}x" in text  # a miss is named
+    missed = [k for k, v in pwp["targets_met"].items() if not v]
+    assert missed  # the record misses one: the sentence must name it with its number
+    key = {"changing_vs_dob": "mean_changing_vs_dob", "full_vs_physics_dob": "mean_vs_physics_dob",
+           "worst_vs_dob": "worst_vs_dob"}[missed[0]]  # fmt: skip
+    assert f"full mocap {pwp[key]:.3f}x" in text  # a miss is named
     table2 = json.loads((ROOT / "docs/records/table2_pid.json").read_text())
     text = check_docs.render("docs/records/table2_pid.json", {"kind": "table2_text"})
     assert f"{table2['change_vs_nom_percent']['pi-wan']['lemniscate_e']:+.1f} %" in text

@@ -39,7 +39,7 @@ def test_the_shipped_entries_are_the_shipped_names_and_name_their_terms():
         *defaults.VARIANTS, *defaults.DERIVED,
     ]  # fmt: skip
     assert registry.entry("pi-wan-adaptive").model == "pi-wan"
-    oracle = controllers.mpc_controller("oracle")
+    oracle = controllers.mpc_controller("oracle", actuator_model="off")
     assert oracle.extra_fields == ("truth",) and controllers.mpc_controller().extra_fields == ()
     actuated = controllers.mpc_controller("oracle", actuator_model="on")
     assert actuated.extra_fields == ("truth", "actuators")
@@ -61,7 +61,13 @@ def test_bad_entries_are_refused_with_what_to_fix():
 def test_a_registered_variant_flies_through_track_a_sweep_and_the_command(
     stiff, twin_plant, capsys
 ):
-    kw = dict(plant=twin_plant, seconds=LONG_S)
+    # a name of the user's has no row in weights.json's actuator table, so the default
+    # ("best") flies it without the actuator model, as the command below does; dob is
+    # compared at the same setting
+    kw = dict(plant=twin_plant, seconds=LONG_S, actuator_model="off")
+    assert (
+        not controllers.resolve(NAME).actuator_model and controllers.resolve("dob").actuator_model
+    )
     mine = pw.closed_loop.track(NAME, "warped_ellipse", (5.0, 0.0), **kw)
     # the same episode as the observer given that estimator by hand
     by_hand = _stiff_observer(registry.Request(controllers.resolve("dob")))

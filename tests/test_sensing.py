@@ -247,7 +247,8 @@ def test_onboard_rates_play_the_plan_out_and_hold_the_estimate(twin_plant):
 def test_the_oracle_knows_the_plant_and_is_the_floor(twin_plant):
     """The oracle's model residual is the plant's own acceleration error (hover in wind,
     with a payload and extra drag), and it tracks better than the observer."""
-    ctrl = controllers.mpc_controller("oracle", twin_plant)
+    # the plain model's residual (the actuator model wraps it, tests/test_actuators.py)
+    ctrl = controllers.mpc_controller("oracle", twin_plant, actuator_model="off")
     dyn = ctrl.mpc.dynamics
     x = pw.nominal.hover_state((0.0, 0.0, 1.0))
     for wind, mass, drag in (((5.0, 0.0, 0.0), 1.0, 1.0), ((2.0, -3.0, 0.0), 1.2, 1.3)):
