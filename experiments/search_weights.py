@@ -110,8 +110,9 @@ def tables(record: dict) -> dict:
 
 def _groups(groups: dict) -> str:
     return " / ".join(
-        f"{groups[g]['rmse']:.4f}" + ("" if groups[g]["holds"] else "!")
+        f"{groups[g]['rmse']:.4f}" + ("!" if groups[g]["diverged"] else "")
         for g in weight_search.ROBUST_GROUPS
+        if g in groups
     )
 
 

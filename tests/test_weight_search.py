@@ -94,10 +94,13 @@ def test_a_family_keeps_the_tuned_point_only_where_it_holds_and_flies_no_worse()
 
 def test_the_robust_choice_is_the_best_trained_candidate_no_worse_off_the_training_cells():
     """Candidates are read in the order of their training RMSE; one that loses a robustness
-    group against today's weights (or does not hold there) is passed over as soon as it loses
+    group against today's weights (or diverges there) is passed over as soon as it loses
     it, and the reading stops at the first that flies every group no worse; ``kept`` then
     flies it."""
-    today = {"offset": {"rmse": 0.10, "holds": True}, "onboard": {"rmse": 0.05, "holds": True}}
+    today = {
+        "offset": {"rmse": 0.10, "diverged": False},
+        "onboard": {"rmse": 0.05, "diverged": False},
+    }
 
     def row(r, rmse, holds=True):
         return {"q_scale": [1.0] * 10, "r_scale": [r] * 4, "rmse": rmse, "holds": holds}
@@ -106,9 +109,18 @@ def test_the_robust_choice_is_the_best_trained_candidate_no_worse_off_the_traini
     # 0.02 (holds everywhere, no worse), 0.03 (would hold too, but is never read)
     rows = [row(0.03, 0.04), row(0.001, 0.005, holds=False), row(0.1, 0.03), row(0.01, 0.02)]
     groups = {
-        0.01: {"offset": {"rmse": 0.9, "holds": True}, "onboard": {"rmse": 0.01, "holds": True}},
-        0.1: {"offset": {"rmse": 0.08, "holds": True}, "onboard": {"rmse": 0.05, "holds": True}},
-        0.03: {"offset": {"rmse": 0.05, "holds": True}, "onboard": {"rmse": 0.04, "holds": True}},
+        0.01: {
+            "offset": {"rmse": 0.9, "diverged": False},
+            "onboard": {"rmse": 0.01, "diverged": False},
+        },
+        0.1: {
+            "offset": {"rmse": 0.08, "diverged": False},
+            "onboard": {"rmse": 0.05, "diverged": False},
+        },
+        0.03: {
+            "offset": {"rmse": 0.05, "diverged": False},
+            "onboard": {"rmse": 0.04, "diverged": False},
+        },
     }
     read = []
     paper_r = float(np.asarray(mpc_lib.Weights.paper().r)[0])
@@ -124,8 +136,8 @@ def test_the_robust_choice_is_the_best_trained_candidate_no_worse_off_the_traini
     assert pick["r_scale"][0] == 0.1 and [c["robust_holds"] for c in checked] == [False, True]
     assert list(checked[0]["robust"]) == ["offset"]
     assert weight_search.kept({"choice": rows[3], "robust": {"choice": pick}}) is pick
-    # a group that does not hold fails however low its RMSE; none of the top read: None
-    groups[0.1]["onboard"] = {"rmse": 0.001, "holds": False}
+    # a group that diverges fails however low its RMSE; none of the top read: None
+    groups[0.1]["onboard"] = {"rmse": 0.001, "diverged": True}
     pick, checked = weight_search.robust_choice(rows, fly_group, today, top=2)
     assert pick is None and len(checked) == 2
     assert weight_search.kept({"choice": rows[3], "robust": {"choice": None}}) is None

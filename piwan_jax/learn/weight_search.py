@@ -215,10 +215,12 @@ def kept(entry: dict) -> dict | None:
 
 
 def robust_holds(groups: dict, baseline: dict) -> bool:
-    """Whether a candidate's robustness scores (``{group: score}``) hold in every group of
-    ``baseline`` (today's weights' scores on the same groups) and fly each no worse."""
+    """Whether a candidate's robustness scores (``{group: score}``) diverge in no group of
+    ``baseline`` (today's weights' scores on the same groups) and fly each no worse. The
+    bounds are not counted here: a perturbed vehicle on its rate bounds is at its own
+    limits (today's weights ride them at 0.6 x the mass too), not winning on the bounds."""
     return all(
-        g in groups and groups[g]["holds"] and groups[g]["rmse"] <= baseline[g]["rmse"]
+        g in groups and not groups[g]["diverged"] and groups[g]["rmse"] <= baseline[g]["rmse"]
         for g in baseline
     )
 
