@@ -551,7 +551,7 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     argv = ["--json", "--families", "held", "--settings", "on", "--r-scales", "1,0.1",
             "--position-scales", "1", "--velocity-scales", "1", "--seconds", "0.3",
             "--trajectories", "circle", "--tune-steps", "1", "--compare", "dob",
-            "--compare-aero", "basic", "--extend-rounds", "1", "--own", "",
+            "--compare-aero", "basic", "--extend-rounds", "1", "--own", "", "--robust", "0",
             "--out", str(out)]  # fmt: skip
     assert search_weights.main(argv) == 0
     record = json.loads(capsys.readouterr().out)
@@ -568,7 +568,7 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     assert set(row) == {"today", "on"} and row["on"]["rmse"] != row["today"]["rmse"]
     assert [r[:2] for r in record["compare_table"]["rows"]] == [["basic", "dob"]]
     n_more = entry["extended_points"]
-    assert len(record["rows"]) == 1 and record["rows"][0][-3] == f"{len(held)} / 2 + {n_more}"
+    assert len(record["rows"]) == 1 and record["rows"][0][-4] == f"{len(held)} / 2 + {n_more}"
     assert entry["tuned"]["start"] == [entry["choice"]["q_scale"], entry["choice"]["r_scale"]]
     assert json.loads(out.read_text()) == record
     # --from reuses the search and flies the comparison alone: the same numbers
@@ -595,6 +595,19 @@ def test_search_weights_scores_every_candidate_and_tunes_from_the_choice(capsys,
     assert set(weights["actuator_model"]["basic"]) == set()  # dob was flown "on" only
     spec = controllers.resolve("dob", models_dir=root, actuator_model="on")
     assert spec.scales == (tuple(kept["q_scale"]), tuple(kept["r_scale"]))
+    # the robustness reading, resumed on the same record: at most the two best holding
+    # candidates read on the four groups against today's weights; the choice is what ships
+    robust = [*argv[: argv.index("--robust")], "--robust", "2", *argv[argv.index("--robust") + 2 :]]
+    assert search_weights.main([*robust, "--resume"]) == 0
+    entry = json.loads(capsys.readouterr().out)["families"]["held"]["on"]
+    reading = entry["robust"]
+    assert list(reading["baseline"]["groups"]) == list(weight_search.ROBUST_GROUPS)
+    assert 1 <= len(reading["checked"]) <= 2
+    for row in reading["checked"][:-1]:  # read and passed over: it lost a group
+        assert not row["robust_holds"]
+    ok = reading["choice"] is not None
+    assert ok == reading["checked"][-1]["robust_holds"]
+    assert weight_search.kept(entry) == reading["choice"]
 
 
 def test_check_moment_chooses_on_training_cells_and_writes_the_design(capsys, tmp_path):
