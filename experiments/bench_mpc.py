@@ -156,7 +156,10 @@ def _episode_cost(trajectory, mpc, x0, steps: int) -> float:
     to float32 rounding (the check that the benchmark measures the loop users fly)."""
     plant = pw.plant.make("nominal")
     offset = np.asarray(x0) - np.asarray(trajectory.reference(0.0)[0])
-    result = cl.track("nom", trajectory, plant=plant, mpc=mpc, x0_offset=offset, seconds=steps * DT)
+    result = cl.track(
+        "nom", trajectory, plant=plant, mpc=mpc, x0_offset=offset, seconds=steps * DT,
+        actuator_model="off",  # the benchmark's workload: the plain MPC, as given
+    )  # fmt: skip
     return float(result.cost)
 
 

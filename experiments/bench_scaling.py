@@ -36,7 +36,10 @@ def _child(batches, seconds: float, repeats: int) -> dict:
         winds = [pw.wind.constant(8.0 * i / max(b, 1), 1.0) for i in range(b)]
 
         def run(trajs=trajs, winds=winds):
-            result = pw.closed_loop.track_many("nom", trajs, winds, plant=plant, seconds=seconds)
+            result = pw.closed_loop.track_many(
+                "nom", trajs, winds, plant=plant, seconds=seconds,
+                actuator_model="off",  # the recorded workload: the plain Nom-MPC
+            )  # fmt: skip
             jax.block_until_ready(result.rmse)
 
         start = time.perf_counter()

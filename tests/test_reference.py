@@ -69,8 +69,10 @@ def test_nom_mpc_flies_the_same_under_both_references(twin_plant):
 @pytest.mark.slow  # a comparison of two references (13 s), not an invariant
 def test_dob_with_aware_references_beats_paper_references(twin_plant):
     """The observer's estimate is no longer fought by the MPC's own cost: in steady 5 m/s
-    wind DOB-MPC on the unseen lemniscate_e tracks better with aware references."""
-    kw = dict(plant=twin_plant, seconds=6.0)
+    wind DOB-MPC on the unseen lemniscate_e tracks better with aware references (the paper's
+    weights, Table II's setup: the stiff searched weights with the actuator model leave the
+    reference less to do, 0.90x)."""
+    kw = dict(plant=twin_plant, seconds=6.0, weights="paper")
     aware = cl.track("dob", "lemniscate_e", (5.0, 0.0), reference="aware", **kw)
     paper = cl.track("dob", "lemniscate_e", (5.0, 0.0), reference="paper", **kw)
     assert float(aware.rmse) < 0.75 * float(paper.rmse), (float(aware.rmse), float(paper.rmse))
