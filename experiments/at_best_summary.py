@@ -146,9 +146,10 @@ def main(argv=None) -> int:
         "changing / physics-dob", "worst / physics-dob", "changing / oracle",
         "below Nom (min)", "targets met",
     ]  # fmt: skip
+    records = {}
     for path in args.matrices:
         with open(path) as f:
-            record = json.load(f)
+            record = records[path] = json.load(f)
         aero = record.get("aero", "basic")
         summary = summarise(record)
         am = record.get("actuator_model")
@@ -182,8 +183,8 @@ def main(argv=None) -> int:
             "rows": [],
         }  # fmt: skip
         for then_path, now_path in zip(befores, args.matrices, strict=True):
-            with open(then_path) as f, open(now_path) as g:
-                now = json.load(g)
+            now = records[now_path]
+            with open(then_path) as f:
                 out["before"]["rows"] += before_and_now(json.load(f), now, now.get("aero", "basic"))
     print(json.dumps(out) if args.json else "\n".join(" | ".join(r) for r in out["rows"]))
     return 0

@@ -25,6 +25,7 @@ changes is issue 61's to ship. The record carries the docs' tables (``columns``/
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -159,7 +160,7 @@ def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
     if pick is None:
         return None
     brief = ("q_scale", "r_scale", "rmse", "max_error", "saturated_fraction")
-    return {
+    out = {
         "tuned_on": name,
         "params": {"q_scale": pick["q_scale"], "r_scale": pick["r_scale"]},
         "kept": (
@@ -172,20 +173,15 @@ def _searched_entry(name: str, entry: dict, command: str) -> dict | None:
         ],
         "searched_points": len(entry["rows"]),
         "command": command,
-        **(
-            {
-                "robust": {
-                    "read": len(entry["robust"]["checked"]),
-                    "groups": {g: pick["robust"][g]["rmse"] for g in pick["robust"]},
-                    "today": {
-                        g: v["rmse"] for g, v in entry["robust"]["baseline"]["groups"].items()
-                    },
-                }
-            }  # fmt: skip
-            if "robust" in entry
-            else {}
-        ),
     }
+    if "robust" in entry:
+        reading = entry["robust"]
+        out["robust"] = {
+            "read": len(reading["checked"]),
+            "groups": {g: v["rmse"] for g, v in pick["robust"].items()},
+            "today": {g: v["rmse"] for g, v in reading["baseline"]["groups"].items()},
+        }
+    return out
 
 
 def weights_file(record: dict, current: dict) -> dict:
@@ -392,17 +388,23 @@ def main(argv=None) -> int:
     assert list(robust_cells) == list(weight_search.ROBUST_GROUPS)
     record["robust_cells"] = dict(weight_search.ROBUST_GROUPS)
 
-    def robust_group(name, setting, weights, group):
-        """The score of ``name`` at ``weights`` on one group of the robustness cells."""
-        mpc = pw.control.mpc_controller.default_mpc(plant)
-        sensing, extra = robust_cells[group]
-        spec = controllers.resolve(
+    robust_mpc = pw.control.mpc_controller.default_mpc(plant)
+
+    @functools.cache
+    def robust_estimator(name, setting, sensing):
+        # resolved once per controller, setting and profile: the candidates differ in weights
+        return controllers.resolve(
             name, plant, models_dir=args.models, sensing=sensing, actuator_model=setting,
             moment_estimate="off",
-        )  # fmt: skip
+        ).estimator()  # fmt: skip
+
+    def robust_group(name, setting, weights, group):
+        """The score of ``name`` at ``weights`` on one group of the robustness cells."""
+        mpc = robust_mpc
+        sensing, extra = robust_cells[group]
         result = pw.closed_loop.track_many(
             name, [n for n, _ in cells], [w for _, w in cells], plant=plant,
-            mpc=mpc.replace(weights=weights), estimator=spec.estimator(),
+            mpc=mpc.replace(weights=weights), estimator=robust_estimator(name, setting, sensing),
             seconds=args.seconds, sensing=sensing, sensing_seeds=[0] * n_cells,
             actuator_model=setting, moment_estimate="off", **extra,
         )  # fmt: skip

@@ -90,8 +90,11 @@ def _add_reference_arg(p: argparse.ArgumentParser, default=defaults.DEFAULT_REFE
 def _actuator_flag(args) -> str:
     """`` --actuator-model [best]`` and `` --weights paper`` when they were given (for the
     commands a caption repeats)."""
-    spelled = {"on": " --actuator-model", "off": " --actuator-model off"}
-    spelled["best"] = " --actuator-model best"
+    spelled = {
+        "on": " --actuator-model",
+        "off": " --actuator-model off",
+        "best": " --actuator-model best",
+    }
     default = getattr(args, "actuator_default", defaults.DEFAULT_ACTUATOR_MODEL)
     flag = "" if args.actuator_model == default else spelled[args.actuator_model]
     moment = getattr(args, "moment_estimate", "best")
